@@ -1,0 +1,1 @@
+"""Perception heads and the learned UniV2X modules."""

@@ -1,0 +1,15 @@
+"""The one error type for malformed data-set files."""
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class DatasetError(ValueError):
+    """A data-set file is missing or malformed; names the file and the field."""
+
+    def __init__(self, path: str | Path, field: str | None, reason: str):
+        self.path = str(path)
+        self.field = field
+        self.reason = reason
+        where = f"{self.path}: {field}" if field else self.path
+        super().__init__(f"{where}: {reason}")

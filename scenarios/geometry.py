@@ -1,0 +1,118 @@
+"""Rigid transforms, the box convention and BEV grids: one place for each.
+
+Transforms are 4x4 float64 matrices named ``T_<from>_<to>`` and applied as
+``p_to = T @ p_from``. A box is ``(x, y, z, l, w, h, yaw)``: geometric centre,
+metres, yaw in radians about +z of its frame, ``l`` along the heading.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+def make_transform(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = np.asarray(rotation, dtype=np.float64).reshape(3, 3)
+    T[:3, 3] = np.asarray(translation, dtype=np.float64).reshape(3)
+    return T
+
+
+def yaw_transform(x: float, y: float, z: float, yaw: float) -> np.ndarray:
+    """A transform that rotates by ``yaw`` about +z and then translates."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return make_transform([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], [x, y, z])
+
+
+def invert(T: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid transform, exact for orthonormal rotations."""
+    R, t = T[:3, :3], T[:3, 3]
+    return make_transform(R.T, -R.T @ t)
+
+
+def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply ``T`` to an ``(N, 3)`` (or ``(N, 2)``, taken at z = 0) array."""
+    points = np.asarray(points, dtype=np.float64)
+    if points.shape[-1] == 2:
+        out = points @ T[:2, :2].T + T[:2, 3]
+        return out
+    return points @ T[:3, :3].T + T[:3, 3]
+
+
+def yaw_of(T: np.ndarray) -> float:
+    """Heading of the frame's +x axis after ``T``, projected on the ground plane."""
+    return float(np.arctan2(T[1, 0], T[0, 0]))
+
+
+def wrap_angle(a):
+    """Wrap angles to [-pi, pi)."""
+    return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def transform_boxes(T: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """Move ``(N, 7)`` boxes by ``T``: centres through the full transform, yaw by its heading."""
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    out = boxes.copy()
+    out[:, :3] = transform_points(T, boxes[:, :3])
+    out[:, 6] = wrap_angle(boxes[:, 6] + yaw_of(T))
+    return out
+
+
+def box_corners_bev(boxes: np.ndarray) -> np.ndarray:
+    """Footprint corners ``(N, 4, 2)`` counter-clockwise from front-left."""
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    hl, hw = boxes[:, 3] / 2.0, boxes[:, 4] / 2.0
+    local = np.stack([np.stack([hl, hw], -1), np.stack([-hl, hw], -1),
+                      np.stack([-hl, -hw], -1), np.stack([hl, -hw], -1)], axis=1)
+    c, s = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
+    rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], axis=1)  # (N, 2, 2)
+    return np.einsum("nij,nkj->nki", rot, local) + boxes[:, None, :2]
+
+
+def box_corners_3d(boxes: np.ndarray) -> np.ndarray:
+    """Eight corners ``(N, 8, 3)``: the footprint at the bottom, then at the top."""
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    bev = box_corners_bev(boxes)
+    z0 = (boxes[:, 2] - boxes[:, 5] / 2.0)[:, None, None]
+    z1 = (boxes[:, 2] + boxes[:, 5] / 2.0)[:, None, None]
+    bottom = np.concatenate([bev, np.broadcast_to(z0, bev.shape[:2] + (1,))], -1)
+    top = np.concatenate([bev, np.broadcast_to(z1, bev.shape[:2] + (1,))], -1)
+    return np.concatenate([bottom, top], axis=1)
+
+
+@dataclass(frozen=True)
+class BevGrid:
+    """A bird's-eye-view raster of a frame: index ``[row=y, col=x]``, row 0 at ``y_min``."""
+
+    x_min: float
+    x_max: float
+    y_min: float
+    y_max: float
+    cell: float = 0.5
+
+    def __post_init__(self):
+        if not (self.x_max > self.x_min and self.y_max > self.y_min and self.cell > 0):
+            raise ValueError(f"degenerate BEV grid {self}")
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (int(round((self.y_max - self.y_min) / self.cell)),
+                int(round((self.x_max - self.x_min) / self.cell)))
+
+    def to_pixels(self, xy: np.ndarray) -> np.ndarray:
+        """Continuous pixel coordinates ``(col, row)`` of metric ``(x, y)``; cell centres at .5."""
+        xy = np.asarray(xy, dtype=np.float64)
+        return np.stack([(xy[..., 0] - self.x_min) / self.cell,
+                         (xy[..., 1] - self.y_min) / self.cell], axis=-1)
+
+    def cell_centres(self) -> np.ndarray:
+        """Metric ``(x, y)`` of every cell centre, shape ``(rows, cols, 2)``."""
+        rows, cols = self.shape
+        xs = self.x_min + (np.arange(cols) + 0.5) * self.cell
+        ys = self.y_min + (np.arange(rows) + 0.5) * self.cell
+        gx, gy = np.meshgrid(xs, ys)
+        return np.stack([gx, gy], axis=-1)
+
+
+VEHICLE_GRID = BevGrid(-50.0, 50.0, -50.0, 50.0)
+INFRA_GRID = BevGrid(0.0, 100.0, -50.0, 50.0)
