@@ -36,6 +36,8 @@ def parse_transform(obj: Any, path: Path) -> np.ndarray:
     translation = matrix(get(obj, "translation", path, field + "translation"), (3,), path, field + "translation")
     if not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-3):
         raise DatasetError(path, field + "rotation", "not a rotation matrix (R @ R.T != I)")
+    if np.linalg.det(rotation) <= 0.0:
+        raise DatasetError(path, field + "rotation", "not a rotation matrix (a reflection, det(R) < 0)")
     return make_transform(rotation, translation)
 
 

@@ -114,13 +114,23 @@ def _parse_pair(record: Any, path: Path, i: int) -> tuple[str, CooperativePair]:
                                     _opt_str(record.get("infrastructure_sequence")), offset,
                                     f"cooperative/label/{veh}.json")
     if "vehicle_pointcloud_path" in record or "vehicle_image_path" in record:  # DAIR-V2X-C
-        veh = _stem(record.get("vehicle_pointcloud_path") or record["vehicle_image_path"])
-        inf_path = record.get("infrastructure_pointcloud_path") or record.get("infrastructure_image_path")
-        if inf_path is None:
-            raise DatasetError(path, f"{where}.infrastructure_pointcloud_path", "missing key")
+        veh = _stem(_path_field(record, ("vehicle_pointcloud_path", "vehicle_image_path"), path, where))
+        inf = _stem(_path_field(record, ("infrastructure_pointcloud_path", "infrastructure_image_path"), path, where))
         label = str(record.get("cooperative_label_path") or f"cooperative/label_world/{veh}.json")
-        return DAIR_V2X_C, CooperativePair(veh, _stem(inf_path), None, None, offset, label)
+        return DAIR_V2X_C, CooperativePair(veh, inf, None, None, offset, label)
     raise DatasetError(path, where, "neither a V2X-Seq-SPD (vehicle_frame) nor a DAIR-V2X-C (vehicle_pointcloud_path) record")
+
+
+def _path_field(record: dict, keys: tuple[str, ...], path: Path, where: str) -> str:
+    """The first of ``keys`` that holds a non-empty path string."""
+    for key in keys:
+        value = record.get(key)
+        if value is None or value == "":
+            continue
+        if not isinstance(value, str):
+            raise DatasetError(path, f"{where}.{key}", f"expected a path string, got {type(value).__name__}")
+        return value
+    raise DatasetError(path, f"{where}.{keys[0]}", "missing key")
 
 
 def _opt_str(value: Any) -> str | None:

@@ -84,7 +84,8 @@ class HDMap:
                                ("crosswalk", [a.polygon for a in self.crosswalks.values()]),
                                ("junction", [a.polygon for a in self.junctions.values()])):
             canvas = np.zeros(grid.shape, dtype=np.uint8)
-            pixel_polys = [np.round(grid.to_pixels(transform_points(T_world_frame, p)) * 16).astype(np.int32)
+            # cv2 puts pixel centres at integer coordinates, to_pixels at .5: shift by half a cell
+            pixel_polys = [np.round((grid.to_pixels(transform_points(T_world_frame, p)) - 0.5) * 16).astype(np.int32)
                            for p in polygons]
             if pixel_polys:
                 # fixed-point (4 fractional bits) so sub-cell geometry is not rounded away

@@ -1,0 +1,76 @@
+"""``python -m scenarios make | info | pose``."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .dataset import Dataset
+from .errors import DatasetError
+from .resolve import SceneError
+from .summary import format_summary, summarize
+from .synthetic.scenes import BUILTIN_SCENES, DEFAULT_SCENE
+from .synthetic.writer import generate
+
+
+def _make(args) -> int:
+    out = Path(args.out)
+    if out.exists() and any(out.iterdir()):
+        raise SceneError(f"{out} exists and is not empty; choose a new folder")
+    start = time.perf_counter()
+    generate(args.scene, args.seed, out)
+    print(f"wrote {args.scene} seed {args.seed} to {out} in {time.perf_counter() - start:.1f} s")
+    return 0
+
+
+def _info(args) -> int:
+    summary = summarize(Dataset(args.root))
+    print(json.dumps(summary, indent=2) if args.json else format_summary(summary))
+    return 0
+
+
+def _pose(args) -> int:
+    dataset = Dataset(args.root)
+    chain = dataset.pose_chain(dataset.pair(args.vehicle_frame))
+    if args.json:
+        print(json.dumps(chain.as_dict(), indent=2))
+        return 0
+    pair = dataset.pair(args.vehicle_frame)
+    print(f"pair: vehicle frame {pair.vehicle_frame} <-> infrastructure frame {pair.infrastructure_frame} ({chain.variant})")
+    with np.printoptions(precision=6, suppress=True, linewidth=120):
+        for name, value in chain.as_dict().items():
+            if isinstance(value, list):
+                print(f"{name}:\n{np.array(value)}")
+            elif name == "system_error_offset":
+                where = "T_inf_veh translation" if chain.variant == "v2x-seq-spd" else "infrastructure world translation"
+                print(f"system_error_offset: dx {value['delta_x']:+.4f} m, dy {value['delta_y']:+.4f} m (added to the {where})")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m scenarios", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    make = sub.add_parser("make", help="write a synthetic scene as a V2X-Seq-SPD root")
+    make.add_argument("--scene", choices=sorted(BUILTIN_SCENES), default=DEFAULT_SCENE)
+    make.add_argument("--seed", type=int, default=0)
+    make.add_argument("--out", required=True, help="folder to write (new or empty)")
+    make.set_defaults(run=_make)
+    info = sub.add_parser("info", help="summarise a data-set root")
+    info.add_argument("root")
+    info.add_argument("--json", action="store_true", help="one JSON object instead of text")
+    info.set_defaults(run=_info)
+    pose = sub.add_parser("pose", help="print the pose chain of one cooperative pair")
+    pose.add_argument("root")
+    pose.add_argument("vehicle_frame")
+    pose.add_argument("--json", action="store_true", help="one JSON object with T_inf_veh and every link")
+    pose.set_defaults(run=_pose)
+    args = parser.parse_args(argv)
+    try:
+        return args.run(args)
+    except (DatasetError, SceneError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2

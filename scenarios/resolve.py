@@ -1,0 +1,92 @@
+"""What a ``--scene`` value names: a built-in scene (generated on demand) or a data-set root.
+
+    NAME | NAME:SEED      built-in scene, seed 0 by default, cached
+    PATH | PATH:SEQUENCE  data-set root, its first sequence by default
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+from .dataset import Dataset
+from .synthetic.scenes import BUILTIN_SCENES
+from .synthetic.writer import GENERATOR_VERSION, METADATA_FILE, generate
+
+
+class SceneError(ValueError):
+    """A ``--scene`` value that names nothing usable."""
+
+
+@dataclass(frozen=True)
+class ResolvedScene:
+    name: str          # what the value said, for keys and reports
+    root: Path
+    sequence: str | None
+
+    def open(self) -> Dataset:
+        return Dataset(self.root)
+
+
+def cache_dir() -> Path:
+    if "V2X_SCENE_CACHE" in os.environ:
+        return Path(os.environ["V2X_SCENE_CACHE"])
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return base / "v2x-runtime" / "scenes"
+
+
+def _cached_scene(name: str, seed: int) -> Path:
+    root = cache_dir() / f"{name}-seed{seed}-v{GENERATOR_VERSION}"
+    meta = root / METADATA_FILE
+    if meta.is_file():
+        try:
+            if json.loads(meta.read_text()).get("version") == GENERATOR_VERSION:
+                return root
+        except (OSError, json.JSONDecodeError):
+            pass
+    root.parent.mkdir(parents=True, exist_ok=True)
+    # generate beside the cache entry and rename, so two processes resolving at once never see half a scene
+    staging = Path(tempfile.mkdtemp(prefix=f".{root.name}-", dir=root.parent))
+    try:
+        generate(name, seed, staging)
+        try:
+            os.rename(staging, root)
+        except OSError:
+            if not (root / METADATA_FILE).is_file():  # a broken entry, not a concurrent winner
+                shutil.rmtree(root, ignore_errors=True)
+                os.rename(staging, root)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return root
+
+
+def resolve_scene(value: str) -> ResolvedScene:
+    name, sep, tail = value.rpartition(":")
+    if not sep:
+        name, tail = value, ""
+    if name in BUILTIN_SCENES:
+        try:
+            seed = int(tail) if sep else 0
+        except ValueError:
+            raise SceneError(f"scene {value!r}: seed {tail!r} is not an integer (use NAME:SEED)") from None
+        if seed < 0:
+            raise SceneError(f"scene {value!r}: seed must be >= 0")
+        root = _cached_scene(name, seed)
+        return ResolvedScene(value, root, Dataset(root).sequences[0])
+    candidates = [(Path(value), None)] + ([(Path(name), tail)] if sep else [])
+    for root, sequence in candidates:
+        if (root / "cooperative" / "data_info.json").is_file():
+            dataset = Dataset(root)
+            if sequence is None:
+                return ResolvedScene(value, root, dataset.sequences[0] if dataset.sequences else None)
+            if sequence not in dataset.sequences:
+                raise SceneError(f"scene {value!r}: no sequence {sequence!r} in {root} "
+                                 f"(sequences: {', '.join(str(s) for s in dataset.sequences)})")
+            return ResolvedScene(value, root, sequence)
+    raise SceneError(f"scene {value!r} is neither a built-in scene ({', '.join(sorted(BUILTIN_SCENES))}, "
+                     f"optionally NAME:SEED) nor a data-set root (a folder with cooperative/data_info.json, "
+                     f"optionally PATH:SEQUENCE)")
+

@@ -1,0 +1,269 @@
+"""Write a built scene as a V2X-Seq-SPD root: the files a real sequence ships, and no others.
+
+Each side samples the scene at its own 10 Hz clock with jitter; the
+infrastructure clock is offset from the vehicle's; the ego's stored world
+pose carries a slowly drifting localisation error that the per-pair
+``system_error_offset`` corrects, as on the real data set.
+"""
+from __future__ import annotations
+
+import json
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..classes import class_of
+from ..geometry import box_corners_3d, invert, make_transform, transform_boxes, transform_points, yaw_transform
+from ..maps import write_map
+from .scenes import INFRA_SENSOR, LIDAR_TO_NOVATEL, NOVATEL_HEIGHT, VEHICLE_SENSOR, Scene, build_scene, scene_rng
+from .sensors import Visibility, visibility
+
+FRAME_HZ = 10.0
+IMAGE_SIZE = (1920, 1080)
+CAMERA_K = np.array([[1050.0, 0.0, 960.0], [0.0, 1050.0, 540.0], [0.0, 0.0, 1.0]])
+CAMERA_D = [-0.28, 0.07, 0.0005, -0.0003, 0.0]
+# LiDAR (x forward, y left, z up) to camera (x right, y down, z forward)
+_AXES = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+INFRA_FIRST_FRAME = 5000  # the two sides number their frames independently
+BASE_TIME_US = 1_626_155_122_000_000
+_TOKEN_NS = uuid.UUID("6f1c1a52-9d7e-4c61-9a07-3e1f0d2b8c11")
+
+
+def _camera(pitch_down: float) -> np.ndarray:
+    c, s = np.cos(pitch_down), np.sin(pitch_down)
+    pitch = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])  # about camera x: looks down
+    return make_transform(pitch @ _AXES, [0.0, 0.3, -0.2])
+
+
+T_VEH_LIDAR_CAMERA = _camera(0.0)
+T_INF_LIDAR_CAMERA = _camera(np.deg2rad(12.0))
+
+
+def _transform_json(T: np.ndarray) -> dict:
+    return {"rotation": T[:3, :3].tolist(), "translation": [[v] for v in T[:3, 3]]}
+
+
+def _write(path: Path, obj) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(obj))
+
+
+@dataclass(frozen=True)
+class _Capture:
+    frame_id: str
+    true_time: float      # scene seconds
+    timestamp: int        # as the side's clock stores it, µs
+    image_timestamp: int
+
+
+def _captures(rng: np.random.Generator, duration: float, first: int, phase: float, jitter: float,
+              clock_offset: float) -> list[_Capture]:
+    out = []
+    for k in range(int(duration * FRAME_HZ)):
+        t = phase + k / FRAME_HZ + float(rng.normal(0.0, jitter))
+        if t > duration:
+            break
+        stamp = BASE_TIME_US + int(round((max(t, 0.0) + clock_offset) * 1e6))
+        image = stamp + int(round(float(rng.uniform(30e3, 60e3))))
+        out.append(_Capture(f"{first + k:06d}", max(t, 0.0), stamp, image))
+    return out
+
+
+class _World:
+    """The scene's ground-truth boxes at any time, in the world frame."""
+
+    def __init__(self, scene: Scene):
+        self.scene = scene
+        self.size = np.array([a.size for a in scene.agents])
+        self.ground_z = scene.layout.origin[2]
+        self.categories = [class_of(a.raw_type) for a in scene.agents]
+
+    def at(self, t: float):
+        xy, yaw, speed, active = self.scene.trajectories.poses_at(self.scene.agents, t)
+        boxes = np.column_stack([xy, self.ground_z + self.size[:, 2] / 2, self.size, yaw])
+        return boxes, speed, active
+
+    def ego_lidar_pose(self, t: float) -> np.ndarray:
+        boxes, _, _ = self.at(t)
+        x, y, _, _, _, _, yaw = boxes[0]
+        return yaw_transform(x, y, self.ground_z + NOVATEL_HEIGHT, yaw) @ LIDAR_TO_NOVATEL
+
+    def seen_by(self, T_sensor_world: np.ndarray, spec, t: float, carrier: int | None) -> tuple[np.ndarray, np.ndarray, Visibility]:
+        boxes, _, active = self.at(t)
+        idx = np.flatnonzero(active)
+        ground = boxes[idx][:, [0, 1, 3, 4, 5, 6]]
+        exclude = None if carrier is None or carrier not in idx else int(np.flatnonzero(idx == carrier)[0])
+        sensor_yaw = float(np.arctan2(T_sensor_world[1, 0], T_sensor_world[0, 0]))
+        vis = visibility(T_sensor_world[:2, 3], sensor_yaw, spec, ground, [self.categories[i] for i in idx], exclude)
+        return idx, boxes[idx], vis
+
+
+def _image_box(T_sensor_camera: np.ndarray, box: np.ndarray) -> dict | None:
+    corners = transform_points(T_sensor_camera, box_corners_3d(box[None])[0])
+    if (corners[:, 2] <= 0.5).any():
+        return None
+    uv = corners @ CAMERA_K.T
+    uv = uv[:, :2] / uv[:, 2:3]
+    lo, hi = uv.min(0), uv.max(0)
+    if hi[0] < 0 or hi[1] < 0 or lo[0] > IMAGE_SIZE[0] or lo[1] > IMAGE_SIZE[1]:
+        return None
+    lo, hi = np.maximum(lo, 0.0), np.minimum(hi, IMAGE_SIZE)
+    return {"xmin": float(lo[0]), "ymin": float(lo[1]), "xmax": float(hi[0]), "ymax": float(hi[1])}
+
+
+def _label(raw_type: str, box: np.ndarray, track_id: str, token: str, vis: Visibility | None, j: int,
+           T_sensor_camera: np.ndarray) -> dict:
+    centre_cam = transform_points(T_sensor_camera, box[None, :3])[0]
+    return {
+        "token": token, "type": raw_type, "track_id": track_id,
+        "truncated_state": int(vis.truncated[j]) if vis else 0,
+        "occluded_state": int(vis.occluded_state[j]) if vis else 0,
+        "alpha": float(np.arctan2(np.sin(-box[6] - np.pi / 2 - np.arctan2(centre_cam[0], centre_cam[2])),
+                                  np.cos(-box[6] - np.pi / 2 - np.arctan2(centre_cam[0], centre_cam[2])))),
+        "2d_box": _image_box(T_sensor_camera, box) or {"xmin": 0.0, "ymin": 0.0, "xmax": 0.0, "ymax": 0.0},
+        "3d_dimensions": {"h": float(box[5]), "w": float(box[4]), "l": float(box[3])},
+        "3d_location": {"x": float(box[0]), "y": float(box[1]), "z": float(box[2])},
+        "rotation": float(box[6]),
+    }
+
+
+def track_id(side: str, agent: int) -> str:
+    """Each side numbers its tracks in its own range; the cooperative labels in a third."""
+    return f"{({'veh': 10000, 'inf': 20000, 'coop': 0})[side] + agent:06d}"
+
+
+def write_scene(scene: Scene, root: Path) -> None:
+    root = Path(root)
+    rng = scene_rng(scene.name, scene.seed, "timing")
+    world = _World(scene)
+    duration = scene.spec.duration
+    sequence = f"{scene.seed % 10000:04d}"
+    location = f"synthetic-{scene.name}"
+    veh_caps = _captures(rng, duration, 0, 0.0, 0.002, 0.0)
+    inf_caps = _captures(rng, duration, INFRA_FIRST_FRAME, float(rng.uniform(0.0, 0.1)), 0.003,
+                         clock_offset=float(rng.uniform(-0.015, 0.015)))
+    # slowly drifting ego localisation error in the world frame, metres
+    periods, phases = rng.uniform(6.0, 14.0, 2), rng.uniform(0.0, 2 * np.pi, 2)
+    bias = rng.normal(0.0, 0.3, 2)
+
+    def pose_error(t: float) -> np.ndarray:
+        wave = np.sin(2 * np.pi * t / periods + phases)
+        return scene.spec.pose_error * (bias + wave) / 1.3
+
+    (root / "maps").mkdir(parents=True, exist_ok=True)
+    write_map(root / "maps" / f"{location}.json", scene.layout.hd_map)
+
+    # --- infrastructure side ---------------------------------------------------
+    inf_dir, inf_info, inf_seen = root / "infrastructure-side", [], {}
+    for cap in inf_caps:
+        idx, boxes, vis = world.seen_by(scene.T_inf_world, INFRA_SENSOR, cap.true_time, carrier=None)
+        local = transform_boxes(invert(scene.T_inf_world), boxes)
+        labels, camera = [], []
+        for j, a in enumerate(idx):
+            if not vis.visible[j]:
+                continue
+            lab = _label(scene.agents[a].raw_type, local[j], track_id("inf", a),
+                         str(uuid.uuid5(_TOKEN_NS, f"inf/{cap.frame_id}/{a}")), vis, j, T_INF_LIDAR_CAMERA)
+            labels.append(lab)
+            if _image_box(T_INF_LIDAR_CAMERA, local[j]) is not None:
+                camera.append(lab)
+        inf_seen[cap.frame_id] = {int(a) for j, a in enumerate(idx) if vis.visible[j]}
+        fid = cap.frame_id
+        _write(inf_dir / "label" / "virtuallidar" / f"{fid}.json", labels)
+        _write(inf_dir / "label" / "camera" / f"{fid}.json", camera)
+        _write(inf_dir / "calib" / "virtuallidar_to_world" / f"{fid}.json",
+               {**_transform_json(scene.T_inf_world), "relative_error": {"delta_x": "", "delta_y": ""}})
+        _write(inf_dir / "calib" / "virtuallidar_to_camera" / f"{fid}.json", _transform_json(T_INF_LIDAR_CAMERA))
+        _write(inf_dir / "calib" / "camera_intrinsic" / f"{fid}.json", {"cam_D": CAMERA_D, "cam_K": CAMERA_K.ravel().tolist()})
+        inf_info.append({
+            "image_path": f"image/{fid}.jpg", "pointcloud_path": f"velodyne/{fid}.pcd",
+            "calib_virtuallidar_to_world_path": f"calib/virtuallidar_to_world/{fid}.json",
+            "calib_virtuallidar_to_camera_path": f"calib/virtuallidar_to_camera/{fid}.json",
+            "calib_camera_intrinsic_path": f"calib/camera_intrinsic/{fid}.json",
+            "label_camera_std_path": f"label/camera/{fid}.json",
+            "label_lidar_std_path": f"label/virtuallidar/{fid}.json",
+            "intersection_loc": location, "camera_ip": "10.0.0.1", "camera_id": "0", "lidar_id": "0",
+            "image_timestamp": str(cap.image_timestamp), "pointcloud_timestamp": str(cap.timestamp),
+            "frame_id": fid, "valid_frames_splits": [{"start_frame_id": inf_caps[0].frame_id,
+                                                      "end_frame_id": inf_caps[-1].frame_id}],
+            "num_frames": str(len(inf_caps)), "sequence_id": sequence})
+    _write(inf_dir / "data_info.json", inf_info)
+
+    # --- vehicle side and cooperative labels ---------------------------------------
+    veh_dir, veh_info, pairs = root / "vehicle-side", [], []
+    inf_stamps = np.array([c.timestamp for c in inf_caps])
+    for cap in veh_caps:
+        fid = cap.frame_id
+        T_veh_world = world.ego_lidar_pose(cap.true_time)
+        idx, boxes, vis = world.seen_by(T_veh_world, VEHICLE_SENSOR, cap.true_time, carrier=0)
+        local = transform_boxes(invert(T_veh_world), boxes)
+        paired = inf_caps[int(np.argmin(np.abs(inf_stamps - cap.timestamp)))]
+        seen_inf = inf_seen[paired.frame_id]
+        labels, camera, coop = [], [], []
+        for j, a in enumerate(idx):
+            if a == 0:
+                continue  # the ego is not its own label, nor a cooperative one
+            veh_seen = bool(vis.visible[j])
+            inf_seen_now = int(a) in seen_inf
+            if veh_seen:
+                lab = _label(scene.agents[a].raw_type, local[j], track_id("veh", a),
+                             str(uuid.uuid5(_TOKEN_NS, f"veh/{fid}/{a}")), vis, j, T_VEH_LIDAR_CAMERA)
+                labels.append(lab)
+                if _image_box(T_VEH_LIDAR_CAMERA, local[j]) is not None:
+                    camera.append(lab)
+            if veh_seen or inf_seen_now:
+                lab = _label(scene.agents[a].raw_type, local[j], track_id("coop", a),
+                             str(uuid.uuid5(_TOKEN_NS, f"coop/{fid}/{a}")), vis, j, T_VEH_LIDAR_CAMERA)
+                lab.update({"from_side": "coop" if veh_seen and inf_seen_now else ("veh" if veh_seen else "inf"),
+                            "veh_frame_id": fid, "inf_frame_id": paired.frame_id,
+                            "veh_track_id": track_id("veh", a) if veh_seen else "-1",
+                            "inf_track_id": track_id("inf", a) if inf_seen_now else "-1",
+                            "veh_pointcloud_timestamp": str(cap.timestamp),
+                            "inf_pointcloud_timestamp": str(paired.timestamp)})
+                coop.append(lab)
+        # the stored pose is off by the localisation error; the pair's offset corrects T_inf_veh
+        error = np.array([*pose_error(cap.true_time), 0.0])
+        novatel_to_world = T_veh_world @ invert(LIDAR_TO_NOVATEL)
+        novatel_to_world[:3, 3] += error
+        offset = (T_veh_world[:3, :3].T @ error)[:2]
+        _write(veh_dir / "label" / "lidar" / f"{fid}.json", labels)
+        _write(veh_dir / "label" / "camera" / f"{fid}.json", camera)
+        _write(root / "cooperative" / "label" / f"{fid}.json", coop)
+        _write(veh_dir / "calib" / "lidar_to_novatel" / f"{fid}.json", {"transform": _transform_json(LIDAR_TO_NOVATEL)})
+        _write(veh_dir / "calib" / "novatel_to_world" / f"{fid}.json", _transform_json(novatel_to_world))
+        _write(veh_dir / "calib" / "lidar_to_camera" / f"{fid}.json", _transform_json(T_VEH_LIDAR_CAMERA))
+        _write(veh_dir / "calib" / "camera_intrinsic" / f"{fid}.json", {"cam_D": CAMERA_D, "cam_K": CAMERA_K.ravel().tolist()})
+        veh_info.append({
+            "image_path": f"image/{fid}.jpg", "pointcloud_path": f"velodyne/{fid}.pcd",
+            "calib_camera_intrinsic_path": f"calib/camera_intrinsic/{fid}.json",
+            "calib_lidar_to_camera_path": f"calib/lidar_to_camera/{fid}.json",
+            "calib_lidar_to_novatel_path": f"calib/lidar_to_novatel/{fid}.json",
+            "calib_novatel_to_world_path": f"calib/novatel_to_world/{fid}.json",
+            "label_camera_std_path": f"label/camera/{fid}.json",
+            "label_lidar_std_path": f"label/lidar/{fid}.json",
+            "intersection_loc": location, "image_timestamp": str(cap.image_timestamp),
+            "pointcloud_timestamp": str(cap.timestamp), "frame_id": fid,
+            "start_frame_id": veh_caps[0].frame_id, "end_frame_id": veh_caps[-1].frame_id,
+            "num_frames": len(veh_caps), "sequence_id": sequence})
+        pairs.append({"vehicle_frame": fid, "infrastructure_frame": paired.frame_id,
+                      "vehicle_sequence": sequence, "infrastructure_sequence": sequence,
+                      "system_error_offset": {"delta_x": float(offset[0]), "delta_y": float(offset[1])}})
+    _write(veh_dir / "data_info.json", veh_info)
+    _write(root / "cooperative" / "data_info.json", pairs)
+
+
+GENERATOR_VERSION = 1
+METADATA_FILE = "synthetic.json"  # beside the data set's own folders; the reader ignores it
+
+
+def generate(name: str, seed: int, root: Path) -> Path:
+    """Build scene ``name`` with ``seed`` and write it as a V2X-Seq-SPD root at ``root``."""
+    scene = build_scene(name, seed)
+    root = Path(root)
+    write_scene(scene, root)
+    _write(root / METADATA_FILE, {"generator": "v2x-runtime synthetic scenes", "version": GENERATOR_VERSION,
+                                  "scene": name, "seed": seed, "duration_s": scene.spec.duration,
+                                  "agents": len(scene.agents) - 1})
+    return root
