@@ -9,9 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .dataset import Dataset
 from .errors import DatasetError
-from .resolve import SceneError
+from .resolve import SceneError, resolve_scene
 from .summary import format_summary, summarize
 from .synthetic.scenes import BUILTIN_SCENES, DEFAULT_SCENE
 from .synthetic.writer import generate
@@ -28,13 +27,13 @@ def _make(args) -> int:
 
 
 def _info(args) -> int:
-    summary = summarize(Dataset(args.root))
+    summary = summarize(resolve_scene(args.root).open())
     print(json.dumps(summary, indent=2) if args.json else format_summary(summary))
     return 0
 
 
 def _pose(args) -> int:
-    dataset = Dataset(args.root)
+    dataset = resolve_scene(args.root).open()
     chain = dataset.pose_chain(dataset.pair(args.vehicle_frame))
     if args.json:
         print(json.dumps(chain.as_dict(), indent=2))
@@ -60,11 +59,11 @@ def main(argv: list[str] | None = None) -> int:
     make.add_argument("--out", required=True, help="folder to write (new or empty)")
     make.set_defaults(run=_make)
     info = sub.add_parser("info", help="summarise a data-set root")
-    info.add_argument("root")
+    info.add_argument("root", help="data-set root, or a built-in scene NAME[:SEED] (generated on demand)")
     info.add_argument("--json", action="store_true", help="one JSON object instead of text")
     info.set_defaults(run=_info)
     pose = sub.add_parser("pose", help="print the pose chain of one cooperative pair")
-    pose.add_argument("root")
+    pose.add_argument("root", help="data-set root, or a built-in scene NAME[:SEED]")
     pose.add_argument("vehicle_frame")
     pose.add_argument("--json", action="store_true", help="one JSON object with T_inf_veh and every link")
     pose.set_defaults(run=_pose)

@@ -41,6 +41,7 @@ class SceneSpec:
     ego_speed: float = 8.5
     duration: float = 18.0
     vehicles: tuple[int, int] = (14, 26)
+    large_vehicles: tuple[int, int] = (1, 3)   # trucks and buses on top: the occluders
     pedestrians: tuple[int, int] = (3, 8)
     cyclists: tuple[int, int] = (2, 6)
     cones: tuple[int, int] = (0, 4)
@@ -120,14 +121,14 @@ class _Placer:
         self.placed.append((agent.path.pose(agent.s0)[0], agent.size[0] / 2))
 
 
-def _random_vehicle(rng, layout: IntersectionLayout, duration: float, bicycle: bool) -> AgentSpec:
+def _random_vehicle(rng, layout: IntersectionLayout, duration: float, bicycle: bool, large: bool = False) -> AgentSpec:
     if bicycle:
         raw_type = str(rng.choice(list(BICYCLE_TYPES)))
         size, speed = _sized(rng, BICYCLE_TYPES[raw_type]), float(rng.uniform(3.5, 6.0))
         outer = layout.lanes_per_direction - 1
         routes = [r for r in layout.all_routes() if r[1] == outer and r[2] != "left"]
     else:
-        raw_type = _pick(rng, VEHICLE_MIX)
+        raw_type = str(rng.choice(["Truck", "Bus"])) if large else _pick(rng, VEHICLE_MIX)
         size = _sized(rng, VEHICLE_TYPES[raw_type])
         speed = float(rng.uniform(6.0, 9.0) if raw_type in ("Truck", "Bus") else rng.uniform(7.0, 11.0))
         routes = layout.all_routes()
@@ -172,10 +173,11 @@ def _occluded_crossing(rng, layout: IntersectionLayout, spec: SceneSpec) -> list
     return [bus, pedestrian]
 
 
-def build_scene(name: str, seed: int) -> Scene:
+def build_scene(name: str, seed: int, spec: SceneSpec | None = None) -> Scene:
+    """Scene ``name`` with ``seed``; ``spec`` replaces the built-in one (a longer duration, say)."""
     if name not in BUILTIN_SCENES:
         raise ValueError(f"unknown scene {name!r}; built-in scenes: {', '.join(sorted(BUILTIN_SCENES))}")
-    spec = BUILTIN_SCENES[name]
+    spec = spec or BUILTIN_SCENES[name]
     rng = scene_rng(name, seed, "traffic")
     layout = IntersectionLayout()
     ego_path = layout.route(*spec.ego_route)
@@ -188,7 +190,8 @@ def build_scene(name: str, seed: int) -> Scene:
             agents.append(scripted)
             placer.add(scripted)
     count = lambda lo_hi: int(rng.integers(lo_hi[0], lo_hi[1] + 1))  # noqa: E731
-    candidates = ([lambda: _random_vehicle(rng, layout, spec.duration, False)] * count(spec.vehicles)
+    candidates = ([lambda: _random_vehicle(rng, layout, spec.duration, False, large=True)] * count(spec.large_vehicles)
+                  + [lambda: _random_vehicle(rng, layout, spec.duration, False)] * count(spec.vehicles)
                   + [lambda: _random_vehicle(rng, layout, spec.duration, True)] * count(spec.cyclists)
                   + [lambda: _pedestrian(rng, layout, spec.duration)] * count(spec.pedestrians)
                   + [lambda: _cone(rng, layout)] * count(spec.cones))

@@ -85,7 +85,7 @@ def _priority_margin(me: AgentSpec, other: AgentSpec) -> float:
     return 0.0
 
 
-def simulate(agents: list[AgentSpec], duration: float, dt: float = 0.05,
+def simulate(agents: list[AgentSpec], duration: float, dt: float = 0.1,
              lookahead: float = 40.0, horizon: float = 4.0) -> Trajectories:
     n = len(agents)
     steps = int(round(duration / dt)) + 1

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ..classes import class_of
-from ..geometry import box_corners_3d, invert, make_transform, transform_boxes, transform_points, yaw_transform
+from ..geometry import box_corners_3d, invert, make_transform, transform_boxes, transform_points, wrap_angle, yaw_transform
 from ..maps import write_map
 from .scenes import INFRA_SENSOR, LIDAR_TO_NOVATEL, NOVATEL_HEIGHT, VEHICLE_SENSOR, Scene, build_scene, scene_rng
 from .sensors import Visibility, visibility
@@ -71,7 +71,7 @@ def _captures(rng: np.random.Generator, duration: float, first: int, phase: floa
     return out
 
 
-class _World:
+class GroundTruth:
     """The scene's ground-truth boxes at any time, in the world frame."""
 
     def __init__(self, scene: Scene):
@@ -100,29 +100,31 @@ class _World:
         return idx, boxes[idx], vis
 
 
-def _image_box(T_sensor_camera: np.ndarray, box: np.ndarray) -> dict | None:
-    corners = transform_points(T_sensor_camera, box_corners_3d(box[None])[0])
-    if (corners[:, 2] <= 0.5).any():
-        return None
-    uv = corners @ CAMERA_K.T
-    uv = uv[:, :2] / uv[:, 2:3]
-    lo, hi = uv.min(0), uv.max(0)
-    if hi[0] < 0 or hi[1] < 0 or lo[0] > IMAGE_SIZE[0] or lo[1] > IMAGE_SIZE[1]:
-        return None
+def _image_boxes(T_sensor_camera: np.ndarray, boxes: np.ndarray) -> list[dict | None]:
+    """The 2-D box of each 3-D box in the image, or None where the camera does not see it."""
+    if len(boxes) == 0:
+        return []
+    corners = transform_points(T_sensor_camera, box_corners_3d(boxes).reshape(-1, 3)).reshape(-1, 8, 3)
+    in_front = (corners[..., 2] > 0.5).all(axis=1)
+    uv = corners[..., :2] / np.maximum(corners[..., 2:3], 1e-6) * CAMERA_K[[0, 1], [0, 1]] + CAMERA_K[:2, 2]
+    lo, hi = uv.min(axis=1), uv.max(axis=1)
+    seen = in_front & (hi > 0).all(axis=1) & (lo[:, 0] < IMAGE_SIZE[0]) & (lo[:, 1] < IMAGE_SIZE[1])
     lo, hi = np.maximum(lo, 0.0), np.minimum(hi, IMAGE_SIZE)
-    return {"xmin": float(lo[0]), "ymin": float(lo[1]), "xmax": float(hi[0]), "ymax": float(hi[1])}
+    return [{"xmin": float(a[0]), "ymin": float(a[1]), "xmax": float(b[0]), "ymax": float(b[1])} if ok else None
+            for a, b, ok in zip(lo, hi, seen)]
 
 
-def _label(raw_type: str, box: np.ndarray, track_id: str, token: str, vis: Visibility | None, j: int,
-           T_sensor_camera: np.ndarray) -> dict:
+def _label(raw_type: str, box: np.ndarray, track_id: str, token: str, vis: Visibility, j: int,
+           T_sensor_camera: np.ndarray, image_box: dict | None) -> dict:
     centre_cam = transform_points(T_sensor_camera, box[None, :3])[0]
+    ray = np.arctan2(centre_cam[0], centre_cam[2])
     return {
         "token": token, "type": raw_type, "track_id": track_id,
-        "truncated_state": int(vis.truncated[j]) if vis else 0,
-        "occluded_state": int(vis.occluded_state[j]) if vis else 0,
-        "alpha": float(np.arctan2(np.sin(-box[6] - np.pi / 2 - np.arctan2(centre_cam[0], centre_cam[2])),
-                                  np.cos(-box[6] - np.pi / 2 - np.arctan2(centre_cam[0], centre_cam[2])))),
-        "2d_box": _image_box(T_sensor_camera, box) or {"xmin": 0.0, "ymin": 0.0, "xmax": 0.0, "ymax": 0.0},
+        "truncated_state": int(vis.truncated[j]),
+        "occluded_state": int(vis.occluded_state[j]),
+        # KITTI's observation angle: camera-frame rotation_y minus the ray's angle
+        "alpha": float(wrap_angle(-box[6] - np.pi / 2 - ray)),
+        "2d_box": image_box or {"xmin": 0.0, "ymin": 0.0, "xmax": 0.0, "ymax": 0.0},
         "3d_dimensions": {"h": float(box[5]), "w": float(box[4]), "l": float(box[3])},
         "3d_location": {"x": float(box[0]), "y": float(box[1]), "z": float(box[2])},
         "rotation": float(box[6]),
@@ -134,10 +136,11 @@ def track_id(side: str, agent: int) -> str:
     return f"{({'veh': 10000, 'inf': 20000, 'coop': 0})[side] + agent:06d}"
 
 
-def write_scene(scene: Scene, root: Path) -> None:
+def write_scene(scene: Scene, root: Path) -> dict[str, dict[str, float]]:
+    """Write the root; returns each side's frame ids with their true capture times (scene seconds)."""
     root = Path(root)
     rng = scene_rng(scene.name, scene.seed, "timing")
-    world = _World(scene)
+    world = GroundTruth(scene)
     duration = scene.spec.duration
     sequence = f"{scene.seed % 10000:04d}"
     location = f"synthetic-{scene.name}"
@@ -160,14 +163,16 @@ def write_scene(scene: Scene, root: Path) -> None:
     for cap in inf_caps:
         idx, boxes, vis = world.seen_by(scene.T_inf_world, INFRA_SENSOR, cap.true_time, carrier=None)
         local = transform_boxes(invert(scene.T_inf_world), boxes)
+        image_boxes = _image_boxes(T_INF_LIDAR_CAMERA, local)
         labels, camera = [], []
         for j, a in enumerate(idx):
             if not vis.visible[j]:
                 continue
             lab = _label(scene.agents[a].raw_type, local[j], track_id("inf", a),
-                         str(uuid.uuid5(_TOKEN_NS, f"inf/{cap.frame_id}/{a}")), vis, j, T_INF_LIDAR_CAMERA)
+                         str(uuid.uuid5(_TOKEN_NS, f"inf/{cap.frame_id}/{a}")), vis, j, T_INF_LIDAR_CAMERA,
+                         image_boxes[j])
             labels.append(lab)
-            if _image_box(T_INF_LIDAR_CAMERA, local[j]) is not None:
+            if image_boxes[j] is not None:
                 camera.append(lab)
         inf_seen[cap.frame_id] = {int(a) for j, a in enumerate(idx) if vis.visible[j]}
         fid = cap.frame_id
@@ -199,6 +204,7 @@ def write_scene(scene: Scene, root: Path) -> None:
         T_veh_world = world.ego_lidar_pose(cap.true_time)
         idx, boxes, vis = world.seen_by(T_veh_world, VEHICLE_SENSOR, cap.true_time, carrier=0)
         local = transform_boxes(invert(T_veh_world), boxes)
+        image_boxes = _image_boxes(T_VEH_LIDAR_CAMERA, local)
         paired = inf_caps[int(np.argmin(np.abs(inf_stamps - cap.timestamp)))]
         seen_inf = inf_seen[paired.frame_id]
         labels, camera, coop = [], [], []
@@ -209,13 +215,15 @@ def write_scene(scene: Scene, root: Path) -> None:
             inf_seen_now = int(a) in seen_inf
             if veh_seen:
                 lab = _label(scene.agents[a].raw_type, local[j], track_id("veh", a),
-                             str(uuid.uuid5(_TOKEN_NS, f"veh/{fid}/{a}")), vis, j, T_VEH_LIDAR_CAMERA)
+                             str(uuid.uuid5(_TOKEN_NS, f"veh/{fid}/{a}")), vis, j, T_VEH_LIDAR_CAMERA,
+                             image_boxes[j])
                 labels.append(lab)
-                if _image_box(T_VEH_LIDAR_CAMERA, local[j]) is not None:
+                if image_boxes[j] is not None:
                     camera.append(lab)
             if veh_seen or inf_seen_now:
                 lab = _label(scene.agents[a].raw_type, local[j], track_id("coop", a),
-                             str(uuid.uuid5(_TOKEN_NS, f"coop/{fid}/{a}")), vis, j, T_VEH_LIDAR_CAMERA)
+                             str(uuid.uuid5(_TOKEN_NS, f"coop/{fid}/{a}")), vis, j, T_VEH_LIDAR_CAMERA,
+                             image_boxes[j])
                 lab.update({"from_side": "coop" if veh_seen and inf_seen_now else ("veh" if veh_seen else "inf"),
                             "veh_frame_id": fid, "inf_frame_id": paired.frame_id,
                             "veh_track_id": track_id("veh", a) if veh_seen else "-1",
@@ -252,6 +260,8 @@ def write_scene(scene: Scene, root: Path) -> None:
                       "system_error_offset": {"delta_x": float(offset[0]), "delta_y": float(offset[1])}})
     _write(veh_dir / "data_info.json", veh_info)
     _write(root / "cooperative" / "data_info.json", pairs)
+    return {"vehicle": {c.frame_id: c.true_time for c in veh_caps},
+            "infrastructure": {c.frame_id: c.true_time for c in inf_caps}}
 
 
 GENERATOR_VERSION = 1

@@ -1,0 +1,223 @@
+"""Synthetic scenes: written in the data set's format, read back at the right place, and what they must hold."""
+from __future__ import annotations
+
+import hashlib
+from dataclasses import replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from scenarios.dataset import INFRASTRUCTURE, VEHICLE, Dataset
+from scenarios.ego import EgoTrack
+from scenarios.geometry import VEHICLE_GRID, box_corners_bev, invert, transform_boxes, wrap_angle
+from scenarios.summary import summarize
+from scenarios.synthetic.scenes import BUILTIN_SCENES, build_scene
+from scenarios.synthetic.traffic import PEDESTRIAN
+from scenarios.synthetic.writer import GroundTruth, track_id, write_scene
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory):
+    """Every built-in scene at seed 0, built and written once: name -> (scene, dataset, capture times)."""
+    out = {}
+    for name in BUILTIN_SCENES:
+        scene = build_scene(name, 0)
+        root = tmp_path_factory.mktemp(name)
+        times = write_scene(scene, root)
+        out[name] = (scene, Dataset(root), times)
+    return out
+
+
+@pytest.fixture(scope="module")
+def occluded(written):
+    return written["occluded-crossing"]
+
+
+def _label_of(labels, tid):
+    found = [o for o in labels.objects if o.track_id == tid]
+    assert len(found) == 1, f"track {tid} appears {len(found)} times"
+    return np.array(found[0].box)
+
+
+def _assert_same_box(a, b):
+    np.testing.assert_allclose(a[:6], b[:6], atol=1e-6)
+    assert abs(wrap_angle(a[6] - b[6])) < 1e-6
+
+
+def test_world_box_reads_back_in_both_frames(occluded):
+    scene, ds, times = occluded
+    truth = GroundTruth(scene)
+    checked = 0
+    for pair in ds.pairs[::15]:
+        t_v = times["vehicle"][pair.vehicle_frame]
+        t_i = times["infrastructure"][pair.infrastructure_frame]
+        veh_labels = ds.labels(ds.frame(VEHICLE, pair.vehicle_frame))
+        inf_labels = ds.labels(ds.frame(INFRASTRUCTURE, pair.infrastructure_frame))
+        T_veh_world_true = truth.ego_lidar_pose(t_v)
+        T_inf_world = ds.calibration(ds.frame(INFRASTRUCTURE, pair.infrastructure_frame)).T_sensor_world
+        # the chain with the pair's offset recovers the true relative pose
+        np.testing.assert_allclose(ds.pose_chain(pair).T_inf_veh, invert(T_veh_world_true) @ T_inf_world, atol=1e-6)
+        boxes_v, _, active_v = truth.at(t_v)
+        boxes_i, _, active_i = truth.at(t_i)
+        for o in veh_labels.objects:
+            agent = int(o.track_id) - int(track_id("veh", 0))
+            assert active_v[agent]
+            _assert_same_box(np.array(o.box), transform_boxes(invert(T_veh_world_true), boxes_v[agent])[0])
+            checked += 1
+        for o in inf_labels.objects:
+            agent = int(o.track_id) - int(track_id("inf", 0))
+            assert active_i[agent]
+            _assert_same_box(np.array(o.box), transform_boxes(invert(T_inf_world), boxes_i[agent])[0])
+            checked += 1
+        # cooperative labels are the same boxes in the vehicle frame at the vehicle time
+        for o in ds.cooperative_labels(pair).objects:
+            _assert_same_box(np.array(o.box), transform_boxes(invert(T_veh_world_true), boxes_v[int(o.track_id)])[0])
+    assert checked > 100
+
+
+def test_without_pose_error_the_stored_vehicle_pose_is_the_true_one(tmp_path):
+    scene = build_scene("straight", 1)
+    scene.spec = replace(scene.spec, pose_error=0.0)
+    times = write_scene(scene, tmp_path)
+    ds = Dataset(tmp_path)
+    truth = GroundTruth(scene)
+    for frame in list(ds.frames[VEHICLE].values())[::20]:
+        T = ds.calibration(frame).T_sensor_world
+        np.testing.assert_allclose(T, truth.ego_lidar_pose(times["vehicle"][frame.frame_id]), atol=1e-6)
+        boxes, _, _ = truth.at(times["vehicle"][frame.frame_id])
+        for o in ds.labels(frame).objects:
+            agent = int(o.track_id) - int(track_id("veh", 0))
+            _assert_same_box(np.array(o.box), transform_boxes(invert(T), boxes[agent])[0])
+    assert all(p.system_error_offset == (0.0, 0.0) for p in ds.pairs)
+
+
+def _tree_digest(root: Path) -> str:
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*")):
+        if p.is_file():
+            h.update(str(p.relative_to(root)).encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def test_output_is_a_pure_function_of_scene_and_seed(written, tmp_path):
+    _, ds, _ = written["right-turn"]
+    write_scene(build_scene("right-turn", 0), tmp_path / "again")
+    write_scene(build_scene("right-turn", 1), tmp_path / "other")
+    assert _tree_digest(tmp_path / "again") == _tree_digest(ds.root)
+    assert _tree_digest(tmp_path / "other") != _tree_digest(ds.root)
+
+
+def test_occluded_crossing_has_agents_only_the_infrastructure_sees(occluded):
+    scene, ds, _ = occluded
+    summary = summarize(ds)
+    assert summary["infra_only_share"][ds.sequences[0]] > 0.05
+    # the scripted pedestrian, hidden behind the bus, close ahead of the ego and seen by the infrastructure only
+    hidden_close = 0
+    for pair in ds.pairs:
+        for o in ds.cooperative_labels(pair).objects:
+            if o.track_id == track_id("coop", 2) and o.from_side == "inf" and 0 < o.box[0] < 40 and abs(o.box[1]) < 8:
+                hidden_close += 1
+    assert hidden_close >= 10  # at least a second of frames
+    assert scene.agents[2].kind == PEDESTRIAN and scene.agents[1].raw_type == "Bus"
+
+
+def test_expert_yields_to_the_hidden_pedestrian(occluded):
+    scene, _, _ = occluded
+    traj = scene.trajectories
+    ped_crossing = traj.v[2] > 0.5
+    assert ped_crossing.any()
+    # the ego slows to walking pace while the pedestrian is on the crosswalk
+    assert traj.v[0][ped_crossing].min() < 1.0 < scene.spec.ego_speed
+
+
+@pytest.mark.parametrize("name", sorted(BUILTIN_SCENES))
+def test_scene_population_and_no_collisions(written, name):
+    scene = written[name][0]
+    assert 20 <= len(scene.agents) - 1 <= 80
+    types = {a.raw_type for a in scene.agents[1:]}
+    assert "Pedestrian" in types and types & {"Cyclist", "Motorcyclist", "Tricyclist"}
+    assert types & {"Truck", "Bus"}
+    size = np.array([a.size for a in scene.agents])
+    for t in np.arange(0.0, scene.spec.duration, 0.25):
+        xy, yaw, _, active = scene.trajectories.poses_at(scene.agents, t)
+        idx = np.flatnonzero(active)
+        corners = box_corners_bev(np.column_stack([xy, np.zeros(len(xy)), size, yaw])[idx]).astype(np.float32)
+        for a in range(len(idx)):
+            for b in range(a + 1, len(idx)):
+                i, j = idx[a], idx[b]
+                if scene.agents[i].kind == scene.agents[j].kind == PEDESTRIAN:
+                    continue  # pedestrians step around each other, they are not modelled avoiding
+                if np.linalg.norm(xy[i] - xy[j]) < 15.0:
+                    area, _ = cv2.intersectConvexConvex(corners[a], corners[b])
+                    assert area < 1e-3, f"{name}: agents {i} and {j} overlap at t={t:.2f}"
+
+
+def test_labels_hold_only_what_each_sensor_can_see(occluded):
+    _, ds, _ = occluded
+    for frame in list(ds.frames[VEHICLE].values())[::10]:
+        for o in ds.labels(frame).objects:
+            assert np.hypot(o.box[0], o.box[1]) <= 80.0 + 1e-6
+    for frame in list(ds.frames[INFRASTRUCTURE].values())[::10]:
+        for o in ds.labels(frame).objects:
+            assert np.hypot(o.box[0], o.box[1]) <= 120.0 + 1e-6
+            # anything labelled has part of it inside the 100 degree field of view
+            assert abs(np.arctan2(o.box[1], o.box[0])) < np.deg2rad(50.0) + np.arctan2(o.box[3], np.hypot(o.box[0], o.box[1]))
+
+
+def test_timing_is_realistic(occluded):
+    _, ds, _ = occluded
+    for side in (VEHICLE, INFRASTRUCTURE):
+        stamps = np.array([f.pointcloud_timestamp for f in ds.frames[side].values()])
+        dt = np.diff(stamps)
+        assert (dt > 80_000).all() and (dt < 120_000).all()
+        assert len(set(dt.tolist())) > 10  # jittered, not a perfect clock
+        assert 150 <= len(stamps) <= 200  # 15 to 20 s at 10 Hz
+    offsets = np.array([p.system_error_offset for p in ds.pairs])
+    assert np.abs(offsets).max() > 0.05 and np.abs(offsets).max() < 3.0
+    gaps = [abs(ds.frame(VEHICLE, p.vehicle_frame).pointcloud_timestamp
+                - ds.frame(INFRASTRUCTURE, p.infrastructure_frame).pointcloud_timestamp) for p in ds.pairs]
+    assert max(gaps) <= 100_000 and len(set(gaps)) > 10  # within a frame period
+
+
+def test_track_ids_are_stable(occluded):
+    _, ds, _ = occluded
+    frames = list(ds.frames[INFRASTRUCTURE].values())
+    previous: dict[str, tuple] = {}
+    continued = 0
+    for k, frame in enumerate(frames):
+        for o in ds.labels(frame).objects:
+            if o.track_id in previous:
+                raw_type, box, last = previous[o.track_id]
+                assert raw_type == o.raw_type
+                if last == k - 1:  # seen in the frame before: it moved at most a frame's worth
+                    assert np.hypot(box[0] - o.box[0], box[1] - o.box[1]) < 2.0
+                    continued += 1
+            previous[o.track_id] = (o.raw_type, o.box, k)
+    assert continued > 1000
+
+
+@pytest.mark.parametrize("name, turn", [("left-turn", "left"), ("right-turn", "right"), ("straight", None)])
+def test_driving_command_follows_the_route(written, name, turn):
+    _, ds, _ = written[name]
+    track = EgoTrack.of(ds, ds.sequences[0])
+    commands = [track.command(i) for i in range(len(track.frame_ids))]
+    assert commands[0] == "straight"
+    if turn is None:
+        assert set(commands) == {"straight"}
+    else:
+        assert turn in commands and ({"left", "right"} - {turn}).isdisjoint(commands)
+
+
+def test_the_ego_drives_on_the_drivable_area(occluded):
+    _, ds, _ = occluded
+    hd_map = ds.hd_map(ds.sequences[0])
+    assert len(hd_map.lanes) > 20 and len(hd_map.crosswalks) == 4 and len(hd_map.junctions) == 1
+    for frame in list(ds.frames[VEHICLE].values())[::30]:
+        T = ds.calibration(frame).T_sensor_world
+        layers = hd_map.rasterize(invert(T), VEHICLE_GRID)
+        rows, cols = VEHICLE_GRID.shape
+        assert layers["drivable"][rows // 2, cols // 2]  # the ego stands at the grid centre
+        assert 0.05 < layers["drivable"].mean() < 0.6
