@@ -1,16 +1,51 @@
-"""``infra-node``: replays the infrastructure side of a scene and publishes hybrid frames."""
+"""``infra-node``: replays the infrastructure side of a scene, runs its perception heads and
+publishes hybrid frames (agent and lane queries, occupancy and its flow) over Zenoh."""
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
+
+from protocol.transport import INFRA, add_zenoh_arguments
+from scenarios.errors import DatasetError
+from scenarios.resolve import SceneError
+
+from .node import InfraConfig, run
+
+
+def parse(argv: list[str] | None = None) -> InfraConfig:
+    parser = argparse.ArgumentParser(prog="infra-node", description=__doc__)
+    parser.add_argument("--scene", required=True,
+                        help="built-in scene NAME[:SEED] or data-set root PATH[:SEQUENCE]")
+    parser.add_argument("--rsu-id", default="rsu-0", help="this roadside unit's id (one key chunk)")
+    parser.add_argument("--hz", type=float, default=2.0, help="publish rate (the paper's 2 Hz)")
+    parser.add_argument("--rate", type=float, default=1.0, help="replay speed in realtime, x real time")
+    parser.add_argument("--budget-bps", type=float, default=None,
+                        help="byte budget per second; per message it is B / hz (default: no budget; 0 sends nothing)")
+    parser.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the perception noise")
+    parser.add_argument("--report", type=Path, help="write what was sent as JSON")
+    parser.add_argument("--verbose", action="store_true", help="one line per published frame")
+    add_zenoh_arguments(parser, INFRA)
+    args = parser.parse_args(argv)
+    if args.hz <= 0 or args.rate <= 0 or (args.budget_bps is not None and args.budget_bps < 0):
+        parser.error("--hz and --rate must be > 0 and --budget-bps >= 0")
+    if not args.rsu_id or any(c in args.rsu_id for c in "/*$?#"):
+        parser.error("--rsu-id must be one key chunk (no / * $ ? #)")
+    return InfraConfig(args.scene, args.rsu_id, args.hz, args.rate, args.budget_bps, args.clock, args.seed,
+                       args.report, args.verbose, args)
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="infra-node", description=__doc__)
-    parser.add_argument("--scene", default="occluded-crossing",
-                        help="built-in scene NAME[:SEED] or data-set root PATH[:SEQUENCE]")
-    parser.parse_args(argv)
-    parser.exit(2, "infra-node: the runtime is not built yet; only --help works\n")
+    config = parse(argv)
+    try:
+        run(config)
+    except KeyboardInterrupt:
+        return 130
+    except (SceneError, DatasetError) as e:
+        print(f"infra-node: {e}")
+        return 2
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

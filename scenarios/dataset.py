@@ -199,6 +199,9 @@ class Dataset:
             raise DatasetError(self.root / "cooperative" / "data_info.json", "vehicle_frame",
                                f"no cooperative pair for vehicle frame {vehicle_frame!r}") from None
 
+    def pair_or_none(self, vehicle_frame: str) -> CooperativePair | None:
+        return self._pair_by_vehicle.get(vehicle_frame)
+
     def side_path(self, frame: SideFrame, rel: str) -> Path:
         return self.root / SIDE_DIRS[frame.side] / rel
 
@@ -253,6 +256,10 @@ class Dataset:
         raise DatasetError(maps_dir, "intersection_loc",
                            f"cannot choose a map for sequence {sequence!r} (intersection_loc={loc!r}, "
                            f"maps: {[p.name for p in candidates]})")
+
+    def map_path_or_none(self, sequence: str | None) -> Path | None:
+        """The map of a sequence, or None where the root ships no maps (DAIR-V2X-C)."""
+        return self.map_path(sequence) if (self.root / "maps").is_dir() else None
 
     def hd_map(self, sequence: str | None, world_offset: tuple[float, float] = (0.0, 0.0)) -> HDMap:
         return read_map(self.map_path(sequence), world_offset)

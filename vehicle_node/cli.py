@@ -1,15 +1,56 @@
-"""``vehicle-node``: receives hybrid frames, fuses them with its own perception and plans."""
+"""``vehicle-node``: receives hybrid frames over Zenoh, fuses them with its own perception
+under an emulated link, plans, and reports bytes, latency and detection quality."""
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
+
+from models.fusion import FUSION_MODES, UNIV2X
+from protocol.transport import VEHICLE, add_zenoh_arguments
+from scenarios.errors import DatasetError
+from scenarios.resolve import SceneError
+
+from .link import LinkModel
+from .node import VehicleConfig, VehicleNode
+
+
+def parse(argv: list[str] | None = None) -> VehicleConfig:
+    parser = argparse.ArgumentParser(prog="vehicle-node", description=__doc__)
+    parser.add_argument("--scene", help="built-in scene NAME[:SEED] or data-set root PATH[:SEQUENCE] "
+                                        "(default: ask the infrastructure)")
+    parser.add_argument("--report", type=Path, help="write the run's report as JSON")
+    parser.add_argument("--fusion", choices=FUSION_MODES, default=UNIV2X)
+    parser.add_argument("--latency-ms", type=float, default=0.0, help="emulated link latency")
+    parser.add_argument("--jitter-ms", type=float, default=0.0, help="uniform jitter around the latency")
+    parser.add_argument("--drop", type=float, default=0.0, help="probability that a frame is lost")
+    parser.add_argument("--clock", choices=("realtime", "lockstep"), help="default: the infrastructure's")
+    parser.add_argument("--rate", type=float, help="replay speed in realtime (default: the infrastructure's)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of perception noise and link model")
+    parser.add_argument("--vehicle-id", default="ego")
+    parser.add_argument("--wait-infra", type=float, default=15.0, metavar="S",
+                        help="how long to wait for an infrastructure before driving alone")
+    parser.add_argument("--verbose", action="store_true", help="one line per frame")
+    add_zenoh_arguments(parser, VEHICLE)
+    args = parser.parse_args(argv)
+    try:
+        link = LinkModel(args.latency_ms, args.jitter_ms, args.drop, args.seed)
+    except ValueError as e:
+        parser.error(str(e))
+    return VehicleConfig(args.scene, args.report, args.fusion, link, args.clock, args.rate, args.seed,
+                         args.vehicle_id, args.wait_infra, args.verbose, args)
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="vehicle-node", description=__doc__)
-    parser.add_argument("--scene", help="built-in scene NAME[:SEED] or data-set root PATH[:SEQUENCE]")
-    parser.parse_args(argv)
-    parser.exit(2, "vehicle-node: the runtime is not built yet; only --help works\n")
+    config = parse(argv)
+    try:
+        VehicleNode(config).run()
+    except KeyboardInterrupt:
+        return 130
+    except (SceneError, DatasetError) as e:
+        print(f"vehicle-node: {e}")
+        return 2
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

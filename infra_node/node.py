@@ -1,0 +1,191 @@
+"""The infrastructure process: replay, perceive, select under the budget, encode, publish.
+
+Subscribes to: liveliness of vehicles (``v2x/<scene>/alive/vehicle/*``).
+Publishes: ``v2x/<scene>/infra/<rsu_id>/hybrid`` (hybrid frames) and ``.../tick`` (one per
+publish slot, also when the budget sent nothing); a liveliness token
+``v2x/<scene>/alive/infra/<rsu_id>``; a queryable ``.../spec`` answering with the replay spec.
+"""
+from __future__ import annotations
+
+import json
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+from tqdm import tqdm
+
+from protocol.budget import select
+from protocol.codec import encode
+from protocol.messages import CHANNELS, Tick
+from protocol.spec import ReplaySpec
+from protocol.transport import (INFRA, VEHICLE, LivelinessWatch, alive_key, hybrid_key, open_session, progress_key,
+                                spec_key, tick_key)
+from scenarios.dataset import INFRASTRUCTURE, VEHICLE as VEHICLE_SIDE
+from scenarios.resolve import resolve_scene
+
+from .producer import HybridProducer
+
+START_LEAD_S = 0.5     # between starting the clock and the first capture, for the vehicle to catch the spec
+LOCKSTEP_LEAD_US = 2_000_000  # lockstep: how far in scene time the replay may run ahead of the slowest vehicle
+LINGER_S = 10.0        # after the last frame, how long to wait for vehicles to leave
+
+
+@dataclass
+class InfraConfig:
+    scene: str
+    rsu_id: str = "rsu-0"
+    hz: float = 2.0
+    rate: float = 1.0
+    budget_bps: float | None = None
+    clock: str = "realtime"
+    seed: int = 0
+    report: Path | None = None
+    verbose: bool = False
+    zenoh: object = None   # the argparse namespace of the zenoh flags
+
+
+@dataclass
+class SentLedger:
+    messages: int = 0
+    ticks: int = 0
+    bytes_total: int = 0
+    bytes_by_channel: dict = field(default_factory=lambda: {c: 0 for c in (*CHANNELS, "header")})
+    captures: int = 0
+    budget_cut: dict = field(default_factory=lambda: {"agents": 0, "lanes": 0, "occupancy": 0, "frames": 0})
+    occupancy_precision: dict = field(default_factory=dict)
+    sent: list = field(default_factory=list)   # (seq, t_i, bytes) of every published frame
+
+
+class VehicleProgress:
+    """The lockstep progress each vehicle reports; the slowest one paces the replay."""
+
+    def __init__(self, session, scene: str):
+        self._cond = threading.Condition()
+        self._by_vehicle: dict[str, int] = {}
+        self._subscriber = session.declare_subscriber(progress_key(scene), self._on_sample)
+
+    def _on_sample(self, sample) -> None:
+        try:
+            t_us = int(json.loads(sample.payload.to_bytes()))
+        except (ValueError, TypeError):
+            return  # not a progress report; nothing to pace by
+        with self._cond:
+            self._by_vehicle[str(sample.key_expr)] = t_us
+            self._cond.notify_all()
+
+    def slowest(self) -> int:
+        with self._cond:
+            return min(self._by_vehicle.values(), default=-1)
+
+    def wait(self, timeout_s: float) -> None:
+        with self._cond:
+            self._cond.wait(timeout_s)
+
+
+def _say(message: str) -> None:
+    print(f"infra-node: {message}", file=sys.stderr, flush=True)
+
+
+def run(config: InfraConfig) -> dict:
+    resolved = resolve_scene(config.scene)
+    dataset = resolved.open()
+    frames = dataset.sequence_frames(INFRASTRUCTURE, resolved.sequence)
+    if not frames:
+        raise SystemExit(f"infra-node: sequence {resolved.sequence!r} has no infrastructure frames")
+    producer = HybridProducer(dataset, resolved.sequence, config.rsu_id, config.seed)
+    vehicle_frames = dataset.sequence_frames(VEHICLE_SIDE, resolved.sequence)
+    t0 = min(frames[0].pointcloud_timestamp, vehicle_frames[0].pointcloud_timestamp if vehicle_frames else frames[0].pointcloud_timestamp)
+    budget_bytes = None if config.budget_bps is None else int(config.budget_bps / config.hz)
+    spec = ReplaySpec(config.scene, resolved.sequence, config.rsu_id, config.clock, config.rate, config.hz, t0, None,
+                      dataset.calibration(frames[0]).T_sensor_world.tolist())
+    ledger = SentLedger()
+
+    with open_session(config.zenoh) as session:
+        state = {"spec": spec}
+        queryable = session.declare_queryable(  # noqa: F841 - kept alive while the session runs
+            spec_key(config.scene, config.rsu_id), lambda query: query.reply(query.key_expr, state["spec"].to_json()))
+        token = session.liveliness().declare_token(alive_key(config.scene, INFRA, config.rsu_id))  # noqa: F841
+        publish = dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.DATA)
+        hybrid_pub = session.declare_publisher(hybrid_key(config.scene, config.rsu_id), **publish)
+        tick_pub = session.declare_publisher(tick_key(config.scene, config.rsu_id), **publish)
+        vehicles = LivelinessWatch(session, alive_key(config.scene, VEHICLE))
+        progress = VehicleProgress(session, config.scene)
+        _say(f"scene {config.scene} sequence {resolved.sequence}: {len(frames)} frames, "
+             f"publishing at {config.hz:g} Hz ({config.clock}); waiting for a vehicle")
+        while not (vehicles.any() and hybrid_pub.matching_status.matching and tick_pub.matching_status.matching):
+            time.sleep(0.05)
+        epoch_us = time.time_ns() // 1000 + int(START_LEAD_S * 1e6)
+        state["spec"] = ReplaySpec(**{**spec.__dict__, "epoch_wall_us": epoch_us})
+        _say("vehicle present, replay starts")
+
+        next_slot = frames[0].pointcloud_timestamp
+        seq = 0
+        bar = None if config.verbose else tqdm(total=len(frames), unit="frame", desc="infra", file=sys.stderr)
+        for frame in frames:
+            if config.clock == "realtime":  # the capture happens at its own time on the shared timeline
+                due = epoch_us + (frame.pointcloud_timestamp - t0) / config.rate
+                time.sleep(max(0.0, (due - time.time_ns() / 1000) / 1e6))
+            else:  # never run far ahead of the vehicles: what they hold stays bounded
+                while vehicles.any() and progress.slowest() < frame.pointcloud_timestamp - LOCKSTEP_LEAD_US:
+                    progress.wait(0.05)
+            dets, T_inf_world = producer.perceive(frame)
+            if bar:
+                bar.update()
+            ledger.captures += 1
+            if frame.pointcloud_timestamp < next_slot:
+                continue
+            next_slot += int(1e6 / config.hz)
+            while frame.pointcloud_timestamp >= next_slot:  # a gap in the data: skip the missed slots
+                next_slot += int(1e6 / config.hz)
+            selection = select(producer.frame(seq, frame, dets, T_inf_world), budget_bytes)
+            published = selection.encoded is not None
+            if published:
+                hybrid_pub.put(selection.encoded.payload)
+                ledger.messages += 1
+                ledger.bytes_total += selection.encoded.total
+                for name, size in selection.encoded.channel_bytes.items():
+                    ledger.bytes_by_channel[name] += size
+                ledger.sent.append((seq, frame.pointcloud_timestamp, selection.encoded.total))
+                precision = selection.occupancy_precision or "cut"
+                ledger.occupancy_precision[precision] = ledger.occupancy_precision.get(precision, 0) + 1
+            ledger.budget_cut["agents"] += selection.agents_cut
+            ledger.budget_cut["lanes"] += selection.lanes_cut
+            ledger.budget_cut["occupancy"] += int(selection.occupancy_cut)
+            ledger.budget_cut["frames"] += int(not published)
+            tick_pub.put(encode(Tick(config.rsu_id, seq, frame.pointcloud_timestamp, published, False)).payload)
+            ledger.ticks += 1
+            if config.verbose:
+                size = selection.encoded.total if published else 0
+                _say(f"seq {seq} t_i {frame.pointcloud_timestamp} sent {size} B "
+                     f"(agents {selection.agents_sent}, lanes {selection.lanes_sent}, "
+                     f"occupancy {selection.occupancy_precision or 'cut'})")
+            seq += 1
+        if bar:
+            bar.close()
+        tick_pub.put(encode(Tick(config.rsu_id, seq, frames[-1].pointcloud_timestamp, False, True)).payload)
+        deadline = time.monotonic() + LINGER_S
+        while vehicles.any() and time.monotonic() < deadline:
+            time.sleep(0.05)
+    report = _report(config, resolved, ledger, t0, frames)
+    _say(f"sent {ledger.messages} frames, {ledger.bytes_total} B "
+         f"({', '.join(f'{k} {v}' for k, v in ledger.bytes_by_channel.items())}); budget cut {ledger.budget_cut}")
+    if config.report is not None:
+        config.report.parent.mkdir(parents=True, exist_ok=True)
+        config.report.write_text(json.dumps(report, indent=2))
+    return report
+
+
+def _report(config: InfraConfig, resolved, ledger: SentLedger, t0: int, frames) -> dict:
+    seconds = (frames[-1].pointcloud_timestamp - frames[0].pointcloud_timestamp) / 1e6
+    return {
+        "scene": config.scene, "sequence": resolved.sequence, "rsu_id": config.rsu_id, "clock": config.clock,
+        "hz": config.hz, "budget_bps": config.budget_bps,
+        "captures": ledger.captures, "messages_sent": ledger.messages, "ticks_sent": ledger.ticks,
+        "bytes_sent": ledger.bytes_total, "bytes_by_channel": ledger.bytes_by_channel,
+        "bps": ledger.bytes_total / seconds if seconds > 0 else 0.0,
+        "budget_cut": ledger.budget_cut, "occupancy_precision": ledger.occupancy_precision,
+        "sent": [{"seq": s, "t_i": t, "bytes": b} for s, t, b in ledger.sent],
+    }

@@ -1,0 +1,52 @@
+"""What the infrastructure sends for one capture: its perception heads' output as a hybrid frame."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from models.mapping import MapPerception
+from models.occupancy import occupancy_from_detections
+from models.perception import INFRA_NOISE, EmulatedPerception, SensorFrame
+from models.query_codec import encode_agents, encode_lanes
+from protocol.messages import AgentChannel, HybridFrame, LaneChannel, OccupancyChannel
+from scenarios.dataset import Dataset, SideFrame
+from scenarios.geometry import INFRA_GRID
+
+
+@dataclass
+class HybridProducer:
+    """Runs the perception heads on every infrastructure frame (tracking needs them all) and
+    builds the full-precision hybrid frame for the ones that are published."""
+
+    dataset: Dataset
+    sequence: str | None
+    rsu_id: str
+    seed: int
+
+    def __post_init__(self):
+        self.perception = EmulatedPerception(INFRA_NOISE, self.seed)
+        self.mapper = MapPerception(self.dataset.hd_map(self.sequence), INFRA_GRID, self.seed + 1) \
+            if self.dataset.map_path_or_none(self.sequence) else None
+
+    def perceive(self, frame: SideFrame):
+        calib = self.dataset.calibration(frame)
+        dets = self.perception.perceive(SensorFrame(self.dataset.labels(frame), calib.T_sensor_world,
+                                                    frame.pointcloud_timestamp))
+        return dets, calib.T_sensor_world
+
+    def frame(self, seq: int, frame: SideFrame, dets, T_inf_world: np.ndarray) -> HybridFrame:
+        order = np.argsort(-dets.scores, kind="stable")
+        dets = dets.subset(order)
+        queries, ref_points = encode_agents(dets)
+        agents = AgentChannel(queries, ref_points, dets.track_ids.astype(np.int32), dets.scores.astype(np.float32),
+                              dets.classes.astype(np.uint8)) if len(dets) else None
+        lanes = None
+        if self.mapper is not None:
+            elements = self.mapper.perceive(T_inf_world)
+            if len(elements):
+                lanes = LaneChannel(encode_lanes(elements.polylines, elements.classes), elements.polylines,
+                                    elements.classes)
+        p0, p1 = occupancy_from_detections(dets, INFRA_GRID)
+        occupancy = OccupancyChannel.quantised(p0, p1, "float32")
+        return HybridFrame(self.rsu_id, seq, frame.pointcloud_timestamp, T_inf_world, agents, lanes, occupancy)

@@ -1,0 +1,136 @@
+"""Cross-view fusion on the vehicle: temporal and spatial sync, ego removal, Hungarian agent
+fusion, lane fusion and occupancy max-fusion.
+
+Everything here works in metres and seconds on decoded detections; the learned UniV2X
+modules (rotation-aware transform, query flow, fusion MLPs) replace the interim rules behind
+the same functions.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from scenarios.geometry import BevGrid, invert, transform_points
+
+from .detections import Detections
+from .mapping import MapElements
+
+EGO_FOOTPRINT = (4.084, 1.85)
+EGO_MARGIN_M = 1.0
+MATCH_GATE_M = 2.0
+MIN_FUSED_SCORE = 0.1
+LATE_SCORE_FACTOR = 0.8          # DAIR-V2X late fusion lowers the score of infra-only boxes
+INFRA_TRACK_OFFSET = 1_000_000   # infra track ids kept apart from the vehicle's own
+NONE, LATE, UNIV2X = "none", "late", "univ2x"
+FUSION_MODES = (NONE, LATE, UNIV2X)
+
+
+def temporal_sync(agents: Detections, dt_s: float) -> Detections:
+    """Agents captured ``dt_s`` seconds before the vehicle frame, moved to its time."""
+    return agents.moved(dt_s)
+
+
+def spatial_sync(agents: Detections, T_inf_veh: np.ndarray) -> Detections:
+    return agents.transformed(T_inf_veh)
+
+
+def _in_ego_region(xy: np.ndarray) -> np.ndarray:
+    half_l, half_w = EGO_FOOTPRINT[0] / 2 + EGO_MARGIN_M, EGO_FOOTPRINT[1] / 2 + EGO_MARGIN_M
+    return (np.abs(xy[..., 0]) <= half_l) & (np.abs(xy[..., 1]) <= half_w)
+
+
+def remove_ego(agents: Detections) -> Detections:
+    """Infrastructure detections of the ego itself (centre inside its footprint plus a margin)."""
+    return agents.subset(~_in_ego_region(agents.boxes[:, :2]))
+
+
+def clear_ego_cells(occupancy: np.ndarray, grid: BevGrid) -> np.ndarray:
+    out = occupancy.copy()
+    out[_in_ego_region(grid.cell_centres())] = 0.0
+    return out
+
+
+def match(vehicle: Detections, infra: Detections, gate_m: float = MATCH_GATE_M) -> list[tuple[int, int]]:
+    """Hungarian matching on centre distance, same class only, pairs within the gate."""
+    if len(vehicle) == 0 or len(infra) == 0:
+        return []
+    cost = np.linalg.norm(vehicle.boxes[:, None, :2] - infra.boxes[None, :, :2], axis=2)
+    cost[vehicle.classes[:, None] != infra.classes[None, :]] = 1e6
+    rows, cols = linear_sum_assignment(cost)
+    return [(int(r), int(c)) for r, c in zip(rows, cols) if cost[r, c] <= gate_m]
+
+
+def fuse_agents(vehicle: Detections, infra: Detections, mode: str) -> Detections:
+    """Matched pairs fused, unmatched infrastructure agents appended, low scores filtered.
+
+    ``univ2x``: a matched pair becomes the score-weighted mean of the two (heading from the
+    more confident one). ``late``: a matched pair keeps the vehicle box, infrastructure-only
+    boxes join with a lowered score.
+    """
+    pairs = match(vehicle, infra)
+    boxes, velocities, scores = vehicle.boxes.copy(), vehicle.velocities.copy(), vehicle.scores.copy()
+    if mode == UNIV2X:
+        for v, i in pairs:
+            wv, wi = vehicle.scores[v], infra.scores[i]
+            w = wi / (wv + wi)
+            boxes[v, :6] = (1 - w) * vehicle.boxes[v, :6] + w * infra.boxes[i, :6]
+            if wi > wv:
+                boxes[v, 6] = infra.boxes[i, 6]
+            velocities[v] = (1 - w) * vehicle.velocities[v] + w * infra.velocities[i]
+            scores[v] = max(wv, wi)
+    fused = Detections(boxes, velocities, scores, vehicle.classes, vehicle.track_ids)
+    unmatched = np.setdiff1d(np.arange(len(infra)), [i for _, i in pairs])
+    extra = infra.subset(unmatched)
+    extra = Detections(extra.boxes, extra.velocities,
+                       extra.scores * (LATE_SCORE_FACTOR if mode == LATE else 1.0), extra.classes,
+                       extra.track_ids + INFRA_TRACK_OFFSET)
+    out = Detections.concatenate([fused, extra])
+    return out.subset(out.scores >= MIN_FUSED_SCORE)
+
+
+def transform_map(elements: MapElements, T: np.ndarray) -> MapElements:
+    if len(elements) == 0:
+        return elements
+    moved = transform_points(T, elements.polylines.reshape(-1, 2).astype(np.float64))
+    return MapElements(moved.reshape(elements.polylines.shape).astype(np.float32), elements.classes)
+
+
+def fuse_lanes(vehicle: MapElements, infra: MapElements, gate_m: float = 1.5) -> MapElements:
+    """Infrastructure lanes matched to the vehicle's by mean point distance are the same lane
+    (the vehicle's is kept); the others extend the vehicle's map."""
+    if len(infra) == 0:
+        return vehicle
+    if len(vehicle) == 0:
+        return infra
+    # mean distance of an infra polyline's points to the nearest points of a vehicle polyline,
+    # on every fourth point: plenty to tell one lane from its neighbour 3.5 m away
+    a, b = infra.polylines[:, ::4], vehicle.polylines[:, ::4]
+    d = np.linalg.norm(a[:, None, :, None, :] - b[None, :, None, :, :], axis=-1)
+    cost = d.min(axis=3).mean(axis=2)
+    cost[infra.classes[:, None] != vehicle.classes[None, :]] = 1e6
+    rows, cols = linear_sum_assignment(cost)
+    duplicate = {int(r) for r, c in zip(rows, cols) if cost[r, c] <= gate_m}
+    keep = [i for i in range(len(infra)) if i not in duplicate]
+    return MapElements(np.concatenate([vehicle.polylines, infra.polylines[keep]]),
+                       np.concatenate([vehicle.classes, infra.classes[keep]]))
+
+
+def warp_to_vehicle(p_inf: np.ndarray, T_inf_veh: np.ndarray, inf_grid: BevGrid, veh_grid: BevGrid) -> np.ndarray:
+    """An infrastructure-grid map resampled into the vehicle grid (bilinear, 0 outside)."""
+    T_veh_inf = invert(T_inf_veh)
+    # vehicle pixel (col, row) -> vehicle metres -> infrastructure metres -> infrastructure pixel
+    to_metres = np.array([[veh_grid.cell, 0.0, veh_grid.x_min + veh_grid.cell / 2],
+                          [0.0, veh_grid.cell, veh_grid.y_min + veh_grid.cell / 2], [0.0, 0.0, 1.0]])
+    rigid = np.array([[T_veh_inf[0, 0], T_veh_inf[0, 1], T_veh_inf[0, 3]],
+                      [T_veh_inf[1, 0], T_veh_inf[1, 1], T_veh_inf[1, 3]], [0.0, 0.0, 1.0]])
+    to_pixels = np.array([[1 / inf_grid.cell, 0.0, -inf_grid.x_min / inf_grid.cell - 0.5],
+                          [0.0, 1 / inf_grid.cell, -inf_grid.y_min / inf_grid.cell - 0.5], [0.0, 0.0, 1.0]])
+    M = (to_pixels @ rigid @ to_metres)[:2]
+    rows, cols = veh_grid.shape
+    return cv2.warpAffine(p_inf.astype(np.float32), M, (cols, rows), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+
+
+def fuse_occupancy(own: np.ndarray, infra_in_vehicle_grid: np.ndarray) -> np.ndarray:
+    return np.maximum(own, infra_in_vehicle_grid)

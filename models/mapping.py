@@ -1,0 +1,62 @@
+"""Emulated online mapping: the HD map's lanes and crosswalks that lie within a sensor's reach,
+as fixed-length polylines in its frame, with a little seeded noise. A learned mapping head
+replaces it behind ``perceive``."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from scenarios.geometry import BevGrid, invert, transform_points
+from scenarios.maps import HDMap
+
+LANE, CROSSWALK = 0, 1
+POLYLINE_POINTS = 20
+
+
+def resample(points: np.ndarray, n: int = POLYLINE_POINTS) -> np.ndarray:
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    t = np.linspace(0.0, s[-1], n)
+    return np.stack([np.interp(t, s, points[:, 0]), np.interp(t, s, points[:, 1])], axis=1)
+
+
+@dataclass(frozen=True)
+class MapElements:
+    """Polylines ``(M, P, 2)`` in a sensor frame and their classes (LANE or CROSSWALK)."""
+
+    polylines: np.ndarray
+    classes: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.polylines)
+
+
+@dataclass
+class MapPerception:
+    hd_map: HDMap
+    grid: BevGrid
+    seed: int
+    noise_m: float = 0.1
+    rng: np.random.Generator = field(init=False, repr=False)
+
+    def __post_init__(self):
+        self.rng = np.random.default_rng(self.seed)
+
+    def perceive(self, T_sensor_world: np.ndarray) -> MapElements:
+        T_world_sensor = invert(T_sensor_world)
+        lines, classes = [], []
+        sources = [(l.centerline if l.centerline is not None else 0.5 * (resample(l.left_boundary) + resample(l.right_boundary)), LANE)
+                   for l in self.hd_map.lanes.values()]
+        sources += [(np.concatenate([a.polygon, a.polygon[:1]]), CROSSWALK) for a in self.hd_map.crosswalks.values()]
+        g = self.grid
+        for points, cls in sources:
+            local = transform_points(T_world_sensor, points)
+            inside = (local[:, 0] >= g.x_min) & (local[:, 0] <= g.x_max) & (local[:, 1] >= g.y_min) & (local[:, 1] <= g.y_max)
+            if inside.sum() < 2:
+                continue
+            first, last = np.flatnonzero(inside)[[0, -1]]
+            piece = resample(local[first:last + 1]) if cls == LANE else resample(local)
+            lines.append(piece + self.rng.normal(0.0, self.noise_m, piece.shape))
+            classes.append(cls)
+        return MapElements(np.array(lines, np.float32).reshape(-1, POLYLINE_POINTS, 2), np.array(classes, np.uint8))

@@ -1,0 +1,132 @@
+"""Perception backends. ``emulated`` (the default) turns a side's own labels into what a
+detector and tracker would output, with a documented, seeded noise model.
+
+The backend interface (what a learned backend on real sensor data must provide):
+
+    perceive(frame: SensorFrame) -> Detections
+
+``SensorFrame`` carries the side's own labels of the current frame (the emulated backend
+reads them; a learned backend would read ``pointcloud_path`` / ``image_path`` instead),
+the sensor's world pose, which it may use for its own odometry-aided tracking, and the
+capture time. Nothing else: never the other side's labels, nor future frames.
+
+Noise model of ``emulated`` (r = range from the sensor, R = the sensor's nominal range):
+    detection probability  p_detect * (1 - 0.5 (r / R)^2) * (1 - 0.2 occluded_state)
+    position noise         N(0, sigma_pos + 0.004 r) per axis, metres
+    size noise             N(0, 3 %) relative;  heading noise N(0, 0.02 + 0.0005 r) rad
+    score                  0.95 - 0.35 r / R - 0.08 occluded_state + N(0, 0.04), clipped
+    false positives        Poisson(false_positives) per frame, cars at random places in range,
+                           scores U(0.05, 0.45)
+    tracking               an id per labelled track, re-drawn with probability id_switch per
+                           frame (an id switch) or after a miss longer than 1.5 s; velocity from
+                           an exponential filter over the noisy world positions (gain 0.3)
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from scenarios.classes import CLASSES
+from scenarios.geometry import transform_boxes, transform_points
+from scenarios.labels import LabelSet
+
+from .detections import Detections
+
+CLASS_INDEX = {name: i for i, name in enumerate(CLASSES)}
+
+
+@dataclass(frozen=True)
+class SensorFrame:
+    labels: LabelSet
+    T_sensor_world: np.ndarray
+    t_us: int
+
+
+@dataclass(frozen=True)
+class NoiseModel:
+    nominal_range: float
+    p_detect: float = 0.95
+    sigma_pos: float = 0.08
+    false_positives: float = 0.3
+    id_switch: float = 0.003
+
+
+VEHICLE_NOISE = NoiseModel(nominal_range=80.0)
+INFRA_NOISE = NoiseModel(nominal_range=120.0, sigma_pos=0.06, false_positives=0.5)
+
+
+@dataclass
+class _Track:
+    det_id: int
+    world_xy: np.ndarray
+    velocity: np.ndarray          # world frame
+    last_us: int
+
+
+@dataclass
+class EmulatedPerception:
+    noise: NoiseModel
+    seed: int
+    rng: np.random.Generator = field(init=False, repr=False)
+    tracks: dict[str, _Track] = field(init=False, default_factory=dict, repr=False)
+    next_id: int = field(init=False, default=1)
+
+    def __post_init__(self):
+        self.rng = np.random.default_rng(self.seed)
+
+    def _new_id(self) -> int:
+        self.next_id += 1
+        return self.next_id - 1
+
+    def perceive(self, frame: SensorFrame) -> Detections:
+        rng, noise = self.rng, self.noise
+        objects = [o for o in frame.labels.objects if o.category is not None]
+        boxes = np.array([o.box for o in objects]).reshape(-1, 7)
+        occluded = np.array([o.occluded_state or 0 for o in objects], dtype=float)
+        r = np.hypot(boxes[:, 0], boxes[:, 1])
+        ratio = np.clip(r / noise.nominal_range, 0.0, 1.0)
+        p = noise.p_detect * (1 - 0.5 * ratio ** 2) * (1 - 0.2 * occluded)
+        detected = rng.random(len(objects)) < p
+        noisy = boxes.copy()
+        noisy[:, :2] += rng.normal(0.0, 1.0, (len(objects), 2)) * (noise.sigma_pos + 0.004 * r)[:, None]
+        noisy[:, 2] += rng.normal(0.0, noise.sigma_pos, len(objects))
+        noisy[:, 3:6] *= np.clip(1 + rng.normal(0.0, 0.03, (len(objects), 3)), 0.8, 1.2)
+        noisy[:, 6] += rng.normal(0.0, 1.0, len(objects)) * (0.02 + 0.0005 * r)
+        scores = np.clip(0.95 - 0.35 * ratio - 0.08 * occluded + rng.normal(0.0, 0.04, len(objects)), 0.05, 1.0)
+
+        keep = np.flatnonzero(detected)
+        world_xy = transform_points(frame.T_sensor_world, noisy[keep, :3])[:, :2]
+        ids, velocities = [], []
+        for j, i in enumerate(keep):
+            label_track = objects[i].track_id or f"untracked-{i}"
+            track = self.tracks.get(label_track)
+            stale = track is None or frame.t_us - track.last_us > 1_500_000 or rng.random() < noise.id_switch
+            if stale:
+                track = _Track(self._new_id(), world_xy[j], np.zeros(2), frame.t_us)
+            else:
+                dt = max((frame.t_us - track.last_us) / 1e6, 1e-3)
+                measured = (world_xy[j] - track.world_xy) / dt
+                track.velocity = 0.3 * measured + 0.7 * track.velocity
+                track.world_xy, track.last_us = world_xy[j], frame.t_us
+            self.tracks[label_track] = track
+            ids.append(track.det_id)
+            velocities.append(track.velocity)
+        velocities = np.array(velocities).reshape(-1, 2) @ frame.T_sensor_world[:2, :2]  # world -> sensor axes
+        real = Detections(noisy[keep], velocities, scores[keep],
+                          np.array([CLASS_INDEX[objects[i].category] for i in keep], dtype=np.int64),
+                          np.array(ids, dtype=np.int64))
+        return Detections.concatenate([real, self._false_positives()])
+
+    def _false_positives(self) -> Detections:
+        n = int(self.rng.poisson(self.noise.false_positives))
+        if n == 0:
+            return Detections.empty()
+        rng, reach = self.rng, self.noise.nominal_range * 0.7
+        angle, dist = rng.uniform(-np.pi, np.pi, n), reach * np.sqrt(rng.random(n))
+        boxes = np.column_stack([dist * np.cos(angle), dist * np.sin(angle), np.full(n, -1.0),
+                                 rng.normal(4.4, 0.3, n), rng.normal(1.8, 0.1, n), rng.normal(1.5, 0.1, n),
+                                 rng.uniform(-np.pi, np.pi, n)])
+        return Detections(boxes, np.zeros((n, 2)), rng.uniform(0.05, 0.45, n),
+                          np.full(n, CLASS_INDEX["car"], dtype=np.int64),
+                          np.array([self._new_id() for _ in range(n)], dtype=np.int64))

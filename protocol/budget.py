@@ -1,0 +1,96 @@
+"""Fitting a hybrid frame into a byte budget, by priority.
+
+Agents first, highest score first; then lanes, in the order given; then the occupancy map at the
+highest precision that fits. A channel gets bytes only once every channel above it is sent whole.
+Sizes are those of the exact encoding, found by binary search: O(log n) encodings per channel.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from protocol.codec import Encoded, encode
+from protocol.messages import PRECISIONS, AgentChannel, HybridFrame, LaneChannel, OccupancyChannel
+
+
+@dataclass(frozen=True)
+class Selection:
+    """What :func:`select` sent of a frame, and what it cut."""
+
+    frame: HybridFrame | None  # None when not even the header fits
+    encoded: Encoded | None
+    agents_sent: int
+    agents_cut: int
+    lanes_sent: int
+    lanes_cut: int
+    occupancy_precision: str | None  # one of PRECISIONS; None when the map was cut or absent
+    occupancy_cut: bool
+
+
+def select(frame: HybridFrame, budget_bytes: int | None) -> Selection:
+    """The most of ``frame`` (at full precision) whose encoding fits ``budget_bytes``; None sends it as is.
+
+    Under a budget, the agents sent are sorted by descending score, and a channel left with no rows
+    is sent as absent rather than empty.
+    """
+    agents, lanes, occupancy = frame.agents, frame.lanes, frame.occupancy
+    agents_total, lanes_total = _rows(agents), _rows(lanes)
+    if budget_bytes is None:
+        precision = None if occupancy is None else occupancy.precision
+        return Selection(frame, encode(frame), agents_total, 0, lanes_total, 0, precision, False)
+
+    kept = replace(frame, agents=None, lanes=None, occupancy=None)
+    encoded = encode(kept)
+    if encoded.total > budget_bytes:
+        return Selection(None, None, 0, agents_total, 0, lanes_total, None, occupancy is not None)
+
+    agents_sent = lanes_sent = 0
+    precision = None
+    if agents is not None:
+        by_score = _take(agents, np.argsort(-agents.scores, kind="stable"))
+        agents_sent, kept, encoded = _fill(kept, encoded, "agents", by_score, budget_bytes)
+    if agents_sent == agents_total and lanes is not None:
+        lanes_sent, kept, encoded = _fill(kept, encoded, "lanes", lanes, budget_bytes)
+    if lanes_sent == lanes_total and agents_sent == agents_total and occupancy is not None:
+        p0, p1 = occupancy.probability(), occupancy.flow()
+        for candidate_precision in PRECISIONS:
+            if 2 * p0.size * np.dtype(candidate_precision).itemsize > budget_bytes - encoded.total:
+                continue  # p0's and p1's raw bytes alone overflow: skip quantising and encoding it
+            candidate = replace(kept, occupancy=OccupancyChannel.quantised(p0, p1, candidate_precision))
+            candidate_encoded = encode(candidate)
+            if candidate_encoded.total <= budget_bytes:
+                kept, encoded, precision = candidate, candidate_encoded, candidate_precision
+                break
+    return Selection(kept, encoded, agents_sent, agents_total - agents_sent, lanes_sent, lanes_total - lanes_sent,
+                     precision, occupancy is not None and precision is None)
+
+
+def _fill(frame: HybridFrame, encoded: Encoded, name: str, channel: AgentChannel | LaneChannel,
+          budget_bytes: int) -> tuple[int, HybridFrame, Encoded]:
+    """The most leading rows of ``channel`` that, set as ``name`` of ``frame``, still fit; with the frame and encoding.
+
+    ``frame`` (encoded as ``encoded``) must fit. The encoded size grows with the row count, which
+    is what makes a binary search over it exact.
+    """
+    best = (0, frame, encoded)
+    low, high = 0, _rows(channel)  # low rows fit; more than high do not
+    probe = high  # all rows first: under a budget that holds them, one encoding is enough
+    while low < high:
+        candidate = replace(frame, **{name: _take(channel, slice(probe))})
+        candidate_encoded = encode(candidate)
+        if candidate_encoded.total <= budget_bytes:
+            low, best = probe, (probe, candidate, candidate_encoded)
+        else:
+            high = probe - 1
+        probe = (low + high + 1) // 2
+    return best
+
+
+def _take(channel: AgentChannel | LaneChannel, rows: slice | np.ndarray) -> AgentChannel | LaneChannel:
+    """Those rows of every field of the channel (all its fields are arrays, one row per agent or lane)."""
+    return type(channel)(**{name: getattr(channel, name)[rows] for name in channel.ARRAYS})
+
+
+def _rows(channel: AgentChannel | LaneChannel | None) -> int:
+    return 0 if channel is None else len(channel.queries)

@@ -1,0 +1,159 @@
+"""Encoding and decoding of wire messages: msgpack, arrays as raw little-endian bytes, never pickles.
+
+A message is one map ``{"v", "kind", "sender", "seq", "t_i", ...}``. A hybrid frame adds ``"pose"``
+and one entry per channel: nil, or a bin holding that channel's own msgpack map, so that a channel's
+byte count is exactly the length of its bin and a channel can be unpacked and validated on its own.
+An array is a map ``{"dtype": "<f4", "shape": [...], "data": <bin>}``.
+
+Decoded arrays are read-only views into the bins msgpack unpacked (no copy); copy one to change it.
+"""
+from __future__ import annotations
+
+import math
+import reprlib
+from collections.abc import Collection
+from dataclasses import dataclass, fields
+
+import msgpack
+import numpy as np
+
+from protocol.messages import (
+    CHANNEL_TYPES,
+    CHANNELS,
+    MAX_PAYLOAD_BYTES,
+    MAX_SENDER_LEN,
+    SCHEMA_VERSION,
+    ArraySpec,
+    Channel,
+    HybridFrame,
+    Reason,
+    Tick,
+    WireError,
+    check_type,
+)
+
+_KINDS = {cls.KIND: cls for cls in (HybridFrame, Tick)}
+_ENVELOPE = ("v", "kind")
+_ARRAY_KEYS = ("dtype", "shape", "data")
+_WIRE_KEYS = {"T_inf_world": "pose"}  # the fields whose key on the wire is not their name
+# For each record type, its wire keys and the field each one fills.
+_FIELDS = {cls: {_WIRE_KEYS.get(f.name, f.name): f.name for f in fields(cls)}
+           for cls in (*_KINDS.values(), *CHANNEL_TYPES.values())}
+# No msgpack header can make the unpacker preallocate beyond these. The schema's largest map has
+# 9 entries and its longest string is the sender, of up to 4 UTF-8 bytes per character.
+_UNPACK_LIMITS = dict(max_str_len=4 * MAX_SENDER_LEN, max_array_len=16, max_map_len=16,
+                      max_bin_len=MAX_PAYLOAD_BYTES, max_ext_len=0)
+
+
+@dataclass(frozen=True)
+class Encoded:
+    """A payload and its size by part: each channel's bin (0 when absent) and the header, all the rest."""
+
+    payload: bytes
+    channel_bytes: dict[str, int]
+
+    @property
+    def total(self) -> int:
+        return len(self.payload)
+
+
+def encode(message: HybridFrame | Tick) -> Encoded:
+    document = {"v": SCHEMA_VERSION, "kind": message.KIND, **_pack_record(message)}
+    payload = msgpack.packb(document, use_bin_type=True)
+    return Encoded(payload, _channel_bytes(document, len(payload)))
+
+
+def decode(payload: bytes) -> tuple[HybridFrame | Tick, dict[str, int]]:
+    """The message in ``payload`` and its size by part, as :attr:`Encoded.channel_bytes`.
+
+    Raises nothing but :class:`WireError`, whatever the bytes.
+    """
+    check_type("payload", payload, bytes)
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise WireError(Reason.TOO_LARGE, f"payload: {len(payload)} bytes, over the limit of {MAX_PAYLOAD_BYTES}")
+    document = _unpack(payload, "payload")
+    for key in _ENVELOPE:
+        if key not in document:
+            raise WireError(Reason.MISSING_FIELD, f"{key}: missing")
+    version, kind = document["v"], document["kind"]
+    if type(version) is not int or version != SCHEMA_VERSION:
+        raise WireError(Reason.VERSION, f"v: version {reprlib.repr(version)}, only {SCHEMA_VERSION} is known")
+    cls = _KINDS.get(kind) if isinstance(kind, str) else None
+    if cls is None:
+        raise WireError(Reason.KIND, f"kind: {reprlib.repr(kind)} is not one of {tuple(_KINDS)}")
+    body = {key: value for key, value in document.items() if key not in _ENVELOPE}
+    return _decode_record(cls, body, ""), _channel_bytes(document, len(payload))
+
+
+def _channel_bytes(document: dict, payload_bytes: int) -> dict[str, int]:
+    sizes = {name: len(document.get(name) or b"") for name in CHANNELS}
+    return {**sizes, "header": payload_bytes - sum(sizes.values())}
+
+
+def _pack_record(record: HybridFrame | Tick | Channel) -> dict:
+    return {key: _pack_value(getattr(record, name)) for key, name in _FIELDS[type(record)].items()}
+
+
+def _pack_value(value: object) -> object:
+    if isinstance(value, np.ndarray):  # msgpack packs the memoryview as a bin without copying it first
+        return {"dtype": value.dtype.str, "shape": list(value.shape), "data": np.ascontiguousarray(value).data}
+    if isinstance(value, Channel):
+        return msgpack.packb(_pack_record(value), use_bin_type=True)
+    return value
+
+
+def _unpack(data: bytes, where: str) -> dict:
+    try:
+        document = msgpack.unpackb(data, raw=False, strict_map_key=True, **_UNPACK_LIMITS)
+    except (ValueError, msgpack.UnpackException) as error:  # ValueError covers trailing data, depth, UTF-8
+        raise WireError(Reason.MALFORMED, f"{where}: not one msgpack object within the limits ({error})") from error
+    if not isinstance(document, dict):
+        raise WireError(Reason.MALFORMED, f"{where}: a {type(document).__name__}, not a map")
+    return document
+
+
+def _check_keys(document: dict, expected: Collection[str], where: str) -> None:
+    for key in expected:
+        if key not in document:
+            raise WireError(Reason.MISSING_FIELD, f"{_label(where, key)}: missing")
+    for key in document:
+        if key not in expected:
+            raise WireError(Reason.UNKNOWN_FIELD, f"{where or 'message'}: unexpected field {reprlib.repr(key)}")
+
+
+def _label(where: str, key: str) -> str:
+    return f"{where}.{key}" if where else key
+
+
+def _decode_record(cls: type, document: dict, where: str) -> HybridFrame | Tick | Channel:
+    """Build ``cls`` from its map; its own validation then checks what only it knows (types, values)."""
+    wire = _FIELDS[cls]
+    _check_keys(document, wire, where)
+    sizes: dict[str, int] = {}
+    values = {}
+    for key, name in wire.items():
+        value, label = document[key], _label(where, key)
+        if name in cls.ARRAYS:
+            value = _decode_array(value, cls.ARRAYS[name], label, sizes)
+        elif name in CHANNEL_TYPES and value is not None:
+            check_type(label, value, bytes)
+            value = _decode_record(CHANNEL_TYPES[name], _unpack(value, label), label)
+        values[name] = value
+    return cls(**values)
+
+
+def _decode_array(value: object, spec: ArraySpec, label: str, sizes: dict[str, int]) -> np.ndarray:
+    check_type(label, value, dict)
+    _check_keys(value, _ARRAY_KEYS, label)
+    dtype, shape, data = value["dtype"], value["shape"], value["data"]
+    check_type(f"{label}.dtype", dtype, str)
+    spec.check_dtype(label, dtype)  # before np.dtype() ever sees a string from the wire
+    check_type(f"{label}.shape", shape, list)
+    for size in shape:
+        check_type(f"{label}.shape", size, int)
+    spec.check_shape(label, tuple(shape), sizes)  # bounds every size before anything is sized by them
+    check_type(f"{label}.data", data, bytes)
+    expected = math.prod(shape) * np.dtype(dtype).itemsize
+    if len(data) != expected:
+        raise WireError(Reason.SHAPE, f"{label}: {len(data)} bytes of data, shape {shape} needs {expected}")
+    return np.frombuffer(data, dtype).reshape(shape)

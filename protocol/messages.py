@@ -1,0 +1,312 @@
+"""The messages that cross the wire, as frozen dataclasses that validate themselves.
+
+Every check raises :class:`WireError` with a :class:`Reason`, so a receiver can count what it
+rejects by cause. The same checks guard the sender (nothing invalid is ever encoded) and the
+receiver (the codec builds these classes from what it decodes).
+"""
+from __future__ import annotations
+
+import enum
+import reprlib
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+
+SCHEMA_VERSION = 1
+PRECISIONS = ("float32", "float16", "uint8")  # occupancy precisions, highest first; each is p0's dtype name
+
+# Hard limits: they bound what a hostile or broken sender can make a receiver allocate or compute.
+MAX_PAYLOAD_BYTES = 8 * 1024 * 1024
+MAX_AGENTS = 512
+MAX_LANES = 256
+MAX_POLYLINE_POINTS = 64
+MAX_QUERY_DIM = 1024
+OCCUPANCY_SHAPE = (200, 200)
+MAX_SENDER_LEN = 64
+
+AGENT_CLASSES = ("car", "bicycle", "pedestrian", "traffic_cone")  # DESIGN.md's classes, by index
+LANE_CLASSES = ("lane", "crosswalk")
+_MAX_INT = 2**63 - 1  # seq and t_i fit int64, so that receivers can do time arithmetic in numpy
+_MAX_FLOW = float(np.finfo(np.float32).max) / 2  # headroom for rounding p1_scale to float32
+
+
+class Reason(str, enum.Enum):
+    """Why a message was rejected."""
+
+    MALFORMED = "malformed"  # not msgpack, not a map, trailing bytes, ext types, nested too deep
+    TOO_LARGE = "too_large"  # payload over MAX_PAYLOAD_BYTES, checked before unpacking
+    VERSION = "version"
+    KIND = "kind"
+    MISSING_FIELD = "missing_field"
+    UNKNOWN_FIELD = "unknown_field"
+    FIELD_TYPE = "field_type"  # wrong Python / msgpack type
+    DTYPE = "dtype"
+    SHAPE = "shape"  # wrong ndim or size, sizes that disagree between fields, data of the wrong length
+    NON_FINITE = "non_finite"
+    LIMIT = "limit"  # a count, length or value outside its hard bounds
+    PROBABILITY = "probability"  # a probability outside [0, 1]
+
+
+class WireError(ValueError):
+    """A message that is not valid; ``detail`` names the field, e.g. ``agents.queries: ...``."""
+
+    def __init__(self, reason: Reason, detail: str):
+        super().__init__(reason, detail)  # both in args, so that the error pickles
+        self.reason = reason
+        self.detail = detail
+
+    def __str__(self) -> str:
+        return f"{self.detail} [{self.reason.value}]"
+
+
+def check_type(field: str, value: object, expected: type) -> None:
+    """Raise FIELD_TYPE unless ``value`` is an ``expected`` (a bool never passes for an int)."""
+    if not isinstance(value, expected) or (isinstance(value, bool) and expected is not bool):
+        raise WireError(Reason.FIELD_TYPE, f"{field}: expected {expected.__name__}, got {type(value).__name__}")
+
+
+def _check_range(field: str, values: np.ndarray, low: float, high: float, reason: Reason) -> None:
+    if values.size and (values.min() < low or values.max() > high):
+        raise WireError(reason, f"{field}: values in [{values.min()}, {values.max()}], allowed [{low}, {high}]")
+
+
+@dataclass(frozen=True)
+class Dim:
+    """A named array dimension: the fields of one record that use it agree on its size, within [low, high]."""
+
+    name: str
+    low: int
+    high: int
+
+
+@dataclass(frozen=True)
+class ArraySpec:
+    """The dtypes (as numpy writes them, little-endian) and shape one array field may have."""
+
+    dtypes: tuple[str, ...]
+    shape: tuple[int | Dim, ...]
+
+    def check_shape(self, field: str, shape: tuple[int, ...], sizes: dict[str, int]) -> None:
+        """Check a shape alone, so that a decoder can refuse a declared shape before allocating.
+
+        ``sizes`` holds the sizes of the dimensions bound so far in this record, and gains this field's.
+        """
+        if len(shape) != len(self.shape):
+            raise WireError(Reason.SHAPE, f"{field}: shape {shape}, expected {len(self.shape)} dimensions")
+        for size, dim in zip(shape, self.shape):
+            if isinstance(dim, int):
+                if size != dim:
+                    raise WireError(Reason.SHAPE, f"{field}: shape {shape}, expected {self.shape}")
+            elif size > dim.high:
+                raise WireError(Reason.LIMIT, f"{field}: {size} {dim.name}, over the limit of {dim.high}")
+            elif size < dim.low:
+                raise WireError(Reason.SHAPE, f"{field}: {size} {dim.name}, at least {dim.low} needed")
+            elif sizes.setdefault(dim.name, size) != size:
+                raise WireError(Reason.SHAPE, f"{field}: {size} {dim.name}, other fields have {sizes[dim.name]}")
+
+    def check_dtype(self, field: str, dtype: str) -> None:
+        if dtype not in self.dtypes:
+            raise WireError(Reason.DTYPE, f"{field}: dtype {reprlib.repr(dtype)} not allowed, only {self.dtypes}")
+
+    def check(self, field: str, value: object, sizes: dict[str, int]) -> None:
+        check_type(field, value, np.ndarray)
+        self.check_dtype(field, value.dtype.str)
+        self.check_shape(field, value.shape, sizes)
+        if value.dtype.kind == "f" and not np.isfinite(value).all():
+            raise WireError(Reason.NON_FINITE, f"{field}: holds NaN or infinity")
+
+
+_QUERY_DTYPES = ("<f4", "<f2")
+_QUERY_DIM = Dim("query dimensions", 1, MAX_QUERY_DIM)
+_AGENTS = Dim("agents", 0, MAX_AGENTS)
+_LANES = Dim("lanes", 0, MAX_LANES)
+
+
+class Channel:
+    """What the three channels share: their name on the wire and their array fields.
+
+    Channels and frames compare by identity (``eq=False``): value equality over arrays would raise.
+    """
+
+    NAME: ClassVar[str]
+    ARRAYS: ClassVar[dict[str, ArraySpec]]
+
+    def _check_arrays(self) -> None:
+        sizes: dict[str, int] = {}
+        for name, spec in self.ARRAYS.items():
+            spec.check(f"{self.NAME}.{name}", getattr(self, name), sizes)
+
+
+@dataclass(frozen=True, eq=False)
+class AgentChannel(Channel):
+    """Sparse agent queries of the infrastructure's tracked agents, one row per agent."""
+
+    NAME: ClassVar[str] = "agents"
+    ARRAYS: ClassVar[dict[str, ArraySpec]] = {
+        "queries": ArraySpec(_QUERY_DTYPES, (_AGENTS, _QUERY_DIM)),
+        "ref_points": ArraySpec(("<f4",), (_AGENTS, 3)),  # metres, infrastructure frame
+        "track_ids": ArraySpec(("<i4",), (_AGENTS,)),
+        "scores": ArraySpec(("<f4",), (_AGENTS,)),
+        "classes": ArraySpec(("|u1",), (_AGENTS,)),  # index into AGENT_CLASSES
+    }
+
+    queries: np.ndarray
+    ref_points: np.ndarray
+    track_ids: np.ndarray
+    scores: np.ndarray
+    classes: np.ndarray
+
+    def __post_init__(self) -> None:
+        self._check_arrays()
+        _check_range("agents.scores", self.scores, 0.0, 1.0, Reason.PROBABILITY)
+        _check_range("agents.classes", self.classes, 0, len(AGENT_CLASSES) - 1, Reason.LIMIT)
+
+
+@dataclass(frozen=True, eq=False)
+class LaneChannel(Channel):
+    """Sparse lane queries of the map elements the infrastructure sees, one row per element."""
+
+    NAME: ClassVar[str] = "lanes"
+    ARRAYS: ClassVar[dict[str, ArraySpec]] = {
+        "queries": ArraySpec(_QUERY_DTYPES, (_LANES, _QUERY_DIM)),
+        "polylines": ArraySpec(("<f4",), (_LANES, Dim("polyline points", 2, MAX_POLYLINE_POINTS), 2)),  # metres, inf
+        "classes": ArraySpec(("|u1",), (_LANES,)),  # index into LANE_CLASSES
+    }
+
+    queries: np.ndarray
+    polylines: np.ndarray
+    classes: np.ndarray
+
+    def __post_init__(self) -> None:
+        self._check_arrays()
+        _check_range("lanes.classes", self.classes, 0, len(LANE_CLASSES) - 1, Reason.LIMIT)
+
+
+@dataclass(frozen=True, eq=False)
+class OccupancyChannel(Channel):
+    """The dense occupancy map over the infrastructure's BEV grid and its linear flow: P(t) = P0 + t * P1.
+
+    ``p0`` is a probability, stored as float or as uint8 holding value / 255; ``p1`` is per second,
+    stored as ``p1 * p1_scale`` whatever its dtype (int8 needs the scale; floats keep the default 1.0).
+    """
+
+    NAME: ClassVar[str] = "occupancy"
+    ARRAYS: ClassVar[dict[str, ArraySpec]] = {
+        "p0": ArraySpec(("<f4", "<f2", "|u1"), OCCUPANCY_SHAPE),
+        "p1": ArraySpec(("<f4", "<f2", "|i1"), OCCUPANCY_SHAPE),
+    }
+
+    p0: np.ndarray
+    p1: np.ndarray
+    p1_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        self._check_arrays()
+        if self.p0.dtype.kind == "f":
+            _check_range("occupancy.p0", self.p0, 0.0, 1.0, Reason.PROBABILITY)
+        check_type("occupancy.p1_scale", self.p1_scale, float)
+        peak = max(-float(self.p1.min()), float(self.p1.max()))
+        if not peak * abs(self.p1_scale) <= _MAX_FLOW:  # written so that a NaN scale fails too
+            raise WireError(Reason.NON_FINITE, f"occupancy.p1_scale: {self.p1_scale} makes the flow non-finite")
+
+    @classmethod
+    def quantised(cls, p0: np.ndarray, p1: np.ndarray, precision: str) -> OccupancyChannel:
+        """The map at one of PRECISIONS; uint8 stores p0 * 255 and p1 as int8 steps of max|p1| / 127."""
+        full = cls(p0, p1)  # validates the input before any cast can wrap or overflow unseen
+        if precision == "float32":
+            return full
+        if precision == "float16":
+            return cls(p0.astype(np.float16), p1.astype(np.float16))
+        if precision == "uint8":
+            peak = float(np.abs(p1).max())
+            scale = peak / 127 if peak > 0 else 1.0
+            return cls(np.rint(p0 * 255).astype(np.uint8), np.rint(p1 / scale).astype(np.int8), scale)
+        raise ValueError(f"precision {precision!r} is not one of {PRECISIONS}")
+
+    @property
+    def precision(self) -> str:
+        """The one of PRECISIONS that p0 travels in."""
+        return self.p0.dtype.name
+
+    def probability(self) -> np.ndarray:
+        """P0 as float32 in [0, 1]."""
+        if self.p0.dtype == np.uint8:
+            return self.p0 / np.float32(255)
+        return self.p0.astype(np.float32)
+
+    def flow(self) -> np.ndarray:
+        """P1 as float32, per second."""
+        return self.p1.astype(np.float32) * np.float32(self.p1_scale)
+
+    def at(self, dt_s: float) -> np.ndarray:
+        """P(dt_s) = clip(P0 + dt_s * P1, 0, 1), dt_s seconds after capture, float32."""
+        return np.clip(self.probability() + np.float32(dt_s) * self.flow(), 0.0, 1.0)
+
+
+CHANNEL_TYPES: dict[str, type[Channel]] = {cls.NAME: cls for cls in (AgentChannel, LaneChannel, OccupancyChannel)}
+CHANNELS = tuple(CHANNEL_TYPES)  # ("agents", "lanes", "occupancy"), in priority order
+
+
+@dataclass(frozen=True, eq=False)  # a generated __eq__ here would call frames equal by their header alone
+class Message:
+    """What every message carries: who sent it, its sequence number and its capture time ``t_i`` (µs)."""
+
+    KIND: ClassVar[str]
+    ARRAYS: ClassVar[dict[str, ArraySpec]] = {}  # the fields that travel as arrays, as in Channel
+
+    sender: str
+    seq: int
+    t_i: int
+
+    def __post_init__(self) -> None:
+        check_type("sender", self.sender, str)
+        if not 0 < len(self.sender) <= MAX_SENDER_LEN:
+            raise WireError(Reason.LIMIT, f"sender: {len(self.sender)} characters, 1 to {MAX_SENDER_LEN} allowed")
+        for name in ("seq", "t_i"):
+            value = getattr(self, name)
+            check_type(name, value, int)
+            if not 0 <= value <= _MAX_INT:
+                raise WireError(Reason.LIMIT, f"{name}: {value} outside [0, {_MAX_INT}]")
+
+
+@dataclass(frozen=True, eq=False)
+class HybridFrame(Message):
+    """One infrastructure capture: sparse agent and lane queries and the dense occupancy map, each optional."""
+
+    KIND: ClassVar[str] = "hybrid"
+    ARRAYS: ClassVar[dict[str, ArraySpec]] = {"T_inf_world": ArraySpec(("<f8",), (4, 4))}
+
+    T_inf_world: np.ndarray
+    agents: AgentChannel | None = None
+    lanes: LaneChannel | None = None
+    occupancy: OccupancyChannel | None = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self.ARRAYS["T_inf_world"].check("T_inf_world", self.T_inf_world, {})
+        if not np.array_equal(self.T_inf_world[3], (0.0, 0.0, 0.0, 1.0)):
+            raise WireError(Reason.LIMIT, f"T_inf_world: last row {self.T_inf_world[3]}, must be [0, 0, 0, 1]")
+        for name, cls in CHANNEL_TYPES.items():
+            channel = getattr(self, name)
+            if channel is not None:
+                check_type(name, channel, cls)
+
+
+@dataclass(frozen=True)
+class Tick(Message):
+    """The infrastructure's clock, sent on a side key for every capture, even when the budget sent nothing.
+
+    ``seq`` is that capture's hybrid-frame sequence number (it counts captures, published or not);
+    ``final`` marks the end of the replay.
+    """
+
+    KIND: ClassVar[str] = "tick"
+
+    published: bool
+    final: bool
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_type("published", self.published, bool)
+        check_type("final", self.final, bool)

@@ -1,0 +1,55 @@
+"""The replay spec the infrastructure's queryable answers with: which scene, the timeline the
+two sides share, and the infrastructure's calibration. JSON, validated on arrival."""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from .messages import Reason, WireError
+
+CLOCKS = ("realtime", "lockstep")
+
+
+@dataclass(frozen=True)
+class ReplaySpec:
+    scene: str
+    sequence: str | None
+    rsu_id: str
+    clock: str
+    rate: float
+    hz: float
+    t0_us: int                     # scene time zero: the first capture of either side
+    epoch_wall_us: int | None      # wall time (µs since the epoch) of t0; None until the replay starts
+    T_inf_world: list[list[float]]
+
+    def __post_init__(self):
+        if self.clock not in CLOCKS:
+            raise WireError(Reason.FIELD_TYPE, f"spec.clock: {self.clock!r} not one of {CLOCKS}")
+        if not (self.rate > 0 and self.hz > 0):
+            raise WireError(Reason.FIELD_TYPE, "spec.rate and spec.hz must be > 0")
+        T = np.asarray(self.T_inf_world, dtype=float)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise WireError(Reason.SHAPE, "spec.T_inf_world: expected a finite 4x4 matrix")
+
+    def to_json(self) -> bytes:
+        return json.dumps(asdict(self)).encode()
+
+    @classmethod
+    def from_json(cls, payload: bytes) -> "ReplaySpec":
+        try:
+            fields = json.loads(payload)
+        except (ValueError, UnicodeDecodeError) as e:
+            raise WireError(Reason.MALFORMED, f"spec: not JSON ({e})") from None
+        if not isinstance(fields, dict):
+            raise WireError(Reason.MALFORMED, "spec: not a JSON object")
+        expected = set(cls.__dataclass_fields__)
+        if missing := expected - set(fields):
+            raise WireError(Reason.MISSING_FIELD, f"spec: missing {sorted(missing)}")
+        if extra := set(fields) - expected:
+            raise WireError(Reason.UNKNOWN_FIELD, f"spec: unknown {sorted(extra)}")
+        try:
+            return cls(**fields)
+        except (TypeError, ValueError) as e:
+            raise WireError(Reason.FIELD_TYPE, f"spec: {e}") from None

@@ -1,0 +1,394 @@
+"""The codec: round trips, exact byte accounting, and every way a payload can be refused."""
+from __future__ import annotations
+
+import tracemalloc
+from dataclasses import fields
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from protocol.codec import decode, encode
+from protocol.messages import (
+    CHANNELS,
+    MAX_PAYLOAD_BYTES,
+    OCCUPANCY_SHAPE,
+    AgentChannel,
+    Channel,
+    HybridFrame,
+    LaneChannel,
+    OccupancyChannel,
+    Reason,
+    Tick,
+    WireError,
+)
+
+FUZZ = settings(max_examples=200, deadline=None, database=None, derandomize=True)
+
+
+def make_frame(agents: int = 100, lanes: int = 50, query_dim: int = 256, points: int = 20,
+               query_dtype=np.float32, occupancy: str = "float32", channels=CHANNELS, seed: int = 0) -> HybridFrame:
+    """A hybrid frame of random content; ``channels`` names those present."""
+    rng = np.random.default_rng(seed)
+    T_inf_world = np.eye(4)
+    T_inf_world[:3, 3] = (2661.73, 1718.41, 27.9)
+    made = {
+        "agents": lambda: AgentChannel(
+            rng.standard_normal((agents, query_dim)).astype(query_dtype),
+            rng.uniform(-50, 50, (agents, 3)).astype(np.float32),
+            rng.permutation(agents).astype(np.int32),
+            rng.uniform(0, 1, agents).astype(np.float32),
+            rng.integers(0, 4, agents).astype(np.uint8)),
+        "lanes": lambda: LaneChannel(
+            rng.standard_normal((lanes, query_dim)).astype(query_dtype),
+            rng.uniform(-50, 50, (lanes, points, 2)).astype(np.float32),
+            rng.integers(0, 2, lanes).astype(np.uint8)),
+        "occupancy": lambda: OccupancyChannel.quantised(
+            rng.uniform(0, 1, OCCUPANCY_SHAPE).astype(np.float32),
+            rng.uniform(-1, 1, OCCUPANCY_SHAPE).astype(np.float32), occupancy),
+    }
+    return HybridFrame("rsu-0", 42, 1626155122940118, T_inf_world, **{name: made[name]() for name in channels})
+
+
+def assert_same(sent, received) -> None:
+    """Field by field, arrays with their dtypes, channels recursively."""
+    assert type(received) is type(sent)
+    for field in fields(sent):
+        a, b = getattr(sent, field.name), getattr(received, field.name)
+        if isinstance(a, np.ndarray):
+            assert b.dtype == a.dtype, field.name
+            np.testing.assert_array_equal(b, a, err_msg=field.name)
+        elif isinstance(a, Channel):
+            assert_same(a, b)
+        else:
+            assert b == a, field.name
+
+
+def round_trip(message):
+    encoded = encode(message)
+    received, channel_bytes = decode(encoded.payload)
+    assert channel_bytes == encoded.channel_bytes
+    return received
+
+
+# --- round trips --------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("channels", [CHANNELS, (), ("agents",), ("lanes",), ("occupancy",), ("agents", "occupancy")],
+                         ids=lambda channels: "+".join(channels) or "none")
+def test_a_hybrid_frame_round_trips(channels):
+    frame = make_frame(channels=channels)
+    received = round_trip(frame)
+    assert_same(frame, received)
+    assert not received.agents or not received.agents.queries.flags.writeable  # read-only views, documented
+
+
+def test_float16_queries_round_trip():
+    frame = make_frame(query_dtype=np.float16)
+    received = round_trip(frame)
+    assert received.agents.queries.dtype == received.lanes.queries.dtype == np.float16
+    assert_same(frame, received)
+
+
+def test_empty_channels_round_trip():
+    assert_same(frame := make_frame(agents=0, lanes=0), round_trip(frame))
+
+
+# Worst-case error per precision: half a step of p0's grid, and of p1's (p1 lies in [-1, 1]).
+@pytest.mark.parametrize("precision, p0_error, p1_error", [
+    ("float32", 0.0, 0.0), ("float16", 2**-12, 2**-12), ("uint8", 0.5 / 255, 0.5 / 127)])
+def test_each_occupancy_precision_round_trips_within_its_tolerance(precision, p0_error, p1_error):
+    rng = np.random.default_rng(1)
+    p0 = rng.uniform(0, 1, OCCUPANCY_SHAPE).astype(np.float32)
+    p1 = rng.uniform(-1, 1, OCCUPANCY_SHAPE).astype(np.float32)
+    sent = OccupancyChannel.quantised(p0, p1, precision)
+    assert sent.precision == precision
+    received = round_trip(HybridFrame("rsu-0", 0, 0, np.eye(4), occupancy=sent)).occupancy
+    assert_same(sent, received)
+    rounding = 1e-6
+    np.testing.assert_allclose(received.probability(), p0, rtol=0, atol=p0_error + rounding)
+    np.testing.assert_allclose(received.flow(), p1, rtol=0, atol=p1_error * np.abs(p1).max() + rounding)
+    expected = np.clip(p0 + 0.3 * p1, 0, 1)
+    assert received.at(0.3).dtype == np.float32
+    np.testing.assert_allclose(received.at(0.3), expected, rtol=0, atol=p0_error + 0.3 * p1_error + rounding)
+
+
+def test_uint8_occupancy_without_flow_has_unit_scale():
+    occupancy = OccupancyChannel.quantised(np.full(OCCUPANCY_SHAPE, 0.5, np.float32),
+                                           np.zeros(OCCUPANCY_SHAPE, np.float32), "uint8")
+    assert occupancy.p1_scale == 1.0 and occupancy.p1.dtype == np.int8 and not occupancy.flow().any()
+
+
+def test_a_tick_round_trips():
+    tick = Tick("rsu-0", 17, 1626155122940118, published=False, final=True)
+    encoded = encode(tick)
+    assert decode(encoded.payload) == (tick, {"agents": 0, "lanes": 0, "occupancy": 0, "header": encoded.total})
+
+
+# --- byte accounting and format -------------------------------------------------------------------
+
+def test_channel_bytes_are_the_channel_bins_and_add_up_to_the_payload():
+    frame = make_frame()
+    encoded = encode(frame)
+    assert sum(encoded.channel_bytes.values()) == encoded.total == len(encoded.payload)
+    document = msgpack.unpackb(encoded.payload)
+    for name in CHANNELS:
+        assert encoded.channel_bytes[name] == len(document[name])
+    raw = sum(getattr(frame.agents, name).nbytes for name in AgentChannel.ARRAYS)
+    assert raw < encoded.channel_bytes["agents"] < raw + 200  # the rest: five small array headers
+
+
+def test_the_payload_is_plain_msgpack_with_raw_array_bytes():
+    frame = make_frame()
+    payload = encode(frame).payload
+    plain = (dict, list, str, int, float, bool, type(None), bytes)
+
+    def walk(value):
+        assert isinstance(value, plain), type(value)
+        for item in (value.values() if isinstance(value, dict) else value if isinstance(value, list) else ()):
+            walk(item)
+
+    def refuse_ext(code, data):
+        raise AssertionError(f"ext type {code}")
+
+    document = msgpack.unpackb(payload, ext_hook=refuse_ext)
+    walk(document)
+    agents = msgpack.unpackb(document["agents"], ext_hook=refuse_ext)
+    walk(agents)
+    assert agents["queries"] == {"dtype": "<f4", "shape": [100, 256], "data": frame.agents.queries.tobytes()}
+    assert b"numpy" not in payload and b"ndarray" not in payload  # what a pickled array would name
+
+
+# --- refusals ----------------------------------------------------------------------------------------
+
+SMALL_FRAME = dict(agents=3, lanes=2, query_dim=8, points=4)
+
+
+def wire_document(message) -> dict:
+    """An encoded message as nested maps: each channel's bin unpacked in place."""
+    document = msgpack.unpackb(encode(message).payload)
+    for name in CHANNELS:
+        if document.get(name) is not None:
+            document[name] = msgpack.unpackb(document[name])
+    return document
+
+
+def wire_payload(document: dict) -> bytes:
+    return msgpack.packb({key: msgpack.packb(value) if key in CHANNELS and isinstance(value, dict) else value
+                          for key, value in document.items()})
+
+
+def wire_array(array: np.ndarray) -> dict:
+    return {"dtype": array.dtype.str, "shape": list(array.shape), "data": array.tobytes()}
+
+
+def setting(*path, value, tick=False):
+    return _change(path, lambda parent, key: parent.__setitem__(key, value), tick)
+
+
+def deleting(*path, tick=False):
+    return _change(path, lambda parent, key: parent.pop(key), tick)
+
+
+def _change(path, act, tick):
+    """A change to the wire document at ``path``: of a tick's document when ``tick``, else of a small frame's."""
+    def change(document):
+        for key in path[:-1]:
+            document = document[key]
+        act(document, path[-1])
+    change.tick = tick
+    return change
+
+
+def payload_of(data: bytes):
+    return lambda document: data
+
+
+def appending(data: bytes):
+    return lambda document: wire_payload(document) + data
+
+
+def pose_with(row: int, col: int, value: float) -> dict:
+    T = np.eye(4)
+    T[row, col] = value
+    return wire_array(T)
+
+
+f32 = np.float32
+CASES = [
+    pytest.param(Reason.MALFORMED, "payload", payload_of(b"\xc1"), id="not-msgpack"),
+    pytest.param(Reason.MALFORMED, "payload", payload_of(msgpack.packb([1, 2])), id="not-a-map"),
+    pytest.param(Reason.MALFORMED, "payload", appending(b"\x00"), id="trailing-bytes"),
+    pytest.param(Reason.MALFORMED, "payload", payload_of(b"\x91" * 5000 + b"\xc0"), id="too-deep"),
+    pytest.param(Reason.MALFORMED, "payload", payload_of(msgpack.packb(msgpack.ExtType(1, b"x"))), id="ext-type"),
+    pytest.param(Reason.MALFORMED, "payload", payload_of(b"\x81\xa1v"), id="truncated"),
+    pytest.param(Reason.MALFORMED, "agents", setting("agents", value=b"\xc1"), id="channel-not-msgpack"),
+    pytest.param(Reason.MALFORMED, "lanes", setting("lanes", value=msgpack.packb([1])), id="channel-not-a-map"),
+    pytest.param(Reason.TOO_LARGE, "payload", payload_of(bytes(MAX_PAYLOAD_BYTES + 1)), id="too-large"),
+    pytest.param(Reason.VERSION, "v", setting("v", value=2), id="version-2"),
+    pytest.param(Reason.VERSION, "v", setting("v", value="1"), id="version-str"),
+    pytest.param(Reason.KIND, "kind", setting("kind", value="lidar"), id="kind-unknown"),
+    pytest.param(Reason.KIND, "kind", setting("kind", value=[1]), id="kind-list"),
+    pytest.param(Reason.MISSING_FIELD, "v", deleting("v"), id="missing-version"),
+    pytest.param(Reason.MISSING_FIELD, "seq", deleting("seq"), id="missing-seq"),
+    pytest.param(Reason.MISSING_FIELD, "agents.scores", deleting("agents", "scores"), id="missing-scores"),
+    pytest.param(Reason.MISSING_FIELD, "pose.data", deleting("pose", "data"), id="missing-pose-data"),
+    pytest.param(Reason.MISSING_FIELD, "final", deleting("final", tick=True), id="missing-final"),
+    pytest.param(Reason.UNKNOWN_FIELD, "extra", setting("extra", value=1), id="unknown-top"),
+    pytest.param(Reason.UNKNOWN_FIELD, "colour", setting("agents", "colour", value=1), id="unknown-in-channel"),
+    pytest.param(Reason.UNKNOWN_FIELD, "order", setting("lanes", "queries", "order", value="C"), id="unknown-in-array"),
+    pytest.param(Reason.UNKNOWN_FIELD, "agents", setting("agents", value=None, tick=True), id="channel-on-a-tick"),
+    pytest.param(Reason.FIELD_TYPE, "seq", setting("seq", value="7"), id="seq-str"),
+    pytest.param(Reason.FIELD_TYPE, "t_i", setting("t_i", value=True), id="t_i-bool"),
+    pytest.param(Reason.FIELD_TYPE, "sender", setting("sender", value=5), id="sender-int"),
+    pytest.param(Reason.FIELD_TYPE, "agents", setting("agents", value=5), id="channel-int"),
+    pytest.param(Reason.FIELD_TYPE, "pose", setting("pose", value=[1.0] * 16), id="pose-list"),
+    pytest.param(Reason.FIELD_TYPE, "agents.queries.shape", setting("agents", "queries", "shape", value="3x8"),
+                 id="shape-str"),
+    pytest.param(Reason.FIELD_TYPE, "agents.queries.data", setting("agents", "queries", "data", value="x"),
+                 id="data-str"),
+    pytest.param(Reason.FIELD_TYPE, "occupancy.p1_scale", setting("occupancy", "p1_scale", value=1), id="scale-int"),
+    pytest.param(Reason.FIELD_TYPE, "published", setting("published", value=1, tick=True), id="published-int"),
+    pytest.param(Reason.DTYPE, "agents.queries", setting("agents", "queries", "dtype", value="<f8"), id="queries-f8"),
+    pytest.param(Reason.DTYPE, "lanes.classes", setting("lanes", "classes", "dtype", value="|O"), id="object-dtype"),
+    pytest.param(Reason.DTYPE, "pose", setting("pose", "dtype", value="<f4"), id="pose-f4"),
+    pytest.param(Reason.SHAPE, "agents.queries", setting("agents", "queries", "data", value=bytes(95)),
+                 id="data-length"),
+    pytest.param(Reason.SHAPE, "agents.ref_points",
+                 setting("agents", "ref_points", value=wire_array(np.zeros((4, 3), f32))),
+                 id="agent-count-mismatch"),
+    pytest.param(Reason.SHAPE, "lanes.polylines",
+                 setting("lanes", "polylines", value=wire_array(np.zeros((2, 1, 2), f32))),
+                 id="one-point-polyline"),
+    pytest.param(Reason.SHAPE, "pose", setting("pose", value=wire_array(np.eye(4).ravel())), id="pose-ndim"),
+    pytest.param(Reason.SHAPE, "occupancy.p0", setting("occupancy", "p0", value=wire_array(np.zeros((100, 400), f32))),
+                 id="occupancy-grid"),
+    pytest.param(Reason.SHAPE, "agents.scores", setting("agents", "scores", "shape", value=[-3]), id="negative-size"),
+    pytest.param(Reason.NON_FINITE, "agents.queries",
+                 setting("agents", "queries", value=wire_array(np.full((3, 8), np.nan, f32))), id="nan-queries"),
+    pytest.param(Reason.NON_FINITE, "T_inf_world", setting("pose", value=pose_with(0, 3, np.inf)), id="inf-pose"),
+    pytest.param(Reason.NON_FINITE, "occupancy.p1_scale", setting("occupancy", "p1_scale", value=float("nan")),
+                 id="nan-scale"),
+    pytest.param(Reason.NON_FINITE, "occupancy.p1_scale", setting("occupancy", "p1_scale", value=1e300),
+                 id="overflowing-scale"),
+    pytest.param(Reason.LIMIT, "agents.queries", setting("agents", "queries", "shape", value=[10**12, 256]),
+                 id="huge-shape"),
+    pytest.param(Reason.LIMIT, "lanes.queries", setting("lanes", "queries", value=wire_array(np.zeros((2, 1025), f32))),
+                 id="query-dim"),
+    pytest.param(Reason.LIMIT, "agents.classes",
+                 setting("agents", "classes", value=wire_array(np.array([0, 4, 1], np.uint8))), id="agent-class"),
+    pytest.param(Reason.LIMIT, "lanes.classes",
+                 setting("lanes", "classes", value=wire_array(np.array([0, 2], np.uint8))),
+                 id="lane-class"),
+    pytest.param(Reason.LIMIT, "sender", setting("sender", value="r" * 65), id="long-sender"),
+    pytest.param(Reason.LIMIT, "sender", setting("sender", value=""), id="empty-sender"),
+    pytest.param(Reason.LIMIT, "seq", setting("seq", value=-1), id="negative-seq"),
+    pytest.param(Reason.LIMIT, "t_i", setting("t_i", value=2**63, tick=True), id="t_i-over-int64"),
+    pytest.param(Reason.LIMIT, "T_inf_world", setting("pose", value=pose_with(3, 2, 1.0)), id="pose-last-row"),
+    pytest.param(Reason.PROBABILITY, "agents.scores",
+                 setting("agents", "scores", value=wire_array(np.array([0.5, 1.5, 0.0], f32))), id="score-over-1"),
+    pytest.param(Reason.PROBABILITY, "occupancy.p0",
+                 setting("occupancy", "p0", value=wire_array(np.full(OCCUPANCY_SHAPE, -0.1, f32))), id="p0-negative"),
+]
+
+
+def test_every_reason_has_a_case():
+    assert {case.values[0] for case in CASES} == set(Reason)
+
+
+def crafted(change) -> bytes:
+    """A small real frame's (or a tick's) payload, changed by ``change``."""
+    message = Tick("rsu-0", 1, 2, True, False) if getattr(change, "tick", False) else make_frame(**SMALL_FRAME)
+    document = wire_document(message)
+    return change(document) or wire_payload(document)
+
+
+@pytest.mark.parametrize("reason, field, change", CASES)
+def test_a_crafted_payload_is_refused_with_its_reason_naming_the_field(reason, field, change):
+    with pytest.raises(WireError) as refused:
+        decode(crafted(change))
+    assert refused.value.reason is reason, refused.value
+    assert field in refused.value.detail
+    assert reason.value in str(refused.value)
+
+
+@pytest.mark.parametrize("reason, change", [
+    pytest.param(Reason.LIMIT, setting("agents", "queries", "shape", value=[10**12, 256]), id="10**12-agents"),
+    pytest.param(Reason.MALFORMED, payload_of(b"\xdd\xff\xff\xff\xff"), id="array-of-4G"),
+    pytest.param(Reason.MALFORMED, payload_of(b"\xdf\xff\xff\xff\xff"), id="map-of-4G"),
+    pytest.param(Reason.MALFORMED, payload_of(b"\xc6\xff\xff\xff\xff"), id="bin-of-4GB"),
+    pytest.param(Reason.MALFORMED, payload_of(b"\xdb\xff\xff\xff\xff"), id="str-of-4GB"),
+])
+def test_declared_sizes_are_refused_without_allocating(reason, change):
+    payload = crafted(change)
+    tracemalloc.start()
+    try:
+        with pytest.raises(WireError) as refused:
+            decode(payload)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert refused.value.reason is reason
+    assert peak < 1 << 20
+
+
+# --- fuzzing: whatever arrives, decode() answers a message or a WireError ------------------------------
+
+FUZZED = make_frame(**SMALL_FRAME, occupancy="uint8")
+FUZZED_PAYLOAD = encode(FUZZED).payload
+_occupancy_data = [(FUZZED_PAYLOAD.find(array.tobytes()), array.nbytes)
+                   for array in (FUZZED.occupancy.p0, FUZZED.occupancy.p1)]
+# The offsets outside the two large occupancy arrays: headers, structure, the small arrays, p1_scale.
+STRUCTURE = [i for i in range(len(FUZZED_PAYLOAD)) if not any(0 <= i - start < size for start, size in _occupancy_data)]
+
+
+def decode_or_refuse(payload: bytes) -> None:
+    try:
+        decode(payload)
+    except WireError:
+        pass
+
+
+@FUZZ
+@given(st.binary(max_size=4096))
+def test_random_bytes(payload):
+    decode_or_refuse(payload)
+
+
+@FUZZ
+@given(st.integers(0, len(FUZZED_PAYLOAD) - 1))
+def test_every_truncation_is_refused(length):
+    with pytest.raises(WireError):
+        decode(FUZZED_PAYLOAD[:length])
+
+
+@FUZZ
+@given(st.lists(st.tuples(st.sampled_from(STRUCTURE) | st.integers(0, len(FUZZED_PAYLOAD) - 1), st.integers(0, 7)),
+                min_size=1, max_size=8))
+def test_bit_flips(flips):
+    payload = bytearray(FUZZED_PAYLOAD)
+    for position, bit in flips:
+        payload[position] ^= 1 << bit
+    decode_or_refuse(bytes(payload))
+
+
+def _paths(document: dict, prefix=()):
+    for key, value in document.items():
+        yield (*prefix, key)
+        if isinstance(value, dict):
+            yield from _paths(value, (*prefix, key))
+
+
+PATHS = list(_paths(wire_document(FUZZED)))
+MSGPACK_VALUES = st.recursive(
+    st.none() | st.booleans() | st.integers(-2**63, 2**64 - 1) | st.floats() | st.text(max_size=16)
+    | st.binary(max_size=64),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner, max_size=4),
+    max_leaves=8)
+
+
+@FUZZ
+@given(st.sampled_from(PATHS), MSGPACK_VALUES)
+def test_any_field_replaced_by_any_value(path, value):
+    decode_or_refuse(crafted(setting(*path, value=value)))

@@ -1,0 +1,177 @@
+"""BEV / 3D IoU and the 11-point AP on hand-made cases with known answers."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from evaluation.detection import DetectionAccumulator, bev_iou, iou_3d
+
+CAR = np.array([10.0, -3.0, 0.8, 4.0, 2.0, 1.6, 0.4])  # 4 x 2 footprint, yawed
+SQUARE = np.array([0.0, 0.0, 0.0, 2.0, 2.0, 1.0, 0.0])
+
+
+def moved(box: np.ndarray, along: float = 0.0, dx: float = 0.0, dy: float = 0.0, dz: float = 0.0,
+          dyaw: float = 0.0) -> np.ndarray:
+    """``box`` shifted ``along`` its heading and by ``(dx, dy, dz)``, turned by ``dyaw``."""
+    out = box.copy()
+    out[:3] += [dx + along * np.cos(box[6]), dy + along * np.sin(box[6]), dz]
+    out[6] += dyaw
+    return out
+
+
+def cars_in_a_row(n: int) -> np.ndarray:
+    """``n`` cars 10 m apart, far enough that no detection of one overlaps another."""
+    return np.stack([moved(CAR, dx=10.0 * k) for k in range(n)])
+
+
+def accumulate(frames, **kwargs) -> DetectionAccumulator:
+    """An accumulator fed ``(det_boxes, det_scores, gt_boxes)`` frames."""
+    acc = DetectionAccumulator(**kwargs)
+    for det_boxes, det_scores, gt_boxes in frames:
+        acc.add_frame(det_boxes, det_scores, gt_boxes)
+    return acc
+
+
+# --- IoU ------------------------------------------------------------------------------------
+
+def test_bev_iou_of_identical_and_of_disjoint_boxes():
+    iou = bev_iou([CAR, SQUARE], [CAR, moved(CAR, dx=30.0)])
+    assert iou.shape == (2, 2)
+    np.testing.assert_allclose(iou, [[1.0, 0.0], [0.0, 0.0]], atol=1e-6)
+
+
+@pytest.mark.parametrize("origin", [(0.0, 0.0), (2636.19, 1745.02)])  # the second: world coordinates
+def test_a_box_shifted_half_its_length_along_its_heading_overlaps_by_a_third(origin):
+    box = moved(CAR, dx=origin[0], dy=origin[1])
+    # intersection 2 x 2 = 4, union 8 + 8 - 4 = 12
+    assert bev_iou([box], [moved(box, along=2.0)])[0, 0] == pytest.approx(1 / 3, abs=1e-6)
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.4, -2.3])
+@pytest.mark.parametrize("along, across", [(0.5, 0.0), (1.0, 0.0), (3.0, 0.0), (1.0, 0.5), (-0.3, -1.2)])
+def test_bev_iou_of_boxes_offset_in_their_own_frame(yaw, along, across):
+    """Same size and yaw: the overlap is ``(l - |along|) (w - |across|)``; collinear edges included."""
+    box = CAR.copy()
+    box[6] = yaw
+    other = moved(box, along=along, dx=-across * np.sin(yaw), dy=across * np.cos(yaw))
+    inter = (4.0 - abs(along)) * (2.0 - abs(across))
+    expected = inter / (16.0 - inter)
+    np.testing.assert_allclose(bev_iou([box, other], [other, box]), [[expected, 1.0], [1.0, expected]], atol=1e-9)
+
+
+def test_bev_iou_under_rotation_about_the_centre():
+    assert bev_iou([SQUARE], [moved(SQUARE, dyaw=np.pi / 2)])[0, 0] == pytest.approx(1.0, abs=1e-6)
+    # a 4 x 2 box and the same box crossed over it: intersection 2 x 2, union 12
+    assert bev_iou([CAR], [moved(CAR, dyaw=np.pi / 2)])[0, 0] == pytest.approx(1 / 3, abs=1e-6)
+    # a square turned 45 degrees: a regular octagon of area 8 (sqrt 2 - 1), IoU 1 / sqrt 2
+    assert bev_iou([SQUARE], [moved(SQUARE, dyaw=np.pi / 4)])[0, 0] == pytest.approx(1 / np.sqrt(2), abs=1e-9)
+
+
+def test_bev_iou_of_a_box_inside_another_is_their_area_ratio():
+    inner = SQUARE.copy()
+    inner[3:5] = 1.0
+    inner[6] = 0.3
+    assert bev_iou([SQUARE], [inner])[0, 0] == pytest.approx(1 / 4, abs=1e-6)
+
+
+def test_iou_of_no_boxes_keeps_the_other_dimension():
+    assert bev_iou(np.zeros((0, 7)), [CAR, SQUARE]).shape == (0, 2)
+    assert iou_3d([CAR], np.zeros((0, 7))).shape == (1, 0)
+
+
+def test_iou_3d_with_the_same_footprint_and_half_the_height_overlapping():
+    # overlap 8 * 0.8, union 2 * 8 * 1.6 - 8 * 0.8 -> 1/3; the footprint alone still matches fully
+    assert iou_3d([CAR], [moved(CAR, dz=0.8)])[0, 0] == pytest.approx(1 / 3, abs=1e-6)
+    assert bev_iou([CAR], [moved(CAR, dz=0.8)])[0, 0] == pytest.approx(1.0, abs=1e-6)
+    assert iou_3d([CAR], [moved(CAR, dz=2.0)])[0, 0] == 0.0
+
+
+# --- matching and AP ------------------------------------------------------------------------
+
+def test_perfect_detections_give_ap_and_recall_one():
+    gt = cars_in_a_row(3)
+    acc = accumulate([(gt, [0.9, 0.8, 0.7], gt), (gt[:1], [0.5], gt[:1])])
+    assert (acc.num_gt, acc.num_det) == (4, 4)
+    assert acc.ap() == pytest.approx(1.0) and acc.recall() == pytest.approx(1.0)
+
+
+def test_no_detections_give_ap_and_recall_zero():
+    acc = accumulate([(np.zeros((0, 7)), [], cars_in_a_row(2))])
+    assert (acc.num_gt, acc.num_det) == (2, 0)
+    assert acc.ap() == 0.0 and acc.recall() == 0.0
+
+
+def test_detections_shifted_below_the_threshold_are_all_false_positives():
+    gt = cars_in_a_row(2)
+    shifted = np.stack([moved(box, along=2.5) for box in gt])  # IoU 1.5 / 6.5 < 0.5
+    acc = accumulate([(shifted, [0.9, 0.8], gt)])
+    assert acc.ap() == 0.0 and acc.recall() == 0.0
+
+
+def test_a_duplicate_ranked_between_two_hits_costs_precision_not_recall():
+    gt = cars_in_a_row(2)
+    acc = accumulate([(np.stack([gt[0], moved(gt[0], along=0.2), gt[1]]), [0.9, 0.8, 0.7], gt)])
+    curve = acc.precision_recall()
+    np.testing.assert_allclose(curve.precision, [1.0, 0.5, 2 / 3])
+    np.testing.assert_allclose(curve.recall, [0.5, 0.5, 1.0])
+    assert acc.recall() == 1.0
+    # r = 0 .. 0.5 see precision 1, r = 0.6 .. 1.0 see 2/3
+    assert acc.ap() == pytest.approx((6 * 1.0 + 5 * (2 / 3)) / 11)
+
+
+def test_finding_half_the_objects_gives_six_recall_points():
+    gt = cars_in_a_row(4)
+    acc = accumulate([(gt[:2], [0.9, 0.4], gt)])
+    assert acc.recall() == 0.5
+    assert acc.ap() == pytest.approx(6 / 11)
+
+
+def test_a_recall_exactly_on_a_recall_point_reaches_it():
+    gt = cars_in_a_row(10)
+    acc = accumulate([(gt[:3], [0.9, 0.8, 0.7], gt)])  # recall 3/10 reaches r = 0, 0.1, 0.2, 0.3
+    assert acc.ap() == pytest.approx(4 / 11)
+
+
+def test_detections_are_ranked_across_frames_not_within_each():
+    gt = cars_in_a_row(1)
+    miss = moved(gt[0], dx=30.0)
+    acc = accumulate([(miss[None], [0.9], gt), (gt, [0.8], gt)])
+    # ranked: FP (0.9) then TP (0.8): precision [0, 0.5], recall [0, 0.5]
+    np.testing.assert_allclose(acc.precision_recall().precision, [0.0, 0.5])
+    assert acc.ap() == pytest.approx(0.5 * 6 / 11)
+
+
+def test_each_ground_truth_box_is_taken_once_by_the_higher_score():
+    gt = cars_in_a_row(1)
+    near, exact = moved(gt[0], along=0.5), gt[0]
+    acc = accumulate([(np.stack([exact, near]), [0.6, 0.9], gt)])  # the nearer one is outranked
+    np.testing.assert_allclose(acc.precision_recall().precision, [1.0, 0.5])
+
+
+def test_a_detection_takes_the_ground_truth_box_it_overlaps_most():
+    gt = np.stack([CAR, moved(CAR, along=1.0)])
+    first = moved(CAR, along=0.9)  # IoU 3.1 / 4.9 with gt[0], 3.9 / 4.1 with gt[1]
+    second = moved(CAR, along=-1.0)  # IoU 3 / 5 with gt[0], 1 / 3 with gt[1]
+    acc = accumulate([(np.stack([first, second]), [0.9, 0.8], gt)])
+    assert acc.recall() == 1.0  # had the first taken gt[0], the second would have found nothing
+
+
+def test_the_3d_iou_rejects_a_detection_at_the_wrong_height():
+    gt = cars_in_a_row(1)
+    frames = [(moved(gt[0], dz=0.8)[None], [0.9], gt)]
+    assert accumulate(frames, iou="bev").ap() == pytest.approx(1.0)
+    assert accumulate(frames, iou="3d").ap() == 0.0
+
+
+def test_without_ground_truth_ap_and_recall_are_undefined():
+    acc = accumulate([(cars_in_a_row(2), [0.9, 0.8], np.zeros((0, 7)))])
+    assert (acc.num_gt, acc.num_det) == (0, 2)
+    assert acc.ap() is None and acc.recall() is None and acc.precision_recall() is None
+    assert DetectionAccumulator().ap() is None
+
+
+def test_inputs_that_do_not_fit_are_refused():
+    with pytest.raises(ValueError):
+        DetectionAccumulator(iou="2d")
+    with pytest.raises(ValueError):
+        DetectionAccumulator().add_frame(cars_in_a_row(2), [0.9], cars_in_a_row(2))

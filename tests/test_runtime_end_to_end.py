@@ -1,0 +1,102 @@
+"""The two nodes as separate OS processes over Zenoh on loopback, end to end."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from evaluation.pair import free_port, run_pair
+from scenarios.resolve import resolve_scene
+
+SCENE = "occluded-crossing"
+LINK = ["--latency-ms", "100", "--jitter-ms", "30", "--drop", "0.2", "--seed", "3"]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs")
+    resolve_scene(SCENE)  # generate the scene once, before two processes ask for it
+    return {"univ2x": run_pair(SCENE, out, vehicle_args=["--fusion", "univ2x", *LINK], tag="univ2x"),
+            "none": run_pair(SCENE, out, vehicle_args=["--fusion", "none", *LINK], tag="none"),
+            "again": run_pair(SCENE, out, vehicle_args=["--fusion", "univ2x", *LINK], tag="again",
+                              vehicle_first=True)}
+
+
+def test_every_vehicle_frame_is_accounted_for(runs):
+    frames = runs["univ2x"].vehicle["frames"]
+    n = len(resolve_scene(SCENE).open().sequence_frames("vehicle", "0000"))
+    assert frames["vehicle"] == n
+    assert frames["with_infra"] + frames["without_infra"] == n
+    assert frames["with_infra"] > n // 2 and runs["none"].vehicle["frames"]["with_infra"] == 0
+
+
+def test_bytes_received_are_what_was_sent_minus_what_the_link_dropped(runs):
+    infra, vehicle = runs["univ2x"].infra, runs["univ2x"].vehicle
+    wire, link = vehicle["wire"], vehicle["link"]
+    assert infra["messages_sent"] > 30 and link["messages_dropped"] > 0  # the link model did drop frames
+    assert wire["messages_lost"] == 0 and wire["messages_rejected"] == {}
+    assert wire["bytes_received"] == infra["bytes_sent"] - link["bytes_dropped"]
+    assert wire["messages_received"] == infra["messages_sent"] - link["messages_dropped"]
+    assert sum(wire["bytes_by_channel"].values()) == wire["bytes_received"]
+    assert wire["bps"] == pytest.approx(wire["bytes_received"] / wire["scene_seconds"])
+    lat = vehicle["latency_ms"]
+    assert 70.0 <= lat["p50"] <= lat["p95"] <= lat["max"]  # at least the link's latency minus its jitter
+
+
+def test_fusion_sees_what_the_ego_cannot(runs):
+    fused, alone = runs["univ2x"].vehicle["metrics"]["detection"], runs["none"].vehicle["metrics"]["detection"]
+    assert fused["car_recall"] > alone["car_recall"]
+    assert fused["car_ap"] > alone["car_ap"]
+
+
+def test_lockstep_runs_are_identical_whatever_the_start_order(runs):
+    a, b = runs["univ2x"].vehicle, runs["again"].vehicle
+    for key in ("frames", "metrics", "latency_ms", "link"):
+        assert a[key] == b[key]
+    assert {k: v for k, v in a["wire"].items()} == {k: v for k, v in b["wire"].items()}
+
+
+def _node(args, endpoint_flag, endpoint):
+    return subprocess.Popen([sys.executable, "-m", *args, endpoint_flag, endpoint], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+
+
+@pytest.mark.parametrize("args, flag", [(["infra_node.cli", "--scene", SCENE], "--listen"),
+                                        (["vehicle_node.cli", "--scene", SCENE, "--wait-infra", "30"], "--connect")])
+def test_ctrl_c_exits_within_a_second(args, flag):
+    resolve_scene(SCENE)
+    proc = _node(args, flag, f"tcp/127.0.0.1:{free_port()}")
+    time.sleep(3.0)  # started, waiting for its peer
+    assert proc.poll() is None
+    proc.send_signal(signal.SIGINT)
+    start = time.monotonic()
+    proc.communicate(timeout=10)
+    assert time.monotonic() - start < 1.0
+    assert proc.returncode in (0, 130)
+
+
+def test_the_vehicle_goes_on_when_the_infrastructure_vanishes(tmp_path):
+    resolve_scene(SCENE)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    infra = _node(["infra_node.cli", "--scene", SCENE, "--rate", "3"], "--listen", endpoint)
+    report = tmp_path / "vehicle.json"
+    vehicle = _node(["vehicle_node.cli", "--scene", SCENE, "--report", str(report)], "--connect", endpoint)
+    try:
+        time.sleep(5.0)  # the replay runs for about 6 s of wall time at 3x
+        infra.kill()
+        vehicle.communicate(timeout=60)
+    finally:
+        for p in (infra, vehicle):
+            if p.poll() is None:
+                p.kill()
+    assert vehicle.returncode == 0
+    result = json.loads(report.read_text())
+    gone = result["link"]["infra_gone_at_s"]
+    assert gone is not None and 0.0 < gone < 18.0
+    assert result["frames"]["with_infra"] > 0 and result["frames"]["without_infra"] > 0
+    assert result["frames"]["vehicle"] == result["frames"]["with_infra"] + result["frames"]["without_infra"]

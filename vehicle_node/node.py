@@ -1,0 +1,306 @@
+"""The vehicle process: receive and validate hybrid frames, fuse them with its own
+perception under the emulated link, plan, and account for every frame and byte.
+
+Subscribes to: ``v2x/<scene>/infra/*/hybrid`` (hybrid frames), ``v2x/<scene>/infra/*/tick``
+(the infrastructure's clock), liveliness ``v2x/<scene>/alive/infra/*``; queries
+``v2x/<scene>/infra/*/spec`` for what to replay and the shared timeline.
+Publishes: its liveliness token ``v2x/<scene>/alive/vehicle/<id>``.
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from evaluation.detection import DetectionAccumulator
+from models.fusion import FUSION_MODES, NONE
+from models.perception import CLASS_INDEX, SensorFrame
+from protocol.codec import decode
+from protocol.messages import CHANNELS, HybridFrame, Tick, WireError
+from protocol.spec import ReplaySpec
+from protocol.transport import (INFRA, VEHICLE, LivelinessWatch, alive_key, hybrid_key, open_session, progress_key,
+                                rsu_of, spec_key, tick_key)
+from scenarios.calib import PoseChain
+from scenarios.dataset import VEHICLE as VEHICLE_SIDE
+from scenarios.ego import EgoTrack
+from scenarios.geometry import VEHICLE_GRID
+from scenarios.resolve import resolve_scene
+
+from .inbox import Inbox
+from .link import LinkModel
+from .pipeline import STAGES, VehiclePipeline
+
+HELD_MAX = 64           # hybrid frames held (pending or usable); beyond it the oldest go, counted
+STALL_S = 10.0          # lockstep: longest wait for the infrastructure's clock before going on alone
+FRAME_GRACE_S = 2.0     # lockstep: how long an announced frame may lag its tick before it counts as lost
+
+
+@dataclass
+class VehicleConfig:
+    scene: str | None = None
+    report: Path | None = None
+    fusion: str = "univ2x"
+    link: LinkModel = field(default_factory=LinkModel)
+    clock: str | None = None       # None: the infrastructure's
+    rate: float | None = None
+    seed: int = 0
+    vehicle_id: str = "ego"
+    wait_infra_s: float = 15.0
+    verbose: bool = False
+    zenoh: object = None
+
+
+@dataclass
+class _Held:
+    frame: HybridFrame
+    channel_bytes: dict
+    arrival_us: int                # scene time it is usable from, under the link model
+
+
+@dataclass
+class WireLedger:
+    arrived: int = 0
+    received: int = 0
+    rejected: Counter = field(default_factory=Counter)
+    bytes_received: int = 0
+    bytes_by_channel: dict = field(default_factory=lambda: {c: 0 for c in (*CHANNELS, "header")})
+    link_dropped: int = 0
+    link_dropped_bytes: int = 0
+    seen: dict = field(default_factory=dict)        # sender -> set of hybrid seqs that arrived
+    published: dict = field(default_factory=dict)   # sender -> set of seqs its ticks say were published
+    watermark_us: int = -1
+    final: set = field(default_factory=set)
+    held_overflowed: int = 0
+
+    def lost(self) -> int:
+        """Frames the infrastructure says it published that never arrived: sequence gaps."""
+        return sum(len(self.published[s] - self.seen.get(s, set())) for s in self.published)
+
+
+def _say(message: str) -> None:
+    print(f"vehicle-node: {message}", file=sys.stderr, flush=True)
+
+
+def _fetch_spec(session, scene: str | None, wait_s: float, need_epoch: bool) -> ReplaySpec | None:
+    deadline = time.monotonic() + wait_s
+    while time.monotonic() < deadline:
+        for reply in session.get(spec_key(scene), timeout=1.0):
+            if reply.ok is None:
+                continue
+            try:
+                spec = ReplaySpec.from_json(reply.ok.payload.to_bytes())
+            except WireError as e:
+                _say(f"ignoring a malformed spec: {e}")
+                continue
+            if spec.epoch_wall_us is not None or not need_epoch:
+                return spec
+        time.sleep(0.1)
+    return None
+
+
+class VehicleNode:
+    def __init__(self, config: VehicleConfig):
+        if config.fusion not in FUSION_MODES:
+            raise ValueError(f"--fusion must be one of {FUSION_MODES}")
+        self.config = config
+        self.inbox = Inbox()
+        self.wire = WireLedger()
+        self.held: list[_Held] = []
+
+    # --- the wire ------------------------------------------------------------------
+    def _absorb(self, to_scene_us) -> None:
+        """Decode what arrived, apply the link model, keep the newest frames per sender."""
+        for item in self.inbox.drain():
+            sender_in_key = rsu_of(item.key)
+            try:
+                message, sizes = decode(item.payload)
+            except WireError as e:
+                self.wire.rejected[e.reason.value] += 1
+                continue
+            if message.sender != sender_in_key:
+                self.wire.rejected["sender_mismatch"] += 1
+                continue
+            if isinstance(message, Tick):
+                self.wire.watermark_us = max(self.wire.watermark_us, message.t_i)
+                if message.published:
+                    self.wire.published.setdefault(message.sender, set()).add(message.seq)
+                if message.final:
+                    self.wire.final.add(message.sender)
+                continue
+            self.wire.arrived += 1
+            seen = self.wire.seen.setdefault(message.sender, set())
+            if message.seq in seen:
+                self.wire.rejected["duplicate_seq"] += 1
+                continue
+            seen.add(message.seq)
+            delay = self.config.link.delay_us(message.sender, message.seq)
+            if delay is None:
+                self.wire.link_dropped += 1
+                self.wire.link_dropped_bytes += len(item.payload)
+                continue
+            self.wire.received += 1
+            self.wire.bytes_received += len(item.payload)
+            for name, size in sizes.items():
+                self.wire.bytes_by_channel[name] += size
+            base = message.t_i if self._lockstep else to_scene_us(item.wall_us)
+            self.held.append(_Held(message, sizes, base + delay))
+            if len(self.held) > HELD_MAX:
+                self.held.pop(0)
+                self.wire.held_overflowed += 1
+
+    def _newest_usable(self, t_v: int) -> _Held | None:
+        """The newest frame that has arrived by ``t_v``; older ones are superseded and let go."""
+        usable = [h for h in self.held if h.arrival_us <= t_v and h.frame.t_i <= t_v]
+        newest = max(usable, key=lambda h: h.frame.t_i, default=None)
+        if newest is not None:
+            self.held = [h for h in self.held if h is newest or h.arrival_us > t_v]
+        return newest
+
+    # --- the run ---------------------------------------------------------------------
+    def run(self) -> dict:
+        config = self.config
+        with open_session(config.zenoh) as session:
+            spec = None
+            if config.scene is None:
+                _say("no --scene: asking the infrastructure what to replay")
+                spec = _fetch_spec(session, None, config.wait_infra_s, need_epoch=False)
+                if spec is None:
+                    raise SystemExit("vehicle-node: no infrastructure answered; give --scene to drive alone")
+            scene = config.scene or spec.scene
+            subs = [session.declare_subscriber(hybrid_key(scene), self.inbox.on_sample),  # noqa: F841
+                    session.declare_subscriber(tick_key(scene), self.inbox.on_sample)]
+            infra = LivelinessWatch(session, alive_key(scene, INFRA), on_change=self.inbox.notify)
+            token = session.liveliness().declare_token(alive_key(scene, VEHICLE, config.vehicle_id))  # noqa: F841
+            self.progress = session.declare_publisher(progress_key(scene, config.vehicle_id))
+            spec = _fetch_spec(session, scene, config.wait_infra_s, need_epoch=True)
+            if spec is None:
+                _say(f"no infrastructure for scene {scene} within {config.wait_infra_s:g} s: driving alone")
+            elif spec.scene != scene:
+                raise SystemExit(f"vehicle-node: the infrastructure replays {spec.scene!r}, not {scene!r}")
+            return self._replay(scene, spec, infra)
+
+    @property
+    def _lockstep(self) -> bool:
+        return self.clock == "lockstep"
+
+    def _replay(self, scene: str, spec: ReplaySpec | None, infra: LivelinessWatch) -> dict:
+        config = self.config
+        resolved = resolve_scene(scene)
+        if spec is not None and spec.sequence != resolved.sequence:
+            raise SystemExit(f"vehicle-node: the infrastructure replays sequence {spec.sequence}, not {resolved.sequence}")
+        dataset = resolved.open()
+        frames = dataset.sequence_frames(VEHICLE_SIDE, resolved.sequence)
+        track = EgoTrack.of(dataset, resolved.sequence)
+        hd_map = dataset.hd_map(resolved.sequence) if dataset.map_path_or_none(resolved.sequence) else None
+        pipeline = VehiclePipeline(config.fusion, hd_map, config.seed)
+        self.clock = config.clock or (spec.clock if spec else "realtime")
+        rate = config.rate or (spec.rate if spec else 1.0)
+        t0 = spec.t0_us if spec else frames[0].pointcloud_timestamp
+        epoch = spec.epoch_wall_us if spec else time.time_ns() // 1000
+        to_scene_us = lambda wall_us: t0 + int((wall_us - epoch) * rate)  # noqa: E731
+        car = CLASS_INDEX["car"]
+        ap = DetectionAccumulator()
+        latencies, frame_ms, stage_ms = [], [], {s: [] for s in STAGES}
+        with_infra, outage_from = 0, None
+        bar = None if config.verbose else tqdm(total=len(frames), unit="frame", desc="vehicle", file=sys.stderr)
+        for k, frame in enumerate(frames):
+            t_v = frame.pointcloud_timestamp
+            if self._lockstep:
+                self.progress.put(json.dumps(t_v))
+                self._wait_for_clock(t_v, spec is not None, infra)
+            else:
+                due = epoch + (t_v - t0) / rate
+                time.sleep(max(0.0, (due - time.time_ns() / 1000) / 1e6))
+            started = time.perf_counter()
+            self._absorb(to_scene_us)
+            if spec is not None and infra.vanished() and outage_from is None and not self.wire.final:
+                outage_from = (t_v - t0) / 1e6
+                _say(f"infrastructure gone at scene time {outage_from:.2f} s; going on alone")
+            held = self._newest_usable(t_v) if config.fusion != NONE else None
+            chain = None
+            pair = dataset.pair_or_none(frame.frame_id)
+            if held is not None:
+                calib = dataset.calibration(frame)
+                chain = PoseChain(dataset.variant, calib.links["lidar_to_novatel"], calib.links["novatel_to_world"],
+                                  held.frame.T_inf_world, pair.system_error_offset if pair else (0.0, 0.0))
+            sensor = SensorFrame(dataset.labels(frame), dataset.calibration(frame).T_sensor_world, t_v)
+            result = pipeline.step(sensor, track.command(k), held.frame if held else None, chain)
+            frame_ms.append((time.perf_counter() - started) * 1e3)
+            for s in STAGES:
+                stage_ms[s].append(result.stage_ms.get(s, 0.0))
+            if held is not None:
+                with_infra += 1
+                latencies.append((t_v - held.frame.t_i) / 1e3)
+            if pair is not None:
+                gt = dataset.cooperative_labels(pair)
+                gt_boxes = np.array([o.box for o in gt.objects if o.category == "car"]).reshape(-1, 7)
+                in_grid = lambda b: (np.abs(b[:, 0]) <= 50) & (np.abs(b[:, 1]) <= 50)  # noqa: E731
+                dets = result.detections.subset(result.detections.classes == car)
+                keep = in_grid(dets.boxes)
+                ap.add_frame(dets.boxes[keep], dets.scores[keep], gt_boxes[in_grid(gt_boxes)])
+            if bar:
+                bar.update()
+            elif config.verbose:
+                _say(f"t_v {t_v}: {len(result.detections)} objects, infra "
+                     f"{'seq %d, %.0f ms old' % (held.frame.seq, latencies[-1]) if held else 'none'}")
+        if bar:
+            bar.close()
+        self._absorb(to_scene_us)
+        unpaired = sum(dataset.pair_or_none(f.frame_id) is None for f in frames)
+        return self._report(scene, resolved, frames, unpaired, with_infra, latencies, frame_ms, stage_ms, ap, outage_from)
+
+    def _wait_for_clock(self, t_v: int, expect_infra: bool, infra: LivelinessWatch) -> None:
+        """Lockstep: until the infrastructure has published everything captured up to ``t_v``."""
+        if not expect_infra:
+            return
+        stalled = time.monotonic() + STALL_S
+        while time.monotonic() < stalled:
+            self._absorb(lambda wall_us: t_v)
+            # a tick can overtake the (much larger) frame it announces: wait for that frame too
+            complete = self.wire.lost() == 0 or time.monotonic() > stalled - STALL_S + FRAME_GRACE_S
+            if (self.wire.watermark_us >= t_v and complete) or self.wire.final or infra.vanished():
+                return
+            self.inbox.wait(0.05)
+        _say(f"no infrastructure clock past t_v {t_v} for {STALL_S:g} s; going on without it")
+
+    def _report(self, scene, resolved, frames, unpaired, with_infra, latencies, frame_ms, stage_ms, ap, outage_from) -> dict:
+        config = self.config
+        seconds = (frames[-1].pointcloud_timestamp - frames[0].pointcloud_timestamp) / 1e6 if len(frames) > 1 else 0.0
+        pct = lambda xs, q: float(np.percentile(xs, q)) if len(xs) else None  # noqa: E731
+        w = self.wire
+        report = {
+            "scene": scene, "sequence": resolved.sequence, "fusion": config.fusion, "clock": self.clock,
+            "frames": {"vehicle": len(frames), "with_infra": with_infra, "without_infra": len(frames) - with_infra},
+            "wire": {
+                "messages_arrived": w.arrived, "messages_received": w.received, "messages_lost": w.lost(),
+                "messages_rejected": dict(w.rejected), "bytes_received": w.bytes_received,
+                "scene_seconds": seconds,
+                "bps": w.bytes_received / seconds if seconds else 0.0,
+                "bps_by_channel": {c: w.bytes_by_channel[c] / seconds if seconds else 0.0 for c in CHANNELS},
+                "bytes_by_channel": dict(w.bytes_by_channel),
+                "inbox_overflowed": self.inbox.overflowed, "held_overflowed": w.held_overflowed,
+            },
+            "link": {"latency_ms": config.link.latency_ms, "jitter_ms": config.link.jitter_ms, "drop": config.link.drop,
+                     "seed": config.link.seed, "messages_dropped": w.link_dropped, "bytes_dropped": w.link_dropped_bytes,
+                     "infra_gone_at_s": outage_from},
+            "latency_ms": {"p50": pct(latencies, 50), "p95": pct(latencies, 95), "max": max(latencies, default=None)},
+            "compute_ms": {"vehicle_frame": {"p50": pct(frame_ms, 50), "p95": pct(frame_ms, 95)},
+                           **{s: {"p50": pct(v, 50), "p95": pct(v, 95)} for s, v in stage_ms.items()}},
+            "metrics": {"detection": {"car_ap": ap.ap(), "car_recall": ap.recall(), "car_gt": ap.num_gt}},
+            "not_counted": {"frames_without_infra": len(frames) - with_infra,
+                            "messages_rejected": sum(w.rejected.values()),
+                            "frames_without_ground_truth": unpaired},
+        }
+        if config.report is not None:
+            config.report.parent.mkdir(parents=True, exist_ok=True)
+            tmp = config.report.with_suffix(config.report.suffix + ".tmp")
+            tmp.write_text(json.dumps(report, indent=2))
+            os.replace(tmp, config.report)
+        return report
