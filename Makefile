@@ -16,7 +16,7 @@ test: $(STAMP)
 	$(PY) -m pytest -q
 
 demo: $(STAMP)
-	$(PY) -m scenarios info occluded-crossing
+	$(PY) -m evaluation.demo
 
 bench: $(STAMP)
 	$(PY) bench/generate.py

@@ -26,9 +26,11 @@ class PairRun:
 
 
 def run_pair(scene: str, out_dir: Path, infra_args: list[str] = (), vehicle_args: list[str] = (),
-             timeout_s: float = 300.0, tag: str = "run", vehicle_first: bool = False) -> PairRun:
+             timeout_s: float = 300.0, tag: str = "run", vehicle_first: bool = False,
+             vehicle_told_scene: bool = True) -> PairRun:
     """Both nodes, lockstep unless the arguments say otherwise; raises if either fails.
-    ``vehicle_first`` starts the vehicle a moment before the infrastructure."""
+    ``vehicle_first`` starts the vehicle a moment before the infrastructure; without
+    ``vehicle_told_scene`` the vehicle asks the infrastructure what to replay."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -37,7 +39,8 @@ def run_pair(scene: str, out_dir: Path, infra_args: list[str] = (), vehicle_args
     commands = {
         "infra": [sys.executable, "-m", "infra_node.cli", "--scene", scene, "--listen", endpoint,
                   "--report", str(infra_report), "--verbose", *common, *infra_args],
-        "vehicle": [sys.executable, "-m", "vehicle_node.cli", "--scene", scene, "--connect", endpoint,
+        "vehicle": [sys.executable, "-m", "vehicle_node.cli", *(["--scene", scene] if vehicle_told_scene else []),
+                    "--connect", endpoint,
                     "--report", str(vehicle_report), "--verbose", *common, *vehicle_args]}
     order = ("vehicle", "infra") if vehicle_first else ("infra", "vehicle")
     procs = {}

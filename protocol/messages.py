@@ -13,6 +13,8 @@ from typing import ClassVar
 
 import numpy as np
 
+from scenarios.classes import CLASSES
+
 SCHEMA_VERSION = 1
 PRECISIONS = ("float32", "float16", "uint8")  # occupancy precisions, highest first; each is p0's dtype name
 
@@ -25,7 +27,6 @@ MAX_QUERY_DIM = 1024
 OCCUPANCY_SHAPE = (200, 200)
 MAX_SENDER_LEN = 64
 
-AGENT_CLASSES = ("car", "bicycle", "pedestrian", "traffic_cone")  # DESIGN.md's classes, by index
 LANE_CLASSES = ("lane", "crosswalk")
 _MAX_INT = 2**63 - 1  # seq and t_i fit int64, so that receivers can do time arithmetic in numpy
 _MAX_FLOW = float(np.finfo(np.float32).max) / 2  # headroom for rounding p1_scale to float32
@@ -148,7 +149,7 @@ class AgentChannel(Channel):
         "ref_points": ArraySpec(("<f4",), (_AGENTS, 3)),  # metres, infrastructure frame
         "track_ids": ArraySpec(("<i4",), (_AGENTS,)),
         "scores": ArraySpec(("<f4",), (_AGENTS,)),
-        "classes": ArraySpec(("|u1",), (_AGENTS,)),  # index into AGENT_CLASSES
+        "classes": ArraySpec(("|u1",), (_AGENTS,)),  # index into scenarios.classes.CLASSES
     }
 
     queries: np.ndarray
@@ -160,7 +161,7 @@ class AgentChannel(Channel):
     def __post_init__(self) -> None:
         self._check_arrays()
         _check_range("agents.scores", self.scores, 0.0, 1.0, Reason.PROBABILITY)
-        _check_range("agents.classes", self.classes, 0, len(AGENT_CLASSES) - 1, Reason.LIMIT)
+        _check_range("agents.classes", self.classes, 0, len(CLASSES) - 1, Reason.LIMIT)
 
 
 @dataclass(frozen=True, eq=False)

@@ -23,8 +23,9 @@ def runs(tmp_path_factory):
     resolve_scene(SCENE)  # generate the scene once, before two processes ask for it
     return {"univ2x": run_pair(SCENE, out, vehicle_args=["--fusion", "univ2x", *LINK], tag="univ2x"),
             "none": run_pair(SCENE, out, vehicle_args=["--fusion", "none", *LINK], tag="none"),
+            # started the other way round, and the vehicle asks the infrastructure what to replay
             "again": run_pair(SCENE, out, vehicle_args=["--fusion", "univ2x", *LINK], tag="again",
-                              vehicle_first=True)}
+                              vehicle_first=True, vehicle_told_scene=False)}
 
 
 def test_every_vehicle_frame_is_accounted_for(runs):
@@ -56,9 +57,10 @@ def test_fusion_sees_what_the_ego_cannot(runs):
 
 def test_lockstep_runs_are_identical_whatever_the_start_order(runs):
     a, b = runs["univ2x"].vehicle, runs["again"].vehicle
+    assert b["scene"] == SCENE and "asking the infrastructure" in runs["again"].vehicle_log
     for key in ("frames", "metrics", "latency_ms", "link"):
         assert a[key] == b[key]
-    assert {k: v for k, v in a["wire"].items()} == {k: v for k, v in b["wire"].items()}
+    assert a["wire"] == b["wire"]
 
 
 def _node(args, endpoint_flag, endpoint):

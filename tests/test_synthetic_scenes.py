@@ -5,13 +5,13 @@ import hashlib
 from dataclasses import replace
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE, Dataset
 from scenarios.ego import EgoTrack
-from scenarios.geometry import VEHICLE_GRID, box_corners_bev, invert, transform_boxes, wrap_angle
+from evaluation.detection import bev_iou
+from scenarios.geometry import VEHICLE_GRID, invert, transform_boxes, wrap_angle
 from scenarios.summary import summarize
 from scenarios.synthetic.scenes import BUILTIN_SCENES, build_scene
 from scenarios.synthetic.traffic import PEDESTRIAN
@@ -141,18 +141,15 @@ def test_scene_population_and_no_collisions(written, name):
     assert "Pedestrian" in types and types & {"Cyclist", "Motorcyclist", "Tricyclist"}
     assert types & {"Truck", "Bus"}
     size = np.array([a.size for a in scene.agents])
+    pedestrian = np.array([a.kind == PEDESTRIAN for a in scene.agents])
     for t in np.arange(0.0, scene.spec.duration, 0.25):
         xy, yaw, _, active = scene.trajectories.poses_at(scene.agents, t)
         idx = np.flatnonzero(active)
-        corners = box_corners_bev(np.column_stack([xy, np.zeros(len(xy)), size, yaw])[idx]).astype(np.float32)
-        for a in range(len(idx)):
-            for b in range(a + 1, len(idx)):
-                i, j = idx[a], idx[b]
-                if scene.agents[i].kind == scene.agents[j].kind == PEDESTRIAN:
-                    continue  # pedestrians step around each other, they are not modelled avoiding
-                if np.linalg.norm(xy[i] - xy[j]) < 15.0:
-                    area, _ = cv2.intersectConvexConvex(corners[a], corners[b])
-                    assert area < 1e-3, f"{name}: agents {i} and {j} overlap at t={t:.2f}"
+        iou = bev_iou(*[np.column_stack([xy, np.zeros(len(xy)), size, yaw])[idx]] * 2)
+        np.fill_diagonal(iou, 0.0)
+        iou[np.ix_(pedestrian[idx], pedestrian[idx])] = 0.0  # pedestrians step around each other
+        a, b = np.unravel_index(np.argmax(iou), iou.shape)
+        assert iou[a, b] < 1e-6, f"{name}: agents {idx[a]} and {idx[b]} overlap at t={t:.2f}"
 
 
 def test_labels_hold_only_what_each_sensor_can_see(occluded):
