@@ -26,7 +26,7 @@ class PairRun:
 
 
 def run_pair(scene: str, out_dir: Path, infra_args: list[str] = (), vehicle_args: list[str] = (),
-             timeout_s: float = 300.0, tag: str = "run", vehicle_first: bool = False,
+             timeout_s: float = 120.0, tag: str = "run", vehicle_first: bool = False,
              vehicle_told_scene: bool = True) -> PairRun:
     """Both nodes, lockstep unless the arguments say otherwise; raises if either fails.
     ``vehicle_first`` starts the vehicle a moment before the infrastructure; without

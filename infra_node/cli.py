@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from models.bev_features import USED_CHANNELS
+from protocol.messages import FUSION_KINDS, MAX_FEATURE_CHANNELS
 from protocol.transport import INFRA, add_zenoh_arguments
 from scenarios.errors import DatasetError
 from scenarios.resolve import SceneError
@@ -23,16 +25,22 @@ def parse(argv: list[str] | None = None) -> InfraConfig:
                         help="byte budget per second; per message it is B / hz (default: no budget; 0 sends nothing)")
     parser.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
     parser.add_argument("--seed", type=int, default=0, help="seed of the perception noise")
+    parser.add_argument("--fusion", choices=FUSION_KINDS, default="univ2x",
+                        help="what to send: univ2x hybrid frames, late decoded boxes, early dense feature maps")
+    parser.add_argument("--feature-channels", type=int, default=64, metavar="C",
+                        help=f"channels of the early-fusion map ({USED_CHANNELS} to {MAX_FEATURE_CHANNELS})")
     parser.add_argument("--report", type=Path, help="write what was sent as JSON")
     parser.add_argument("--verbose", action="store_true", help="one line per published frame")
     add_zenoh_arguments(parser, INFRA)
     args = parser.parse_args(argv)
     if args.hz <= 0 or args.rate <= 0 or (args.budget_bps is not None and args.budget_bps < 0):
         parser.error("--hz and --rate must be > 0 and --budget-bps >= 0")
+    if not USED_CHANNELS <= args.feature_channels <= MAX_FEATURE_CHANNELS:
+        parser.error(f"--feature-channels must be in [{USED_CHANNELS}, {MAX_FEATURE_CHANNELS}]")
     if not args.rsu_id or any(c in args.rsu_id for c in "/*$?#"):
         parser.error("--rsu-id must be one key chunk (no / * $ ? #)")
     return InfraConfig(args.scene, args.rsu_id, args.hz, args.rate, args.budget_bps, args.clock, args.seed,
-                       args.report, args.verbose, args)
+                       args.fusion, args.feature_channels, args.report, args.verbose, args)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -42,6 +42,8 @@ class InfraConfig:
     budget_bps: float | None = None
     clock: str = "realtime"
     seed: int = 0
+    fusion: str = "univ2x"         # what it sends: univ2x hybrid frames, late boxes, early feature maps
+    feature_channels: int = 64
     report: Path | None = None
     verbose: bool = False
     zenoh: object = None   # the argparse namespace of the zenoh flags
@@ -54,7 +56,8 @@ class SentLedger:
     bytes_total: int = 0
     bytes_by_channel: dict = field(default_factory=lambda: {c: 0 for c in (*CHANNELS, "header")})
     captures: int = 0
-    budget_cut: dict = field(default_factory=lambda: {"agents": 0, "lanes": 0, "occupancy": 0, "frames": 0})
+    budget_cut: dict = field(default_factory=lambda: {"agents": 0, "lanes": 0, "occupancy": 0, "boxes": 0,
+                                                      "features": 0, "frames": 0})
     occupancy_precision: dict = field(default_factory=dict)
     sent: list = field(default_factory=list)   # (seq, t_i, bytes) of every published frame
 
@@ -95,7 +98,8 @@ def run(config: InfraConfig) -> dict:
     frames = dataset.sequence_frames(INFRASTRUCTURE, resolved.sequence)
     if not frames:
         raise SystemExit(f"infra-node: sequence {resolved.sequence!r} has no infrastructure frames")
-    producer = HybridProducer(dataset, resolved.sequence, config.rsu_id, config.seed)
+    producer = HybridProducer(dataset, resolved.sequence, config.rsu_id, config.seed, config.fusion,
+                              config.feature_channels)
     vehicle_frames = dataset.sequence_frames(VEHICLE_SIDE, resolved.sequence)
     t0 = min(frames[0].pointcloud_timestamp, vehicle_frames[0].pointcloud_timestamp if vehicle_frames else frames[0].pointcloud_timestamp)
     budget_bytes = None if config.budget_bps is None else int(config.budget_bps / config.hz)
@@ -154,13 +158,15 @@ def run(config: InfraConfig) -> dict:
             ledger.budget_cut["agents"] += selection.agents_cut
             ledger.budget_cut["lanes"] += selection.lanes_cut
             ledger.budget_cut["occupancy"] += int(selection.occupancy_cut)
+            ledger.budget_cut["boxes"] += selection.boxes_cut
+            ledger.budget_cut["features"] += int(selection.features_cut)
             ledger.budget_cut["frames"] += int(not published)
             tick_pub.put(encode(Tick(config.rsu_id, seq, frame.pointcloud_timestamp, published, False)).payload)
             ledger.ticks += 1
             if config.verbose:
                 size = selection.encoded.total if published else 0
                 _say(f"seq {seq} t_i {frame.pointcloud_timestamp} sent {size} B "
-                     f"(agents {selection.agents_sent}, lanes {selection.lanes_sent}, "
+                     f"({config.fusion}: agents {selection.agents_sent}, lanes {selection.lanes_sent}, boxes {selection.boxes_sent}, "
                      f"occupancy {selection.occupancy_precision or 'cut'})")
             seq += 1
         if bar:
@@ -182,6 +188,7 @@ def _report(config: InfraConfig, resolved, ledger: SentLedger, t0: int, frames) 
     seconds = (frames[-1].pointcloud_timestamp - frames[0].pointcloud_timestamp) / 1e6
     return {
         "scene": config.scene, "sequence": resolved.sequence, "rsu_id": config.rsu_id, "clock": config.clock,
+        "fusion": config.fusion,
         "hz": config.hz, "budget_bps": config.budget_bps,
         "captures": ledger.captures, "messages_sent": ledger.messages, "ticks_sent": ledger.ticks,
         "bytes_sent": ledger.bytes_total, "bytes_by_channel": ledger.bytes_by_channel,

@@ -5,11 +5,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from models import bev_features
+from models.fusion import EARLY, LATE, UNIV2X
 from models.mapping import MapPerception
 from models.occupancy import occupancy_from_detections
 from models.perception import INFRA_NOISE, EmulatedPerception, SensorFrame
 from models.query_codec import encode_agents, encode_lanes
-from protocol.messages import AgentChannel, HybridFrame, LaneChannel, OccupancyChannel
+from protocol.messages import AgentChannel, BoxChannel, FeatureChannel, HybridFrame, LaneChannel, OccupancyChannel
 from scenarios.dataset import Dataset, SideFrame
 from scenarios.geometry import INFRA_GRID
 
@@ -17,12 +19,15 @@ from scenarios.geometry import INFRA_GRID
 @dataclass
 class HybridProducer:
     """Runs the perception heads on every infrastructure frame (tracking needs them all) and
-    builds the full-precision hybrid frame for the ones that are published."""
+    builds the full-precision frame for the ones that are published: the hybrid of univ2x, the
+    decoded boxes of late fusion, or the dense feature map of early fusion."""
 
     dataset: Dataset
     sequence: str | None
     rsu_id: str
     seed: int
+    fusion: str = UNIV2X
+    feature_channels: int = bev_features.DEFAULT_CHANNELS
 
     def __post_init__(self):
         self.perception = EmulatedPerception(INFRA_NOISE, self.seed)
@@ -38,6 +43,14 @@ class HybridProducer:
     def frame(self, seq: int, frame: SideFrame, dets, T_inf_world: np.ndarray) -> HybridFrame:
         order = np.argsort(-dets.scores, kind="stable")
         dets = dets.subset(order)
+        if self.fusion == LATE:
+            boxes = BoxChannel(dets.boxes.astype(np.float32), dets.track_ids.astype(np.int32),
+                               dets.scores.astype(np.float32), dets.classes.astype(np.uint8)) if len(dets) else None
+            return HybridFrame(self.rsu_id, seq, frame.pointcloud_timestamp, T_inf_world, boxes=boxes, fusion=LATE)
+        if self.fusion == EARLY:
+            features = FeatureChannel(bev_features.render(dets, INFRA_GRID, self.feature_channels))
+            return HybridFrame(self.rsu_id, seq, frame.pointcloud_timestamp, T_inf_world, features=features,
+                               fusion=EARLY)
         queries, ref_points = encode_agents(dets)
         agents = AgentChannel(queries, ref_points, dets.track_ids.astype(np.int32), dets.scores.astype(np.float32),
                               dets.classes.astype(np.uint8)) if len(dets) else None

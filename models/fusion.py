@@ -22,8 +22,8 @@ MATCH_GATE_M = 2.0
 MIN_FUSED_SCORE = 0.1
 LATE_SCORE_FACTOR = 0.8          # DAIR-V2X late fusion lowers the score of infra-only boxes
 INFRA_TRACK_OFFSET = 1_000_000   # infra track ids kept apart from the vehicle's own
-NONE, LATE, UNIV2X = "none", "late", "univ2x"
-FUSION_MODES = (NONE, LATE, UNIV2X)
+NONE, LATE, EARLY, UNIV2X = "none", "late", "early", "univ2x"
+FUSION_MODES = (NONE, LATE, EARLY, UNIV2X)
 
 
 def temporal_sync(agents: Detections, dt_s: float) -> Detections:
@@ -85,8 +85,12 @@ def fuse_agents(vehicle: Detections, infra: Detections, mode: str) -> Detections
     extra = Detections(extra.boxes, extra.velocities,
                        extra.scores * (LATE_SCORE_FACTOR if mode == LATE else 1.0), extra.classes,
                        extra.track_ids + INFRA_TRACK_OFFSET)
-    out = Detections.concatenate([fused, extra])
-    return out.subset(out.scores >= MIN_FUSED_SCORE)
+    return Detections.concatenate([fused, extra])
+
+
+def confident(dets: Detections) -> Detections:
+    """The low-confidence filter every mode ends with, so that modes differ only by what they fuse."""
+    return dets.subset(dets.scores >= MIN_FUSED_SCORE)
 
 
 def transform_map(elements: MapElements, T: np.ndarray) -> MapElements:
@@ -116,8 +120,10 @@ def fuse_lanes(vehicle: MapElements, infra: MapElements, gate_m: float = 1.5) ->
                        np.concatenate([vehicle.classes, infra.classes[keep]]))
 
 
-def warp_to_vehicle(p_inf: np.ndarray, T_inf_veh: np.ndarray, inf_grid: BevGrid, veh_grid: BevGrid) -> np.ndarray:
-    """An infrastructure-grid map resampled into the vehicle grid (bilinear, 0 outside)."""
+def warp_to_vehicle(p_inf: np.ndarray, T_inf_veh: np.ndarray, inf_grid: BevGrid, veh_grid: BevGrid,
+                    nearest: bool = False) -> np.ndarray:
+    """An infrastructure-grid map (H, W) or (H, W, C) resampled into the vehicle grid (0 outside);
+    bilinear, or ``nearest`` where cells hold attributes that must not be blended."""
     T_veh_inf = invert(T_inf_veh)
     # vehicle pixel (col, row) -> vehicle metres -> infrastructure metres -> infrastructure pixel
     to_metres = np.array([[veh_grid.cell, 0.0, veh_grid.x_min + veh_grid.cell / 2],
@@ -128,7 +134,8 @@ def warp_to_vehicle(p_inf: np.ndarray, T_inf_veh: np.ndarray, inf_grid: BevGrid,
                           [0.0, 1 / inf_grid.cell, -inf_grid.y_min / inf_grid.cell - 0.5], [0.0, 0.0, 1.0]])
     M = (to_pixels @ rigid @ to_metres)[:2]
     rows, cols = veh_grid.shape
-    return cv2.warpAffine(p_inf.astype(np.float32), M, (cols, rows), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+    interpolation = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
+    return cv2.warpAffine(p_inf.astype(np.float32), M, (cols, rows), flags=interpolation | cv2.WARP_INVERSE_MAP,
                           borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
 
 

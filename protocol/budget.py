@@ -1,8 +1,10 @@
-"""Fitting a hybrid frame into a byte budget, by priority.
+"""Fitting a frame into a byte budget, by priority.
 
-Agents first, highest score first; then lanes, in the order given; then the occupancy map at the
-highest precision that fits. A channel gets bytes only once every channel above it is sent whole.
-Sizes are those of the exact encoding, found by binary search: O(log n) encodings per channel.
+univ2x: agents first, highest score first; then lanes, in the order given; then the occupancy map
+at the highest precision that fits. late: boxes, highest score first. early: the feature map whole
+or not at all (it crosses the wire as it is). A channel gets bytes only once every channel above it
+is sent whole. Sizes are those of the exact encoding, found by binary search: O(log n) encodings
+per channel.
 """
 from __future__ import annotations
 
@@ -11,7 +13,9 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from protocol.codec import Encoded, encode
-from protocol.messages import PRECISIONS, AgentChannel, HybridFrame, LaneChannel, OccupancyChannel
+from protocol.messages import PRECISIONS, AgentChannel, BoxChannel, HybridFrame, LaneChannel, OccupancyChannel
+
+RowChannel = AgentChannel | LaneChannel | BoxChannel
 
 
 @dataclass(frozen=True)
@@ -26,6 +30,9 @@ class Selection:
     lanes_cut: int
     occupancy_precision: str | None  # one of PRECISIONS; None when the map was cut or absent
     occupancy_cut: bool
+    boxes_sent: int = 0
+    boxes_cut: int = 0
+    features_cut: bool = False
 
 
 def select(frame: HybridFrame, budget_bytes: int | None) -> Selection:
@@ -35,15 +42,26 @@ def select(frame: HybridFrame, budget_bytes: int | None) -> Selection:
     is sent as absent rather than empty.
     """
     agents, lanes, occupancy = frame.agents, frame.lanes, frame.occupancy
-    agents_total, lanes_total = _rows(agents), _rows(lanes)
+    agents_total, lanes_total, boxes_total = _rows(agents), _rows(lanes), _rows(frame.boxes)
     if budget_bytes is None:
         precision = None if occupancy is None else occupancy.precision
-        return Selection(frame, encode(frame), agents_total, 0, lanes_total, 0, precision, False)
+        return Selection(frame, encode(frame), agents_total, 0, lanes_total, 0, precision, False, boxes_total)
 
-    kept = replace(frame, agents=None, lanes=None, occupancy=None)
+    kept = replace(frame, agents=None, lanes=None, occupancy=None, boxes=None, features=None)
     encoded = encode(kept)
     if encoded.total > budget_bytes:
-        return Selection(None, None, 0, agents_total, 0, lanes_total, None, occupancy is not None)
+        return Selection(None, None, 0, agents_total, 0, lanes_total, None, occupancy is not None,
+                         0, boxes_total, frame.features is not None)
+    boxes_sent = 0
+    if frame.boxes is not None:
+        by_score = _take(frame.boxes, np.argsort(-frame.boxes.scores, kind="stable"))
+        boxes_sent, kept, encoded = _fill(kept, encoded, "boxes", by_score, budget_bytes)
+    features_cut = frame.features is not None
+    if features_cut:
+        whole = replace(kept, features=frame.features)
+        whole_encoded = encode(whole)
+        if whole_encoded.total <= budget_bytes:
+            kept, encoded, features_cut = whole, whole_encoded, False
 
     agents_sent = lanes_sent = 0
     precision = None
@@ -63,10 +81,11 @@ def select(frame: HybridFrame, budget_bytes: int | None) -> Selection:
                 kept, encoded, precision = candidate, candidate_encoded, candidate_precision
                 break
     return Selection(kept, encoded, agents_sent, agents_total - agents_sent, lanes_sent, lanes_total - lanes_sent,
-                     precision, occupancy is not None and precision is None)
+                     precision, occupancy is not None and precision is None, boxes_sent, boxes_total - boxes_sent,
+                     features_cut)
 
 
-def _fill(frame: HybridFrame, encoded: Encoded, name: str, channel: AgentChannel | LaneChannel,
+def _fill(frame: HybridFrame, encoded: Encoded, name: str, channel: RowChannel,
           budget_bytes: int) -> tuple[int, HybridFrame, Encoded]:
     """The most leading rows of ``channel`` that, set as ``name`` of ``frame``, still fit; with the frame and encoding.
 
@@ -87,10 +106,10 @@ def _fill(frame: HybridFrame, encoded: Encoded, name: str, channel: AgentChannel
     return best
 
 
-def _take(channel: AgentChannel | LaneChannel, rows: slice | np.ndarray) -> AgentChannel | LaneChannel:
-    """Those rows of every field of the channel (all its fields are arrays, one row per agent or lane)."""
+def _take(channel: RowChannel, rows: slice | np.ndarray) -> RowChannel:
+    """Those rows of every field of the channel (all its fields are arrays, one row per agent, lane or box)."""
     return type(channel)(**{name: getattr(channel, name)[rows] for name in channel.ARRAYS})
 
 
-def _rows(channel: AgentChannel | LaneChannel | None) -> int:
-    return 0 if channel is None else len(channel.queries)
+def _rows(channel: RowChannel | None) -> int:
+    return 0 if channel is None else len(getattr(channel, next(iter(channel.ARRAYS))))

@@ -19,13 +19,15 @@ SCHEMA_VERSION = 1
 PRECISIONS = ("float32", "float16", "uint8")  # occupancy precisions, highest first; each is p0's dtype name
 
 # Hard limits: they bound what a hostile or broken sender can make a receiver allocate or compute.
-MAX_PAYLOAD_BYTES = 8 * 1024 * 1024
+MAX_PAYLOAD_BYTES = 32 * 1024 * 1024  # a dense early-fusion map of 200 x 200 x 64 float32 is 10 MB
 MAX_AGENTS = 512
 MAX_LANES = 256
 MAX_POLYLINE_POINTS = 64
 MAX_QUERY_DIM = 1024
 OCCUPANCY_SHAPE = (200, 200)
 MAX_SENDER_LEN = 64
+MAX_FEATURE_CHANNELS = 128
+FUSION_KINDS = ("univ2x", "late", "early")  # what an infrastructure frame carries, by the fusion it serves
 
 LANE_CLASSES = ("lane", "crosswalk")
 _MAX_INT = 2**63 - 1  # seq and t_i fit int64, so that receivers can do time arithmetic in numpy
@@ -245,8 +247,48 @@ class OccupancyChannel(Channel):
         return np.clip(self.probability() + np.float32(dt_s) * self.flow(), 0.0, 1.0)
 
 
-CHANNEL_TYPES: dict[str, type[Channel]] = {cls.NAME: cls for cls in (AgentChannel, LaneChannel, OccupancyChannel)}
-CHANNELS = tuple(CHANNEL_TYPES)  # ("agents", "lanes", "occupancy"), in priority order
+@dataclass(frozen=True, eq=False)
+class BoxChannel(Channel):
+    """Late fusion: the infrastructure's decoded boxes, one row per object, in its frame."""
+
+    NAME: ClassVar[str] = "boxes"
+    ARRAYS: ClassVar[dict[str, ArraySpec]] = {
+        "boxes": ArraySpec(("<f4",), (_AGENTS, 7)),  # (x, y, z, l, w, h, yaw), metres and radians
+        "track_ids": ArraySpec(("<i4",), (_AGENTS,)),
+        "scores": ArraySpec(("<f4",), (_AGENTS,)),
+        "classes": ArraySpec(("|u1",), (_AGENTS,)),
+    }
+
+    boxes: np.ndarray
+    track_ids: np.ndarray
+    scores: np.ndarray
+    classes: np.ndarray
+
+    def __post_init__(self) -> None:
+        self._check_arrays()
+        _check_range("boxes.scores", self.scores, 0.0, 1.0, Reason.PROBABILITY)
+        _check_range("boxes.classes", self.classes, 0, len(CLASSES) - 1, Reason.LIMIT)
+
+
+@dataclass(frozen=True, eq=False)
+class FeatureChannel(Channel):
+    """Early fusion: a dense BEV feature map over the infrastructure's grid, sent as it is."""
+
+    NAME: ClassVar[str] = "features"
+    ARRAYS: ClassVar[dict[str, ArraySpec]] = {
+        "features": ArraySpec(("<f4",), (*OCCUPANCY_SHAPE, Dim("feature channels", 1, MAX_FEATURE_CHANNELS))),
+    }
+
+    features: np.ndarray
+
+    def __post_init__(self) -> None:
+        self._check_arrays()
+
+
+CHANNEL_TYPES: dict[str, type[Channel]] = {
+    cls.NAME: cls for cls in (AgentChannel, LaneChannel, OccupancyChannel, BoxChannel, FeatureChannel)}
+CHANNELS = tuple(CHANNEL_TYPES)  # in priority order within a frame's fusion kind
+FUSION_CHANNELS = {"univ2x": ("agents", "lanes", "occupancy"), "late": ("boxes",), "early": ("features",)}
 
 
 @dataclass(frozen=True, eq=False)  # a generated __eq__ here would call frames equal by their header alone
@@ -273,7 +315,9 @@ class Message:
 
 @dataclass(frozen=True, eq=False)
 class HybridFrame(Message):
-    """One infrastructure capture: sparse agent and lane queries and the dense occupancy map, each optional."""
+    """One infrastructure capture, each channel optional. ``fusion`` says which channels it may carry:
+    univ2x the sparse agent and lane queries and the dense occupancy map; late the decoded boxes;
+    early the dense feature map."""
 
     KIND: ClassVar[str] = "hybrid"
     ARRAYS: ClassVar[dict[str, ArraySpec]] = {"T_inf_world": ArraySpec(("<f8",), (4, 4))}
@@ -282,16 +326,24 @@ class HybridFrame(Message):
     agents: AgentChannel | None = None
     lanes: LaneChannel | None = None
     occupancy: OccupancyChannel | None = None
+    boxes: BoxChannel | None = None
+    features: FeatureChannel | None = None
+    fusion: str = "univ2x"
 
     def __post_init__(self) -> None:
         super().__post_init__()
         self.ARRAYS["T_inf_world"].check("T_inf_world", self.T_inf_world, {})
         if not np.array_equal(self.T_inf_world[3], (0.0, 0.0, 0.0, 1.0)):
             raise WireError(Reason.LIMIT, f"T_inf_world: last row {self.T_inf_world[3]}, must be [0, 0, 0, 1]")
+        check_type("fusion", self.fusion, str)
+        if self.fusion not in FUSION_KINDS:
+            raise WireError(Reason.KIND, f"fusion: {reprlib.repr(self.fusion)} is not one of {FUSION_KINDS}")
         for name, cls in CHANNEL_TYPES.items():
             channel = getattr(self, name)
             if channel is not None:
                 check_type(name, channel, cls)
+                if name not in FUSION_CHANNELS[self.fusion]:
+                    raise WireError(Reason.KIND, f"{name}: not a channel of a {self.fusion} frame")
 
 
 @dataclass(frozen=True)

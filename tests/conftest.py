@@ -10,6 +10,7 @@ Geometry here is written out with numpy alone, never taken from the reader under
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path, PurePosixPath
 from typing import Any, Callable
 
@@ -18,6 +19,15 @@ import pytest
 
 from scenarios.calib import DAIR_V2X_C, SPD
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE, Dataset
+
+
+@pytest.fixture(scope="session", autouse=True)
+def scene_cache(tmp_path_factory):
+    """Built-in scenes are generated into a cache of the test run's own, never the user's;
+    the node processes the tests start inherit it."""
+    os.environ["V2X_SCENE_CACHE"] = str(tmp_path_factory.mktemp("scene-cache"))
+    yield
+    os.environ.pop("V2X_SCENE_CACHE", None)
 
 
 def rotation(yaw: float, pitch: float = 0.0, roll: float = 0.0) -> np.ndarray:

@@ -121,3 +121,21 @@ def test_a_channel_left_without_rows_is_sent_absent():
     selection = select(empty, 10**6)
     assert selection.frame.agents is None and selection.frame.lanes is None
     assert selection.encoded.channel_bytes["agents"] == selection.encoded.channel_bytes["lanes"] == 0
+
+
+def test_late_fusion_boxes_are_kept_by_score_under_the_budget():
+    frame = make_frame(agents=40, channels=("boxes",))
+    full = select(frame, None)
+    half = select(frame, full.encoded.total // 2)
+    assert 0 < half.boxes_sent < 40 and half.boxes_sent + half.boxes_cut == 40
+    assert half.encoded.total <= full.encoded.total // 2
+    kept = half.frame.boxes.scores
+    assert np.all(np.diff(kept) <= 0) and kept.min() >= np.sort(frame.boxes.scores)[-half.boxes_sent]
+
+
+def test_the_early_fusion_map_travels_whole_or_not_at_all():
+    frame = make_frame(channels=("features",))
+    full = select(frame, None)
+    assert select(frame, full.encoded.total).frame.features is not None
+    short = select(frame, full.encoded.total - 1)
+    assert short.features_cut and short.frame.features is None and short.encoded.channel_bytes["features"] == 0

@@ -13,6 +13,9 @@ from hypothesis import strategies as st
 from protocol.codec import decode, encode
 from protocol.messages import (
     CHANNELS,
+    FUSION_CHANNELS,
+    BoxChannel,
+    FeatureChannel,
     MAX_PAYLOAD_BYTES,
     OCCUPANCY_SHAPE,
     AgentChannel,
@@ -29,7 +32,8 @@ FUZZ = settings(max_examples=200, deadline=None, database=None, derandomize=True
 
 
 def make_frame(agents: int = 100, lanes: int = 50, query_dim: int = 256, points: int = 20,
-               query_dtype=np.float32, occupancy: str = "float32", channels=CHANNELS, seed: int = 0) -> HybridFrame:
+               query_dtype=np.float32, occupancy: str = "float32", channels=FUSION_CHANNELS["univ2x"], seed: int = 0,
+               feature_channels: int = 8) -> HybridFrame:
     """A hybrid frame of random content; ``channels`` names those present."""
     rng = np.random.default_rng(seed)
     T_inf_world = np.eye(4)
@@ -48,8 +52,16 @@ def make_frame(agents: int = 100, lanes: int = 50, query_dim: int = 256, points:
         "occupancy": lambda: OccupancyChannel.quantised(
             rng.uniform(0, 1, OCCUPANCY_SHAPE).astype(np.float32),
             rng.uniform(-1, 1, OCCUPANCY_SHAPE).astype(np.float32), occupancy),
+        "boxes": lambda: BoxChannel(
+            rng.uniform(-50, 50, (agents, 7)).astype(np.float32),
+            rng.permutation(agents).astype(np.int32),
+            rng.uniform(0, 1, agents).astype(np.float32),
+            rng.integers(0, 4, agents).astype(np.uint8)),
+        "features": lambda: FeatureChannel(rng.standard_normal((*OCCUPANCY_SHAPE, feature_channels)).astype(np.float32)),
     }
-    return HybridFrame("rsu-0", 42, 1626155122940118, T_inf_world, **{name: made[name]() for name in channels})
+    fusion = next(kind for kind, names in FUSION_CHANNELS.items() if set(channels) <= set(names))
+    return HybridFrame("rsu-0", 42, 1626155122940118, T_inf_world,
+                       **{name: made[name]() for name in channels}, fusion=fusion)
 
 
 def assert_same(sent, received) -> None:
@@ -75,7 +87,8 @@ def round_trip(message):
 
 # --- round trips --------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("channels", [CHANNELS, (), ("agents",), ("lanes",), ("occupancy",), ("agents", "occupancy")],
+@pytest.mark.parametrize("channels", [FUSION_CHANNELS["univ2x"], (), ("agents",), ("lanes",), ("occupancy",),
+                                      ("agents", "occupancy"), ("boxes",), ("features",)],
                          ids=lambda channels: "+".join(channels) or "none")
 def test_a_hybrid_frame_round_trips(channels):
     frame = make_frame(channels=channels)
@@ -123,7 +136,7 @@ def test_uint8_occupancy_without_flow_has_unit_scale():
 def test_a_tick_round_trips():
     tick = Tick("rsu-0", 17, 1626155122940118, published=False, final=True)
     encoded = encode(tick)
-    assert decode(encoded.payload) == (tick, {"agents": 0, "lanes": 0, "occupancy": 0, "header": encoded.total})
+    assert decode(encoded.payload) == (tick, {**{name: 0 for name in CHANNELS}, "header": encoded.total})
 
 
 # --- byte accounting and format -------------------------------------------------------------------
@@ -134,7 +147,7 @@ def test_channel_bytes_are_the_channel_bins_and_add_up_to_the_payload():
     assert sum(encoded.channel_bytes.values()) == encoded.total == len(encoded.payload)
     document = msgpack.unpackb(encoded.payload)
     for name in CHANNELS:
-        assert encoded.channel_bytes[name] == len(document[name])
+        assert encoded.channel_bytes[name] == len(document[name] or b"")
     raw = sum(getattr(frame.agents, name).nbytes for name in AgentChannel.ARRAYS)
     assert raw < encoded.channel_bytes["agents"] < raw + 200  # the rest: five small array headers
 
@@ -392,3 +405,13 @@ MSGPACK_VALUES = st.recursive(
 @given(st.sampled_from(PATHS), MSGPACK_VALUES)
 def test_any_field_replaced_by_any_value(path, value):
     decode_or_refuse(crafted(setting(*path, value=value)))
+
+
+def test_a_channel_outside_the_frames_fusion_kind_is_refused():
+    boxes = make_frame(channels=("boxes",)).boxes
+    with pytest.raises(WireError) as error:
+        HybridFrame("rsu-0", 1, 1, np.eye(4), boxes=boxes)  # a univ2x frame carrying late-fusion boxes
+    assert error.value.reason is Reason.KIND and "boxes" in error.value.detail
+    with pytest.raises(WireError) as error:
+        HybridFrame("rsu-0", 1, 1, np.eye(4), fusion="mid")
+    assert error.value.reason is Reason.KIND

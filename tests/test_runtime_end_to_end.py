@@ -102,3 +102,33 @@ def test_the_vehicle_goes_on_when_the_infrastructure_vanishes(tmp_path):
     assert gone is not None and 0.0 < gone < 18.0
     assert result["frames"]["with_infra"] > 0 and result["frames"]["without_infra"] > 0
     assert result["frames"]["vehicle"] == result["frames"]["with_infra"] + result["frames"]["without_infra"]
+
+
+@pytest.fixture(scope="module")
+def baselines(tmp_path_factory):
+    out = tmp_path_factory.mktemp("baselines")
+    resolve_scene(SCENE)
+    return {mode: run_pair(SCENE, out, infra_args=["--fusion", mode], vehicle_args=["--fusion", mode], tag=mode)
+            for mode in ("late", "early")}
+
+
+def test_baselines_are_real_wire_modes(runs, baselines):
+    univ2x, late, early = runs["univ2x"], baselines["late"], baselines["early"]
+    assert late.infra["fusion"] == "late" and early.infra["fusion"] == "early"
+    for run in (late, early):
+        assert run.vehicle["frames"]["with_infra"] > 150 and run.vehicle["wire"]["messages_rejected"] == {}
+    bps = {name: run.vehicle["wire"]["bps_by_channel"] for name, run in
+           (("univ2x", univ2x), ("late", late), ("early", early))}
+    assert bps["late"]["boxes"] > 0 and bps["late"]["agents"] == bps["late"]["occupancy"] == 0
+    assert bps["early"]["features"] > 0 and bps["early"]["boxes"] == bps["early"]["agents"] == 0
+    # what crossed the wire, measured: dense features cost far more than boxes or queries
+    assert early.vehicle["wire"]["bps"] > 20 * univ2x.infra["bps"] > 20 * late.vehicle["wire"]["bps"]
+    assert late.vehicle["metrics"]["detection"]["car_recall"] > runs["none"].vehicle["metrics"]["detection"]["car_recall"]
+
+
+def test_a_vehicle_fusing_otherwise_says_so_and_counts_it(tmp_path):
+    run = run_pair(SCENE, tmp_path, infra_args=["--fusion", "late"], vehicle_args=["--fusion", "univ2x"])
+    wire = run.vehicle["wire"]
+    assert wire["messages_rejected"] == {"fusion_mismatch": run.infra["messages_sent"]}
+    assert run.vehicle["frames"]["with_infra"] == 0
+    assert "sends late frames but this vehicle fuses univ2x" in run.vehicle_log

@@ -10,7 +10,7 @@ from protocol.transport import VEHICLE, add_zenoh_arguments
 from scenarios.errors import DatasetError
 from scenarios.resolve import SceneError
 
-from .link import LinkModel
+from .link import Corruption, LinkModel
 from .node import VehicleConfig, VehicleNode
 
 
@@ -25,7 +25,13 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
     parser.add_argument("--drop", type=float, default=0.0, help="probability that a frame is lost")
     parser.add_argument("--clock", choices=("realtime", "lockstep"), help="default: the infrastructure's")
     parser.add_argument("--rate", type=float, help="replay speed in realtime (default: the infrastructure's)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of perception noise and link model")
+    parser.add_argument("--no-flow", action="store_true", help="univ2x without latency compensation (the ablation)")
+    parser.add_argument("--query-drop", type=float, default=0.0, metavar="P",
+                        help="drop each infrastructure query, box and dense map with probability P (corruption sweep)")
+    parser.add_argument("--pose-noise-m", type=float, default=0.0, help="Gaussian error on the infrastructure's x, y")
+    parser.add_argument("--pose-noise-deg", type=float, default=0.0, help="Gaussian error on the infrastructure's yaw")
+    parser.add_argument("--dump", type=Path, help="one JSON line per vehicle frame: detections, ground truth, plan")
+    parser.add_argument("--seed", type=int, default=0, help="seed of perception noise, link model and corruption")
     parser.add_argument("--vehicle-id", default="ego")
     parser.add_argument("--wait-infra", type=float, default=15.0, metavar="S",
                         help="how long to wait for an infrastructure before driving alone")
@@ -34,10 +40,11 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
     args = parser.parse_args(argv)
     try:
         link = LinkModel(args.latency_ms, args.jitter_ms, args.drop, args.seed)
+        corruption = Corruption(args.query_drop, args.pose_noise_m, args.pose_noise_deg, args.seed)
     except ValueError as e:
         parser.error(str(e))
-    return VehicleConfig(args.scene, args.report, args.fusion, link, args.clock, args.rate, args.seed,
-                         args.vehicle_id, args.wait_infra, args.verbose, args)
+    return VehicleConfig(args.scene, args.report, args.fusion, link, corruption, not args.no_flow, args.dump,
+                         args.clock, args.rate, args.seed, args.vehicle_id, args.wait_infra, args.verbose, args)
 
 
 def main(argv: list[str] | None = None) -> int:

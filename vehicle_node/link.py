@@ -1,11 +1,15 @@
-"""The emulated radio link, applied at the receiver: latency, jitter and loss, seeded per
-message so that a lockstep run decides the same arrivals whatever the machine's speed."""
+"""The emulated radio link, applied at the receiver: latency, jitter and loss, and the
+corruption of the robustness sweeps, seeded per message so that a lockstep run decides the
+same whatever the machine's speed."""
 from __future__ import annotations
 
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
+
+from protocol.messages import HybridFrame
+from scenarios.geometry import yaw_transform
 
 
 @dataclass(frozen=True)
@@ -29,3 +33,46 @@ class LinkModel:
         if lost < self.drop:
             return None
         return int(round(max(self.latency_ms + jitter * self.jitter_ms, 0.0) * 1000.0))
+
+
+@dataclass(frozen=True)
+class Corruption:
+    """What the robustness sweeps do to a frame that arrived, seeded per message.
+
+    ``query_drop``: each agent query, lane query and decoded box is dropped with this
+    probability, and the dense maps (occupancy, early-fusion features) with it too, so that at
+    1.0 nothing of the infrastructure's is left and the result equals ``--fusion none``.
+    ``pose_noise_m`` / ``pose_noise_deg``: Gaussian error on the x, y and yaw of the sender's pose.
+    """
+
+    query_drop: float = 0.0
+    pose_noise_m: float = 0.0
+    pose_noise_deg: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self):
+        if not 0.0 <= self.query_drop <= 1.0 or self.pose_noise_m < 0 or self.pose_noise_deg < 0:
+            raise ValueError(f"corruption needs 0 <= query_drop <= 1 and pose noise >= 0, got {self}")
+
+    def __bool__(self) -> bool:
+        return bool(self.query_drop or self.pose_noise_m or self.pose_noise_deg)
+
+    def apply(self, frame: HybridFrame) -> HybridFrame:
+        rng = np.random.default_rng([self.seed, zlib.crc32(frame.sender.encode()), frame.seq, 1])
+        changes = {}
+        for name in ("agents", "lanes", "boxes"):
+            channel = getattr(frame, name)
+            if channel is not None:
+                keep = rng.random(len(getattr(channel, next(iter(channel.ARRAYS))))) >= self.query_drop
+                changes[name] = type(channel)(**{f: getattr(channel, f)[keep] for f in channel.ARRAYS})
+        for name in ("occupancy", "features"):
+            if getattr(frame, name) is not None and rng.random() < self.query_drop:
+                changes[name] = None
+        if self.pose_noise_m or self.pose_noise_deg:
+            dx, dy = rng.normal(0.0, self.pose_noise_m, 2)
+            noise = yaw_transform(dx, dy, 0.0, np.deg2rad(rng.normal(0.0, self.pose_noise_deg)))
+            pose = frame.T_inf_world.copy()
+            pose[:3, :3] = noise[:3, :3] @ pose[:3, :3]
+            pose[:3, 3] += noise[:3, 3]
+            changes["T_inf_world"] = pose
+        return replace(frame, **changes)

@@ -34,7 +34,7 @@ from scenarios.geometry import VEHICLE_GRID
 from scenarios.resolve import resolve_scene
 
 from .inbox import Inbox
-from .link import LinkModel
+from .link import Corruption, LinkModel
 from .pipeline import STAGES, VehiclePipeline
 
 HELD_MAX = 64           # hybrid frames held (pending or usable); beyond it the oldest go, counted
@@ -48,6 +48,9 @@ class VehicleConfig:
     report: Path | None = None
     fusion: str = "univ2x"
     link: LinkModel = field(default_factory=LinkModel)
+    corruption: Corruption = field(default_factory=Corruption)
+    flow: bool = True
+    dump: Path | None = None
     clock: str | None = None       # None: the infrastructure's
     rate: float | None = None
     seed: int = 0
@@ -140,6 +143,12 @@ class VehicleNode:
                 self.wire.rejected["duplicate_seq"] += 1
                 continue
             seen.add(message.seq)
+            if self.config.fusion != NONE and message.fusion != self.config.fusion:
+                if not self.wire.rejected["fusion_mismatch"]:
+                    _say(f"{message.sender} sends {message.fusion} frames but this vehicle fuses "
+                         f"{self.config.fusion}: not using them (counted as fusion_mismatch)")
+                self.wire.rejected["fusion_mismatch"] += 1
+                continue
             delay = self.config.link.delay_us(message.sender, message.seq)
             if delay is None:
                 self.wire.link_dropped += 1
@@ -150,6 +159,8 @@ class VehicleNode:
             for name, size in sizes.items():
                 self.wire.bytes_by_channel[name] += size
             base = message.t_i if self._lockstep else to_scene_us(item.wall_us)
+            if self.config.corruption:
+                message = self.config.corruption.apply(message)
             self.held.append(_Held(message, sizes, base + delay))
             if len(self.held) > HELD_MAX:
                 self.held.pop(0)
@@ -199,7 +210,7 @@ class VehicleNode:
         frames = dataset.sequence_frames(VEHICLE_SIDE, resolved.sequence)
         track = EgoTrack.of(dataset, resolved.sequence)
         hd_map = dataset.hd_map(resolved.sequence) if dataset.map_path_or_none(resolved.sequence) else None
-        pipeline = VehiclePipeline(config.fusion, hd_map, config.seed)
+        pipeline = VehiclePipeline(config.fusion, hd_map, config.seed, flow=config.flow)
         self.clock = config.clock or (spec.clock if spec else "realtime")
         rate = config.rate or (spec.rate if spec else 1.0)
         t0 = spec.t0_us if spec else frames[0].pointcloud_timestamp
@@ -224,14 +235,14 @@ class VehicleNode:
                 outage_from = (t_v - t0) / 1e6
                 _say(f"infrastructure gone at scene time {outage_from:.2f} s; going on alone")
             held = self._newest_usable(t_v) if config.fusion != NONE else None
-            chain = None
+            T_inf_veh = None
             pair = dataset.pair_or_none(frame.frame_id)
+            calib = dataset.calibration(frame)
             if held is not None:
-                calib = dataset.calibration(frame)
-                chain = PoseChain(dataset.variant, calib.links["lidar_to_novatel"], calib.links["novatel_to_world"],
-                                  held.frame.T_inf_world, pair.system_error_offset if pair else (0.0, 0.0))
-            sensor = SensorFrame(dataset.labels(frame), dataset.calibration(frame).T_sensor_world, t_v)
-            result = pipeline.step(sensor, track.command(k), held.frame if held else None, chain)
+                T_inf_veh = PoseChain(dataset.variant, calib.links["lidar_to_novatel"], calib.links["novatel_to_world"],
+                                      held.frame.T_inf_world, pair.system_error_offset if pair else (0.0, 0.0)).T_inf_veh
+            sensor = SensorFrame(dataset.labels(frame), calib.T_sensor_world, t_v)
+            result = pipeline.step(sensor, track.command(k), held.frame if held else None, T_inf_veh)
             frame_ms.append((time.perf_counter() - started) * 1e3)
             for s in STAGES:
                 stage_ms[s].append(result.stage_ms.get(s, 0.0))

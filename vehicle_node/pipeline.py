@@ -1,5 +1,14 @@
-"""One vehicle frame: own perception, then (with infrastructure data) temporal sync, spatial
-sync, ego removal, agent / lane / occupancy fusion, then planning; timed per stage."""
+"""One vehicle frame: own perception, then (with infrastructure data) the fusion its mode
+names, then planning; timed per stage.
+
+    univ2x  temporal sync (reference points along the query's velocity, P0 + dt P1), spatial
+            sync, ego removal, Hungarian agent fusion, lane fusion, occupancy max-fusion
+    late    the infrastructure's boxes as captured, spatial sync, ego removal, Hungarian
+            (matched keep the vehicle's box, the rest join with a lowered score)
+    early   the infrastructure's feature map warped into the vehicle grid, fused cell by cell
+            with the vehicle's own, and decoded into detections
+    none    the vehicle's own perception only
+"""
 from __future__ import annotations
 
 import time
@@ -7,25 +16,29 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from models import bev_features
 from models.detections import Detections
-from models.fusion import (LATE, NONE, UNIV2X, clear_ego_cells, fuse_agents, fuse_lanes, fuse_occupancy, remove_ego,
-                           spatial_sync, temporal_sync, transform_map, warp_to_vehicle)
-from models.mapping import MapElements, MapPerception
+from models.fusion import (EARLY, LATE, NONE, UNIV2X, clear_ego_cells, confident, fuse_agents, fuse_lanes,
+                           fuse_occupancy, match, remove_ego, spatial_sync, temporal_sync, transform_map,
+                           warp_to_vehicle)
+from models.mapping import POLYLINE_POINTS, MapElements, MapPerception
 from models.occupancy import occupancy_from_detections
 from models.perception import VEHICLE_NOISE, EmulatedPerception, SensorFrame
 from models.planner import BaselinePlanner
 from models.query_codec import decode_agents
 from protocol.messages import HybridFrame
-from scenarios.calib import PoseChain
 from scenarios.geometry import INFRA_GRID, VEHICLE_GRID
 from scenarios.maps import HDMap
 
 STAGES = ("perception", "sync", "fuse", "occupancy", "plan")
+HISTORY_FRAMES = 6  # the past poses the planner reads its speed from (0.5 s at 10 Hz)
 
 
 @dataclass(frozen=True)
 class FrameResult:
-    detections: Detections           # fused, vehicle frame at t_v
+    own: Detections                  # the vehicle's own perception, vehicle frame at t_v
+    detections: Detections           # after fusion
+    from_infra: np.ndarray           # (N,) bool: detections the vehicle had not seen itself
     lanes: MapElements
     occupancy: np.ndarray            # fused P(t_v), vehicle grid
     plan: np.ndarray                 # (10, 2) waypoints, vehicle frame
@@ -48,46 +61,87 @@ class VehiclePipeline:
     fusion: str
     hd_map: HDMap | None
     seed: int
+    flow: bool = True                # univ2x latency compensation (off: --no-flow)
     history: list = field(default_factory=list)   # (t_us, T_veh_world) of past frames
+    next_id: int = field(default=2_000_000)        # ids of detections only early fusion's decoder made
 
     def __post_init__(self):
         self.perception = EmulatedPerception(VEHICLE_NOISE, self.seed)
         self.mapper = MapPerception(self.hd_map, VEHICLE_GRID, self.seed + 1) if self.hd_map else None
         self.planner = BaselinePlanner(self.hd_map, VEHICLE_GRID) if self.hd_map else None
 
-    def step(self, sensor: SensorFrame, command: str, infra: HybridFrame | None, chain: PoseChain | None) -> FrameResult:
+    def step(self, sensor: SensorFrame, command: str, infra: HybridFrame | None, T_inf_veh: np.ndarray | None) -> FrameResult:
         clock = _Stopwatch()
         own = self.perception.perceive(sensor)
-        lanes = self.mapper.perceive(sensor.T_sensor_world) if self.mapper else MapElements(np.zeros((0, 20, 2), np.float32), np.zeros(0, np.uint8))
+        lanes = self.mapper.perceive(sensor.T_sensor_world) if self.mapper else \
+            MapElements(np.zeros((0, POLYLINE_POINTS, 2), np.float32), np.zeros(0, np.uint8))
         occupancy, _ = occupancy_from_detections(own, VEHICLE_GRID)
         clock.lap("perception")
         fused = own
-        if infra is not None and self.fusion != NONE and chain is not None:
-            T_inf_veh = chain.T_inf_veh
-            dt_s = (sensor.t_us - infra.t_i) / 1e6
-            agents = Detections.empty()
-            if infra.agents is not None:
-                agents = decode_agents(infra.agents.queries, infra.agents.ref_points, infra.agents.track_ids)
-                if self.fusion == UNIV2X:  # late fusion takes the boxes as they were captured
-                    agents = temporal_sync(agents, dt_s)
-                agents = remove_ego(spatial_sync(agents, T_inf_veh))
-            clock.lap("sync")
-            fused = fuse_agents(own, agents, self.fusion)
-            if self.fusion == UNIV2X and infra.lanes is not None:
-                lanes = fuse_lanes(lanes, transform_map(MapElements(infra.lanes.polylines, infra.lanes.classes), T_inf_veh))
-            clock.lap("fuse")
-            if self.fusion == UNIV2X and infra.occupancy is not None:
-                warped = warp_to_vehicle(infra.occupancy.at(dt_s), T_inf_veh, INFRA_GRID, VEHICLE_GRID)
-                occupancy = fuse_occupancy(occupancy, clear_ego_cells(warped, VEHICLE_GRID))
-            elif self.fusion == LATE:
-                occupancy, _ = occupancy_from_detections(fused, VEHICLE_GRID)
-            clock.lap("occupancy")
-        self.history.append((sensor.t_us, sensor.T_sensor_world))
-        self.history = self.history[-6:]
+        if infra is not None and self.fusion != NONE:
+            dt_s = (sensor.t_us - infra.t_i) / 1e6 if self.flow else 0.0
+            if self.fusion == EARLY:
+                fused, occupancy = self._early(own, infra, T_inf_veh, clock)
+            else:
+                agents = self._infra_agents(infra, dt_s, T_inf_veh)
+                clock.lap("sync")
+                fused = fuse_agents(own, agents, self.fusion)
+                if self.fusion == UNIV2X and infra.lanes is not None:
+                    infra_lanes = MapElements(infra.lanes.polylines, infra.lanes.classes)
+                    lanes = fuse_lanes(lanes, transform_map(infra_lanes, T_inf_veh))
+                clock.lap("fuse")
+                if self.fusion == UNIV2X and infra.occupancy is not None:
+                    warped = warp_to_vehicle(infra.occupancy.at(dt_s), T_inf_veh, INFRA_GRID, VEHICLE_GRID)
+                    occupancy = fuse_occupancy(occupancy, clear_ego_cells(warped, VEHICLE_GRID))
+                elif self.fusion == LATE:
+                    occupancy, _ = occupancy_from_detections(fused, VEHICLE_GRID)
+                clock.lap("occupancy")
+        fused = confident(fused)
+        own_ids = set(own.track_ids.tolist())
+        from_infra = np.array([t not in own_ids for t in fused.track_ids.tolist()], bool)
+        self.history = (self.history + [(sensor.t_us, sensor.T_sensor_world)])[-HISTORY_FRAMES:]
         if self.planner is not None:
-            past = self.history[-6:]
-            plan = self.planner.plan(np.stack([T for _, T in past]), np.array([t for t, _ in past]), command, occupancy)
+            plan = self.planner.plan(np.stack([T for _, T in self.history]), np.array([t for t, _ in self.history]),
+                                     command, occupancy)
         else:
             plan = np.zeros((10, 2))
         clock.lap("plan")
-        return FrameResult(fused, lanes, occupancy, plan, clock.ms)
+        return FrameResult(own, fused, from_infra, lanes, occupancy, plan, clock.ms)
+
+    def _infra_agents(self, infra: HybridFrame, dt_s: float, T_inf_veh: np.ndarray) -> Detections:
+        """The infrastructure's agents in the vehicle frame at ``t_v``, the ego removed."""
+        if self.fusion == LATE:
+            if infra.boxes is None:
+                return Detections.empty()
+            b = infra.boxes
+            agents = Detections(b.boxes.astype(np.float64), np.zeros((len(b.boxes), 2)), b.scores.astype(np.float64),
+                                b.classes.astype(np.int64), b.track_ids.astype(np.int64))
+            return remove_ego(spatial_sync(agents, T_inf_veh))  # late fusion takes boxes as they were captured
+        if infra.agents is None:
+            return Detections.empty()
+        agents = decode_agents(infra.agents.queries, infra.agents.ref_points, infra.agents.track_ids)
+        return remove_ego(spatial_sync(temporal_sync(agents, dt_s), T_inf_veh))
+
+    def _early(self, own: Detections, infra: HybridFrame, T_inf_veh: np.ndarray, clock: _Stopwatch):
+        mine = bev_features.render(own, VEHICLE_GRID)
+        clock.lap("perception")
+        fused_map = mine
+        if infra.features is not None:
+            warped = warp_to_vehicle(infra.features.features, T_inf_veh, INFRA_GRID, VEHICLE_GRID, nearest=True)
+            theirs = bev_features.to_frame(warped, T_inf_veh)
+            theirs[..., bev_features.HEAT] = clear_ego_cells(theirs[..., bev_features.HEAT], VEHICLE_GRID)
+            fused_map = bev_features.fuse(mine, theirs)
+        clock.lap("sync")
+        decoded = bev_features.decode(fused_map, VEHICLE_GRID)
+        # keep the vehicle's own track ids where a decoded object is one it tracks
+        ids = np.full(len(decoded), -1, np.int64)
+        for d, o in match(decoded, own):
+            ids[d] = own.track_ids[o]
+        fresh = ids < 0
+        ids[fresh] = np.arange(self.next_id, self.next_id + fresh.sum())
+        self.next_id += int(fresh.sum())
+        fused = Detections(decoded.boxes, decoded.velocities, decoded.scores, decoded.classes, ids)
+        clock.lap("fuse")
+        occupancy, _ = occupancy_from_detections(fused, VEHICLE_GRID)
+        clock.lap("occupancy")
+        return fused, occupancy
