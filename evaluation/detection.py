@@ -1,8 +1,13 @@
-"""Detection metrics for one class: rotated-box IoU and the 11-point interpolated AP.
+"""Detection metrics: rotated-box IoU, the 11-point interpolated AP of one class, and the suite a
+run reports (car first, per class beside it, car by range).
 
 Boxes are ``(x, y, z, l, w, h, yaw)`` as in :mod:`scenarios.geometry`. AP follows the UniV2X
 appendix: ``AP = 1/11 * sum_{r in {0, 0.1, ..., 1}} max_{r' >= r} precision(r')``, taken over the
 detections of all frames ranked by score, a term being 0 where no recall reaches ``r``.
+
+AP by range is as DAIR-V2X reports it: ground truth and detections are both kept only where the
+BEV distance of the box centre from the sensor origin lies in ``[lo, hi)``, so a detection just
+across a bin edge from its object is a false positive in one bin and a miss in the other.
 """
 from __future__ import annotations
 
@@ -12,6 +17,7 @@ from typing import Callable, Literal
 import numpy as np
 from numpy.typing import ArrayLike
 
+from scenarios.classes import CLASSES
 from scenarios.geometry import box_corners_bev
 
 IouKind = Literal["bev", "3d"]
@@ -177,3 +183,74 @@ class DetectionAccumulator:
         first_reaching = np.searchsorted(curve.recall, RECALL_POINTS, side="left")
         reached = first_reaching < len(curve.recall)
         return float(best_precision_beyond[first_reaching[reached]].sum() / len(RECALL_POINTS))
+
+
+# Bins of the BEV distance of a box centre from the sensor, metres, as ``[lo, hi)``.
+CAR_RANGES_M: dict[str, tuple[float, float]] = {"0-30": (0.0, 30.0), "30-50": (30.0, 50.0), "50-100": (50.0, 100.0)}
+
+
+def _as_class_indices(classes: ArrayLike, count: int, num_classes: int, what: str) -> np.ndarray:
+    indices = np.asarray(classes).reshape(-1)
+    if len(indices) != count:
+        raise ValueError(f"{count} {what} boxes but {len(indices)} classes")
+    if not np.issubdtype(indices.dtype, np.integer) and count:
+        raise ValueError(f"{what} classes must be integer indices, not {indices.dtype}")
+    if count and (indices.min() < 0 or indices.max() >= num_classes):
+        raise ValueError(f"{what} class indices must lie in [0, {num_classes}), got {sorted(set(indices.tolist()))}")
+    return indices.astype(np.int64)
+
+
+@dataclass
+class DetectionSuite:
+    """Every detection figure of a run, over frames of boxes labelled with indices into ``classes``.
+
+    ``car_ap`` and ``ap_by_class`` match on BEV IoU, ``car_ap_3d`` on 3D IoU, both at
+    ``iou_threshold``; ``car_ap_by_range`` uses the BEV IoU within each bin of
+    :data:`CAR_RANGES_M`. A figure without ground truth is ``None`` (see
+    :class:`DetectionAccumulator`).
+    """
+
+    classes: tuple[str, ...] = CLASSES
+    iou_threshold: float = 0.5
+    _bev: dict[str, DetectionAccumulator] = field(init=False, repr=False)
+    _car_3d: DetectionAccumulator = field(init=False, repr=False)
+    _car_by_range: dict[str, DetectionAccumulator] = field(init=False, repr=False)
+
+    def __post_init__(self):
+        self.classes = tuple(self.classes)
+        if "car" not in self.classes:
+            raise ValueError(f"the suite reports car first; classes {self.classes} have none")
+        self._bev = {name: DetectionAccumulator(self.iou_threshold, "bev") for name in self.classes}
+        self._car_3d = DetectionAccumulator(self.iou_threshold, "3d")
+        self._car_by_range = {name: DetectionAccumulator(self.iou_threshold, "bev") for name in CAR_RANGES_M}
+
+    def add_frame(self, det_boxes: ArrayLike, det_scores: ArrayLike, det_classes: ArrayLike,
+                  gt_boxes: ArrayLike, gt_classes: ArrayLike) -> None:
+        det_boxes, gt_boxes = _as_boxes(det_boxes), _as_boxes(gt_boxes)
+        det_scores = np.asarray(det_scores, dtype=np.float64).reshape(-1)
+        det_classes = _as_class_indices(det_classes, len(det_boxes), len(self.classes), "detection")
+        gt_classes = _as_class_indices(gt_classes, len(gt_boxes), len(self.classes), "ground truth")
+        if len(det_scores) != len(det_boxes):
+            raise ValueError(f"{len(det_boxes)} detection boxes but {len(det_scores)} scores")
+        for index, name in enumerate(self.classes):
+            det, gt = det_classes == index, gt_classes == index
+            self._bev[name].add_frame(det_boxes[det], det_scores[det], gt_boxes[gt])
+        car = self.classes.index("car")
+        det_car, gt_car = det_boxes[det_classes == car], gt_boxes[gt_classes == car]
+        score_car = det_scores[det_classes == car]
+        self._car_3d.add_frame(det_car, score_car, gt_car)
+        det_range, gt_range = np.hypot(det_car[:, 0], det_car[:, 1]), np.hypot(gt_car[:, 0], gt_car[:, 1])
+        for name, (lo, hi) in CAR_RANGES_M.items():
+            det_in, gt_in = (det_range >= lo) & (det_range < hi), (gt_range >= lo) & (gt_range < hi)
+            self._car_by_range[name].add_frame(det_car[det_in], score_car[det_in], gt_car[gt_in])
+
+    def summary(self) -> dict:
+        car = self._bev["car"]
+        return {
+            "car_ap": car.ap(),
+            "car_ap_3d": self._car_3d.ap(),
+            "car_recall": car.recall(),
+            "car_gt": car.num_gt,
+            "ap_by_class": {name: acc.ap() for name, acc in self._bev.items()},
+            "car_ap_by_range": {name: acc.ap() for name, acc in self._car_by_range.items()},
+        }

@@ -38,6 +38,7 @@ class MapPerception:
     grid: BevGrid
     seed: int
     noise_m: float = 0.1
+    reach_m: float = float("inf")   # a camera's mapping head sees only so far
     rng: np.random.Generator = field(init=False, repr=False)
 
     def __post_init__(self):
@@ -51,12 +52,13 @@ class MapPerception:
         sources += [(np.concatenate([a.polygon, a.polygon[:1]]), CROSSWALK) for a in self.hd_map.crosswalks.values()]
         g = self.grid
         for points, cls in sources:
-            local = transform_points(T_world_sensor, points)
-            inside = (local[:, 0] >= g.x_min) & (local[:, 0] <= g.x_max) & (local[:, 1] >= g.y_min) & (local[:, 1] <= g.y_max)
+            local = transform_points(T_world_sensor, resample(points, 4 * POLYLINE_POINTS))
+            inside = (local[:, 0] >= g.x_min) & (local[:, 0] <= g.x_max) & (local[:, 1] >= g.y_min) & \
+                (local[:, 1] <= g.y_max) & (np.hypot(local[:, 0], local[:, 1]) <= self.reach_m)
             if inside.sum() < 2:
                 continue
             first, last = np.flatnonzero(inside)[[0, -1]]
-            piece = resample(local[first:last + 1]) if cls == LANE else resample(local)
+            piece = resample(local[first:last + 1]) if cls == LANE else resample(local)  # a crosswalk whole
             lines.append(piece + self.rng.normal(0.0, self.noise_m, piece.shape))
             classes.append(cls)
         return MapElements(np.array(lines, np.float32).reshape(-1, POLYLINE_POINTS, 2), np.array(classes, np.uint8))

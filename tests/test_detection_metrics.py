@@ -1,10 +1,11 @@
-"""BEV / 3D IoU and the 11-point AP on hand-made cases with known answers."""
+"""BEV / 3D IoU, the 11-point AP and the detection suite on hand-made cases with known answers."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from evaluation.detection import DetectionAccumulator, bev_iou, iou_3d
+from evaluation.detection import CAR_RANGES_M, DetectionAccumulator, DetectionSuite, bev_iou, iou_3d
+from scenarios.classes import CLASSES
 
 CAR = np.array([10.0, -3.0, 0.8, 4.0, 2.0, 1.6, 0.4])  # 4 x 2 footprint, yawed
 SQUARE = np.array([0.0, 0.0, 0.0, 2.0, 2.0, 1.0, 0.0])
@@ -175,3 +176,99 @@ def test_inputs_that_do_not_fit_are_refused():
         DetectionAccumulator(iou="2d")
     with pytest.raises(ValueError):
         DetectionAccumulator().add_frame(cars_in_a_row(2), [0.9], cars_in_a_row(2))
+
+
+# --- the suite ------------------------------------------------------------------------------
+
+CAR_I, PEDESTRIAN_I = CLASSES.index("car"), CLASSES.index("pedestrian")
+PEDESTRIAN = np.array([5.0, 5.0, 0.9, 0.6, 0.6, 1.7, 0.0])
+
+
+def car_at(x: float, y: float = 0.0) -> np.ndarray:
+    """A 4 x 2 car at ``(x, y)`` heading along +x."""
+    return np.array([x, y, CAR[2], *CAR[3:6], 0.0])
+
+
+def suite_of(frames) -> dict:
+    """The summary of a suite fed ``(det_boxes, det_scores, det_classes, gt_boxes, gt_classes)`` frames."""
+    suite = DetectionSuite()
+    for frame in frames:
+        suite.add_frame(*frame)
+    return suite.summary()
+
+
+# cars at 10, 40 and 70 m, one per range bin, and a pedestrian
+SCENE_GT = np.stack([car_at(10.0), car_at(40.0), car_at(0.0, 70.0), PEDESTRIAN])
+SCENE_CLASSES = np.array([CAR_I, CAR_I, CAR_I, PEDESTRIAN_I])
+SCORES = np.array([0.9, 0.8, 0.7, 0.6])
+
+
+def test_the_suite_reports_every_figure_of_a_perfect_detector():
+    summary = suite_of([(SCENE_GT, SCORES, SCENE_CLASSES, SCENE_GT, SCENE_CLASSES)] * 2)
+    assert set(summary) == {"car_ap", "car_ap_3d", "car_recall", "car_gt", "ap_by_class", "car_ap_by_range"}
+    assert (summary["car_ap"], summary["car_ap_3d"], summary["car_recall"], summary["car_gt"]) == (1.0, 1.0, 1.0, 6)
+    # classes without ground truth are undefined, not 0 or 1
+    assert summary["ap_by_class"] == {"car": 1.0, "bicycle": None, "pedestrian": 1.0, "traffic_cone": None}
+    assert summary["car_ap_by_range"] == {name: 1.0 for name in CAR_RANGES_M}
+
+
+def test_the_suite_with_detections_shifted_off_their_objects():
+    shifted = np.stack([moved(b, along=2.5) for b in SCENE_GT[:3]])  # IoU 1.5 / 6.5
+    summary = suite_of([(shifted, SCORES[:3], SCENE_CLASSES[:3], SCENE_GT, SCENE_CLASSES)])
+    assert (summary["car_ap"], summary["car_ap_3d"], summary["car_recall"]) == (0.0, 0.0, 0.0)
+    assert summary["ap_by_class"]["pedestrian"] == 0.0
+    raised = np.stack([moved(b, dz=0.8) for b in SCENE_GT[:3]])  # the footprint fits, the height does not
+    summary = suite_of([(raised, SCORES[:3], SCENE_CLASSES[:3], SCENE_GT[:3], SCENE_CLASSES[:3])])
+    assert (summary["car_ap"], summary["car_ap_3d"]) == (1.0, 0.0)
+
+
+def test_the_suite_without_detections():
+    summary = suite_of([(np.zeros((0, 7)), [], [], SCENE_GT, SCENE_CLASSES)])
+    assert (summary["car_ap"], summary["car_ap_3d"], summary["car_recall"], summary["car_gt"]) == (0.0, 0.0, 0.0, 3)
+    assert summary["ap_by_class"] == {"car": 0.0, "bicycle": None, "pedestrian": 0.0, "traffic_cone": None}
+    assert summary["car_ap_by_range"] == {name: 0.0 for name in CAR_RANGES_M}
+
+
+def test_the_suite_without_ground_truth():
+    summary = suite_of([(SCENE_GT, SCORES, SCENE_CLASSES, np.zeros((0, 7)), [])])
+    assert (summary["car_ap"], summary["car_ap_3d"], summary["car_recall"], summary["car_gt"]) == (None, None, None, 0)
+    assert set(summary["ap_by_class"].values()) == {None} and set(summary["car_ap_by_range"].values()) == {None}
+
+
+def test_a_duplicate_outranking_a_hit_costs_the_suite_precision():
+    cars = SCENE_GT[:3]
+    dets = np.stack([cars[0], moved(cars[0], along=0.2), cars[1], cars[2]])
+    summary = suite_of([(dets, [0.9, 0.85, 0.8, 0.7], [CAR_I] * 4, cars, [CAR_I] * 3)])
+    # precision [1, 1/2, 2/3, 3/4] at recall [1/3, 1/3, 2/3, 1]: r <= 0.3 see 1, the rest 3/4
+    assert summary["car_ap"] == pytest.approx((4 + 7 * 0.75) / 11)
+    assert summary["car_recall"] == 1.0
+    # in 0-30 the duplicate comes after the only hit there, which costs nothing
+    assert summary["car_ap_by_range"] == {"0-30": 1.0, "30-50": 1.0, "50-100": 1.0}
+
+
+def test_a_detection_of_the_wrong_class_finds_nothing():
+    summary = suite_of([(SCENE_GT[:1], [0.9], [PEDESTRIAN_I], SCENE_GT[:1], [CAR_I])])
+    assert (summary["car_ap"], summary["car_recall"]) == (0.0, 0.0)
+    assert summary["ap_by_class"]["pedestrian"] is None  # a false positive where there is nothing to find
+
+
+def test_ranges_filter_ground_truth_and_detections_each_by_their_own_centre():
+    gt = np.stack([car_at(29.5), car_at(40.0), car_at(60.0)])
+    # the first detection is 1 m ahead of its object (IoU 3 / 5) but across the 30 m edge
+    dets = np.stack([car_at(30.5), car_at(40.0), car_at(60.0)])
+    summary = suite_of([(dets, [0.9, 0.8, 0.7], [CAR_I] * 3, gt, [CAR_I] * 3)])
+    assert summary["car_ap"] == 1.0
+    # 0-30: its object is missed; 30-50: the detection at 30.5 m is a false positive ranked first
+    # (precision 0 then 1/2, recall 0 then 1: every recall point sees 1/2)
+    assert summary["car_ap_by_range"] == {"0-30": 0.0, "30-50": 0.5, "50-100": 1.0}
+
+
+def test_the_suite_refuses_inputs_that_do_not_fit():
+    with pytest.raises(ValueError):
+        DetectionSuite(classes=("pedestrian",))
+    with pytest.raises(ValueError):  # class index out of range
+        DetectionSuite().add_frame(SCENE_GT[:1], [0.9], [len(CLASSES)], SCENE_GT[:1], [CAR_I])
+    with pytest.raises(ValueError):  # one class for two boxes
+        DetectionSuite().add_frame(SCENE_GT[:2], [0.9, 0.8], [CAR_I], SCENE_GT[:1], [CAR_I])
+    with pytest.raises(ValueError):  # classes as names, not indices
+        DetectionSuite().add_frame(SCENE_GT[:1], [0.9], ["car"], SCENE_GT[:1], [CAR_I])

@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from evaluation.detection import DetectionAccumulator
+from evaluation.run_metrics import RunMetrics
 from models.fusion import FUSION_MODES, NONE
-from models.perception import CLASS_INDEX, SensorFrame
+from models.perception import SensorFrame
 from protocol.codec import decode
 from protocol.messages import CHANNELS, HybridFrame, Tick, WireError
 from protocol.spec import ReplaySpec
@@ -216,8 +216,8 @@ class VehicleNode:
         t0 = spec.t0_us if spec else frames[0].pointcloud_timestamp
         epoch = spec.epoch_wall_us if spec else time.time_ns() // 1000
         to_scene_us = lambda wall_us: t0 + int((wall_us - epoch) * rate)  # noqa: E731
-        car = CLASS_INDEX["car"]
-        ap = DetectionAccumulator()
+        metrics = RunMetrics(dataset, resolved.sequence)
+        dump = open(config.dump, "w") if config.dump else None
         latencies, frame_ms, stage_ms = [], [], {s: [] for s in STAGES}
         with_infra, outage_from = 0, None
         bar = None if config.verbose else tqdm(total=len(frames), unit="frame", desc="vehicle", file=sys.stderr)
@@ -249,13 +249,9 @@ class VehicleNode:
             if held is not None:
                 with_infra += 1
                 latencies.append((t_v - held.frame.t_i) / 1e3)
-            if pair is not None:
-                gt = dataset.cooperative_labels(pair)
-                gt_boxes = np.array([o.box for o in gt.objects if o.category == "car"]).reshape(-1, 7)
-                in_grid = lambda b: (np.abs(b[:, 0]) <= 50) & (np.abs(b[:, 1]) <= 50)  # noqa: E731
-                dets = result.detections.subset(result.detections.classes == car)
-                keep = in_grid(dets.boxes)
-                ap.add_frame(dets.boxes[keep], dets.scores[keep], gt_boxes[in_grid(gt_boxes)])
+            record = metrics.add(k, t_v, result)
+            if dump is not None and record is not None:
+                dump.write(json.dumps(record) + "\n")
             if bar:
                 bar.update()
             elif config.verbose:
@@ -263,9 +259,12 @@ class VehicleNode:
                      f"{'seq %d, %.0f ms old' % (held.frame.seq, latencies[-1]) if held else 'none'}")
         if bar:
             bar.close()
+        if dump is not None:
+            dump.close()
         self._absorb(to_scene_us)
         unpaired = sum(dataset.pair_or_none(f.frame_id) is None for f in frames)
-        return self._report(scene, resolved, frames, unpaired, with_infra, latencies, frame_ms, stage_ms, ap, outage_from)
+        return self._report(scene, resolved, frames, unpaired, with_infra, latencies, frame_ms, stage_ms,
+                            metrics.summary(), outage_from)
 
     def _wait_for_clock(self, t_v: int, expect_infra: bool, infra: LivelinessWatch) -> None:
         """Lockstep: until the infrastructure has published everything captured up to ``t_v``."""
@@ -281,7 +280,8 @@ class VehicleNode:
             self.inbox.wait(0.05)
         _say(f"no infrastructure clock past t_v {t_v} for {STALL_S:g} s; going on without it")
 
-    def _report(self, scene, resolved, frames, unpaired, with_infra, latencies, frame_ms, stage_ms, ap, outage_from) -> dict:
+    def _report(self, scene, resolved, frames, unpaired, with_infra, latencies, frame_ms, stage_ms, metrics,
+                outage_from) -> dict:
         config = self.config
         seconds = (frames[-1].pointcloud_timestamp - frames[0].pointcloud_timestamp) / 1e6 if len(frames) > 1 else 0.0
         pct = lambda xs, q: float(np.percentile(xs, q)) if len(xs) else None  # noqa: E731
@@ -304,7 +304,7 @@ class VehicleNode:
             "latency_ms": {"p50": pct(latencies, 50), "p95": pct(latencies, 95), "max": max(latencies, default=None)},
             "compute_ms": {"vehicle_frame": {"p50": pct(frame_ms, 50), "p95": pct(frame_ms, 95)},
                            **{s: {"p50": pct(v, 50), "p95": pct(v, 95)} for s, v in stage_ms.items()}},
-            "metrics": {"detection": {"car_ap": ap.ap(), "car_recall": ap.recall(), "car_gt": ap.num_gt}},
+            "metrics": metrics,
             "not_counted": {"frames_without_infra": len(frames) - with_infra,
                             "messages_rejected": sum(w.rejected.values()),
                             "frames_without_ground_truth": unpaired},

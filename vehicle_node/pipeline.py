@@ -32,6 +32,7 @@ from scenarios.maps import HDMap
 
 STAGES = ("perception", "sync", "fuse", "occupancy", "plan")
 HISTORY_FRAMES = 6  # the past poses the planner reads its speed from (0.5 s at 10 Hz)
+MAPPING_REACH_M = 30.0  # the vehicle's own online mapping sees this far
 
 
 @dataclass(frozen=True)
@@ -67,7 +68,7 @@ class VehiclePipeline:
 
     def __post_init__(self):
         self.perception = EmulatedPerception(VEHICLE_NOISE, self.seed)
-        self.mapper = MapPerception(self.hd_map, VEHICLE_GRID, self.seed + 1) if self.hd_map else None
+        self.mapper = MapPerception(self.hd_map, VEHICLE_GRID, self.seed + 1, reach_m=MAPPING_REACH_M) if self.hd_map else None
         self.planner = BaselinePlanner(self.hd_map, VEHICLE_GRID) if self.hd_map else None
 
     def step(self, sensor: SensorFrame, command: str, infra: HybridFrame | None, T_inf_veh: np.ndarray | None) -> FrameResult:

@@ -1,0 +1,75 @@
+"""Every metric of one vehicle run, accumulated frame by frame, and the per-frame dump record.
+
+Detection and tracking are scored within the vehicle grid (|x|, |y| <= 50 m); planning on the
+frames whose recorded future covers the 5 s horizon.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from models.perception import CLASS_INDEX
+from scenarios.classes import CLASSES
+from scenarios.dataset import Dataset
+from scenarios.geometry import VEHICLE_GRID
+
+from .detection import DetectionSuite
+from .ground_truth import SequenceTruth
+from .mapping import MappingAccumulator, rasterize_elements
+from .occupancy import OccupancyAccumulator
+from .planning import PlanningAccumulator
+from .tracking import TrackingAccumulator
+
+CAR = CLASS_INDEX["car"]
+
+
+def _in_grid(boxes: np.ndarray) -> np.ndarray:
+    g = VEHICLE_GRID
+    return (boxes[:, 0] >= g.x_min) & (boxes[:, 0] <= g.x_max) & (boxes[:, 1] >= g.y_min) & (boxes[:, 1] <= g.y_max)
+
+
+def _objects(boxes, classes, ids, scores=None) -> list[dict]:
+    out = []
+    for i, box in enumerate(boxes):
+        item = {"box": [round(float(v), 4) for v in box], "class": CLASSES[int(classes[i])], "track_id": str(ids[i])}
+        if scores is not None:
+            item["score"] = round(float(scores[i]), 4)
+        out.append(item)
+    return out
+
+
+class RunMetrics:
+    def __init__(self, dataset: Dataset, sequence: str | None):
+        self.truth = SequenceTruth(dataset, sequence)
+        self.detection = DetectionSuite()
+        self.tracking = TrackingAccumulator()
+        self.mapping = MappingAccumulator()
+        self.occupancy = OccupancyAccumulator()
+        self.planning = PlanningAccumulator()
+
+    def add(self, k: int, t_v: int, result) -> dict | None:
+        """Score frame ``k``'s result; returns its dump record (None without ground truth)."""
+        truth = self.truth.at(k)
+        if truth is None:
+            return None
+        det = result.detections
+        keep, gt_keep = _in_grid(det.boxes), _in_grid(truth.boxes)
+        self.detection.add_frame(det.boxes[keep], det.scores[keep], det.classes[keep],
+                                 truth.boxes[gt_keep], truth.classes[gt_keep])
+        cars, gt_cars = keep & (det.classes == CAR), gt_keep & (truth.classes == CAR)
+        self.tracking.add_frame(truth.boxes[gt_cars], [truth.track_ids[i] for i in np.flatnonzero(gt_cars)],
+                                det.boxes[cars], det.scores[cars], det.track_ids[cars])
+        self.occupancy.add_frame(result.occupancy, truth.boxes)
+        if truth.map_masks is not None:
+            self.mapping.add_frame(rasterize_elements(result.lanes, VEHICLE_GRID), truth.map_masks)
+        if truth.expert is not None and truth.drivable is not None:
+            self.planning.add_frame(result.plan, truth.expert, truth.future_boxes, truth.drivable)
+        return {"t_v": t_v,
+                "detections": _objects(det.boxes, det.classes, det.track_ids, det.scores),
+                "ground_truth": _objects(truth.boxes, truth.classes, truth.track_ids),
+                "plan": np.round(result.plan, 4).tolist(),
+                "expert": None if truth.expert is None else np.round(truth.expert, 4).tolist()}
+
+    def summary(self) -> dict:
+        return {"detection": self.detection.summary(), "tracking": self.tracking.summary(),
+                "mapping": self.mapping.summary(), "occupancy": self.occupancy.summary(),
+                "planning": self.planning.summary()}
