@@ -74,6 +74,9 @@ class SequenceTruth:
                 future.append(transform_boxes(to_now @ self.track.T_veh_world[j], boxes))
         drivable = masks = None
         if self.hd_map is not None:
-            drivable = self.hd_map.rasterize(to_now, VEHICLE_GRID)["drivable"]
-            masks = rasterize_elements(self.map_truth.perceive(T_now), VEHICLE_GRID)
+            layers = self.hd_map.rasterize(to_now, VEHICLE_GRID)
+            drivable = layers["drivable"]
+            # lanes drawn as the predictions are; crosswalks straight from the map's polygons
+            masks = {"lane": rasterize_elements(self.map_truth.perceive(T_now), VEHICLE_GRID)["lane"],
+                     "crosswalk": layers["crosswalk"]}
         return FrameTruth(*labels, expert, future, drivable, masks)

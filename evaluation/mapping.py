@@ -26,10 +26,13 @@ _JOIN_SIDES = 16
 def fill_polygons(polygons: Sequence[np.ndarray], grid: BevGrid) -> np.ndarray:
     """Cells of ``grid`` touched by any of the metric ``(K, 2)`` polygons, as a bool mask."""
     canvas = np.zeros(grid.shape, np.uint8)
-    for polygon in polygons:
-        # cv2 puts pixel centres at integers, the grid at .5
-        pixels = np.round((grid.to_pixels(polygon) - 0.5) * (1 << _FRACTION_BITS)).astype(np.int32)
-        cv2.fillPoly(canvas, [pixels], 1, lineType=cv2.LINE_8, shift=_FRACTION_BITS)
+    if len(polygons) == 0:
+        return canvas.astype(bool)
+    # one conversion for all points (cv2 puts pixel centres at integers, the grid at .5), then a fill each
+    sizes = [len(p) for p in polygons]
+    pixels = np.round((grid.to_pixels(np.concatenate(polygons)) - 0.5) * (1 << _FRACTION_BITS)).astype(np.int32)
+    for polygon in np.split(pixels, np.cumsum(sizes)[:-1]):
+        cv2.fillPoly(canvas, [polygon], 1, lineType=cv2.LINE_8, shift=_FRACTION_BITS)
     return canvas.astype(bool)
 
 

@@ -40,19 +40,22 @@ class MapPerception:
     noise_m: float = 0.1
     reach_m: float = float("inf")   # a camera's mapping head sees only so far
     rng: np.random.Generator = field(init=False, repr=False)
+    _sources: list = field(init=False, repr=False)
 
     def __post_init__(self):
         self.rng = np.random.default_rng(self.seed)
+        # the map is static: its elements, densely resampled in the world once
+        lanes = [(l.centerline if l.centerline is not None else 0.5 * (resample(l.left_boundary) + resample(l.right_boundary)), LANE)
+                 for l in self.hd_map.lanes.values()]
+        crosswalks = [(np.concatenate([a.polygon, a.polygon[:1]]), CROSSWALK) for a in self.hd_map.crosswalks.values()]
+        self._sources = [(resample(points, 4 * POLYLINE_POINTS), cls) for points, cls in lanes + crosswalks]
 
     def perceive(self, T_sensor_world: np.ndarray) -> MapElements:
         T_world_sensor = invert(T_sensor_world)
         lines, classes = [], []
-        sources = [(l.centerline if l.centerline is not None else 0.5 * (resample(l.left_boundary) + resample(l.right_boundary)), LANE)
-                   for l in self.hd_map.lanes.values()]
-        sources += [(np.concatenate([a.polygon, a.polygon[:1]]), CROSSWALK) for a in self.hd_map.crosswalks.values()]
         g = self.grid
-        for points, cls in sources:
-            local = transform_points(T_world_sensor, resample(points, 4 * POLYLINE_POINTS))
+        for points, cls in self._sources:
+            local = transform_points(T_world_sensor, points)
             inside = (local[:, 0] >= g.x_min) & (local[:, 0] <= g.x_max) & (local[:, 1] >= g.y_min) & \
                 (local[:, 1] <= g.y_max) & (np.hypot(local[:, 0], local[:, 1]) <= self.reach_m)
             if inside.sum() < 2:

@@ -73,8 +73,6 @@ def select(frame: HybridFrame, budget_bytes: int | None) -> Selection:
     if lanes_sent == lanes_total and agents_sent == agents_total and occupancy is not None:
         p0, p1 = occupancy.probability(), occupancy.flow()
         for candidate_precision in PRECISIONS:
-            if 2 * p0.size * np.dtype(candidate_precision).itemsize > budget_bytes - encoded.total:
-                continue  # p0's and p1's raw bytes alone overflow: skip quantising and encoding it
             candidate = replace(kept, occupancy=OccupancyChannel.quantised(p0, p1, candidate_precision))
             candidate_encoded = encode(candidate)
             if candidate_encoded.total <= budget_bytes:

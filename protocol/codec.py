@@ -3,7 +3,9 @@
 A message is one map ``{"v", "kind", "sender", "seq", "t_i", ...}``. A hybrid frame adds ``"pose"``
 and one entry per channel: nil, or a bin holding that channel's own msgpack map, so that a channel's
 byte count is exactly the length of its bin and a channel can be unpacked and validated on its own.
-An array is a map ``{"dtype": "<f4", "shape": [...], "data": <bin>}``.
+An array is a map ``{"dtype": "<f4", "shape": [...], "data": <bin>}``; the fields whose spec says so
+(the occupancy map and its flow, mostly empty) carry a zlib stream as data, inflated on arrival to
+exactly the size the shape declares and never beyond.
 
 Decoded arrays are read-only views into the bins msgpack unpacked (no copy); copy one to change it.
 """
@@ -11,6 +13,7 @@ from __future__ import annotations
 
 import math
 import reprlib
+import zlib
 from collections.abc import Collection
 from dataclasses import dataclass, fields
 
@@ -35,6 +38,7 @@ from protocol.messages import (
 _KINDS = {cls.KIND: cls for cls in (HybridFrame, Tick)}
 _ENVELOPE = ("v", "kind")
 _ARRAY_KEYS = ("dtype", "shape", "data")
+ZLIB_LEVEL = 1  # the fastest: a mostly empty map shrinks as much at level 1 as at 9
 _WIRE_KEYS = {"T_inf_world": "pose"}  # the fields whose key on the wire is not their name
 # For each record type, its wire keys and the field each one fills.
 _FIELDS = {cls: {_WIRE_KEYS.get(f.name, f.name): f.name for f in fields(cls)}
@@ -91,12 +95,16 @@ def _channel_bytes(document: dict, payload_bytes: int) -> dict[str, int]:
 
 
 def _pack_record(record: HybridFrame | Tick | Channel) -> dict:
-    return {key: _pack_value(getattr(record, name)) for key, name in _FIELDS[type(record)].items()}
+    return {key: _pack_value(getattr(record, name), record.ARRAYS.get(name))
+            for key, name in _FIELDS[type(record)].items()}
 
 
-def _pack_value(value: object) -> object:
+def _pack_value(value: object, spec: ArraySpec | None) -> object:
     if isinstance(value, np.ndarray):  # msgpack packs the memoryview as a bin without copying it first
-        return {"dtype": value.dtype.str, "shape": list(value.shape), "data": np.ascontiguousarray(value).data}
+        data = np.ascontiguousarray(value).data
+        if spec is not None and spec.compressed:
+            data = zlib.compress(data, ZLIB_LEVEL)
+        return {"dtype": value.dtype.str, "shape": list(value.shape), "data": data}
     if isinstance(value, Channel):
         return msgpack.packb(_pack_record(value), use_bin_type=True)
     return value
@@ -154,6 +162,20 @@ def _decode_array(value: object, spec: ArraySpec, label: str, sizes: dict[str, i
     spec.check_shape(label, tuple(shape), sizes)  # bounds every size before anything is sized by them
     check_type(f"{label}.data", data, bytes)
     expected = math.prod(shape) * np.dtype(dtype).itemsize
+    if spec.compressed:
+        data = _inflate(data, expected, label)
     if len(data) != expected:
         raise WireError(Reason.SHAPE, f"{label}: {len(data)} bytes of data, shape {shape} needs {expected}")
     return np.frombuffer(data, dtype).reshape(shape)
+
+
+def _inflate(data: bytes, expected: int, label: str) -> bytes:
+    """A zlib stream inflated to at most ``expected`` bytes: a bomb stops there and is refused."""
+    inflater = zlib.decompressobj()
+    try:
+        out = inflater.decompress(data, expected)
+    except zlib.error as error:
+        raise WireError(Reason.MALFORMED, f"{label}: not a zlib stream ({error})") from None
+    if inflater.unconsumed_tail or not inflater.eof or inflater.unused_data:
+        raise WireError(Reason.SHAPE, f"{label}: data inflates beyond the {expected} bytes its shape needs")
+    return out

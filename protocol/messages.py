@@ -85,10 +85,12 @@ class Dim:
 
 @dataclass(frozen=True)
 class ArraySpec:
-    """The dtypes (as numpy writes them, little-endian) and shape one array field may have."""
+    """The dtypes (as numpy writes them, little-endian) and shape one array field may have, and
+    whether its data travels zlib-compressed (dense maps that are mostly empty)."""
 
     dtypes: tuple[str, ...]
     shape: tuple[int | Dim, ...]
+    compressed: bool = False
 
     def check_shape(self, field: str, shape: tuple[int, ...], sizes: dict[str, int]) -> None:
         """Check a shape alone, so that a decoder can refuse a declared shape before allocating.
@@ -196,8 +198,8 @@ class OccupancyChannel(Channel):
 
     NAME: ClassVar[str] = "occupancy"
     ARRAYS: ClassVar[dict[str, ArraySpec]] = {
-        "p0": ArraySpec(("<f4", "<f2", "|u1"), OCCUPANCY_SHAPE),
-        "p1": ArraySpec(("<f4", "<f2", "|i1"), OCCUPANCY_SHAPE),
+        "p0": ArraySpec(("<f4", "<f2", "|u1"), OCCUPANCY_SHAPE, compressed=True),
+        "p1": ArraySpec(("<f4", "<f2", "|i1"), OCCUPANCY_SHAPE, compressed=True),
     }
 
     p0: np.ndarray

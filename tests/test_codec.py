@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import tracemalloc
+import zlib
 from dataclasses import fields
 
 import msgpack
@@ -192,8 +193,10 @@ def wire_payload(document: dict) -> bytes:
                           for key, value in document.items()})
 
 
-def wire_array(array: np.ndarray) -> dict:
-    return {"dtype": array.dtype.str, "shape": list(array.shape), "data": array.tobytes()}
+def wire_array(array: np.ndarray, compressed: bool = False) -> dict:
+    """An array as the wire carries it; ``compressed`` for the fields that travel as zlib streams."""
+    data = zlib.compress(array.tobytes()) if compressed else array.tobytes()
+    return {"dtype": array.dtype.str, "shape": list(array.shape), "data": data}
 
 
 def setting(*path, value, tick=False):
@@ -302,7 +305,14 @@ CASES = [
     pytest.param(Reason.PROBABILITY, "agents.scores",
                  setting("agents", "scores", value=wire_array(np.array([0.5, 1.5, 0.0], f32))), id="score-over-1"),
     pytest.param(Reason.PROBABILITY, "occupancy.p0",
-                 setting("occupancy", "p0", value=wire_array(np.full(OCCUPANCY_SHAPE, -0.1, f32))), id="p0-negative"),
+                 setting("occupancy", "p0", value=wire_array(np.full(OCCUPANCY_SHAPE, -0.1, f32), compressed=True)),
+                 id="p0-negative"),
+    pytest.param(Reason.MALFORMED, "occupancy.p0",
+                 setting("occupancy", "p0", value=wire_array(np.zeros(OCCUPANCY_SHAPE, f32))), id="p0-not-zlib"),
+    # a zlib bomb: 16 MB of zeros in 16 kB, declared as a 200 x 200 map; inflation stops at its size
+    pytest.param(Reason.SHAPE, "occupancy.p0",
+                 setting("occupancy", "p0", value={"dtype": "<f4", "shape": list(OCCUPANCY_SHAPE),
+                                                   "data": zlib.compress(bytes(2 ** 24), 9)}), id="p0-zlib-bomb"),
 ]
 
 

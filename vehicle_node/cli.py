@@ -31,6 +31,7 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
     parser.add_argument("--pose-noise-m", type=float, default=0.0, help="Gaussian error on the infrastructure's x, y")
     parser.add_argument("--pose-noise-deg", type=float, default=0.0, help="Gaussian error on the infrastructure's yaw")
     parser.add_argument("--dump", type=Path, help="one JSON line per vehicle frame: detections, ground truth, plan")
+    parser.add_argument("--video", type=Path, help="a bird's-eye-view video of the run (mp4, or avi where mp4 fails)")
     parser.add_argument("--seed", type=int, default=0, help="seed of perception noise, link model and corruption")
     parser.add_argument("--vehicle-id", default="ego")
     parser.add_argument("--wait-infra", type=float, default=15.0, metavar="S",
@@ -44,7 +45,7 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
     except ValueError as e:
         parser.error(str(e))
     return VehicleConfig(args.scene, args.report, args.fusion, link, corruption, not args.no_flow, args.dump,
-                         args.clock, args.rate, args.seed, args.vehicle_id, args.wait_infra, args.verbose, args)
+                         args.video, args.clock, args.rate, args.seed, args.vehicle_id, args.wait_infra, args.verbose, args)
 
 
 def main(argv: list[str] | None = None) -> int:

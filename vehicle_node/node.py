@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from evaluation.render import BevVideo, FrameView
 from evaluation.run_metrics import RunMetrics
 from models.fusion import FUSION_MODES, NONE
 from models.perception import SensorFrame
@@ -51,6 +52,7 @@ class VehicleConfig:
     corruption: Corruption = field(default_factory=Corruption)
     flow: bool = True
     dump: Path | None = None
+    video: Path | None = None
     clock: str | None = None       # None: the infrastructure's
     rate: float | None = None
     seed: int = 0
@@ -218,6 +220,7 @@ class VehicleNode:
         to_scene_us = lambda wall_us: t0 + int((wall_us - epoch) * rate)  # noqa: E731
         metrics = RunMetrics(dataset, resolved.sequence)
         dump = open(config.dump, "w") if config.dump else None
+        video = BevVideo(config.video) if config.video else None
         latencies, frame_ms, stage_ms = [], [], {s: [] for s in STAGES}
         with_infra, outage_from = 0, None
         bar = None if config.verbose else tqdm(total=len(frames), unit="frame", desc="vehicle", file=sys.stderr)
@@ -252,6 +255,14 @@ class VehicleNode:
             record = metrics.add(k, t_v, result)
             if dump is not None and record is not None:
                 dump.write(json.dumps(record) + "\n")
+            if video is not None:
+                truth = metrics.truth.at(k)
+                elapsed = (t_v - frames[0].pointcloud_timestamp) / 1e6
+                video.add(FrameView(t_v - frames[0].pointcloud_timestamp, config.fusion, result.own, result.detections, result.from_infra,
+                                    truth.boxes if truth else np.zeros((0, 7)), result.occupancy, result.lanes,
+                                    result.plan, truth.expert if truth else None,
+                                    self.wire.bytes_received / elapsed if elapsed > 0 else 0.0,
+                                    latencies[-1] if held is not None else None))
             if bar:
                 bar.update()
             elif config.verbose:
@@ -259,8 +270,9 @@ class VehicleNode:
                      f"{'seq %d, %.0f ms old' % (held.frame.seq, latencies[-1]) if held else 'none'}")
         if bar:
             bar.close()
-        if dump is not None:
-            dump.close()
+        for sink in (dump, video):
+            if sink is not None:
+                sink.close()
         self._absorb(to_scene_us)
         unpaired = sum(dataset.pair_or_none(f.frame_id) is None for f in frames)
         return self._report(scene, resolved, frames, unpaired, with_infra, latencies, frame_ms, stage_ms,

@@ -1,0 +1,189 @@
+"""``v2x-bench``: the robustness and baseline sweeps, each point both nodes as OS processes over
+Zenoh on loopback (lockstep), over scenes and seeds; writes results.json, results.md and PNG plots.
+
+    v2x-bench --suite fusion|bandwidth|latency|corruption|pose-noise [--quick]
+              [--scenes NAME ...] [--seeds N ...] --out DIR
+
+Suites (budgets in megabits per second, 1 Mb/s = 125 000 B/s):
+    fusion      none / late / early / univ2x
+    bandwidth   univ2x at budgets 0, 0.3, 0.5, 0.7, 1.0 Mb/s
+    latency     univ2x at 0, 100, 200, 300, 500 ms, with and without flow compensation
+    corruption  univ2x with 0, 10, 30, 50, 70, 100 % of the infrastructure's queries dropped, and none
+    pose-noise  univ2x with Gaussian error of 0, 0.2, 0.4, 0.6 m and degrees on the infrastructure pose
+``--quick`` runs one scene and one seed. A scene seed also seeds both nodes' noise.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from scenarios.resolve import resolve_scene  # noqa: E402
+from scenarios.synthetic.scenes import BUILTIN_SCENES, DEFAULT_SCENE  # noqa: E402
+
+from .pair import run_pair  # noqa: E402
+
+MEGABIT_BYTES = 125_000
+# the figures a table shows: name -> path in the vehicle report
+FIGURES = {
+    "car AP": ("metrics", "detection", "car_ap"),
+    "car recall": ("metrics", "detection", "car_recall"),
+    "AMOTA": ("metrics", "tracking", "amota"),
+    "IoU lane": ("metrics", "mapping", "iou_lane"),
+    "IoU crosswalk": ("metrics", "mapping", "iou_crosswalk"),
+    "occ IoU near": ("metrics", "occupancy", "iou_near"),
+    "occ IoU far": ("metrics", "occupancy", "iou_far"),
+    "L2 avg m": ("metrics", "planning", "l2_m", "avg"),
+    "collision avg %": ("metrics", "planning", "collision_rate", "avg"),
+    "off-road avg %": ("metrics", "planning", "offroad_rate", "avg"),
+    "BPS": ("wire", "bps"),
+    "latency p50 ms": ("latency_ms", "p50"),
+}
+
+
+@dataclass(frozen=True)
+class Point:
+    label: str
+    x: float | None          # where it sits on the suite's plot axis (None: categorical)
+    series: str              # one line per series on the plot
+    infra_args: tuple[str, ...] = ()
+    vehicle_args: tuple[str, ...] = ()
+
+
+def _suite(name: str) -> tuple[str, list[Point]]:
+    """The x-axis label and the points of a suite."""
+    if name == "fusion":
+        return "fusion", [Point("none", None, "fusion", ("--budget-bps", "0"), ("--fusion", "none")),
+                          *(Point(m, None, "fusion", ("--fusion", m), ("--fusion", m)) for m in ("late", "early", "univ2x"))]
+    if name == "bandwidth":
+        return "BPS", [Point(f"{mb:g} Mb/s", None, "univ2x", ("--budget-bps", f"{mb * MEGABIT_BYTES:g}"))
+                       for mb in (0.0, 0.3, 0.5, 0.7, 1.0)]
+    if name == "latency":
+        return "latency ms", [Point(f"{ms} ms{'' if flow else ' no flow'}", ms, "flow" if flow else "no flow", (),
+                                    ("--latency-ms", str(ms), *(() if flow else ("--no-flow",))))
+                              for flow in (True, False) for ms in (0, 100, 200, 300, 500)]
+    if name == "corruption":
+        return "queries dropped %", [*(Point(f"{p:.0%} dropped", 100 * p, "univ2x", (), ("--query-drop", f"{p:g}"))
+                                       for p in (0.0, 0.1, 0.3, 0.5, 0.7, 1.0)),
+                                     Point("none", 100.0, "none", ("--budget-bps", "0"), ("--fusion", "none"))]
+    if name == "pose-noise":
+        return "pose noise (m and deg)", [Point(f"{s:g} m / {s:g} deg", s, "univ2x", (),
+                                                ("--pose-noise-m", f"{s:g}", "--pose-noise-deg", f"{s:g}"))
+                                          for s in (0.0, 0.2, 0.4, 0.6)]
+    raise ValueError(f"unknown suite {name!r}")
+
+
+SUITES = ("fusion", "bandwidth", "latency", "corruption", "pose-noise")
+
+
+def _figure(report: dict, path: tuple[str, ...]):
+    value = report
+    for key in path:
+        value = value.get(key) if isinstance(value, dict) else None
+    return value
+
+
+def _mean_spread(values: list) -> tuple[float | None, float | None]:
+    values = [v for v in values if v is not None]
+    if not values:
+        return None, None
+    return statistics.fmean(values), (statistics.pstdev(values) if len(values) > 1 else 0.0)
+
+
+def run_suite(name: str, scenes: list[str], seeds: list[int], out: Path) -> dict:
+    axis, points = _suite(name)
+    out.mkdir(parents=True, exist_ok=True)
+    runs = [(p, scene, seed) for p in points for scene in scenes for seed in seeds]
+    reports: dict[str, list[dict]] = {p.label: [] for p in points}
+    with tempfile.TemporaryDirectory() as scratch:
+        for scene in scenes:
+            for seed in seeds:
+                resolve_scene(f"{scene}:{seed}")  # generate each scene once, before both nodes ask for it
+        for point, scene, seed in tqdm(runs, desc=name, unit="run"):
+            seeded = ("--seed", str(seed))
+            run = run_pair(f"{scene}:{seed}", Path(scratch), [*point.infra_args, *seeded],
+                           [*point.vehicle_args, *seeded], tag=f"{scene}-{seed}")
+            reports[point.label].append(run.vehicle)
+    rows = []
+    for p in points:
+        figures = {f: _mean_spread([_figure(r, path) for r in reports[p.label]]) for f, path in FIGURES.items()}
+        rows.append({"label": p.label, "x": p.x, "series": p.series, "runs": len(reports[p.label]),
+                     "mean": {f: m for f, (m, _) in figures.items()}, "spread": {f: s for f, (_, s) in figures.items()},
+                     "metrics": [r["metrics"] for r in reports[p.label]]})
+    results = {"suite": name, "axis": axis, "scenes": scenes, "seeds": seeds, "points": rows}
+    (out / "results.json").write_text(json.dumps(results, indent=2))
+    (out / "results.md").write_text(_markdown(results))
+    _plot(results, out)
+    return results
+
+
+def _cell(mean, spread) -> str:
+    if mean is None:
+        return "n/a"
+    text = f"{mean:.3g}" if abs(mean) < 1e4 else f"{mean:.2e}"
+    return text if not spread else f"{text} ± {spread:.2g}"
+
+
+def _markdown(results: dict) -> str:
+    head = f"{results['suite']}: scenes {', '.join(results['scenes'])}; seeds {results['seeds']}; mean ± spread\n\n"
+    lines = ["| point | " + " | ".join(FIGURES) + " |", "|---" * (len(FIGURES) + 1) + "|"]
+    for row in results["points"]:
+        lines.append(f"| {row['label']} | " + " | ".join(_cell(row["mean"][f], row["spread"][f]) for f in FIGURES) + " |")
+    return head + "\n".join(lines) + "\n"
+
+
+def _plot(results: dict, out: Path) -> None:
+    """One PNG per headline figure: against the suite's axis (BPS for bandwidth), one line per series."""
+    for figure in ("car AP", "occ IoU far", "collision avg %", "BPS"):
+        fig, ax = plt.subplots(figsize=(5, 3.5), dpi=110)
+        if results["suite"] == "fusion":
+            rows = results["points"]
+            ax.bar([r["label"] for r in rows], [r["mean"][figure] or 0.0 for r in rows],
+                   yerr=[r["spread"][figure] or 0.0 for r in rows], color="tab:blue")
+            if figure == "BPS":
+                ax.set_yscale("log")
+        else:
+            for series in dict.fromkeys(r["series"] for r in results["points"]):
+                rows = [r for r in results["points"] if r["series"] == series and r["mean"][figure] is not None]
+                x_key = "BPS" if results["suite"] == "bandwidth" else None
+                xs = [r["mean"][x_key] if x_key else r["x"] for r in rows]
+                ax.errorbar(xs, [r["mean"][figure] for r in rows], yerr=[r["spread"][figure] or 0.0 for r in rows],
+                            marker="o", capsize=3, label=series)
+            ax.set_xlabel("BPS (measured)" if results["suite"] == "bandwidth" else results["axis"])
+            ax.legend()
+        ax.set_ylabel(figure)
+        ax.set_title(f"{results['suite']}: {figure}")
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(out / f"{figure.replace(' ', '_').replace('%', 'pct')}.png")
+        plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="v2x-bench", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--suite", choices=SUITES, required=True)
+    parser.add_argument("--quick", action="store_true", help=f"one scene ({DEFAULT_SCENE}) and one seed")
+    parser.add_argument("--scenes", nargs="+", choices=sorted(BUILTIN_SCENES))
+    parser.add_argument("--seeds", nargs="+", type=int)
+    parser.add_argument("--out", type=Path, required=True)
+    args = parser.parse_args(argv)
+    scenes = args.scenes or ([DEFAULT_SCENE] if args.quick else sorted(BUILTIN_SCENES))
+    seeds = args.seeds or ([100] if args.quick else [100, 101, 102])
+    results = run_suite(args.suite, scenes, seeds, args.out)
+    print((args.out / "results.md").read_text())
+    print(f"results, table and plots in {args.out} ({len(results['points'])} points)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
