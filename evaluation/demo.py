@@ -31,7 +31,9 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for fusion, budget in cases:
         tag = fusion if budget is None else f"{fusion}-budget{budget:.0f}"
-        infra_args = [] if budget is None else ["--budget-bps", f"{budget:g}"]
+        # ego-only: the infrastructure sends nothing, so that the BPS column says what fusion costs
+        budget_bps = 0.0 if fusion == "none" else budget
+        infra_args = [] if budget_bps is None else ["--budget-bps", f"{budget_bps:g}"]
         run = run_pair(args.scene, args.out, infra_args=infra_args, vehicle_args=["--fusion", fusion], tag=tag)
         v = run.vehicle
         rows.append((fusion, "none" if budget is None else f"{budget:.0e}", v["wire"]["bps"],

@@ -142,6 +142,11 @@ class Channel:
         for name, spec in self.ARRAYS.items():
             spec.check(f"{self.NAME}.{name}", getattr(self, name), sizes)
 
+    def _check_scored_objects(self) -> None:
+        """Agent queries and boxes: scores are probabilities, classes index CLASSES."""
+        _check_range(f"{self.NAME}.scores", self.scores, 0.0, 1.0, Reason.PROBABILITY)
+        _check_range(f"{self.NAME}.classes", self.classes, 0, len(CLASSES) - 1, Reason.LIMIT)
+
 
 @dataclass(frozen=True, eq=False)
 class AgentChannel(Channel):
@@ -164,8 +169,7 @@ class AgentChannel(Channel):
 
     def __post_init__(self) -> None:
         self._check_arrays()
-        _check_range("agents.scores", self.scores, 0.0, 1.0, Reason.PROBABILITY)
-        _check_range("agents.classes", self.classes, 0, len(CLASSES) - 1, Reason.LIMIT)
+        self._check_scored_objects()
 
 
 @dataclass(frozen=True, eq=False)
@@ -268,8 +272,7 @@ class BoxChannel(Channel):
 
     def __post_init__(self) -> None:
         self._check_arrays()
-        _check_range("boxes.scores", self.scores, 0.0, 1.0, Reason.PROBABILITY)
-        _check_range("boxes.classes", self.classes, 0, len(CLASSES) - 1, Reason.LIMIT)
+        self._check_scored_objects()
 
 
 @dataclass(frozen=True, eq=False)

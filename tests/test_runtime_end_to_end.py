@@ -45,6 +45,8 @@ def test_bytes_received_are_what_was_sent_minus_what_the_link_dropped(runs):
     assert wire["messages_received"] == infra["messages_sent"] - link["messages_dropped"]
     assert sum(wire["bytes_by_channel"].values()) == wire["bytes_received"]
     assert wire["bps"] == pytest.approx(wire["bytes_received"] / wire["scene_seconds"])
+    sizes = [m["bytes"] for m in infra["sent"]]
+    assert min(sizes) <= wire["bytes_per_message"]["p50"] <= wire["bytes_per_message"]["max"] <= max(sizes)
     lat = vehicle["latency_ms"]
     assert 70.0 <= lat["p50"] <= lat["p95"] <= lat["max"]  # at least the link's latency minus its jitter
 

@@ -83,6 +83,7 @@ class WireLedger:
     watermark_us: int = -1
     final: set = field(default_factory=set)
     held_overflowed: int = 0
+    message_bytes: list = field(default_factory=list)   # size of every received frame
 
     def lost(self) -> int:
         """Frames the infrastructure says it published that never arrived: sequence gaps."""
@@ -158,6 +159,7 @@ class VehicleNode:
                 continue
             self.wire.received += 1
             self.wire.bytes_received += len(item.payload)
+            self.wire.message_bytes.append(len(item.payload))
             for name, size in sizes.items():
                 self.wire.bytes_by_channel[name] += size
             base = message.t_i if self._lockstep else to_scene_us(item.wall_us)
@@ -308,6 +310,7 @@ class VehicleNode:
                 "bps": w.bytes_received / seconds if seconds else 0.0,
                 "bps_by_channel": {c: w.bytes_by_channel[c] / seconds if seconds else 0.0 for c in CHANNELS},
                 "bytes_by_channel": dict(w.bytes_by_channel),
+                "bytes_per_message": {"p50": pct(w.message_bytes, 50), "max": max(w.message_bytes, default=None)},
                 "inbox_overflowed": self.inbox.overflowed, "held_overflowed": w.held_overflowed,
             },
             "link": {"latency_ms": config.link.latency_ms, "jitter_ms": config.link.jitter_ms, "drop": config.link.drop,
