@@ -44,16 +44,28 @@ def run_pair(scene: str, out_dir: Path, infra_args: list[str] = (), vehicle_args
                     "--report", str(vehicle_report), "--verbose", *common, *vehicle_args]}
     order = ("vehicle", "infra") if vehicle_first else ("infra", "vehicle")
     procs = {}
+    log_paths = {name: out_dir / f"{tag}.{name}.log" for name in commands}  # files: a full pipe would block a node
     try:
         for name in order:
-            procs[name] = subprocess.Popen(commands[name], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            with open(log_paths[name], "w") as log:
+                procs[name] = subprocess.Popen(commands[name], stdout=log, stderr=subprocess.STDOUT, text=True)
             time.sleep(0.5)
-        logs = {name: procs[name].communicate(timeout=timeout_s)[0] for name in ("vehicle", "infra")}
+        deadline = time.monotonic() + timeout_s
+        # a node that fails ends the pair at once rather than leaving its peer waiting for it
+        while time.monotonic() < deadline and all(p.poll() is None for p in procs.values()):
+            time.sleep(0.1)
+        if any(p.poll() not in (None, 0) for p in procs.values()):
+            for p in procs.values():
+                if p.poll() is None:
+                    p.kill()
+        for p in procs.values():
+            p.wait(timeout=max(deadline - time.monotonic(), 30.0))
+        logs = {name: path.read_text() for name, path in log_paths.items()}
     finally:
         for p in procs.values():
             if p.poll() is None:
                 p.kill()
-                p.communicate()
+                p.wait()
     codes = {name: p.returncode for name, p in procs.items()}
     if any(codes.values()):
         raise RuntimeError(f"{tag}: exit codes {codes}\n--- vehicle ---\n{logs['vehicle'][-3000:]}\n"

@@ -3,9 +3,11 @@ publishes hybrid frames (agent and lane queries, occupancy and its flow) over Ze
 from __future__ import annotations
 
 import argparse
+import signal
 from pathlib import Path
 
 from models.bev_features import USED_CHANNELS
+from protocol.auth import Signer
 from protocol.messages import FUSION_KINDS, MAX_FEATURE_CHANNELS
 from protocol.transport import INFRA, add_zenoh_arguments
 from scenarios.errors import DatasetError
@@ -29,6 +31,7 @@ def parse(argv: list[str] | None = None) -> InfraConfig:
                         help="what to send: univ2x hybrid frames, late decoded boxes, early dense feature maps")
     parser.add_argument("--feature-channels", type=int, default=64, metavar="C",
                         help=f"channels of the early-fusion map ({USED_CHANNELS} to {MAX_FEATURE_CHANNELS})")
+    parser.add_argument("--key", type=Path, help="Ed25519 private key (python -m protocol keygen): sign every frame")
     parser.add_argument("--report", type=Path, help="write what was sent as JSON")
     parser.add_argument("--verbose", action="store_true", help="one line per published frame")
     add_zenoh_arguments(parser, INFRA)
@@ -39,11 +42,20 @@ def parse(argv: list[str] | None = None) -> InfraConfig:
         parser.error(f"--feature-channels must be in [{USED_CHANNELS}, {MAX_FEATURE_CHANNELS}]")
     if not args.rsu_id or any(c in args.rsu_id for c in "/*$?#"):
         parser.error("--rsu-id must be one key chunk (no / * $ ? #)")
+    try:
+        signer = Signer(args.key) if args.key else None
+    except ValueError as e:
+        parser.error(str(e))
     return InfraConfig(args.scene, args.rsu_id, args.hz, args.rate, args.budget_bps, args.clock, args.seed,
-                       args.fusion, args.feature_channels, args.report, args.verbose, args)
+                       args.fusion, args.feature_channels, signer, args.report, args.verbose, args)
+
+
+def _stop(signum, frame) -> None:
+    raise KeyboardInterrupt  # SIGTERM ends the run the way Ctrl-C does: cleanly, report written
 
 
 def main(argv: list[str] | None = None) -> int:
+    signal.signal(signal.SIGTERM, _stop)
     config = parse(argv)
     try:
         run(config)

@@ -20,7 +20,8 @@ from tqdm import tqdm
 from protocol.budget import select
 from protocol.codec import encode
 from protocol.messages import CHANNELS, Tick
-from protocol.spec import ReplaySpec
+from protocol.auth import Signer
+from protocol.spec import LOCKSTEP_LEAD_US, ReplaySpec
 from protocol.transport import (INFRA, VEHICLE, LivelinessWatch, alive_key, hybrid_key, open_session, progress_key,
                                 spec_key, tick_key)
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE as VEHICLE_SIDE
@@ -29,7 +30,6 @@ from scenarios.resolve import resolve_scene
 from .producer import HybridProducer
 
 START_LEAD_S = 0.5     # between starting the clock and the first capture, for the vehicle to catch the spec
-LOCKSTEP_LEAD_US = 2_000_000  # lockstep: how far in scene time the replay may run ahead of the slowest vehicle
 LINGER_S = 10.0        # after the last frame, how long to wait for vehicles to leave
 
 
@@ -44,6 +44,7 @@ class InfraConfig:
     seed: int = 0
     fusion: str = "univ2x"         # what it sends: univ2x hybrid frames, late boxes, early feature maps
     feature_channels: int = 64
+    signer: Signer | None = None   # signs every frame and tick
     report: Path | None = None
     verbose: bool = False
     zenoh: object = None   # the argparse namespace of the zenoh flags
@@ -106,6 +107,12 @@ def run(config: InfraConfig) -> dict:
     spec = ReplaySpec(config.scene, resolved.sequence, config.rsu_id, config.clock, config.rate, config.hz, t0, None,
                       dataset.calibration(frames[0]).T_sensor_world.tolist())
     ledger = SentLedger()
+    signer = config.signer
+    if signer is None:
+        _say("WARNING: no --key: frames go out UNSIGNED and vehicles cannot tell them from forgeries")
+
+    def put(publisher, payload: bytes) -> None:
+        publisher.put(payload, attachment=signer.attachment(payload) if signer else None)
 
     with open_session(config.zenoh) as session:
         state = {"spec": spec}
@@ -147,7 +154,7 @@ def run(config: InfraConfig) -> dict:
             selection = select(producer.frame(seq, frame, dets, T_inf_world), budget_bytes)
             published = selection.encoded is not None
             if published:
-                hybrid_pub.put(selection.encoded.payload)
+                put(hybrid_pub, selection.encoded.payload)
                 ledger.messages += 1
                 ledger.bytes_total += selection.encoded.total
                 for name, size in selection.encoded.channel_bytes.items():
@@ -161,7 +168,7 @@ def run(config: InfraConfig) -> dict:
             ledger.budget_cut["boxes"] += selection.boxes_cut
             ledger.budget_cut["features"] += int(selection.features_cut)
             ledger.budget_cut["frames"] += int(not published)
-            tick_pub.put(encode(Tick(config.rsu_id, seq, frame.pointcloud_timestamp, published, False)).payload)
+            put(tick_pub, encode(Tick(config.rsu_id, seq, frame.pointcloud_timestamp, published, False)).payload)
             ledger.ticks += 1
             if config.verbose:
                 size = selection.encoded.total if published else 0
@@ -171,7 +178,7 @@ def run(config: InfraConfig) -> dict:
             seq += 1
         if bar:
             bar.close()
-        tick_pub.put(encode(Tick(config.rsu_id, seq, frames[-1].pointcloud_timestamp, False, True)).payload)
+        put(tick_pub, encode(Tick(config.rsu_id, seq, frames[-1].pointcloud_timestamp, False, True)).payload)
         deadline = time.monotonic() + LINGER_S
         while vehicles.any() and time.monotonic() < deadline:
             time.sleep(0.05)
@@ -188,7 +195,7 @@ def _report(config: InfraConfig, resolved, ledger: SentLedger, t0: int, frames) 
     seconds = (frames[-1].pointcloud_timestamp - frames[0].pointcloud_timestamp) / 1e6
     return {
         "scene": config.scene, "sequence": resolved.sequence, "rsu_id": config.rsu_id, "clock": config.clock,
-        "fusion": config.fusion,
+        "fusion": config.fusion, "signed": config.signer is not None,
         "hz": config.hz, "budget_bps": config.budget_bps,
         "captures": ledger.captures, "messages_sent": ledger.messages, "ticks_sent": ledger.ticks,
         "bytes_sent": ledger.bytes_total, "bytes_by_channel": ledger.bytes_by_channel,

@@ -10,6 +10,7 @@ import numpy as np
 from .messages import Reason, WireError
 
 CLOCKS = ("realtime", "lockstep")
+LOCKSTEP_LEAD_US = 2_000_000  # lockstep: how far in scene time the infrastructure may run ahead of the slowest vehicle
 
 
 @dataclass(frozen=True)

@@ -100,8 +100,8 @@ def test_the_vehicle_goes_on_when_the_infrastructure_vanishes(tmp_path):
                 p.kill()
     assert vehicle.returncode == 0
     result = json.loads(report.read_text())
-    gone = result["link"]["infra_gone_at_s"]
-    assert gone is not None and 0.0 < gone < 18.0
+    [(gone, back)] = result["link"]["outages"]
+    assert 0.0 < gone < 18.0 and back is None  # it never came back
     assert result["frames"]["with_infra"] > 0 and result["frames"]["without_infra"] > 0
     assert result["frames"]["vehicle"] == result["frames"]["with_infra"] + result["frames"]["without_infra"]
 
@@ -134,3 +134,25 @@ def test_a_vehicle_fusing_otherwise_says_so_and_counts_it(tmp_path):
     assert wire["messages_rejected"] == {"fusion_mismatch": run.infra["messages_sent"]}
     assert run.vehicle["frames"]["with_infra"] == 0
     assert "sends late frames but this vehicle fuses univ2x" in run.vehicle_log
+
+
+def test_sigterm_still_writes_the_report_atomically(tmp_path):
+    resolve_scene(SCENE)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    infra = _node(["infra_node.cli", "--scene", SCENE, "--rate", "2"], "--listen", endpoint)
+    report = tmp_path / "vehicle.json"
+    vehicle = _node(["vehicle_node.cli", "--scene", SCENE, "--report", str(report)], "--connect", endpoint)
+    try:
+        time.sleep(6.0)  # a few seconds into the replay
+        vehicle.send_signal(signal.SIGTERM)
+        vehicle.communicate(timeout=30)
+    finally:
+        for p in (infra, vehicle):
+            if p.poll() is None:
+                p.kill()
+            p.communicate()
+    assert vehicle.returncode == 130
+    result = json.loads(report.read_text())
+    assert result["interrupted"] and 0 < result["frames"]["vehicle"] < result["frames"]["in_sequence"]
+    assert result["not_counted"]["frames_not_processed"] == result["frames"]["in_sequence"] - result["frames"]["vehicle"]
+    assert not list(tmp_path.glob("*.tmp"))

@@ -3,9 +3,11 @@ under an emulated link, plans, and reports bytes, latency and detection quality.
 from __future__ import annotations
 
 import argparse
+import signal
 from pathlib import Path
 
 from models.fusion import FUSION_MODES, UNIV2X
+from protocol.auth import Verifier
 from protocol.transport import VEHICLE, add_zenoh_arguments
 from scenarios.errors import DatasetError
 from scenarios.resolve import SceneError
@@ -32,6 +34,9 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
     parser.add_argument("--pose-noise-deg", type=float, default=0.0, help="Gaussian error on the infrastructure's yaw")
     parser.add_argument("--dump", type=Path, help="one JSON line per vehicle frame: detections, ground truth, plan")
     parser.add_argument("--video", type=Path, help="a bird's-eye-view video of the run (mp4, or avi where mp4 fails)")
+    parser.add_argument("--trust", type=Path, action="append", metavar="PUB",
+                        help="an infrastructure's public key (repeatable): accept only frames it signed")
+    parser.add_argument("--max-age-ms", type=float, default=1500.0, help="never use a frame older than this")
     parser.add_argument("--seed", type=int, default=0, help="seed of perception noise, link model and corruption")
     parser.add_argument("--vehicle-id", default="ego")
     parser.add_argument("--wait-infra", type=float, default=15.0, metavar="S",
@@ -42,22 +47,30 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
     try:
         link = LinkModel(args.latency_ms, args.jitter_ms, args.drop, args.seed)
         corruption = Corruption(args.query_drop, args.pose_noise_m, args.pose_noise_deg, args.seed)
+        verifier = Verifier(args.trust) if args.trust else None
     except ValueError as e:
         parser.error(str(e))
+    if args.max_age_ms <= 0:
+        parser.error("--max-age-ms must be > 0")
     return VehicleConfig(args.scene, args.report, args.fusion, link, corruption, not args.no_flow, args.dump,
-                         args.video, args.clock, args.rate, args.seed, args.vehicle_id, args.wait_infra, args.verbose, args)
+                         args.video, verifier, args.max_age_ms, args.clock, args.rate, args.seed, args.vehicle_id, args.wait_infra, args.verbose, args)
+
+
+def _stop(signum, frame) -> None:
+    raise KeyboardInterrupt  # SIGTERM ends the run the way Ctrl-C does: cleanly, report written
 
 
 def main(argv: list[str] | None = None) -> int:
+    signal.signal(signal.SIGTERM, _stop)
     config = parse(argv)
     try:
-        VehicleNode(config).run()
+        report = VehicleNode(config).run()
     except KeyboardInterrupt:
         return 130
     except (SceneError, DatasetError) as e:
         print(f"vehicle-node: {e}")
         return 2
-    return 0
+    return 130 if report["interrupted"] else 0
 
 
 if __name__ == "__main__":

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 class Arrival:
     key: str
     payload: bytes
+    attachment: bytes | None      # the sender's signature, where it signs
     wall_us: int
 
 
@@ -27,7 +28,8 @@ class Inbox:
         self.overflowed = 0
 
     def on_sample(self, sample) -> None:
-        arrival = Arrival(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns() // 1000)
+        attachment = sample.attachment.to_bytes() if sample.attachment is not None else None
+        arrival = Arrival(str(sample.key_expr), sample.payload.to_bytes(), attachment, time.time_ns() // 1000)
         with self._cond:
             if len(self._items) >= self._capacity:
                 self._items.popleft()

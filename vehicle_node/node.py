@@ -25,7 +25,8 @@ from models.fusion import FUSION_MODES, NONE
 from models.perception import SensorFrame
 from protocol.codec import decode
 from protocol.messages import CHANNELS, HybridFrame, Tick, WireError
-from protocol.spec import ReplaySpec
+from protocol.auth import AuthError, Verifier
+from protocol.spec import LOCKSTEP_LEAD_US, ReplaySpec
 from protocol.transport import (INFRA, VEHICLE, LivelinessWatch, alive_key, hybrid_key, open_session, progress_key,
                                 rsu_of, spec_key, tick_key)
 from scenarios.calib import PoseChain
@@ -38,6 +39,7 @@ from .inbox import Inbox
 from .link import Corruption, LinkModel
 from .pipeline import STAGES, VehiclePipeline
 
+MAX_FUTURE_US = 500_000  # beyond clock offsets and jitter: a capture time this far ahead of the vehicle is refused
 HELD_MAX = 64           # hybrid frames held (pending or usable); beyond it the oldest go, counted
 STALL_S = 10.0          # lockstep: longest wait for the infrastructure's clock before going on alone
 FRAME_GRACE_S = 2.0     # lockstep: how long an announced frame may lag its tick before it counts as lost
@@ -53,6 +55,8 @@ class VehicleConfig:
     flow: bool = True
     dump: Path | None = None
     video: Path | None = None
+    verifier: Verifier | None = None   # accept only frames signed by a trusted key
+    max_age_ms: float = 1500.0         # older frames are never used
     clock: str | None = None       # None: the infrastructure's
     rate: float | None = None
     seed: int = 0
@@ -84,6 +88,12 @@ class WireLedger:
     final: set = field(default_factory=set)
     held_overflowed: int = 0
     message_bytes: list = field(default_factory=list)   # size of every received frame
+
+    def reject(self, reason: str, key: str) -> None:
+        """Count a refused message; the first of each reason is said, so an operator sees it at once."""
+        if not self.rejected[reason]:
+            _say(f"refusing a message on {key}: {reason} (further ones are only counted)")
+        self.rejected[reason] += 1
 
     def lost(self) -> int:
         """Frames the infrastructure says it published that never arrived: sequence gaps."""
@@ -119,21 +129,35 @@ class VehicleNode:
         self.inbox = Inbox()
         self.wire = WireLedger()
         self.held: list[_Held] = []
+        self.clock_lost = False    # lockstep: the infrastructure's clock stalled; stop waiting until a tick comes
 
     # --- the wire ------------------------------------------------------------------
-    def _absorb(self, to_scene_us) -> None:
-        """Decode what arrived, apply the link model, keep the newest frames per sender."""
+    def _absorb(self, now_us: int, to_scene_us) -> None:
+        """Check and decode what arrived, apply the link model, hold what may be used.
+
+        ``now_us`` is the scene time the vehicle is at: in lockstep the infrastructure may be up to
+        ``LOCKSTEP_LEAD_US`` ahead of it, in realtime only clock offsets apart."""
         for item in self.inbox.drain():
             sender_in_key = rsu_of(item.key)
             try:
+                if self.config.verifier is not None:  # before parsing anything a stranger sent
+                    self.config.verifier.verify(item.payload, item.attachment)
                 message, sizes = decode(item.payload)
             except WireError as e:
-                self.wire.rejected[e.reason.value] += 1
+                self.wire.reject(e.reason.value, item.key)
+                continue
+            except AuthError as e:
+                self.wire.reject(e.reason, item.key)
+                continue
+            horizon = now_us + MAX_FUTURE_US + (LOCKSTEP_LEAD_US if self._lockstep else 0)
+            if message.t_i > horizon:
+                self.wire.reject("from_future", item.key)
                 continue
             if message.sender != sender_in_key:
-                self.wire.rejected["sender_mismatch"] += 1
+                self.wire.reject("sender_mismatch", item.key)
                 continue
             if isinstance(message, Tick):
+                self.clock_lost = False
                 self.wire.watermark_us = max(self.wire.watermark_us, message.t_i)
                 if message.published:
                     self.wire.published.setdefault(message.sender, set()).add(message.seq)
@@ -143,14 +167,17 @@ class VehicleNode:
             self.wire.arrived += 1
             seen = self.wire.seen.setdefault(message.sender, set())
             if message.seq in seen:
-                self.wire.rejected["duplicate_seq"] += 1
+                self.wire.reject("duplicate_seq", item.key)
                 continue
             seen.add(message.seq)
+            if message.t_i < now_us - self.config.max_age_ms * 1000:
+                self.wire.reject("stale", item.key)
+                continue
             if self.config.fusion != NONE and message.fusion != self.config.fusion:
                 if not self.wire.rejected["fusion_mismatch"]:
                     _say(f"{message.sender} sends {message.fusion} frames but this vehicle fuses "
-                         f"{self.config.fusion}: not using them (counted as fusion_mismatch)")
-                self.wire.rejected["fusion_mismatch"] += 1
+                         f"{self.config.fusion}: not using them")
+                self.wire.reject("fusion_mismatch", item.key)
                 continue
             delay = self.config.link.delay_us(message.sender, message.seq)
             if delay is None:
@@ -171,8 +198,9 @@ class VehicleNode:
                 self.wire.held_overflowed += 1
 
     def _newest_usable(self, t_v: int) -> _Held | None:
-        """The newest frame that has arrived by ``t_v``; older ones are superseded and let go."""
-        usable = [h for h in self.held if h.arrival_us <= t_v and h.frame.t_i <= t_v]
+        """The newest frame that has arrived by ``t_v`` and is not too old; older ones are let go."""
+        oldest = t_v - self.config.max_age_ms * 1000
+        usable = [h for h in self.held if h.arrival_us <= t_v and oldest <= h.frame.t_i <= t_v]
         newest = max(usable, key=lambda h: h.frame.t_i, default=None)
         if newest is not None:
             self.held = [h for h in self.held if h is newest or h.arrival_us > t_v]
@@ -181,6 +209,8 @@ class VehicleNode:
     # --- the run ---------------------------------------------------------------------
     def run(self) -> dict:
         config = self.config
+        if config.verifier is None:
+            _say("WARNING: no --trust: the link is UNAUTHENTICATED; any frame that decodes is used")
         with open_session(config.zenoh) as session:
             spec = None
             if config.scene is None:
@@ -212,97 +242,105 @@ class VehicleNode:
             raise SystemExit(f"vehicle-node: the infrastructure replays sequence {spec.sequence}, not {resolved.sequence}")
         dataset = resolved.open()
         frames = dataset.sequence_frames(VEHICLE_SIDE, resolved.sequence)
-        track = EgoTrack.of(dataset, resolved.sequence)
         hd_map = dataset.hd_map(resolved.sequence) if dataset.map_path_or_none(resolved.sequence) else None
-        pipeline = VehiclePipeline(config.fusion, hd_map, config.seed, flow=config.flow)
         self.clock = config.clock or (spec.clock if spec else "realtime")
         rate = config.rate or (spec.rate if spec else 1.0)
         t0 = spec.t0_us if spec else frames[0].pointcloud_timestamp
         epoch = spec.epoch_wall_us if spec else time.time_ns() // 1000
         to_scene_us = lambda wall_us: t0 + int((wall_us - epoch) * rate)  # noqa: E731
-        metrics = RunMetrics(dataset, resolved.sequence)
-        dump = open(config.dump, "w") if config.dump else None
-        video = BevVideo(config.video) if config.video else None
-        latencies, frame_ms, stage_ms = [], [], {s: [] for s in STAGES}
-        with_infra, outage_from = 0, None
+        run = _Run(dataset, frames, EgoTrack.of(dataset, resolved.sequence),
+                   VehiclePipeline(config.fusion, hd_map, config.seed, flow=config.flow),
+                   RunMetrics(dataset, resolved.sequence), t0,
+                   open(config.dump, "w") if config.dump else None, BevVideo(config.video) if config.video else None)
         bar = None if config.verbose else tqdm(total=len(frames), unit="frame", desc="vehicle", file=sys.stderr)
-        for k, frame in enumerate(frames):
-            t_v = frame.pointcloud_timestamp
-            if self._lockstep:
-                self.progress.put(json.dumps(t_v))
-                self._wait_for_clock(t_v, spec is not None, infra)
-            else:
-                due = epoch + (t_v - t0) / rate
-                time.sleep(max(0.0, (due - time.time_ns() / 1000) / 1e6))
-            started = time.perf_counter()
-            self._absorb(to_scene_us)
-            if spec is not None and infra.vanished() and outage_from is None and not self.wire.final:
-                outage_from = (t_v - t0) / 1e6
-                _say(f"infrastructure gone at scene time {outage_from:.2f} s; going on alone")
-            held = self._newest_usable(t_v) if config.fusion != NONE else None
-            T_inf_veh = None
-            pair = dataset.pair_or_none(frame.frame_id)
-            calib = dataset.calibration(frame)
-            if held is not None:
-                T_inf_veh = PoseChain(dataset.variant, calib.links["lidar_to_novatel"], calib.links["novatel_to_world"],
-                                      held.frame.T_inf_world, pair.system_error_offset if pair else (0.0, 0.0)).T_inf_veh
-            sensor = SensorFrame(dataset.labels(frame), calib.T_sensor_world, t_v)
-            result = pipeline.step(sensor, track.command(k), held.frame if held else None, T_inf_veh)
-            frame_ms.append((time.perf_counter() - started) * 1e3)
-            for s in STAGES:
-                stage_ms[s].append(result.stage_ms.get(s, 0.0))
-            if held is not None:
-                with_infra += 1
-                latencies.append((t_v - held.frame.t_i) / 1e3)
-            record = metrics.add(k, t_v, result)
-            if dump is not None and record is not None:
-                dump.write(json.dumps(record) + "\n")
-            if video is not None:
-                truth = metrics.truth.at(k)
-                elapsed = (t_v - frames[0].pointcloud_timestamp) / 1e6
-                video.add(FrameView(t_v - frames[0].pointcloud_timestamp, config.fusion, result.own, result.detections, result.from_infra,
+        try:
+            for k, frame in enumerate(frames):
+                t_v = frame.pointcloud_timestamp
+                if self._lockstep:
+                    self.progress.put(json.dumps(t_v))
+                    self._wait_for_clock(t_v, spec is not None, infra)
+                else:
+                    due = epoch + (t_v - t0) / rate
+                    time.sleep(max(0.0, (due - time.time_ns() / 1000) / 1e6))
+                self._absorb(t_v, to_scene_us)
+                if spec is not None:
+                    run.watch_link(t_v, gone=infra.vanished() and not self.wire.final)
+                self._frame(run, k, frame)
+                if bar:
+                    bar.update()
+        except KeyboardInterrupt:  # SIGINT or SIGTERM: the report still says what was done
+            run.interrupted = True
+            _say(f"stopped after {run.processed} of {len(frames)} frames; writing the report")
+        finally:
+            if bar:
+                bar.close()
+            for sink in (run.dump, run.video):
+                if sink is not None:
+                    sink.close()
+        return self._report(scene, resolved, run)
+
+    def _frame(self, run: "_Run", k: int, frame) -> None:
+        """Perceive, fuse, plan and score one vehicle frame."""
+        config, t_v = self.config, frame.pointcloud_timestamp
+        started = time.perf_counter()
+        held = self._newest_usable(t_v) if config.fusion != NONE else None
+        pair = run.dataset.pair_or_none(frame.frame_id)
+        calib = run.dataset.calibration(frame)
+        T_inf_veh = None
+        if held is not None:
+            T_inf_veh = PoseChain(run.dataset.variant, calib.links["lidar_to_novatel"], calib.links["novatel_to_world"],
+                                  held.frame.T_inf_world, pair.system_error_offset if pair else (0.0, 0.0)).T_inf_veh
+        sensor = SensorFrame(run.dataset.labels(frame), calib.T_sensor_world, t_v)
+        result = run.pipeline.step(sensor, run.track.command(k), held.frame if held else None, T_inf_veh)
+        run.frame_ms.append((time.perf_counter() - started) * 1e3)
+        for stage in STAGES:
+            run.stage_ms[stage].append(result.stage_ms.get(stage, 0.0))
+        latency = None if held is None else (t_v - held.frame.t_i) / 1e3
+        if latency is not None:
+            run.with_infra += 1
+            run.latencies.append(latency)
+        run.processed += 1
+        record = run.metrics.add(k, t_v, result)
+        if run.dump is not None and record is not None:
+            run.dump.write(json.dumps(record) + "\n")
+        if run.video is not None:
+            truth = run.metrics.truth.at(k)
+            elapsed = (t_v - run.frames[0].pointcloud_timestamp) / 1e6
+            run.video.add(FrameView(t_v - run.frames[0].pointcloud_timestamp, config.fusion, result.own,
+                                    result.detections, result.from_infra,
                                     truth.boxes if truth else np.zeros((0, 7)), result.occupancy, result.lanes,
                                     result.plan, truth.expert if truth else None,
-                                    self.wire.bytes_received / elapsed if elapsed > 0 else 0.0,
-                                    latencies[-1] if held is not None else None))
-            if bar:
-                bar.update()
-            elif config.verbose:
-                _say(f"t_v {t_v}: {len(result.detections)} objects, infra "
-                     f"{'seq %d, %.0f ms old' % (held.frame.seq, latencies[-1]) if held else 'none'}")
-        if bar:
-            bar.close()
-        for sink in (dump, video):
-            if sink is not None:
-                sink.close()
-        self._absorb(to_scene_us)
-        unpaired = sum(dataset.pair_or_none(f.frame_id) is None for f in frames)
-        return self._report(scene, resolved, frames, unpaired, with_infra, latencies, frame_ms, stage_ms,
-                            metrics.summary(), outage_from)
+                                    self.wire.bytes_received / elapsed if elapsed > 0 else 0.0, latency))
+        if config.verbose:
+            _say(f"t_v {t_v}: {len(result.detections)} objects, infra "
+                 f"{'seq %d, %.0f ms old' % (held.frame.seq, latency) if held else 'none'}")
 
     def _wait_for_clock(self, t_v: int, expect_infra: bool, infra: LivelinessWatch) -> None:
         """Lockstep: until the infrastructure has published everything captured up to ``t_v``."""
-        if not expect_infra:
+        if not expect_infra or self.clock_lost:
+            self._absorb(t_v, lambda wall_us: t_v)
             return
         stalled = time.monotonic() + STALL_S
         while time.monotonic() < stalled:
-            self._absorb(lambda wall_us: t_v)
+            self._absorb(t_v, lambda wall_us: t_v)
             # a tick can overtake the (much larger) frame it announces: wait for that frame too
             complete = self.wire.lost() == 0 or time.monotonic() > stalled - STALL_S + FRAME_GRACE_S
             if (self.wire.watermark_us >= t_v and complete) or self.wire.final or infra.vanished():
                 return
             self.inbox.wait(0.05)
-        _say(f"no infrastructure clock past t_v {t_v} for {STALL_S:g} s; going on without it")
+        self.clock_lost = True
+        _say(f"no infrastructure clock past t_v {t_v} for {STALL_S:g} s; going on without waiting for it")
 
-    def _report(self, scene, resolved, frames, unpaired, with_infra, latencies, frame_ms, stage_ms, metrics,
-                outage_from) -> dict:
-        config = self.config
-        seconds = (frames[-1].pointcloud_timestamp - frames[0].pointcloud_timestamp) / 1e6 if len(frames) > 1 else 0.0
+    def _report(self, scene, resolved, run: "_Run") -> dict:
+        config, w = self.config, self.wire
+        done = run.frames[:run.processed]
+        seconds = (done[-1].pointcloud_timestamp - done[0].pointcloud_timestamp) / 1e6 if len(done) > 1 else 0.0
         pct = lambda xs, q: float(np.percentile(xs, q)) if len(xs) else None  # noqa: E731
-        w = self.wire
         report = {
             "scene": scene, "sequence": resolved.sequence, "fusion": config.fusion, "clock": self.clock,
-            "frames": {"vehicle": len(frames), "with_infra": with_infra, "without_infra": len(frames) - with_infra},
+            "interrupted": run.interrupted,
+            "frames": {"vehicle": run.processed, "in_sequence": len(run.frames), "with_infra": run.with_infra,
+                       "without_infra": run.processed - run.with_infra},
             "wire": {
                 "messages_arrived": w.arrived, "messages_received": w.received, "messages_lost": w.lost(),
                 "messages_rejected": dict(w.rejected), "bytes_received": w.bytes_received,
@@ -313,20 +351,55 @@ class VehicleNode:
                 "bytes_per_message": {"p50": pct(w.message_bytes, 50), "max": max(w.message_bytes, default=None)},
                 "inbox_overflowed": self.inbox.overflowed, "held_overflowed": w.held_overflowed,
             },
-            "link": {"latency_ms": config.link.latency_ms, "jitter_ms": config.link.jitter_ms, "drop": config.link.drop,
-                     "seed": config.link.seed, "messages_dropped": w.link_dropped, "bytes_dropped": w.link_dropped_bytes,
-                     "infra_gone_at_s": outage_from},
-            "latency_ms": {"p50": pct(latencies, 50), "p95": pct(latencies, 95), "max": max(latencies, default=None)},
-            "compute_ms": {"vehicle_frame": {"p50": pct(frame_ms, 50), "p95": pct(frame_ms, 95)},
-                           **{s: {"p50": pct(v, 50), "p95": pct(v, 95)} for s, v in stage_ms.items()}},
-            "metrics": metrics,
-            "not_counted": {"frames_without_infra": len(frames) - with_infra,
+            "link": {"authenticated": config.verifier is not None, "latency_ms": config.link.latency_ms,
+                     "jitter_ms": config.link.jitter_ms, "drop": config.link.drop, "seed": config.link.seed,
+                     "messages_dropped": w.link_dropped, "bytes_dropped": w.link_dropped_bytes,
+                     "outages": run.outages},
+            "latency_ms": {"p50": pct(run.latencies, 50), "p95": pct(run.latencies, 95),
+                           "max": max(run.latencies, default=None)},
+            "compute_ms": {"vehicle_frame": {"p50": pct(run.frame_ms, 50), "p95": pct(run.frame_ms, 95)},
+                           **{s: {"p50": pct(v, 50), "p95": pct(v, 95)} for s, v in run.stage_ms.items()}},
+            "metrics": run.metrics.summary(),
+            "not_counted": {"frames_without_infra": run.processed - run.with_infra,
+                            "frames_not_processed": len(run.frames) - run.processed,
                             "messages_rejected": sum(w.rejected.values()),
-                            "frames_without_ground_truth": unpaired},
+                            "frames_without_ground_truth": sum(run.dataset.pair_or_none(f.frame_id) is None
+                                                               for f in done)},
         }
-        if config.report is not None:
+        if config.report is not None:  # atomically: a reader never sees half a report
             config.report.parent.mkdir(parents=True, exist_ok=True)
             tmp = config.report.with_suffix(config.report.suffix + ".tmp")
             tmp.write_text(json.dumps(report, indent=2))
             os.replace(tmp, config.report)
         return report
+
+
+@dataclass
+class _Run:
+    """What one replay accumulates, so that it can be reported whenever it stops."""
+
+    dataset: object
+    frames: list
+    track: EgoTrack
+    pipeline: VehiclePipeline
+    metrics: RunMetrics
+    t0: int
+    dump: object = None
+    video: BevVideo | None = None
+    processed: int = 0
+    with_infra: int = 0
+    interrupted: bool = False
+    latencies: list = field(default_factory=list)
+    frame_ms: list = field(default_factory=list)
+    stage_ms: dict = field(default_factory=lambda: {s: [] for s in STAGES})
+    outages: list = field(default_factory=list)    # [start, end] scene seconds; end None while it lasts
+
+    def watch_link(self, t_v: int, gone: bool) -> None:
+        """Open an outage when the infrastructure's liveliness goes, close it when it is back."""
+        now = (t_v - self.t0) / 1e6
+        if gone and (not self.outages or self.outages[-1][1] is not None):
+            self.outages.append([now, None])
+            _say(f"infrastructure gone at scene time {now:.2f} s; going on alone")
+        elif not gone and self.outages and self.outages[-1][1] is None:
+            self.outages[-1][1] = now
+            _say(f"infrastructure back at scene time {now:.2f} s")
