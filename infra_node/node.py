@@ -19,11 +19,11 @@ from tqdm import tqdm
 
 from protocol.budget import select
 from protocol.codec import encode
-from protocol.messages import CHANNELS, Tick
+from protocol.messages import CHANNELS, Tick, WireError
 from protocol.auth import Signer
 from protocol.spec import LOCKSTEP_LEAD_US, ReplaySpec
 from protocol.transport import (INFRA, VEHICLE, LivelinessWatch, alive_key, hybrid_key, open_session, progress_key,
-                                spec_key, tick_key)
+                                spec_key, tick_key, timeline_key)
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE as VEHICLE_SIDE
 from scenarios.resolve import resolve_scene
 
@@ -89,6 +89,20 @@ class VehicleProgress:
             self._cond.wait(timeout_s)
 
 
+def _running_timeline(session, config: InfraConfig) -> ReplaySpec | None:
+    """The realtime timeline a vehicle is already replaying on, if one is."""
+    for reply in session.get(timeline_key(config.scene), timeout=1.0):
+        if reply.ok is None:
+            continue
+        try:
+            spec = ReplaySpec.from_json(reply.ok.payload.to_bytes())
+        except WireError:
+            continue
+        if spec.epoch_wall_us is not None and spec.clock == "realtime" and time.time_ns() // 1000 > spec.epoch_wall_us:
+            return spec
+    return None
+
+
 def _say(message: str) -> None:
     print(f"infra-node: {message}", file=sys.stderr, flush=True)
 
@@ -128,12 +142,20 @@ def run(config: InfraConfig) -> dict:
              f"publishing at {config.hz:g} Hz ({config.clock}); waiting for a vehicle")
         while not (vehicles.any() and hybrid_pub.matching_status.matching and tick_pub.matching_status.matching):
             time.sleep(0.05)
-        epoch_us = time.time_ns() // 1000 + int(START_LEAD_S * 1e6)
+        first_us = frames[0].pointcloud_timestamp  # slot 0 of the publish schedule, whatever part is replayed
+        running = _running_timeline(session, config) if config.clock == "realtime" else None
+        if running is not None:  # a vehicle is mid-replay (this node restarted): join its timeline
+            epoch_us = running.epoch_wall_us
+            now_scene = t0 + (time.time_ns() // 1000 - epoch_us) * config.rate
+            frames = [f for f in frames if f.pointcloud_timestamp >= now_scene]
+            _say(f"joining the running timeline at scene time {(now_scene - t0) / 1e6:.2f} s")
+        else:
+            epoch_us = time.time_ns() // 1000 + int(START_LEAD_S * 1e6)
+            _say("vehicle present, replay starts")
         state["spec"] = ReplaySpec(**{**spec.__dict__, "epoch_wall_us": epoch_us})
-        _say("vehicle present, replay starts")
 
-        next_slot = frames[0].pointcloud_timestamp
-        seq = 0
+        period_us = 1e6 / config.hz
+        last_slot = -1
         bar = None if config.verbose else tqdm(total=len(frames), unit="frame", desc="infra", file=sys.stderr)
         for frame in frames:
             if config.clock == "realtime":  # the capture happens at its own time on the shared timeline
@@ -146,11 +168,12 @@ def run(config: InfraConfig) -> dict:
             if bar:
                 bar.update()
             ledger.captures += 1
-            if frame.pointcloud_timestamp < next_slot:
+            # a frame's sequence number is its publish slot on the scene's timeline, so a restarted
+            # node never reuses one (the vehicle refuses used ones as replays)
+            slot = int((frame.pointcloud_timestamp - first_us) // period_us)
+            if slot == last_slot:
                 continue
-            next_slot += int(1e6 / config.hz)
-            while frame.pointcloud_timestamp >= next_slot:  # a gap in the data: skip the missed slots
-                next_slot += int(1e6 / config.hz)
+            last_slot = seq = slot
             selection = select(producer.frame(seq, frame, dets, T_inf_world), budget_bytes)
             published = selection.encoded is not None
             if published:
@@ -175,14 +198,14 @@ def run(config: InfraConfig) -> dict:
                 _say(f"seq {seq} t_i {frame.pointcloud_timestamp} sent {size} B "
                      f"({config.fusion}: agents {selection.agents_sent}, lanes {selection.lanes_sent}, boxes {selection.boxes_sent}, "
                      f"occupancy {selection.occupancy_precision or 'cut'})")
-            seq += 1
         if bar:
             bar.close()
-        put(tick_pub, encode(Tick(config.rsu_id, seq, frames[-1].pointcloud_timestamp, False, True)).payload)
+        put(tick_pub, encode(Tick(config.rsu_id, last_slot + 1, frames[-1].pointcloud_timestamp if frames else t0,
+                                  False, True)).payload)
         deadline = time.monotonic() + LINGER_S
         while vehicles.any() and time.monotonic() < deadline:
             time.sleep(0.05)
-    report = _report(config, resolved, ledger, t0, frames)
+    report = _report(config, resolved, ledger, t0, dataset.sequence_frames(INFRASTRUCTURE, resolved.sequence))
     _say(f"sent {ledger.messages} frames, {ledger.bytes_total} B "
          f"({', '.join(f'{k} {v}' for k, v in ledger.bytes_by_channel.items())}); budget cut {ledger.budget_cut}")
     if config.report is not None:

@@ -7,6 +7,7 @@ Keys, under one prefix per scene:
                                         the budget sent nothing (lockstep and loss counting)
     v2x/<scene>/infra/<rsu_id>/spec     queryable: the scene, its timeline and calibration
     v2x/<scene>/vehicle/<id>/progress   lockstep only: the scene time a vehicle has reached
+    v2x/<scene>/vehicle/<id>/timeline   queryable: the replay spec a vehicle follows
     v2x/<scene>/alive/<role>/<id>       liveliness tokens of the nodes
 
 Congestion control per channel, on purpose: hybrid frames and ticks BLOCK rather than
@@ -51,6 +52,11 @@ def spec_key(scene: str | None, rsu_id: str = "*") -> str:
 def progress_key(scene: str | None, vehicle_id: str = "*") -> str:
     """Lockstep flow control: the scene time up to which a vehicle needs data (JSON int, µs)."""
     return f"{PREFIX}/{scene_key(scene)}/vehicle/{vehicle_id}/progress"
+
+
+def timeline_key(scene: str | None, vehicle_id: str = "*") -> str:
+    """Queryable of a vehicle: the replay spec it follows, so a restarted infrastructure can rejoin."""
+    return f"{PREFIX}/{scene_key(scene)}/vehicle/{vehicle_id}/timeline"
 
 
 def alive_key(scene: str | None, role: str, node_id: str = "*") -> str:

@@ -156,3 +156,35 @@ def test_sigterm_still_writes_the_report_atomically(tmp_path):
     assert result["interrupted"] and 0 < result["frames"]["vehicle"] < result["frames"]["in_sequence"]
     assert result["not_counted"]["frames_not_processed"] == result["frames"]["in_sequence"] - result["frames"]["vehicle"]
     assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_a_restarted_infrastructure_rejoins_the_running_timeline(tmp_path):
+    resolve_scene(SCENE)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    infra_args = ["infra_node.cli", "--scene", SCENE, "--rate", "2"]
+    first = _node(infra_args, "--listen", endpoint)
+    report = tmp_path / "vehicle.json"
+    vehicle = _node(["vehicle_node.cli", "--scene", SCENE, "--report", str(report)], "--connect", endpoint)
+    second = None
+    try:
+        time.sleep(4.0)
+        first.kill()
+        first.communicate()
+        time.sleep(1.5)
+        second = _node([*infra_args, "--report", str(tmp_path / "second.json")], "--listen", endpoint)
+        vehicle.communicate(timeout=60)
+        second.communicate(timeout=30)
+    finally:
+        for p in (first, second, vehicle):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.communicate()
+    assert vehicle.returncode == 0
+    result = json.loads(report.read_text())
+    [(gone, back)] = result["link"]["outages"]
+    # down 1.5 s of wall time, then fusion resumes within 3 s more of the restart (x 2 in scene time)
+    assert back is not None and 0.0 < gone < back < gone + (1.5 + 3.0) * 2
+    joined = json.loads((tmp_path / "second.json").read_text())
+    assert 0 < joined["captures"] < 180  # it joined mid-scene rather than starting over
+    assert "duplicate_seq" not in result["wire"]["messages_rejected"]
+    assert result["frames"]["with_infra"] > 0

@@ -28,7 +28,7 @@ from protocol.messages import CHANNELS, HybridFrame, Tick, WireError
 from protocol.auth import AuthError, Verifier
 from protocol.spec import LOCKSTEP_LEAD_US, ReplaySpec
 from protocol.transport import (INFRA, VEHICLE, LivelinessWatch, alive_key, hybrid_key, open_session, progress_key,
-                                rsu_of, spec_key, tick_key)
+                                rsu_of, spec_key, tick_key, timeline_key)
 from scenarios.calib import PoseChain
 from scenarios.dataset import VEHICLE as VEHICLE_SIDE
 from scenarios.ego import EgoTrack
@@ -229,6 +229,10 @@ class VehicleNode:
                 _say(f"no infrastructure for scene {scene} within {config.wait_infra_s:g} s: driving alone")
             elif spec.scene != scene:
                 raise SystemExit(f"vehicle-node: the infrastructure replays {spec.scene!r}, not {scene!r}")
+            # a restarted infrastructure asks what timeline the vehicle is on, and joins it
+            timeline = session.declare_queryable(  # noqa: F841 - kept alive while the session runs
+                timeline_key(scene, config.vehicle_id),
+                lambda query: query.reply(query.key_expr, spec.to_json()) if spec is not None else None)
             return self._replay(scene, spec, infra)
 
     @property
