@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from scenarios.classes import CLASSES
-from scenarios.geometry import transform_boxes, transform_points
+from scenarios.geometry import transform_points
 from scenarios.labels import LabelSet
 
 from .detections import Detections

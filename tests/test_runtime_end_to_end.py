@@ -1,8 +1,8 @@
 """The two nodes as separate OS processes over Zenoh on loopback, end to end."""
 from __future__ import annotations
 
+import contextlib
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -70,6 +70,25 @@ def _node(args, endpoint_flag, endpoint):
                             stderr=subprocess.STDOUT, text=True)
 
 
+@contextlib.contextmanager
+def realtime_pair(report, rate: float):
+    """An infra-node and a vehicle-node replaying in realtime at ``rate``; every process the
+    block starts (``nodes``) is killed at the end if it is still running."""
+    resolve_scene(SCENE)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    infra_args = ["infra_node.cli", "--scene", SCENE, "--rate", str(rate)]
+    nodes = {"infra": _node(infra_args, "--listen", endpoint),
+             "vehicle": _node(["vehicle_node.cli", "--scene", SCENE, "--report", str(report)], "--connect", endpoint)}
+    nodes["restart_infra"] = lambda *extra: _node([*infra_args, *extra], "--listen", endpoint)
+    try:
+        yield nodes
+    finally:
+        for p in nodes.values():
+            if isinstance(p, subprocess.Popen) and p.poll() is None:
+                p.kill()
+                p.communicate()
+
+
 @pytest.mark.parametrize("args, flag", [(["infra_node.cli", "--scene", SCENE], "--listen"),
                                         (["vehicle_node.cli", "--scene", SCENE, "--wait-infra", "30"], "--connect")])
 def test_ctrl_c_exits_within_a_second(args, flag):
@@ -85,20 +104,12 @@ def test_ctrl_c_exits_within_a_second(args, flag):
 
 
 def test_the_vehicle_goes_on_when_the_infrastructure_vanishes(tmp_path):
-    resolve_scene(SCENE)
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    infra = _node(["infra_node.cli", "--scene", SCENE, "--rate", "3"], "--listen", endpoint)
     report = tmp_path / "vehicle.json"
-    vehicle = _node(["vehicle_node.cli", "--scene", SCENE, "--report", str(report)], "--connect", endpoint)
-    try:
+    with realtime_pair(report, rate=3) as nodes:
         time.sleep(5.0)  # the replay runs for about 6 s of wall time at 3x
-        infra.kill()
-        vehicle.communicate(timeout=60)
-    finally:
-        for p in (infra, vehicle):
-            if p.poll() is None:
-                p.kill()
-    assert vehicle.returncode == 0
+        nodes["infra"].kill()
+        nodes["vehicle"].communicate(timeout=60)
+    assert nodes["vehicle"].returncode == 0
     result = json.loads(report.read_text())
     [(gone, back)] = result["link"]["outages"]
     assert 0.0 < gone < 18.0 and back is None  # it never came back
@@ -137,21 +148,12 @@ def test_a_vehicle_fusing_otherwise_says_so_and_counts_it(tmp_path):
 
 
 def test_sigterm_still_writes_the_report_atomically(tmp_path):
-    resolve_scene(SCENE)
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    infra = _node(["infra_node.cli", "--scene", SCENE, "--rate", "2"], "--listen", endpoint)
     report = tmp_path / "vehicle.json"
-    vehicle = _node(["vehicle_node.cli", "--scene", SCENE, "--report", str(report)], "--connect", endpoint)
-    try:
+    with realtime_pair(report, rate=2) as nodes:
         time.sleep(6.0)  # a few seconds into the replay
-        vehicle.send_signal(signal.SIGTERM)
-        vehicle.communicate(timeout=30)
-    finally:
-        for p in (infra, vehicle):
-            if p.poll() is None:
-                p.kill()
-            p.communicate()
-    assert vehicle.returncode == 130
+        nodes["vehicle"].send_signal(signal.SIGTERM)
+        nodes["vehicle"].communicate(timeout=30)
+    assert nodes["vehicle"].returncode == 130
     result = json.loads(report.read_text())
     assert result["interrupted"] and 0 < result["frames"]["vehicle"] < result["frames"]["in_sequence"]
     assert result["not_counted"]["frames_not_processed"] == result["frames"]["in_sequence"] - result["frames"]["vehicle"]
@@ -159,27 +161,16 @@ def test_sigterm_still_writes_the_report_atomically(tmp_path):
 
 
 def test_a_restarted_infrastructure_rejoins_the_running_timeline(tmp_path):
-    resolve_scene(SCENE)
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    infra_args = ["infra_node.cli", "--scene", SCENE, "--rate", "2"]
-    first = _node(infra_args, "--listen", endpoint)
     report = tmp_path / "vehicle.json"
-    vehicle = _node(["vehicle_node.cli", "--scene", SCENE, "--report", str(report)], "--connect", endpoint)
-    second = None
-    try:
+    with realtime_pair(report, rate=2) as nodes:
         time.sleep(4.0)
-        first.kill()
-        first.communicate()
+        nodes["infra"].kill()
+        nodes["infra"].communicate()
         time.sleep(1.5)
-        second = _node([*infra_args, "--report", str(tmp_path / "second.json")], "--listen", endpoint)
-        vehicle.communicate(timeout=60)
-        second.communicate(timeout=30)
-    finally:
-        for p in (first, second, vehicle):
-            if p is not None and p.poll() is None:
-                p.kill()
-                p.communicate()
-    assert vehicle.returncode == 0
+        nodes["second"] = nodes["restart_infra"]("--report", str(tmp_path / "second.json"))
+        nodes["vehicle"].communicate(timeout=60)
+        nodes["second"].communicate(timeout=30)
+    assert nodes["vehicle"].returncode == 0
     result = json.loads(report.read_text())
     [(gone, back)] = result["link"]["outages"]
     # down 1.5 s of wall time, then fusion resumes within 3 s more of the restart (x 2 in scene time)

@@ -32,7 +32,6 @@ from protocol.transport import (INFRA, VEHICLE, LivelinessWatch, alive_key, hybr
 from scenarios.calib import PoseChain
 from scenarios.dataset import VEHICLE as VEHICLE_SIDE
 from scenarios.ego import EgoTrack
-from scenarios.geometry import VEHICLE_GRID
 from scenarios.resolve import resolve_scene
 
 from .inbox import Inbox
