@@ -179,3 +179,20 @@ def test_a_restarted_infrastructure_rejoins_the_running_timeline(tmp_path):
     assert 0 < joined["captures"] < 180  # it joined mid-scene rather than starting over
     assert "duplicate_seq" not in result["wire"]["messages_rejected"]
     assert result["frames"]["with_infra"] > 0
+
+
+def test_a_recorded_run_replays_offline_with_identical_results(tmp_path):
+    recording = tmp_path / "run.rec"
+    run = run_pair(SCENE, tmp_path, vehicle_args=[*LINK, "--record", str(recording)], tag="recorded")
+    replayed = tmp_path / "replayed.json"
+    done = subprocess.run([sys.executable, "-m", "vehicle_node.cli", "--replay", str(recording), "--clock", "lockstep",
+                           "--report", str(replayed), *LINK], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    again = json.loads(replayed.read_text())
+    for key in ("frames", "metrics", "latency_ms", "link", "wire"):
+        assert again[key] == run.vehicle[key], key
+    broken = tmp_path / "broken.rec"
+    broken.write_bytes(b"not a recording")
+    done = subprocess.run([sys.executable, "-m", "vehicle_node.cli", "--replay", str(broken)],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "broken.rec" in done.stdout and "Traceback" not in done.stdout + done.stderr

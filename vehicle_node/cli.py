@@ -14,6 +14,7 @@ from scenarios.resolve import SceneError
 
 from .link import Corruption, LinkModel
 from .node import VehicleConfig, VehicleNode
+from .recording import RecordingError
 
 
 def parse(argv: list[str] | None = None) -> VehicleConfig:
@@ -33,6 +34,8 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
     parser.add_argument("--pose-noise-m", type=float, default=0.0, help="Gaussian error on the infrastructure's x, y")
     parser.add_argument("--pose-noise-deg", type=float, default=0.0, help="Gaussian error on the infrastructure's yaw")
     parser.add_argument("--dump", type=Path, help="one JSON line per vehicle frame: detections, ground truth, plan")
+    parser.add_argument("--record", type=Path, help="store every received message as it arrived")
+    parser.add_argument("--replay", type=Path, help="rerun offline from a --record file (same other flags)")
     parser.add_argument("--video", type=Path, help="a bird's-eye-view video of the run (mp4, or avi where mp4 fails)")
     parser.add_argument("--trust", type=Path, action="append", metavar="PUB",
                         help="an infrastructure's public key (repeatable): accept only frames it signed")
@@ -53,7 +56,7 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
     if args.max_age_ms <= 0:
         parser.error("--max-age-ms must be > 0")
     return VehicleConfig(args.scene, args.report, args.fusion, link, corruption, not args.no_flow, args.dump,
-                         args.video, verifier, args.max_age_ms, args.clock, args.rate, args.seed, args.vehicle_id, args.wait_infra, args.verbose, args)
+                         args.video, args.record, args.replay, verifier, args.max_age_ms, args.clock, args.rate, args.seed, args.vehicle_id, args.wait_infra, args.verbose, args)
 
 
 def _stop(signum, frame) -> None:
@@ -67,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
         report = VehicleNode(config).run()
     except KeyboardInterrupt:
         return 130
-    except (SceneError, DatasetError) as e:
+    except (SceneError, DatasetError, RecordingError) as e:
         print(f"vehicle-node: {e}")
         return 2
     return 130 if report["interrupted"] else 0

@@ -36,6 +36,7 @@ from scenarios.resolve import resolve_scene
 
 from .inbox import Inbox
 from .link import Corruption, LinkModel
+from .recording import Playback, Recorder
 from .pipeline import STAGES, VehiclePipeline
 
 MAX_FUTURE_US = 500_000  # beyond clock offsets and jitter: a capture time this far ahead of the vehicle is refused
@@ -54,6 +55,8 @@ class VehicleConfig:
     flow: bool = True
     dump: Path | None = None
     video: Path | None = None
+    record: Path | None = None         # store every received message as it arrived
+    replay: Path | None = None         # rerun from such a recording, without zenoh
     verifier: Verifier | None = None   # accept only frames signed by a trusted key
     max_age_ms: float = 1500.0         # older frames are never used
     clock: str | None = None       # None: the infrastructure's
@@ -129,14 +132,21 @@ class VehicleNode:
         self.wire = WireLedger()
         self.held: list[_Held] = []
         self.clock_lost = False    # lockstep: the infrastructure's clock stalled; stop waiting until a tick comes
+        self.recorder = None
+        self.playback = Playback(config.replay) if config.replay else None
 
     # --- the wire ------------------------------------------------------------------
-    def _absorb(self, now_us: int, to_scene_us) -> None:
-        """Check and decode what arrived, apply the link model, hold what may be used.
+    def _absorb(self, now_us: int, to_scene_us, items: list | None = None) -> None:
+        """Check and decode what arrived (the inbox's, or ``items`` replayed), apply the link model,
+        hold what may be used.
 
         ``now_us`` is the scene time the vehicle is at: in lockstep the infrastructure may be up to
         ``LOCKSTEP_LEAD_US`` ahead of it, in realtime only clock offsets apart."""
-        for item in self.inbox.drain():
+        if items is None:
+            items = self.inbox.drain()
+            if self.recorder is not None:
+                self.recorder.took_in(items)
+        for item in items:
             sender_in_key = rsu_of(item.key)
             try:
                 if self.config.verifier is not None:  # before parsing anything a stranger sent
@@ -208,6 +218,9 @@ class VehicleNode:
     # --- the run ---------------------------------------------------------------------
     def run(self) -> dict:
         config = self.config
+        if self.playback is not None:
+            _say(f"replaying {config.replay} offline")
+            return self._replay(self.playback.scene, self.playback.spec, None)
         if config.verifier is None:
             _say("WARNING: no --trust: the link is UNAUTHENTICATED; any frame that decodes is used")
         with open_session(config.zenoh) as session:
@@ -232,6 +245,8 @@ class VehicleNode:
             timeline = session.declare_queryable(  # noqa: F841 - kept alive while the session runs
                 timeline_key(scene, config.vehicle_id),
                 lambda query: query.reply(query.key_expr, spec.to_json()) if spec is not None else None)
+            if config.record is not None:
+                self.recorder = Recorder(config.record, scene, spec)
             return self._replay(scene, spec, infra)
 
     @property
@@ -259,15 +274,26 @@ class VehicleNode:
         try:
             for k, frame in enumerate(frames):
                 t_v = frame.pointcloud_timestamp
-                if self._lockstep:
-                    self.progress.put(json.dumps(t_v))
-                    self._wait_for_clock(t_v, spec is not None, infra)
+                if self.playback is not None:
+                    recorded = self.playback.next_frame(t_v)
+                    if recorded is None:  # the recorded run stopped here
+                        run.interrupted = True
+                        break
+                    items, gone = recorded
+                    self._absorb(t_v, to_scene_us, items)
                 else:
-                    due = epoch + (t_v - t0) / rate
-                    time.sleep(max(0.0, (due - time.time_ns() / 1000) / 1e6))
-                self._absorb(t_v, to_scene_us)
+                    if self._lockstep:
+                        self.progress.put(json.dumps(t_v))
+                        self._wait_for_clock(t_v, spec is not None, infra)
+                    else:
+                        due = epoch + (t_v - t0) / rate
+                        time.sleep(max(0.0, (due - time.time_ns() / 1000) / 1e6))
+                    self._absorb(t_v, to_scene_us)
+                    gone = spec is not None and infra.vanished() and not self.wire.final
                 if spec is not None:
-                    run.watch_link(t_v, gone=infra.vanished() and not self.wire.final)
+                    run.watch_link(t_v, gone)
+                if self.recorder is not None:
+                    self.recorder.frame_done(t_v, gone)
                 self._frame(run, k, frame)
                 if bar:
                     bar.update()
@@ -280,6 +306,17 @@ class VehicleNode:
             for sink in (run.dump, run.video):
                 if sink is not None:
                     sink.close()
+        # what came in after the last frame still counts on the wire
+        last = frames[-1].pointcloud_timestamp if frames else t0
+        if self.playback is not None:
+            after = self.playback.next_frame(None)
+            self._absorb(last, to_scene_us, after[0] if after else [])
+            self.playback.close()
+        else:
+            self._absorb(last, to_scene_us)
+        if self.recorder is not None:
+            self.recorder.frame_done(None, False)
+            self.recorder.close()
         return self._report(scene, resolved, run)
 
     def _frame(self, run: "_Run", k: int, frame) -> None:
