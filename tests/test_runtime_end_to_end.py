@@ -196,3 +196,12 @@ def test_a_recorded_run_replays_offline_with_identical_results(tmp_path):
     done = subprocess.run([sys.executable, "-m", "vehicle_node.cli", "--replay", str(broken)],
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and "broken.rec" in done.stdout and "Traceback" not in done.stdout + done.stderr
+
+
+def test_bursts_and_duplicates_on_the_link_are_counted_and_never_used_twice(tmp_path):
+    run = run_pair(SCENE, tmp_path, vehicle_args=["--drop", "0.2", "--burst", "3", "--duplicate", "0.3", "--seed", "4"])
+    wire, link, sent = run.vehicle["wire"], run.vehicle["link"], run.infra["messages_sent"]
+    assert link["messages_dropped"] > 0 and wire["messages_rejected"]["duplicate_seq"] > 0
+    assert wire["messages_received"] == sent - link["messages_dropped"]
+    assert wire["messages_arrived"] == sent + wire["messages_rejected"]["duplicate_seq"]
+    assert wire["bytes_received"] == run.infra["bytes_sent"] - link["bytes_dropped"]

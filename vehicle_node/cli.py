@@ -25,7 +25,10 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
     parser.add_argument("--fusion", choices=FUSION_MODES, default=UNIV2X)
     parser.add_argument("--latency-ms", type=float, default=0.0, help="emulated link latency")
     parser.add_argument("--jitter-ms", type=float, default=0.0, help="uniform jitter around the latency")
-    parser.add_argument("--drop", type=float, default=0.0, help="probability that a frame is lost")
+    parser.add_argument("--drop", type=float, default=0.0, help="share of frames lost")
+    parser.add_argument("--burst", type=int, default=1, metavar="N", help="frames are lost in bursts of N")
+    parser.add_argument("--duplicate", type=float, default=0.0, metavar="P",
+                        help="probability that the link delivers a frame twice (the copy is refused)")
     parser.add_argument("--clock", choices=("realtime", "lockstep"), help="default: the infrastructure's")
     parser.add_argument("--rate", type=float, help="replay speed in realtime (default: the infrastructure's)")
     parser.add_argument("--no-flow", action="store_true", help="univ2x without latency compensation (the ablation)")
@@ -48,7 +51,7 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
     add_zenoh_arguments(parser, VEHICLE)
     args = parser.parse_args(argv)
     try:
-        link = LinkModel(args.latency_ms, args.jitter_ms, args.drop, args.seed)
+        link = LinkModel(args.latency_ms, args.jitter_ms, args.drop, args.burst, args.duplicate, args.seed)
         corruption = Corruption(args.query_drop, args.pose_noise_m, args.pose_noise_deg, args.seed)
         verifier = Verifier(args.trust) if args.trust else None
     except ValueError as e:

@@ -14,25 +14,40 @@ from scenarios.geometry import yaw_transform
 
 @dataclass(frozen=True)
 class LinkModel:
-    """Each message is lost with probability ``drop``; otherwise it is delayed by
-    ``latency_ms`` plus a uniform jitter in [-``jitter_ms``, ``jitter_ms``] (never below 0)."""
+    """Loss, in bursts of ``burst`` messages: each sequence number starts a burst with probability
+    ``drop / burst`` (so about ``drop`` of the messages go), and a message is lost when one of the
+    ``burst`` numbers up to its own started one. A message that survives is delayed by
+    ``latency_ms`` plus a uniform jitter in [-``jitter_ms``, ``jitter_ms``] (never below 0; the
+    jitter reorders arrivals), and is delivered twice with probability ``duplicate``. Every draw
+    is seeded by the message, so the outcome does not depend on the order things happen in."""
 
     latency_ms: float = 0.0
     jitter_ms: float = 0.0
     drop: float = 0.0
+    burst: int = 1
+    duplicate: float = 0.0
     seed: int = 0
 
     def __post_init__(self):
-        if self.latency_ms < 0 or self.jitter_ms < 0 or not 0.0 <= self.drop <= 1.0:
-            raise ValueError(f"link model needs latency, jitter >= 0 and 0 <= drop <= 1, got {self}")
+        if (self.latency_ms < 0 or self.jitter_ms < 0 or not 0.0 <= self.drop <= 1.0 or self.burst < 1
+                or not 0.0 <= self.duplicate <= 1.0):
+            raise ValueError(f"link model needs latency, jitter >= 0, burst >= 1, drop and duplicate in [0, 1], "
+                             f"got {self}")
+
+    def _draws(self, sender: str, seq: int) -> np.ndarray:
+        """This message's own uniform draws: burst start, jitter, duplication."""
+        return np.random.default_rng([self.seed, zlib.crc32(sender.encode()), seq]).random(3)
 
     def delay_us(self, sender: str, seq: int) -> int | None:
         """The delay of message ``seq`` from ``sender`` in microseconds, or None if it is lost."""
-        rng = np.random.default_rng([self.seed, zlib.crc32(sender.encode()), seq])
-        lost, jitter = rng.random(), rng.uniform(-1.0, 1.0)
-        if lost < self.drop:
+        starts = self.drop if self.burst == 1 else self.drop / self.burst
+        if any(self._draws(sender, s)[0] < starts for s in range(max(seq - self.burst + 1, 0), seq + 1)):
             return None
+        jitter = 2.0 * self._draws(sender, seq)[1] - 1.0
         return int(round(max(self.latency_ms + jitter * self.jitter_ms, 0.0) * 1000.0))
+
+    def duplicated(self, sender: str, seq: int) -> bool:
+        return bool(self._draws(sender, seq)[2] < self.duplicate)
 
 
 @dataclass(frozen=True)

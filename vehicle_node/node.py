@@ -137,74 +137,80 @@ class VehicleNode:
 
     # --- the wire ------------------------------------------------------------------
     def _absorb(self, now_us: int, to_scene_us, items: list | None = None) -> None:
-        """Check and decode what arrived (the inbox's, or ``items`` replayed), apply the link model,
-        hold what may be used.
-
-        ``now_us`` is the scene time the vehicle is at: in lockstep the infrastructure may be up to
-        ``LOCKSTEP_LEAD_US`` ahead of it, in realtime only clock offsets apart."""
+        """Take in what arrived: the inbox's, or ``items`` replayed from a recording."""
         if items is None:
             items = self.inbox.drain()
             if self.recorder is not None:
                 self.recorder.took_in(items)
         for item in items:
-            sender_in_key = rsu_of(item.key)
-            try:
-                if self.config.verifier is not None:  # before parsing anything a stranger sent
-                    self.config.verifier.verify(item.payload, item.attachment)
-                message, sizes = decode(item.payload)
-            except WireError as e:
-                self.wire.reject(e.reason.value, item.key)
-                continue
-            except AuthError as e:
-                self.wire.reject(e.reason, item.key)
-                continue
-            horizon = now_us + MAX_FUTURE_US + (LOCKSTEP_LEAD_US if self._lockstep else 0)
-            if message.t_i > horizon:
-                self.wire.reject("from_future", item.key)
-                continue
-            if message.sender != sender_in_key:
-                self.wire.reject("sender_mismatch", item.key)
-                continue
-            if isinstance(message, Tick):
-                self.clock_lost = False
-                self.wire.watermark_us = max(self.wire.watermark_us, message.t_i)
-                if message.published:
-                    self.wire.published.setdefault(message.sender, set()).add(message.seq)
-                if message.final:
-                    self.wire.final.add(message.sender)
-                continue
+            self._take_in(item, now_us, to_scene_us)
+
+    def _take_in(self, item, now_us: int, to_scene_us) -> None:
+        """Check and decode one message, apply the link model, hold it if it may be used.
+
+        ``now_us`` is the scene time the vehicle is at: in lockstep the infrastructure may be up to
+        ``LOCKSTEP_LEAD_US`` ahead of it, in realtime only clock offsets apart."""
+        sender_in_key = rsu_of(item.key)
+        try:
+            if self.config.verifier is not None:  # before parsing anything a stranger sent
+                self.config.verifier.verify(item.payload, item.attachment)
+            message, sizes = decode(item.payload)
+        except WireError as e:
+            self.wire.reject(e.reason.value, item.key)
+            return
+        except AuthError as e:
+            self.wire.reject(e.reason, item.key)
+            return
+        horizon = now_us + MAX_FUTURE_US + (LOCKSTEP_LEAD_US if self._lockstep else 0)
+        if message.t_i > horizon:
+            self.wire.reject("from_future", item.key)
+            return
+        if message.sender != sender_in_key:
+            self.wire.reject("sender_mismatch", item.key)
+            return
+        if isinstance(message, Tick):
+            self.clock_lost = False
+            self.wire.watermark_us = max(self.wire.watermark_us, message.t_i)
+            if message.published:
+                self.wire.published.setdefault(message.sender, set()).add(message.seq)
+            if message.final:
+                self.wire.final.add(message.sender)
+            return
+        self.wire.arrived += 1
+        seen = self.wire.seen.setdefault(message.sender, set())
+        if message.seq in seen:
+            self.wire.reject("duplicate_seq", item.key)
+            return
+        seen.add(message.seq)
+        if message.t_i < now_us - self.config.max_age_ms * 1000:
+            self.wire.reject("stale", item.key)
+            return
+        if self.config.fusion != NONE and message.fusion != self.config.fusion:
+            if not self.wire.rejected["fusion_mismatch"]:
+                _say(f"{message.sender} sends {message.fusion} frames but this vehicle fuses "
+                     f"{self.config.fusion}: not using them")
+            self.wire.reject("fusion_mismatch", item.key)
+            return
+        delay = self.config.link.delay_us(message.sender, message.seq)
+        if delay is None:
+            self.wire.link_dropped += 1
+            self.wire.link_dropped_bytes += len(item.payload)
+            return
+        if self.config.link.duplicated(message.sender, message.seq):  # the link delivers a copy: refused
             self.wire.arrived += 1
-            seen = self.wire.seen.setdefault(message.sender, set())
-            if message.seq in seen:
-                self.wire.reject("duplicate_seq", item.key)
-                continue
-            seen.add(message.seq)
-            if message.t_i < now_us - self.config.max_age_ms * 1000:
-                self.wire.reject("stale", item.key)
-                continue
-            if self.config.fusion != NONE and message.fusion != self.config.fusion:
-                if not self.wire.rejected["fusion_mismatch"]:
-                    _say(f"{message.sender} sends {message.fusion} frames but this vehicle fuses "
-                         f"{self.config.fusion}: not using them")
-                self.wire.reject("fusion_mismatch", item.key)
-                continue
-            delay = self.config.link.delay_us(message.sender, message.seq)
-            if delay is None:
-                self.wire.link_dropped += 1
-                self.wire.link_dropped_bytes += len(item.payload)
-                continue
-            self.wire.received += 1
-            self.wire.bytes_received += len(item.payload)
-            self.wire.message_bytes.append(len(item.payload))
-            for name, size in sizes.items():
-                self.wire.bytes_by_channel[name] += size
-            base = message.t_i if self._lockstep else to_scene_us(item.wall_us)
-            if self.config.corruption:
-                message = self.config.corruption.apply(message)
-            self.held.append(_Held(message, sizes, base + delay))
-            if len(self.held) > HELD_MAX:
-                self.held.pop(0)
-                self.wire.held_overflowed += 1
+            self.wire.reject("duplicate_seq", item.key)
+        self.wire.received += 1
+        self.wire.bytes_received += len(item.payload)
+        self.wire.message_bytes.append(len(item.payload))
+        for name, size in sizes.items():
+            self.wire.bytes_by_channel[name] += size
+        base = message.t_i if self._lockstep else to_scene_us(item.wall_us)
+        if self.config.corruption:
+            message = self.config.corruption.apply(message)
+        self.held.append(_Held(message, sizes, base + delay))
+        if len(self.held) > HELD_MAX:
+            self.held.pop(0)
+            self.wire.held_overflowed += 1
 
     def _newest_usable(self, t_v: int) -> _Held | None:
         """The newest frame that has arrived by ``t_v`` and is not too old; older ones are let go."""
@@ -392,7 +398,8 @@ class VehicleNode:
                 "inbox_overflowed": self.inbox.overflowed, "held_overflowed": w.held_overflowed,
             },
             "link": {"authenticated": config.verifier is not None, "latency_ms": config.link.latency_ms,
-                     "jitter_ms": config.link.jitter_ms, "drop": config.link.drop, "seed": config.link.seed,
+                     "jitter_ms": config.link.jitter_ms, "drop": config.link.drop, "burst": config.link.burst,
+                     "duplicate": config.link.duplicate, "seed": config.link.seed,
                      "messages_dropped": w.link_dropped, "bytes_dropped": w.link_dropped_bytes,
                      "outages": run.outages},
             "latency_ms": {"p50": pct(run.latencies, 50), "p95": pct(run.latencies, 95),
