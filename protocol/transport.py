@@ -92,6 +92,10 @@ def session_config(args: argparse.Namespace) -> zenoh.Config:
     config.insert_json5("mode", json.dumps(args.mode))
     config.insert_json5("listen/endpoints", json.dumps(listen or []))
     config.insert_json5("connect/endpoints", json.dumps(connect or []))
+    # retry a lost peer every second at most (zenoh's default backs off to 4 s), so that a restarted
+    # infra-node is picked up again within about a second
+    config.insert_json5("connect/retry", json.dumps({"period_init_ms": 250, "period_max_ms": 1000,
+                                                      "period_increase_factor": 2}))
     config.insert_json5("scouting/multicast/enabled", json.dumps(bool(args.multicast_scouting)))
     config.insert_json5("transport/shared_memory/enabled", json.dumps(bool(args.shared_memory)))
     return config
