@@ -40,6 +40,7 @@ class SequenceTruth:
         self.hd_map = dataset.hd_map(sequence) if has_map else None
         self.map_truth = MapPerception(self.hd_map, VEHICLE_GRID, seed=0, noise_m=0.0) if has_map else None
         self._labels: dict[int, tuple] = {}
+        self._last: tuple[int, FrameTruth | None] | None = None  # scoring and the video ask for a frame in turn
 
     def _labels_in_own_frame(self, k: int) -> tuple | None:
         if k not in self._labels:
@@ -54,6 +55,11 @@ class SequenceTruth:
         return self._labels[k]
 
     def at(self, k: int) -> FrameTruth | None:
+        if self._last is None or self._last[0] != k:
+            self._last = (k, self._at(k))
+        return self._last[1]
+
+    def _at(self, k: int) -> FrameTruth | None:
         labels = self._labels_in_own_frame(k)
         if labels is None:
             return None

@@ -3,13 +3,12 @@ publishes hybrid frames (agent and lane queries, occupancy and its flow) over Ze
 from __future__ import annotations
 
 import argparse
-import signal
 from pathlib import Path
 
 from models.bev_features import USED_CHANNELS
 from protocol.auth import Signer
 from protocol.messages import FUSION_KINDS, MAX_FEATURE_CHANNELS
-from protocol.transport import INFRA, add_zenoh_arguments
+from protocol.transport import INFRA, add_zenoh_arguments, node_main
 from scenarios.errors import DatasetError
 from scenarios.resolve import SceneError
 
@@ -50,21 +49,13 @@ def parse(argv: list[str] | None = None) -> InfraConfig:
                        args.fusion, args.feature_channels, signer, args.report, args.verbose, args)
 
 
-def _stop(signum, frame) -> None:
-    raise KeyboardInterrupt  # SIGTERM ends the run the way Ctrl-C does: cleanly, report written
-
-
 def main(argv: list[str] | None = None) -> int:
-    signal.signal(signal.SIGTERM, _stop)
     config = parse(argv)
-    try:
+
+    def replay() -> int:
         run(config)
-    except KeyboardInterrupt:
-        return 130
-    except (SceneError, DatasetError) as e:
-        print(f"infra-node: {e}")
-        return 2
-    return 0
+        return 0
+    return node_main("infra-node", replay, (SceneError, DatasetError))
 
 
 if __name__ == "__main__":

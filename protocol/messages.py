@@ -126,6 +126,12 @@ _QUERY_DTYPES = ("<f4", "<f2")
 _QUERY_DIM = Dim("query dimensions", 1, MAX_QUERY_DIM)
 _AGENTS = Dim("agents", 0, MAX_AGENTS)
 _LANES = Dim("lanes", 0, MAX_LANES)
+# what agent queries and late-fusion boxes both carry per object
+_SCORED_OBJECTS = {
+    "track_ids": ArraySpec(("<i4",), (_AGENTS,)),
+    "scores": ArraySpec(("<f4",), (_AGENTS,)),
+    "classes": ArraySpec(("|u1",), (_AGENTS,)),  # index into scenarios.classes.CLASSES
+}
 
 
 class Channel:
@@ -156,9 +162,7 @@ class AgentChannel(Channel):
     ARRAYS: ClassVar[dict[str, ArraySpec]] = {
         "queries": ArraySpec(_QUERY_DTYPES, (_AGENTS, _QUERY_DIM)),
         "ref_points": ArraySpec(("<f4",), (_AGENTS, 3)),  # metres, infrastructure frame
-        "track_ids": ArraySpec(("<i4",), (_AGENTS,)),
-        "scores": ArraySpec(("<f4",), (_AGENTS,)),
-        "classes": ArraySpec(("|u1",), (_AGENTS,)),  # index into scenarios.classes.CLASSES
+        **_SCORED_OBJECTS,
     }
 
     queries: np.ndarray
@@ -260,9 +264,7 @@ class BoxChannel(Channel):
     NAME: ClassVar[str] = "boxes"
     ARRAYS: ClassVar[dict[str, ArraySpec]] = {
         "boxes": ArraySpec(("<f4",), (_AGENTS, 7)),  # (x, y, z, l, w, h, yaw), metres and radians
-        "track_ids": ArraySpec(("<i4",), (_AGENTS,)),
-        "scores": ArraySpec(("<f4",), (_AGENTS,)),
-        "classes": ArraySpec(("|u1",), (_AGENTS,)),
+        **_SCORED_OBJECTS,
     }
 
     boxes: np.ndarray

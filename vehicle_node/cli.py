@@ -3,12 +3,11 @@ under an emulated link, plans, and reports bytes, latency and detection quality.
 from __future__ import annotations
 
 import argparse
-import signal
 from pathlib import Path
 
 from models.fusion import FUSION_MODES, UNIV2X
 from protocol.auth import Verifier
-from protocol.transport import VEHICLE, add_zenoh_arguments
+from protocol.transport import VEHICLE, add_zenoh_arguments, node_main
 from scenarios.errors import DatasetError
 from scenarios.resolve import SceneError
 
@@ -59,24 +58,14 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
     if args.max_age_ms <= 0:
         parser.error("--max-age-ms must be > 0")
     return VehicleConfig(args.scene, args.report, args.fusion, link, corruption, not args.no_flow, args.dump,
-                         args.video, args.record, args.replay, verifier, args.max_age_ms, args.clock, args.rate, args.seed, args.vehicle_id, args.wait_infra, args.verbose, args)
-
-
-def _stop(signum, frame) -> None:
-    raise KeyboardInterrupt  # SIGTERM ends the run the way Ctrl-C does: cleanly, report written
+                         args.video, args.record, args.replay, verifier, args.max_age_ms, args.clock, args.rate,
+                         args.seed, args.vehicle_id, args.wait_infra, args.verbose, args)
 
 
 def main(argv: list[str] | None = None) -> int:
-    signal.signal(signal.SIGTERM, _stop)
     config = parse(argv)
-    try:
-        report = VehicleNode(config).run()
-    except KeyboardInterrupt:
-        return 130
-    except (SceneError, DatasetError, RecordingError) as e:
-        print(f"vehicle-node: {e}")
-        return 2
-    return 130 if report["interrupted"] else 0
+    return node_main("vehicle-node", lambda: 130 if VehicleNode(config).run()["interrupted"] else 0,
+                     (SceneError, DatasetError, RecordingError))
 
 
 if __name__ == "__main__":
