@@ -4,6 +4,9 @@ detector and tracker would output, with a documented, seeded noise model.
 The backend interface (what a learned backend on real sensor data must provide):
 
     perceive(frame: SensorFrame) -> Detections
+    obstacles(frame: SensorFrame) -> (M, 7) boxes: what the sensor got returns from, whether
+        or not it detected them; the ego's free space (the vehicle's plausibility check) is
+        what lies in front of them. A LiDAR backend takes them from its ray casting.
 
 ``SensorFrame`` carries the side's own labels of the current frame (the emulated backend
 reads them; a learned backend would read ``pointcloud_path`` / ``image_path`` instead),
@@ -117,6 +120,10 @@ class EmulatedPerception:
                           np.array([CLASS_INDEX[objects[i].category] for i in keep], dtype=np.int64),
                           np.array(ids, dtype=np.int64))
         return Detections.concatenate([real, self._false_positives()])
+
+    def obstacles(self, frame: SensorFrame) -> np.ndarray:
+        """The labels are what the side's sensor sees (its visibility is in the data set)."""
+        return frame.labels.boxes()
 
     def _false_positives(self) -> Detections:
         n = int(self.rng.poisson(self.noise.false_positives))

@@ -13,9 +13,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from protocol.codec import Encoded, encode
-from protocol.messages import PRECISIONS, AgentChannel, BoxChannel, HybridFrame, LaneChannel, OccupancyChannel
-
-RowChannel = AgentChannel | LaneChannel | BoxChannel
+from protocol.messages import PRECISIONS, HybridFrame, OccupancyChannel, RowChannel
 
 
 @dataclass(frozen=True)
@@ -54,7 +52,7 @@ def select(frame: HybridFrame, budget_bytes: int | None) -> Selection:
                          0, boxes_total, frame.features is not None)
     boxes_sent = 0
     if frame.boxes is not None:
-        by_score = _take(frame.boxes, np.argsort(-frame.boxes.scores, kind="stable"))
+        by_score = frame.boxes.take(np.argsort(-frame.boxes.scores, kind="stable"))
         boxes_sent, kept, encoded = _fill(kept, encoded, "boxes", by_score, budget_bytes)
     features_cut = frame.features is not None
     if features_cut:
@@ -66,7 +64,7 @@ def select(frame: HybridFrame, budget_bytes: int | None) -> Selection:
     agents_sent = lanes_sent = 0
     precision = None
     if agents is not None:
-        by_score = _take(agents, np.argsort(-agents.scores, kind="stable"))
+        by_score = agents.take(np.argsort(-agents.scores, kind="stable"))
         agents_sent, kept, encoded = _fill(kept, encoded, "agents", by_score, budget_bytes)
     if agents_sent == agents_total and lanes is not None:
         lanes_sent, kept, encoded = _fill(kept, encoded, "lanes", lanes, budget_bytes)
@@ -94,7 +92,7 @@ def _fill(frame: HybridFrame, encoded: Encoded, name: str, channel: RowChannel,
     low, high = 0, _rows(channel)  # low rows fit; more than high do not
     probe = high  # all rows first: under a budget that holds them, one encoding is enough
     while low < high:
-        candidate = replace(frame, **{name: _take(channel, slice(probe))})
+        candidate = replace(frame, **{name: channel.take(slice(probe))})
         candidate_encoded = encode(candidate)
         if candidate_encoded.total <= budget_bytes:
             low, best = probe, (probe, candidate, candidate_encoded)
@@ -104,10 +102,5 @@ def _fill(frame: HybridFrame, encoded: Encoded, name: str, channel: RowChannel,
     return best
 
 
-def _take(channel: RowChannel, rows: slice | np.ndarray) -> RowChannel:
-    """Those rows of every field of the channel (all its fields are arrays, one row per agent, lane or box)."""
-    return type(channel)(**{name: getattr(channel, name)[rows] for name in channel.ARRAYS})
-
-
 def _rows(channel: RowChannel | None) -> int:
-    return 0 if channel is None else len(getattr(channel, next(iter(channel.ARRAYS))))
+    return 0 if channel is None else channel.rows

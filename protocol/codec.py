@@ -67,11 +67,37 @@ def encode(message: HybridFrame | Tick) -> Encoded:
     return Encoded(payload, _channel_bytes(document, len(payload)))
 
 
+@dataclass(frozen=True)
+class Decoded:
+    """A message as :func:`decode_channels` read it: the channels that did not validate are None in
+    ``message`` and named, with why, in ``refused_channels``."""
+
+    message: HybridFrame | Tick
+    channel_bytes: dict[str, int]
+    refused_channels: dict[str, WireError]
+
+
 def decode(payload: bytes) -> tuple[HybridFrame | Tick, dict[str, int]]:
-    """The message in ``payload`` and its size by part, as :attr:`Encoded.channel_bytes`.
+    """The message in ``payload`` and its size by part, as :attr:`Encoded.channel_bytes`; a
+    message with any invalid part is refused.
 
     Raises nothing but :class:`WireError`, whatever the bytes.
     """
+    decoded = _decode(payload, None)
+    return decoded.message, decoded.channel_bytes
+
+
+def decode_channels(payload: bytes) -> Decoded:
+    """As :func:`decode`, but a hybrid frame's channel that does not validate is left out rather
+    than refusing the frame: the channels are independent, so a broken occupancy map never costs
+    the agent queries. What every channel depends on (envelope, sender, seq, t_i, pose, fusion)
+    still refuses the whole message.
+    """
+    return _decode(payload, {})
+
+
+def _decode(payload: bytes, refused: dict[str, WireError] | None) -> Decoded:
+    """With ``refused`` None, the first invalid part refuses the message."""
     check_type("payload", payload, bytes)
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise WireError(Reason.TOO_LARGE, f"payload: {len(payload)} bytes, over the limit of {MAX_PAYLOAD_BYTES}")
@@ -86,11 +112,12 @@ def decode(payload: bytes) -> tuple[HybridFrame | Tick, dict[str, int]]:
     if cls is None:
         raise WireError(Reason.KIND, f"kind: {reprlib.repr(kind)} is not one of {tuple(_KINDS)}")
     body = {key: value for key, value in document.items() if key not in _ENVELOPE}
-    return _decode_record(cls, body, ""), _channel_bytes(document, len(payload))
+    message = _decode_record(cls, body, "", refused)
+    return Decoded(message, _channel_bytes(document, len(payload)), refused or {})
 
 
 def _channel_bytes(document: dict, payload_bytes: int) -> dict[str, int]:
-    sizes = {name: len(document.get(name) or b"") for name in CHANNELS}
+    sizes = {name: len(value) if isinstance(value := document.get(name), bytes) else 0 for name in CHANNELS}
     return {**sizes, "header": payload_bytes - sum(sizes.values())}
 
 
@@ -133,8 +160,10 @@ def _label(where: str, key: str) -> str:
     return f"{where}.{key}" if where else key
 
 
-def _decode_record(cls: type, document: dict, where: str) -> HybridFrame | Tick | Channel:
-    """Build ``cls`` from its map; its own validation then checks what only it knows (types, values)."""
+def _decode_record(cls: type, document: dict, where: str, refused: dict | None = None) -> HybridFrame | Tick | Channel:
+    """Build ``cls`` from its map; its own validation then checks what only it knows (types, values).
+    A channel that does not validate is None in the result and its error goes into ``refused``
+    (without ``refused``, it refuses the record)."""
     wire = _FIELDS[cls]
     _check_keys(document, wire, where)
     sizes: dict[str, int] = {}
@@ -144,8 +173,14 @@ def _decode_record(cls: type, document: dict, where: str) -> HybridFrame | Tick 
         if name in cls.ARRAYS:
             value = _decode_array(value, cls.ARRAYS[name], label, sizes)
         elif name in CHANNEL_TYPES and value is not None:
-            check_type(label, value, bytes)
-            value = _decode_record(CHANNEL_TYPES[name], _unpack(value, label), label)
+            try:
+                check_type(label, value, bytes)
+                value = _decode_record(CHANNEL_TYPES[name], _unpack(value, label), label)
+            except WireError as error:
+                if refused is None:
+                    raise
+                refused[name] = error
+                value = None
         values[name] = value
     return cls(**values)
 
@@ -176,6 +211,8 @@ def _inflate(data: bytes, expected: int, label: str) -> bytes:
         out = inflater.decompress(data, expected)
     except zlib.error as error:
         raise WireError(Reason.MALFORMED, f"{label}: not a zlib stream ({error})") from None
-    if inflater.unconsumed_tail or not inflater.eof or inflater.unused_data:
+    if inflater.unconsumed_tail:
         raise WireError(Reason.SHAPE, f"{label}: data inflates beyond the {expected} bytes its shape needs")
+    if not inflater.eof or inflater.unused_data:
+        raise WireError(Reason.MALFORMED, f"{label}: the zlib stream is cut short or has bytes after its end")
     return out

@@ -154,8 +154,20 @@ class Channel:
         _check_range(f"{self.NAME}.classes", self.classes, 0, len(CLASSES) - 1, Reason.LIMIT)
 
 
+class RowChannel(Channel):
+    """A channel whose every array field holds one row per object: agent, lane or box."""
+
+    @property
+    def rows(self) -> int:
+        return len(getattr(self, next(iter(self.ARRAYS))))
+
+    def take(self, rows: slice | np.ndarray) -> "RowChannel":
+        """Those rows of every field, validated again as a channel of their own."""
+        return type(self)(**{name: getattr(self, name)[rows] for name in self.ARRAYS})
+
+
 @dataclass(frozen=True, eq=False)
-class AgentChannel(Channel):
+class AgentChannel(RowChannel):
     """Sparse agent queries of the infrastructure's tracked agents, one row per agent."""
 
     NAME: ClassVar[str] = "agents"
@@ -177,7 +189,7 @@ class AgentChannel(Channel):
 
 
 @dataclass(frozen=True, eq=False)
-class LaneChannel(Channel):
+class LaneChannel(RowChannel):
     """Sparse lane queries of the map elements the infrastructure sees, one row per element."""
 
     NAME: ClassVar[str] = "lanes"
@@ -258,7 +270,7 @@ class OccupancyChannel(Channel):
 
 
 @dataclass(frozen=True, eq=False)
-class BoxChannel(Channel):
+class BoxChannel(RowChannel):
     """Late fusion: the infrastructure's decoded boxes, one row per object, in its frame."""
 
     NAME: ClassVar[str] = "boxes"

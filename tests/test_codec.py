@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocol.codec import decode, encode
+from protocol.codec import decode, decode_channels, encode
 from protocol.messages import (
     CHANNELS,
     FUSION_CHANNELS,
@@ -334,6 +334,28 @@ def test_a_crafted_payload_is_refused_with_its_reason_naming_the_field(reason, f
     assert refused.value.reason is reason, refused.value
     assert field in refused.value.detail
     assert reason.value in str(refused.value)
+
+
+CHANNEL_CASES = [case for case in CASES if case.values[1].split(".")[0] in CHANNELS
+                 and not getattr(case.values[2], "tick", False)]
+
+
+@pytest.mark.parametrize("reason, field, change", CHANNEL_CASES)
+def test_a_broken_channel_costs_only_itself(reason, field, change):
+    """The channels are independent: what is wrong inside one leaves the others as they were sent."""
+    channel = field.split(".")[0]
+    decoded = decode_channels(crafted(change))
+    assert set(decoded.refused_channels) == {channel}
+    assert decoded.refused_channels[channel].reason is reason
+    assert getattr(decoded.message, channel) is None
+    sent = make_frame(**SMALL_FRAME)
+    for other in FUSION_CHANNELS["univ2x"]:
+        if other != channel:
+            assert_same(getattr(sent, other), getattr(decoded.message, other))
+
+
+def test_channel_independence_has_cases_for_every_univ2x_channel():
+    assert {case.values[1].split(".")[0] for case in CHANNEL_CASES} == set(FUSION_CHANNELS["univ2x"])
 
 
 @pytest.mark.parametrize("reason, change", [

@@ -40,7 +40,10 @@ def test_bytes_received_are_what_was_sent_minus_what_the_link_dropped(runs):
     infra, vehicle = runs["univ2x"].infra, runs["univ2x"].vehicle
     wire, link = vehicle["wire"], vehicle["link"]
     assert infra["messages_sent"] > 30 and link["messages_dropped"] > 0  # the link model did drop frames
-    assert wire["messages_lost"] == 0 and wire["messages_rejected"] == {}
+    assert wire["messages_lost"] == 0 and wire["messages_rejected"] == {} and wire["channels_rejected"] == {}
+    # an honest infrastructure trips none of the plausibility checks that drop things
+    assert {k: v for k, v in vehicle["plausibility"].items() if k != "occupancy_cells_seen_free"} == {
+        "pose_jump": 0, "pose_settled": 0, "agents_outside_coverage": 0, "agents_impossible_speed": 0}
     assert wire["bytes_received"] == infra["bytes_sent"] - link["bytes_dropped"]
     assert wire["messages_received"] == infra["messages_sent"] - link["messages_dropped"]
     assert sum(wire["bytes_by_channel"].values()) == wire["bytes_received"]
@@ -71,14 +74,15 @@ def _node(args, endpoint_flag, endpoint):
 
 
 @contextlib.contextmanager
-def realtime_pair(report, rate: float):
+def realtime_pair(report, rate: float, *vehicle_args: str):
     """An infra-node and a vehicle-node replaying in realtime at ``rate``; every process the
     block starts (``nodes``) is killed at the end if it is still running."""
     resolve_scene(SCENE)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     infra_args = ["infra_node.cli", "--scene", SCENE, "--rate", str(rate)]
     nodes = {"infra": _node(infra_args, "--listen", endpoint),
-             "vehicle": _node(["vehicle_node.cli", "--scene", SCENE, "--report", str(report)], "--connect", endpoint)}
+             "vehicle": _node(["vehicle_node.cli", "--scene", SCENE, "--report", str(report), *vehicle_args],
+                              "--connect", endpoint)}
     nodes["restart_infra"] = lambda *extra: _node([*infra_args, *extra], "--listen", endpoint)
     try:
         yield nodes
@@ -104,8 +108,8 @@ def test_ctrl_c_exits_within_a_second(args, flag):
 
 
 def test_the_vehicle_goes_on_when_the_infrastructure_vanishes(tmp_path):
-    report = tmp_path / "vehicle.json"
-    with realtime_pair(report, rate=3) as nodes:
+    report, dump = tmp_path / "vehicle.json", tmp_path / "frames.jsonl"
+    with realtime_pair(report, 3, "--dump", str(dump)) as nodes:
         time.sleep(5.0)  # the replay runs for about 6 s of wall time at 3x
         nodes["infra"].kill()
         nodes["vehicle"].communicate(timeout=60)
@@ -115,6 +119,11 @@ def test_the_vehicle_goes_on_when_the_infrastructure_vanishes(tmp_path):
     assert 0.0 < gone < 18.0 and back is None  # it never came back
     assert result["frames"]["with_infra"] > 0 and result["frames"]["without_infra"] > 0
     assert result["frames"]["vehicle"] == result["frames"]["with_infra"] + result["frames"]["without_infra"]
+    # ego-only from the frame the vehicle noticed, though what it held was not yet too old to use
+    records = [json.loads(line) for line in dump.read_text().splitlines()]
+    after = [r for r in records if r["scene_s"] >= gone]
+    assert after and all(r["infra_seq"] is None for r in after)
+    assert any(r["infra_seq"] is not None for r in records)
 
 
 @pytest.fixture(scope="module")

@@ -78,8 +78,7 @@ class Corruption:
         for name in ("agents", "lanes", "boxes"):
             channel = getattr(frame, name)
             if channel is not None:
-                keep = rng.random(len(getattr(channel, next(iter(channel.ARRAYS))))) >= self.query_drop
-                changes[name] = type(channel)(**{f: getattr(channel, f)[keep] for f in channel.ARRAYS})
+                changes[name] = channel.take(rng.random(channel.rows) >= self.query_drop)
         for name in ("occupancy", "features"):
             if getattr(frame, name) is not None and rng.random() < self.query_drop:
                 changes[name] = None

@@ -23,7 +23,7 @@ from evaluation.render import BevVideo, FrameView
 from evaluation.run_metrics import RunMetrics
 from models.fusion import FUSION_MODES, NONE
 from models.perception import SensorFrame
-from protocol.codec import decode
+from protocol.codec import decode_channels
 from protocol.messages import CHANNELS, HybridFrame, Tick, WireError
 from protocol.auth import AuthError, Verifier
 from protocol.spec import LOCKSTEP_LEAD_US, ReplaySpec
@@ -36,6 +36,7 @@ from scenarios.resolve import resolve_scene
 
 from .inbox import Inbox
 from .link import Corruption, LinkModel
+from .plausibility import PLAUSIBILITY_COUNTS, FrameChecks
 from .recording import Playback, Recorder
 from .pipeline import STAGES, VehiclePipeline
 
@@ -90,6 +91,7 @@ class WireLedger:
     final: set = field(default_factory=set)
     held_overflowed: int = 0
     message_bytes: list = field(default_factory=list)   # size of every received frame
+    channels_rejected: dict = field(default_factory=dict)  # channel -> reason -> count; the frame's other channels used
 
     def reject(self, reason: str, key: str) -> None:
         """Count a refused message; the first of each reason is said, so an operator sees it at once."""
@@ -134,6 +136,7 @@ class VehicleNode:
         self.clock_lost = False    # lockstep: the infrastructure's clock stalled; stop waiting until a tick comes
         self.recorder = None
         self.playback = Playback(config.replay) if config.replay else None
+        self.checks = FrameChecks()
 
     # --- the wire ------------------------------------------------------------------
     def _absorb(self, now_us: int, to_scene_us, items: list | None = None) -> None:
@@ -154,13 +157,19 @@ class VehicleNode:
         try:
             if self.config.verifier is not None:  # before parsing anything a stranger sent
                 self.config.verifier.verify(item.payload, item.attachment)
-            message, sizes = decode(item.payload)
+            decoded = decode_channels(item.payload)
         except WireError as e:
             self.wire.reject(e.reason.value, item.key)
             return
         except AuthError as e:
             self.wire.reject(e.reason, item.key)
             return
+        message, sizes = decoded.message, decoded.channel_bytes
+        for name, error in decoded.refused_channels.items():
+            by_reason = self.wire.channels_rejected.setdefault(name, Counter())
+            if not by_reason:
+                _say(f"refusing the {name} channel of a frame on {item.key}: {error} (the other channels are used)")
+            by_reason[error.reason.value] += 1
         horizon = now_us + MAX_FUTURE_US + (LOCKSTEP_LEAD_US if self._lockstep else 0)
         if message.t_i > horizon:
             self.wire.reject("from_future", item.key)
@@ -195,6 +204,10 @@ class VehicleNode:
         if delay is None:
             self.wire.link_dropped += 1
             self.wire.link_dropped_bytes += len(item.payload)
+            return
+        message = self.checks.check(message)
+        if message is None:
+            self.wire.reject("pose_jump", item.key)
             return
         if self.config.link.duplicated(message.sender, message.seq):  # the link delivers a copy: refused
             self.wire.arrived += 1
@@ -296,6 +309,8 @@ class VehicleNode:
                         time.sleep(max(0.0, (due - time.time_ns() / 1000) / 1e6))
                     self._absorb(t_v, to_scene_us)
                     gone = spec is not None and infra.vanished() and not self.wire.final
+                if gone:  # what a vanished infrastructure sent is not used: ego-only from this frame
+                    self.held.clear()
                 if spec is not None:
                     run.watch_link(t_v, gone)
                 if self.recorder is not None:
@@ -346,9 +361,11 @@ class VehicleNode:
             run.with_infra += 1
             run.latencies.append(latency)
         run.processed += 1
+        run.cells_seen_free += result.infra_cells_seen_free
         record = run.metrics.add(k, t_v, result)
         if run.dump is not None and record is not None:
-            run.dump.write(json.dumps(record) + "\n")
+            run.dump.write(json.dumps({**record, "scene_s": (t_v - run.t0) / 1e6,  # the clock of link.outages
+                                       "infra_seq": held.frame.seq if held else None}) + "\n")
         if run.video is not None:
             truth = run.metrics.truth.at(k)
             elapsed = (t_v - run.frames[0].pointcloud_timestamp) / 1e6
@@ -395,8 +412,11 @@ class VehicleNode:
                 "bps_by_channel": {c: w.bytes_by_channel[c] / seconds if seconds else 0.0 for c in CHANNELS},
                 "bytes_by_channel": dict(w.bytes_by_channel),
                 "bytes_per_message": {"p50": pct(w.message_bytes, 50), "max": max(w.message_bytes, default=None)},
+                "channels_rejected": {c: dict(r) for c, r in w.channels_rejected.items()},
                 "inbox_overflowed": self.inbox.overflowed, "held_overflowed": w.held_overflowed,
             },
+            "plausibility": {**{k: self.checks.counts[k] for k in PLAUSIBILITY_COUNTS},
+                             "occupancy_cells_seen_free": run.cells_seen_free},
             "link": {"authenticated": config.verifier is not None, "latency_ms": config.link.latency_ms,
                      "jitter_ms": config.link.jitter_ms, "drop": config.link.drop, "burst": config.link.burst,
                      "duplicate": config.link.duplicate, "seed": config.link.seed,
@@ -440,6 +460,7 @@ class _Run:
     frame_ms: list = field(default_factory=list)
     stage_ms: dict = field(default_factory=lambda: {s: [] for s in STAGES})
     outages: list = field(default_factory=list)    # [start, end] scene seconds; end None while it lasts
+    cells_seen_free: int = 0                       # infrastructure occupancy the ego saw empty
 
     def watch_link(self, t_v: int, gone: bool) -> None:
         """Open an outage when the infrastructure's liveliness goes, close it when it is back."""

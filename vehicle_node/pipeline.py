@@ -30,6 +30,8 @@ from protocol.messages import HybridFrame
 from scenarios.geometry import INFRA_GRID, VEHICLE_GRID
 from scenarios.maps import HDMap
 
+from .plausibility import down_weight_seen_free
+
 STAGES = ("perception", "sync", "fuse", "occupancy", "plan")
 HISTORY_FRAMES = 6  # the past poses the planner reads its speed from (0.5 s at 10 Hz)
 MAPPING_REACH_M = 30.0  # the vehicle's own online mapping sees this far
@@ -44,6 +46,7 @@ class FrameResult:
     occupancy: np.ndarray            # fused P(t_v), vehicle grid
     plan: np.ndarray                 # (10, 2) waypoints, vehicle frame
     stage_ms: dict[str, float]
+    infra_cells_seen_free: int = 0   # infrastructure-occupied cells the ego's own sensor sees empty
 
 
 class _Stopwatch:
@@ -78,7 +81,7 @@ class VehiclePipeline:
             MapElements(np.zeros((0, POLYLINE_POINTS, 2), np.float32), np.zeros(0, np.uint8))
         occupancy, _ = occupancy_from_detections(own, VEHICLE_GRID)
         clock.lap("perception")
-        fused = own
+        fused, seen_free_cells = own, 0
         if infra is not None and self.fusion != NONE:
             dt_s = (sensor.t_us - infra.t_i) / 1e6 if self.flow else 0.0
             if self.fusion == EARLY:
@@ -93,7 +96,9 @@ class VehiclePipeline:
                 clock.lap("fuse")
                 if self.fusion == UNIV2X and infra.occupancy is not None:
                     warped = warp_to_vehicle(infra.occupancy.at(dt_s), T_inf_veh, INFRA_GRID, VEHICLE_GRID)
-                    occupancy = fuse_occupancy(occupancy, clear_ego_cells(warped, VEHICLE_GRID))
+                    warped, seen_free_cells = down_weight_seen_free(clear_ego_cells(warped, VEHICLE_GRID),
+                                                                    self.perception.obstacles(sensor), VEHICLE_GRID)
+                    occupancy = fuse_occupancy(occupancy, warped)
                 elif self.fusion == LATE:
                     occupancy, _ = occupancy_from_detections(fused, VEHICLE_GRID)
                 clock.lap("occupancy")
@@ -107,7 +112,7 @@ class VehiclePipeline:
         else:
             plan = np.zeros((10, 2))
         clock.lap("plan")
-        return FrameResult(own, fused, from_infra, lanes, occupancy, plan, clock.ms)
+        return FrameResult(own, fused, from_infra, lanes, occupancy, plan, clock.ms, seen_free_cells)
 
     def _infra_agents(self, infra: HybridFrame, dt_s: float, T_inf_veh: np.ndarray) -> Detections:
         """The infrastructure's agents in the vehicle frame at ``t_v``, the ego removed."""
