@@ -1,5 +1,5 @@
-"""What the vehicle does with frames that decode but should not be believed whole, and with a
-corpus of mutated real frames: every one ends used or counted, and the vehicle goes on."""
+"""The vehicle's intake: frames that decode but should not be believed whole, a corpus of mutated
+real frames (every one ends used or counted, and the vehicle goes on), and bounded buffers."""
 from __future__ import annotations
 
 import tracemalloc
@@ -16,8 +16,8 @@ from protocol.transport import hybrid_key
 from scenarios.dataset import INFRASTRUCTURE
 from scenarios.geometry import VEHICLE_GRID, yaw_transform
 from scenarios.resolve import resolve_scene
-from vehicle_node.inbox import Arrival
-from vehicle_node.node import VehicleConfig, VehicleNode
+from vehicle_node.inbox import Arrival, Inbox
+from vehicle_node.node import HELD_MAX, VehicleConfig, VehicleNode
 from vehicle_node.plausibility import (COVERAGE_RANGE_M, FREE_SPACE_RANGE_M, POSE_SETTLE_FRAMES, SEEN_FREE_WEIGHT,
                                        FrameChecks, down_weight_seen_free, seen_free)
 
@@ -206,3 +206,24 @@ def test_frames_with_implausible_agents_reach_fusion_without_them(real_frames):
     assert held.frame.agents.rows == sent.agents.rows - 1
     assert node.checks.counts["agents_outside_coverage"] == 1
     assert isinstance(held.frame.occupancy, OccupancyChannel)
+
+
+# --- a slow vehicle: bounded buffers, the newest data wins ------------------------------------------
+class _Sample:
+    def __init__(self, key: str, payload: bytes):
+        self.key_expr, self.attachment = key, None
+        self.payload = type("Payload", (), {"to_bytes": lambda _: payload})()
+
+
+def test_a_vehicle_that_cannot_keep_up_keeps_only_the_newest_and_counts_the_rest(real_frames):
+    inbox = Inbox(capacity=16)
+    for i in range(100):
+        inbox.on_sample(_Sample(hybrid_key(SCENE, "rsu-0"), i.to_bytes(2, "big")))
+    kept = inbox.drain()
+    assert [int.from_bytes(a.payload, "big") for a in kept] == list(range(84, 100)) and inbox.overflowed == 84
+
+    sent = real_frames[0]
+    payloads = [encode(replace(sent, seq=seq, t_i=sent.t_i + seq * 1000)).payload for seq in range(HELD_MAX + 36)]
+    node = intake(payloads, sent.t_i + len(payloads) * 1000)
+    assert len(node.held) == HELD_MAX and node.wire.held_overflowed == 36
+    assert [h.frame.seq for h in node.held] == list(range(36, HELD_MAX + 36))
