@@ -60,6 +60,7 @@ class SentLedger:
     budget_cut: dict = field(default_factory=lambda: {"agents": 0, "lanes": 0, "occupancy": 0, "boxes": 0,
                                                       "features": 0, "frames": 0})
     occupancy_precision: dict = field(default_factory=dict)
+    query_precision: dict = field(default_factory=dict)
     sent: list = field(default_factory=list)   # (seq, t_i, bytes) of every published frame
 
 
@@ -183,8 +184,9 @@ def run(config: InfraConfig) -> dict:
                 for name, size in selection.encoded.channel_bytes.items():
                     ledger.bytes_by_channel[name] += size
                 ledger.sent.append((seq, frame.pointcloud_timestamp, selection.encoded.total))
-                precision = selection.occupancy_precision or "cut"
-                ledger.occupancy_precision[precision] = ledger.occupancy_precision.get(precision, 0) + 1
+                for counts, precision in ((ledger.occupancy_precision, selection.occupancy_precision),
+                                          (ledger.query_precision, selection.query_precision)):
+                    counts[precision or "cut"] = counts.get(precision or "cut", 0) + 1
             ledger.budget_cut["agents"] += selection.agents_cut
             ledger.budget_cut["lanes"] += selection.lanes_cut
             ledger.budget_cut["occupancy"] += int(selection.occupancy_cut)
@@ -197,7 +199,7 @@ def run(config: InfraConfig) -> dict:
                 size = selection.encoded.total if published else 0
                 _say(f"seq {seq} t_i {frame.pointcloud_timestamp} sent {size} B "
                      f"({config.fusion}: agents {selection.agents_sent}, lanes {selection.lanes_sent}, boxes {selection.boxes_sent}, "
-                     f"occupancy {selection.occupancy_precision or 'cut'})")
+                     f"queries {selection.query_precision or 'cut'}, occupancy {selection.occupancy_precision or 'cut'})")
         if bar:
             bar.close()
         put(tick_pub, encode(Tick(config.rsu_id, last_slot + 1, frames[-1].pointcloud_timestamp if frames else t0,
@@ -224,5 +226,6 @@ def _report(config: InfraConfig, resolved, ledger: SentLedger, t0: int, frames) 
         "bytes_sent": ledger.bytes_total, "bytes_by_channel": ledger.bytes_by_channel,
         "bps": ledger.bytes_total / seconds if seconds > 0 else 0.0,
         "budget_cut": ledger.budget_cut, "occupancy_precision": ledger.occupancy_precision,
+        "query_precision": ledger.query_precision,
         "sent": [{"seq": s, "t_i": t, "bytes": b} for s, t, b in ledger.sent],
     }

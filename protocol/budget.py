@@ -1,10 +1,13 @@
 """Fitting a frame into a byte budget, by priority.
 
-univ2x: agents first, highest score first; then lanes, in the order given; then the occupancy map
-at the highest precision that fits. late: boxes, highest score first. early: the feature map whole
-or not at all (it crosses the wire as it is). A channel gets bytes only once every channel above it
-is sent whole. Sizes are those of the exact encoding, found by binary search: O(log n) encodings
-per channel.
+univ2x: the whole frame at the finest step of PRECISION_LADDER that fits (queries float32,
+float16, int8 with a scale per row; the occupancy map float32, float16, uint8): a query at int8
+decodes almost as well as at float32, a cut one not at all. When not even the coarsest step fits
+whole, at that step: agents first, highest score first; then lanes, in the order given; the
+occupancy map only with every query sent. late: boxes, highest score first. early: the feature
+map whole or not at all (it crosses the wire as it is). A channel gets bytes only once every
+channel above it is sent whole. Sizes are those of the exact encoding, found by binary search:
+O(log n) encodings per channel.
 """
 from __future__ import annotations
 
@@ -13,7 +16,11 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from protocol.codec import Encoded, encode
-from protocol.messages import PRECISIONS, HybridFrame, OccupancyChannel, RowChannel
+from protocol.messages import QUERY_PRECISIONS, HybridFrame, OccupancyChannel, RowChannel
+
+# (query, occupancy) precisions, finest first: the map shrinks first, being the cheaper to coarsen
+PRECISION_LADDER = (("float32", "float32"), ("float32", "float16"), ("float32", "uint8"), ("float16", "uint8"),
+                    ("int8", "uint8"))
 
 
 @dataclass(frozen=True)
@@ -31,10 +38,11 @@ class Selection:
     boxes_sent: int = 0
     boxes_cut: int = 0
     features_cut: bool = False
+    query_precision: str | None = None  # one of QUERY_PRECISIONS, that of the queries sent
 
 
 def select(frame: HybridFrame, budget_bytes: int | None) -> Selection:
-    """The most of ``frame`` (at full precision) whose encoding fits ``budget_bytes``; None sends it as is.
+    """The most of ``frame`` whose encoding fits ``budget_bytes``, as the module says; None sends it as is.
 
     Under a budget, the agents sent are sorted by descending score, and a channel left with no rows
     is sent as absent rather than empty.
@@ -43,7 +51,9 @@ def select(frame: HybridFrame, budget_bytes: int | None) -> Selection:
     agents_total, lanes_total, boxes_total = _rows(agents), _rows(lanes), _rows(frame.boxes)
     if budget_bytes is None:
         precision = None if occupancy is None else occupancy.precision
-        return Selection(frame, encode(frame), agents_total, 0, lanes_total, 0, precision, False, boxes_total)
+        queries = agents or lanes
+        return Selection(frame, encode(frame), agents_total, 0, lanes_total, 0, precision, False, boxes_total,
+                         query_precision=queries.query_precision if queries is not None else None)
 
     kept = replace(frame, agents=None, lanes=None, occupancy=None, boxes=None, features=None)
     encoded = encode(kept)
@@ -61,24 +71,38 @@ def select(frame: HybridFrame, budget_bytes: int | None) -> Selection:
         if whole_encoded.total <= budget_bytes:
             kept, encoded, features_cut = whole, whole_encoded, False
 
-    agents_sent = lanes_sent = 0
-    precision = None
-    if agents is not None:
-        by_score = agents.take(np.argsort(-agents.scores, kind="stable"))
-        agents_sent, kept, encoded = _fill(kept, encoded, "agents", by_score, budget_bytes)
-    if agents_sent == agents_total and lanes is not None:
-        lanes_sent, kept, encoded = _fill(kept, encoded, "lanes", lanes, budget_bytes)
-    if lanes_sent == lanes_total and agents_sent == agents_total and occupancy is not None:
-        p0, p1 = occupancy.probability(), occupancy.flow()
-        for candidate_precision in PRECISIONS:
-            candidate = replace(kept, occupancy=OccupancyChannel.quantised(p0, p1, candidate_precision))
-            candidate_encoded = encode(candidate)
-            if candidate_encoded.total <= budget_bytes:
-                kept, encoded, precision = candidate, candidate_encoded, candidate_precision
-                break
+    by_score = None if agents is None else agents.take(np.argsort(-agents.scores, kind="stable"))
+    sent = _univ2x(kept, encoded, by_score, lanes, occupancy, budget_bytes)
+    kept, encoded, agents_sent, lanes_sent, query_precision, precision = sent
     return Selection(kept, encoded, agents_sent, agents_total - agents_sent, lanes_sent, lanes_total - lanes_sent,
                      precision, occupancy is not None and precision is None, boxes_sent, boxes_total - boxes_sent,
-                     features_cut)
+                     features_cut, query_precision if agents_sent or lanes_sent else None)
+
+
+def _univ2x(kept: HybridFrame, encoded: Encoded, agents: RowChannel | None, lanes: RowChannel | None,
+            occupancy: OccupancyChannel | None, budget_bytes: int) -> tuple:
+    """The whole univ2x frame at the finest precisions that fit; failing that, at the coarsest,
+    by priority. Returns (frame, encoding, agents sent, lanes sent, query and occupancy precision)."""
+    agents, lanes = (channel if _rows(channel) else None for channel in (agents, lanes))  # empty goes absent
+    p0, p1 = (occupancy.probability(), occupancy.flow()) if occupancy is not None else (None, None)
+    own = (agents or lanes).query_precision if (agents or lanes) is not None else QUERY_PRECISIONS[0]
+    ladder = [(q, o) for q, o in PRECISION_LADDER if QUERY_PRECISIONS.index(q) >= QUERY_PRECISIONS.index(own)]
+    for query_precision, occupancy_precision in ladder:
+        whole = replace(kept, agents=agents.quantised(query_precision) if agents is not None else None,
+                        lanes=lanes.quantised(query_precision) if lanes is not None else None,
+                        occupancy=OccupancyChannel.quantised(p0, p1, occupancy_precision) if p0 is not None else None)
+        whole_encoded = encode(whole)
+        if whole_encoded.total <= budget_bytes:
+            return (whole, whole_encoded, _rows(agents), _rows(lanes), query_precision,
+                    occupancy_precision if p0 is not None else None)
+    query_precision, occupancy_precision = ladder[-1]
+    agents_sent = lanes_sent = 0
+    if agents is not None:
+        agents_sent, kept, encoded = _fill(kept, encoded, "agents", agents.quantised(query_precision), budget_bytes)
+    if agents_sent == _rows(agents) and lanes is not None:
+        lanes_sent, kept, encoded = _fill(kept, encoded, "lanes", lanes.quantised(query_precision), budget_bytes)
+    # (with every query sent, the whole frame at the coarsest level did not fit: the map is cut)
+    return kept, encoded, agents_sent, lanes_sent, query_precision, None
 
 
 def _fill(frame: HybridFrame, encoded: Encoded, name: str, channel: RowChannel,

@@ -171,7 +171,8 @@ def _decode_record(cls: type, document: dict, where: str, refused: dict | None =
     for key, name in wire.items():
         value, label = document[key], _label(where, key)
         if name in cls.ARRAYS:
-            value = _decode_array(value, cls.ARRAYS[name], label, sizes)
+            if value is not None or not cls.ARRAYS[name].optional:
+                value = _decode_array(value, cls.ARRAYS[name], label, sizes)
         elif name in CHANNEL_TYPES and value is not None:
             try:
                 check_type(label, value, bytes)

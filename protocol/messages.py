@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import enum
 import reprlib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import ClassVar
 
 import numpy as np
@@ -17,6 +17,7 @@ from scenarios.classes import CLASSES
 
 SCHEMA_VERSION = 1
 PRECISIONS = ("float32", "float16", "uint8")  # occupancy precisions, highest first; each is p0's dtype name
+QUERY_PRECISIONS = ("float32", "float16", "int8")  # query precisions, highest first; int8 with a scale per row
 
 # Hard limits: they bound what a hostile or broken sender can make a receiver allocate or compute.
 MAX_PAYLOAD_BYTES = 32 * 1024 * 1024  # a dense early-fusion map of 200 x 200 x 64 float32 is 10 MB
@@ -85,12 +86,15 @@ class Dim:
 
 @dataclass(frozen=True)
 class ArraySpec:
-    """The dtypes (as numpy writes them, little-endian) and shape one array field may have, and
-    whether its data travels zlib-compressed (dense maps that are mostly empty)."""
+    """The dtypes (as numpy writes them, little-endian) and shape one array field may have,
+    whether its data travels zlib-compressed (dense maps that are mostly empty), whether it may
+    be absent (nil), and which field holds its per-row scales when it travels as int8."""
 
     dtypes: tuple[str, ...]
     shape: tuple[int | Dim, ...]
     compressed: bool = False
+    optional: bool = False
+    scaled_by: str | None = None
 
     def check_shape(self, field: str, shape: tuple[int, ...], sizes: dict[str, int]) -> None:
         """Check a shape alone, so that a decoder can refuse a declared shape before allocating.
@@ -122,10 +126,33 @@ class ArraySpec:
             raise WireError(Reason.NON_FINITE, f"{field}: holds NaN or infinity")
 
 
-_QUERY_DTYPES = ("<f4", "<f2")
+_QUERY_DTYPES = ("<f4", "<f2", "|i1")
+_QUERY_PRECISION = {"<f4": "float32", "<f2": "float16", "|i1": "int8"}
 _QUERY_DIM = Dim("query dimensions", 1, MAX_QUERY_DIM)
 _AGENTS = Dim("agents", 0, MAX_AGENTS)
 _LANES = Dim("lanes", 0, MAX_LANES)
+
+
+def quantise_rows(values: np.ndarray, precision: str) -> tuple[np.ndarray, np.ndarray | None]:
+    """Rows at one of QUERY_PRECISIONS, and their scales: int8 holds each row as steps of its
+    largest magnitude / 127 (the scale), so the error is at most half a step of that row."""
+    if precision == "float32":
+        return values.astype(np.float32), None
+    if precision == "float16":
+        return values.astype(np.float16), None
+    if precision == "int8":
+        peak = np.abs(values).max(axis=1) if values.size else np.zeros(len(values))
+        scales = np.where(peak > 0, peak / 127, 1.0).astype(np.float32)
+        return np.rint(values / scales[:, None]).astype(np.int8), scales
+    raise ValueError(f"precision {precision!r} is not one of {QUERY_PRECISIONS}")
+_MAX_SCALE = 1e30
+
+
+def _row_scales(rows: Dim) -> ArraySpec:
+    """The per-row scales of an int8 field: present exactly when it is int8."""
+    return ArraySpec(("<f4",), (rows,), optional=True)
+
+
 # what agent queries and late-fusion boxes both carry per object
 _SCORED_OBJECTS = {
     "track_ids": ArraySpec(("<i4",), (_AGENTS,)),
@@ -146,7 +173,22 @@ class Channel:
     def _check_arrays(self) -> None:
         sizes: dict[str, int] = {}
         for name, spec in self.ARRAYS.items():
-            spec.check(f"{self.NAME}.{name}", getattr(self, name), sizes)
+            if getattr(self, name) is not None or not spec.optional:
+                spec.check(f"{self.NAME}.{name}", getattr(self, name), sizes)
+        for name, spec in self.ARRAYS.items():
+            if spec.scaled_by is not None:
+                value, scales, field = getattr(self, name), getattr(self, spec.scaled_by), f"{self.NAME}.{spec.scaled_by}"
+                if (value is not None and value.dtype == np.int8) != (scales is not None):
+                    raise WireError(Reason.DTYPE, f"{field}: int8 {name} need their scales, and only they have them")
+                if scales is not None:
+                    _check_range(field, scales, np.finfo(np.float32).tiny, _MAX_SCALE, Reason.LIMIT)
+
+    def values(self, name: str) -> np.ndarray | None:
+        """An array field as float32, int8 rows multiplied back by their scales."""
+        value = getattr(self, name)
+        if value is None or value.dtype != np.int8:
+            return None if value is None else value.astype(np.float32)
+        return value.astype(np.float32) * getattr(self, self.ARRAYS[name].scaled_by)[:, None]
 
     def _check_scored_objects(self) -> None:
         """Agent queries and boxes: scores are probabilities, classes index CLASSES."""
@@ -163,7 +205,22 @@ class RowChannel(Channel):
 
     def take(self, rows: slice | np.ndarray) -> "RowChannel":
         """Those rows of every field, validated again as a channel of their own."""
-        return type(self)(**{name: getattr(self, name)[rows] for name in self.ARRAYS})
+        return replace(self, **{name: getattr(self, name)[rows] for name in self.ARRAYS
+                                if getattr(self, name) is not None})
+
+    def quantised(self, precision: str) -> "RowChannel":
+        """The channel with every scalable field (queries, flow) at ``precision``, one of QUERY_PRECISIONS."""
+        changes = {}
+        for name, spec in self.ARRAYS.items():
+            if spec.scaled_by is not None and getattr(self, name) is not None:
+                changes[name], changes[spec.scaled_by] = quantise_rows(self.values(name), precision)
+        return replace(self, **changes)
+
+    @property
+    def query_precision(self) -> str | None:
+        """The one of QUERY_PRECISIONS its queries travel in (None for a channel of boxes)."""
+        queries = getattr(self, "queries", None)
+        return None if queries is None else _QUERY_PRECISION[queries.dtype.str]
 
 
 @dataclass(frozen=True, eq=False)
@@ -172,9 +229,13 @@ class AgentChannel(RowChannel):
 
     NAME: ClassVar[str] = "agents"
     ARRAYS: ClassVar[dict[str, ArraySpec]] = {
-        "queries": ArraySpec(_QUERY_DTYPES, (_AGENTS, _QUERY_DIM)),
+        "queries": ArraySpec(_QUERY_DTYPES, (_AGENTS, _QUERY_DIM), scaled_by="query_scales"),
         "ref_points": ArraySpec(("<f4",), (_AGENTS, 3)),  # metres, infrastructure frame
         **_SCORED_OBJECTS,
+        "query_scales": _row_scales(_AGENTS),
+        # the query flow, per second: Q(t) = Q(t_i) + (t - t_i) flow
+        "flow": ArraySpec(_QUERY_DTYPES, (_AGENTS, _QUERY_DIM), optional=True, scaled_by="flow_scales"),
+        "flow_scales": _row_scales(_AGENTS),
     }
 
     queries: np.ndarray
@@ -182,6 +243,9 @@ class AgentChannel(RowChannel):
     track_ids: np.ndarray
     scores: np.ndarray
     classes: np.ndarray
+    query_scales: np.ndarray | None = None
+    flow: np.ndarray | None = None
+    flow_scales: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self._check_arrays()
@@ -194,14 +258,16 @@ class LaneChannel(RowChannel):
 
     NAME: ClassVar[str] = "lanes"
     ARRAYS: ClassVar[dict[str, ArraySpec]] = {
-        "queries": ArraySpec(_QUERY_DTYPES, (_LANES, _QUERY_DIM)),
+        "queries": ArraySpec(_QUERY_DTYPES, (_LANES, _QUERY_DIM), scaled_by="query_scales"),
         "polylines": ArraySpec(("<f4",), (_LANES, Dim("polyline points", 2, MAX_POLYLINE_POINTS), 2)),  # metres, inf
         "classes": ArraySpec(("|u1",), (_LANES,)),  # index into LANE_CLASSES
+        "query_scales": _row_scales(_LANES),
     }
 
     queries: np.ndarray
     polylines: np.ndarray
     classes: np.ndarray
+    query_scales: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self._check_arrays()

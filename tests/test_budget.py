@@ -1,4 +1,5 @@
-"""The byte budget: agents by score, then lanes, then occupancy at the highest precision that fits."""
+"""The byte budget: the whole frame at the finest precisions that fit; failing that, at the
+coarsest, agents by score, then lanes, then occupancy."""
 from __future__ import annotations
 
 from dataclasses import replace
@@ -6,9 +7,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from protocol.budget import select
+from protocol.budget import PRECISION_LADDER, select
 from protocol.codec import decode, encode
-from protocol.messages import PRECISIONS, AgentChannel, OccupancyChannel
+from protocol.messages import PRECISIONS, QUERY_PRECISIONS, AgentChannel, HybridFrame, OccupancyChannel
 from test_codec import assert_same, make_frame
 
 FRAME = make_frame()  # 100 agents, 50 lanes, float32 occupancy
@@ -16,15 +17,22 @@ FRAME = make_frame()  # 100 agents, 50 lanes, float32 occupancy
 
 def leading(channel, rows):
     """The channel cut to ``rows`` (a count, or indices)."""
-    index = slice(rows) if isinstance(rows, int) else rows
-    return type(channel)(**{name: getattr(channel, name)[index] for name in channel.ARRAYS})
+    return channel.take(slice(rows) if isinstance(rows, int) else rows)
 
 
 BY_SCORE = leading(FRAME.agents, np.argsort(-FRAME.agents.scores, kind="stable"))
+COARSEST = PRECISION_LADDER[-1]
 
 
-def top_agents(count: int) -> AgentChannel:
-    return leading(BY_SCORE, count)
+def top_agents(count: int, precision: str = "float32") -> AgentChannel:
+    return leading(BY_SCORE, count).quantised(precision)
+
+
+def at(precisions: tuple[str, str], agents: int = 100) -> HybridFrame:
+    """FRAME with its agents by score, every query and the map at these precisions."""
+    p0, p1 = FRAME.occupancy.probability(), FRAME.occupancy.flow()
+    return replace(FRAME, agents=top_agents(agents, precisions[0]), lanes=FRAME.lanes.quantised(precisions[0]),
+                   occupancy=OccupancyChannel.quantised(p0, p1, precisions[1]))
 
 
 def occupancy_rank(selection) -> int:
@@ -73,15 +81,36 @@ def test_a_budget_of_just_the_header_sends_it_with_every_channel_absent():
     assert selection.frame.agents is selection.frame.lanes is selection.frame.occupancy is None
 
 
-def test_a_budget_for_half_the_agents_sends_the_highest_scored_half_in_score_order():
-    budget = encode(replace(FRAME, agents=top_agents(50), lanes=None, occupancy=None)).total
-    for slack in (0, 1, 500):  # one agent more takes over 1 kB
+def test_a_budget_for_half_the_agents_sends_the_highest_scored_half_in_score_order_at_the_coarsest():
+    budget = encode(replace(FRAME, agents=top_agents(50, COARSEST[0]), lanes=None, occupancy=None)).total
+    for slack in (0, 1, 200):  # one int8 agent more takes over 260 bytes
         selection = select(FRAME, budget + slack)
         assert (selection.agents_sent, selection.agents_cut, selection.lanes_sent) == (50, 50, 0)
-        assert_same(top_agents(50), selection.frame.agents)
+        assert selection.query_precision == COARSEST[0]
+        assert_same(top_agents(50, COARSEST[0]), selection.frame.agents)
         assert np.all(np.diff(selection.frame.agents.scores) <= 0)
         assert_consistent(selection, budget + slack)
     assert select(FRAME, budget - 1).agents_sent == 49
+
+
+@pytest.mark.parametrize("step", range(len(PRECISION_LADDER)))
+def test_the_whole_frame_goes_at_the_finest_precisions_that_fit(step):
+    needed = encode(at(PRECISION_LADDER[step])).total
+    assert step == 0 or needed < encode(at(PRECISION_LADDER[step - 1])).total
+    selection = select(FRAME, needed)
+    assert (selection.query_precision, selection.occupancy_precision) == PRECISION_LADDER[step]
+    assert (selection.agents_sent, selection.lanes_sent, selection.occupancy_cut) == (100, 50, False)
+    assert selection.encoded.total == needed
+    assert_consistent(selection, needed)
+    if step + 1 < len(PRECISION_LADDER):
+        assert (select(FRAME, needed - 1).query_precision, select(FRAME, needed - 1).occupancy_precision) == \
+            PRECISION_LADDER[step + 1]
+
+
+def test_a_frame_sent_coarser_is_never_sent_finer():
+    coarse = replace(FRAME, agents=FRAME.agents.quantised("float16"), lanes=FRAME.lanes.quantised("float16"))
+    assert select(coarse, 10**7).query_precision == "float16"
+    assert select(coarse, None).query_precision == "float16"
 
 
 def test_what_is_sent_grows_with_the_budget_and_is_the_most_that_fits():
@@ -90,30 +119,17 @@ def test_what_is_sent_grows_with_the_budget_and_is_the_most_that_fits():
     for budget in np.linspace(0, full, 41).astype(int).tolist():
         selection = select(FRAME, budget)
         assert_consistent(selection, budget)
-        sent = (selection.agents_sent, selection.lanes_sent, occupancy_rank(selection))
+        sent = (selection.agents_sent, selection.lanes_sent, occupancy_rank(selection) > 0,
+                -QUERY_PRECISIONS.index(selection.query_precision or QUERY_PRECISIONS[-1]))
         assert previous is None or all(now >= before for now, before in zip(sent, previous))
         previous = sent
         if selection.frame is not None and 0 < selection.agents_cut:  # one agent more would not have fit
-            assert encode(replace(selection.frame, agents=top_agents(selection.agents_sent + 1))).total > budget
+            more = top_agents(selection.agents_sent + 1, COARSEST[0])
+            assert encode(replace(selection.frame, agents=more)).total > budget
         if selection.frame is not None and selection.agents_cut == 0 < selection.lanes_cut:
-            lanes = leading(FRAME.lanes, selection.lanes_sent + 1)
+            lanes = leading(FRAME.lanes, selection.lanes_sent + 1).quantised(COARSEST[0])
             assert encode(replace(selection.frame, lanes=lanes)).total > budget
-    assert previous == (100, 50, len(PRECISIONS))
-
-
-def test_occupancy_degrades_from_float32_to_float16_to_uint8_then_is_cut():
-    p0, p1 = FRAME.occupancy.probability(), FRAME.occupancy.flow()
-    needed = {precision: encode(replace(FRAME, agents=top_agents(100), occupancy=OccupancyChannel.quantised(
-        p0, p1, precision))).total for precision in PRECISIONS}
-    assert needed["float32"] > needed["float16"] > needed["uint8"]
-    for budget, expected in [(needed["float32"], "float32"), (needed["float32"] - 1, "float16"),
-                             (needed["float16"] - 1, "uint8"), (needed["uint8"] - 1, None)]:
-        selection = select(FRAME, budget)
-        assert selection.occupancy_precision == expected
-        assert (selection.agents_sent, selection.lanes_sent) == (100, 50)
-        if expected:
-            assert selection.encoded.total == needed[expected]
-        assert_consistent(selection, budget)
+    assert previous == (100, 50, True, 0)
 
 
 def test_a_channel_left_without_rows_is_sent_absent():

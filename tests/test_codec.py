@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import tracemalloc
 import zlib
-from dataclasses import fields
+from dataclasses import fields, replace
 
 import msgpack
 import numpy as np
@@ -149,8 +149,44 @@ def test_channel_bytes_are_the_channel_bins_and_add_up_to_the_payload():
     document = msgpack.unpackb(encoded.payload)
     for name in CHANNELS:
         assert encoded.channel_bytes[name] == len(document[name] or b"")
-    raw = sum(getattr(frame.agents, name).nbytes for name in AgentChannel.ARRAYS)
-    assert raw < encoded.channel_bytes["agents"] < raw + 200  # the rest: five small array headers
+    raw = sum(getattr(frame.agents, name).nbytes for name in AgentChannel.ARRAYS
+              if getattr(frame.agents, name) is not None)
+    assert raw < encoded.channel_bytes["agents"] < raw + 250  # the rest: five small array headers, three nils
+
+
+@pytest.mark.parametrize("precision, bytes_per_value", [("float32", 4), ("float16", 2), ("int8", 1)])
+def test_queries_and_their_flow_travel_at_each_precision_with_per_row_scales(precision, bytes_per_value):
+    rng = np.random.default_rng(1)
+    full = make_frame().agents
+    full = AgentChannel(full.queries * rng.uniform(0.1, 10, (100, 1)).astype(np.float32), full.ref_points,
+                        full.track_ids, full.scores, full.classes, flow=rng.standard_normal((100, 256)).astype(np.float32))
+    sent = full.quantised(precision)
+    assert sent.query_precision == precision
+    frame = replace(make_frame(), agents=sent)
+    encoded = encode(frame)
+    received, _ = decode(encoded.payload)
+    assert_same(frame, received)
+    per_agent = 3 * 4 + 4 + 4 + 1 + (8 if precision == "int8" else 0)  # ref point, id, score, class, 2 scales
+    values = 2 * 100 * 256 * bytes_per_value
+    assert values + 100 * per_agent < encoded.channel_bytes["agents"] < values + 100 * per_agent + 400
+    for name, scales in (("queries", sent.query_scales), ("flow", sent.flow_scales)):
+        error = np.abs(received.agents.values(name) - full.values(name))
+        if precision == "int8":  # half a step of each row's own scale
+            assert (error <= scales[:, None] / 2 * (1 + 1e-5)).all()
+        else:
+            assert error.max() <= {"float32": 0.0, "float16": 1e-2}[precision] * np.abs(full.values(name)).max()
+
+
+def test_int8_rows_and_their_scales_come_together():
+    agents = make_frame().agents.quantised("int8")
+    for change, reason in (({"query_scales": None}, Reason.DTYPE),
+                           ({"queries": agents.queries.astype(np.float32)}, Reason.DTYPE),
+                           ({"query_scales": -agents.query_scales}, Reason.LIMIT),
+                           ({"flow": np.zeros((100, 8), np.float32)}, Reason.SHAPE),
+                           ({"flow": np.full((100, 256), np.nan, np.float32)}, Reason.NON_FINITE)):
+        with pytest.raises(WireError) as refused:
+            replace(agents, **change)
+        assert refused.value.reason is reason, change
 
 
 def test_the_payload_is_plain_msgpack_with_raw_array_bytes():

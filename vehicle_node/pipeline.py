@@ -125,7 +125,7 @@ class VehiclePipeline:
             return remove_ego(spatial_sync(agents, T_inf_veh))  # late fusion takes boxes as they were captured
         if infra.agents is None:
             return Detections.empty()
-        agents = decode_agents(infra.agents.queries, infra.agents.ref_points, infra.agents.track_ids)
+        agents = decode_agents(infra.agents.values("queries"), infra.agents.ref_points, infra.agents.track_ids)
         return remove_ego(spatial_sync(temporal_sync(agents, dt_s), T_inf_veh))
 
     def _early(self, own: Detections, infra: HybridFrame, T_inf_veh: np.ndarray, clock: _Stopwatch):
