@@ -17,7 +17,7 @@ from scenarios.dataset import INFRASTRUCTURE
 from scenarios.geometry import VEHICLE_GRID, yaw_transform
 from scenarios.resolve import resolve_scene
 from vehicle_node.inbox import Arrival, Inbox
-from vehicle_node.node import HELD_MAX, VehicleConfig, VehicleNode
+from vehicle_node.node import HELD_MAX, MAX_FUTURE_US, VehicleConfig, VehicleNode
 from vehicle_node.plausibility import (COVERAGE_RANGE_M, FREE_SPACE_RANGE_M, POSE_SETTLE_FRAMES, SEEN_FREE_WEIGHT,
                                        FrameChecks, down_weight_seen_free, seen_free)
 
@@ -227,3 +227,21 @@ def test_a_vehicle_that_cannot_keep_up_keeps_only_the_newest_and_counts_the_rest
     node = intake(payloads, sent.t_i + len(payloads) * 1000)
     assert len(node.held) == HELD_MAX and node.wire.held_overflowed == 36
     assert [h.frame.seq for h in node.held] == list(range(36, HELD_MAX + 36))
+
+
+def test_freshness_sender_and_replays_are_checked_even_unauthenticated(real_frames):
+    sent = real_frames[0]
+    now = sent.t_i
+    node = VehicleNode(VehicleConfig(scene=SCENE, max_age_ms=1500))
+    node.clock = "realtime"
+    arrivals = [
+        (hybrid_key(SCENE, "rsu-9"), sent),                                          # sender_mismatch
+        (hybrid_key(SCENE, "rsu-0"), replace(sent, seq=1, t_i=now + MAX_FUTURE_US + 1)),  # from_future
+        (hybrid_key(SCENE, "rsu-0"), replace(sent, seq=2, t_i=now - 1_600_000)),      # stale
+        (hybrid_key(SCENE, "rsu-0"), replace(sent, seq=3)),                           # used
+        (hybrid_key(SCENE, "rsu-0"), replace(sent, seq=3)),                           # duplicate_seq
+    ]
+    for key, message in arrivals:
+        node._take_in(Arrival(key, encode(message).payload, None, 0), now, lambda wall_us: now)
+    assert dict(node.wire.rejected) == {"sender_mismatch": 1, "from_future": 1, "stale": 1, "duplicate_seq": 1}
+    assert [h.frame.seq for h in node.held] == [3]
