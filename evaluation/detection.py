@@ -16,9 +16,10 @@ from typing import Callable, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike
+from scipy.optimize import linear_sum_assignment
 
 from scenarios.classes import CLASSES
-from scenarios.geometry import box_corners_bev
+from scenarios.geometry import box_corners_bev, wrap_angle
 
 IouKind = Literal["bev", "3d"]
 
@@ -183,6 +184,34 @@ class DetectionAccumulator:
         first_reaching = np.searchsorted(curve.recall, RECALL_POINTS, side="left")
         reached = first_reaching < len(curve.recall)
         return float(best_precision_beyond[first_reaching[reached]].sum() / len(RECALL_POINTS))
+
+
+HEADING_MATCH_M = 2.0
+
+
+@dataclass
+class HeadingErrorAccumulator:
+    """The heading error of detections matched to ground truth: Hungarian on BEV centre distance,
+    pairs within HEADING_MATCH_M; the error over the full circle, so a box turned round by 180
+    degrees counts as 180, not 0 (what a missing rotation into another frame does)."""
+
+    _errors: list[np.ndarray] = field(default_factory=list, init=False, repr=False)
+
+    def add_frame(self, det_boxes: ArrayLike, gt_boxes: ArrayLike) -> None:
+        det_boxes, gt_boxes = _as_boxes(det_boxes), _as_boxes(gt_boxes)
+        if len(det_boxes) == 0 or len(gt_boxes) == 0:
+            return
+        cost = np.linalg.norm(det_boxes[:, None, :2] - gt_boxes[None, :, :2], axis=2)
+        rows, cols = linear_sum_assignment(cost)
+        close = cost[rows, cols] <= HEADING_MATCH_M
+        turn = np.abs(wrap_angle(det_boxes[rows[close], 6] - gt_boxes[cols[close], 6]))
+        self._errors.append(np.degrees(turn))
+
+    def summary(self) -> dict:
+        errors = np.concatenate([np.zeros(0), *self._errors])
+        if len(errors) == 0:
+            return {"matched": 0, "mean_deg": None, "median_deg": None}
+        return {"matched": len(errors), "mean_deg": float(errors.mean()), "median_deg": float(np.median(errors))}
 
 
 # Bins of the BEV distance of a box centre from the sensor, metres, as ``[lo, hi)``.

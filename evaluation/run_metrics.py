@@ -12,7 +12,7 @@ from scenarios.classes import CLASSES
 from scenarios.dataset import Dataset
 from scenarios.geometry import VEHICLE_GRID
 
-from .detection import DetectionSuite
+from .detection import DetectionSuite, HeadingErrorAccumulator
 from .ground_truth import SequenceTruth
 from .mapping import MappingAccumulator, rasterize_elements
 from .occupancy import OccupancyAccumulator
@@ -41,6 +41,7 @@ class RunMetrics:
     def __init__(self, dataset: Dataset, sequence: str | None):
         self.truth = SequenceTruth(dataset, sequence)
         self.detection = DetectionSuite()
+        self.infra_heading = HeadingErrorAccumulator()   # cars the vehicle has only from the infrastructure
         self.tracking = TrackingAccumulator()
         self.mapping = MappingAccumulator()
         self.occupancy = OccupancyAccumulator()
@@ -56,6 +57,7 @@ class RunMetrics:
         self.detection.add_frame(det.boxes[keep], det.scores[keep], det.classes[keep],
                                  truth.boxes[gt_keep], truth.classes[gt_keep])
         cars, gt_cars = keep & (det.classes == CAR), gt_keep & (truth.classes == CAR)
+        self.infra_heading.add_frame(det.boxes[cars & result.from_infra], truth.boxes[gt_cars])
         self.tracking.add_frame(truth.boxes[gt_cars], [truth.track_ids[i] for i in np.flatnonzero(gt_cars)],
                                 det.boxes[cars], det.scores[cars], det.track_ids[cars])
         self.occupancy.add_frame(result.occupancy, truth.boxes)
@@ -70,6 +72,6 @@ class RunMetrics:
                 "expert": None if truth.expert is None else np.round(truth.expert, 4).tolist()}
 
     def summary(self) -> dict:
-        return {"detection": self.detection.summary(), "tracking": self.tracking.summary(),
+        return {"detection": {**self.detection.summary(), "infra_heading_error": self.infra_heading.summary()}, "tracking": self.tracking.summary(),
                 "mapping": self.mapping.summary(), "occupancy": self.occupancy.summary(),
                 "planning": self.planning.summary()}

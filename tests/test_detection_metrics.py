@@ -4,7 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from evaluation.detection import CAR_RANGES_M, DetectionAccumulator, DetectionSuite, bev_iou, iou_3d
+from evaluation.detection import (CAR_RANGES_M, HEADING_MATCH_M, DetectionAccumulator, DetectionSuite,
+                                  HeadingErrorAccumulator, bev_iou, iou_3d)
 from scenarios.classes import CLASSES
 
 CAR = np.array([10.0, -3.0, 0.8, 4.0, 2.0, 1.6, 0.4])  # 4 x 2 footprint, yawed
@@ -272,3 +273,17 @@ def test_the_suite_refuses_inputs_that_do_not_fit():
         DetectionSuite().add_frame(SCENE_GT[:2], [0.9, 0.8], [CAR_I], SCENE_GT[:1], [CAR_I])
     with pytest.raises(ValueError):  # classes as names, not indices
         DetectionSuite().add_frame(SCENE_GT[:1], [0.9], ["car"], SCENE_GT[:1], [CAR_I])
+
+
+def test_heading_error_counts_the_full_circle_over_matched_pairs_only():
+    gt = np.array([[0, 0, 0, 4, 2, 1.5, 0.1], [10, 0, 0, 4, 2, 1.5, -3.0], [30, 0, 0, 4, 2, 1.5, 0.0]])
+    det = np.array([[0.5, 0, 0, 4, 2, 1.5, 0.1 + np.pi],             # turned round: 180 degrees
+                    [10, 0.3, 0, 4, 2, 1.5, 3.0],                    # across the wrap: 2 pi - 6 rad
+                    [30 + HEADING_MATCH_M + 0.1, 0, 0, 4, 2, 1.5, 1.0]])  # too far to be matched
+    errors = HeadingErrorAccumulator()
+    errors.add_frame(det, gt)
+    errors.add_frame(np.zeros((0, 7)), gt)
+    summary = errors.summary()
+    assert summary["matched"] == 2
+    assert summary["mean_deg"] == pytest.approx((180.0 + np.degrees(2 * np.pi - 6.0)) / 2)
+    assert HeadingErrorAccumulator().summary() == {"matched": 0, "mean_deg": None, "median_deg": None}
