@@ -20,6 +20,9 @@ demo: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) bench/generate.py
+	$(PY) bench/stages.py
+	$(PY) bench/transport.py
+	$(PY) bench/replay.py
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache

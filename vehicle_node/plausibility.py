@@ -115,6 +115,8 @@ def seen_free(obstacles: np.ndarray, grid: BevGrid) -> np.ndarray:
         corner_angle = np.arctan2(corners[..., 1], corners[..., 0])
         half_span = np.abs(wrap_angle(corner_angle - centre_angle[:, None])).max(axis=1)
         near = np.hypot(corners[..., 0], corners[..., 1]).min(axis=1)
+        close = near <= FREE_SPACE_RANGE_M  # one further away shades nothing in range
+        centre_angle, half_span, near = centre_angle[close], half_span[close], near[close]
         rows, cols = np.nonzero(free)
         within = np.abs(wrap_angle(angle[rows, cols][:, None] - centre_angle[None])) <= half_span[None]
         hidden = (within & (rng[rows, cols][:, None] >= near[None])).any(axis=1)

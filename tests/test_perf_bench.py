@@ -1,0 +1,87 @@
+"""The performance benchmarks' quick forms, as a user runs them: each writes its JSON with the
+expected structure and finite, positive figures. No timing is asserted: the figures depend on
+the machine and on what else runs on it."""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from vehicle_node.pipeline import STAGES
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPTS = ("stages", "transport", "replay")
+MACHINE_KEYS = {"platform", "machine", "processor", "cpu_count", "load_average", "python", "numpy", "torch", "zenoh"}
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory):
+    out = tmp_path_factory.mktemp("perf")
+    found = {}
+    for script in SCRIPTS:
+        path = out / f"{script}.json"
+        done = subprocess.run([sys.executable, str(ROOT / "bench" / f"{script}.py"), "--quick", "--json", str(path)],
+                              check=False, cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0, done.stderr[-3000:]
+        assert "| " in done.stdout  # the markdown table
+        found[script] = json.loads(path.read_text())
+    return found
+
+
+def assert_figure(figure: dict) -> None:
+    """A p50 / p95 pair of a positive, finite quantity."""
+    assert figure["n"] > 0
+    assert all(math.isfinite(figure[q]) and figure[q] > 0 for q in ("p50", "p95"))
+    assert figure["p95"] >= figure["p50"]
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_each_result_says_where_it_came_from(results, script):
+    result = results[script]
+    assert result["bench"] == script and result["quick"] is True
+    assert MACHINE_KEYS <= result["machine"].keys()
+    assert result["machine"]["cpu_count"] >= 1 and result["machine"]["platform"]
+
+
+def test_stages_time_every_stage_of_both_nodes_at_every_agent_count(results):
+    result = results["stages"]
+    assert [p["agents"] for p in result["points"]] == ["scene", 10, 50, 100, 200]
+    assert result["stages"]["vehicle"] == list(STAGES)
+    for point in result["points"]:
+        assert set(point["infra"]) == {"perception", "frame_building", "encode", "whole_frame"}
+        assert set(point["vehicle"]) == {"decode", *STAGES, "step", "whole_frame"}
+        for figure in [*point["infra"].values(), *point["vehicle"].values(), point["codec"]["round_trip"]]:
+            assert_figure(figure)
+        assert point["payload_bytes"] > 0 and point["infra_agents_sent"] > 0
+    shared = [p["shared_agents"] for p in result["points"][1:]]
+    assert all(0 < s <= n for s, n in zip(shared, (10, 50, 100, 200)))
+    assert len(result["targets"]) == 4
+    assert all(isinstance(t["met"], bool) and math.isfinite(t["p95_ms"]) for t in result["targets"])
+
+
+def test_transport_compares_the_project_path_with_raw_zenoh_on_every_payload(results):
+    result = results["transport"]
+    assert result["processes"] == 2 and result["clock"] == "CLOCK_MONOTONIC"
+    assert list(result["payloads"]) == ["scene frame", "10 agents", "100 agents", "200 agents"]
+    for payload in result["payloads"].values():
+        assert payload["bytes"] > 1000
+        for variant in ("raw", "project"):
+            assert_figure(payload[variant])
+            assert payload[variant]["lost"] >= 0
+        assert_figure(payload["project"]["before_decode"])
+        assert_figure(payload["project"]["decode"])
+        assert math.isfinite(payload["ratio_p50"]) and payload["ratio_p50"] > 0
+
+
+def test_replay_reports_end_to_end_and_steady_state_speed(results):
+    result = results["replay"]
+    (run,) = result["runs"]
+    assert run["frames"] == run["frames_logged"] > 1  # every processed frame was seen in the log
+    for key in ("scene_s", "wall_s", "end_to_end_speed", "startup_s", "steady_speed", "shutdown_s",
+                "steady_ms_per_frame", "reported_vehicle_frame_p50_ms"):
+        assert math.isfinite(result["median"][key]) and result["median"][key] > 0
+    assert run["steady_wall_s"] < run["wall_s"]
