@@ -16,7 +16,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from protocol.codec import Encoded, encode
-from protocol.messages import QUERY_PRECISIONS, HybridFrame, OccupancyChannel, RowChannel
+from protocol.messages import PRECISIONS, QUERY_PRECISIONS, HybridFrame, OccupancyChannel, RowChannel
 
 # (query, occupancy) precisions, finest first: the map shrinks first, being the cheaper to coarsen
 PRECISION_LADDER = (("float32", "float32"), ("float32", "float16"), ("float32", "uint8"), ("float16", "uint8"),
@@ -86,7 +86,9 @@ def _univ2x(kept: HybridFrame, encoded: Encoded, agents: RowChannel | None, lane
     agents, lanes = (channel if _rows(channel) else None for channel in (agents, lanes))  # empty goes absent
     p0, p1 = (occupancy.probability(), occupancy.flow()) if occupancy is not None else (None, None)
     own = (agents or lanes).query_precision if (agents or lanes) is not None else QUERY_PRECISIONS[0]
-    ladder = [(q, o) for q, o in PRECISION_LADDER if QUERY_PRECISIONS.index(q) >= QUERY_PRECISIONS.index(own)]
+    own_map = occupancy.precision if occupancy is not None else PRECISIONS[0]
+    ladder = [(q, o) for q, o in PRECISION_LADDER  # never finer than the frame came
+              if QUERY_PRECISIONS.index(q) >= QUERY_PRECISIONS.index(own) and PRECISIONS.index(o) >= PRECISIONS.index(own_map)]
     for query_precision, occupancy_precision in ladder:
         whole = replace(kept, agents=agents.quantised(query_precision) if agents is not None else None,
                         lanes=lanes.quantised(query_precision) if lanes is not None else None,

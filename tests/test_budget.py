@@ -108,9 +108,10 @@ def test_the_whole_frame_goes_at_the_finest_precisions_that_fit(step):
 
 
 def test_a_frame_sent_coarser_is_never_sent_finer():
-    coarse = replace(FRAME, agents=FRAME.agents.quantised("float16"), lanes=FRAME.lanes.quantised("float16"))
-    assert select(coarse, 10**7).query_precision == "float16"
-    assert select(coarse, None).query_precision == "float16"
+    coarse = at(("float16", "uint8"))
+    for budget in (10**7, None):
+        assert (select(coarse, budget).query_precision, select(coarse, budget).occupancy_precision) == \
+            ("float16", "uint8")
 
 
 def test_what_is_sent_grows_with_the_budget_and_is_the_most_that_fits():
