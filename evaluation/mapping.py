@@ -23,37 +23,48 @@ _FRACTION_BITS = 4
 _JOIN_SIDES = 16
 
 
-def fill_polygons(polygons: Sequence[np.ndarray], grid: BevGrid) -> np.ndarray:
-    """Cells of ``grid`` touched by any of the metric ``(K, 2)`` polygons, as a bool mask."""
+def fill_polygons(polygons: Sequence[np.ndarray] | np.ndarray, grid: BevGrid) -> np.ndarray:
+    """Cells of ``grid`` touched by any of the metric ``(K, 2)`` polygons, as a bool mask; a
+    ``(N, K, 2)`` array of polygons of one size converts in one go."""
     canvas = np.zeros(grid.shape, np.uint8)
     if len(polygons) == 0:
         return canvas.astype(bool)
-    # one conversion for all points (cv2 puts pixel centres at integers, the grid at .5), then a fill each
-    sizes = [len(p) for p in polygons]
-    pixels = np.round((grid.to_pixels(np.concatenate(polygons)) - 0.5) * (1 << _FRACTION_BITS)).astype(np.int32)
-    for polygon in np.split(pixels, np.cumsum(sizes)[:-1]):
+    # cv2 puts pixel centres at integers, the grid at .5; then a fill each (one fill of many
+    # polygons would leave where they overlap empty)
+    if isinstance(polygons, np.ndarray):
+        pieces = np.round((grid.to_pixels(polygons) - 0.5) * (1 << _FRACTION_BITS)).astype(np.int32)
+    else:
+        sizes = [len(p) for p in polygons]
+        pixels = np.round((grid.to_pixels(np.concatenate(polygons)) - 0.5) * (1 << _FRACTION_BITS)).astype(np.int32)
+        pieces = np.split(pixels, np.cumsum(sizes)[:-1])
+    for polygon in pieces:
         cv2.fillPoly(canvas, [polygon], 1, lineType=cv2.LINE_8, shift=_FRACTION_BITS)
     return canvas.astype(bool)
 
 
-def widened_polyline(points: np.ndarray, half_width: float) -> list[np.ndarray]:
-    """Convex pieces covering every point within ``half_width`` of a ``(P, 2)`` polyline, with flat
-    ends: a rectangle per segment and, at each vertex between two, a polygon circumscribing the
-    disc that fills the gap a bend opens (at most 2% wider than the disc)."""
-    points = np.asarray(points, dtype=np.float64)
-    step = np.diff(points, axis=0)
-    length = np.linalg.norm(step, axis=1)
-    keep = length > 1e-9  # repeated points have no direction
-    points = np.concatenate([points[:1], points[1:][keep]])
-    step, length = step[keep], length[keep]
-    if len(step) == 0:
-        return []
-    normal = np.stack([-step[:, 1], step[:, 0]], axis=1) * (half_width / length)[:, None]
-    start, end = points[:-1], points[1:]
-    rectangles = np.stack([start + normal, end + normal, end - normal, start - normal], axis=1)
+def _widened(polylines: np.ndarray, half_width: float) -> tuple[np.ndarray, np.ndarray]:
+    """Convex pieces covering every point within ``half_width`` of ``(L, P, 2)`` polylines, with
+    flat ends: a rectangle ``(R, 4, 2)`` per segment and, at each vertex between two, a polygon
+    ``(J, 16, 2)`` circumscribing the disc that fills the gap a bend opens (at most 2% wider
+    than the disc). Repeated points have no direction and are left out."""
+    step = np.diff(polylines, axis=1)
+    length = np.linalg.norm(step, axis=2)
+    kept = length > 1e-9
+    normal = np.stack([-step[..., 1], step[..., 0]], axis=-1) * (half_width / np.where(kept, length, 1.0))[..., None]
+    start, end = polylines[:, :-1], polylines[:, 1:]
+    rectangles = np.stack([start + normal, end + normal, end - normal, start - normal], axis=2)[kept]
+    # a join where a kept segment ends and another kept one follows
+    later = np.flip(np.logical_or.accumulate(np.flip(kept, axis=1), axis=1), axis=1)
+    joined = kept[:, :-1] & later[:, 1:]
     angles = np.arange(_JOIN_SIDES) * (2.0 * np.pi / _JOIN_SIDES)
     ring = np.stack([np.cos(angles), np.sin(angles)], axis=1) * (half_width / np.cos(np.pi / _JOIN_SIDES))
-    joins = points[1:-1, None, :] + ring[None]
+    joins = polylines[:, 1:-1][joined][:, None, :] + ring[None]
+    return rectangles, joins
+
+
+def widened_polyline(points: np.ndarray, half_width: float) -> list[np.ndarray]:
+    """The pieces of :func:`_widened` for one ``(P, 2)`` polyline."""
+    rectangles, joins = _widened(np.asarray(points, dtype=np.float64)[None], half_width)
     return [*rectangles, *joins]
 
 
@@ -63,8 +74,9 @@ def rasterize_elements(elements: MapElements, grid: BevGrid, lane_width_m: float
         raise ValueError(f"lane width must be positive, not {lane_width_m}")
     polylines = np.asarray(elements.polylines, dtype=np.float64)
     classes = np.asarray(elements.classes)
-    lane_pieces = [piece for line in polylines[classes == LANE] for piece in widened_polyline(line, lane_width_m / 2)]
-    return {"lane": fill_polygons(lane_pieces, grid), "crosswalk": fill_polygons(polylines[classes == CROSSWALK], grid)}
+    rectangles, joins = _widened(polylines[classes == LANE].reshape(-1, polylines.shape[1], 2), lane_width_m / 2)
+    lane = fill_polygons(rectangles, grid) | fill_polygons(joins, grid)
+    return {"lane": lane, "crosswalk": fill_polygons(polylines[classes == CROSSWALK], grid)}
 
 
 @dataclass
