@@ -203,8 +203,8 @@ def largest_payload(scene: BenchScene, pairs) -> bytes:
     producer = HybridProducer(scene.dataset, scene.sequence, RSU_ID, BENCH_SEED)
     largest = b""
     for seq, pair in enumerate(pairs):
-        dets, T_inf_world = producer.perceive(pair.infra)
-        payload = encode(producer.frame(seq, pair.infra, dets, T_inf_world)).payload
+        capture = producer.perceive(pair.infra)
+        payload = encode(producer.frame(seq, pair.infra, capture)).payload
         largest = max(largest, payload, key=len)
     return largest
 

@@ -9,6 +9,7 @@ from models.bev_features import USED_CHANNELS
 from protocol.auth import Signer
 from protocol.messages import FUSION_KINDS, MAX_FEATURE_CHANNELS
 from protocol.transport import INFRA, add_zenoh_arguments, node_main
+from models.learned.weights import WeightsError
 from scenarios.errors import DatasetError
 from scenarios.resolve import SceneError
 
@@ -55,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     def replay() -> int:
         run(config)
         return 0
-    return node_main("infra-node", replay, (SceneError, DatasetError))
+    return node_main("infra-node", replay, (SceneError, DatasetError, WeightsError))
 
 
 if __name__ == "__main__":

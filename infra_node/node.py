@@ -165,7 +165,7 @@ def run(config: InfraConfig) -> dict:
             else:  # never run far ahead of the vehicles: what they hold stays bounded
                 while vehicles.any() and progress.slowest() < frame.pointcloud_timestamp - LOCKSTEP_LEAD_US:
                     progress.wait(0.05)
-            dets, T_inf_world = producer.perceive(frame)
+            capture = producer.perceive(frame)
             if bar:
                 bar.update()
             ledger.captures += 1
@@ -175,7 +175,7 @@ def run(config: InfraConfig) -> dict:
             if slot == last_slot:
                 continue
             last_slot = seq = slot
-            selection = select(producer.frame(seq, frame, dets, T_inf_world), budget_bytes)
+            selection = select(producer.frame(seq, frame, capture), budget_bytes)
             published = selection.encoded is not None
             if published:
                 put(hybrid_pub, selection.encoded.payload)

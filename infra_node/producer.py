@@ -6,11 +6,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from models import bev_features
+from models.detections import Detections
 from models.fusion import EARLY, LATE, UNIV2X
 from models.mapping import MapPerception
 from models.occupancy import occupancy_from_detections
 from models.perception import INFRA_NOISE, EmulatedPerception, SensorFrame
-from models.query_codec import encode_agents, encode_lanes
+from models.learned.queries import QUERY_DIM, QueryModules, previous_by_track
 from protocol.messages import AgentChannel, BoxChannel, FeatureChannel, HybridFrame, LaneChannel, OccupancyChannel
 from scenarios.dataset import Dataset, SideFrame
 from scenarios.geometry import INFRA_GRID
@@ -20,11 +21,23 @@ from scenarios.geometry import INFRA_GRID
 OCCUPANCY_PRECISION = "uint8"
 
 
+@dataclass(frozen=True)
+class Capture:
+    """One perceived infrastructure frame: its detections by descending score, the sensor pose,
+    and for univ2x their queries, reference points and query flow (per second)."""
+
+    detections: Detections
+    T_inf_world: np.ndarray
+    queries: np.ndarray | None = None
+    ref_points: np.ndarray | None = None
+    flow: np.ndarray | None = None
+
+
 @dataclass
 class HybridProducer:
-    """Runs the perception heads on every infrastructure frame (tracking needs them all) and
-    builds the full-precision frame for the ones that are published: the hybrid of univ2x, the
-    decoded boxes of late fusion, or the dense feature map of early fusion."""
+    """Runs the perception heads on every infrastructure frame (tracking and the query flow need
+    them all) and builds the full-precision frame for the ones that are published: the hybrid of
+    univ2x, the decoded boxes of late fusion, or the dense feature map of early fusion."""
 
     dataset: Dataset
     sequence: str | None
@@ -37,33 +50,39 @@ class HybridProducer:
         self.perception = EmulatedPerception(INFRA_NOISE, self.seed)
         self.mapper = MapPerception(self.dataset.hd_map(self.sequence), INFRA_GRID, self.seed + 1) \
             if self.dataset.map_path_or_none(self.sequence) else None
+        self.queries = QueryModules.load() if self.fusion == UNIV2X else None
+        self._previous = (np.zeros(0, np.int64), np.zeros((0, QUERY_DIM), np.float32))  # the last frame's ids, queries
 
-    def perceive(self, frame: SideFrame):
+    def perceive(self, frame: SideFrame) -> Capture:
         calib = self.dataset.calibration(frame)
         dets = self.perception.perceive(SensorFrame(self.dataset.labels(frame), calib.T_sensor_world,
                                                     frame.pointcloud_timestamp))
-        return dets, calib.T_sensor_world
+        dets = dets.subset(np.argsort(-dets.scores, kind="stable"))
+        if self.queries is None:
+            return Capture(dets, calib.T_sensor_world)
+        queries, ref_points = self.queries.encode_agents(dets)
+        # QueryFlowNet pairs each query with its track's in the previous frame, 0.1 s before
+        flow = self.queries.agent_flow(queries, previous_by_track(dets.track_ids, queries, *self._previous))
+        self._previous = (dets.track_ids, queries)
+        return Capture(dets, calib.T_sensor_world, queries, ref_points, flow)
 
-    def frame(self, seq: int, frame: SideFrame, dets, T_inf_world: np.ndarray) -> HybridFrame:
-        order = np.argsort(-dets.scores, kind="stable")
-        dets = dets.subset(order)
+    def frame(self, seq: int, frame: SideFrame, capture: Capture) -> HybridFrame:
+        dets, T_inf_world, t_i = capture.detections, capture.T_inf_world, frame.pointcloud_timestamp
         if self.fusion == LATE:
             boxes = BoxChannel(dets.boxes.astype(np.float32), dets.track_ids.astype(np.int32),
                                dets.scores.astype(np.float32), dets.classes.astype(np.uint8)) if len(dets) else None
-            return HybridFrame(self.rsu_id, seq, frame.pointcloud_timestamp, T_inf_world, boxes=boxes, fusion=LATE)
+            return HybridFrame(self.rsu_id, seq, t_i, T_inf_world, boxes=boxes, fusion=LATE)
         if self.fusion == EARLY:
             features = FeatureChannel(bev_features.render(dets, INFRA_GRID, self.feature_channels))
-            return HybridFrame(self.rsu_id, seq, frame.pointcloud_timestamp, T_inf_world, features=features,
-                               fusion=EARLY)
-        queries, ref_points = encode_agents(dets)
-        agents = AgentChannel(queries, ref_points, dets.track_ids.astype(np.int32), dets.scores.astype(np.float32),
-                              dets.classes.astype(np.uint8)) if len(dets) else None
+            return HybridFrame(self.rsu_id, seq, t_i, T_inf_world, features=features, fusion=EARLY)
+        agents = AgentChannel(capture.queries, capture.ref_points, dets.track_ids.astype(np.int32),
+                              dets.scores.astype(np.float32), dets.classes.astype(np.uint8),
+                              flow=capture.flow) if len(dets) else None
         lanes = None
         if self.mapper is not None:
             elements = self.mapper.perceive(T_inf_world)
             if len(elements):
-                lanes = LaneChannel(encode_lanes(elements.polylines, elements.classes), elements.polylines,
-                                    elements.classes)
+                lanes = LaneChannel(*self.queries.encode_lanes(elements.polylines, elements.classes), elements.classes)
         p0, p1 = occupancy_from_detections(dets, INFRA_GRID)
         occupancy = OccupancyChannel.quantised(p0, p1, OCCUPANCY_PRECISION)
-        return HybridFrame(self.rsu_id, seq, frame.pointcloud_timestamp, T_inf_world, agents, lanes, occupancy)
+        return HybridFrame(self.rsu_id, seq, t_i, T_inf_world, agents, lanes, occupancy)

@@ -35,19 +35,20 @@ def spatial_sync(agents: Detections, T_inf_veh: np.ndarray) -> Detections:
     return agents.transformed(T_inf_veh)
 
 
-def _in_ego_region(xy: np.ndarray) -> np.ndarray:
+def in_ego_region(xy: np.ndarray) -> np.ndarray:
+    """Points (..., 2) in the vehicle frame inside the ego's footprint plus a margin."""
     half_l, half_w = EGO_FOOTPRINT[0] / 2 + EGO_MARGIN_M, EGO_FOOTPRINT[1] / 2 + EGO_MARGIN_M
     return (np.abs(xy[..., 0]) <= half_l) & (np.abs(xy[..., 1]) <= half_w)
 
 
 def remove_ego(agents: Detections) -> Detections:
     """Infrastructure detections of the ego itself (centre inside its footprint plus a margin)."""
-    return agents.subset(~_in_ego_region(agents.boxes[:, :2]))
+    return agents.subset(~in_ego_region(agents.boxes[:, :2]))
 
 
 def clear_ego_cells(occupancy: np.ndarray, grid: BevGrid) -> np.ndarray:
     out = occupancy.copy()
-    out[_in_ego_region(grid.cell_centres())] = 0.0
+    out[in_ego_region(grid.cell_centres())] = 0.0
     return out
 
 

@@ -23,7 +23,6 @@ QUERY_PRECISIONS = ("float32", "float16", "int8")  # query precisions, highest f
 MAX_PAYLOAD_BYTES = 32 * 1024 * 1024  # a dense early-fusion map of 200 x 200 x 64 float32 is 10 MB
 MAX_AGENTS = 512
 MAX_LANES = 256
-MAX_POLYLINE_POINTS = 64
 MAX_QUERY_DIM = 1024
 OCCUPANCY_SHAPE = (200, 200)
 MAX_SENDER_LEN = 64
@@ -259,13 +258,13 @@ class LaneChannel(RowChannel):
     NAME: ClassVar[str] = "lanes"
     ARRAYS: ClassVar[dict[str, ArraySpec]] = {
         "queries": ArraySpec(_QUERY_DTYPES, (_LANES, _QUERY_DIM), scaled_by="query_scales"),
-        "polylines": ArraySpec(("<f4",), (_LANES, Dim("polyline points", 2, MAX_POLYLINE_POINTS), 2)),  # metres, inf
+        "ref_points": ArraySpec(("<f4",), (_LANES, 2)),  # metres, infrastructure frame; the geometry is in the query
         "classes": ArraySpec(("|u1",), (_LANES,)),  # index into LANE_CLASSES
         "query_scales": _row_scales(_LANES),
     }
 
     queries: np.ndarray
-    polylines: np.ndarray
+    ref_points: np.ndarray
     classes: np.ndarray
     query_scales: np.ndarray | None = None
 

@@ -32,7 +32,7 @@ from protocol.messages import (
 FUZZ = settings(max_examples=200, deadline=None, database=None, derandomize=True)
 
 
-def make_frame(agents: int = 100, lanes: int = 50, query_dim: int = 256, points: int = 20,
+def make_frame(agents: int = 100, lanes: int = 50, query_dim: int = 256,
                query_dtype=np.float32, occupancy: str = "float32", channels=FUSION_CHANNELS["univ2x"], seed: int = 0,
                feature_channels: int = 8) -> HybridFrame:
     """A hybrid frame of random content; ``channels`` names those present."""
@@ -48,7 +48,7 @@ def make_frame(agents: int = 100, lanes: int = 50, query_dim: int = 256, points:
             rng.integers(0, 4, agents).astype(np.uint8)),
         "lanes": lambda: LaneChannel(
             rng.standard_normal((lanes, query_dim)).astype(query_dtype),
-            rng.uniform(-50, 50, (lanes, points, 2)).astype(np.float32),
+            rng.uniform(-50, 50, (lanes, 2)).astype(np.float32),
             rng.integers(0, 2, lanes).astype(np.uint8)),
         "occupancy": lambda: OccupancyChannel.quantised(
             rng.uniform(0, 1, OCCUPANCY_SHAPE).astype(np.float32),
@@ -212,7 +212,7 @@ def test_the_payload_is_plain_msgpack_with_raw_array_bytes():
 
 # --- refusals ----------------------------------------------------------------------------------------
 
-SMALL_FRAME = dict(agents=3, lanes=2, query_dim=8, points=4)
+SMALL_FRAME = dict(agents=3, lanes=2, query_dim=8)
 
 
 def wire_document(message) -> dict:
@@ -310,9 +310,8 @@ CASES = [
     pytest.param(Reason.SHAPE, "agents.ref_points",
                  setting("agents", "ref_points", value=wire_array(np.zeros((4, 3), f32))),
                  id="agent-count-mismatch"),
-    pytest.param(Reason.SHAPE, "lanes.polylines",
-                 setting("lanes", "polylines", value=wire_array(np.zeros((2, 1, 2), f32))),
-                 id="one-point-polyline"),
+    pytest.param(Reason.SHAPE, "lanes.ref_points",
+                 setting("lanes", "ref_points", value=wire_array(np.zeros((2, 3), f32))), id="lane-ref-point-in-3d"),
     pytest.param(Reason.SHAPE, "pose", setting("pose", value=wire_array(np.eye(4).ravel())), id="pose-ndim"),
     pytest.param(Reason.SHAPE, "occupancy.p0", setting("occupancy", "p0", value=wire_array(np.zeros((100, 400), f32))),
                  id="occupancy-grid"),

@@ -100,9 +100,9 @@ def real_frames() -> list[HybridFrame]:
     producer = HybridProducer(dataset, resolved.sequence, "rsu-0", 0)
     out = []
     for i, f in enumerate(dataset.sequence_frames(INFRASTRUCTURE, resolved.sequence)[:25]):
-        dets, T = producer.perceive(f)
+        capture = producer.perceive(f)
         if i % 8 == 0:
-            out.append(producer.frame(i, f, dets, T))
+            out.append(producer.frame(i, f, capture))
     return out
 
 

@@ -8,6 +8,7 @@ from pathlib import Path
 from models.fusion import FUSION_MODES, UNIV2X
 from protocol.auth import Verifier
 from protocol.transport import VEHICLE, add_zenoh_arguments, node_main
+from models.learned.weights import WeightsError
 from scenarios.errors import DatasetError
 from scenarios.resolve import SceneError
 
@@ -31,6 +32,8 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
     parser.add_argument("--clock", choices=("realtime", "lockstep"), help="default: the infrastructure's")
     parser.add_argument("--rate", type=float, help="replay speed in realtime (default: the infrastructure's)")
     parser.add_argument("--no-flow", action="store_true", help="univ2x without latency compensation (the ablation)")
+    parser.add_argument("--no-rotation-aware", action="store_true",
+                        help="univ2x without the rotation-aware query transform (the ablation)")
     parser.add_argument("--query-drop", type=float, default=0.0, metavar="P",
                         help="drop each infrastructure query, box and dense map with probability P (corruption sweep)")
     parser.add_argument("--pose-noise-m", type=float, default=0.0, help="Gaussian error on the infrastructure's x, y")
@@ -59,13 +62,14 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
         parser.error("--max-age-ms must be > 0")
     return VehicleConfig(args.scene, args.report, args.fusion, link, corruption, not args.no_flow, args.dump,
                          args.video, args.record, args.replay, verifier, args.max_age_ms, args.clock, args.rate,
-                         args.seed, args.vehicle_id, args.wait_infra, args.verbose, args)
+                         args.seed, args.vehicle_id, args.wait_infra, args.verbose, args,
+                         rotation_aware=not args.no_rotation_aware)
 
 
 def main(argv: list[str] | None = None) -> int:
     config = parse(argv)
     return node_main("vehicle-node", lambda: 130 if VehicleNode(config).run()["interrupted"] else 0,
-                     (SceneError, DatasetError, RecordingError))
+                     (SceneError, DatasetError, RecordingError, WeightsError))
 
 
 if __name__ == "__main__":

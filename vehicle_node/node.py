@@ -67,6 +67,7 @@ class VehicleConfig:
     wait_infra_s: float = 15.0
     verbose: bool = False
     zenoh: object = None
+    rotation_aware: bool = True        # univ2x: the rotation-aware query transform (the ablation turns it off)
 
 
 @dataclass
@@ -286,7 +287,8 @@ class VehicleNode:
         epoch = spec.epoch_wall_us if spec else time.time_ns() // 1000
         to_scene_us = lambda wall_us: t0 + int((wall_us - epoch) * rate)  # noqa: E731
         run = _Run(dataset, frames, EgoTrack.of(dataset, resolved.sequence),
-                   VehiclePipeline(config.fusion, hd_map, config.seed, flow=config.flow),
+                   VehiclePipeline(config.fusion, hd_map, config.seed, flow=config.flow,
+                                   rotation_aware=config.rotation_aware),
                    RunMetrics(dataset, resolved.sequence), t0,
                    open(config.dump, "w") if config.dump else None, BevVideo(config.video) if config.video else None)
         bar = None if config.verbose else tqdm(total=len(frames), unit="frame", desc="vehicle", file=sys.stderr)
@@ -401,6 +403,7 @@ class VehicleNode:
         pct = lambda xs, q: float(np.percentile(xs, q)) if len(xs) else None  # noqa: E731
         report = {
             "scene": scene, "sequence": resolved.sequence, "fusion": config.fusion, "clock": self.clock,
+            "flow": config.flow, "rotation_aware": config.rotation_aware,
             "interrupted": run.interrupted,
             "frames": {"vehicle": run.processed, "in_sequence": len(run.frames), "with_infra": run.with_infra,
                        "without_infra": run.processed - run.with_infra},

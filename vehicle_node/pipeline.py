@@ -1,8 +1,11 @@
 """One vehicle frame: own perception, then (with infrastructure data) the fusion its mode
 names, then planning; timed per stage.
 
-    univ2x  temporal sync (reference points along the query's velocity, P0 + dt P1), spatial
-            sync, ego removal, Hungarian agent fusion, lane fusion, occupancy max-fusion
+    univ2x  the learned modules: temporal sync (queries along their flow, reference points along
+            the velocity they then decode to; P0 + dt P1), spatial sync (rotation-aware query
+            transform, reference points through T_inf_veh), ego removal, Hungarian matching and
+            the fusion MLP, lane queries decoded in the vehicle frame and fused, occupancy
+            max-fusion
     late    the infrastructure's boxes as captured, spatial sync, ego removal, Hungarian
             (matched keep the vehicle's box, the rest join with a lowered score)
     early   the infrastructure's feature map warped into the vehicle grid, fused cell by cell
@@ -19,15 +22,14 @@ import numpy as np
 from models import bev_features
 from models.detections import Detections
 from models.fusion import (EARLY, LATE, NONE, UNIV2X, clear_ego_cells, confident, fuse_agents, fuse_lanes,
-                           fuse_occupancy, match, remove_ego, spatial_sync, temporal_sync, transform_map,
-                           warp_to_vehicle)
+                           fuse_occupancy, in_ego_region, match, remove_ego, spatial_sync, warp_to_vehicle)
+from models.learned.queries import QueryModules
 from models.mapping import POLYLINE_POINTS, MapElements, MapPerception
 from models.occupancy import occupancy_from_detections
 from models.perception import VEHICLE_NOISE, EmulatedPerception, SensorFrame
 from models.planner import BaselinePlanner
-from models.query_codec import decode_agents
 from protocol.messages import HybridFrame
-from scenarios.geometry import INFRA_GRID, VEHICLE_GRID
+from scenarios.geometry import INFRA_GRID, VEHICLE_GRID, transform_points
 from scenarios.maps import HDMap
 
 from .plausibility import down_weight_seen_free
@@ -66,6 +68,7 @@ class VehiclePipeline:
     hd_map: HDMap | None
     seed: int
     flow: bool = True                # univ2x latency compensation (off: --no-flow)
+    rotation_aware: bool = True      # univ2x rotation-aware query transform (off: --no-rotation-aware)
     history: list = field(default_factory=list)   # (t_us, T_veh_world) of past frames
     next_id: int = field(default=2_000_000)        # ids of detections only early fusion's decoder made
 
@@ -73,6 +76,7 @@ class VehiclePipeline:
         self.perception = EmulatedPerception(VEHICLE_NOISE, self.seed)
         self.mapper = MapPerception(self.hd_map, VEHICLE_GRID, self.seed + 1, reach_m=MAPPING_REACH_M) if self.hd_map else None
         self.planner = BaselinePlanner(self.hd_map, VEHICLE_GRID) if self.hd_map else None
+        self.queries = QueryModules.load() if self.fusion == UNIV2X else None
 
     def step(self, sensor: SensorFrame, command: str, infra: HybridFrame | None, T_inf_veh: np.ndarray | None) -> FrameResult:
         clock = _Stopwatch()
@@ -86,21 +90,21 @@ class VehiclePipeline:
             dt_s = (sensor.t_us - infra.t_i) / 1e6 if self.flow else 0.0
             if self.fusion == EARLY:
                 fused, occupancy = self._early(own, infra, T_inf_veh, clock)
-            else:
-                agents = self._infra_agents(infra, dt_s, T_inf_veh)
-                clock.lap("sync")
-                fused = fuse_agents(own, agents, self.fusion)
-                if self.fusion == UNIV2X and infra.lanes is not None:
-                    infra_lanes = MapElements(infra.lanes.polylines, infra.lanes.classes)
-                    lanes = fuse_lanes(lanes, transform_map(infra_lanes, T_inf_veh))
+            elif self.fusion == LATE:
+                fused = fuse_agents(own, self._late_agents(infra, T_inf_veh), LATE)
                 clock.lap("fuse")
-                if self.fusion == UNIV2X and infra.occupancy is not None:
+                occupancy, _ = occupancy_from_detections(fused, VEHICLE_GRID)
+                clock.lap("occupancy")
+            else:
+                fused = self._univ2x_agents(own, infra, dt_s, T_inf_veh, clock)
+                if infra.lanes is not None:
+                    lanes = fuse_lanes(lanes, self._infra_lanes(infra, T_inf_veh))
+                clock.lap("fuse")
+                if infra.occupancy is not None:
                     warped = warp_to_vehicle(infra.occupancy.at(dt_s), T_inf_veh, INFRA_GRID, VEHICLE_GRID)
                     warped, seen_free_cells = down_weight_seen_free(clear_ego_cells(warped, VEHICLE_GRID),
                                                                     self.perception.obstacles(sensor), VEHICLE_GRID)
                     occupancy = fuse_occupancy(occupancy, warped)
-                elif self.fusion == LATE:
-                    occupancy, _ = occupancy_from_detections(fused, VEHICLE_GRID)
                 clock.lap("occupancy")
         fused = confident(fused)
         own_ids = set(own.track_ids.tolist())
@@ -114,19 +118,44 @@ class VehiclePipeline:
         clock.lap("plan")
         return FrameResult(own, fused, from_infra, lanes, occupancy, plan, clock.ms, seen_free_cells)
 
-    def _infra_agents(self, infra: HybridFrame, dt_s: float, T_inf_veh: np.ndarray) -> Detections:
-        """The infrastructure's agents in the vehicle frame at ``t_v``, the ego removed."""
-        if self.fusion == LATE:
-            if infra.boxes is None:
-                return Detections.empty()
-            b = infra.boxes
-            agents = Detections(b.boxes.astype(np.float64), np.zeros((len(b.boxes), 2)), b.scores.astype(np.float64),
-                                b.classes.astype(np.int64), b.track_ids.astype(np.int64))
-            return remove_ego(spatial_sync(agents, T_inf_veh))  # late fusion takes boxes as they were captured
-        if infra.agents is None:
+    @staticmethod
+    def _late_agents(infra: HybridFrame, T_inf_veh: np.ndarray) -> Detections:
+        """The infrastructure's boxes in the vehicle frame, as they were captured, the ego removed."""
+        if infra.boxes is None:
             return Detections.empty()
-        agents = decode_agents(infra.agents.values("queries"), infra.agents.ref_points, infra.agents.track_ids)
-        return remove_ego(spatial_sync(temporal_sync(agents, dt_s), T_inf_veh))
+        b = infra.boxes
+        agents = Detections(b.boxes.astype(np.float64), np.zeros((len(b.boxes), 2)), b.scores.astype(np.float64),
+                            b.classes.astype(np.int64), b.track_ids.astype(np.int64))
+        return remove_ego(spatial_sync(agents, T_inf_veh))
+
+    def _univ2x_agents(self, own: Detections, infra: HybridFrame, dt_s: float, T_inf_veh: np.ndarray,
+                       clock: _Stopwatch) -> Detections:
+        """The infrastructure's agent queries synchronised to the vehicle at ``t_v`` and fused with its own."""
+        own_q, own_ref = self.queries.encode_agents(own)
+        clock.lap("perception")  # a learned detector's head puts out its queries itself
+        if infra.agents is None:
+            return own
+        q, ref = infra.agents.values("queries"), infra.agents.ref_points
+        flow = infra.agents.values("flow")
+        if dt_s and flow is not None:
+            q = q + np.float32(dt_s) * flow
+            ref = self.queries.moved_ref_points(ref, q, dt_s)
+        if self.rotation_aware:
+            q = self.queries.rotate_agents(q, T_inf_veh[:3, :3])
+        ref = transform_points(T_inf_veh, ref.astype(np.float64)).astype(np.float32)
+        away = ~in_ego_region(ref[:, :2])  # the infrastructure's view of the ego itself
+        clock.lap("sync")
+        out = self.queries.fuse_agent_queries(own_q, own_ref, own.track_ids, q[away], ref[away],
+                                              infra.agents.track_ids[away])
+        return self.queries.decode_agents(out.queries, out.ref_points, out.track_ids)
+
+    def _infra_lanes(self, infra: HybridFrame, T_inf_veh: np.ndarray) -> MapElements:
+        """The infrastructure's lane queries decoded in the vehicle frame."""
+        q = infra.lanes.values("queries")
+        if self.rotation_aware:
+            q = self.queries.rotate_lanes(q, T_inf_veh[:3, :3])
+        ref = transform_points(T_inf_veh, infra.lanes.ref_points.astype(np.float64))
+        return self.queries.decode_lanes(q, ref)
 
     def _early(self, own: Detections, infra: HybridFrame, T_inf_veh: np.ndarray, clock: _Stopwatch):
         mine = bev_features.render(own, VEHICLE_GRID)

@@ -1,0 +1,1 @@
+"""The learned UniV2X modules (torch) and their shipped weights."""

@@ -1,0 +1,328 @@
+"""The learned UniV2X query modules behind numpy functions: agent and lane query codecs, the
+rotation-aware query transform, QueryFlowNet and agent fusion. Callers pass and get numpy
+arrays; no torch type leaves this module.
+
+An agent query (256-d) holds, in its sensor's frame, what UniV2X keeps inside the feature:
+size, heading, velocity, score, class, a position uncertainty (the range from the sensor, since
+the emulated perception's noise grows with it) and a small centre offset from the reference
+point; the reference point (x, y, z) travels beside it. A lane query holds a 20-point polyline
+about its reference point (the centroid, (x, y)) and its class. Orientation lives only inside
+the query, so a change of frame needs the rotation-aware transform, an MLP on
+``[query, R.flatten()]``; the reference points go through the full transform elsewhere.
+
+Every encoder ends in a LayerNorm without affine terms, so every query lies on the same
+unit-variance shell: noise, flows and residual updates have one scale for all queries.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from scipy.optimize import linear_sum_assignment
+from torch import nn
+
+from models.detections import Detections
+from models.fusion import INFRA_TRACK_OFFSET, MIN_FUSED_SCORE
+from models.mapping import POLYLINE_POINTS, MapElements
+from scenarios.classes import CLASSES
+
+from . import weights
+
+WEIGHTS_GROUP = "queries"
+QUERY_DIM = 256                  # as UniV2X
+HIDDEN = 256
+NUM_CLASSES = len(CLASSES)
+LANE_CLASSES = 2                 # models.mapping.LANE, CROSSWALK
+
+# scales that bring every attribute to about unit size inside the networks
+VELOCITY_SCALE = 10.0            # m/s
+RANGE_SCALE = 100.0              # m
+OFFSET_SCALE = 1.0               # m
+CENTRE_DIFF_SCALE = 5.0          # m, the infrastructure-minus-vehicle box centre in the fusion input
+LANE_SCALE = 25.0                # m, polyline points about their centroid
+
+# agent attributes: the encoder's input, the decoder's target and its output share this layout
+# (the output holds the score as a logit and class logits where the input has a one-hot)
+SIZE, HEADING, VELOCITY, SCORE, OFFSET, RANGE = (slice(0, 3), slice(3, 5), slice(5, 7), slice(7, 8),
+                                                 slice(8, 11), slice(11, 12))
+AGENT_ATTRIBUTES = 12
+AGENT_IN = AGENT_OUT = AGENT_ATTRIBUTES + NUM_CLASSES
+CLASS = slice(AGENT_ATTRIBUTES, AGENT_ATTRIBUTES + NUM_CLASSES)
+LANE_POINTS = slice(0, 2 * POLYLINE_POINTS)
+LANE_CLASS = slice(2 * POLYLINE_POINTS, 2 * POLYLINE_POINTS + LANE_CLASSES)
+LANE_IN = LANE_OUT = 2 * POLYLINE_POINTS + LANE_CLASSES
+
+# matching gate: an ellipse about the vehicle's box, its half-axes half the pair's mean decoded
+# length (along the vehicle box's heading) and width (across) plus this margin for sync error
+GATE_MARGIN_M = 1.0
+
+
+def mlp(sizes: list[int]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for n_in, n_out in zip(sizes[:-1], sizes[1:]):
+        layers += [nn.Linear(n_in, n_out), nn.GELU()]
+    return nn.Sequential(*layers[:-1])
+
+
+class QueryEncoder(nn.Module):
+    """Attributes to a query. The linear path keeps attributes nearly linearly readable, which a
+    pure MLP reaches only after a long training."""
+
+    def __init__(self, n_in: int):
+        super().__init__()
+        self.linear = nn.Linear(n_in, QUERY_DIM)
+        self.net = mlp([n_in, HIDDEN, QUERY_DIM])
+        self.norm = nn.LayerNorm(QUERY_DIM, elementwise_affine=False)
+
+    def forward(self, attributes: torch.Tensor) -> torch.Tensor:
+        return self.norm(self.linear(attributes) + self.net(attributes))
+
+
+class QueryDecoder(nn.Module):
+    def __init__(self, n_out: int):
+        super().__init__()
+        self.linear = nn.Linear(QUERY_DIM, n_out)
+        self.net = mlp([QUERY_DIM, HIDDEN, n_out])
+
+    def forward(self, queries: torch.Tensor) -> torch.Tensor:
+        return self.linear(queries) + self.net(queries)
+
+
+class RotationAware(nn.Module):
+    """UniV2X's rotation-aware query transform, in residual form: ``Q + MLP([Q, R.flatten()])``."""
+
+    def __init__(self):
+        super().__init__()
+        self.net = mlp([QUERY_DIM + 9, HIDDEN, HIDDEN, QUERY_DIM])
+
+    def forward(self, queries: torch.Tensor, rotations: torch.Tensor) -> torch.Tensor:
+        """``rotations`` (N, 9) or (1, 9), row-major 3x3."""
+        return queries + self.net(torch.cat([queries, rotations.expand(len(queries), 9)], dim=1))
+
+
+class QueryFlowNet(nn.Module):
+    """Query flow per second from a query and its track's query one frame earlier."""
+
+    def __init__(self):
+        super().__init__()
+        self.net = mlp([2 * QUERY_DIM, HIDDEN, HIDDEN, QUERY_DIM])
+
+    def forward(self, queries: torch.Tensor, previous: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([queries, previous], dim=1))
+
+
+class AgentFusionNet(nn.Module):
+    """A matched pair to one query, as a residual on the pair's mean (an untrained net averages).
+    Beside the two queries it reads where the infrastructure's decoded box centre lies from the
+    vehicle's: without it the decoder's offset could not correct the fused reference point."""
+
+    def __init__(self):
+        super().__init__()
+        self.net = mlp([2 * QUERY_DIM + 3, HIDDEN, HIDDEN, QUERY_DIM])
+
+    def forward(self, vehicle: torch.Tensor, infra: torch.Tensor, centre_diff: torch.Tensor) -> torch.Tensor:
+        return 0.5 * (vehicle + infra) + self.net(torch.cat([vehicle, infra, centre_diff / CENTRE_DIFF_SCALE], dim=1))
+
+
+def build_modules() -> dict[str, nn.Module]:
+    """Freshly initialised modules under the names their weights are stored by."""
+    return {"agent_encoder": QueryEncoder(AGENT_IN), "agent_decoder": QueryDecoder(AGENT_OUT),
+            "agent_rotation": RotationAware(), "query_flow": QueryFlowNet(), "agent_fusion": AgentFusionNet(),
+            "lane_encoder": QueryEncoder(LANE_IN), "lane_decoder": QueryDecoder(LANE_OUT),
+            "lane_rotation": RotationAware()}
+
+
+def agent_attributes(dets: Detections) -> np.ndarray:
+    """Encoder input ``(N, AGENT_IN)`` of detections (zero offset: the box centre is the reference point)."""
+    n = len(dets)
+    a = np.zeros((n, AGENT_IN), np.float32)
+    a[:, SIZE] = np.log(np.maximum(dets.boxes[:, 3:6], 1e-3))
+    a[:, HEADING] = np.column_stack([np.sin(dets.boxes[:, 6]), np.cos(dets.boxes[:, 6])])
+    a[:, VELOCITY] = dets.velocities / VELOCITY_SCALE
+    a[:, SCORE] = dets.scores[:, None]
+    a[:, RANGE] = np.hypot(dets.boxes[:, 0], dets.boxes[:, 1])[:, None] / RANGE_SCALE
+    a[np.arange(n), CLASS.start + dets.classes] = 1.0
+    return a
+
+
+def lane_attributes(polylines: np.ndarray, classes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Encoder input ``(M, LANE_IN)`` and reference points ``(M, 2)`` (the centroids)."""
+    points = np.asarray(polylines, np.float64).reshape(-1, POLYLINE_POINTS, 2)
+    refs = points.mean(axis=1)
+    a = np.zeros((len(points), LANE_IN), np.float32)
+    a[:, LANE_POINTS] = ((points - refs[:, None]) / LANE_SCALE).reshape(len(points), LANE_POINTS.stop)
+    a[np.arange(len(points)), LANE_CLASS.start + np.asarray(classes, np.int64)] = 1.0
+    return a, refs.astype(np.float32)
+
+
+def match_gated(vehicle: Detections, infra: Detections) -> tuple[np.ndarray, np.ndarray]:
+    """Hungarian on centre distance (the reference points of unfused queries), same class, inside
+    the size gate (see ``GATE_MARGIN_M``); returns the matched vehicle and infrastructure rows."""
+    if len(vehicle) == 0 or len(infra) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    diff = infra.boxes[None, :, :2] - vehicle.boxes[:, None, :2]
+    heading = vehicle.boxes[:, None, 6]
+    along = diff[..., 0] * np.cos(heading) + diff[..., 1] * np.sin(heading)
+    across = -diff[..., 0] * np.sin(heading) + diff[..., 1] * np.cos(heading)
+    half_length = GATE_MARGIN_M + 0.25 * (vehicle.boxes[:, None, 3] + infra.boxes[None, :, 3])
+    half_width = GATE_MARGIN_M + 0.25 * (vehicle.boxes[:, None, 4] + infra.boxes[None, :, 4])
+    inside = (along / half_length) ** 2 + (across / half_width) ** 2 <= 1.0
+    inside &= vehicle.classes[:, None] == infra.classes[None, :]
+    cost = np.where(inside, np.linalg.norm(diff, axis=2), 1e6)
+    rows, cols = linear_sum_assignment(cost)
+    ok = cost[rows, cols] < 1e6
+    return rows[ok], cols[ok]
+
+
+def fused_ref_points(vehicle_ref: np.ndarray, vehicle_score: np.ndarray, infra_ref: np.ndarray,
+                     infra_score: np.ndarray) -> np.ndarray:
+    """Score-weighted mean of a pair's reference points; the fused query's offset corrects it."""
+    w = (infra_score / np.maximum(vehicle_score + infra_score, 1e-6))[:, None]
+    return ((1.0 - w) * vehicle_ref + w * infra_ref).astype(np.float32)
+
+
+def previous_by_track(track_ids: np.ndarray, queries: np.ndarray, last_track_ids: np.ndarray,
+                      last_queries: np.ndarray) -> np.ndarray:
+    """Each query's track's query in the previous frame, or the query itself for a new track
+    (QueryFlowNet's input pairing)."""
+    previous = np.array(queries, np.float32, copy=True)
+    row_of = {int(t): r for r, t in enumerate(np.asarray(last_track_ids).tolist())}
+    for r, t in enumerate(np.asarray(track_ids).tolist()):
+        if int(t) in row_of:
+            previous[r] = last_queries[row_of[int(t)]]
+    return previous
+
+
+def _tensor(x: np.ndarray, width: int | None = None) -> torch.Tensor:
+    t = torch.from_numpy(np.ascontiguousarray(x, np.float32))
+    return t.reshape(-1, width) if width is not None else t
+
+
+def _queries(x: np.ndarray) -> np.ndarray:
+    return np.asarray(x, np.float32).reshape(-1, QUERY_DIM)
+
+
+def _rotation(R: np.ndarray) -> torch.Tensor:
+    return _tensor(np.asarray(R, np.float64).reshape(3, 3), 9)
+
+
+class FusedQueries(NamedTuple):
+    queries: np.ndarray       # (K, 256) float32, vehicle frame
+    ref_points: np.ndarray    # (K, 3) float32
+    track_ids: np.ndarray     # (K,) int64
+    from_infra: np.ndarray    # (K,) bool: appended infrastructure queries the vehicle had no match for
+
+
+class QueryModules:
+    """All learned query modules; every method takes and returns numpy arrays."""
+
+    def __init__(self, modules: dict[str, nn.Module], meta: dict | None = None):
+        self.modules = modules
+        self.meta = meta or {}
+        for module in self.modules.values():
+            module.eval()
+
+    @classmethod
+    def load(cls, directory: Path | None = None) -> "QueryModules":
+        """The shipped (or ``directory``'s) weights; ``weights.WeightsError`` naming the file if
+        it is missing, corrupt or does not fit."""
+        modules = build_modules()
+        meta = weights.load_into(WEIGHTS_GROUP, modules, directory)
+        return cls(modules, meta)
+
+    @torch.inference_mode()
+    def encode_agents(self, dets: Detections) -> tuple[np.ndarray, np.ndarray]:
+        """Queries ``(N, 256)`` float32 and reference points ``(N, 3)`` float32 (the box centres)."""
+        queries = self.modules["agent_encoder"](_tensor(agent_attributes(dets), AGENT_IN))
+        return queries.numpy(), np.asarray(dets.boxes[:, :3], np.float32).reshape(-1, 3)
+
+    @torch.inference_mode()
+    def decode_agents(self, queries: np.ndarray, ref_points: np.ndarray, track_ids: np.ndarray) -> Detections:
+        """Box centre = reference point + decoded offset."""
+        raw = self.modules["agent_decoder"](_tensor(queries, QUERY_DIM)).numpy().astype(np.float64)
+        centres = np.asarray(ref_points, np.float64).reshape(-1, 3) + raw[:, OFFSET] * OFFSET_SCALE
+        heading = np.arctan2(raw[:, HEADING.start], raw[:, HEADING.start + 1])
+        boxes = np.column_stack([centres, np.exp(raw[:, SIZE]), heading]).reshape(-1, 7)
+        return Detections(boxes, raw[:, VELOCITY] * VELOCITY_SCALE, 1.0 / (1.0 + np.exp(-raw[:, SCORE.start])),
+                          raw[:, CLASS].argmax(axis=1).astype(np.int64), np.asarray(track_ids, np.int64).reshape(-1))
+
+    def _decoded(self, queries: np.ndarray, ref_points: np.ndarray) -> Detections:
+        return self.decode_agents(queries, ref_points, np.zeros(len(queries), np.int64))
+
+    @torch.inference_mode()
+    def rotate_agents(self, queries: np.ndarray, R: np.ndarray) -> np.ndarray:
+        """Queries of one frame rotated by ``R`` (the rotation of ``T_inf_veh``): their decoded
+        heading, velocity and offset become those of the target frame."""
+        return self.modules["agent_rotation"](_tensor(queries, QUERY_DIM), _rotation(R)).numpy()
+
+    @torch.inference_mode()
+    def agent_flow(self, queries: np.ndarray, previous_queries: np.ndarray) -> np.ndarray:
+        """Query flow per second: ``Q(t_v) = Q(t_i) + (t_v - t_i) * flow``. ``previous_queries``
+        row by row the same track one frame (0.1 s) earlier, the query itself for a new track
+        (``previous_by_track``)."""
+        flow = self.modules["query_flow"](_tensor(queries, QUERY_DIM), _tensor(previous_queries, QUERY_DIM))
+        return flow.numpy()
+
+    def moved_ref_points(self, ref_points: np.ndarray, queries: np.ndarray, dt_s: float) -> np.ndarray:
+        """Reference points moved ``dt_s`` along the ground velocity decoded from ``queries``
+        (pass the flow-compensated queries at ``t_v``: the tracker's velocity lags the truth by
+        about the compensation interval, so the later velocity moves the points best)."""
+        moved = np.array(ref_points, np.float32, copy=True).reshape(-1, 3)
+        moved[:, :2] += dt_s * self._decoded(queries, moved).velocities
+        return moved
+
+    def fuse_agent_queries(self, vehicle_q: np.ndarray, vehicle_ref: np.ndarray, vehicle_ids: np.ndarray,
+                           infra_q: np.ndarray, infra_ref: np.ndarray, infra_ids: np.ndarray) -> FusedQueries:
+        """Infrastructure queries already synchronised into the vehicle frame at ``t_v`` (flow,
+        rotation, reference points through ``T_inf_veh``, ego removed) fused with the vehicle's.
+
+        Matched pairs (``match_gated``) become one query at the score-weighted mean reference
+        point, keeping the vehicle's track id; unmatched infrastructure queries are appended with
+        ``INFRA_TRACK_OFFSET`` added to their ids; then every row whose decoded score is below
+        ``MIN_FUSED_SCORE`` is dropped."""
+        vehicle_q, infra_q = _queries(vehicle_q), _queries(infra_q)
+        vehicle_ref = np.asarray(vehicle_ref, np.float32).reshape(-1, 3)
+        infra_ref = np.asarray(infra_ref, np.float32).reshape(-1, 3)
+        dv, di = self._decoded(vehicle_q, vehicle_ref), self._decoded(infra_q, infra_ref)
+        rows, cols = match_gated(dv, di)
+        queries, refs = vehicle_q.copy(), vehicle_ref.copy()
+        if len(rows):
+            queries[rows] = self.fuse_pairs(vehicle_q[rows], infra_q[cols], di.boxes[cols, :3] - dv.boxes[rows, :3])
+            refs[rows] = fused_ref_points(dv.boxes[rows, :3], dv.scores[rows], di.boxes[cols, :3], di.scores[cols])
+        extra = np.setdiff1d(np.arange(len(infra_q)), cols)
+        queries = np.concatenate([queries, infra_q[extra]])
+        refs = np.concatenate([refs, infra_ref[extra]])
+        ids = np.concatenate([np.asarray(vehicle_ids, np.int64).reshape(-1),
+                              np.asarray(infra_ids, np.int64).reshape(-1)[extra] + INFRA_TRACK_OFFSET])
+        from_infra = np.arange(len(queries)) >= len(vehicle_q)
+        keep = self._decoded(queries, refs).scores >= MIN_FUSED_SCORE
+        return FusedQueries(queries[keep], refs[keep], ids[keep], from_infra[keep])
+
+    @torch.inference_mode()
+    def fuse_pairs(self, vehicle_q: np.ndarray, infra_q: np.ndarray, centre_diff: np.ndarray) -> np.ndarray:
+        """The fusion MLP on matched rows; ``centre_diff`` (K, 3) the infrastructure's decoded
+        centre minus the vehicle's, metres."""
+        return self.modules["agent_fusion"](_tensor(vehicle_q, QUERY_DIM), _tensor(infra_q, QUERY_DIM),
+                                            _tensor(centre_diff, 3)).numpy()
+
+    @torch.inference_mode()
+    def encode_lanes(self, polylines: np.ndarray, classes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Lane queries ``(M, 256)`` float32 and reference points ``(M, 2)`` float32 (centroids) of
+        polylines ``(M, 20, 2)`` in the sensor frame, class 0 (lane) or 1 (crosswalk)."""
+        attributes, refs = lane_attributes(polylines, classes)
+        return self.modules["lane_encoder"](_tensor(attributes, LANE_IN)).numpy(), refs
+
+    @torch.inference_mode()
+    def decode_lanes(self, queries: np.ndarray, ref_points: np.ndarray) -> MapElements:
+        raw = self.modules["lane_decoder"](_tensor(queries, QUERY_DIM)).numpy()
+        points = raw[:, LANE_POINTS].reshape(-1, POLYLINE_POINTS, 2) * LANE_SCALE
+        polylines = points + np.asarray(ref_points, np.float32).reshape(-1, 1, 2)
+        return MapElements(polylines.astype(np.float32), raw[:, LANE_CLASS].argmax(axis=1).astype(np.uint8))
+
+    @torch.inference_mode()
+    def rotate_lanes(self, queries: np.ndarray, R: np.ndarray) -> np.ndarray:
+        """Lane queries rotated by ``R``: the decoded polyline about its reference point turns
+        with the ground-plane part of ``R``, as ``models.fusion.transform_map`` moves points."""
+        return self.modules["lane_rotation"](_tensor(queries, QUERY_DIM), _rotation(R)).numpy()

@@ -1,0 +1,118 @@
+"""Training material from synthetic scenes: both sides' emulated perception replayed over a
+scene exactly as the nodes run it, with the ground truth each module learns from.
+
+Training seeds start at ``TRAIN_SEED_BASE``, far from every seed the tests and the sweeps
+evaluate on (0-9 and 100-102), so no evaluated scene is ever seen in training.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from evaluation.ground_truth import SequenceTruth
+from models.detections import Detections
+from models.perception import CLASS_INDEX, INFRA_NOISE, VEHICLE_NOISE, EmulatedPerception, SensorFrame
+from scenarios.dataset import INFRASTRUCTURE, VEHICLE, Dataset
+from scenarios.maps import HDMap
+from scenarios.resolve import resolve_scene
+from scenarios.synthetic.scenes import BUILTIN_SCENES
+
+TRAIN_SEED_BASE = 1000
+TRUTH_GATE_M = 2.0   # a detection further than this from every labelled object is a false positive
+
+
+@dataclass(frozen=True)
+class SideTrace:
+    """One side's perception over a sequence, every frame in time order, in its sensor frame."""
+
+    t_us: np.ndarray                 # (F,)
+    T_sensor_world: np.ndarray       # (F, 4, 4)
+    detections: list[Detections]
+    truth_boxes: list[np.ndarray]    # (M, 7) that side's own labels
+    truth_classes: list[np.ndarray]  # (M,)
+    truth_of: list[np.ndarray]       # (N,) per detection: index into that frame's labels, -1 false positive
+
+
+@dataclass(frozen=True)
+class PairedFrame:
+    """A vehicle frame with the infrastructure frame it is paired with."""
+
+    vehicle_index: int               # into the vehicle trace
+    infra_index: int                 # into the infrastructure trace
+    T_inf_veh: np.ndarray            # the true pose chain of the pair
+    command: str
+
+
+@dataclass(frozen=True)
+class SceneTrace:
+    name: str
+    seed: int
+    dataset: Dataset
+    sequence: str | None
+    hd_map: HDMap | None
+    vehicle: SideTrace
+    infra: SideTrace
+    pairs: list[PairedFrame]
+    truth: SequenceTruth             # cooperative labels, expert future and map rasters per vehicle frame
+
+
+def assign_truth(dets: Detections, boxes: np.ndarray, classes: np.ndarray, gate_m: float = TRUTH_GATE_M) -> np.ndarray:
+    """Which labelled object each detection is (Hungarian on centre distance, same class), -1 for none."""
+    out = np.full(len(dets), -1, np.int64)
+    if len(dets) == 0 or len(boxes) == 0:
+        return out
+    cost = np.linalg.norm(dets.boxes[:, None, :2] - boxes[None, :, :2], axis=2)
+    cost[dets.classes[:, None] != classes[None, :]] = 1e6
+    rows, cols = linear_sum_assignment(cost)
+    ok = cost[rows, cols] <= gate_m
+    out[rows[ok]] = cols[ok]
+    return out
+
+
+def side_trace(dataset: Dataset, sequence: str | None, side: str, seed: int) -> SideTrace:
+    """Run that side's emulated perception over every frame, as its node does (same noise seeds)."""
+    perception = EmulatedPerception(VEHICLE_NOISE if side == VEHICLE else INFRA_NOISE, seed)
+    t_us, poses, dets, boxes, classes, truth_of = [], [], [], [], [], []
+    for frame in dataset.sequence_frames(side, sequence):
+        labels = dataset.labels(frame)
+        T = dataset.calibration(frame).T_sensor_world
+        d = perception.perceive(SensorFrame(labels, T, frame.pointcloud_timestamp))
+        objects = [o for o in labels.objects if o.category is not None]
+        b = np.array([o.box for o in objects], np.float64).reshape(-1, 7)
+        c = np.array([CLASS_INDEX[o.category] for o in objects], np.int64)
+        t_us.append(frame.pointcloud_timestamp)
+        poses.append(T)
+        dets.append(d)
+        boxes.append(b)
+        classes.append(c)
+        truth_of.append(assign_truth(d, b, c))
+    return SideTrace(np.array(t_us, np.int64), np.stack(poses) if poses else np.zeros((0, 4, 4)), dets, boxes,
+                     classes, truth_of)
+
+
+def scene_trace(name: str, seed: int) -> SceneTrace:
+    """A built-in scene at a training seed, generated (or taken from the scene cache) and replayed.
+    Both nodes seed their perception with the scene seed, so training sees the same noise process."""
+    resolved = resolve_scene(f"{name}:{seed}")
+    dataset, sequence = resolved.open(), resolved.sequence
+    vehicle = side_trace(dataset, sequence, VEHICLE, seed)
+    infra = side_trace(dataset, sequence, INFRASTRUCTURE, seed)
+    vehicle_index = {f.frame_id: i for i, f in enumerate(dataset.sequence_frames(VEHICLE, sequence))}
+    infra_index = {f.frame_id: i for i, f in enumerate(dataset.sequence_frames(INFRASTRUCTURE, sequence))}
+    truth = SequenceTruth(dataset, sequence)
+    pairs = []
+    for pair in dataset.sequence_pairs(sequence):
+        if pair.infrastructure_frame not in infra_index:
+            continue
+        k = vehicle_index[pair.vehicle_frame]
+        pairs.append(PairedFrame(k, infra_index[pair.infrastructure_frame], dataset.pose_chain(pair).T_inf_veh,
+                                 truth.track.command(k)))
+    hd_map = dataset.hd_map(sequence) if dataset.map_path_or_none(sequence) else None
+    return SceneTrace(name, seed, dataset, sequence, hd_map, vehicle, infra, pairs, truth)
+
+
+def training_scenes(per_scene: int, names: tuple[str, ...] = tuple(BUILTIN_SCENES)) -> list[tuple[str, int]]:
+    """``per_scene`` training seeds of every built-in scene."""
+    return [(name, TRAIN_SEED_BASE + i) for name in names for i in range(per_scene)]

@@ -1,0 +1,194 @@
+"""The learned query modules: numpy contracts, the shipped weights, weight-file errors, a short
+training run, the rotation known answer and round-trip accuracy on an evaluation seed."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from models.detections import Detections
+from models.fusion import INFRA_TRACK_OFFSET, MIN_FUSED_SCORE
+from models.learned.queries import QUERY_DIM, QueryModules, previous_by_track
+from models.learned.weights import WeightsError
+from models.mapping import POLYLINE_POINTS, MapElements
+from models.training import queries as training
+from models.training.samples import SceneTrace, SideTrace, scene_trace, training_scenes
+from scenarios.geometry import wrap_angle
+
+EVALUATION_SCENE = ("occluded-crossing", 0)   # an evaluation seed: never trained on
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def qm() -> QueryModules:
+    return QueryModules.load()
+
+
+@pytest.fixture(scope="module")
+def evaluation_trace() -> SceneTrace:
+    return scene_trace(*EVALUATION_SCENE)
+
+
+def rotation_z(theta: float) -> np.ndarray:
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def detections(n: int, seed: int = 0) -> Detections:
+    rng = np.random.default_rng(seed)
+    boxes = np.column_stack([rng.uniform(-60, 60, (n, 2)), rng.uniform(-2, 0, n), rng.uniform(3.8, 5.0, n),
+                             rng.uniform(1.7, 2.0, n), rng.uniform(1.4, 1.7, n), rng.uniform(-np.pi, np.pi, n)])
+    return Detections(boxes, rng.uniform(-10, 10, (n, 2)), rng.uniform(0.3, 1.0, n), rng.integers(0, 4, n),
+                      np.arange(n, dtype=np.int64))
+
+
+def polylines(m: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    start, direction = rng.uniform(-40, 40, (m, 1, 2)), rng.uniform(-1, 1, (m, 1, 2))
+    points = start + np.linspace(0, 30, POLYLINE_POINTS)[None, :, None] * direction
+    return points.astype(np.float32), rng.integers(0, 2, m).astype(np.uint8)
+
+
+@pytest.mark.parametrize("n", [0, 1, 7])
+def test_agent_api_shapes_and_types(qm, n):
+    dets = detections(n)
+    q, ref = qm.encode_agents(dets)
+    assert q.shape == (n, QUERY_DIM) and q.dtype == np.float32 and ref.shape == (n, 3) and ref.dtype == np.float32
+    back = qm.decode_agents(q, ref, dets.track_ids)
+    assert isinstance(back, Detections) and len(back) == n and np.array_equal(back.track_ids, dets.track_ids)
+    rotated = qm.rotate_agents(q, rotation_z(0.4))
+    flow = qm.agent_flow(q, q)
+    moved = qm.moved_ref_points(ref, q, 0.3)
+    for out, shape in ((rotated, (n, QUERY_DIM)), (flow, (n, QUERY_DIM)), (moved, (n, 3))):
+        assert isinstance(out, np.ndarray) and out.shape == shape and out.dtype == np.float32
+        assert np.isfinite(out).all()
+    assert np.isfinite(back.boxes).all() and ((back.scores >= 0) & (back.scores <= 1)).all()
+
+
+def test_previous_by_track_takes_the_same_track_or_the_query_itself():
+    q, last = np.full((3, QUERY_DIM), 1.0, np.float32), np.full((2, QUERY_DIM), 2.0, np.float32)
+    previous = previous_by_track(np.array([5, 6, 7]), q, np.array([7, 9]), last)
+    assert previous[0, 0] == 1.0 and previous[1, 0] == 1.0 and previous[2, 0] == 2.0
+
+
+@pytest.mark.parametrize("n_vehicle, n_infra", [(0, 0), (0, 3), (4, 0), (5, 5)])
+def test_fusion_contract(qm, n_vehicle, n_infra):
+    vehicle = detections(n_vehicle, seed=1)
+    infra = detections(n_infra, seed=1)   # the same objects where both see them: every one matches
+    qv, rv = qm.encode_agents(vehicle)
+    qi, ri = qm.encode_agents(infra)
+    out = qm.fuse_agent_queries(qv, rv, vehicle.track_ids, qi, ri, infra.track_ids + 100)
+    assert out.queries.shape[1] == QUERY_DIM and out.queries.dtype == np.float32
+    assert len(out.queries) == len(out.ref_points) == len(out.track_ids) == len(out.from_infra)
+    decoded = qm.decode_agents(out.queries, out.ref_points, out.track_ids)
+    assert (decoded.scores >= MIN_FUSED_SCORE).all()
+    appended = out.track_ids[out.from_infra]
+    assert (appended >= INFRA_TRACK_OFFSET).all()
+    if n_vehicle and n_infra:
+        assert not out.from_infra.any() and set(out.track_ids) <= set(vehicle.track_ids)
+    if n_vehicle == 0:
+        assert out.from_infra.all()
+
+
+@pytest.mark.parametrize("m", [0, 1, 6])
+def test_lane_api_shapes_and_types(qm, m):
+    points, classes = polylines(m)
+    q, ref = qm.encode_lanes(points, classes)
+    assert q.shape == (m, QUERY_DIM) and q.dtype == np.float32 and ref.shape == (m, 2) and ref.dtype == np.float32
+    back = qm.decode_lanes(qm.rotate_lanes(q, rotation_z(1.0)), ref)
+    assert isinstance(back, MapElements) and back.polylines.shape == (m, POLYLINE_POINTS, 2)
+    assert back.polylines.dtype == np.float32 and back.classes.dtype == np.uint8 and np.isfinite(back.polylines).all()
+
+
+def test_missing_weights_file_names_it(tmp_path):
+    with pytest.raises(WeightsError, match="queries.pt"):
+        QueryModules.load(tmp_path)
+
+
+def test_corrupt_weights_file_names_it(tmp_path):
+    (tmp_path / "queries.pt").write_bytes(b"not a torch file" * 10)
+    with pytest.raises(WeightsError, match="queries.pt"):
+        QueryModules.load(tmp_path)
+
+
+def test_rotation_known_answer(qm):
+    """A query turned by yaw theta decodes to heading + theta, the untransformed one keeps the old
+    heading (the --no-rotation-aware ablation); velocities turn along. Measured with the shipped
+    weights over these 36 cases: heading error mean 0.09 deg, max 0.22 deg; velocity error mean
+    0.034 m/s; the untransformed query's heading 0.03 deg off the old one."""
+    car = Detections(np.array([[30.0, -12.0, -1.0, 4.5, 1.9, 1.6, 0.3]]), np.array([[8.0, 2.5]]), np.array([0.9]),
+                     np.array([0]), np.array([1]))
+    q, ref = qm.encode_agents(car)
+    heading_errors, velocity_errors = [], []
+    for theta in np.linspace(-np.pi, np.pi, 36, endpoint=False):
+        R = rotation_z(theta)
+        turned = qm.decode_agents(qm.rotate_agents(q, R), ref, car.track_ids)
+        heading_errors.append(abs(np.degrees(wrap_angle(turned.boxes[0, 6] - (0.3 + theta)))))
+        velocity_errors.append(np.linalg.norm(turned.velocities[0] - R[:2, :2] @ car.velocities[0]))
+    assert max(heading_errors) < 1.0
+    assert np.mean(velocity_errors) < 0.15
+    kept = qm.decode_agents(q, ref, car.track_ids)
+    assert abs(np.degrees(wrap_angle(kept.boxes[0, 6] - 0.3))) < 0.5
+
+
+def test_agent_round_trip_accuracy(qm, evaluation_trace):
+    """Both sides' detections of an evaluation scene through encode and decode (3867 of them).
+    Measured with the shipped weights: heading error mean 0.039 deg, size 0.105 %, velocity
+    0.013 m/s, class accuracy 1.0; after a random yaw, heading 0.13 deg and velocity 0.036 m/s."""
+    figures = training.evaluate_agent_codec(qm, [evaluation_trace], seed=1)
+    assert figures["heading_error_deg"]["mean"] < 0.2
+    assert figures["size_error_pct"]["mean"] < 0.5
+    assert figures["velocity_error_mps"]["mean"] < 0.05
+    assert figures["class_accuracy"] > 0.999
+    assert figures["rotated"]["heading_error_deg"]["mean"] < 0.5
+    assert figures["rotated"]["velocity_error_mps"]["mean"] < 0.15
+
+
+def test_lane_round_trip_accuracy(qm, evaluation_trace):
+    """Polylines of the evaluation scene's map through encode and decode, per point (1031
+    polylines). Measured with the shipped weights: mean 0.074 m, p95 0.148 m; after a random yaw
+    mean 0.135 m; class accuracy 1.0."""
+    figures = training.evaluate_lanes(qm, training.lane_pool([evaluation_trace], seed=7), seed=7)
+    assert figures["roundtrip_point_error_m"]["mean"] < 0.15
+    assert figures["roundtrip_point_error_m"]["p95"] < 0.3
+    assert figures["rotated_point_error_m"]["mean"] < 0.25
+    assert figures["class_accuracy"] > 0.999
+
+
+def test_flow_compensation_beats_no_compensation(qm, evaluation_trace):
+    """0.5 s ahead on the first 6 s of an evaluation scene. Measured with the shipped weights:
+    centre error mean 0.63 m with the flow, 0.99 m moved along the captured velocity (the interim
+    rule), 1.69 m not moved."""
+    short = truncated(evaluation_trace, 60)
+    figures = training.evaluate_flow(qm, [short], [training.track_labels(short)])
+    learned = figures["learned_flow"]["centre_m"]["mean"]
+    assert learned < 0.8 * figures["interim_velocity"]["centre_m"]["mean"]
+    assert learned < 0.5 * figures["no_sync"]["centre_m"]["mean"]
+
+
+def truncated(trace: SceneTrace, frames: int) -> SceneTrace:
+    """The first ``frames`` frames of both sides (the pairs within them)."""
+    def side(s: SideTrace) -> SideTrace:
+        return SideTrace(s.t_us[:frames], s.T_sensor_world[:frames], s.detections[:frames], s.truth_boxes[:frames],
+                         s.truth_classes[:frames], s.truth_of[:frames])
+    pairs = [p for p in trace.pairs if p.vehicle_index < frames and p.infra_index < frames]
+    return replace(trace, vehicle=side(trace.vehicle), infra=side(trace.infra), pairs=pairs)
+
+
+def test_short_training_run_lowers_every_loss():
+    trace = truncated(scene_trace(*training_scenes(1)[0]), 40)
+    modules, record = training.train([trace], budget_s=4.0, seed=3)
+    assert set(record["curves"]) == set(training.STAGE_SHARE)
+    for stage, curve in record["curves"].items():
+        assert curve["loss"][-1] < curve["loss"][0], stage
+    out = QueryModules(modules).encode_agents(trace.infra.detections[5])[0]
+    assert np.isfinite(out).all()
