@@ -1,7 +1,7 @@
 """``v2x-bench``: the robustness and baseline sweeps, each point both nodes as OS processes over
 Zenoh on loopback (lockstep), over scenes and seeds; writes results.json, results.md and PNG plots.
 
-    v2x-bench --suite fusion|bandwidth|latency|corruption|pose-noise [--quick]
+    v2x-bench --suite fusion|bandwidth|latency|corruption|pose-noise|rotation [--quick]
               [--scenes NAME ...] [--seeds N ...] --out DIR
 
 Suites (budgets in megabits per second, 1 Mb/s = 125 000 B/s):
@@ -10,6 +10,7 @@ Suites (budgets in megabits per second, 1 Mb/s = 125 000 B/s):
     latency     univ2x at 0, 100, 200, 300, 500 ms, with and without flow compensation
     corruption  univ2x with 0, 10, 30, 50, 70, 100 % of the infrastructure's queries dropped, and none
     pose-noise  univ2x with Gaussian error of 0, 0.2, 0.4, 0.6 m and degrees on the infrastructure pose
+    rotation    univ2x with and without the rotation-aware query transform
 ``--quick`` runs one scene and one seed. A scene seed also seeds both nodes' noise.
 """
 from __future__ import annotations
@@ -30,13 +31,14 @@ from tqdm import tqdm  # noqa: E402
 from scenarios.resolve import resolve_scene  # noqa: E402
 from scenarios.synthetic.scenes import BUILTIN_SCENES, DEFAULT_SCENE  # noqa: E402
 
-from .pair import run_pair  # noqa: E402
+from .pair import PairRun, run_pair  # noqa: E402
 
 MEGABIT_BYTES = 125_000
 # the figures a table shows: name -> path in the vehicle report
 FIGURES = {
     "car AP": ("metrics", "detection", "car_ap"),
     "car recall": ("metrics", "detection", "car_recall"),
+    "infra heading err deg": ("metrics", "detection", "infra_heading_error", "mean_deg"),
     "AMOTA": ("metrics", "tracking", "amota"),
     "IoU lane": ("metrics", "mapping", "iou_lane"),
     "IoU crosswalk": ("metrics", "mapping", "iou_crosswalk"),
@@ -75,6 +77,9 @@ def _suite(name: str) -> tuple[str, list[Point]]:
         return "queries dropped %", [*(Point(f"{p:.0%} dropped", 100 * p, "univ2x", (), ("--query-drop", f"{p:g}"))
                                        for p in (0.0, 0.1, 0.3, 0.5, 0.7, 1.0)),
                                      Point("none", 100.0, "none", ("--budget-bps", "0"), ("--fusion", "none"))]
+    if name == "rotation":
+        return "rotation-aware", [Point("rotation-aware", None, "univ2x"),
+                                  Point("no rotation-aware", None, "univ2x", (), ("--no-rotation-aware",))]
     if name == "pose-noise":
         return "pose noise (m and deg)", [Point(f"{s:g} m / {s:g} deg", s, "univ2x", (),
                                                 ("--pose-noise-m", f"{s:g}", "--pose-noise-deg", f"{s:g}"))
@@ -82,10 +87,10 @@ def _suite(name: str) -> tuple[str, list[Point]]:
     raise ValueError(f"unknown suite {name!r}")
 
 
-SUITES = ("fusion", "bandwidth", "latency", "corruption", "pose-noise")
+SUITES = ("fusion", "bandwidth", "latency", "corruption", "pose-noise", "rotation")
 
 
-def _figure(report: dict, path: tuple[str, ...]):
+def figure_of(report: dict, path: tuple[str, ...]):
     value = report
     for key in path:
         value = value.get(key) if isinstance(value, dict) else None
@@ -99,23 +104,28 @@ def _mean_spread(values: list) -> tuple[float | None, float | None]:
     return statistics.fmean(values), (statistics.pstdev(values) if len(values) > 1 else 0.0)
 
 
-def run_suite(name: str, scenes: list[str], seeds: list[int], out: Path) -> dict:
-    axis, points = _suite(name)
-    out.mkdir(parents=True, exist_ok=True)
-    runs = [(p, scene, seed) for p in points for scene in scenes for seed in seeds]
-    reports: dict[str, list[dict]] = {p.label: [] for p in points}
+def run_points(points: list[Point], scenes: list[str], seeds: list[int], desc: str) -> dict[str, list[PairRun]]:
+    """Both nodes for every point on every scene and seed: the runs of each point, by label."""
+    runs: dict[str, list[PairRun]] = {p.label: [] for p in points}
     with tempfile.TemporaryDirectory() as scratch:
         for scene in scenes:
             for seed in seeds:
                 resolve_scene(f"{scene}:{seed}")  # generate each scene once, before both nodes ask for it
-        for point, scene, seed in tqdm(runs, desc=name, unit="run"):
+        for point, scene, seed in tqdm([(p, sc, se) for p in points for sc in scenes for se in seeds],
+                                       desc=desc, unit="run"):
             seeded = ("--seed", str(seed))
-            run = run_pair(f"{scene}:{seed}", Path(scratch), [*point.infra_args, *seeded],
-                           [*point.vehicle_args, *seeded], tag=f"{scene}-{seed}")
-            reports[point.label].append(run.vehicle)
+            runs[point.label].append(run_pair(f"{scene}:{seed}", Path(scratch), [*point.infra_args, *seeded],
+                                              [*point.vehicle_args, *seeded], tag=f"{scene}-{seed}"))
+    return runs
+
+
+def run_suite(name: str, scenes: list[str], seeds: list[int], out: Path) -> dict:
+    axis, points = _suite(name)
+    out.mkdir(parents=True, exist_ok=True)
+    reports = {label: [run.vehicle for run in runs] for label, runs in run_points(points, scenes, seeds, name).items()}
     rows = []
     for p in points:
-        figures = {f: _mean_spread([_figure(r, path) for r in reports[p.label]]) for f, path in FIGURES.items()}
+        figures = {f: _mean_spread([figure_of(r, path) for r in reports[p.label]]) for f, path in FIGURES.items()}
         rows.append({"label": p.label, "x": p.x, "series": p.series, "runs": len(reports[p.label]),
                      "mean": {f: m for f, (m, _) in figures.items()}, "spread": {f: s for f, (_, s) in figures.items()},
                      "metrics": [r["metrics"] for r in reports[p.label]]})
@@ -145,7 +155,7 @@ def _plot(results: dict, out: Path) -> None:
     """One PNG per headline figure: against the suite's axis (BPS for bandwidth), one line per series."""
     for figure in ("car AP", "occ IoU far", "collision avg %", "BPS"):
         fig, ax = plt.subplots(figsize=(5, 3.5), dpi=110)
-        if results["suite"] == "fusion":
+        if all(r["x"] is None for r in results["points"]) and results["suite"] != "bandwidth":  # categorical
             rows = results["points"]
             ax.bar([r["label"] for r in rows], [r["mean"][figure] or 0.0 for r in rows],
                    yerr=[r["spread"][figure] or 0.0 for r in rows], color="tab:blue")

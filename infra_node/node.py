@@ -14,6 +14,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import zenoh
 from tqdm import tqdm
 
@@ -62,6 +63,8 @@ class SentLedger:
     occupancy_precision: dict = field(default_factory=dict)
     query_precision: dict = field(default_factory=dict)
     sent: list = field(default_factory=list)   # (seq, t_i, bytes) of every published frame
+    perceive_ms: list = field(default_factory=list)   # every capture's perception heads
+    frame_ms: list = field(default_factory=list)      # a published capture's: perception, building, budget, encode
 
 
 class VehicleProgress:
@@ -102,6 +105,10 @@ def _running_timeline(session, config: InfraConfig) -> ReplaySpec | None:
         if spec.epoch_wall_us is not None and spec.clock == "realtime" and time.time_ns() // 1000 > spec.epoch_wall_us:
             return spec
     return None
+
+
+def _percentiles(ms: list[float]) -> dict:
+    return {"p50": float(np.percentile(ms, 50)) if ms else None, "p95": float(np.percentile(ms, 95)) if ms else None}
 
 
 def _say(message: str) -> None:
@@ -165,7 +172,9 @@ def run(config: InfraConfig) -> dict:
             else:  # never run far ahead of the vehicles: what they hold stays bounded
                 while vehicles.any() and progress.slowest() < frame.pointcloud_timestamp - LOCKSTEP_LEAD_US:
                     progress.wait(0.05)
+            started = time.perf_counter()
             capture = producer.perceive(frame)
+            ledger.perceive_ms.append((time.perf_counter() - started) * 1e3)
             if bar:
                 bar.update()
             ledger.captures += 1
@@ -176,6 +185,7 @@ def run(config: InfraConfig) -> dict:
                 continue
             last_slot = seq = slot
             selection = select(producer.frame(seq, frame, capture), budget_bytes)
+            ledger.frame_ms.append((time.perf_counter() - started) * 1e3)
             published = selection.encoded is not None
             if published:
                 put(hybrid_pub, selection.encoded.payload)
@@ -227,5 +237,6 @@ def _report(config: InfraConfig, resolved, ledger: SentLedger, t0: int, frames) 
         "bps": ledger.bytes_total / seconds if seconds > 0 else 0.0,
         "budget_cut": ledger.budget_cut, "occupancy_precision": ledger.occupancy_precision,
         "query_precision": ledger.query_precision,
+        "compute_ms": {"perceive": _percentiles(ledger.perceive_ms), "infra_frame": _percentiles(ledger.frame_ms)},
         "sent": [{"seq": s, "t_i": t, "bytes": b} for s, t, b in ledger.sent],
     }

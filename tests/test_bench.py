@@ -56,3 +56,10 @@ def test_the_vehicle_never_receives_more_than_the_budget(suites):
         budget = float(point["label"].split()[0]) * MEGABIT_BYTES
         assert point["mean"]["BPS"] <= budget * 1.01  # within the rounding of B / hz per message
     assert _point(results, "0 Mb/s")["mean"]["BPS"] == 0.0
+
+
+def test_without_the_rotation_aware_transform_infrastructure_headings_are_wrong(suites):
+    _, results = suites["rotation"]
+    aware, plain = _point(results, "rotation-aware")["mean"], _point(results, "no rotation-aware")["mean"]
+    assert aware["infra heading err deg"] < 10.0 < 45.0 < plain["infra heading err deg"]
+    assert aware["car AP"] > plain["car AP"]
