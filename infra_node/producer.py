@@ -9,8 +9,8 @@ from models import bev_features
 from models.detections import Detections
 from models.fusion import EARLY, LATE, UNIV2X
 from models.mapping import MapPerception
-from models.occupancy import occupancy_from_detections
 from models.perception import INFRA_NOISE, EmulatedPerception, SensorFrame
+from models.learned.occupancy import LearnedOccupancy
 from models.learned.queries import QUERY_DIM, QueryModules, previous_by_track
 from protocol.messages import AgentChannel, BoxChannel, FeatureChannel, HybridFrame, LaneChannel, OccupancyChannel
 from scenarios.dataset import Dataset, SideFrame
@@ -51,6 +51,7 @@ class HybridProducer:
         self.mapper = MapPerception(self.dataset.hd_map(self.sequence), INFRA_GRID, self.seed + 1) \
             if self.dataset.map_path_or_none(self.sequence) else None
         self.queries = QueryModules.load() if self.fusion == UNIV2X else None
+        self.occupancy = LearnedOccupancy.load() if self.fusion == UNIV2X else None
         self._previous = (np.zeros(0, np.int64), np.zeros((0, QUERY_DIM), np.float32))  # the last frame's ids, queries
 
     def perceive(self, frame: SideFrame) -> Capture:
@@ -83,6 +84,6 @@ class HybridProducer:
             elements = self.mapper.perceive(T_inf_world)
             if len(elements):
                 lanes = LaneChannel(*self.queries.encode_lanes(elements.polylines, elements.classes), elements.classes)
-        p0, p1 = occupancy_from_detections(dets, INFRA_GRID)
+        p0, p1 = self.occupancy.occupancy_maps(dets, INFRA_GRID)
         occupancy = OccupancyChannel.quantised(p0, p1, OCCUPANCY_PRECISION)
         return HybridFrame(self.rsu_id, seq, t_i, T_inf_world, agents, lanes, occupancy)

@@ -7,6 +7,8 @@ the same functions.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
 import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -87,6 +89,33 @@ def fuse_agents(vehicle: Detections, infra: Detections, mode: str) -> Detections
                        extra.scores * (LATE_SCORE_FACTOR if mode == LATE else 1.0), extra.classes,
                        extra.track_ids + INFRA_TRACK_OFFSET)
     return Detections.concatenate([fused, extra])
+
+
+@dataclass
+class TrackHandover:
+    """Ids that stay with an object when one side's track of it takes over from the other's: a
+    row keeps the id its vehicle track, else its infrastructure track, was last shown under, so
+    a car first seen only by the infrastructure keeps its id once the vehicle sees it too (and
+    the other way round). Rows are given the vehicle track and the infrastructure track they
+    hold, -1 for none; a row with neither id shown before gets the vehicle's id, or the
+    infrastructure's plus INFRA_TRACK_OFFSET."""
+
+    by_vehicle: dict = field(default_factory=dict)
+    by_infra: dict = field(default_factory=dict)
+
+    def ids(self, vehicle_ids: np.ndarray, infra_ids: np.ndarray) -> np.ndarray:
+        shown = np.empty(len(vehicle_ids), np.int64)
+        used: set[int] = set()
+        for k, (v, i) in enumerate(zip(vehicle_ids.tolist(), infra_ids.tolist())):
+            own = v if v >= 0 else i + INFRA_TRACK_OFFSET
+            earlier = [self.by_vehicle.get(v) if v >= 0 else None, self.by_infra.get(i) if i >= 0 else None]
+            shown[k] = next((e for e in earlier if e is not None and e not in used), own)
+            used.add(int(shown[k]))
+            if v >= 0:
+                self.by_vehicle[v] = int(shown[k])
+            if i >= 0:
+                self.by_infra[i] = int(shown[k])
+        return shown
 
 
 def confident(dets: Detections) -> Detections:

@@ -29,7 +29,7 @@ class BaselinePlanner:
     grid: BevGrid
     horizon_m: float = 80.0
 
-    def _route(self, T_veh_world: np.ndarray, command: str) -> np.ndarray | None:
+    def route(self, T_veh_world: np.ndarray, command: str) -> np.ndarray | None:
         """World polyline of the lanes ahead, from the lane the ego is on."""
         xy, heading = T_veh_world[:2, 3], np.arctan2(T_veh_world[1, 0], T_veh_world[0, 0])
         best, best_cost = None, np.inf
@@ -63,7 +63,7 @@ class BaselinePlanner:
         if len(history) > 1:
             dt = (history_us[-1] - history_us[0]) / 1e6
             speed = float(np.linalg.norm(history[-1][:2, 3] - history[0][:2, 3]) / max(dt, 1e-3))
-        route = self._route(T_now, command)
+        route = self.route(T_now, command)
         t = STEP_S * np.arange(1, STEPS + 1)
         if route is None:  # off the map: keep going straight
             return np.column_stack([speed * t, np.zeros(STEPS)])

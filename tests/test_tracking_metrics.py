@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from evaluation.tracking import CONVENTION, NUM_RECALL_THRESHOLDS, TrackingAccumulator
+from models.fusion import INFRA_TRACK_OFFSET, TrackHandover
 
 
 def box(x: float, y: float) -> np.ndarray:
@@ -173,3 +174,15 @@ def test_inputs_that_do_not_fit_are_refused():
         TrackingAccumulator().add_frame(boxes(), [], boxes((0, 0), (1, 1)), [0.5, 0.5], [3, 3])
     with pytest.raises(ValueError):
         TrackingAccumulator().add_frame(boxes(), [], boxes((0, 0)), [0.5, 0.5], [3])
+
+
+def test_a_track_keeps_its_id_when_the_other_side_takes_it_over():
+    handover = TrackHandover()
+    # frame 1: infra track 7 alone; vehicle track 3 alone
+    assert handover.ids(np.array([-1, 3]), np.array([7, -1])).tolist() == [7 + INFRA_TRACK_OFFSET, 3]
+    # frame 2: the vehicle now sees infra track 7 as its track 5, and track 3 is matched to infra track 9
+    assert handover.ids(np.array([5, 3]), np.array([7, 9])).tolist() == [7 + INFRA_TRACK_OFFSET, 3]
+    # frame 3: the infrastructure loses both; the vehicle's tracks keep the ids shown
+    assert handover.ids(np.array([5, 3]), np.array([-1, -1])).tolist() == [7 + INFRA_TRACK_OFFSET, 3]
+    # two rows never share an id in one frame
+    assert len(set(handover.ids(np.array([5, 8]), np.array([-1, 7])).tolist())) == 2

@@ -21,13 +21,13 @@ import numpy as np
 
 from models import bev_features
 from models.detections import Detections
-from models.fusion import (EARLY, LATE, NONE, UNIV2X, clear_ego_cells, confident, fuse_agents, fuse_lanes,
-                           fuse_occupancy, in_ego_region, match, remove_ego, spatial_sync, warp_to_vehicle)
+from models.fusion import (EARLY, LATE, MIN_FUSED_SCORE, NONE, UNIV2X, TrackHandover, clear_ego_cells, fuse_agents,
+                           fuse_lanes, fuse_occupancy, in_ego_region, match, remove_ego, spatial_sync, warp_to_vehicle)
+from models.learned.occupancy import LearnedOccupancy
+from models.learned.planner import LearnedPlanner
 from models.learned.queries import QueryModules
 from models.mapping import POLYLINE_POINTS, MapElements, MapPerception
-from models.occupancy import occupancy_from_detections
 from models.perception import VEHICLE_NOISE, EmulatedPerception, SensorFrame
-from models.planner import BaselinePlanner
 from protocol.messages import HybridFrame
 from scenarios.geometry import INFRA_GRID, VEHICLE_GRID, transform_points
 from scenarios.maps import HDMap
@@ -75,17 +75,19 @@ class VehiclePipeline:
     def __post_init__(self):
         self.perception = EmulatedPerception(VEHICLE_NOISE, self.seed)
         self.mapper = MapPerception(self.hd_map, VEHICLE_GRID, self.seed + 1, reach_m=MAPPING_REACH_M) if self.hd_map else None
-        self.planner = BaselinePlanner(self.hd_map, VEHICLE_GRID) if self.hd_map else None
+        self.planner = LearnedPlanner.load(self.hd_map, VEHICLE_GRID)
+        self.occupancy = LearnedOccupancy.load()
         self.queries = QueryModules.load() if self.fusion == UNIV2X else None
+        self.handover = TrackHandover()
 
     def step(self, sensor: SensorFrame, command: str, infra: HybridFrame | None, T_inf_veh: np.ndarray | None) -> FrameResult:
         clock = _Stopwatch()
         own = self.perception.perceive(sensor)
         lanes = self.mapper.perceive(sensor.T_sensor_world) if self.mapper else \
             MapElements(np.zeros((0, POLYLINE_POINTS, 2), np.float32), np.zeros(0, np.uint8))
-        occupancy, _ = occupancy_from_detections(own, VEHICLE_GRID)
+        occupancy, _ = self.occupancy.occupancy_maps(own, VEHICLE_GRID)
         clock.lap("perception")
-        fused, seen_free_cells = own, 0
+        fused, seen_free_cells, from_infra = own, 0, None
         if infra is not None and self.fusion != NONE:
             dt_s = (sensor.t_us - infra.t_i) / 1e6 if self.flow else 0.0
             if self.fusion == EARLY:
@@ -93,10 +95,10 @@ class VehiclePipeline:
             elif self.fusion == LATE:
                 fused = fuse_agents(own, self._late_agents(infra, T_inf_veh), LATE)
                 clock.lap("fuse")
-                occupancy, _ = occupancy_from_detections(fused, VEHICLE_GRID)
+                occupancy, _ = self.occupancy.occupancy_maps(fused, VEHICLE_GRID)
                 clock.lap("occupancy")
             else:
-                fused = self._univ2x_agents(own, infra, dt_s, T_inf_veh, clock)
+                fused, from_infra = self._univ2x_agents(own, infra, dt_s, T_inf_veh, clock)
                 if infra.lanes is not None:
                     lanes = fuse_lanes(lanes, self._infra_lanes(infra, T_inf_veh))
                 clock.lap("fuse")
@@ -106,15 +108,14 @@ class VehiclePipeline:
                                                                     self.perception.obstacles(sensor), VEHICLE_GRID)
                     occupancy = fuse_occupancy(occupancy, warped)
                 clock.lap("occupancy")
-        fused = confident(fused)
-        own_ids = set(own.track_ids.tolist())
-        from_infra = np.array([t not in own_ids for t in fused.track_ids.tolist()], bool)
+        if from_infra is None:  # late and early fusion keep the vehicle's ids for what it saw itself
+            own_ids = set(own.track_ids.tolist())
+            from_infra = np.array([t not in own_ids for t in fused.track_ids.tolist()], bool).reshape(-1)
+        keep = fused.scores >= MIN_FUSED_SCORE  # the filter every mode ends with (models.fusion.confident)
+        fused, from_infra = fused.subset(keep), from_infra[keep]
         self.history = (self.history + [(sensor.t_us, sensor.T_sensor_world)])[-HISTORY_FRAMES:]
-        if self.planner is not None:
-            plan = self.planner.plan(np.stack([T for _, T in self.history]), np.array([t for t, _ in self.history]),
-                                     command, occupancy)
-        else:
-            plan = np.zeros((10, 2))
+        plan = self.planner.plan(np.stack([T for _, T in self.history]), np.array([t for t, _ in self.history]),
+                                 command, occupancy, fused, lanes)
         clock.lap("plan")
         return FrameResult(own, fused, from_infra, lanes, occupancy, plan, clock.ms, seen_free_cells)
 
@@ -129,12 +130,13 @@ class VehiclePipeline:
         return remove_ego(spatial_sync(agents, T_inf_veh))
 
     def _univ2x_agents(self, own: Detections, infra: HybridFrame, dt_s: float, T_inf_veh: np.ndarray,
-                       clock: _Stopwatch) -> Detections:
-        """The infrastructure's agent queries synchronised to the vehicle at ``t_v`` and fused with its own."""
+                       clock: _Stopwatch) -> tuple[Detections, np.ndarray]:
+        """The infrastructure's agent queries synchronised to the vehicle at ``t_v`` and fused with
+        its own; with which of the fused the vehicle had no match for."""
         own_q, own_ref = self.queries.encode_agents(own)
         clock.lap("perception")  # a learned detector's head puts out its queries itself
         if infra.agents is None:
-            return own
+            return own, np.zeros(len(own), bool)
         q, ref = infra.agents.values("queries"), infra.agents.ref_points
         flow = infra.agents.values("flow")
         if dt_s and flow is not None:
@@ -147,7 +149,8 @@ class VehiclePipeline:
         clock.lap("sync")
         out = self.queries.fuse_agent_queries(own_q, own_ref, own.track_ids, q[away], ref[away],
                                               infra.agents.track_ids[away])
-        return self.queries.decode_agents(out.queries, out.ref_points, out.track_ids)
+        ids = self.handover.ids(np.where(out.from_infra, -1, out.track_ids), out.infra_ids)
+        return self.queries.decode_agents(out.queries, out.ref_points, ids), out.from_infra
 
     def _infra_lanes(self, infra: HybridFrame, T_inf_veh: np.ndarray) -> MapElements:
         """The infrastructure's lane queries decoded in the vehicle frame."""
@@ -177,6 +180,6 @@ class VehiclePipeline:
         self.next_id += int(fresh.sum())
         fused = Detections(decoded.boxes, decoded.velocities, decoded.scores, decoded.classes, ids)
         clock.lap("fuse")
-        occupancy, _ = occupancy_from_detections(fused, VEHICLE_GRID)
+        occupancy, _ = self.occupancy.occupancy_maps(fused, VEHICLE_GRID)
         clock.lap("occupancy")
         return fused, occupancy

@@ -213,6 +213,7 @@ class FusedQueries(NamedTuple):
     ref_points: np.ndarray    # (K, 3) float32
     track_ids: np.ndarray     # (K,) int64
     from_infra: np.ndarray    # (K,) bool: appended infrastructure queries the vehicle had no match for
+    infra_ids: np.ndarray     # (K,) int64: the infrastructure track in the row (-1 for the vehicle's alone)
 
 
 class QueryModules:
@@ -297,8 +298,11 @@ class QueryModules:
         ids = np.concatenate([np.asarray(vehicle_ids, np.int64).reshape(-1),
                               np.asarray(infra_ids, np.int64).reshape(-1)[extra] + INFRA_TRACK_OFFSET])
         from_infra = np.arange(len(queries)) >= len(vehicle_q)
+        partners = np.full(len(queries), -1, np.int64)
+        infra_ids = np.asarray(infra_ids, np.int64).reshape(-1)
+        partners[rows], partners[len(vehicle_q):] = infra_ids[cols], infra_ids[extra]
         keep = self._decoded(queries, refs).scores >= MIN_FUSED_SCORE
-        return FusedQueries(queries[keep], refs[keep], ids[keep], from_infra[keep])
+        return FusedQueries(queries[keep], refs[keep], ids[keep], from_infra[keep], partners[keep])
 
     @torch.inference_mode()
     def fuse_pairs(self, vehicle_q: np.ndarray, infra_q: np.ndarray, centre_diff: np.ndarray) -> np.ndarray:

@@ -1,0 +1,219 @@
+"""The learned occupancy head: a side's probability map P0 and its flow P1 (per second), so that
+P(t) = clip(P0 + t P1, 0, 1) over the next 2 s travels as two maps instead of T.
+
+Input is the side's tracked detections. Every cell near a detection, or on the path its box
+sweeps over the horizon at its tracked velocity, gets a feature vector describing two boxes:
+the highest-scored box whose (widened) footprint covers the cell now, and the highest-scored box
+whose widened sweep covers it. A box is described by the cell's signed distance to its footprint
+moved to each of ``FEATURE_TIMES_S``, its score, speed and class. Two small per-cell MLPs turn
+that into P0 (a perception head, supervised by the side's labels) and P1 (the OccFlowNet,
+self-supervised on the side's later P0). Cells no detection reaches stay exactly 0 in both maps:
+nothing is known there, and the maps stay sparse for the wire's compression.
+
+Why per cell rather than a convolution over the grid: what a cell needs to know (how far it lies
+from a box now and after the box moved for up to 2 s, i.e. up to 30 m) would take a receptive
+field far too large for a few milliseconds on 200 x 200; the geometry is computed exactly
+instead, on the few thousand cells near detections. Cells only a sweep reaches, most of them
+where agents move, are computed at 1 m (every other row and column) and interpolated between.
+"""
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch import nn
+
+from scenarios.classes import CLASSES
+from scenarios.geometry import INFRA_GRID, VEHICLE_GRID, BevGrid, box_corners_bev
+
+from ..detections import Detections
+from . import weights
+
+GROUP = "occupancy"
+SIDE_GRIDS = {"vehicle": VEHICLE_GRID, "infra": INFRA_GRID}
+HORIZON_S = 2.0
+FEATURE_TIMES_S = (0.0, 0.5, 1.0, 1.5, 2.0)
+MARGIN_M = 0.75           # cells this close to a footprint (or its sweep) get features
+SIGNED_DISTANCE_CLIP_M = 3.0
+SPEED_SCALE = 10.0        # m/s
+RANGE_SCALE = 100.0       # m
+MAX_FLOW = 4.0            # |P1| per second: from empty to occupied in a quarter second at most
+BOX_FEATURES = len(FEATURE_TIMES_S) + 2 + len(CLASSES)
+CELL_FEATURES = 2 * (BOX_FEATURES + 1) + 1
+HIDDEN = 16
+
+
+@dataclass(frozen=True)
+class CellFeatures:
+    """The cells a side's detections reach, as flat indices (row * cols + col) into the grid: those
+    the heads run on, with their features, and those interpolated between the coarse ones."""
+
+    cells: np.ndarray       # (M,) int64
+    values: np.ndarray      # (M, CELL_FEATURES) float32
+    coarse: np.ndarray      # (M,) bool: a sample at 1 m of cells only a sweep reaches
+    between: np.ndarray     # (B,) int64 the other cells only a sweep reaches
+
+
+def _widened(boxes: np.ndarray) -> np.ndarray:
+    out = boxes.copy()
+    out[:, 3:5] += 2 * MARGIN_M
+    return out
+
+
+def _index_map(polygons: list[np.ndarray], order: np.ndarray, grid: BevGrid) -> np.ndarray:
+    """Per cell, the index of the last pixel polygon in ``order`` covering it (-1 for none)."""
+    canvas = np.full(grid.shape, -1.0, np.float32)
+    for i in order:
+        cv2.fillConvexPoly(canvas, polygons[i], float(i), lineType=cv2.LINE_8, shift=4)
+    return canvas.reshape(-1).astype(np.int64)
+
+
+def _pixels(grid: BevGrid, xy: np.ndarray) -> np.ndarray:
+    """cv2 fixed-point pixels (centres at integers, 4 fractional bits) of metric points."""
+    return np.round((grid.to_pixels(xy) - 0.5) * 16).astype(np.int32)
+
+
+def _box_features(dets: Detections, index: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """(M, BOX_FEATURES + 1) for cells at ``xy`` against box ``index`` (-1: absent, all zero)."""
+    out = np.zeros((len(index), BOX_FEATURES + 1), np.float32)
+    present = np.flatnonzero(index >= 0)
+    if len(present) == 0:
+        return out
+    i = index[present]
+    boxes, velocity = dets.boxes[i].astype(np.float32), dets.velocities[i].astype(np.float32)
+    c, s = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
+    # in the box's own axes the cell moves by -velocity * t
+    d = xy[present] - boxes[:, :2]
+    local = np.stack([d[:, 0] * c + d[:, 1] * s, -d[:, 0] * s + d[:, 1] * c], axis=1)
+    drift = np.stack([velocity[:, 0] * c + velocity[:, 1] * s, -velocity[:, 0] * s + velocity[:, 1] * c], axis=1)
+    times = np.asarray(FEATURE_TIMES_S, np.float32)
+    along = np.abs(local[:, :1] - drift[:, :1] * times) - boxes[:, 3:4] / 2
+    across = np.abs(local[:, 1:] - drift[:, 1:] * times) - boxes[:, 4:5] / 2
+    signed = np.hypot(np.maximum(along, 0), np.maximum(across, 0)) + np.minimum(np.maximum(along, across), 0)
+    n_t = len(times)
+    rows = out[present]
+    rows[:, :n_t] = np.clip(signed, -SIGNED_DISTANCE_CLIP_M, SIGNED_DISTANCE_CLIP_M) / SIGNED_DISTANCE_CLIP_M
+    rows[:, n_t] = dets.scores[i]
+    rows[:, n_t + 1] = np.hypot(velocity[:, 0], velocity[:, 1]) / SPEED_SCALE
+    rows[np.arange(len(i)), n_t + 2 + dets.classes[i]] = 1.0
+    rows[:, -1] = 1.0
+    out[present] = rows
+    return out
+
+
+@functools.lru_cache(maxsize=4)
+def _cell_centres(grid: BevGrid) -> np.ndarray:
+    return grid.cell_centres().reshape(-1, 2).astype(np.float32)
+
+
+@functools.lru_cache(maxsize=4)
+def _coarse_lattice(grid: BevGrid) -> np.ndarray:
+    """Flat mask of the cells at even rows and columns: one per 2 x 2 block."""
+    rows, cols = grid.shape
+    mask = np.zeros((rows, cols), bool)
+    mask[::2, ::2] = True
+    return mask.reshape(-1)
+
+
+def cell_features(dets: Detections, grid: BevGrid) -> CellFeatures:
+    """The features of every cell within ``MARGIN_M`` of a detection now or along its sweep."""
+    if len(dets) == 0:
+        none = np.zeros(0, np.int64)
+        return CellFeatures(none, np.zeros((0, CELL_FEATURES), np.float32), np.zeros(0, bool), none)
+    order = np.argsort(dets.scores, kind="stable")  # highest score drawn last, so it wins a cell
+    now = _pixels(grid, box_corners_bev(_widened(dets.boxes)))
+    later = _pixels(grid, box_corners_bev(_widened(dets.moved(HORIZON_S).boxes)))
+    sweeps = [cv2.convexHull(points)[:, 0, :] for points in np.concatenate([now, later], axis=1)]
+    current, swept = _index_map(list(now), order, grid), _index_map(sweeps, order, grid)
+    # cells only a sweep reaches (most of them, for moving agents) run at 1 m, on every other row
+    # and column, and the rest are interpolated: where a box will be in a second is not known to 0.5 m
+    swept_only = (swept >= 0) & (current < 0)
+    lattice = _coarse_lattice(grid)
+    cells = np.flatnonzero((current >= 0) | (swept_only & lattice))
+    between = np.flatnonzero(swept_only & ~lattice)
+    xy = _cell_centres(grid)[cells]
+    current, swept = current[cells], swept[cells]
+    of_swept = _box_features(dets, swept, xy)
+    # most cells see the same box in both slots: compute the others only
+    of_current = np.where((current == swept)[:, None], of_swept,
+                          _box_features(dets, np.where(current == swept, -1, current), xy))
+    values = np.concatenate([of_current, of_swept, np.hypot(xy[:, :1], xy[:, 1:]) / RANGE_SCALE], axis=1)
+    return CellFeatures(cells, values, swept_only[cells], between)
+
+
+# bilinear weights from the 1 m samples to the cells between them
+_BETWEEN_KERNEL = np.outer([0.5, 1.0, 0.5], [0.5, 1.0, 0.5]).astype(np.float32)
+
+
+def _interpolated(maps: np.ndarray, features: CellFeatures, grid: BevGrid) -> np.ndarray:
+    """(2, B) values at ``features.between``: the mean of the 1 m samples around each, weighted
+    bilinearly, over those that were computed."""
+    sampled = np.zeros(maps.shape[1], np.float32)
+    sampled[features.cells[features.coarse]] = 1.0
+    weight = cv2.filter2D(sampled.reshape(grid.shape), -1, _BETWEEN_KERNEL, borderType=cv2.BORDER_CONSTANT)
+    total = [cv2.filter2D((m * sampled).reshape(grid.shape), -1, _BETWEEN_KERNEL, borderType=cv2.BORDER_CONSTANT)
+             for m in maps]
+    w = weight.reshape(-1)[features.between]
+    return np.stack([t.reshape(-1)[features.between] for t in total]) / np.maximum(w, 1e-6)
+
+
+def _mlp(inputs: int, outputs: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(inputs, HIDDEN), nn.ReLU(), nn.Linear(HIDDEN, HIDDEN), nn.ReLU(),
+                         nn.Linear(HIDDEN, outputs))
+
+
+class OccupancyHead(nn.Module):
+    """Per-cell P0 (a probability) and P1 (per second) from ``CELL_FEATURES`` features."""
+
+    def __init__(self):
+        super().__init__()
+        self.p0_net = _mlp(CELL_FEATURES, 1)
+        self.flow_net = _mlp(CELL_FEATURES + 1, 1)
+
+    def p0_logit(self, x: torch.Tensor) -> torch.Tensor:
+        return self.p0_net(x)[:, 0]
+
+    def flow(self, x: torch.Tensor, p0: torch.Tensor) -> torch.Tensor:
+        # the flow reads P0 but never trains it: P0 answers to the labels alone
+        return MAX_FLOW * torch.tanh(self.flow_net(torch.cat([x, p0.detach()[:, None]], dim=1))[:, 0])
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        p0 = torch.sigmoid(self.p0_logit(x))
+        return p0, self.flow(x, p0)
+
+
+def side_of(grid: BevGrid) -> str:
+    for side, side_grid in SIDE_GRIDS.items():
+        if grid == side_grid:
+            return side
+    raise ValueError(f"no occupancy head for grid {grid}: heads exist for {sorted(SIDE_GRIDS)}")
+
+
+class LearnedOccupancy:
+    """The heads of both sides; ``occupancy_maps`` picks the one of the grid it is given."""
+
+    def __init__(self, heads: dict[str, OccupancyHead] | None = None):
+        self.heads = heads or {side: OccupancyHead() for side in SIDE_GRIDS}
+
+    @classmethod
+    def load(cls, directory: Path | None = None) -> "LearnedOccupancy":
+        model = cls()
+        weights.load_into(GROUP, model.heads, directory)
+        return model
+
+    def maps_from_features(self, features: CellFeatures, grid: BevGrid) -> tuple[np.ndarray, np.ndarray]:
+        maps = np.zeros((2, grid.shape[0] * grid.shape[1]), np.float32)
+        if len(features.cells):
+            with torch.inference_mode():
+                p0, p1 = self.heads[side_of(grid)](torch.from_numpy(features.values))
+            maps[:, features.cells] = np.stack([p0.numpy(), p1.numpy()])
+            maps[:, features.between] = _interpolated(maps, features, grid)
+        return maps[0].reshape(grid.shape), maps[1].reshape(grid.shape)
+
+    def occupancy_maps(self, dets: Detections, grid: BevGrid) -> tuple[np.ndarray, np.ndarray]:
+        """P0 (probability) and P1 (per second), float32 (H, W), in the side's grid."""
+        return self.maps_from_features(cell_features(dets, grid), grid)

@@ -1,0 +1,209 @@
+"""Training of the planner by imitation of the expert (``python -m models.train --group planner``).
+
+The fused scene of every vehicle frame is built from a trace as the vehicle pipeline builds it,
+with the interim (not learned) fusion: the newest infrastructure frame published (2 Hz, no
+latency) by ``t_v``, its agents temporally and spatially synced, the ego removed, fused with the
+vehicle's own by ``fuse_agents(..., "univ2x")`` and filtered by ``confident``; occupancy the
+max of the vehicle's own map and the infrastructure's ``P0 + dt P1`` warped into the vehicle
+grid with the ego's cells cleared (both from ``occupancy_from_detections`` unless another map
+function is given); lanes from ``MapPerception`` on both sides, fused by ``fuse_lanes``.
+
+The target is the expert's 10 waypoints, expressed along and across the reference path; the
+network places its waypoints on the path, and the loss is their mean Euclidean distance to the
+expert's, i.e. the L2 figure the metric reports.
+Held-out seeds are scored with ``evaluation.planning`` for the baseline and the learned
+planner, each with and without the refinement.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import torch
+from torch import nn
+
+from evaluation.planning import PlanningAccumulator
+from models.detections import Detections
+from models.fusion import (UNIV2X, clear_ego_cells, confident, fuse_agents, fuse_lanes, fuse_occupancy, remove_ego,
+                           spatial_sync, temporal_sync, transform_map, warp_to_vehicle)
+from models.learned.planner import GROUP, STEPS, LearnedPlanner, PlannerInputs, PlannerNet, PlanRefiner, batch  # noqa: F401
+from models.mapping import MapElements, MapPerception
+from models.occupancy import occupancy_from_detections
+from models.planner import BaselinePlanner
+from models.training.occupancy import EVAL_SEEDS, heldout_traces
+from models.training.samples import SceneTrace
+from scenarios.geometry import INFRA_GRID, VEHICLE_GRID, BevGrid
+from scenarios.maps import HDMap
+from vehicle_node.pipeline import HISTORY_FRAMES, MAPPING_REACH_M
+
+PUBLISH_PERIOD_US = 500_000
+BATCH = 128
+LEARNING_RATE = 2e-3
+WEIGHT_DECAY = 1e-4
+MAX_STEPS = 4000
+CURVE_EVERY = 100
+MapsFn = Callable[[Detections, BevGrid], tuple[np.ndarray, np.ndarray]]
+
+
+@dataclass(frozen=True)
+class FusedFrame:
+    """What the planner reads in one vehicle frame, and what it is scored against."""
+
+    k: int
+    history: np.ndarray        # (K, 4, 4)
+    history_us: np.ndarray     # (K,)
+    command: str
+    occupancy: np.ndarray      # fused P(t_v), vehicle grid
+    detections: Detections     # fused, confident
+    lanes: MapElements
+    expert: np.ndarray         # (10, 2)
+    future_boxes: list
+    drivable: np.ndarray
+
+
+def _published(t_us: np.ndarray) -> np.ndarray:
+    """Indices of the infrastructure frames its node publishes: the first of each 2 Hz slot."""
+    slots = (t_us - t_us[0]) // PUBLISH_PERIOD_US
+    return np.flatnonzero(np.concatenate([[True], np.diff(slots) > 0]))
+
+
+def fused_frames(trace: SceneTrace, occupancy_maps: MapsFn = occupancy_from_detections) -> list[FusedFrame]:
+    """Every vehicle frame with an expert future and a map, fused as the pipeline fuses (univ2x)."""
+    if trace.hd_map is None:
+        return []
+    mapper = MapPerception(trace.hd_map, VEHICLE_GRID, trace.seed + 1, reach_m=MAPPING_REACH_M)
+    infra_mapper = MapPerception(trace.hd_map, INFRA_GRID, trace.seed + 1)
+    vehicle, infra = trace.vehicle, trace.infra
+    published = _published(infra.t_us)
+    pair_of = {p.vehicle_index: p for p in trace.pairs}
+    infra_lanes: dict[int, MapElements] = {}
+    out = []
+    for k in range(len(vehicle.t_us)):
+        own = vehicle.detections[k]
+        lanes = mapper.perceive(vehicle.T_sensor_world[k])
+        occupancy, _ = occupancy_maps(own, VEHICLE_GRID)
+        fused = own
+        arrived = published[infra.t_us[published] <= vehicle.t_us[k]]
+        pair = pair_of.get(k)
+        if pair is not None and len(arrived):
+            j = int(arrived[-1])
+            dt_s = (vehicle.t_us[k] - infra.t_us[j]) / 1e6
+            agents = remove_ego(spatial_sync(temporal_sync(infra.detections[j], dt_s), pair.T_inf_veh))
+            fused = fuse_agents(own, agents, UNIV2X)
+            if j not in infra_lanes:
+                infra_lanes[j] = infra_mapper.perceive(infra.T_sensor_world[j])
+            lanes = fuse_lanes(lanes, transform_map(infra_lanes[j], pair.T_inf_veh))
+            p0, p1 = occupancy_maps(infra.detections[j], INFRA_GRID)
+            warped = warp_to_vehicle(np.clip(p0 + dt_s * p1, 0.0, 1.0), pair.T_inf_veh, INFRA_GRID, VEHICLE_GRID)
+            occupancy = fuse_occupancy(occupancy, clear_ego_cells(warped, VEHICLE_GRID))
+        truth = trace.truth.at(k)
+        if pair is None or truth is None or truth.expert is None or truth.drivable is None:
+            continue
+        first = max(0, k - HISTORY_FRAMES + 1)
+        out.append(FusedFrame(k, vehicle.T_sensor_world[first:k + 1], vehicle.t_us[first:k + 1], pair.command,
+                              occupancy, confident(fused), lanes, truth.expert, truth.future_boxes, truth.drivable))
+    return out
+
+
+@dataclass
+class Samples:
+    inputs: list[PlannerInputs]
+    along: np.ndarray    # (N, STEPS) the expert's arc length along the reference path
+    across: np.ndarray   # (N, STEPS)
+
+
+def samples_of(frames: list[FusedFrame], planner: LearnedPlanner) -> Samples:
+    inputs, along, across = [], [], []
+    for f in frames:
+        path, x = planner.inputs(f.history, f.history_us, f.command, f.occupancy, f.detections, f.lanes)
+        s, d = path.to_path_frame(f.expert)
+        inputs.append(x)
+        along.append(s)
+        across.append(d)
+    return Samples(inputs, np.array(along, np.float32).reshape(-1, STEPS), np.array(across, np.float32).reshape(-1, STEPS))
+
+
+def _l2(net: PlannerNet, x: dict[str, torch.Tensor], along: torch.Tensor, across: torch.Tensor) -> torch.Tensor:
+    """Mean distance to the expert's waypoints: the plan keeps to the path, the expert strays across it."""
+    return torch.sqrt((net(**x) - along) ** 2 + across ** 2 + 1e-6).mean()
+
+
+def fit(samples: Samples, budget_s: float, seed: int, steps: int = MAX_STEPS) -> tuple[PlannerNet, list[float]]:
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    net = PlannerNet()
+    x = batch(samples.inputs)
+    along, across = torch.from_numpy(samples.along), torch.from_numpy(samples.across)
+    optimiser = torch.optim.AdamW(net.parameters(), lr=LEARNING_RATE, weight_decay=WEIGHT_DECAY)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, steps)
+    deadline = time.monotonic() + budget_s
+    curve, running = [], []
+    net.train()
+    for _ in range(steps):
+        if time.monotonic() > deadline:
+            break
+        idx = torch.from_numpy(rng.integers(0, len(along), BATCH))
+        loss = _l2(net, {k: v[idx] for k, v in x.items()}, along[idx], across[idx])
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        schedule.step()
+        running.append(float(loss.detach()))
+        if len(running) == CURVE_EVERY:
+            curve.append(float(np.mean(running)))
+            running = []
+    if running:
+        curve.append(float(np.mean(running)))
+    net.eval()
+    return net, curve
+
+
+def evaluate(net: PlannerNet, scenes: list[tuple[HDMap, list[FusedFrame]]], refiner: PlanRefiner | None = None) -> dict:
+    """Planning metrics of the baseline and the learned planner, each without and with the
+    refinement, on the same fused frames; and the learned planner's time per frame."""
+    refiner = refiner or PlanRefiner(VEHICLE_GRID)
+    variants = ("baseline", "baseline+refine", "learned", "learned+refine")
+    scores = {v: PlanningAccumulator() for v in variants}
+    network_ms, refine_ms = [], []
+    for hd_map, frames in scenes:
+        baseline = BaselinePlanner(hd_map, VEHICLE_GRID)
+        learned = LearnedPlanner(hd_map, VEHICLE_GRID, net, refine=False)
+        for f in frames:
+            plans = {"baseline": baseline.plan(f.history, f.history_us, f.command, f.occupancy)}
+            started = time.perf_counter()
+            plans["learned"] = learned.plan(f.history, f.history_us, f.command, f.occupancy, f.detections, f.lanes)
+            network_done = time.perf_counter()
+            # the drivable raster the planner draws from the map is the one the metric reads
+            plans["learned+refine"] = refiner.refine(plans["learned"], f.occupancy, f.detections, f.drivable)
+            refine_done = time.perf_counter()
+            plans["baseline+refine"] = refiner.refine(plans["baseline"], f.occupancy, f.detections, f.drivable)
+            network_ms.append((network_done - started) * 1e3)
+            refine_ms.append((refine_done - network_done) * 1e3)
+            for v in variants:
+                scores[v].add_frame(plans[v], f.expert, f.future_boxes, f.drivable)
+    timing = {name: {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95))}
+              for name, ms in (("network_ms", network_ms), ("refine_ms", refine_ms)) if ms}
+    return {"frames": scores["learned"].num_frames, **{v: s.summary() for v, s in scores.items()}, "timing": timing}
+
+
+def train(traces: list[SceneTrace], budget_s: float, seed: int,
+          eval_seeds: tuple[int, ...] = EVAL_SEEDS) -> tuple[dict[str, nn.Module], dict]:
+    """The planner network within ``budget_s`` (fused scenes, training and held-out evaluation included)."""
+    start = time.monotonic()
+    parts = [samples_of(fused_frames(trace), LearnedPlanner(trace.hd_map, VEHICLE_GRID)) for trace in traces]
+    samples = Samples([x for p in parts for x in p.inputs], np.concatenate([p.along for p in parts]),
+                      np.concatenate([p.across for p in parts]))
+    samples_s = time.monotonic() - start
+    evaluation_reserve = 0.2 * budget_s if eval_seeds else 0.0
+    net, curve = fit(samples, max(budget_s - samples_s - evaluation_reserve, 1.0), seed)
+    report = {"samples": len(samples.inputs), "sample_seconds": round(samples_s, 1),
+              "train_seconds": round(time.monotonic() - start - samples_s, 1), "l2_loss": curve,
+              "curve_every_steps": CURVE_EVERY}
+    if eval_seeds:
+        scenes = [(trace.hd_map, fused_frames(trace)) for trace in heldout_traces(eval_seeds) if trace.hd_map is not None]
+        report["heldout"] = {"seeds": list(eval_seeds), **evaluate(net, scenes)}
+    report["seconds"] = round(time.monotonic() - start, 1)
+    return {"net": net}, report
+
