@@ -24,6 +24,7 @@ MATCH_GATE_M = 2.0
 MIN_FUSED_SCORE = 0.1
 LATE_SCORE_FACTOR = 0.8          # DAIR-V2X late fusion lowers the score of infra-only boxes
 INFRA_TRACK_OFFSET = 1_000_000   # infra track ids kept apart from the vehicle's own
+HANDOVER_TRACK_BASE = 3_000_000  # and ids made up when a handover would repeat one (early fusion's: 2_000_000)
 NONE, LATE, EARLY, UNIV2X = "none", "late", "early", "univ2x"
 FUSION_MODES = (NONE, LATE, EARLY, UNIV2X)
 
@@ -98,18 +99,21 @@ class TrackHandover:
     a car first seen only by the infrastructure keeps its id once the vehicle sees it too (and
     the other way round). Rows are given the vehicle track and the infrastructure track they
     hold, -1 for none; a row with neither id shown before gets the vehicle's id, or the
-    infrastructure's plus INFRA_TRACK_OFFSET."""
+    infrastructure's plus INFRA_TRACK_OFFSET; an id never repeats within a frame."""
 
     by_vehicle: dict = field(default_factory=dict)
     by_infra: dict = field(default_factory=dict)
+    next_fresh: int = HANDOVER_TRACK_BASE   # for a row whose every earlier id another row holds now
 
     def ids(self, vehicle_ids: np.ndarray, infra_ids: np.ndarray) -> np.ndarray:
         shown = np.empty(len(vehicle_ids), np.int64)
         used: set[int] = set()
         for k, (v, i) in enumerate(zip(vehicle_ids.tolist(), infra_ids.tolist())):
-            own = v if v >= 0 else i + INFRA_TRACK_OFFSET
-            earlier = [self.by_vehicle.get(v) if v >= 0 else None, self.by_infra.get(i) if i >= 0 else None]
-            shown[k] = next((e for e in earlier if e is not None and e not in used), own)
+            candidates = [self.by_vehicle.get(v) if v >= 0 else None, self.by_infra.get(i) if i >= 0 else None,
+                          v if v >= 0 else i + INFRA_TRACK_OFFSET]
+            shown[k] = next((c for c in candidates if c is not None and c not in used), self.next_fresh)
+            if shown[k] == self.next_fresh:
+                self.next_fresh += 1
             used.add(int(shown[k]))
             if v >= 0:
                 self.by_vehicle[v] = int(shown[k])

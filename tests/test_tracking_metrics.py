@@ -184,5 +184,6 @@ def test_a_track_keeps_its_id_when_the_other_side_takes_it_over():
     assert handover.ids(np.array([5, 3]), np.array([7, 9])).tolist() == [7 + INFRA_TRACK_OFFSET, 3]
     # frame 3: the infrastructure loses both; the vehicle's tracks keep the ids shown
     assert handover.ids(np.array([5, 3]), np.array([-1, -1])).tolist() == [7 + INFRA_TRACK_OFFSET, 3]
-    # two rows never share an id in one frame
+    # two rows never share an id in one frame, even when one's earlier id and the other's own coincide
     assert len(set(handover.ids(np.array([5, 8]), np.array([-1, 7])).tolist())) == 2
+    assert len(set(handover.ids(np.array([5, -1]), np.array([-1, 7])).tolist())) == 2
