@@ -108,6 +108,8 @@ class VehiclePipeline:
                                                                     self.perception.obstacles(sensor), VEHICLE_GRID)
                     occupancy = fuse_occupancy(occupancy, warped)
                 clock.lap("occupancy")
+        if self.fusion == UNIV2X and from_infra is None:  # no infrastructure frame: the ids still stay
+            fused, from_infra = self._own_only(own), np.zeros(len(own), bool)
         if from_infra is None:  # late and early fusion keep the vehicle's ids for what it saw itself
             own_ids = set(own.track_ids.tolist())
             from_infra = np.array([t not in own_ids for t in fused.track_ids.tolist()], bool).reshape(-1)
@@ -135,8 +137,8 @@ class VehiclePipeline:
         its own; with which of the fused the vehicle had no match for."""
         own_q, own_ref = self.queries.encode_agents(own)
         clock.lap("perception")  # a learned detector's head puts out its queries itself
-        if infra.agents is None:
-            return own, np.zeros(len(own), bool)
+        if infra.agents is None or infra.agents.rows == 0:
+            return self._own_only(own), np.zeros(len(own), bool)
         q, ref = infra.agents.values("queries"), infra.agents.ref_points
         flow = infra.agents.values("flow")
         if dt_s and flow is not None:
@@ -149,8 +151,22 @@ class VehiclePipeline:
         clock.lap("sync")
         out = self.queries.fuse_agent_queries(own_q, own_ref, own.track_ids, q[away], ref[away],
                                               infra.agents.track_ids[away])
-        ids = self.handover.ids(np.where(out.from_infra, -1, out.track_ids), out.infra_ids)
-        return self.queries.decode_agents(out.queries, out.ref_points, ids), out.from_infra
+        vehicle_ids = np.where(out.from_infra, -1, out.track_ids)
+        fused = self.queries.decode_agents(out.queries, out.ref_points, self.handover.ids(vehicle_ids, out.infra_ids))
+        # what only the vehicle saw stays as it perceived it, not as its query decodes
+        alone = (out.infra_ids < 0) & ~out.from_infra
+        row_of = {t: r for r, t in enumerate(own.track_ids.tolist())}
+        rows = np.array([row_of[t] for t in vehicle_ids[alone].tolist()], np.int64)
+        boxes, velocities, scores, classes = fused.boxes.copy(), fused.velocities.copy(), fused.scores.copy(), \
+            fused.classes.copy()
+        boxes[alone], velocities[alone], scores[alone], classes[alone] = \
+            own.boxes[rows], own.velocities[rows], own.scores[rows], own.classes[rows]
+        return Detections(boxes, velocities, scores, classes, fused.track_ids), out.from_infra
+
+    def _own_only(self, own: Detections) -> Detections:
+        """The vehicle's own detections under the ids the handover has shown them with."""
+        ids = self.handover.ids(own.track_ids, np.full(len(own), -1, np.int64))
+        return Detections(own.boxes, own.velocities, own.scores, own.classes, ids)
 
     def _infra_lanes(self, infra: HybridFrame, T_inf_veh: np.ndarray) -> MapElements:
         """The infrastructure's lane queries decoded in the vehicle frame."""
