@@ -34,6 +34,7 @@ from evaluation.occupancy import OccupancyAccumulator, occupancy_of_boxes
 from models.detections import Detections
 from models.learned.occupancy import GROUP, SIDE_GRIDS, LearnedOccupancy, OccupancyHead, cell_features  # noqa: F401 - GROUP: what models.train saves under
 from models.occupancy import occupancy_from_detections
+from models.training.loop import descend
 from models.training.samples import SceneTrace, SideTrace, scene_trace
 from scenarios.geometry import BevGrid, invert, transform_boxes, transform_points
 from scenarios.synthetic.scenes import BUILTIN_SCENES
@@ -137,22 +138,7 @@ def _train_stage(loss_of: Callable[[np.ndarray], torch.Tensor], parameters, n: i
                  rng: np.random.Generator) -> list[float]:
     optimiser = torch.optim.Adam(parameters, lr=LEARNING_RATE)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, steps)
-    curve, running = [], []
-    for step in range(steps):
-        if time.monotonic() > deadline:
-            break
-        loss = loss_of(rng.integers(0, n, BATCH))
-        optimiser.zero_grad()
-        loss.backward()
-        optimiser.step()
-        schedule.step()
-        running.append(float(loss.detach()))
-        if len(running) == CURVE_EVERY:
-            curve.append(float(np.mean(running)))
-            running = []
-    if running:
-        curve.append(float(np.mean(running)))
-    return curve
+    return descend(lambda: loss_of(rng.integers(0, n, BATCH)), optimiser, schedule, steps, deadline, CURVE_EVERY)
 
 
 def train_side(traces: list[SceneTrace], side: str, deadline_p0: float, deadline_flow: float, seed: int,

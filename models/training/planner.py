@@ -33,6 +33,7 @@ from models.mapping import MapElements, MapPerception
 from models.occupancy import occupancy_from_detections
 from models.planner import BaselinePlanner
 from models.training.occupancy import EVAL_SEEDS, heldout_traces
+from models.training.loop import descend
 from models.training.samples import SceneTrace
 from scenarios.geometry import INFRA_GRID, VEHICLE_GRID, BevGrid
 from scenarios.maps import HDMap
@@ -139,23 +140,13 @@ def fit(samples: Samples, budget_s: float, seed: int, steps: int = MAX_STEPS) ->
     optimiser = torch.optim.AdamW(net.parameters(), lr=LEARNING_RATE, weight_decay=WEIGHT_DECAY)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, steps)
     deadline = time.monotonic() + budget_s
-    curve, running = [], []
     net.train()
-    for _ in range(steps):
-        if time.monotonic() > deadline:
-            break
+
+    def loss_of() -> torch.Tensor:
         idx = torch.from_numpy(rng.integers(0, len(along), BATCH))
-        loss = _l2(net, {k: v[idx] for k, v in x.items()}, along[idx], across[idx])
-        optimiser.zero_grad()
-        loss.backward()
-        optimiser.step()
-        schedule.step()
-        running.append(float(loss.detach()))
-        if len(running) == CURVE_EVERY:
-            curve.append(float(np.mean(running)))
-            running = []
-    if running:
-        curve.append(float(np.mean(running)))
+        return _l2(net, {k: v[idx] for k, v in x.items()}, along[idx], across[idx])
+
+    curve = descend(loss_of, optimiser, schedule, steps, deadline, CURVE_EVERY)
     net.eval()
     return net, curve
 

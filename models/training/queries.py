@@ -249,15 +249,18 @@ def agent_pool(traces: list[SceneTrace]) -> torch.Tensor:
     return torch.from_numpy(agent_attributes(dets))
 
 
+def noisy_queries(q: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
+    """Queries with noise of a random strength per row, up to QUERY_NOISE: what the decoder learns to ignore."""
+    return q + torch.rand(len(q), 1, generator=gen) * QUERY_NOISE * torch.randn(q.shape, generator=gen)
+
+
 def train_agent_codec(m: dict[str, nn.Module], pool: torch.Tensor, gen: torch.Generator, schedule: Schedule,
                       curves: dict) -> None:
     encoder, decoder = m["agent_encoder"], m["agent_decoder"]
 
     def step() -> torch.Tensor:
         a = augmented_agents(batch_of(pool, gen), gen)
-        q = encoder(a)
-        noisy = q + torch.rand(len(q), 1, generator=gen) * QUERY_NOISE * torch.randn(q.shape, generator=gen)
-        return agent_loss(decoder(noisy), a)
+        return agent_loss(decoder(noisy_queries(encoder(a), gen)), a)
 
     fit("agent_codec", [encoder, decoder], step, schedule, curves)
     frozen(encoder, decoder)
@@ -517,9 +520,7 @@ def train_lane_codec(m: dict[str, nn.Module], pool: torch.Tensor, gen: torch.Gen
 
     def step() -> torch.Tensor:
         a = batch_of(pool, gen)
-        q = encoder(a)
-        noisy = q + torch.rand(len(q), 1, generator=gen) * QUERY_NOISE * torch.randn(q.shape, generator=gen)
-        return lane_loss(decoder(noisy), a)
+        return lane_loss(decoder(noisy_queries(encoder(a), gen)), a)
 
     fit("lane_codec", [encoder, decoder], step, schedule, curves)
     frozen(encoder, decoder)
