@@ -87,9 +87,10 @@ class HDMap:
             # cv2 puts pixel centres at integer coordinates, to_pixels at .5: shift by half a cell
             pixel_polys = [np.round((grid.to_pixels(transform_points(T_world_frame, p)) - 0.5) * 16).astype(np.int32)
                            for p in polygons]
-            if pixel_polys:
-                # fixed-point (4 fractional bits) so sub-cell geometry is not rounded away
-                cv2.fillPoly(canvas, pixel_polys, 1, lineType=cv2.LINE_8, shift=4)
+            # fixed-point (4 fractional bits) so sub-cell geometry is not rounded away; one fill
+            # each, since one fill of many polygons leaves where they overlap empty
+            for poly in pixel_polys:
+                cv2.fillPoly(canvas, [poly], 1, lineType=cv2.LINE_8, shift=4)
             layers[name] = canvas.astype(bool)
         layers["drivable"] = layers["lane"] | layers["crosswalk"] | layers.pop("junction")
         return layers

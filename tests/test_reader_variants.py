@@ -11,6 +11,7 @@ from scenarios.calib import DAIR_V2X_C, SPD
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE
 from scenarios.errors import DatasetError
 from scenarios.geometry import VEHICLE_GRID
+from scenarios.maps import HDMap, Lane
 
 BOX = (27.07514, 4.712578, -0.922006, 4.251301, 1.8234, 1.570357, -0.034323)
 BOX_2 = (-12.5, 8.25, -0.7, 0.8, 0.7, 1.75, 2.6)
@@ -361,3 +362,14 @@ def test_malformed_files_raise_dataset_error_naming_file_and_field(make_root, va
     message = str(info.value)
     assert str(root.path / rel) in message
     assert named in message
+
+
+def test_overlapping_lanes_rasterize_as_their_union():
+    def lane(name, x0, x1, y0, y1):
+        return Lane(name, "CITY_DRIVING", np.array([(x0, y1), (x1, y1)]), np.array([(x0, y0), (x1, y0)]))
+
+    # two lanes crossing, as turning lanes do in a junction: the square they share is lane surface too
+    hdmap = HDMap(lanes={"a": lane("a", -9.8, 9.8, -0.8, 0.8), "b": lane("b", -0.8, 0.8, -9.8, 9.8)})
+    layers = hdmap.rasterize(np.eye(4), VEHICLE_GRID)
+    assert layers["lane"][cell(0.25, 0.25)] and layers["drivable"][cell(0.25, 0.25)]
+    assert layers["lane"].sum() == 2 * 40 * 4 - 4 * 4
