@@ -63,3 +63,8 @@ def test_without_the_rotation_aware_transform_infrastructure_headings_are_wrong(
     aware, plain = _point(results, "rotation-aware")["mean"], _point(results, "no rotation-aware")["mean"]
     assert aware["infra heading err deg"] < 10.0 < 45.0 < plain["infra heading err deg"]
     assert aware["car AP"] > plain["car AP"]
+
+
+def test_at_500_ms_flow_compensation_keeps_more_of_the_car_ap(suites):
+    _, results = suites["latency"]
+    assert _point(results, "500 ms")["mean"]["car AP"] > _point(results, "500 ms no flow")["mean"]["car AP"]
