@@ -32,30 +32,41 @@ def _as_boxes(boxes: ArrayLike) -> np.ndarray:
     return np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
 
 
-def _clip_convex(subject: np.ndarray, clip: np.ndarray) -> np.ndarray:
-    """Sutherland-Hodgman: the part of convex polygon ``subject`` (K, 2) inside the
-    counter-clockwise convex polygon ``clip``. New vertices lie on subject edges, so edges
-    collinear with a clip edge stay exact instead of being cut by a near-parallel crossing."""
+def _following(rows: np.ndarray) -> np.ndarray:
+    """Each row's entries shifted back by one, the first last: every vertex's successor."""
+    return np.concatenate([rows[:, 1:], rows[:, :1]], axis=1)
+
+
+def _intersection_areas(subject: np.ndarray, clip: np.ndarray) -> np.ndarray:
+    """Areas ``(P,)`` of the parts of convex polygons ``subject`` ``(P, K, 2)`` inside the
+    counter-clockwise convex polygons ``clip`` ``(P, L, 2)``, pair by pair.
+
+    Sutherland-Hodgman on all pairs at once, a polygon a row of vertices padded with copies of its
+    last one: edges between copies have no length, so they cross nothing and add no area. New
+    vertices lie on subject edges, so edges collinear with a clip edge stay exact instead of being
+    cut by a near-parallel crossing.
+    """
+    pairs = np.arange(len(subject))
     polygon = subject
-    for start, end in zip(clip, np.roll(clip, -1, axis=0)):
-        if len(polygon) == 0:
-            break
-        edge = end - start
+    for start, end in zip(np.moveaxis(clip, 1, 0), np.moveaxis(_following(clip), 1, 0)):
+        edge = (end - start)[:, None, :]
         # > 0 left of the edge, which is inside for a counter-clockwise clip polygon
-        side = edge[0] * (polygon[:, 1] - start[1]) - edge[1] * (polygon[:, 0] - start[0])
-        kept = []
-        for v, s, w, t in zip(polygon, side, np.roll(polygon, -1, axis=0), np.roll(side, -1)):
-            if s >= 0:
-                kept.append(v)
-            if s * t < 0:
-                kept.append(v + (w - v) * (s / (s - t)))
-        polygon = np.array(kept).reshape(-1, 2)
-    return polygon
-
-
-def _polygon_area(polygon: np.ndarray) -> float:
-    x, y = polygon[:, 0], polygon[:, 1]
-    return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
+        side = (edge[..., 0] * (polygon[..., 1] - start[:, None, 1])
+                - edge[..., 1] * (polygon[..., 0] - start[:, None, 0]))
+        side_next = _following(side)
+        with np.errstate(divide="ignore", invalid="ignore"):  # on edges that do not cross, left unused
+            crossed = polygon + (_following(polygon) - polygon) * (side / (side - side_next))[..., None]
+        # each vertex gives itself where inside, then its edge's crossing where the edge crosses
+        emitted = np.stack([side >= 0, side * side_next < 0], axis=2).reshape(len(subject), -1)
+        points = np.stack([polygon, crossed], axis=2).reshape(len(subject), -1, 2)
+        count = emitted.sum(axis=1)
+        taken = np.argsort(~emitted, axis=1, kind="stable")[:, :max(int(count.max()), 1)]  # in order
+        last = taken[pairs, np.maximum(count - 1, 0)]
+        taken = np.where(np.arange(taken.shape[1]) < count[:, None], taken, last[:, None])
+        # clipped away entirely: a point, which stays without area
+        polygon = np.where((count > 0)[:, None, None], points[pairs[:, None], taken], 0.0)
+    following = _following(polygon)
+    return 0.5 * np.abs((polygon[..., 0] * following[..., 1] - polygon[..., 1] * following[..., 0]).sum(axis=1))
 
 
 def _bev_intersection(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -69,13 +80,13 @@ def _bev_intersection(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     inter = np.zeros((len(a), len(b)))
     if len(a) == 0 or len(b) == 0:
         return inter
-    corners_a, corners_b = box_corners_bev(a), box_corners_bev(b)
     half_diag_a = np.hypot(a[:, 3], a[:, 4]) / 2.0
     half_diag_b = np.hypot(b[:, 3], b[:, 4]) / 2.0
     centre_dist = np.linalg.norm(a[:, None, :2] - b[None, :, :2], axis=-1)
     # Footprints whose circumscribed circles are apart cannot meet.
-    for i, j in zip(*np.nonzero(centre_dist < half_diag_a[:, None] + half_diag_b[None, :])):
-        inter[i, j] = _polygon_area(_clip_convex(corners_a[i], corners_b[j]))
+    i, j = np.nonzero(centre_dist < half_diag_a[:, None] + half_diag_b[None, :])
+    if len(i):
+        inter[i, j] = _intersection_areas(box_corners_bev(a)[i], box_corners_bev(b)[j])
     return inter
 
 
@@ -85,22 +96,32 @@ def _overlap_ratio(inter: np.ndarray, size_a: np.ndarray, size_b: np.ndarray) ->
     return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
 
 
+def _bev_iou(inter: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return _overlap_ratio(inter, a[:, 3] * a[:, 4], b[:, 3] * b[:, 4])
+
+
+def _iou_3d(inter: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    top = np.minimum((a[:, 2] + a[:, 5] / 2.0)[:, None], (b[:, 2] + b[:, 5] / 2.0)[None, :])
+    bottom = np.maximum((a[:, 2] - a[:, 5] / 2.0)[:, None], (b[:, 2] - b[:, 5] / 2.0)[None, :])
+    return _overlap_ratio(inter * np.clip(top - bottom, 0.0, None),
+                          a[:, 3] * a[:, 4] * a[:, 5], b[:, 3] * b[:, 4] * b[:, 5])
+
+
+# Each IoU from the footprint intersections of (N, 7) and (M, 7) boxes, so that one intersection serves both.
+IOU_OF_INTERSECTION: dict[str, Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]] = {
+    "bev": _bev_iou, "3d": _iou_3d}
+
+
 def bev_iou(a: ArrayLike, b: ArrayLike) -> np.ndarray:
     """IoU ``(N, M)`` of the rotated footprints of ``(N, 7)`` and ``(M, 7)`` boxes."""
     a, b = _as_boxes(a), _as_boxes(b)
-    return _overlap_ratio(_bev_intersection(a, b), a[:, 3] * a[:, 4], b[:, 3] * b[:, 4])
+    return _bev_iou(_bev_intersection(a, b), a, b)
 
 
 def iou_3d(a: ArrayLike, b: ArrayLike) -> np.ndarray:
     """IoU ``(N, M)`` of upright boxes: footprint intersection times vertical overlap over volumes."""
     a, b = _as_boxes(a), _as_boxes(b)
-    top = np.minimum((a[:, 2] + a[:, 5] / 2.0)[:, None], (b[:, 2] + b[:, 5] / 2.0)[None, :])
-    bottom = np.maximum((a[:, 2] - a[:, 5] / 2.0)[:, None], (b[:, 2] - b[:, 5] / 2.0)[None, :])
-    inter = _bev_intersection(a, b) * np.clip(top - bottom, 0.0, None)
-    return _overlap_ratio(inter, a[:, 3] * a[:, 4] * a[:, 5], b[:, 3] * b[:, 4] * b[:, 5])
-
-
-IOU_FUNCTIONS: dict[str, Callable[[ArrayLike, ArrayLike], np.ndarray]] = {"bev": bev_iou, "3d": iou_3d}
+    return _iou_3d(_bev_intersection(a, b), a, b)
 
 
 @dataclass(frozen=True)
@@ -128,8 +149,8 @@ class DetectionAccumulator:
     _is_tp: list[np.ndarray] = field(default_factory=list, init=False, repr=False)
 
     def __post_init__(self):
-        if self.iou not in IOU_FUNCTIONS:
-            raise ValueError(f"iou must be one of {sorted(IOU_FUNCTIONS)}, not {self.iou!r}")
+        if self.iou not in IOU_OF_INTERSECTION:
+            raise ValueError(f"iou must be one of {sorted(IOU_OF_INTERSECTION)}, not {self.iou!r}")
 
     @property
     def num_det(self) -> int:
@@ -142,18 +163,29 @@ class DetectionAccumulator:
         det_scores = np.asarray(det_scores, dtype=np.float64).reshape(-1)
         if len(det_scores) != len(det_boxes):
             raise ValueError(f"{len(det_boxes)} detection boxes but {len(det_scores)} scores")
-        ious = IOU_FUNCTIONS[self.iou](det_boxes, gt_boxes)
-        gt_taken = np.zeros(len(gt_boxes), dtype=bool)
-        is_tp = np.zeros(len(det_boxes), dtype=bool)
-        if len(gt_boxes):
-            for d in np.argsort(-det_scores, kind="stable"):
-                candidates = np.where(gt_taken, -np.inf, ious[d])
-                best = int(np.argmax(candidates))
-                if candidates[best] >= self.iou_threshold:
-                    gt_taken[best] = is_tp[d] = True
+        inter = _bev_intersection(det_boxes, gt_boxes)
+        self.add_frame_ious(det_scores, IOU_OF_INTERSECTION[self.iou](inter, det_boxes, gt_boxes))
+
+    def add_frame_ious(self, det_scores: np.ndarray, ious: np.ndarray) -> None:
+        """:meth:`add_frame` given the frame's IoU ``(detections, ground truth)`` of this accumulator's kind."""
+        is_tp = np.zeros(len(det_scores), dtype=bool)
+        if ious.size:
+            best = ious.argmax(axis=1)
+            reaches = ious[np.arange(len(best)), best] >= self.iou_threshold
+            if (np.bincount(best[reaches], minlength=1) <= 1).all():
+                # no two detections want the same ground truth box: each takes its best
+                is_tp = reaches
+            else:
+                gt_taken = np.zeros(ious.shape[1], dtype=bool)
+                order = np.argsort(-det_scores, kind="stable")
+                for d in order[reaches[order]]:  # the others are false positives whatever is taken
+                    candidates = np.where(gt_taken, -np.inf, ious[d])
+                    pick = int(np.argmax(candidates))
+                    if candidates[pick] >= self.iou_threshold:
+                        gt_taken[pick] = is_tp[d] = True
         self._scores.append(det_scores)
         self._is_tp.append(is_tp)
-        self.num_gt += len(gt_boxes)
+        self.num_gt += ious.shape[1]
 
     def precision_recall(self) -> PrecisionRecallCurve | None:
         """The curve over all frames; ``None`` without ground truth, where recall is undefined."""
@@ -261,17 +293,22 @@ class DetectionSuite:
         gt_classes = _as_class_indices(gt_classes, len(gt_boxes), len(self.classes), "ground truth")
         if len(det_scores) != len(det_boxes):
             raise ValueError(f"{len(det_boxes)} detection boxes but {len(det_scores)} scores")
+        # one footprint intersection of every pair, sliced for each figure
+        inter = _bev_intersection(det_boxes, gt_boxes)
+        bev = _bev_iou(inter, det_boxes, gt_boxes)
         for index, name in enumerate(self.classes):
             det, gt = det_classes == index, gt_classes == index
-            self._bev[name].add_frame(det_boxes[det], det_scores[det], gt_boxes[gt])
+            self._bev[name].add_frame_ious(det_scores[det], bev[np.ix_(det, gt)])
         car = self.classes.index("car")
-        det_car, gt_car = det_boxes[det_classes == car], gt_boxes[gt_classes == car]
-        score_car = det_scores[det_classes == car]
-        self._car_3d.add_frame(det_car, score_car, gt_car)
-        det_range, gt_range = np.hypot(det_car[:, 0], det_car[:, 1]), np.hypot(gt_car[:, 0], gt_car[:, 1])
+        det_car, gt_car = det_classes == car, gt_classes == car
+        score_car = det_scores[det_car]
+        self._car_3d.add_frame_ious(score_car, _iou_3d(inter, det_boxes, gt_boxes)[np.ix_(det_car, gt_car)])
+        bev_car = bev[np.ix_(det_car, gt_car)]
+        det_range = np.hypot(det_boxes[det_car, 0], det_boxes[det_car, 1])
+        gt_range = np.hypot(gt_boxes[gt_car, 0], gt_boxes[gt_car, 1])
         for name, (lo, hi) in CAR_RANGES_M.items():
             det_in, gt_in = (det_range >= lo) & (det_range < hi), (gt_range >= lo) & (gt_range < hi)
-            self._car_by_range[name].add_frame(det_car[det_in], score_car[det_in], gt_car[gt_in])
+            self._car_by_range[name].add_frame_ious(score_car[det_in], bev_car[np.ix_(det_in, gt_in)])
 
     def summary(self) -> dict:
         car = self._bev["car"]

@@ -73,8 +73,7 @@ class SequenceTruth:
                                      np.interp(targets, self.times_s, positions[:, 1])])
             expert = transform_points(to_now, world)
             future = []
-            for t in targets:
-                j = int(np.argmin(np.abs(self.times_s - t)))
+            for j in np.abs(self.times_s[None, :] - targets[:, None]).argmin(axis=1).tolist():
                 later = self._labels_in_own_frame(j)
                 boxes = later[0] if later is not None else np.zeros((0, 7))
                 future.append(transform_boxes(to_now @ self.track.T_veh_world[j], boxes))

@@ -32,13 +32,18 @@ def occupancy_of_boxes(boxes: ArrayLike, grid: BevGrid) -> np.ndarray:
 class OccupancyAccumulator:
     grid: BevGrid = VEHICLE_GRID
     threshold: float = 0.5
-    _regions: dict[str, np.ndarray] = field(init=False, repr=False)
+    _regions: dict[str, tuple[slice, slice]] = field(init=False, repr=False)
     _iou: dict[str, SummedIou] = field(init=False, repr=False)
 
     def __post_init__(self):
         centres = self.grid.cell_centres()
-        distance = np.abs(centres).max(axis=-1)  # Chebyshev: squares, not discs
-        self._regions = {name: distance <= half for name, half in REGIONS_HALF_SIDE_M.items()}
+
+        def within(coordinates: np.ndarray, half: float) -> slice:
+            inside = np.flatnonzero(np.abs(coordinates) <= half)
+            return slice(inside[0], inside[-1] + 1) if len(inside) else slice(0, 0)
+        # Chebyshev: squares, not discs, so a block of rows and columns
+        self._regions = {name: (within(centres[:, 0, 1], half), within(centres[0, :, 0], half))
+                         for name, half in REGIONS_HALF_SIDE_M.items()}
         self._iou = {name: SummedIou() for name in REGIONS_HALF_SIDE_M}
 
     def add_frame(self, pred_probability: ArrayLike, gt_boxes: ArrayLike) -> None:

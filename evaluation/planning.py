@@ -28,8 +28,6 @@ from numpy.typing import ArrayLike
 
 from scenarios.geometry import VEHICLE_GRID, BevGrid, box_corners_bev
 
-from .detection import bev_iou
-
 NUM_WAYPOINTS = 10
 EGO_LENGTH_M, EGO_WIDTH_M = 4.084, 1.85
 MIN_HEADING_STEP_M = 0.1
@@ -44,21 +42,41 @@ Drivable = Union[np.ndarray, Callable[[np.ndarray], np.ndarray]]
 def ego_footprints(waypoints: ArrayLike) -> np.ndarray:
     """``(K, 7)`` boxes of the ego at each waypoint, heading along the trajectory (BEV only: z, h = 0)."""
     waypoints = np.asarray(waypoints, dtype=np.float64).reshape(-1, 2)
-    headings, heading, previous = [], 0.0, np.zeros(2)
-    for point in waypoints:
-        step = point - previous
-        if np.hypot(*step) >= MIN_HEADING_STEP_M:
-            heading = float(np.arctan2(step[1], step[0]))
-        headings.append(heading)
-        previous = point
+    step = np.diff(waypoints, axis=0, prepend=np.zeros((1, 2)))
+    steered = np.hypot(step[:, 0], step[:, 1]) >= MIN_HEADING_STEP_M
+    # each waypoint heads along the last step long enough to have a direction, if any
+    last = np.maximum.accumulate(np.where(steered, np.arange(len(waypoints)), -1))
+    headings = np.where(last >= 0, np.arctan2(step[:, 1], step[:, 0])[np.maximum(last, 0)], 0.0)
     boxes = np.zeros((len(waypoints), 7))
     boxes[:, :2], boxes[:, 3], boxes[:, 4], boxes[:, 6] = waypoints, EGO_LENGTH_M, EGO_WIDTH_M, headings
     return boxes
 
 
+def footprints_overlap(a: ArrayLike, b: ArrayLike) -> np.ndarray:
+    """Whether the footprints of ``(P, 7)`` boxes ``a[p]`` and ``b[p]`` overlap in a positive area,
+    pair by pair: ``bev_iou > 0`` (touching edges are no overlap) without clipping polygons. The
+    two differ only on slivers thinner than the clipping's rounding resolves (around 1e-15 m).
+
+    Separating axes: two rectangles are apart exactly where on one of their four edge directions
+    the distance of their centres is at least the sum of their half extents.
+    """
+    a, b = np.asarray(a, dtype=np.float64).reshape(-1, 7), np.asarray(b, dtype=np.float64).reshape(-1, 7)
+    cos_a, sin_a, cos_b, sin_b = np.cos(a[:, 6]), np.sin(a[:, 6]), np.cos(b[:, 6]), np.sin(b[:, 6])
+    # b's heading in a's frame: |cos| and |sin| of the angle between them
+    along, across = np.abs(cos_a * cos_b + sin_a * sin_b), np.abs(cos_a * sin_b - sin_a * cos_b)
+    dx, dy = b[:, 0] - a[:, 0], b[:, 1] - a[:, 1]
+    la, wa, lb, wb = a[:, 3] / 2.0, a[:, 4] / 2.0, b[:, 3] / 2.0, b[:, 4] / 2.0
+    apart = ((np.abs(dx * cos_a + dy * sin_a) >= la + lb * along + wb * across)
+             | (np.abs(dy * cos_a - dx * sin_a) >= wa + lb * across + wb * along)
+             | (np.abs(dx * cos_b + dy * sin_b) >= lb + la * along + wa * across)
+             | (np.abs(dy * cos_b - dx * sin_b) >= wb + la * across + wa * along))
+    return ~apart
+
+
 def _collides(footprints: np.ndarray, boxes_per_step: Sequence[np.ndarray]) -> np.ndarray:
-    return np.array([bool((bev_iou(footprint[None], boxes) > 0).any())
-                     for footprint, boxes in zip(footprints, boxes_per_step)])
+    step = np.repeat(np.arange(len(footprints)), [len(boxes) for boxes in boxes_per_step])
+    hit = footprints_overlap(footprints[step], np.concatenate(boxes_per_step))
+    return np.bincount(step[hit], minlength=len(footprints)) > 0
 
 
 def _mask_test(mask: np.ndarray, grid: BevGrid) -> Callable[[np.ndarray], np.ndarray]:

@@ -61,6 +61,19 @@ def test_bev_iou_of_boxes_offset_in_their_own_frame(yaw, along, across):
     np.testing.assert_allclose(bev_iou([box, other], [other, box]), [[expected, 1.0], [1.0, expected]], atol=1e-9)
 
 
+
+def test_the_iou_of_many_pairs_is_that_of_each_pair_alone():
+    """All pairs are clipped at once, their polygons of different vertex counts side by side."""
+    rng = np.random.default_rng(0)
+    a = np.column_stack([rng.uniform(-3, 3, (12, 2)), rng.uniform(0, 1, 12), rng.uniform(0.5, 5, (12, 2)),
+                         rng.uniform(1, 2, 12), rng.uniform(-4, 4, 12)])
+    b = np.concatenate([a[:4] + [0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], a[4:8] + [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.3],
+                        np.stack([moved(box, along=1.0) for box in a[8:]])])
+    for iou in (bev_iou, iou_3d):
+        alone = np.array([[iou(x[None], y[None])[0, 0] for y in b] for x in a])
+        assert (alone > 0).sum() > 20
+        np.testing.assert_allclose(iou(a, b), alone, rtol=1e-12, atol=1e-15)
+
 def test_bev_iou_under_rotation_about_the_centre():
     assert bev_iou([SQUARE], [moved(SQUARE, dyaw=np.pi / 2)])[0, 0] == pytest.approx(1.0, abs=1e-6)
     # a 4 x 2 box and the same box crossed over it: intersection 2 x 2, union 12
@@ -157,6 +170,15 @@ def test_a_detection_takes_the_ground_truth_box_it_overlaps_most():
     acc = accumulate([(np.stack([first, second]), [0.9, 0.8], gt)])
     assert acc.recall() == 1.0  # had the first taken gt[0], the second would have found nothing
 
+
+
+def test_a_detection_outranked_for_its_best_box_takes_the_next_one():
+    gt = np.stack([CAR, moved(CAR, along=1.5)])
+    second = moved(CAR, along=0.7)  # IoU 6.6 / 9.4 with gt[0], 6.4 / 9.6 with gt[1]
+    acc = accumulate([(np.stack([CAR, second]), [0.9, 0.8], gt)])
+    assert acc.recall() == 1.0
+    acc = accumulate([(np.stack([CAR, moved(CAR, along=-0.7)]), [0.9, 0.8], gt)])  # no other box to take
+    np.testing.assert_allclose(acc.precision_recall().precision, [1.0, 0.5])
 
 def test_the_3d_iou_rejects_a_detection_at_the_wrong_height():
     gt = cars_in_a_row(1)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from evaluation.mapping import MappingAccumulator, SummedIou, rasterize_elements, widened_polyline
+from evaluation.mapping import MappingAccumulator, SummedIou, fill_polygons, rasterize_elements, widened_polyline
 from evaluation.occupancy import OccupancyAccumulator, occupancy_of_boxes
 from models.mapping import CROSSWALK, LANE, MapElements, resample
 from models.occupancy import footprint_map
@@ -83,6 +83,31 @@ def test_widening_drops_repeated_points_and_a_single_point_has_no_area():
     assert len(pieces) == 1
     np.testing.assert_allclose(pieces[0], [(0, 0.5), (4, 0.5), (4, -0.5), (0, -0.5)])
     assert widened_polyline(np.zeros((3, 2)), 0.5) == []
+
+
+def union_of_each(polygons) -> np.ndarray:
+    return np.logical_or.reduce([fill_polygons([p], GRID) for p in polygons] + [np.zeros(GRID.shape, bool)])
+
+
+def test_many_polygons_at_once_touch_the_cells_of_each_alone():
+    """Overlapping ones included, which one cv2.fillPoly of them all would leave empty where they meet."""
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        polygons = [rng.uniform(-30, 30, 2) + rng.uniform(-4, 4, (rng.integers(3, 9), 2)) for _ in range(40)]
+        np.testing.assert_array_equal(fill_polygons(polygons, GRID), union_of_each(polygons))
+        same_size = np.stack([p[:3] for p in polygons])
+        np.testing.assert_array_equal(fill_polygons(same_size, GRID), union_of_each(same_size))
+
+
+def test_crossing_and_bending_lanes_are_the_cells_of_their_pieces():
+    rng = np.random.default_rng(1)
+    lanes = [(LANE, np.cumsum(rng.normal(0, 3, (rng.integers(3, 8), 2)), axis=0) + rng.uniform(-40, 40, 2))
+             for _ in range(30)]
+    lanes += [(LANE, [(-60.0, y), (60.0, -y)]) for y in (-5.3, 0.1, 7.7)]  # beyond the grid at both ends
+    for width in (0.4, 1.0, 3.0):
+        mask = rasterize_elements(elements(*lanes), GRID, lane_width_m=width)["lane"]
+        pieces = [piece for points in elements(*lanes).polylines for piece in widened_polyline(points, width / 2)]
+        np.testing.assert_array_equal(mask, union_of_each(pieces))
 
 
 # --- mapping IoU ------------------------------------------------------------------------------

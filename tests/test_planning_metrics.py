@@ -4,7 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from evaluation.planning import EGO_LENGTH_M, EGO_WIDTH_M, PlanningAccumulator, ego_footprints
+from evaluation.detection import bev_iou
+from evaluation.planning import EGO_LENGTH_M, EGO_WIDTH_M, PlanningAccumulator, ego_footprints, footprints_overlap
 from scenarios.geometry import VEHICLE_GRID
 
 HORIZONS = ("2.5s", "3.5s", "4.5s")
@@ -114,6 +115,39 @@ def test_a_box_that_only_the_turned_footprint_reaches_counts():
     figures = summary_of([(plan, EXPERT, boxes_at_step(5, side_box), EVERYWHERE)])["collision_rate"]
     assert figures["3.5s"] == pytest.approx(100 / 7)
 
+
+
+def random_boxes(rng: np.random.Generator, n: int) -> np.ndarray:
+    return np.column_stack([rng.uniform(-4, 4, (n, 2)), np.zeros(n), rng.uniform(0.3, 5, (n, 2)), np.ones(n),
+                            rng.uniform(-4, 4, n)])
+
+
+def test_footprints_overlap_where_their_bev_iou_is_positive():
+    rng = np.random.default_rng(0)
+    a, b = random_boxes(rng, 3000), random_boxes(rng, 3000)
+    expected = [bev_iou(x[None], y[None])[0, 0] > 0 for x, y in zip(a, b)]
+    assert 0.1 < np.mean(expected) < 0.9
+    np.testing.assert_array_equal(footprints_overlap(a, b), expected)
+
+
+@pytest.mark.parametrize("dx, dy, overlap", [(4.0, 0.0, False), (0.0, 2.0, False), (4.0, 2.0, False),
+                                             (-4.0, -2.0, False), (4.001, 0.0, False), (3.999, 0.0, True),
+                                             (0.0, 1.999, True), (3.999, 1.999, True)])
+def test_footprints_that_only_touch_do_not_overlap(dx, dy, overlap):
+    """A 4 x 2 box and its copy beside it, edges or corners touching exactly: no area in common."""
+    box = box_at((1.5, -2.25))
+    other = box_at((1.5 + dx, -2.25 + dy))
+    assert footprints_overlap(box, other)[0] == overlap == (bev_iou(box, other)[0, 0] > 0)
+
+
+@pytest.mark.parametrize("yaw", [0.4, -2.3])
+@pytest.mark.parametrize("along, overlap", [(1.0, True), (3.9, True), (4.1, False), (8.0, False)])
+def test_yawed_footprints_with_collinear_edges(yaw, along, overlap):
+    box = box_at((2.0, 1.0))[0]
+    box[6] = yaw
+    ahead = box.copy()
+    ahead[:2] += along * np.array([np.cos(yaw), np.sin(yaw)])
+    assert footprints_overlap(box, ahead)[0] == overlap == (bev_iou(box[None], ahead[None])[0, 0] > 0)
 
 # --- off-road ---------------------------------------------------------------------------------
 
