@@ -40,7 +40,8 @@ class MapPerception:
     noise_m: float = 0.1
     reach_m: float = float("inf")   # a camera's mapping head sees only so far
     rng: np.random.Generator = field(init=False, repr=False)
-    _sources: list = field(init=False, repr=False)
+    _points: np.ndarray = field(init=False, repr=False)   # (S, 80, 2) every element densely, world frame
+    _classes: list = field(init=False, repr=False)
 
     def __post_init__(self):
         self.rng = np.random.default_rng(self.seed)
@@ -48,20 +49,20 @@ class MapPerception:
         lanes = [(l.centerline if l.centerline is not None else 0.5 * (resample(l.left_boundary) + resample(l.right_boundary)), LANE)
                  for l in self.hd_map.lanes.values()]
         crosswalks = [(np.concatenate([a.polygon, a.polygon[:1]]), CROSSWALK) for a in self.hd_map.crosswalks.values()]
-        self._sources = [(resample(points, 4 * POLYLINE_POINTS), cls) for points, cls in lanes + crosswalks]
+        sources = [(resample(points, 4 * POLYLINE_POINTS), cls) for points, cls in lanes + crosswalks]
+        self._points = np.array([points for points, _ in sources]).reshape(-1, 4 * POLYLINE_POINTS, 2)
+        self._classes = [cls for _, cls in sources]
 
     def perceive(self, T_sensor_world: np.ndarray) -> MapElements:
-        T_world_sensor = invert(T_sensor_world)
-        lines, classes = [], []
+        local = transform_points(invert(T_sensor_world), self._points.reshape(-1, 2)).reshape(self._points.shape)
         g = self.grid
-        for points, cls in self._sources:
-            local = transform_points(T_world_sensor, points)
-            inside = (local[:, 0] >= g.x_min) & (local[:, 0] <= g.x_max) & (local[:, 1] >= g.y_min) & \
-                (local[:, 1] <= g.y_max) & (np.hypot(local[:, 0], local[:, 1]) <= self.reach_m)
-            if inside.sum() < 2:
-                continue
-            first, last = np.flatnonzero(inside)[[0, -1]]
-            piece = resample(local[first:last + 1]) if cls == LANE else resample(local)  # a crosswalk whole
+        inside = (local[..., 0] >= g.x_min) & (local[..., 0] <= g.x_max) & (local[..., 1] >= g.y_min) & \
+            (local[..., 1] <= g.y_max) & (np.hypot(local[..., 0], local[..., 1]) <= self.reach_m)
+        lines, classes = [], []
+        for i in np.flatnonzero(inside.sum(axis=1) >= 2):
+            first, last = np.flatnonzero(inside[i])[[0, -1]]
+            cls = self._classes[i]
+            piece = resample(local[i, first:last + 1]) if cls == LANE else resample(local[i])  # a crosswalk whole
             lines.append(piece + self.rng.normal(0.0, self.noise_m, piece.shape))
             classes.append(cls)
         return MapElements(np.array(lines, np.float32).reshape(-1, POLYLINE_POINTS, 2), np.array(classes, np.uint8))

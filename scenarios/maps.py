@@ -8,6 +8,7 @@ map coordinates to get calibration-world coordinates), never a constant here.
 """
 from __future__ import annotations
 
+import functools
 import json
 import re
 from dataclasses import dataclass, field
@@ -73,6 +74,18 @@ class HDMap:
     crosswalks: dict[str, Area] = field(default_factory=dict)
     junctions: dict[str, Area] = field(default_factory=dict)
 
+    @functools.cached_property
+    def _layer_points(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Per raster layer, its polygons' points in one array and where each polygon ends, so
+        that a frame transforms them in one go."""
+        layers = {}
+        for name, polygons in (("lane", [l.polygon for l in self.lanes.values()]),
+                               ("crosswalk", [a.polygon for a in self.crosswalks.values()]),
+                               ("junction", [a.polygon for a in self.junctions.values()])):
+            layers[name] = (np.concatenate(polygons) if polygons else np.zeros((0, 2)),
+                            np.cumsum([len(p) for p in polygons])[:-1])
+        return layers
+
     def rasterize(self, T_world_frame: np.ndarray, grid: BevGrid) -> dict[str, np.ndarray]:
         """Boolean layers ``drivable``, ``lane``, ``crosswalk`` of the frame's BEV grid.
 
@@ -80,16 +93,13 @@ class HDMap:
         surface); ``lane`` is the lane surfaces alone.
         """
         layers = {}
-        for name, polygons in (("lane", [l.polygon for l in self.lanes.values()]),
-                               ("crosswalk", [a.polygon for a in self.crosswalks.values()]),
-                               ("junction", [a.polygon for a in self.junctions.values()])):
+        for name, (points, ends) in self._layer_points.items():
             canvas = np.zeros(grid.shape, dtype=np.uint8)
             # cv2 puts pixel centres at integer coordinates, to_pixels at .5: shift by half a cell
-            pixel_polys = [np.round((grid.to_pixels(transform_points(T_world_frame, p)) - 0.5) * 16).astype(np.int32)
-                           for p in polygons]
+            pixels = np.round((grid.to_pixels(transform_points(T_world_frame, points)) - 0.5) * 16).astype(np.int32)
             # fixed-point (4 fractional bits) so sub-cell geometry is not rounded away; one fill
             # each, since one fill of many polygons leaves where they overlap empty
-            for poly in pixel_polys:
+            for poly in np.split(pixels, ends) if len(pixels) else ():
                 cv2.fillPoly(canvas, [poly], 1, lineType=cv2.LINE_8, shift=4)
             layers[name] = canvas.astype(bool)
         layers["drivable"] = layers["lane"] | layers["crosswalk"] | layers.pop("junction")

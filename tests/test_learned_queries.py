@@ -91,6 +91,10 @@ def test_fusion_contract(qm, n_vehicle, n_infra):
     assert len(out.queries) == len(out.ref_points) == len(out.track_ids) == len(out.from_infra)
     decoded = qm.decode_agents(out.queries, out.ref_points, out.track_ids)
     assert (decoded.scores >= MIN_FUSED_SCORE).all()
+    # the rows come decoded already, as a decode of the fused queries gives them
+    np.testing.assert_allclose(out.detections.boxes, decoded.boxes, atol=1e-4)
+    np.testing.assert_allclose(out.detections.scores, decoded.scores, atol=1e-5)
+    assert (out.detections.track_ids == out.track_ids).all()
     appended = out.track_ids[out.from_infra]
     assert (appended >= INFRA_TRACK_OFFSET).all()
     if n_vehicle and n_infra:

@@ -152,7 +152,7 @@ class VehiclePipeline:
         out = self.queries.fuse_agent_queries(own_q, own_ref, own.track_ids, q[away], ref[away],
                                               infra.agents.track_ids[away])
         vehicle_ids = np.where(out.from_infra, -1, out.track_ids)
-        fused = self.queries.decode_agents(out.queries, out.ref_points, self.handover.ids(vehicle_ids, out.infra_ids))
+        fused = out.detections
         # what only the vehicle saw stays as it perceived it, not as its query decodes
         alone = (out.infra_ids < 0) & ~out.from_infra
         row_of = {t: r for r, t in enumerate(own.track_ids.tolist())}
@@ -161,7 +161,8 @@ class VehiclePipeline:
             fused.classes.copy()
         boxes[alone], velocities[alone], scores[alone], classes[alone] = \
             own.boxes[rows], own.velocities[rows], own.scores[rows], own.classes[rows]
-        return Detections(boxes, velocities, scores, classes, fused.track_ids), out.from_infra
+        return Detections(boxes, velocities, scores, classes, self.handover.ids(vehicle_ids, out.infra_ids)), \
+            out.from_infra
 
     def _own_only(self, own: Detections) -> Detections:
         """The vehicle's own detections under the ids the handover has shown them with."""

@@ -83,25 +83,27 @@ def _box_features(dets: Detections, index: np.ndarray, xy: np.ndarray) -> np.nda
     present = np.flatnonzero(index >= 0)
     if len(present) == 0:
         return out
-    i = index[present]
-    boxes, velocity = dets.boxes[i].astype(np.float32), dets.velocities[i].astype(np.float32)
+    boxes, velocity = dets.boxes.astype(np.float32), dets.velocities.astype(np.float32)
     c, s = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
-    # in the box's own axes the cell moves by -velocity * t
-    d = xy[present] - boxes[:, :2]
-    local = np.stack([d[:, 0] * c + d[:, 1] * s, -d[:, 0] * s + d[:, 1] * c], axis=1)
-    drift = np.stack([velocity[:, 0] * c + velocity[:, 1] * s, -velocity[:, 0] * s + velocity[:, 1] * c], axis=1)
+    # per box: centre, axes, the velocity in its own axes (in which the cell moves by -velocity t),
+    # half sizes; then what a cell reads of it as it is
+    geometry = np.column_stack([boxes[:, :2], c, s, velocity[:, 0] * c + velocity[:, 1] * s,
+                                -velocity[:, 0] * s + velocity[:, 1] * c, boxes[:, 3:5] / 2])
+    n_t = len(FEATURE_TIMES_S)
+    attributes = np.zeros((len(dets), BOX_FEATURES + 1 - n_t), np.float32)
+    attributes[:, 0] = dets.scores
+    attributes[:, 1] = np.hypot(velocity[:, 0], velocity[:, 1]) / SPEED_SCALE
+    attributes[np.arange(len(dets)), 2 + dets.classes] = 1.0
+    attributes[:, -1] = 1.0
+    i = index[present]
+    g = geometry[i]
+    d = xy[present] - g[:, :2]
     times = np.asarray(FEATURE_TIMES_S, np.float32)
-    along = np.abs(local[:, :1] - drift[:, :1] * times) - boxes[:, 3:4] / 2
-    across = np.abs(local[:, 1:] - drift[:, 1:] * times) - boxes[:, 4:5] / 2
+    along = np.abs((d[:, 0] * g[:, 2] + d[:, 1] * g[:, 3])[:, None] - g[:, 4:5] * times) - g[:, 6:7]
+    across = np.abs((-d[:, 0] * g[:, 3] + d[:, 1] * g[:, 2])[:, None] - g[:, 5:6] * times) - g[:, 7:8]
     signed = np.hypot(np.maximum(along, 0), np.maximum(across, 0)) + np.minimum(np.maximum(along, across), 0)
-    n_t = len(times)
-    rows = out[present]
-    rows[:, :n_t] = np.clip(signed, -SIGNED_DISTANCE_CLIP_M, SIGNED_DISTANCE_CLIP_M) / SIGNED_DISTANCE_CLIP_M
-    rows[:, n_t] = dets.scores[i]
-    rows[:, n_t + 1] = np.hypot(velocity[:, 0], velocity[:, 1]) / SPEED_SCALE
-    rows[np.arange(len(i)), n_t + 2 + dets.classes[i]] = 1.0
-    rows[:, -1] = 1.0
-    out[present] = rows
+    out[present, :n_t] = np.clip(signed, -SIGNED_DISTANCE_CLIP_M, SIGNED_DISTANCE_CLIP_M) / SIGNED_DISTANCE_CLIP_M
+    out[present, n_t:] = attributes[i]
     return out
 
 

@@ -208,12 +208,21 @@ def _rotation(R: np.ndarray) -> torch.Tensor:
     return _tensor(np.asarray(R, np.float64).reshape(3, 3), 9)
 
 
+def _with_rows(dets: Detections, rows: np.ndarray, replacement: Detections) -> Detections:
+    fields = [getattr(dets, f).copy() for f in ("boxes", "velocities", "scores", "classes", "track_ids")]
+    for field, new in zip(fields, (replacement.boxes, replacement.velocities, replacement.scores, replacement.classes,
+                                   replacement.track_ids)):
+        field[rows] = new
+    return Detections(*fields)
+
+
 class FusedQueries(NamedTuple):
     queries: np.ndarray       # (K, 256) float32, vehicle frame
     ref_points: np.ndarray    # (K, 3) float32
     track_ids: np.ndarray     # (K,) int64
     from_infra: np.ndarray    # (K,) bool: appended infrastructure queries the vehicle had no match for
     infra_ids: np.ndarray     # (K,) int64: the infrastructure track in the row (-1 for the vehicle's alone)
+    detections: Detections    # the rows decoded, under ``track_ids``
 
 
 class QueryModules:
@@ -288,21 +297,24 @@ class QueryModules:
         infra_ref = np.asarray(infra_ref, np.float32).reshape(-1, 3)
         dv, di = self._decoded(vehicle_q, vehicle_ref), self._decoded(infra_q, infra_ref)
         rows, cols = match_gated(dv, di)
-        queries, refs = vehicle_q.copy(), vehicle_ref.copy()
+        queries, refs, decoded = vehicle_q.copy(), vehicle_ref.copy(), dv
         if len(rows):
             queries[rows] = self.fuse_pairs(vehicle_q[rows], infra_q[cols], di.boxes[cols, :3] - dv.boxes[rows, :3])
             refs[rows] = fused_ref_points(dv.boxes[rows, :3], dv.scores[rows], di.boxes[cols, :3], di.scores[cols])
+            decoded = _with_rows(dv, rows, self._decoded(queries[rows], refs[rows]))
         extra = np.setdiff1d(np.arange(len(infra_q)), cols)
         queries = np.concatenate([queries, infra_q[extra]])
         refs = np.concatenate([refs, infra_ref[extra]])
         ids = np.concatenate([np.asarray(vehicle_ids, np.int64).reshape(-1),
                               np.asarray(infra_ids, np.int64).reshape(-1)[extra] + INFRA_TRACK_OFFSET])
+        decoded = Detections.concatenate([decoded, di.subset(extra)])
+        decoded = Detections(decoded.boxes, decoded.velocities, decoded.scores, decoded.classes, ids)
         from_infra = np.arange(len(queries)) >= len(vehicle_q)
         partners = np.full(len(queries), -1, np.int64)
         infra_ids = np.asarray(infra_ids, np.int64).reshape(-1)
         partners[rows], partners[len(vehicle_q):] = infra_ids[cols], infra_ids[extra]
-        keep = self._decoded(queries, refs).scores >= MIN_FUSED_SCORE
-        return FusedQueries(queries[keep], refs[keep], ids[keep], from_infra[keep], partners[keep])
+        keep = decoded.scores >= MIN_FUSED_SCORE
+        return FusedQueries(queries[keep], refs[keep], ids[keep], from_infra[keep], partners[keep], decoded.subset(keep))
 
     @torch.inference_mode()
     def fuse_pairs(self, vehicle_q: np.ndarray, infra_q: np.ndarray, centre_diff: np.ndarray) -> np.ndarray:

@@ -660,7 +660,7 @@ def evaluate_fusion(qm: QueryModules, traces: list[SceneTrace], labels: list[Tra
             own, infra = trace.vehicle.detections[k], trace.infra.detections[j]
             qv, rv = qm.encode_agents(own)
             out = qm.fuse_agent_queries(qv, rv, own.track_ids, frame.queries, frame.ref_points, infra.track_ids)
-            learned = qm.decode_agents(out.queries, out.ref_points, out.track_ids)
+            learned = out.detections
             row_of = {int(t): r for r, t in enumerate(learned.track_ids)}
             interim = fuse_agents(own, frame.interim, UNIV2X)
             infra_learned = qm.decode_agents(frame.queries, frame.ref_points, infra.track_ids)
