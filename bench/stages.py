@@ -12,8 +12,11 @@ once with the scene's own labels. Per pair, in order, as the two nodes do it:
                     (vehicle_node.pipeline.STAGES, read at run time)
 
 Whole frames: infrastructure = perception + frame building + encode; vehicle = decode + step
-(the node's own ``compute_ms.vehicle_frame`` leaves decode out). Codec round trip = encode +
-decode. Both nodes run univ2x, unbudgeted. Prints markdown tables and writes the figures as JSON.
+(the node's own ``compute_ms.vehicle_frame`` leaves decode out). The vehicle's fusion and
+planning = the whole frame less its own perception (the emulated detector, mapping, occupancy
+head and query encoding: a car runs those on its sensor data, on its accelerator): what the
+issues' 25 ms target names. Codec round trip = encode + decode. Both nodes run univ2x,
+unbudgeted. Prints markdown tables and writes the figures as JSON.
 """
 from __future__ import annotations
 
@@ -34,7 +37,7 @@ QUICK_FRAMES = 4
 INFRA_STAGES = ("perception", "frame_building", "encode")
 SCENE_POINT = "scene"    # the point with the scene's own labels
 # issue 7's targets: (what, point, side, figure, p95 limit in ms)
-TARGETS = (("vehicle frame at 100 + 100 agents", 100, "vehicle", "whole_frame", 25.0),
+TARGETS = (("vehicle fusion and planning at 100 + 100 agents", 100, "vehicle", "fusion_and_planning", 25.0),
            ("infra frame at 100 agents", 100, "infra", "whole_frame", 15.0),
            ("codec round trip, the scene's full hybrid frame", SCENE_POINT, "codec", "round_trip", 2.0),
            ("codec round trip at 100 agents", 100, "codec", "round_trip", 2.0))
@@ -79,7 +82,8 @@ def time_pairs(scene: BenchScene, frames: int) -> dict:
         if seq < WARMUP_FRAMES:
             continue
         vehicle = {"decode": laps.ms["decode"], **{s: result.stage_ms.get(s, 0.0) for s in STAGES},
-                   "step": laps.ms["step"], "whole_frame": laps.ms["decode"] + laps.ms["step"]}
+                   "step": laps.ms["step"], "whole_frame": laps.ms["decode"] + laps.ms["step"],
+                   "fusion_and_planning": laps.ms["decode"] + laps.ms["step"] - result.stage_ms["perception"]}
         infra = {**{s: laps.ms[s] for s in INFRA_STAGES}, "whole_frame": sum(laps.ms[s] for s in INFRA_STAGES)}
         for side, figures in (("infra", infra), ("vehicle", vehicle),
                               ("codec", {"round_trip": laps.ms["encode"] + laps.ms["decode"]})):
@@ -112,7 +116,7 @@ def _cell(figure: dict) -> str:
 
 def _tables(points: list[dict]) -> str:
     infra_names = (*INFRA_STAGES, "whole_frame")
-    vehicle_names = ("decode", *STAGES, "step", "whole_frame")
+    vehicle_names = ("decode", *STAGES, "step", "whole_frame", "fusion_and_planning")
     infra = markdown_table(["agents per side", "sent", *infra_names, "codec round trip", "payload kB"],
                            [[str(p["agents"]), f"{p['infra_agents_sent']:.0f}", *(_cell(p["infra"][s]) for s in infra_names),
                              _cell(p["codec"]["round_trip"]), f"{p['payload_bytes'] / 1e3:.1f}"] for p in points])

@@ -4,9 +4,10 @@ Zenoh on loopback (lockstep), over scenes and seeds; writes results.json, result
     v2x-bench --suite fusion|bandwidth|latency|corruption|pose-noise|rotation [--quick]
               [--scenes NAME ...] [--seeds N ...] --out DIR
 
-Suites (budgets in megabits per second, 1 Mb/s = 125 000 B/s):
+Suites:
     fusion      none / late / early / univ2x
-    bandwidth   univ2x at budgets 0, 0.3, 0.5, 0.7, 1.0 Mb/s
+    bandwidth   none, univ2x at budgets of 2e4, 5e4 and 1e5 B/s, and unbudgeted; with the share
+                of unbudgeted univ2x's cooperative gain over none each budget keeps (GAIN_FIGURES)
     latency     univ2x at 0, 100, 200, 300, 500 ms, with and without flow compensation
     corruption  univ2x with 0, 10, 30, 50, 70, 100 % of the infrastructure's queries dropped, and none
     pose-noise  univ2x with Gaussian error of 0, 0.2, 0.4, 0.6 m and degrees on the infrastructure pose
@@ -19,7 +20,7 @@ import argparse
 import json
 import statistics
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import matplotlib
@@ -33,7 +34,9 @@ from scenarios.synthetic.scenes import BUILTIN_SCENES, DEFAULT_SCENE  # noqa: E4
 
 from .pair import PairRun, run_pair  # noqa: E402
 
-MEGABIT_BYTES = 125_000
+BANDWIDTH_BUDGETS = (20_000, 50_000, 100_000)   # B/s; 2e4 is an ETSI CPM stream of about 50 objects at 10 Hz
+# the figures whose cooperative gain a budget should keep, and which way is better
+GAIN_FIGURES = {"car AP": 1.0, "occ IoU far": 1.0, "collision avg %": -1.0}
 # the figures a table shows: name -> path in the vehicle report
 FIGURES = {
     "car AP": ("metrics", "detection", "car_ap"),
@@ -47,6 +50,7 @@ FIGURES = {
     "L2 avg m": ("metrics", "planning", "l2_m", "avg"),
     "collision avg %": ("metrics", "planning", "collision_rate", "avg"),
     "off-road avg %": ("metrics", "planning", "offroad_rate", "avg"),
+    "infra lanes": ("infra_lanes", "p50"),   # map elements of the infrastructure's a frame used
     "BPS": ("wire", "bps"),
     "latency p50 ms": ("latency_ms", "p50"),
 }
@@ -61,14 +65,17 @@ class Point:
     vehicle_args: tuple[str, ...] = ()
 
 
+_NONE = Point("none", None, "none", ("--budget-bps", "0"), ("--fusion", "none"))
+
+
 def _suite(name: str) -> tuple[str, list[Point]]:
     """The x-axis label and the points of a suite."""
     if name == "fusion":
-        return "fusion", [Point("none", None, "fusion", ("--budget-bps", "0"), ("--fusion", "none")),
+        return "fusion", [replace(_NONE, series="fusion"),
                           *(Point(m, None, "fusion", ("--fusion", m), ("--fusion", m)) for m in ("late", "early", "univ2x"))]
     if name == "bandwidth":
-        return "BPS", [Point(f"{mb:g} Mb/s", None, "univ2x", ("--budget-bps", f"{mb * MEGABIT_BYTES:g}"))
-                       for mb in (0.0, 0.3, 0.5, 0.7, 1.0)]
+        return "BPS", [_NONE, *(Point(f"{bps} B/s", None, "univ2x", ("--budget-bps", str(bps))) for bps in BANDWIDTH_BUDGETS),
+                       Point("unbudgeted", None, "univ2x")]
     if name == "latency":
         return "latency ms", [Point(f"{ms} ms{'' if flow else ' no flow'}", ms, "flow" if flow else "no flow", (),
                                     ("--latency-ms", str(ms), *(() if flow else ("--no-flow",))))
@@ -76,7 +83,7 @@ def _suite(name: str) -> tuple[str, list[Point]]:
     if name == "corruption":
         return "queries dropped %", [*(Point(f"{p:.0%} dropped", 100 * p, "univ2x", (), ("--query-drop", f"{p:g}"))
                                        for p in (0.0, 0.1, 0.3, 0.5, 0.7, 1.0)),
-                                     Point("none", 100.0, "none", ("--budget-bps", "0"), ("--fusion", "none"))]
+                                     replace(_NONE, x=100.0)]
     if name == "rotation":
         return "rotation-aware", [Point("rotation-aware", None, "univ2x"),
                                   Point("no rotation-aware", None, "univ2x", (), ("--no-rotation-aware",))]
@@ -130,10 +137,30 @@ def run_suite(name: str, scenes: list[str], seeds: list[int], out: Path) -> dict
                      "mean": {f: m for f, (m, _) in figures.items()}, "spread": {f: s for f, (_, s) in figures.items()},
                      "metrics": [r["metrics"] for r in reports[p.label]]})
     results = {"suite": name, "axis": axis, "scenes": scenes, "seeds": seeds, "points": rows}
+    if name == "bandwidth":
+        results["gain_kept"] = gains_kept(rows)
     (out / "results.json").write_text(json.dumps(results, indent=2))
     (out / "results.md").write_text(_markdown(results))
     _plot(results, out)
     return results
+
+
+def gain_kept(value: float, none: float, full: float, better: float) -> float | None:
+    """The share of the cooperative gain (``full`` over ``none``, ``better`` +1 where higher is
+    better, -1 where lower is) that ``value`` keeps: 1 keeps all of it, 0 none, below 0 is worse
+    than no cooperation. None where there is no gain to keep."""
+    gain = better * (full - none)
+    return better * (value - none) / gain if gain > 0 else None
+
+
+def gains_kept(rows: list[dict]) -> dict[str, dict[str, float | None]]:
+    """Per budgeted point of the bandwidth suite, ``gain_kept`` of each of GAIN_FIGURES, on the
+    means over every scene and seed (a ratio of per-run gains would blow up where one is tiny)."""
+    by_label = {r["label"]: r["mean"] for r in rows}
+    none, full = by_label["none"], by_label["unbudgeted"]
+    return {r["label"]: {f: None if None in (r["mean"][f], none[f], full[f]) else
+                         gain_kept(r["mean"][f], none[f], full[f], better) for f, better in GAIN_FIGURES.items()}
+            for r in rows if r["label"] not in ("none", "unbudgeted")}
 
 
 def _cell(mean, spread) -> str:
@@ -148,7 +175,14 @@ def _markdown(results: dict) -> str:
     lines = ["| point | " + " | ".join(FIGURES) + " |", "|---" * (len(FIGURES) + 1) + "|"]
     for row in results["points"]:
         lines.append(f"| {row['label']} | " + " | ".join(_cell(row["mean"][f], row["spread"][f]) for f in FIGURES) + " |")
-    return head + "\n".join(lines) + "\n"
+    table = head + "\n".join(lines) + "\n"
+    if "gain_kept" in results:
+        kept = results["gain_kept"]
+        table += ("\nCooperative gain of unbudgeted univ2x over none kept (means over the runs)\n\n| budget | "
+                  + " | ".join(GAIN_FIGURES) + " |\n" + "|---" * (len(GAIN_FIGURES) + 1) + "|\n"
+                  + "".join(f"| {label} | " + " | ".join("n/a" if v is None else f"{v:.0%}" for v in shares.values()) + " |\n"
+                            for label, shares in kept.items()))
+    return table
 
 
 def _plot(results: dict, out: Path) -> None:

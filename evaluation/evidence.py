@@ -59,6 +59,8 @@ def summarise(runs: dict) -> dict:
                    "drop_with_flow": drop_flow, "drop_without_flow": drop_plain,
                    "holds": drop_flow <= drop_plain / 3})
     compute = {"vehicle_frame_p95_ms": _mean(r.vehicle["compute_ms"]["vehicle_frame"]["p95"] for r in runs["univ2x"]),
+               "fusion_and_planning_p95_ms": _mean(r.vehicle["compute_ms"]["fusion_and_planning"]["p95"]
+                                                   for r in runs["univ2x"]),
                "infra_frame_p95_ms": _mean(r.infra["compute_ms"]["infra_frame"]["p95"] for r in runs["univ2x"])}
     return {"means": means, "checks": checks, "compute": compute}
 
@@ -85,7 +87,8 @@ def markdown(summary: dict, scenes: list[str], seeds: list[int]) -> str:
         lines.append(f"| {check['claim']} | {figures} | {'yes' if check['holds'] else 'NO'} |")
     c = summary["compute"]
     lines += ["", f"Compute on this machine, from the reports' `compute_ms` (the scenes' own agent counts): "
-              f"vehicle frame p95 {_number(c['vehicle_frame_p95_ms'])} ms (target 25), infrastructure frame "
+              f"vehicle fusion and planning p95 {_number(c['fusion_and_planning_p95_ms'])} ms (target 25; the whole "
+              f"frame with the vehicle's own perception p95 {_number(c['vehicle_frame_p95_ms'])} ms), infrastructure frame "
               f"p95 {_number(c['infra_frame_p95_ms'])} ms (target 15); `bench/stages.py` times 100 + 100 agents."]
     return "\n".join(lines) + "\n"
 

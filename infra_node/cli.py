@@ -7,6 +7,7 @@ from pathlib import Path
 
 from models.bev_features import USED_CHANNELS
 from protocol.auth import Signer
+from protocol.budget import BURST_SLOTS
 from protocol.messages import FUSION_KINDS, MAX_FEATURE_CHANNELS
 from protocol.transport import INFRA, add_zenoh_arguments, node_main
 from models.learned.weights import WeightsError
@@ -24,7 +25,11 @@ def parse(argv: list[str] | None = None) -> InfraConfig:
     parser.add_argument("--hz", type=float, default=2.0, help="publish rate (the paper's 2 Hz)")
     parser.add_argument("--rate", type=float, default=1.0, help="replay speed in realtime, x real time")
     parser.add_argument("--budget-bps", type=float, default=None,
-                        help="byte budget per second; per message it is B / hz (default: no budget; 0 sends nothing)")
+                        help="byte budget per second, a token bucket: each publish slot gets B / hz bytes, and "
+                             "what a frame leaves may go to the next ones (default: no budget; 0 sends nothing)")
+    parser.add_argument("--budget-burst", type=float, default=BURST_SLOTS, metavar="SLOTS",
+                        help="the bucket's depth in slots' worth of bytes; 1 makes B / hz a hard limit per message "
+                             "(default: %(default)g)")
     parser.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
     parser.add_argument("--seed", type=int, default=0, help="seed of the perception noise")
     parser.add_argument("--fusion", choices=FUSION_KINDS, default="univ2x",
@@ -36,8 +41,8 @@ def parse(argv: list[str] | None = None) -> InfraConfig:
     parser.add_argument("--verbose", action="store_true", help="one line per published frame")
     add_zenoh_arguments(parser, INFRA)
     args = parser.parse_args(argv)
-    if args.hz <= 0 or args.rate <= 0 or (args.budget_bps is not None and args.budget_bps < 0):
-        parser.error("--hz and --rate must be > 0 and --budget-bps >= 0")
+    if args.hz <= 0 or args.rate <= 0 or (args.budget_bps is not None and args.budget_bps < 0) or args.budget_burst < 1:
+        parser.error("--hz and --rate must be > 0, --budget-bps >= 0 and --budget-burst >= 1")
     if not USED_CHANNELS <= args.feature_channels <= MAX_FEATURE_CHANNELS:
         parser.error(f"--feature-channels must be in [{USED_CHANNELS}, {MAX_FEATURE_CHANNELS}]")
     if not args.rsu_id or any(c in args.rsu_id for c in "/*$?#"):
@@ -47,7 +52,7 @@ def parse(argv: list[str] | None = None) -> InfraConfig:
     except ValueError as e:
         parser.error(str(e))
     return InfraConfig(args.scene, args.rsu_id, args.hz, args.rate, args.budget_bps, args.clock, args.seed,
-                       args.fusion, args.feature_channels, signer, args.report, args.verbose, args)
+                       args.fusion, args.feature_channels, signer, args.report, args.verbose, args, args.budget_burst)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -18,7 +18,7 @@ import numpy as np
 import zenoh
 from tqdm import tqdm
 
-from protocol.budget import select
+from protocol.budget import BURST_SLOTS, ByteBudget, LaneSchedule, select
 from protocol.codec import encode
 from protocol.messages import CHANNELS, Tick, WireError
 from protocol.auth import Signer
@@ -49,6 +49,7 @@ class InfraConfig:
     report: Path | None = None
     verbose: bool = False
     zenoh: object = None   # the argparse namespace of the zenoh flags
+    budget_burst: float = BURST_SLOTS   # the budget's token bucket, in publish slots' worth of bytes
 
 
 @dataclass
@@ -58,10 +59,11 @@ class SentLedger:
     bytes_total: int = 0
     bytes_by_channel: dict = field(default_factory=lambda: {c: 0 for c in (*CHANNELS, "header")})
     captures: int = 0
-    budget_cut: dict = field(default_factory=lambda: {"agents": 0, "lanes": 0, "occupancy": 0, "boxes": 0,
+    budget_cut: dict = field(default_factory=lambda: {"agents": 0, "flow": 0, "lanes": 0, "occupancy": 0, "boxes": 0,
                                                       "features": 0, "frames": 0})
     occupancy_precision: dict = field(default_factory=dict)
     query_precision: dict = field(default_factory=dict)
+    lanes_refreshed: int = 0   # lanes re-sent that the vehicles held (LaneSchedule), with room to spare
     sent: list = field(default_factory=list)   # (seq, t_i, bytes) of every published frame
     perceive_ms: list = field(default_factory=list)   # every capture's perception heads
     frame_ms: list = field(default_factory=list)      # a published capture's: perception, building, budget, encode
@@ -125,10 +127,11 @@ def run(config: InfraConfig) -> dict:
                               config.feature_channels)
     vehicle_frames = dataset.sequence_frames(VEHICLE_SIDE, resolved.sequence)
     t0 = min(frames[0].pointcloud_timestamp, vehicle_frames[0].pointcloud_timestamp if vehicle_frames else frames[0].pointcloud_timestamp)
-    budget_bytes = None if config.budget_bps is None else int(config.budget_bps / config.hz)
+    budget = None if config.budget_bps is None else ByteBudget(int(config.budget_bps / config.hz), config.budget_burst)
     spec = ReplaySpec(config.scene, resolved.sequence, config.rsu_id, config.clock, config.rate, config.hz, t0, None,
                       dataset.calibration(frames[0]).T_sensor_world.tolist())
     ledger = SentLedger()
+    lane_schedule = LaneSchedule()
     signer = config.signer
     if signer is None:
         _say("WARNING: no --key: frames go out UNSIGNED and vehicles cannot tell them from forgeries")
@@ -184,10 +187,14 @@ def run(config: InfraConfig) -> dict:
             if slot == last_slot:
                 continue
             last_slot = seq = slot
-            selection = select(producer.frame(seq, frame, capture), budget_bytes)
+            built, lanes_held = lane_schedule.arrange(producer.frame(seq, frame, capture))
+            selection = select(built, lanes_held=lanes_held, **(budget.at_slot(seq) if budget else {"budget_bytes": None}))
+            lane_schedule.sent(selection.frame)
             ledger.frame_ms.append((time.perf_counter() - started) * 1e3)
             published = selection.encoded is not None
             if published:
+                if budget:
+                    budget.spend(selection.encoded.total)
                 put(hybrid_pub, selection.encoded.payload)
                 ledger.messages += 1
                 ledger.bytes_total += selection.encoded.total
@@ -199,6 +206,8 @@ def run(config: InfraConfig) -> dict:
                     counts[precision or "cut"] = counts.get(precision or "cut", 0) + 1
             ledger.budget_cut["agents"] += selection.agents_cut
             ledger.budget_cut["lanes"] += selection.lanes_cut
+            ledger.lanes_refreshed += selection.lanes_refreshed
+            ledger.budget_cut["flow"] += int(selection.flow_cut)
             ledger.budget_cut["occupancy"] += int(selection.occupancy_cut)
             ledger.budget_cut["boxes"] += selection.boxes_cut
             ledger.budget_cut["features"] += int(selection.features_cut)
@@ -231,11 +240,12 @@ def _report(config: InfraConfig, resolved, ledger: SentLedger, t0: int, frames) 
     return {
         "scene": config.scene, "sequence": resolved.sequence, "rsu_id": config.rsu_id, "clock": config.clock,
         "fusion": config.fusion, "signed": config.signer is not None,
-        "hz": config.hz, "budget_bps": config.budget_bps,
+        "hz": config.hz, "budget_bps": config.budget_bps, "budget_burst": config.budget_burst,
         "captures": ledger.captures, "messages_sent": ledger.messages, "ticks_sent": ledger.ticks,
         "bytes_sent": ledger.bytes_total, "bytes_by_channel": ledger.bytes_by_channel,
         "bps": ledger.bytes_total / seconds if seconds > 0 else 0.0,
-        "budget_cut": ledger.budget_cut, "occupancy_precision": ledger.occupancy_precision,
+        "budget_cut": ledger.budget_cut, "lanes_refreshed": ledger.lanes_refreshed,
+        "occupancy_precision": ledger.occupancy_precision,
         "query_precision": ledger.query_precision,
         "compute_ms": {"perceive": _percentiles(ledger.perceive_ms), "infra_frame": _percentiles(ledger.frame_ms)},
         "sent": [{"seq": s, "t_i": t, "bytes": b} for s, t, b in ledger.sent],

@@ -83,7 +83,8 @@ class HybridProducer:
         if self.mapper is not None:
             elements = self.mapper.perceive(T_inf_world)
             if len(elements):
-                lanes = LaneChannel(*self.queries.encode_lanes(elements.polylines, elements.classes), elements.classes)
+                lanes = LaneChannel(*self.queries.encode_lanes(elements.polylines, elements.classes), elements.classes,
+                                    elements.ids)
         p0, p1 = self.occupancy.occupancy_maps(dets, INFRA_GRID)
         occupancy = OccupancyChannel.quantised(p0, p1, OCCUPANCY_PRECISION)
         return HybridFrame(self.rsu_id, seq, t_i, T_inf_world, agents, lanes, occupancy)

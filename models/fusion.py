@@ -131,7 +131,7 @@ def transform_map(elements: MapElements, T: np.ndarray) -> MapElements:
     if len(elements) == 0:
         return elements
     moved = transform_points(T, elements.polylines.reshape(-1, 2).astype(np.float64))
-    return MapElements(moved.reshape(elements.polylines.shape).astype(np.float32), elements.classes)
+    return MapElements(moved.reshape(elements.polylines.shape).astype(np.float32), elements.classes, elements.ids)
 
 
 def fuse_lanes(vehicle: MapElements, infra: MapElements, gate_m: float = 1.5) -> MapElements:

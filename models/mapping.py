@@ -23,10 +23,12 @@ def resample(points: np.ndarray, n: int = POLYLINE_POINTS) -> np.ndarray:
 
 @dataclass(frozen=True)
 class MapElements:
-    """Polylines ``(M, P, 2)`` in a sensor frame and their classes (LANE or CROSSWALK)."""
+    """Polylines ``(M, P, 2)`` in a sensor frame and their classes (LANE or CROSSWALK); ``ids``
+    (M,), where the mapping head tracks elements, the same for an element in every frame."""
 
     polylines: np.ndarray
     classes: np.ndarray
+    ids: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.polylines)
@@ -59,10 +61,12 @@ class MapPerception:
         inside = (local[..., 0] >= g.x_min) & (local[..., 0] <= g.x_max) & (local[..., 1] >= g.y_min) & \
             (local[..., 1] <= g.y_max) & (np.hypot(local[..., 0], local[..., 1]) <= self.reach_m)
         lines, classes = [], []
-        for i in np.flatnonzero(inside.sum(axis=1) >= 2):
+        seen = np.flatnonzero(inside.sum(axis=1) >= 2)
+        for i in seen:
             first, last = np.flatnonzero(inside[i])[[0, -1]]
             cls = self._classes[i]
             piece = resample(local[i, first:last + 1]) if cls == LANE else resample(local[i])  # a crosswalk whole
             lines.append(piece + self.rng.normal(0.0, self.noise_m, piece.shape))
             classes.append(cls)
-        return MapElements(np.array(lines, np.float32).reshape(-1, POLYLINE_POINTS, 2), np.array(classes, np.uint8))
+        return MapElements(np.array(lines, np.float32).reshape(-1, POLYLINE_POINTS, 2), np.array(classes, np.uint8),
+                           seen.astype(np.int32))  # an element is its place in the map

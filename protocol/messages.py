@@ -15,7 +15,7 @@ import numpy as np
 
 from scenarios.classes import CLASSES
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: lanes carry element ids
 PRECISIONS = ("float32", "float16", "uint8")  # occupancy precisions, highest first; each is p0's dtype name
 QUERY_PRECISIONS = ("float32", "float16", "int8")  # query precisions, highest first; int8 with a scale per row
 
@@ -260,17 +260,23 @@ class LaneChannel(RowChannel):
         "queries": ArraySpec(_QUERY_DTYPES, (_LANES, _QUERY_DIM), scaled_by="query_scales"),
         "ref_points": ArraySpec(("<f4",), (_LANES, 2)),  # metres, infrastructure frame; the geometry is in the query
         "classes": ArraySpec(("|u1",), (_LANES,)),  # index into LANE_CLASSES
+        # the element's identity, the same in every frame: a receiver holds the elements it was sent
+        "element_ids": ArraySpec(("<i4",), (_LANES,)),
         "query_scales": _row_scales(_LANES),
     }
 
     queries: np.ndarray
     ref_points: np.ndarray
     classes: np.ndarray
+    element_ids: np.ndarray
     query_scales: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self._check_arrays()
         _check_range("lanes.classes", self.classes, 0, len(LANE_CLASSES) - 1, Reason.LIMIT)
+        _check_range("lanes.element_ids", self.element_ids, 0, np.iinfo(np.int32).max, Reason.LIMIT)
+        if len(np.unique(self.element_ids)) != len(self.element_ids):
+            raise WireError(Reason.LIMIT, "lanes.element_ids: an element id appears twice")
 
 
 @dataclass(frozen=True, eq=False)

@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from evaluation.bench import FIGURES, MEGABIT_BYTES, SUITES
+from evaluation.bench import BANDWIDTH_BUDGETS, FIGURES, GAIN_FIGURES, SUITES, gain_kept
 
 
 @pytest.fixture(scope="module")
@@ -28,7 +28,9 @@ def test_each_suite_writes_its_table_and_plots(suites, suite):
     assert results["suite"] == suite and results["points"]
     table = (folder / "results.md").read_text()
     assert all(figure in table for figure in FIGURES)
-    assert len(table.strip().splitlines()) == 2 + 2 + len(results["points"])  # title, blank, head, rule, rows
+    figures, _, gains = table.partition("\n\nCooperative gain")
+    assert len(figures.strip().splitlines()) == 2 + 2 + len(results["points"])  # title, blank, head, rule, rows
+    assert bool(gains) == (suite == "bandwidth")
     plots = sorted(p.name for p in folder.glob("*.png"))
     assert len(plots) == 4 and all((folder / p).stat().st_size > 5000 for p in plots)
 
@@ -50,12 +52,27 @@ def test_dense_early_fusion_costs_far_more_than_the_hybrid(suites):
     assert bps["early"] >= 50 * bps["univ2x"] > 50 * bps["late"] > 0
 
 
-def test_the_vehicle_never_receives_more_than_the_budget(suites):
+def test_the_vehicle_never_receives_more_than_the_budget_and_holds_every_map_element(suites):
     _, results = suites["bandwidth"]
-    for point in results["points"]:
-        budget = float(point["label"].split()[0]) * MEGABIT_BYTES
-        assert point["mean"]["BPS"] <= budget * 1.01  # within the rounding of B / hz per message
-    assert _point(results, "0 Mb/s")["mean"]["BPS"] == 0.0
+    budgeted = [p for p in results["points"] if p["label"].endswith(" B/s")]
+    assert [int(p["label"].split()[0]) for p in budgeted] == list(BANDWIDTH_BUDGETS)
+    full = _point(results, "unbudgeted")["mean"]
+    for point in budgeted:
+        assert point["mean"]["BPS"] <= int(point["label"].split()[0]) * 1.01  # within the rounding of B / hz
+        # the lanes go again only now and then under a budget: the vehicle still uses all of them
+        assert point["mean"]["infra lanes"] == full["infra lanes"] > 0
+    assert _point(results, "none")["mean"]["BPS"] == 0.0
+    assert set(results["gain_kept"]) == {p["label"] for p in budgeted}
+    assert all(set(kept) == set(GAIN_FIGURES) for kept in results["gain_kept"].values())
+
+
+def test_the_gain_kept_is_the_share_of_the_cooperative_gain():
+    assert gain_kept(0.85, none=0.8, full=0.9, better=1.0) == pytest.approx(0.5)
+    assert gain_kept(0.9, none=0.8, full=0.9, better=1.0) == pytest.approx(1.0)
+    assert gain_kept(0.7, none=0.8, full=0.9, better=1.0) == pytest.approx(-1.0)   # worse than no cooperation
+    assert gain_kept(1.0, none=2.0, full=0.0, better=-1.0) == pytest.approx(0.5)   # a collision rate: lower is better
+    assert gain_kept(0.5, none=0.8, full=0.8, better=1.0) is None                  # nothing to keep
+    assert gain_kept(0.5, none=0.8, full=0.7, better=1.0) is None
 
 
 def test_without_the_rotation_aware_transform_infrastructure_headings_are_wrong(suites):

@@ -7,7 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from protocol.budget import PRECISION_LADDER, select
+from protocol.budget import PRECISION_LADDER, LaneSchedule, select
 from protocol.codec import decode, encode
 from protocol.messages import PRECISIONS, QUERY_PRECISIONS, AgentChannel, HybridFrame, OccupancyChannel
 from test_codec import assert_same, make_frame
@@ -156,3 +156,61 @@ def test_the_early_fusion_map_travels_whole_or_not_at_all():
     assert select(frame, full.encoded.total).frame.features is not None
     short = select(frame, full.encoded.total - 1)
     assert short.features_cut and short.frame.features is None and short.encoded.channel_bytes["features"] == 0
+
+
+# --- map elements the receivers hold, and the query flow ------------------------------------------
+def with_flow(frame: HybridFrame) -> HybridFrame:
+    flow = np.random.default_rng(5).standard_normal(frame.agents.queries.shape).astype(np.float32)
+    return replace(frame, agents=replace(frame.agents, flow=flow))
+
+
+def test_held_lanes_go_after_the_map_and_are_never_counted_cut():
+    held = 30  # the last 30 of the 50 lanes
+    due_only = replace(at(COARSEST), lanes=leading(FRAME.lanes, 20).quantised(COARSEST[0]))
+    budget = encode(due_only).total
+    selection = select(FRAME, budget, lanes_held=held)
+    assert (selection.agents_sent, selection.lanes_sent, selection.lanes_cut) == (100, 20, 0)
+    assert not selection.occupancy_cut and selection.lanes_refreshed == 0
+    # room for a few more: the first held lanes in the order given
+    roomy = select(FRAME, budget + 3 * 300, lanes_held=held)
+    assert roomy.lanes_refreshed == roomy.lanes_sent - 20 >= 2 and roomy.lanes_cut == 0
+    assert_same(leading(FRAME.lanes, roomy.lanes_sent).quantised(COARSEST[0]), roomy.frame.lanes)
+    assert select(FRAME, budget - 1, lanes_held=held).occupancy_cut  # what is due comes before the map
+    # every lane held: the whole frame of agents and map fits at the finest precision that takes it
+    finest = replace(FRAME, lanes=None)
+    assert select(FRAME, encode(finest).total, lanes_held=50).query_precision == "float32"
+
+
+def test_at_the_coarsest_the_query_flow_goes_before_any_agent_or_the_map():
+    frame = with_flow(FRAME)
+    coarsest = replace(at(COARSEST), agents=leading(frame.agents, np.argsort(-frame.agents.scores, kind="stable"))
+                       .quantised(COARSEST[0]))
+    with_it = select(frame, encode(coarsest).total)
+    assert not with_it.flow_cut and with_it.frame.agents.flow is not None
+    flowless = replace(coarsest, agents=replace(coarsest.agents, flow=None, flow_scales=None))
+    without = select(frame, encode(coarsest).total - 1)
+    assert without.flow_cut and without.frame.agents.flow is None
+    assert (without.agents_sent, without.lanes_sent, without.occupancy_cut) == (100, 50, False)
+    assert without.encoded.total == encode(flowless).total
+    assert not select(FRAME, 10**4).flow_cut  # a frame that had no flow loses none
+
+
+def test_the_lane_schedule_puts_the_longest_unsent_first_and_holds_what_went_out_recently():
+    schedule = LaneSchedule(refresh_s=5.0)
+    frame = replace(FRAME, t_i=10_000_000)
+    arranged, held = schedule.arrange(frame)
+    assert held == 0 and same_ids(arranged, frame.lanes.element_ids)
+    schedule.sent(replace(frame, lanes=leading(frame.lanes, 20)))          # 20 went out at 10 s
+    later = replace(frame, t_i=12_000_000)
+    arranged, held = schedule.arrange(later)
+    assert held == 20
+    assert set(arranged.lanes.element_ids[-20:].tolist()) == set(frame.lanes.element_ids[:20].tolist())
+    schedule.sent(replace(later, lanes=leading(arranged.lanes, 40)))        # 30 never sent, then 10 of the held
+    _, held = schedule.arrange(replace(frame, t_i=15_500_000))             # the first 10 are 5.5 s old again
+    assert held == 40
+    _, held = schedule.arrange(replace(frame, t_i=17_500_000))
+    assert held == 0
+
+
+def same_ids(frame: HybridFrame, ids: np.ndarray) -> bool:
+    return sorted(frame.lanes.element_ids.tolist()) == sorted(ids.tolist())

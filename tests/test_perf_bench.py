@@ -53,7 +53,7 @@ def test_stages_time_every_stage_of_both_nodes_at_every_agent_count(results):
     assert result["stages"]["vehicle"] == list(STAGES)
     for point in result["points"]:
         assert set(point["infra"]) == {"perception", "frame_building", "encode", "whole_frame"}
-        assert set(point["vehicle"]) == {"decode", *STAGES, "step", "whole_frame"}
+        assert set(point["vehicle"]) == {"decode", *STAGES, "step", "whole_frame", "fusion_and_planning"}
         for figure in [*point["infra"].values(), *point["vehicle"].values(), point["codec"]["round_trip"]]:
             assert_figure(figure)
         assert point["payload_bytes"] > 0 and point["infra_agents_sent"] > 0

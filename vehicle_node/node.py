@@ -35,6 +35,7 @@ from scenarios.ego import EgoTrack
 from scenarios.resolve import resolve_scene
 
 from .inbox import Inbox
+from .lane_cache import LaneCache
 from .link import Corruption, LinkModel
 from .plausibility import PLAUSIBILITY_COUNTS, FrameChecks
 from .recording import Playback, Recorder
@@ -75,6 +76,7 @@ class _Held:
     frame: HybridFrame
     channel_bytes: dict
     arrival_us: int                # scene time it is usable from, under the link model
+    lanes_taken: bool = False      # its lanes are in the lane cache
 
 
 @dataclass
@@ -138,6 +140,7 @@ class VehicleNode:
         self.recorder = None
         self.playback = Playback(config.replay) if config.replay else None
         self.checks = FrameChecks()
+        self.lanes = LaneCache()
 
     # --- the wire ------------------------------------------------------------------
     def _absorb(self, now_us: int, to_scene_us, items: list | None = None) -> None:
@@ -229,8 +232,13 @@ class VehicleNode:
     def _newest_usable(self, t_v: int) -> _Held | None:
         """The newest frame that has arrived by ``t_v`` and is not too old; older ones are let go."""
         oldest = t_v - self.config.max_age_ms * 1000
-        usable = [h for h in self.held if h.arrival_us <= t_v and oldest <= h.frame.t_i <= t_v]
-        newest = max(usable, key=lambda h: h.frame.t_i, default=None)
+        usable = sorted((h for h in self.held if h.arrival_us <= t_v and oldest <= h.frame.t_i <= t_v),
+                        key=lambda h: h.frame.t_i)
+        for h in usable:  # also the lanes of frames a newer one supersedes
+            if not h.lanes_taken:
+                self.lanes.take_in(h.frame)
+                h.lanes_taken = True
+        newest = usable[-1] if usable else None
         if newest is not None:
             self.held = [h for h in self.held if h is newest or h.arrival_us > t_v]
         return newest
@@ -313,6 +321,7 @@ class VehicleNode:
                     gone = spec is not None and infra.vanished() and not self.wire.final
                 if gone:  # what a vanished infrastructure sent is not used: ego-only from this frame
                     self.held.clear()
+                    self.lanes.forget()
                 if spec is not None:
                     run.watch_link(t_v, gone)
                 if self.recorder is not None:
@@ -354,14 +363,17 @@ class VehicleNode:
             T_inf_veh = PoseChain(run.dataset.variant, calib.links["lidar_to_novatel"], calib.links["novatel_to_world"],
                                   held.frame.T_inf_world, pair.system_error_offset if pair else (0.0, 0.0)).T_inf_veh
         sensor = SensorFrame(run.dataset.labels(frame), calib.T_sensor_world, t_v)
-        result = run.pipeline.step(sensor, run.track.command(k), held.frame if held else None, T_inf_veh)
+        infra = self.lanes.with_held_lanes(held.frame) if held else None
+        result = run.pipeline.step(sensor, run.track.command(k), infra, T_inf_veh)
         run.frame_ms.append((time.perf_counter() - started) * 1e3)
+        run.fusion_ms.append(run.frame_ms[-1] - result.stage_ms["perception"])
         for stage in STAGES:
             run.stage_ms[stage].append(result.stage_ms.get(stage, 0.0))
         latency = None if held is None else (t_v - held.frame.t_i) / 1e3
         if latency is not None:
             run.with_infra += 1
             run.latencies.append(latency)
+            run.infra_lanes.append(0 if infra.lanes is None else infra.lanes.rows)
         run.processed += 1
         run.cells_seen_free += result.infra_cells_seen_free
         record = run.metrics.add(k, t_v, result)
@@ -425,9 +437,12 @@ class VehicleNode:
                      "duplicate": config.link.duplicate, "seed": config.link.seed,
                      "messages_dropped": w.link_dropped, "bytes_dropped": w.link_dropped_bytes,
                      "outages": run.outages},
+            "infra_lanes": {"p50": pct(run.infra_lanes, 50), "min": min(run.infra_lanes, default=None),
+                            "max": max(run.infra_lanes, default=None)},
             "latency_ms": {"p50": pct(run.latencies, 50), "p95": pct(run.latencies, 95),
                            "max": max(run.latencies, default=None)},
             "compute_ms": {"vehicle_frame": {"p50": pct(run.frame_ms, 50), "p95": pct(run.frame_ms, 95)},
+                           "fusion_and_planning": {"p50": pct(run.fusion_ms, 50), "p95": pct(run.fusion_ms, 95)},
                            **{s: {"p50": pct(v, 50), "p95": pct(v, 95)} for s, v in run.stage_ms.items()}},
             "metrics": run.metrics.summary(),
             "not_counted": {"frames_without_infra": run.processed - run.with_infra,
@@ -461,9 +476,11 @@ class _Run:
     interrupted: bool = False
     latencies: list = field(default_factory=list)
     frame_ms: list = field(default_factory=list)
+    fusion_ms: list = field(default_factory=list)   # the frame less the vehicle's own perception
     stage_ms: dict = field(default_factory=lambda: {s: [] for s in STAGES})
     outages: list = field(default_factory=list)    # [start, end] scene seconds; end None while it lasts
     cells_seen_free: int = 0                       # infrastructure occupancy the ego saw empty
+    infra_lanes: list = field(default_factory=list)  # map elements of the infrastructure's a frame used
 
     def watch_link(self, t_v: int, gone: bool) -> None:
         """Open an outage when the infrastructure's liveliness goes, close it when it is back."""

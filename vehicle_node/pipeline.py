@@ -141,8 +141,9 @@ class VehiclePipeline:
             return self._own_only(own), np.zeros(len(own), bool)
         q, ref = infra.agents.values("queries"), infra.agents.ref_points
         flow = infra.agents.values("flow")
-        if dt_s and flow is not None:
-            q = q + np.float32(dt_s) * flow
+        if dt_s:  # a frame sent without its flow (a tight budget) still has its reference points moved
+            if flow is not None:
+                q = q + np.float32(dt_s) * flow
             ref = self.queries.moved_ref_points(ref, q, dt_s)
         if self.rotation_aware:
             q = self.queries.rotate_agents(q, T_inf_veh[:3, :3])

@@ -42,7 +42,7 @@ SEEN_MARGIN_M = 1.0            # around an obstacle: the infrastructure's positi
 PLAUSIBILITY_COUNTS = ("pose_jump", "pose_settled", "agents_outside_coverage", "agents_impossible_speed")
 
 
-def _pose_moved(a: np.ndarray, b: np.ndarray) -> bool:
+def pose_moved(a: np.ndarray, b: np.ndarray) -> bool:
     shift = np.linalg.norm(a[:3, 3] - b[:3, 3])
     cos = np.clip((np.trace(a[:3, :3].T @ b[:3, :3]) - 1) / 2, -1.0, 1.0)
     return bool(shift > POSE_JUMP_M or np.degrees(np.arccos(cos)) > POSE_JUMP_DEG)
@@ -68,8 +68,8 @@ class FrameChecks:
         state = self.senders.get(frame.sender)
         if state is None:
             state = self.senders[frame.sender] = _Sender(frame.T_inf_world)
-        elif _pose_moved(frame.T_inf_world, state.pose):
-            state.candidates = [p for p in state.candidates if not _pose_moved(frame.T_inf_world, p)]
+        elif pose_moved(frame.T_inf_world, state.pose):
+            state.candidates = [p for p in state.candidates if not pose_moved(frame.T_inf_world, p)]
             state.candidates.append(frame.T_inf_world)
             if len(state.candidates) < POSE_SETTLE_FRAMES:
                 self.counts["pose_jump"] += 1
