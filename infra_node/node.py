@@ -123,8 +123,9 @@ def run(config: InfraConfig) -> dict:
     frames = dataset.sequence_frames(INFRASTRUCTURE, resolved.sequence)
     if not frames:
         raise SystemExit(f"infra-node: sequence {resolved.sequence!r} has no infrastructure frames")
+    # under a budget the query flow travels in the shipped basis: 32 coefficients, not 256 numbers
     producer = HybridProducer(dataset, resolved.sequence, config.rsu_id, config.seed, config.fusion,
-                              config.feature_channels)
+                              config.feature_channels, compact_flow=config.budget_bps is not None)
     vehicle_frames = dataset.sequence_frames(VEHICLE_SIDE, resolved.sequence)
     t0 = min(frames[0].pointcloud_timestamp, vehicle_frames[0].pointcloud_timestamp if vehicle_frames else frames[0].pointcloud_timestamp)
     budget = None if config.budget_bps is None else ByteBudget(int(config.budget_bps / config.hz), config.budget_burst)

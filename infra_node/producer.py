@@ -45,6 +45,7 @@ class HybridProducer:
     seed: int
     fusion: str = UNIV2X
     feature_channels: int = bev_features.DEFAULT_CHANNELS
+    compact_flow: bool = False   # the query flow as its coefficients in the flow basis (an eighth of the bytes)
 
     def __post_init__(self):
         self.perception = EmulatedPerception(INFRA_NOISE, self.seed)
@@ -76,9 +77,11 @@ class HybridProducer:
         if self.fusion == EARLY:
             features = FeatureChannel(bev_features.render(dets, INFRA_GRID, self.feature_channels))
             return HybridFrame(self.rsu_id, seq, t_i, T_inf_world, features=features, fusion=EARLY)
+        flow = {"flow_coefficients": self.queries.flow_coefficients(capture.flow)} if self.compact_flow else \
+            {"flow": capture.flow}
         agents = AgentChannel(capture.queries, capture.ref_points, dets.track_ids.astype(np.int32),
                               dets.scores.astype(np.float32), dets.classes.astype(np.uint8),
-                              flow=capture.flow) if len(dets) else None
+                              **flow) if len(dets) else None
         lanes = None
         if self.mapper is not None:
             elements = self.mapper.perceive(T_inf_world)

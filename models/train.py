@@ -6,14 +6,16 @@
 Training scenes are the built-in scenes at seeds from ``TRAIN_SEED_BASE`` (1000), never one the
 tests or the sweeps evaluate on. The traces (both sides' perception replayed over each scene)
 are built once and shared. Groups train in order, each within its time budget: the query
-modules first (their encoder is what the others see), then the occupancy heads and the
-planner. Each group's weights go to ``DIR/<group>.pt`` (default: the shipped ``models/weights``),
+modules first (their encoder is what the others see), then the basis their flow travels in
+under a budget, the occupancy heads and the planner (on the scene the pipeline fuses with the
+groups before it). Each group's weights go to ``DIR/<group>.pt`` (default: the shipped ``models/weights``),
 and ``DIR/training.json`` records every group's curves, held-out figures and times.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import time
 from pathlib import Path
@@ -21,12 +23,12 @@ from pathlib import Path
 import torch
 
 from models.learned import weights
-from models.training import occupancy, planner, queries
+from models.training import flow_basis, occupancy, planner, queries
 from models.training.samples import TRAIN_SEED_BASE, scene_trace, training_scenes
 
 # group -> (trainer, default budget in seconds); together well inside 30 minutes on 2 cores
-GROUPS = {queries.GROUP: (queries.train, 540.0), occupancy.GROUP: (occupancy.train, 300.0),
-          planner.GROUP: (planner.train, 480.0)}
+GROUPS = {queries.GROUP: (queries.train, 540.0), flow_basis.GROUP: (flow_basis.train, 60.0),
+          occupancy.GROUP: (occupancy.train, 300.0), planner.GROUP: (planner.train, 480.0)}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -40,6 +42,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, default=None, help="weights folder (default: the shipped one)")
     args = parser.parse_args(argv)
     out = args.out or weights.weights_dir()
+    os.environ["V2X_WEIGHTS"] = str(out)  # a later group (the planner's fused scene) runs the earlier ones' weights
     torch.set_num_threads(min(2, torch.get_num_threads()))
     started = time.monotonic()
     scenes = training_scenes(args.per_scene)

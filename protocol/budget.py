@@ -98,7 +98,7 @@ def select(frame: HybridFrame, budget_bytes: int | None, lanes_held: int = 0, re
                      max(lanes_due - lanes_sent, 0), precision, occupancy is not None and precision is None,
                      boxes_sent, boxes_total - boxes_sent, features_cut,
                      query_precision if agents_sent or lanes_sent else None, max(lanes_sent - lanes_due, 0),
-                     agents_sent > 0 and agents.flow is not None and kept.agents.flow is None)
+                     agents_sent > 0 and agents.has_flow and not kept.agents.has_flow)
 
 
 def _univ2x(kept: HybridFrame, encoded: Encoded, agents: RowChannel | None, lanes: RowChannel | None, lanes_due: int,
@@ -119,10 +119,10 @@ def _univ2x(kept: HybridFrame, encoded: Encoded, agents: RowChannel | None, lane
             return due_sent, frame, frame_encoded
         return _fill(frame, frame_encoded, "lanes", lanes.quantised(precision), refresh_bytes, lanes_due)
 
-    flowless = replace(agents, flow=None, flow_scales=None) if agents is not None else None
+    flowless = agents.without_flow() if agents is not None else None
     # at the coarsest step, the query flow is the first to go
     steps = [(q, o, agents, budget_bytes) for q, o in ladder[:-1]] + [(*ladder[-1], agents, burst_bytes)] + \
-        [(*ladder[-1], flowless, burst_bytes)] * (agents is not None and agents.flow is not None)
+        [(*ladder[-1], flowless, burst_bytes)] * (agents is not None and agents.has_flow)
     for query_precision, occupancy_precision, sent_agents, limit in steps:
         due = lanes.take(slice(lanes_due)) if lanes is not None and lanes_due else None
         whole = replace(kept, agents=sent_agents.quantised(query_precision) if sent_agents is not None else None,

@@ -130,6 +130,7 @@ _QUERY_PRECISION = {"<f4": "float32", "<f2": "float16", "|i1": "int8"}
 _QUERY_DIM = Dim("query dimensions", 1, MAX_QUERY_DIM)
 _AGENTS = Dim("agents", 0, MAX_AGENTS)
 _LANES = Dim("lanes", 0, MAX_LANES)
+_FLOW_BASIS = Dim("flow basis dimensions", 1, MAX_QUERY_DIM)
 
 
 def quantise_rows(values: np.ndarray, precision: str) -> tuple[np.ndarray, np.ndarray | None]:
@@ -235,6 +236,10 @@ class AgentChannel(RowChannel):
         # the query flow, per second: Q(t) = Q(t_i) + (t - t_i) flow
         "flow": ArraySpec(_QUERY_DTYPES, (_AGENTS, _QUERY_DIM), optional=True, scaled_by="flow_scales"),
         "flow_scales": _row_scales(_AGENTS),
+        # or, instead, the flow's coefficients in the shipped flow basis (models.learned.queries)
+        "flow_coefficients": ArraySpec(_QUERY_DTYPES, (_AGENTS, _FLOW_BASIS), optional=True,
+                                       scaled_by="flow_coefficient_scales"),
+        "flow_coefficient_scales": _row_scales(_AGENTS),
     }
 
     queries: np.ndarray
@@ -245,10 +250,21 @@ class AgentChannel(RowChannel):
     query_scales: np.ndarray | None = None
     flow: np.ndarray | None = None
     flow_scales: np.ndarray | None = None
+    flow_coefficients: np.ndarray | None = None
+    flow_coefficient_scales: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self._check_arrays()
         self._check_scored_objects()
+        if self.flow is not None and self.flow_coefficients is not None:
+            raise WireError(Reason.UNKNOWN_FIELD, "agents.flow_coefficients: the flow travels one way, not both")
+
+    def without_flow(self) -> "AgentChannel":
+        return replace(self, flow=None, flow_scales=None, flow_coefficients=None, flow_coefficient_scales=None)
+
+    @property
+    def has_flow(self) -> bool:
+        return self.flow is not None or self.flow_coefficients is not None
 
 
 @dataclass(frozen=True, eq=False)

@@ -153,7 +153,7 @@ def test_channel_bytes_are_the_channel_bins_and_add_up_to_the_payload():
         assert encoded.channel_bytes[name] == len(document[name] or b"")
     raw = sum(getattr(frame.agents, name).nbytes for name in AgentChannel.ARRAYS
               if getattr(frame.agents, name) is not None)
-    assert raw < encoded.channel_bytes["agents"] < raw + 250  # the rest: five small array headers, three nils
+    assert raw < encoded.channel_bytes["agents"] < raw + 300  # the rest: five small array headers, five nils and their keys
 
 
 @pytest.mark.parametrize("precision, bytes_per_value", [("float32", 4), ("float16", 2), ("int8", 1)])
@@ -489,3 +489,20 @@ def test_a_channel_outside_the_frames_fusion_kind_is_refused():
     with pytest.raises(WireError) as error:
         HybridFrame("rsu-0", 1, 1, np.eye(4), fusion="mid")
     assert error.value.reason is Reason.KIND
+
+
+def test_the_flow_travels_whole_or_as_its_basis_coefficients_never_both():
+    frame = make_frame(agents=5, lanes=0, query_dim=16)
+    rng = np.random.default_rng(1)
+    compact = replace(frame.agents, flow_coefficients=rng.standard_normal((5, 4)).astype(np.float32))
+    for precision in ("float32", "float16", "int8"):
+        sent = replace(frame, agents=compact.quantised(precision))
+        received = round_trip(sent)
+        assert_same(sent, received)
+        assert received.agents.flow is None and received.agents.has_flow
+        np.testing.assert_allclose(received.agents.values("flow_coefficients"), compact.flow_coefficients,
+                                   atol=0.05 if precision == "int8" else 1e-2)
+    with pytest.raises(WireError) as both:
+        replace(compact, flow=rng.standard_normal((5, 16)).astype(np.float32))
+    assert both.value.reason is Reason.UNKNOWN_FIELD and "flow_coefficients" in str(both.value)
+    assert not compact.without_flow().has_flow

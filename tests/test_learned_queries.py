@@ -10,8 +10,8 @@ import torch
 
 from models.detections import Detections
 from models.fusion import INFRA_TRACK_OFFSET, MIN_FUSED_SCORE
-from models.learned.queries import QUERY_DIM, QueryModules, previous_by_track
-from models.learned.weights import WeightsError
+from models.learned.queries import FLOW_BASIS_DIM, QUERY_DIM, QueryModules, previous_by_track
+from models.learned.weights import WeightsError, weights_dir
 from models.mapping import POLYLINE_POINTS, MapElements
 from models.training import queries as training
 from models.training.samples import SceneTrace, SideTrace, scene_trace, training_scenes
@@ -116,6 +116,31 @@ def test_lane_api_shapes_and_types(qm, m):
 def test_missing_weights_file_names_it(tmp_path):
     with pytest.raises(WeightsError, match="queries.pt"):
         QueryModules.load(tmp_path)
+
+
+def test_a_missing_flow_basis_names_its_file(tmp_path):
+    (tmp_path / "queries.pt").write_bytes((weights_dir() / "queries.pt").read_bytes())
+    with pytest.raises(WeightsError, match="flow_basis.pt"):
+        QueryModules.load(tmp_path)
+
+
+def test_the_flow_in_its_basis_keeps_the_flow(qm):
+    """Flows of real tracks through the 32 shipped coefficients and back: within a few percent
+    (held out at training: median 1.9 %), while a random direction is not in the basis at all."""
+    dets = detections(40, seed=3)
+    q, _ = qm.encode_agents(dets)
+    moved = Detections(dets.boxes + np.array([0.4, 0.1, 0, 0, 0, 0, 0.02]), dets.velocities, dets.scores, dets.classes,
+                       dets.track_ids)
+    flow = qm.agent_flow(qm.encode_agents(moved)[0], q)
+    coefficients = qm.flow_coefficients(flow)
+    assert coefficients.shape == (40, FLOW_BASIS_DIM) and coefficients.dtype == np.float32
+    back = qm.flow_from_coefficients(coefficients)
+    error = np.linalg.norm(back - flow, axis=1) / np.linalg.norm(flow, axis=1)
+    assert np.median(error) < 0.1
+    noise = np.random.default_rng(0).standard_normal((40, QUERY_DIM)).astype(np.float32)
+    random = noise + qm.flow_basis.mean.numpy()
+    kept = qm.flow_from_coefficients(qm.flow_coefficients(random))
+    assert np.median(np.linalg.norm(kept - random, axis=1) / np.linalg.norm(noise, axis=1)) > 0.5
 
 
 def test_corrupt_weights_file_names_it(tmp_path):

@@ -14,6 +14,7 @@ names, then planning; timed per stage.
 """
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field
 
@@ -40,15 +41,27 @@ MAPPING_REACH_M = 30.0  # the vehicle's own online mapping sees this far
 
 
 @dataclass(frozen=True)
-class FrameResult:
+class FusedScene:
+    """What fusion gives the planner (and the metrics) in one vehicle frame."""
+
     own: Detections                  # the vehicle's own perception, vehicle frame at t_v
     detections: Detections           # after fusion
     from_infra: np.ndarray           # (N,) bool: detections the vehicle had not seen itself
     lanes: MapElements
     occupancy: np.ndarray            # fused P(t_v), vehicle grid
+    infra_cells_seen_free: int = 0   # infrastructure-occupied cells the ego's own sensor sees empty
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    own: Detections
+    detections: Detections
+    from_infra: np.ndarray
+    lanes: MapElements
+    occupancy: np.ndarray
     plan: np.ndarray                 # (10, 2) waypoints, vehicle frame
     stage_ms: dict[str, float]
-    infra_cells_seen_free: int = 0   # infrastructure-occupied cells the ego's own sensor sees empty
+    infra_cells_seen_free: int = 0
 
 
 class _Stopwatch:
@@ -75,13 +88,29 @@ class VehiclePipeline:
     def __post_init__(self):
         self.perception = EmulatedPerception(VEHICLE_NOISE, self.seed)
         self.mapper = MapPerception(self.hd_map, VEHICLE_GRID, self.seed + 1, reach_m=MAPPING_REACH_M) if self.hd_map else None
-        self.planner = LearnedPlanner.load(self.hd_map, VEHICLE_GRID)
         self.occupancy = LearnedOccupancy.load()
         self.queries = QueryModules.load() if self.fusion == UNIV2X else None
         self.handover = TrackHandover()
 
+    @functools.cached_property
+    def planner(self) -> LearnedPlanner:  # loaded when first planned with: training fuses without one
+        return LearnedPlanner.load(self.hd_map, VEHICLE_GRID)
+
     def step(self, sensor: SensorFrame, command: str, infra: HybridFrame | None, T_inf_veh: np.ndarray | None) -> FrameResult:
         clock = _Stopwatch()
+        scene = self.fuse(sensor, infra, T_inf_veh, clock)
+        self.history = (self.history + [(sensor.t_us, sensor.T_sensor_world)])[-HISTORY_FRAMES:]
+        plan = self.planner.plan(np.stack([T for _, T in self.history]), np.array([t for t, _ in self.history]),
+                                 command, scene.occupancy, scene.detections, scene.lanes)
+        clock.lap("plan")
+        return FrameResult(scene.own, scene.detections, scene.from_infra, scene.lanes, scene.occupancy, plan, clock.ms,
+                           scene.infra_cells_seen_free)
+
+    def fuse(self, sensor: SensorFrame, infra: HybridFrame | None, T_inf_veh: np.ndarray | None,
+             clock: _Stopwatch | None = None) -> FusedScene:
+        """Own perception, then the fusion of the mode (frames in time order: tracking and the
+        id handover carry over)."""
+        clock = clock or _Stopwatch()
         own = self.perception.perceive(sensor)
         lanes = self.mapper.perceive(sensor.T_sensor_world) if self.mapper else \
             MapElements(np.zeros((0, POLYLINE_POINTS, 2), np.float32), np.zeros(0, np.uint8))
@@ -114,12 +143,7 @@ class VehiclePipeline:
             own_ids = set(own.track_ids.tolist())
             from_infra = np.array([t not in own_ids for t in fused.track_ids.tolist()], bool).reshape(-1)
         keep = fused.scores >= MIN_FUSED_SCORE  # the filter every mode ends with (models.fusion.confident)
-        fused, from_infra = fused.subset(keep), from_infra[keep]
-        self.history = (self.history + [(sensor.t_us, sensor.T_sensor_world)])[-HISTORY_FRAMES:]
-        plan = self.planner.plan(np.stack([T for _, T in self.history]), np.array([t for t, _ in self.history]),
-                                 command, occupancy, fused, lanes)
-        clock.lap("plan")
-        return FrameResult(own, fused, from_infra, lanes, occupancy, plan, clock.ms, seen_free_cells)
+        return FusedScene(own, fused.subset(keep), from_infra[keep], lanes, occupancy, seen_free_cells)
 
     @staticmethod
     def _late_agents(infra: HybridFrame, T_inf_veh: np.ndarray) -> Detections:
@@ -141,6 +165,8 @@ class VehiclePipeline:
             return self._own_only(own), np.zeros(len(own), bool)
         q, ref = infra.agents.values("queries"), infra.agents.ref_points
         flow = infra.agents.values("flow")
+        if infra.agents.flow_coefficients is not None:
+            flow = self.queries.flow_from_coefficients(infra.agents.values("flow_coefficients"))
         if dt_s:  # a frame sent without its flow (a tight budget) still has its reference points moved
             if flow is not None:
                 q = q + np.float32(dt_s) * flow

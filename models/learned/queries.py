@@ -31,6 +31,8 @@ from scenarios.classes import CLASSES
 from . import weights
 
 WEIGHTS_GROUP = "queries"
+FLOW_BASIS_GROUP = "flow_basis"
+FLOW_BASIS_DIM = 32              # the query flow lies close to a subspace this small (models.training.flow_basis)
 QUERY_DIM = 256                  # as UniV2X
 HIDDEN = 256
 NUM_CLASSES = len(CLASSES)
@@ -124,6 +126,15 @@ class AgentFusionNet(nn.Module):
 
     def forward(self, vehicle: torch.Tensor, infra: torch.Tensor, centre_diff: torch.Tensor) -> torch.Tensor:
         return 0.5 * (vehicle + infra) + self.net(torch.cat([vehicle, infra, centre_diff / CENTRE_DIFF_SCALE], dim=1))
+
+
+class FlowBasis(nn.Module):
+    """The principal directions of the query flow: a flow is ``mean + coefficients @ components``."""
+
+    def __init__(self, dim: int = FLOW_BASIS_DIM):
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(QUERY_DIM))
+        self.register_buffer("components", torch.zeros(dim, QUERY_DIM))
 
 
 def build_modules() -> dict[str, nn.Module]:
@@ -228,19 +239,32 @@ class FusedQueries(NamedTuple):
 class QueryModules:
     """All learned query modules; every method takes and returns numpy arrays."""
 
-    def __init__(self, modules: dict[str, nn.Module], meta: dict | None = None):
+    def __init__(self, modules: dict[str, nn.Module], meta: dict | None = None, flow_basis: FlowBasis | None = None):
         self.modules = modules
         self.meta = meta or {}
+        self.flow_basis = flow_basis
         for module in self.modules.values():
             module.eval()
 
     @classmethod
-    def load(cls, directory: Path | None = None) -> "QueryModules":
+    def load(cls, directory: Path | None = None, with_flow_basis: bool = True) -> "QueryModules":
         """The shipped (or ``directory``'s) weights; ``weights.WeightsError`` naming the file if
         it is missing, corrupt or does not fit."""
         modules = build_modules()
         meta = weights.load_into(WEIGHTS_GROUP, modules, directory)
-        return cls(modules, meta)
+        basis = FlowBasis() if with_flow_basis else None
+        if basis is not None:
+            weights.load_into(FLOW_BASIS_GROUP, {"basis": basis}, directory)
+        return cls(modules, meta, basis)
+
+    def flow_coefficients(self, flow: np.ndarray) -> np.ndarray:
+        """``(N, FLOW_BASIS_DIM)`` float32: the flow in the basis (what travels under a budget)."""
+        b = self.flow_basis
+        return ((_queries(flow) - b.mean.numpy()) @ b.components.numpy().T).astype(np.float32)
+
+    def flow_from_coefficients(self, coefficients: np.ndarray) -> np.ndarray:
+        b = self.flow_basis
+        return (np.asarray(coefficients, np.float32) @ b.components.numpy() + b.mean.numpy()).astype(np.float32)
 
     @torch.inference_mode()
     def encode_agents(self, dets: Detections) -> tuple[np.ndarray, np.ndarray]:

@@ -1,12 +1,10 @@
 """Training of the planner by imitation of the expert (``python -m models.train --group planner``).
 
-The fused scene of every vehicle frame is built from a trace as the vehicle pipeline builds it,
-with the interim (not learned) fusion: the newest infrastructure frame published (2 Hz, no
-latency) by ``t_v``, its agents temporally and spatially synced, the ego removed, fused with the
-vehicle's own by ``fuse_agents(..., "univ2x")`` and filtered by ``confident``; occupancy the
-max of the vehicle's own map and the infrastructure's ``P0 + dt P1`` warped into the vehicle
-grid with the ego's cells cleared (both from ``occupancy_from_detections`` unless another map
-function is given); lanes from ``MapPerception`` on both sides, fused by ``fuse_lanes``.
+The fused scene of every vehicle frame is the one the vehicle's own pipeline fuses
+(``VehiclePipeline.fuse``, univ2x, the learned modules of the weights folder): the
+infrastructure's hybrid frames built by its own producer at 2 Hz and used without latency, the
+newest published by ``t_v``, the vehicle's perception, mapping and occupancy head as it runs
+them.
 
 The target is the expert's 10 waypoints, expressed along and across the reference path; the
 network places its waypoints on the path, and the loss is their mean Euclidean distance to the
@@ -18,7 +16,6 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 import torch
@@ -26,18 +23,19 @@ from torch import nn
 
 from evaluation.planning import PlanningAccumulator
 from models.detections import Detections
-from models.fusion import (UNIV2X, clear_ego_cells, confident, fuse_agents, fuse_lanes, fuse_occupancy, remove_ego,
-                           spatial_sync, temporal_sync, transform_map, warp_to_vehicle)
+from infra_node.producer import HybridProducer
+from models.fusion import UNIV2X
 from models.learned.planner import GROUP, STEPS, LearnedPlanner, PlannerInputs, PlannerNet, PlanRefiner, batch  # noqa: F401
-from models.mapping import MapElements, MapPerception
-from models.occupancy import occupancy_from_detections
+from models.mapping import MapElements
+from models.perception import SensorFrame
 from models.planner import BaselinePlanner
 from models.training.occupancy import EVAL_SEEDS, heldout_traces
 from models.training.loop import descend
 from models.training.samples import SceneTrace
-from scenarios.geometry import INFRA_GRID, VEHICLE_GRID, BevGrid
+from scenarios.geometry import VEHICLE_GRID
 from scenarios.maps import HDMap
-from vehicle_node.pipeline import HISTORY_FRAMES, MAPPING_REACH_M
+from scenarios.dataset import INFRASTRUCTURE, VEHICLE
+from vehicle_node.pipeline import HISTORY_FRAMES, VehiclePipeline
 
 PUBLISH_PERIOD_US = 500_000
 BATCH = 128
@@ -45,7 +43,6 @@ LEARNING_RATE = 2e-3
 WEIGHT_DECAY = 1e-4
 MAX_STEPS = 4000
 CURVE_EVERY = 100
-MapsFn = Callable[[Detections, BevGrid], tuple[np.ndarray, np.ndarray]]
 
 
 @dataclass(frozen=True)
@@ -70,41 +67,35 @@ def _published(t_us: np.ndarray) -> np.ndarray:
     return np.flatnonzero(np.concatenate([[True], np.diff(slots) > 0]))
 
 
-def fused_frames(trace: SceneTrace, occupancy_maps: MapsFn = occupancy_from_detections) -> list[FusedFrame]:
-    """Every vehicle frame with an expert future and a map, fused as the pipeline fuses (univ2x)."""
+def fused_frames(trace: SceneTrace) -> list[FusedFrame]:
+    """Every vehicle frame with an expert future and a map, fused as the pipeline fuses it (univ2x)."""
     if trace.hd_map is None:
         return []
-    mapper = MapPerception(trace.hd_map, VEHICLE_GRID, trace.seed + 1, reach_m=MAPPING_REACH_M)
-    infra_mapper = MapPerception(trace.hd_map, INFRA_GRID, trace.seed + 1)
-    vehicle, infra = trace.vehicle, trace.infra
-    published = _published(infra.t_us)
+    producer = HybridProducer(trace.dataset, trace.sequence, "rsu-0", trace.seed)
+    infra_frames = trace.dataset.sequence_frames(INFRASTRUCTURE, trace.sequence)
+    published = set(_published(trace.infra.t_us).tolist())
+    sent = {}  # the producer perceives every frame, in order (tracking and the query flow need them)
+    for j, frame in enumerate(infra_frames):
+        capture = producer.perceive(frame)
+        if j in published:
+            sent[j] = producer.frame(len(sent), frame, capture)
+    pipeline = VehiclePipeline(UNIV2X, trace.hd_map, trace.seed)
+    vehicle, t_sent = trace.vehicle, np.array(sorted(sent))
     pair_of = {p.vehicle_index: p for p in trace.pairs}
-    infra_lanes: dict[int, MapElements] = {}
     out = []
-    for k in range(len(vehicle.t_us)):
-        own = vehicle.detections[k]
-        lanes = mapper.perceive(vehicle.T_sensor_world[k])
-        occupancy, _ = occupancy_maps(own, VEHICLE_GRID)
-        fused = own
-        arrived = published[infra.t_us[published] <= vehicle.t_us[k]]
+    for k, frame in enumerate(trace.dataset.sequence_frames(VEHICLE, trace.sequence)):
+        arrived = t_sent[trace.infra.t_us[t_sent] <= vehicle.t_us[k]]
         pair = pair_of.get(k)
-        if pair is not None and len(arrived):
-            j = int(arrived[-1])
-            dt_s = (vehicle.t_us[k] - infra.t_us[j]) / 1e6
-            agents = remove_ego(spatial_sync(temporal_sync(infra.detections[j], dt_s), pair.T_inf_veh))
-            fused = fuse_agents(own, agents, UNIV2X)
-            if j not in infra_lanes:
-                infra_lanes[j] = infra_mapper.perceive(infra.T_sensor_world[j])
-            lanes = fuse_lanes(lanes, transform_map(infra_lanes[j], pair.T_inf_veh))
-            p0, p1 = occupancy_maps(infra.detections[j], INFRA_GRID)
-            warped = warp_to_vehicle(np.clip(p0 + dt_s * p1, 0.0, 1.0), pair.T_inf_veh, INFRA_GRID, VEHICLE_GRID)
-            occupancy = fuse_occupancy(occupancy, clear_ego_cells(warped, VEHICLE_GRID))
+        infra = sent[int(arrived[-1])] if pair is not None and len(arrived) else None
+        sensor = SensorFrame(trace.dataset.labels(frame), vehicle.T_sensor_world[k], vehicle.t_us[k])
+        scene = pipeline.fuse(sensor, infra, pair.T_inf_veh if infra is not None else None)
         truth = trace.truth.at(k)
         if pair is None or truth is None or truth.expert is None or truth.drivable is None:
             continue
         first = max(0, k - HISTORY_FRAMES + 1)
         out.append(FusedFrame(k, vehicle.T_sensor_world[first:k + 1], vehicle.t_us[first:k + 1], pair.command,
-                              occupancy, confident(fused), lanes, truth.expert, truth.future_boxes, truth.drivable))
+                              scene.occupancy, scene.detections, scene.lanes, truth.expert, truth.future_boxes,
+                              truth.drivable))
     return out
 
 

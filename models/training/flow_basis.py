@@ -1,0 +1,50 @@
+"""The flow basis (``python -m models.train --group flow_basis``): the principal components of
+the infrastructure's query flow over the training traces, from the query modules just trained.
+
+A track's flow is how its query changes per second: a few degrees of freedom of motion (speed,
+turning, an object entering or leaving view), spread over 256 numbers. Under a byte budget it
+travels as its FLOW_BASIS_DIM coefficients in this basis, an eighth of the bytes. The highest
+seed of each scene is held out for the figures: the flow's relative error once projected.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from models.learned.queries import FLOW_BASIS_DIM, FLOW_BASIS_GROUP, FlowBasis, QueryModules
+from models.training.queries import infra_queries
+from models.training.samples import SceneTrace
+
+GROUP = FLOW_BASIS_GROUP
+
+
+def trace_flows(qm: QueryModules, trace: SceneTrace) -> np.ndarray:
+    """Every infrastructure detection's query flow over the trace, (N, 256)."""
+    queries, _, previous = infra_queries(qm, trace)
+    return np.concatenate([qm.agent_flow(q, p) for q, p in zip(queries, previous) if len(q)])
+
+
+def relative_error(basis: FlowBasis, flows: np.ndarray) -> np.ndarray:
+    qm = QueryModules({}, flow_basis=basis)
+    projected = qm.flow_from_coefficients(qm.flow_coefficients(flows))
+    return np.linalg.norm(projected - flows, axis=1) / np.maximum(np.linalg.norm(flows, axis=1), 1e-9)
+
+
+def train(traces: list[SceneTrace], budget_s: float, seed: int) -> tuple[dict[str, torch.nn.Module], dict]:
+    qm = QueryModules.load(with_flow_basis=False)
+    last_seed = {t.name: max(u.seed for u in traces if u.name == t.name) for t in traces}
+    held = [t for t in traces if t.seed == last_seed[t.name] and sum(u.name == t.name for u in traces) > 1]
+    fitted = np.concatenate([trace_flows(qm, t) for t in traces if t not in held]).astype(np.float64)
+    mean = fitted.mean(axis=0)
+    _, singular, components = np.linalg.svd(fitted - mean, full_matrices=False)
+    basis = FlowBasis()
+    basis.mean.copy_(torch.from_numpy(mean.astype(np.float32)))
+    basis.components.copy_(torch.from_numpy(components[:FLOW_BASIS_DIM].astype(np.float32)))
+    energy = singular ** 2
+    report = {"flows": len(fitted), "dim": FLOW_BASIS_DIM,
+              "variance_kept": float(energy[:FLOW_BASIS_DIM].sum() / energy.sum())}
+    if held:
+        error = relative_error(basis, np.concatenate([trace_flows(qm, t) for t in held]))
+        report["heldout"] = {"seeds": sorted({t.seed for t in held}), "flows": len(error),
+                             "relative_error": {"median": float(np.median(error)), "p90": float(np.percentile(error, 90))}}
+    return {"basis": basis}, report
