@@ -15,7 +15,7 @@ import numpy as np
 
 from scenarios.classes import CLASSES
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: lanes carry element ids
 PRECISIONS = ("float32", "float16", "uint8")  # occupancy precisions, highest first; each is p0's dtype name
 QUERY_PRECISIONS = ("float32", "float16", "int8")  # query precisions, highest first; int8 with a scale per row
 
@@ -130,6 +130,7 @@ _QUERY_PRECISION = {"<f4": "float32", "<f2": "float16", "|i1": "int8"}
 _QUERY_DIM = Dim("query dimensions", 1, MAX_QUERY_DIM)
 _AGENTS = Dim("agents", 0, MAX_AGENTS)
 _LANES = Dim("lanes", 0, MAX_LANES)
+_FLOW_BASIS = Dim("flow basis dimensions", 1, MAX_QUERY_DIM)
 
 
 def quantise_rows(values: np.ndarray, precision: str) -> tuple[np.ndarray, np.ndarray | None]:
@@ -235,6 +236,10 @@ class AgentChannel(RowChannel):
         # the query flow, per second: Q(t) = Q(t_i) + (t - t_i) flow
         "flow": ArraySpec(_QUERY_DTYPES, (_AGENTS, _QUERY_DIM), optional=True, scaled_by="flow_scales"),
         "flow_scales": _row_scales(_AGENTS),
+        # or, instead, the flow's coefficients in the shipped flow basis (models.learned.queries)
+        "flow_coefficients": ArraySpec(_QUERY_DTYPES, (_AGENTS, _FLOW_BASIS), optional=True,
+                                       scaled_by="flow_coefficient_scales"),
+        "flow_coefficient_scales": _row_scales(_AGENTS),
     }
 
     queries: np.ndarray
@@ -245,10 +250,21 @@ class AgentChannel(RowChannel):
     query_scales: np.ndarray | None = None
     flow: np.ndarray | None = None
     flow_scales: np.ndarray | None = None
+    flow_coefficients: np.ndarray | None = None
+    flow_coefficient_scales: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self._check_arrays()
         self._check_scored_objects()
+        if self.flow is not None and self.flow_coefficients is not None:
+            raise WireError(Reason.UNKNOWN_FIELD, "agents.flow_coefficients: the flow travels one way, not both")
+
+    def without_flow(self) -> "AgentChannel":
+        return replace(self, flow=None, flow_scales=None, flow_coefficients=None, flow_coefficient_scales=None)
+
+    @property
+    def has_flow(self) -> bool:
+        return self.flow is not None or self.flow_coefficients is not None
 
 
 @dataclass(frozen=True, eq=False)
@@ -260,17 +276,23 @@ class LaneChannel(RowChannel):
         "queries": ArraySpec(_QUERY_DTYPES, (_LANES, _QUERY_DIM), scaled_by="query_scales"),
         "ref_points": ArraySpec(("<f4",), (_LANES, 2)),  # metres, infrastructure frame; the geometry is in the query
         "classes": ArraySpec(("|u1",), (_LANES,)),  # index into LANE_CLASSES
+        # the element's identity, the same in every frame: a receiver holds the elements it was sent
+        "element_ids": ArraySpec(("<i4",), (_LANES,)),
         "query_scales": _row_scales(_LANES),
     }
 
     queries: np.ndarray
     ref_points: np.ndarray
     classes: np.ndarray
+    element_ids: np.ndarray
     query_scales: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self._check_arrays()
         _check_range("lanes.classes", self.classes, 0, len(LANE_CLASSES) - 1, Reason.LIMIT)
+        _check_range("lanes.element_ids", self.element_ids, 0, np.iinfo(np.int32).max, Reason.LIMIT)
+        if len(np.unique(self.element_ids)) != len(self.element_ids):
+            raise WireError(Reason.LIMIT, "lanes.element_ids: an element id appears twice")
 
 
 @dataclass(frozen=True, eq=False)

@@ -25,6 +25,7 @@ from protocol.messages import (
     LaneChannel,
     OccupancyChannel,
     Reason,
+    SCHEMA_VERSION,
     Tick,
     WireError,
 )
@@ -49,7 +50,8 @@ def make_frame(agents: int = 100, lanes: int = 50, query_dim: int = 256,
         "lanes": lambda: LaneChannel(
             rng.standard_normal((lanes, query_dim)).astype(query_dtype),
             rng.uniform(-50, 50, (lanes, 2)).astype(np.float32),
-            rng.integers(0, 2, lanes).astype(np.uint8)),
+            rng.integers(0, 2, lanes).astype(np.uint8),
+            rng.permutation(lanes).astype(np.int32)),
         "occupancy": lambda: OccupancyChannel.quantised(
             rng.uniform(0, 1, OCCUPANCY_SHAPE).astype(np.float32),
             rng.uniform(-1, 1, OCCUPANCY_SHAPE).astype(np.float32), occupancy),
@@ -151,7 +153,7 @@ def test_channel_bytes_are_the_channel_bins_and_add_up_to_the_payload():
         assert encoded.channel_bytes[name] == len(document[name] or b"")
     raw = sum(getattr(frame.agents, name).nbytes for name in AgentChannel.ARRAYS
               if getattr(frame.agents, name) is not None)
-    assert raw < encoded.channel_bytes["agents"] < raw + 250  # the rest: five small array headers, three nils
+    assert raw < encoded.channel_bytes["agents"] < raw + 300  # the rest: five small array headers, five nils and their keys
 
 
 @pytest.mark.parametrize("precision, bytes_per_value", [("float32", 4), ("float16", 2), ("int8", 1)])
@@ -278,7 +280,8 @@ CASES = [
     pytest.param(Reason.MALFORMED, "agents", setting("agents", value=b"\xc1"), id="channel-not-msgpack"),
     pytest.param(Reason.MALFORMED, "lanes", setting("lanes", value=msgpack.packb([1])), id="channel-not-a-map"),
     pytest.param(Reason.TOO_LARGE, "payload", payload_of(bytes(MAX_PAYLOAD_BYTES + 1)), id="too-large"),
-    pytest.param(Reason.VERSION, "v", setting("v", value=2), id="version-2"),
+    pytest.param(Reason.VERSION, "v", setting("v", value=SCHEMA_VERSION + 1), id="next-version"),
+    pytest.param(Reason.VERSION, "v", setting("v", value=1), id="version-1-has-no-lane-ids"),
     pytest.param(Reason.VERSION, "v", setting("v", value="1"), id="version-str"),
     pytest.param(Reason.KIND, "kind", setting("kind", value="lidar"), id="kind-unknown"),
     pytest.param(Reason.KIND, "kind", setting("kind", value=[1]), id="kind-list"),
@@ -332,6 +335,10 @@ CASES = [
     pytest.param(Reason.LIMIT, "lanes.classes",
                  setting("lanes", "classes", value=wire_array(np.array([0, 2], np.uint8))),
                  id="lane-class"),
+    pytest.param(Reason.LIMIT, "lanes.element_ids",
+                 setting("lanes", "element_ids", value=wire_array(np.array([3, 3], np.int32))), id="lane-id-twice"),
+    pytest.param(Reason.LIMIT, "lanes.element_ids",
+                 setting("lanes", "element_ids", value=wire_array(np.array([0, -1], np.int32))), id="negative-lane-id"),
     pytest.param(Reason.LIMIT, "sender", setting("sender", value="r" * 65), id="long-sender"),
     pytest.param(Reason.LIMIT, "sender", setting("sender", value=""), id="empty-sender"),
     pytest.param(Reason.LIMIT, "seq", setting("seq", value=-1), id="negative-seq"),
@@ -482,3 +489,20 @@ def test_a_channel_outside_the_frames_fusion_kind_is_refused():
     with pytest.raises(WireError) as error:
         HybridFrame("rsu-0", 1, 1, np.eye(4), fusion="mid")
     assert error.value.reason is Reason.KIND
+
+
+def test_the_flow_travels_whole_or_as_its_basis_coefficients_never_both():
+    frame = make_frame(agents=5, lanes=0, query_dim=16)
+    rng = np.random.default_rng(1)
+    compact = replace(frame.agents, flow_coefficients=rng.standard_normal((5, 4)).astype(np.float32))
+    for precision in ("float32", "float16", "int8"):
+        sent = replace(frame, agents=compact.quantised(precision))
+        received = round_trip(sent)
+        assert_same(sent, received)
+        assert received.agents.flow is None and received.agents.has_flow
+        np.testing.assert_allclose(received.agents.values("flow_coefficients"), compact.flow_coefficients,
+                                   atol=0.05 if precision == "int8" else 1e-2)
+    with pytest.raises(WireError) as both:
+        replace(compact, flow=rng.standard_normal((5, 16)).astype(np.float32))
+    assert both.value.reason is Reason.UNKNOWN_FIELD and "flow_coefficients" in str(both.value)
+    assert not compact.without_flow().has_flow

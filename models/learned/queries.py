@@ -31,6 +31,8 @@ from scenarios.classes import CLASSES
 from . import weights
 
 WEIGHTS_GROUP = "queries"
+FLOW_BASIS_GROUP = "flow_basis"
+FLOW_BASIS_DIM = 32              # the query flow lies close to a subspace this small (models.training.flow_basis)
 QUERY_DIM = 256                  # as UniV2X
 HIDDEN = 256
 NUM_CLASSES = len(CLASSES)
@@ -126,6 +128,15 @@ class AgentFusionNet(nn.Module):
         return 0.5 * (vehicle + infra) + self.net(torch.cat([vehicle, infra, centre_diff / CENTRE_DIFF_SCALE], dim=1))
 
 
+class FlowBasis(nn.Module):
+    """The principal directions of the query flow: a flow is ``mean + coefficients @ components``."""
+
+    def __init__(self, dim: int = FLOW_BASIS_DIM):
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(QUERY_DIM))
+        self.register_buffer("components", torch.zeros(dim, QUERY_DIM))
+
+
 def build_modules() -> dict[str, nn.Module]:
     """Freshly initialised modules under the names their weights are stored by."""
     return {"agent_encoder": QueryEncoder(AGENT_IN), "agent_decoder": QueryDecoder(AGENT_OUT),
@@ -208,30 +219,52 @@ def _rotation(R: np.ndarray) -> torch.Tensor:
     return _tensor(np.asarray(R, np.float64).reshape(3, 3), 9)
 
 
+def _with_rows(dets: Detections, rows: np.ndarray, replacement: Detections) -> Detections:
+    fields = [getattr(dets, f).copy() for f in ("boxes", "velocities", "scores", "classes", "track_ids")]
+    for field, new in zip(fields, (replacement.boxes, replacement.velocities, replacement.scores, replacement.classes,
+                                   replacement.track_ids)):
+        field[rows] = new
+    return Detections(*fields)
+
+
 class FusedQueries(NamedTuple):
     queries: np.ndarray       # (K, 256) float32, vehicle frame
     ref_points: np.ndarray    # (K, 3) float32
     track_ids: np.ndarray     # (K,) int64
     from_infra: np.ndarray    # (K,) bool: appended infrastructure queries the vehicle had no match for
     infra_ids: np.ndarray     # (K,) int64: the infrastructure track in the row (-1 for the vehicle's alone)
+    detections: Detections    # the rows decoded, under ``track_ids``
 
 
 class QueryModules:
     """All learned query modules; every method takes and returns numpy arrays."""
 
-    def __init__(self, modules: dict[str, nn.Module], meta: dict | None = None):
+    def __init__(self, modules: dict[str, nn.Module], meta: dict | None = None, flow_basis: FlowBasis | None = None):
         self.modules = modules
         self.meta = meta or {}
+        self.flow_basis = flow_basis
         for module in self.modules.values():
             module.eval()
 
     @classmethod
-    def load(cls, directory: Path | None = None) -> "QueryModules":
+    def load(cls, directory: Path | None = None, with_flow_basis: bool = True) -> "QueryModules":
         """The shipped (or ``directory``'s) weights; ``weights.WeightsError`` naming the file if
         it is missing, corrupt or does not fit."""
         modules = build_modules()
         meta = weights.load_into(WEIGHTS_GROUP, modules, directory)
-        return cls(modules, meta)
+        basis = FlowBasis() if with_flow_basis else None
+        if basis is not None:
+            weights.load_into(FLOW_BASIS_GROUP, {"basis": basis}, directory)
+        return cls(modules, meta, basis)
+
+    def flow_coefficients(self, flow: np.ndarray) -> np.ndarray:
+        """``(N, FLOW_BASIS_DIM)`` float32: the flow in the basis (what travels under a budget)."""
+        b = self.flow_basis
+        return ((_queries(flow) - b.mean.numpy()) @ b.components.numpy().T).astype(np.float32)
+
+    def flow_from_coefficients(self, coefficients: np.ndarray) -> np.ndarray:
+        b = self.flow_basis
+        return (np.asarray(coefficients, np.float32) @ b.components.numpy() + b.mean.numpy()).astype(np.float32)
 
     @torch.inference_mode()
     def encode_agents(self, dets: Detections) -> tuple[np.ndarray, np.ndarray]:
@@ -288,21 +321,24 @@ class QueryModules:
         infra_ref = np.asarray(infra_ref, np.float32).reshape(-1, 3)
         dv, di = self._decoded(vehicle_q, vehicle_ref), self._decoded(infra_q, infra_ref)
         rows, cols = match_gated(dv, di)
-        queries, refs = vehicle_q.copy(), vehicle_ref.copy()
+        queries, refs, decoded = vehicle_q.copy(), vehicle_ref.copy(), dv
         if len(rows):
             queries[rows] = self.fuse_pairs(vehicle_q[rows], infra_q[cols], di.boxes[cols, :3] - dv.boxes[rows, :3])
             refs[rows] = fused_ref_points(dv.boxes[rows, :3], dv.scores[rows], di.boxes[cols, :3], di.scores[cols])
+            decoded = _with_rows(dv, rows, self._decoded(queries[rows], refs[rows]))
         extra = np.setdiff1d(np.arange(len(infra_q)), cols)
         queries = np.concatenate([queries, infra_q[extra]])
         refs = np.concatenate([refs, infra_ref[extra]])
         ids = np.concatenate([np.asarray(vehicle_ids, np.int64).reshape(-1),
                               np.asarray(infra_ids, np.int64).reshape(-1)[extra] + INFRA_TRACK_OFFSET])
+        decoded = Detections.concatenate([decoded, di.subset(extra)])
+        decoded = Detections(decoded.boxes, decoded.velocities, decoded.scores, decoded.classes, ids)
         from_infra = np.arange(len(queries)) >= len(vehicle_q)
         partners = np.full(len(queries), -1, np.int64)
         infra_ids = np.asarray(infra_ids, np.int64).reshape(-1)
         partners[rows], partners[len(vehicle_q):] = infra_ids[cols], infra_ids[extra]
-        keep = self._decoded(queries, refs).scores >= MIN_FUSED_SCORE
-        return FusedQueries(queries[keep], refs[keep], ids[keep], from_infra[keep], partners[keep])
+        keep = decoded.scores >= MIN_FUSED_SCORE
+        return FusedQueries(queries[keep], refs[keep], ids[keep], from_infra[keep], partners[keep], decoded.subset(keep))
 
     @torch.inference_mode()
     def fuse_pairs(self, vehicle_q: np.ndarray, infra_q: np.ndarray, centre_diff: np.ndarray) -> np.ndarray:
