@@ -12,7 +12,8 @@ Suites:
     corruption  univ2x with 0, 10, 30, 50, 70, 100 % of the infrastructure's queries dropped, and none
     pose-noise  univ2x with Gaussian error of 0, 0.2, 0.4, 0.6 m and degrees on the infrastructure pose
     rotation    univ2x with and without the rotation-aware query transform
-``--quick`` runs one scene and one seed. A scene seed also seeds both nodes' noise.
+``--quick`` runs one scene and one seed, and of a sweep along an axis its ends and middle only
+(QUICK_AXIS; the bandwidth suite at 2e4 and 1e5 B/s). A scene seed also seeds both nodes' noise.
 """
 from __future__ import annotations
 
@@ -35,6 +36,8 @@ from scenarios.synthetic.scenes import BUILTIN_SCENES, DEFAULT_SCENE  # noqa: E4
 from .pair import PairRun, run_pair  # noqa: E402
 
 BANDWIDTH_BUDGETS = (20_000, 50_000, 100_000)   # B/s; 2e4 is an ETSI CPM stream of about 50 objects at 10 Hz
+QUICK_AXIS = {"latency": (0, 500), "corruption": (0.0, 50.0, 100.0), "pose-noise": (0.0, 0.6),
+              "bandwidth": (20_000, 100_000)}   # the points --quick keeps (x, or the budget)
 # the figures whose cooperative gain a budget should keep, and which way is better
 GAIN_FIGURES = {"car AP": 1.0, "occ IoU far": 1.0, "collision avg %": -1.0}
 # the figures a table shows: name -> path in the vehicle report
@@ -126,8 +129,17 @@ def run_points(points: list[Point], scenes: list[str], seeds: list[int], desc: s
     return runs
 
 
-def run_suite(name: str, scenes: list[str], seeds: list[int], out: Path) -> dict:
+def _quick(name: str, points: list[Point]) -> list[Point]:
+    if name not in QUICK_AXIS:
+        return points
+    if name == "bandwidth":
+        return [p for p in points if not p.label.endswith(" B/s") or int(p.label.split()[0]) in QUICK_AXIS[name]]
+    return [p for p in points if p.x in QUICK_AXIS[name]]
+
+
+def run_suite(name: str, scenes: list[str], seeds: list[int], out: Path, quick: bool = False) -> dict:
     axis, points = _suite(name)
+    points = _quick(name, points) if quick else points
     out.mkdir(parents=True, exist_ok=True)
     reports = {label: [run.vehicle for run in runs] for label, runs in run_points(points, scenes, seeds, name).items()}
     rows = []
@@ -216,14 +228,15 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="v2x-bench", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--suite", choices=SUITES, required=True)
-    parser.add_argument("--quick", action="store_true", help=f"one scene ({DEFAULT_SCENE}) and one seed")
+    parser.add_argument("--quick", action="store_true",
+                        help=f"one scene ({DEFAULT_SCENE}), one seed, and the ends and middle of an axis")
     parser.add_argument("--scenes", nargs="+", choices=sorted(BUILTIN_SCENES))
     parser.add_argument("--seeds", nargs="+", type=int)
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
     scenes = args.scenes or ([DEFAULT_SCENE] if args.quick else sorted(BUILTIN_SCENES))
     seeds = args.seeds or ([100] if args.quick else [100, 101, 102])
-    results = run_suite(args.suite, scenes, seeds, args.out)
+    results = run_suite(args.suite, scenes, seeds, args.out, args.quick)
     print((args.out / "results.md").read_text())
     print(f"results, table and plots in {args.out} ({len(results['points'])} points)")
     return 0

@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from evaluation.bench import BANDWIDTH_BUDGETS, FIGURES, GAIN_FIGURES, SUITES, gain_kept
+from evaluation.bench import BANDWIDTH_BUDGETS, FIGURES, GAIN_FIGURES, QUICK_AXIS, SUITES, gain_kept
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +55,8 @@ def test_dense_early_fusion_costs_far_more_than_the_hybrid(suites):
 def test_the_vehicle_never_receives_more_than_the_budget_and_holds_every_map_element(suites):
     _, results = suites["bandwidth"]
     budgeted = [p for p in results["points"] if p["label"].endswith(" B/s")]
-    assert [int(p["label"].split()[0]) for p in budgeted] == list(BANDWIDTH_BUDGETS)
+    assert [int(p["label"].split()[0]) for p in budgeted] == list(QUICK_AXIS["bandwidth"])
+    assert set(QUICK_AXIS["bandwidth"]) <= set(BANDWIDTH_BUDGETS)
     full = _point(results, "unbudgeted")["mean"]
     for point in budgeted:
         assert point["mean"]["BPS"] <= int(point["label"].split()[0]) * 1.01  # within the rounding of B / hz
