@@ -69,8 +69,11 @@ def test_lockstep_runs_are_identical_whatever_the_start_order(runs):
 
 
 def _node(args, endpoint_flag, endpoint):
+    # Ctrl-C as a terminal sends it: a shell that ran the tests in the background hands its
+    # children SIGINT ignored, and Python then leaves it so
     return subprocess.Popen([sys.executable, "-m", *args, endpoint_flag, endpoint], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+                            stderr=subprocess.STDOUT, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
 
 @contextlib.contextmanager
