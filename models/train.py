@@ -44,7 +44,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     out = args.out or weights.weights_dir()
     os.environ["V2X_WEIGHTS"] = str(out)  # a later group (the planner's fused scene) runs the earlier ones' weights
-    torch.set_num_threads(min(2, torch.get_num_threads()))
+    threads = min(2, torch.get_num_threads())
     started = time.monotonic()
     scenes = training_scenes(args.per_scene)
     traces = [scene_trace(name, seed) for name, seed in scenes]
@@ -54,6 +54,9 @@ def main(argv: list[str] | None = None) -> None:
     print(f"built {len(traces)} training traces in {record['trace_building_s']} s", flush=True)
     for group in GROUPS if args.all else args.group:
         trainer, budget_s = GROUPS[group]
+        # every group starts with the same threads (loading weights sets one), so that a group's
+        # weights do not depend on which groups ran before it in the process
+        torch.set_num_threads(threads)
         group_started = time.monotonic()
         modules, curves = trainer(traces, args.budget_s or budget_s, args.seed)
         path = weights.save(group, modules, {"seed": args.seed, "training_scenes": scenes}, out)
