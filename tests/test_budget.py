@@ -7,7 +7,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from protocol.budget import PRECISION_LADDER, LaneSchedule, select
+from infra_node.cli import parse
+from protocol.budget import BURST_SLOTS, PRECISION_LADDER, ByteBudget, LaneSchedule, select
 from protocol.codec import decode, encode
 from protocol.messages import PRECISIONS, QUERY_PRECISIONS, AgentChannel, HybridFrame, OccupancyChannel
 from test_codec import assert_same, make_frame
@@ -214,3 +215,28 @@ def test_the_lane_schedule_puts_the_longest_unsent_first_and_holds_what_went_out
 
 def same_ids(frame: HybridFrame, ids: np.ndarray) -> bool:
     return sorted(frame.lanes.element_ids.tolist()) == sorted(ids.tolist())
+
+
+def test_the_budget_is_a_token_bucket_that_never_lends_from_the_future():
+    bucket = ByteBudget(1000, burst_slots=2)
+    assert bucket.at_slot(0) == {"budget_bytes": 1000, "burst_bytes": 1000, "refresh_bytes": 0}
+    bucket.spend(400)
+    # what slot 0 left carries over; refreshes get only what the bucket's depth would cut off
+    assert bucket.at_slot(1) == {"budget_bytes": 1000, "burst_bytes": 1600, "refresh_bytes": 600}
+    bucket.spend(1600)
+    assert bucket.at_slot(2) == {"budget_bytes": 1000, "burst_bytes": 1000, "refresh_bytes": 0}
+    bucket.spend(1000)
+    assert bucket.at_slot(10) == {"budget_bytes": 1000, "burst_bytes": 2000, "refresh_bytes": 1000}
+    # spending all it may, slot after slot: never more in all than the slots so far were given
+    rng, spent, bucket = np.random.default_rng(0), 0, ByteBudget(1000, burst_slots=3)
+    for slot in range(200):
+        spent += (take := int(rng.uniform(0, 1) * bucket.at_slot(slot)["burst_bytes"]))
+        bucket.spend(take)
+        assert spent <= 1000 * (slot + 1)
+
+
+def test_a_burst_below_one_slot_is_refused_on_the_command_line():
+    with pytest.raises(SystemExit) as refused:
+        parse(["--scene", "straight", "--budget-bps", "2e4", "--budget-burst", "0.5"])
+    assert refused.value.code == 2
+    assert parse(["--scene", "straight", "--budget-bps", "2e4"]).budget_burst == BURST_SLOTS
