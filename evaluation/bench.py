@@ -62,7 +62,7 @@ FIGURES = {
 @dataclass(frozen=True)
 class Point:
     label: str
-    x: float | None          # where it sits on the suite's plot axis (None: categorical)
+    x: float | None          # where it sits on the suite's axis (None: off it, or a categorical suite)
     series: str              # one line per series on the plot
     infra_args: tuple[str, ...] = ()
     vehicle_args: tuple[str, ...] = ()
@@ -77,7 +77,7 @@ def _suite(name: str) -> tuple[str, list[Point]]:
         return "fusion", [replace(_NONE, series="fusion"),
                           *(Point(m, None, "fusion", ("--fusion", m), ("--fusion", m)) for m in ("late", "early", "univ2x"))]
     if name == "bandwidth":
-        return "BPS", [_NONE, *(Point(f"{bps} B/s", None, "univ2x", ("--budget-bps", str(bps))) for bps in BANDWIDTH_BUDGETS),
+        return "BPS", [_NONE, *(Point(f"{bps} B/s", bps, "univ2x", ("--budget-bps", str(bps))) for bps in BANDWIDTH_BUDGETS),
                        Point("unbudgeted", None, "univ2x")]
     if name == "latency":
         return "latency ms", [Point(f"{ms} ms{'' if flow else ' no flow'}", ms, "flow" if flow else "no flow", (),
@@ -130,11 +130,8 @@ def run_points(points: list[Point], scenes: list[str], seeds: list[int], desc: s
 
 
 def _quick(name: str, points: list[Point]) -> list[Point]:
-    if name not in QUICK_AXIS:
-        return points
-    if name == "bandwidth":
-        return [p for p in points if not p.label.endswith(" B/s") or int(p.label.split()[0]) in QUICK_AXIS[name]]
-    return [p for p in points if p.x in QUICK_AXIS[name]]
+    """The points --quick keeps: those off the axis, and of those on it the ones QUICK_AXIS names."""
+    return [p for p in points if name not in QUICK_AXIS or p.x is None or p.x in QUICK_AXIS[name]]
 
 
 def run_suite(name: str, scenes: list[str], seeds: list[int], out: Path, quick: bool = False) -> dict:

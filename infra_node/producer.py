@@ -77,7 +77,7 @@ class HybridProducer:
         if self.fusion == EARLY:
             features = FeatureChannel(bev_features.render(dets, INFRA_GRID, self.feature_channels))
             return HybridFrame(self.rsu_id, seq, t_i, T_inf_world, features=features, fusion=EARLY)
-        flow = {"flow_coefficients": self.queries.flow_coefficients(capture.flow)} if self.compact_flow else \
+        flow = {"flow_coefficients": self.queries.flow_basis.coefficients(capture.flow)} if self.compact_flow else \
             {"flow": capture.flow}
         agents = AgentChannel(capture.queries, capture.ref_points, dets.track_ids.astype(np.int32),
                               dets.scores.astype(np.float32), dets.classes.astype(np.uint8),

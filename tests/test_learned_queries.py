@@ -132,14 +132,14 @@ def test_the_flow_in_its_basis_keeps_the_flow(qm):
     moved = Detections(dets.boxes + np.array([0.4, 0.1, 0, 0, 0, 0, 0.02]), dets.velocities, dets.scores, dets.classes,
                        dets.track_ids)
     flow = qm.agent_flow(qm.encode_agents(moved)[0], q)
-    coefficients = qm.flow_coefficients(flow)
+    coefficients = qm.flow_basis.coefficients(flow)
     assert coefficients.shape == (40, FLOW_BASIS_DIM) and coefficients.dtype == np.float32
-    back = qm.flow_from_coefficients(coefficients)
+    back = qm.flow_basis.flow(coefficients)
     error = np.linalg.norm(back - flow, axis=1) / np.linalg.norm(flow, axis=1)
     assert np.median(error) < 0.1
     noise = np.random.default_rng(0).standard_normal((40, QUERY_DIM)).astype(np.float32)
     random = noise + qm.flow_basis.mean.numpy()
-    kept = qm.flow_from_coefficients(qm.flow_coefficients(random))
+    kept = qm.flow_basis.flow(qm.flow_basis.coefficients(random))
     assert np.median(np.linalg.norm(kept - random, axis=1) / np.linalg.norm(noise, axis=1)) > 0.5
 
 

@@ -166,7 +166,7 @@ class VehiclePipeline:
         q, ref = infra.agents.values("queries"), infra.agents.ref_points
         flow = infra.agents.values("flow")
         if infra.agents.flow_coefficients is not None:
-            flow = self.queries.flow_from_coefficients(infra.agents.values("flow_coefficients"))
+            flow = self.queries.flow_basis.flow(infra.agents.values("flow_coefficients"))
         if dt_s:  # a frame sent without its flow (a tight budget) still has its reference points moved
             if flow is not None:
                 q = q + np.float32(dt_s) * flow

@@ -136,6 +136,14 @@ class FlowBasis(nn.Module):
         self.register_buffer("mean", torch.zeros(QUERY_DIM))
         self.register_buffer("components", torch.zeros(dim, QUERY_DIM))
 
+    def coefficients(self, flow: np.ndarray) -> np.ndarray:
+        """``(N, FLOW_BASIS_DIM)`` float32: the flow in the basis (what travels under a budget)."""
+        return ((_queries(flow) - self.mean.numpy()) @ self.components.numpy().T).astype(np.float32)
+
+    def flow(self, coefficients: np.ndarray) -> np.ndarray:
+        """``(N, 256)`` float32: the flow the coefficients stand for."""
+        return (np.asarray(coefficients, np.float32) @ self.components.numpy() + self.mean.numpy()).astype(np.float32)
+
 
 def build_modules() -> dict[str, nn.Module]:
     """Freshly initialised modules under the names their weights are stored by."""
@@ -256,15 +264,6 @@ class QueryModules:
         if basis is not None:
             weights.load_into(FLOW_BASIS_GROUP, {"basis": basis}, directory)
         return cls(modules, meta, basis)
-
-    def flow_coefficients(self, flow: np.ndarray) -> np.ndarray:
-        """``(N, FLOW_BASIS_DIM)`` float32: the flow in the basis (what travels under a budget)."""
-        b = self.flow_basis
-        return ((_queries(flow) - b.mean.numpy()) @ b.components.numpy().T).astype(np.float32)
-
-    def flow_from_coefficients(self, coefficients: np.ndarray) -> np.ndarray:
-        b = self.flow_basis
-        return (np.asarray(coefficients, np.float32) @ b.components.numpy() + b.mean.numpy()).astype(np.float32)
 
     @torch.inference_mode()
     def encode_agents(self, dets: Detections) -> tuple[np.ndarray, np.ndarray]:

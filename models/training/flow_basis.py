@@ -25,8 +25,7 @@ def trace_flows(qm: QueryModules, trace: SceneTrace) -> np.ndarray:
 
 
 def relative_error(basis: FlowBasis, flows: np.ndarray) -> np.ndarray:
-    qm = QueryModules({}, flow_basis=basis)
-    projected = qm.flow_from_coefficients(qm.flow_coefficients(flows))
+    projected = basis.flow(basis.coefficients(flows))
     return np.linalg.norm(projected - flows, axis=1) / np.maximum(np.linalg.norm(flows, axis=1), 1e-9)
 
 
