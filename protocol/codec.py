@@ -4,8 +4,8 @@ A message is one map ``{"v", "kind", "sender", "seq", "t_i", ...}``. A hybrid fr
 and one entry per channel: nil, or a bin holding that channel's own msgpack map, so that a channel's
 byte count is exactly the length of its bin and a channel can be unpacked and validated on its own.
 An array is a map ``{"dtype": "<f4", "shape": [...], "data": <bin>}``; the fields whose spec says so
-(the occupancy map and its flow, mostly empty) carry a zlib stream as data, inflated on arrival to
-exactly the size the shape declares and never beyond.
+(the occupancy map and its flow, mostly empty) carry a zstd frame as data, whose header must declare
+exactly the size the shape needs: it is inflated to that size and never beyond.
 
 Decoded arrays are read-only views into the bins msgpack unpacked (no copy); copy one to change it.
 """
@@ -13,12 +13,13 @@ from __future__ import annotations
 
 import math
 import reprlib
-import zlib
+import threading
 from collections.abc import Collection
 from dataclasses import dataclass, fields
 
 import msgpack
 import numpy as np
+import zstandard
 
 from protocol.messages import (
     CHANNEL_TYPES,
@@ -38,7 +39,9 @@ from protocol.messages import (
 _KINDS = {cls.KIND: cls for cls in (HybridFrame, Tick)}
 _ENVELOPE = ("v", "kind")
 _ARRAY_KEYS = ("dtype", "shape", "data")
-ZLIB_LEVEL = 1  # the fastest: a mostly empty map shrinks as much at level 1 as at 9
+# The fastest level, and on the uint8 map also the smallest: over the bench scene's frames, 2.6 kB
+# against zlib level 1's 3.4 kB, compressed 3 times and inflated 4 times as fast.
+ZSTD_LEVEL = 1
 _WIRE_KEYS = {"T_inf_world": "pose"}  # the fields whose key on the wire is not their name
 # For each record type, its wire keys and the field each one fills.
 _FIELDS = {cls: {_WIRE_KEYS.get(f.name, f.name): f.name for f in fields(cls)}
@@ -59,6 +62,17 @@ class Encoded:
     @property
     def total(self) -> int:
         return len(self.payload)
+
+
+class _Zstd(threading.local):
+    """One compressor and one decompressor per thread: zstandard's contexts are not thread-safe."""
+
+    def __init__(self):
+        self.compressor = zstandard.ZstdCompressor(level=ZSTD_LEVEL)  # declares the content size
+        self.decompressor = zstandard.ZstdDecompressor()
+
+
+_ZSTD = _Zstd()
 
 
 def encode(message: HybridFrame | Tick) -> Encoded:
@@ -130,7 +144,7 @@ def _pack_value(value: object, spec: ArraySpec | None) -> object:
     if isinstance(value, np.ndarray):  # msgpack packs the memoryview as a bin without copying it first
         data = np.ascontiguousarray(value).data
         if spec is not None and spec.compressed:
-            data = zlib.compress(data, ZLIB_LEVEL)
+            data = _ZSTD.compressor.compress(data)
         return {"dtype": value.dtype.str, "shape": list(value.shape), "data": data}
     if isinstance(value, Channel):
         return msgpack.packb(_pack_record(value), use_bin_type=True)
@@ -206,14 +220,17 @@ def _decode_array(value: object, spec: ArraySpec, label: str, sizes: dict[str, i
 
 
 def _inflate(data: bytes, expected: int, label: str) -> bytes:
-    """A zlib stream inflated to at most ``expected`` bytes: a bomb stops there and is refused."""
-    inflater = zlib.decompressobj()
+    """A zstd frame inflated to exactly ``expected`` bytes. Its header's content size is checked
+    before anything is allocated (zstandard allocates what the header declares), so a bomb is
+    refused unopened; zstd itself refuses a frame whose content differs from its declared size."""
     try:
-        out = inflater.decompress(data, expected)
-    except zlib.error as error:
-        raise WireError(Reason.MALFORMED, f"{label}: not a zlib stream ({error})") from None
-    if inflater.unconsumed_tail:
-        raise WireError(Reason.SHAPE, f"{label}: data inflates beyond the {expected} bytes its shape needs")
-    if not inflater.eof or inflater.unused_data:
-        raise WireError(Reason.MALFORMED, f"{label}: the zlib stream is cut short or has bytes after its end")
-    return out
+        declared = zstandard.frame_content_size(data)
+    except zstandard.ZstdError as error:
+        raise WireError(Reason.MALFORMED, f"{label}: not a zstd frame ({error})") from None
+    if declared != expected:
+        size = "no content size" if declared == zstandard.CONTENTSIZE_UNKNOWN else f"{declared} bytes"
+        raise WireError(Reason.SHAPE, f"{label}: the zstd frame declares {size}, its shape needs {expected}")
+    try:
+        return _ZSTD.decompressor.decompress(data, max_output_size=expected, allow_extra_data=False)
+    except zstandard.ZstdError as error:
+        raise WireError(Reason.MALFORMED, f"{label}: the zstd frame does not inflate ({error})") from None

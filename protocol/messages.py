@@ -15,7 +15,7 @@ import numpy as np
 
 from scenarios.classes import CLASSES
 
-SCHEMA_VERSION = 2  # 2: lanes carry element ids
+SCHEMA_VERSION = 3  # 2: lanes carry element ids; 3: dense maps travel as zstd frames
 PRECISIONS = ("float32", "float16", "uint8")  # occupancy precisions, highest first; each is p0's dtype name
 QUERY_PRECISIONS = ("float32", "float16", "int8")  # query precisions, highest first; int8 with a scale per row
 
@@ -86,7 +86,7 @@ class Dim:
 @dataclass(frozen=True)
 class ArraySpec:
     """The dtypes (as numpy writes them, little-endian) and shape one array field may have,
-    whether its data travels zlib-compressed (dense maps that are mostly empty), whether it may
+    whether its data travels zstd-compressed (dense maps that are mostly empty), whether it may
     be absent (nil), and which field holds its per-row scales when it travels as int8."""
 
     dtypes: tuple[str, ...]

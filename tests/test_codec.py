@@ -2,12 +2,12 @@
 from __future__ import annotations
 
 import tracemalloc
-import zlib
 from dataclasses import fields, replace
 
 import msgpack
 import numpy as np
 import pytest
+import zstandard
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -15,17 +15,17 @@ from protocol.codec import decode, decode_channels, encode
 from protocol.messages import (
     CHANNELS,
     FUSION_CHANNELS,
-    BoxChannel,
-    FeatureChannel,
     MAX_PAYLOAD_BYTES,
     OCCUPANCY_SHAPE,
+    SCHEMA_VERSION,
     AgentChannel,
+    BoxChannel,
     Channel,
+    FeatureChannel,
     HybridFrame,
     LaneChannel,
     OccupancyChannel,
     Reason,
-    SCHEMA_VERSION,
     Tick,
     WireError,
 )
@@ -232,9 +232,22 @@ def wire_payload(document: dict) -> bytes:
 
 
 def wire_array(array: np.ndarray, compressed: bool = False) -> dict:
-    """An array as the wire carries it; ``compressed`` for the fields that travel as zlib streams."""
-    data = zlib.compress(array.tobytes()) if compressed else array.tobytes()
+    """An array as the wire carries it; ``compressed`` for the fields that travel as zstd frames."""
+    data = zstandard.ZstdCompressor().compress(array.tobytes()) if compressed else array.tobytes()
     return {"dtype": array.dtype.str, "shape": list(array.shape), "data": data}
+
+
+MAP_CELLS = OCCUPANCY_SHAPE[0] * OCCUPANCY_SHAPE[1]
+
+
+def compressed_zeros(size: int, **compressor) -> dict:
+    """A float32 occupancy map's wire array whose zstd frame holds ``size`` zero bytes."""
+    data = zstandard.ZstdCompressor(**compressor).compress(bytes(size))
+    return {"dtype": "<f4", "shape": list(OCCUPANCY_SHAPE), "data": data}
+
+
+def with_data(array: dict, change) -> dict:
+    return {**array, "data": change(array["data"])}
 
 
 def setting(*path, value, tick=False):
@@ -350,11 +363,19 @@ CASES = [
                  setting("occupancy", "p0", value=wire_array(np.full(OCCUPANCY_SHAPE, -0.1, f32), compressed=True)),
                  id="p0-negative"),
     pytest.param(Reason.MALFORMED, "occupancy.p0",
-                 setting("occupancy", "p0", value=wire_array(np.zeros(OCCUPANCY_SHAPE, f32))), id="p0-not-zlib"),
-    # a zlib bomb: 16 MB of zeros in 16 kB, declared as a 200 x 200 map; inflation stops at its size
+                 setting("occupancy", "p0", value=wire_array(np.zeros(OCCUPANCY_SHAPE, f32))), id="p0-not-zstd"),
+    pytest.param(Reason.MALFORMED, "occupancy.p0",
+                 setting("occupancy", "p0", value=with_data(compressed_zeros(4 * MAP_CELLS), lambda data: data[:-3])),
+                 id="p0-zstd-cut-short"),
+    pytest.param(Reason.MALFORMED, "occupancy.p0",
+                 setting("occupancy", "p0", value=with_data(compressed_zeros(4 * MAP_CELLS), lambda data: data + b"\0")),
+                 id="p0-zstd-trailing-bytes"),
+    # a zstd bomb: 16 MB of zeros in a few hundred bytes, as a 200 x 200 map; refused from its header, unopened
     pytest.param(Reason.SHAPE, "occupancy.p0",
-                 setting("occupancy", "p0", value={"dtype": "<f4", "shape": list(OCCUPANCY_SHAPE),
-                                                   "data": zlib.compress(bytes(2 ** 24), 9)}), id="p0-zlib-bomb"),
+                 setting("occupancy", "p0", value=compressed_zeros(2 ** 24)), id="p0-zstd-bomb"),
+    pytest.param(Reason.SHAPE, "occupancy.p0",
+                 setting("occupancy", "p0", value=compressed_zeros(4 * MAP_CELLS, write_content_size=False)),
+                 id="p0-zstd-without-content-size"),
 ]
 
 

@@ -119,7 +119,7 @@ def test_a_broken_occupancy_map_never_costs_the_agent_queries(real_frames):
     sent = real_frames[1]
     document = msgpack.unpackb(encode(sent).payload)
     occupancy = msgpack.unpackb(document["occupancy"])
-    occupancy["p0"]["data"] = occupancy["p0"]["data"][:-9]   # a truncated zlib stream
+    occupancy["p0"]["data"] = occupancy["p0"]["data"][:-9]   # a truncated zstd frame
     document["occupancy"] = msgpack.packb(occupancy)
     node = intake([msgpack.packb(document)], sent.t_i)
     (held,) = node.held
