@@ -9,14 +9,18 @@ are off as in the nodes. Two OS processes rather than two sessions in one: in on
 ends would share one interpreter lock and one zenoh runtime, which the deployment never does.
 
 Per message, one-way, from just before ``put`` to:
-    raw      the receiver's subscriber callback holding the payload as bytes;
-    project  a decoded, validated HybridFrame: the infra-node's publisher (BLOCK, DATA) on the
-             hybrid key, the vehicle-node's ``Inbox`` (callback, hand-off to the receiving
-             thread), then ``protocol.codec.decode``.
-Both variants use the same publisher QoS, so the difference is the project's own receive path;
-the receiver also times its decode, which splits that difference into the hand-off to the
-receiving thread and the decode itself.
-They alternate message by message (ABBA), one message in flight at a time: the receiver
+    raw        the receiver's subscriber callback holding the payload as bytes;
+    unchecked  the least any decoder of this format does, in that callback: unpack the message
+               and its channels, inflate the dense maps and view the arrays, checking nothing
+               (the floor under the project's path, without its hand-off and its validation);
+    project    a decoded, validated HybridFrame: the infra-node's publisher (BLOCK, DATA) on the
+               hybrid key, the vehicle-node's ``Inbox`` (callback, hand-off to the receiving
+               thread), then ``protocol.codec.decode``.
+All variants use the same publisher QoS, so the differences are the receive paths; the
+receiver also times the project's decode, which splits its difference into the hand-off to
+the receiving thread and the decode itself.
+They take turns message by message, in an order reversed every round (ABC CBA), one message
+in flight at a time: the receiver
 acknowledges each with its arrival time before the next is sent, and an 8-byte id in the
 attachment (on both variants) pairs acknowledgements with messages.
 
@@ -33,21 +37,25 @@ import struct
 import threading
 import time
 
+import msgpack
+import numpy as np
 import zenoh
+import zstandard
 from common import (BENCH_SCENE, BENCH_SEED, RSU_ID, BenchScene, add_output_arguments, machine, machine_line,
                     markdown_table, percentiles, write_results)
 
 from evaluation.pair import free_port
 from infra_node.producer import HybridProducer
 from protocol.codec import decode, encode
-from protocol.messages import HybridFrame, WireError
+from protocol.messages import CHANNEL_TYPES, HybridFrame, WireError
 from protocol.transport import INFRA, VEHICLE, add_zenoh_arguments, hybrid_key, open_session
 from vehicle_node.inbox import Inbox
 
-VARIANTS = ("raw", "project")
+VARIANTS = ("raw", "unchecked", "project")
 PROJECT_PARTS = ("before_decode", "decode")
 PAYLOAD_AGENTS = (10, 100, 200)
-KEYS = {"raw": "bench/transport/raw", "project": hybrid_key(BENCH_SCENE, RSU_ID)}
+KEYS = {"raw": "bench/transport/raw", "unchecked": "bench/transport/unchecked",
+        "project": hybrid_key(BENCH_SCENE, RSU_ID)}
 ACK_KEY, STOP_KEY = "bench/transport/ack", "bench/transport/stop"
 QOS = {"congestion_control": zenoh.CongestionControl.BLOCK, "priority": zenoh.Priority.DATA}  # the infra-node's
 READY = b"ready"
@@ -75,23 +83,46 @@ def session_args(role: str, flags: list[str]) -> argparse.Namespace:
 
 
 # --- the receiving process ------------------------------------------------------------------------
+def unchecked_arrays(payload: bytes, decompressor: zstandard.ZstdDecompressor) -> list[np.ndarray]:
+    """Every array of a hybrid frame, as any decoder of the format must at least produce them."""
+    arrays = []
+    document = msgpack.unpackb(payload)
+    for name, channel in CHANNEL_TYPES.items():
+        if isinstance(document.get(name), bytes):
+            for field, value in msgpack.unpackb(document[name]).items():
+                if isinstance(value, dict):
+                    data = value["data"]
+                    if channel.ARRAYS[field].compressed:
+                        data = decompressor.decompress(data)
+                    arrays.append(np.frombuffer(data, value["dtype"]).reshape(value["shape"]))
+    return arrays
+
+
 def receive(endpoint: str) -> None:
-    """Acknowledge every raw message from its callback and every project message once decoded."""
+    """Acknowledge every raw and unchecked message from its callback and every project message once decoded."""
     with open_session(session_args(VEHICLE, ["--connect", endpoint])) as session:
         acks = session.declare_publisher(ACK_KEY, **QOS)
         inbox, stop = Inbox(), threading.Event()
+        decompressor = zstandard.ZstdDecompressor()  # used on one callback thread only
 
         def on_raw(sample: zenoh.Sample) -> None:
             sample.payload.to_bytes()
             arrived = now_ns()
             acks.put(ACK.pack(MESSAGE_ID.unpack(sample.attachment.to_bytes())[0], arrived, 0, True))
 
+        def on_unchecked(sample: zenoh.Sample) -> None:
+            valid = len(unchecked_arrays(sample.payload.to_bytes(), decompressor)) > 0
+            arrived = now_ns()
+            acks.put(ACK.pack(MESSAGE_ID.unpack(sample.attachment.to_bytes())[0], arrived, 0, valid))
+
         def on_stop(sample: zenoh.Sample) -> None:
             stop.set()
             inbox.notify()
 
         subscribers = [session.declare_subscriber(KEYS["project"], inbox.on_sample),  # noqa: F841 - kept alive
-                       session.declare_subscriber(KEYS["raw"], on_raw), session.declare_subscriber(STOP_KEY, on_stop)]
+                       session.declare_subscriber(KEYS["raw"], on_raw),
+                       session.declare_subscriber(KEYS["unchecked"], on_unchecked),
+                       session.declare_subscriber(STOP_KEY, on_stop)]
         deadline = time.monotonic() + RECEIVER_LIFETIME_S
         while not acks.matching_status.matching and time.monotonic() < deadline:
             time.sleep(0.01)
@@ -143,7 +174,7 @@ def _wait_until(condition, timeout_s: float) -> bool:
 
 
 def time_payload(publishers: dict, acks: Acknowledgements, payload: bytes, count: int, ids) -> dict:
-    """One-way milliseconds of ``count`` messages per variant, interleaved ABBA; for the project
+    """One-way milliseconds of ``count`` messages per variant, interleaved ABC CBA; for the project
     path also the part before decode (callback and hand-off) and the decode."""
     latencies: dict[str, list[float]] = {v: [] for v in (*VARIANTS, *PROJECT_PARTS)}
     lost = dict.fromkeys(VARIANTS, 0)
@@ -170,6 +201,7 @@ def time_payload(publishers: dict, acks: Acknowledgements, payload: bytes, count
     figures = {v: percentiles(latencies[v]) | {"lost": lost[v]} for v in VARIANTS}
     figures["project"] |= {part: percentiles(latencies[part]) for part in PROJECT_PARTS}
     return {"bytes": len(payload), **figures, "ratio_p50": figures["project"]["p50"] / figures["raw"]["p50"],
+            "unchecked_ratio_p50": figures["unchecked"]["p50"] / figures["raw"]["p50"],
             "overhead_p50_ms": figures["project"]["p50"] - figures["raw"]["p50"]}
 
 
@@ -234,11 +266,12 @@ def main() -> None:
     results = measure(hybrid_payloads(), count)
     print(f"One-way publish to receive over loopback TCP, two processes, {count} messages per variant, "
           f"interleaved ({machine_line(description)})\n")
-    print(markdown_table(["payload", "kB", "raw ms", "project ms", "ratio p50", "project before decode ms",
-                          "decode ms", "lost raw / project"],
-                         [[name, f"{r['bytes'] / 1e3:.1f}", _cell(r["raw"]), _cell(r["project"]), f"{r['ratio_p50']:.2f}",
+    print(markdown_table(["payload", "kB", "raw ms", "unchecked ms", "project ms", "ratio p50 unchecked / project",
+                          "project before decode ms", "decode ms", "lost raw / unchecked / project"],
+                         [[name, f"{r['bytes'] / 1e3:.1f}", _cell(r["raw"]), _cell(r["unchecked"]), _cell(r["project"]),
+                           f"{r['unchecked_ratio_p50']:.2f} / {r['ratio_p50']:.2f}",
                            _cell(r["project"]["before_decode"]), _cell(r["project"]["decode"]),
-                           f"{r['raw']['lost']} / {r['project']['lost']}"] for name, r in results.items()]))
+                           " / ".join(str(r[v]["lost"]) for v in VARIANTS)] for name, r in results.items()]))
     print("\nms as p50 / p95; target: project p50 <= 1.5 x raw p50")
     write_results(args.json, {"bench": "transport", "scene": BENCH_SCENE, "quick": args.quick, "count": count,
                               "warmup_messages": WARMUP_MESSAGES, "gap_s": GAP_S, "clock": "CLOCK_MONOTONIC",
