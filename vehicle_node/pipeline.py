@@ -35,7 +35,7 @@ from scenarios.maps import HDMap
 
 from .plausibility import down_weight_seen_free
 
-STAGES = ("perception", "sync", "fuse", "occupancy", "plan")
+STAGES = ("perception", "sync", "match", "fuse", "occupancy", "plan")  # match: univ2x's, the others' is in fuse
 HISTORY_FRAMES = 6  # the past poses the planner reads its speed from (0.5 s at 10 Hz)
 MAPPING_REACH_M = 30.0  # the vehicle's own online mapping sees this far
 
@@ -177,7 +177,7 @@ class VehiclePipeline:
         away = ~in_ego_region(ref[:, :2])  # the infrastructure's view of the ego itself
         clock.lap("sync")
         out = self.queries.fuse_agent_queries(own_q, own_ref, own.track_ids, q[away], ref[away],
-                                              infra.agents.track_ids[away])
+                                              infra.agents.track_ids[away], matched=lambda: clock.lap("match"))
         vehicle_ids = np.where(out.from_infra, -1, out.track_ids)
         fused = out.detections
         # what only the vehicle saw stays as it perceived it, not as its query decodes

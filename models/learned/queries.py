@@ -15,6 +15,7 @@ unit-variance shell: noise, flows and residual updates have one scale for all qu
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import NamedTuple
 
@@ -307,19 +308,23 @@ class QueryModules:
         return moved
 
     def fuse_agent_queries(self, vehicle_q: np.ndarray, vehicle_ref: np.ndarray, vehicle_ids: np.ndarray,
-                           infra_q: np.ndarray, infra_ref: np.ndarray, infra_ids: np.ndarray) -> FusedQueries:
+                           infra_q: np.ndarray, infra_ref: np.ndarray, infra_ids: np.ndarray,
+                           matched: Callable[[], None] | None = None) -> FusedQueries:
         """Infrastructure queries already synchronised into the vehicle frame at ``t_v`` (flow,
         rotation, reference points through ``T_inf_veh``, ego removed) fused with the vehicle's.
 
-        Matched pairs (``match_gated``) become one query at the score-weighted mean reference
-        point, keeping the vehicle's track id; unmatched infrastructure queries are appended with
-        ``INFRA_TRACK_OFFSET`` added to their ids; then every row whose decoded score is below
-        ``MIN_FUSED_SCORE`` is dropped."""
+        Matched pairs (``match_gated`` on both sides' decoded queries) become one query at the
+        score-weighted mean reference point, keeping the vehicle's track id; unmatched
+        infrastructure queries are appended with ``INFRA_TRACK_OFFSET`` added to their ids; then
+        every row whose decoded score is below ``MIN_FUSED_SCORE`` is dropped. ``matched`` is
+        called once the pairs are known (the pipeline times matching and fusion apart by it)."""
         vehicle_q, infra_q = _queries(vehicle_q), _queries(infra_q)
         vehicle_ref = np.asarray(vehicle_ref, np.float32).reshape(-1, 3)
         infra_ref = np.asarray(infra_ref, np.float32).reshape(-1, 3)
         dv, di = self._decoded(vehicle_q, vehicle_ref), self._decoded(infra_q, infra_ref)
         rows, cols = match_gated(dv, di)
+        if matched is not None:
+            matched()
         queries, refs, decoded = vehicle_q.copy(), vehicle_ref.copy(), dv
         if len(rows):
             queries[rows] = self.fuse_pairs(vehicle_q[rows], infra_q[cols], di.boxes[cols, :3] - dv.boxes[rows, :3])
