@@ -23,6 +23,7 @@ bench: $(STAMP)
 	$(PY) bench/stages.py
 	$(PY) bench/transport.py
 	$(PY) bench/replay.py
+	$(PY) bench/bytes.py
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache

@@ -64,7 +64,8 @@ def machine() -> dict:
             "processor": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
             "load_average": list(os.getloadavg()), "python": platform.python_version(),
             **{name: _package_version(package) for name, package in
-               (("numpy", "numpy"), ("torch", "torch"), ("zenoh", "eclipse-zenoh"), ("msgpack", "msgpack"))}}
+               (("numpy", "numpy"), ("torch", "torch"), ("zenoh", "eclipse-zenoh"), ("msgpack", "msgpack"),
+                ("zstandard", "zstandard"))}}
 
 
 def machine_line(description: dict) -> str:

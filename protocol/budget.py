@@ -108,7 +108,6 @@ def _univ2x(kept: HybridFrame, encoded: Encoded, agents: RowChannel | None, lane
     failing that, at the coarsest, by priority. Returns (frame, encoding, agents sent, lanes sent,
     query and occupancy precision)."""
     agents, lanes = (channel if _rows(channel) else None for channel in (agents, lanes))  # empty goes absent
-    p0, p1 = (occupancy.probability(), occupancy.flow()) if occupancy is not None else (None, None)
     own = (agents or lanes).query_precision if (agents or lanes) is not None else QUERY_PRECISIONS[0]
     own_map = occupancy.precision if occupancy is not None else PRECISIONS[0]
     ladder = [(q, o) for q, o in PRECISION_LADDER  # never finer than the frame came
@@ -125,14 +124,13 @@ def _univ2x(kept: HybridFrame, encoded: Encoded, agents: RowChannel | None, lane
         [(*ladder[-1], flowless, burst_bytes)] * (agents is not None and agents.has_flow)
     for query_precision, occupancy_precision, sent_agents, limit in steps:
         due = lanes.take(slice(lanes_due)) if lanes is not None and lanes_due else None
-        whole = replace(kept, agents=sent_agents.quantised(query_precision) if sent_agents is not None else None,
-                        lanes=due.quantised(query_precision) if due is not None else None,
-                        occupancy=OccupancyChannel.quantised(p0, p1, occupancy_precision) if p0 is not None else None)
+        whole = replace(kept, agents=sent_agents, lanes=due, occupancy=occupancy).quantised(query_precision,
+                                                                                            occupancy_precision)
         whole_encoded = encode(whole)
         if whole_encoded.total <= limit:
             lanes_sent, whole, whole_encoded = with_held_lanes(whole, whole_encoded, query_precision, lanes_due)
             return (whole, whole_encoded, _rows(agents), lanes_sent, query_precision,
-                    occupancy_precision if p0 is not None else None)
+                    occupancy_precision if occupancy is not None else None)
     query_precision, occupancy_precision = ladder[-1]
     agents, agents_sent, lanes_sent = flowless, 0, 0
     if agents is not None:

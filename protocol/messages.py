@@ -451,6 +451,15 @@ class HybridFrame(Message):
                 if name not in FUSION_CHANNELS[self.fusion]:
                     raise WireError(Reason.KIND, f"{name}: not a channel of a {self.fusion} frame")
 
+    def quantised(self, query_precision: str, occupancy_precision: str) -> HybridFrame:
+        """The frame with its queries and flow at ``query_precision`` (one of QUERY_PRECISIONS) and
+        its occupancy map at ``occupancy_precision`` (one of PRECISIONS)."""
+        rows = {name: channel.quantised(query_precision) for name in ("agents", "lanes")
+                if (channel := getattr(self, name)) is not None}
+        occupancy = None if self.occupancy is None else \
+            OccupancyChannel.quantised(self.occupancy.probability(), self.occupancy.flow(), occupancy_precision)
+        return replace(self, **rows, occupancy=occupancy)
+
 
 @dataclass(frozen=True)
 class Tick(Message):

@@ -14,7 +14,7 @@ import pytest
 from vehicle_node.pipeline import STAGES
 
 ROOT = Path(__file__).resolve().parents[1]
-SCRIPTS = ("stages", "transport", "replay")
+SCRIPTS = ("stages", "transport", "replay", "bytes")
 MACHINE_KEYS = {"platform", "machine", "processor", "cpu_count", "load_average", "python", "numpy", "torch", "zenoh"}
 
 
@@ -69,12 +69,12 @@ def test_transport_compares_the_project_path_with_raw_zenoh_on_every_payload(res
     assert list(result["payloads"]) == ["scene frame", "10 agents", "100 agents", "200 agents"]
     for payload in result["payloads"].values():
         assert payload["bytes"] > 1000
-        for variant in ("raw", "project"):
+        for variant in ("raw", "unchecked", "project"):
             assert_figure(payload[variant])
             assert payload[variant]["lost"] >= 0
         assert_figure(payload["project"]["before_decode"])
         assert_figure(payload["project"]["decode"])
-        assert math.isfinite(payload["ratio_p50"]) and payload["ratio_p50"] > 0
+        assert all(math.isfinite(payload[r]) and payload[r] > 0 for r in ("ratio_p50", "unchecked_ratio_p50"))
 
 
 def test_replay_reports_end_to_end_and_steady_state_speed(results):
@@ -85,3 +85,18 @@ def test_replay_reports_end_to_end_and_steady_state_speed(results):
                 "steady_ms_per_frame", "reported_vehicle_frame_p50_ms"):
         assert math.isfinite(result["median"][key]) and result["median"][key] > 0
     assert run["steady_wall_s"] < run["wall_s"]
+
+
+def test_bytes_shrink_down_the_precision_ladder_from_the_raw_arrays(results):
+    medians = results["bytes"]["medians"]
+    arrays = medians.pop("arrays, float32")
+    assert arrays["occupancy"] == 2 * 200 * 200 * 4  # P0 and P1 as float32, uncompressed
+    assert list(medians) == ["float32 queries, float32 map", "float32 queries, float16 map", "float32 queries, uint8 map",
+                             "float16 queries, uint8 map", "int8 queries, uint8 map",
+                             "int8 queries, uint8 map, flow in the basis"]
+    totals = [sizes["total"] for sizes in medians.values()]
+    assert all(a > b for a, b in zip([arrays["total"], *totals], totals))
+    f32, f16, i8, basis = (medians[v] for v in ("float32 queries, uint8 map", "float16 queries, uint8 map",
+                                                  "int8 queries, uint8 map", "int8 queries, uint8 map, flow in the basis"))
+    assert f32["agents"] > f16["agents"] > i8["agents"] > basis["agents"] and basis["lanes"] == i8["lanes"]
+    assert f32["occupancy"] == f16["occupancy"] == i8["occupancy"] < medians["float32 queries, float32 map"]["occupancy"]
