@@ -27,6 +27,7 @@ from common import (AGENT_COUNTS, BENCH_SCENE, BENCH_SEED, RSU_ID, BenchScene, a
                     machine_line, markdown_table, percentiles, write_results)
 
 from infra_node.producer import HybridProducer
+from models.learned.weights import use_node_threads
 from models.fusion import UNIV2X
 from models.perception import SensorFrame
 from protocol.codec import decode, encode
@@ -141,6 +142,7 @@ def main() -> None:
     add_output_arguments(parser, "stages")
     args = parser.parse_args()
     frames = args.frames or (QUICK_FRAMES if args.quick else None)
+    use_node_threads()  # both nodes' code runs here as in its own process
     description = machine()
     points = measure(frames)
     targets = check_targets(points)

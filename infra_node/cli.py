@@ -10,7 +10,7 @@ from protocol.auth import Signer
 from protocol.budget import BURST_SLOTS
 from protocol.messages import FUSION_KINDS, MAX_FEATURE_CHANNELS
 from protocol.transport import INFRA, add_zenoh_arguments, node_main
-from models.learned.weights import WeightsError
+from models.learned.weights import WeightsError, use_node_threads
 from scenarios.errors import DatasetError
 from scenarios.resolve import SceneError
 
@@ -57,6 +57,7 @@ def parse(argv: list[str] | None = None) -> InfraConfig:
 
 def main(argv: list[str] | None = None) -> int:
     config = parse(argv)
+    use_node_threads()
 
     def replay() -> int:
         run(config)

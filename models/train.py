@@ -27,9 +27,11 @@ from models.learned import weights
 from models.training import flow_basis, occupancy, planner, queries
 from models.training.samples import TRAIN_SEED_BASE, scene_trace, training_scenes
 
-# group -> (trainer, default budget in seconds); together well inside 30 minutes on 2 cores
-GROUPS = {queries.GROUP: (queries.train, 540.0), flow_basis.GROUP: (flow_basis.train, 60.0),
-          occupancy.GROUP: (occupancy.train, 300.0), planner.GROUP: (planner.train, 480.0)}
+# group -> (trainer, default budget in seconds, whether it runs the learned modules as the nodes
+# do); together well inside 30 minutes on 2 cores
+GROUPS = {queries.GROUP: (queries.train, 540.0, False), flow_basis.GROUP: (flow_basis.train, 60.0, True),
+          occupancy.GROUP: (occupancy.train, 300.0, False), planner.GROUP: (planner.train, 480.0, True)}
+TRAINING_THREADS = 2  # at most, for the groups that train from scratch
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -44,7 +46,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     out = args.out or weights.weights_dir()
     os.environ["V2X_WEIGHTS"] = str(out)  # a later group (the planner's fused scene) runs the earlier ones' weights
-    threads = min(2, torch.get_num_threads())
+    threads = min(TRAINING_THREADS, torch.get_num_threads())
     started = time.monotonic()
     scenes = training_scenes(args.per_scene)
     traces = [scene_trace(name, seed) for name, seed in scenes]
@@ -53,10 +55,14 @@ def main(argv: list[str] | None = None) -> None:
               "trace_building_s": round(time.monotonic() - started, 1), "groups": {}}
     print(f"built {len(traces)} training traces in {record['trace_building_s']} s", flush=True)
     for group in GROUPS if args.all else args.group:
-        trainer, budget_s = GROUPS[group]
-        # every group starts with the same threads (loading weights sets one), so that a group's
-        # weights do not depend on which groups ran before it in the process
-        torch.set_num_threads(threads)
+        trainer, budget_s, on_node_path = GROUPS[group]
+        # the flow basis (from QueryFlowNet's flows) and the planner (on the pipeline's fused
+        # scene) run the shipped modules as the nodes do; the same threads on every machine,
+        # so that the weights do not depend on it
+        if on_node_path:
+            weights.use_node_threads()
+        else:
+            torch.set_num_threads(threads)
         group_started = time.monotonic()
         modules, curves = trainer(traces, args.budget_s or budget_s, args.seed)
         path = weights.save(group, modules, {"seed": args.seed, "training_scenes": scenes}, out)

@@ -8,7 +8,7 @@ import torch
 
 from models.detections import Detections
 from models.learned.occupancy import GROUP, LearnedOccupancy, cell_features
-from models.learned.weights import WeightsError, save
+from models.learned.weights import NODE_THREADS, WeightsError, save, use_node_threads
 from models.perception import CLASS_INDEX
 from models.training import occupancy as training
 from models.training.samples import scene_trace
@@ -125,3 +125,15 @@ def test_a_short_training_run_lowers_both_losses():
                                     steps={"p0": 300, "flow": 300})
     assert curves["p0_bce"][-1] < curves["p0_bce"][0]
     assert curves["flow_loss"][-1] < curves["flow_loss"][0]
+
+
+def test_loading_weights_leaves_torch_threads_as_the_program_set_them():
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(NODE_THREADS + 1)
+        LearnedOccupancy.load()
+        assert torch.get_num_threads() == NODE_THREADS + 1
+        use_node_threads()  # what each node does at start
+        assert torch.get_num_threads() == NODE_THREADS
+    finally:
+        torch.set_num_threads(before)

@@ -8,7 +8,7 @@ from pathlib import Path
 from models.fusion import FUSION_MODES, UNIV2X
 from protocol.auth import Verifier
 from protocol.transport import VEHICLE, add_zenoh_arguments, node_main
-from models.learned.weights import WeightsError
+from models.learned.weights import WeightsError, use_node_threads
 from scenarios.errors import DatasetError
 from scenarios.resolve import SceneError
 
@@ -68,6 +68,7 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
 
 def main(argv: list[str] | None = None) -> int:
     config = parse(argv)
+    use_node_threads()
     return node_main("vehicle-node", lambda: 130 if VehicleNode(config).run()["interrupted"] else 0,
                      (SceneError, DatasetError, RecordingError, WeightsError))
 

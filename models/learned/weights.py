@@ -14,6 +14,7 @@ import torch
 from torch import nn
 
 FORMAT = 1
+NODE_THREADS = 1  # a node's inference batches are small, and the two nodes may share a machine
 SHIPPED_DIR = Path(__file__).resolve().parent.parent / "weights"
 
 
@@ -60,6 +61,11 @@ def load_into(group: str, modules: dict[str, nn.Module], directory: Path | None 
         except (RuntimeError, TypeError, ValueError) as e:
             raise WeightsError(path, f"weights of {name!r} do not fit the module: {e}") from None
         module.eval()
-    # inference batches are small and two nodes may share the machine: one thread each
-    torch.set_num_threads(1)
     return blob.get("meta", {})
+
+
+def use_node_threads() -> None:
+    """Torch's threads as a node process runs its modules. Each node sets them at start (and so
+    does what times or trains on the nodes' path); loading weights never does, so a program
+    that imports the modules keeps its own setting."""
+    torch.set_num_threads(NODE_THREADS)
