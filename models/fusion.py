@@ -7,6 +7,7 @@ the same functions.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import cv2
@@ -51,8 +52,15 @@ def remove_ego(agents: Detections) -> Detections:
 
 def clear_ego_cells(occupancy: np.ndarray, grid: BevGrid) -> np.ndarray:
     out = occupancy.copy()
-    out[in_ego_region(grid.cell_centres())] = 0.0
+    out[_ego_cells(grid)] = 0.0
     return out
+
+
+@functools.lru_cache(maxsize=4)
+def _ego_cells(grid: BevGrid) -> np.ndarray:
+    cells = in_ego_region(grid.cell_centres())
+    cells.setflags(write=False)
+    return cells
 
 
 def match(vehicle: Detections, infra: Detections, gate_m: float = MATCH_GATE_M) -> list[tuple[int, int]]:

@@ -6,6 +6,7 @@ metres, yaw in radians about +z of its frame, ``l`` along the heading.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -106,12 +107,20 @@ class BevGrid:
                          (xy[..., 1] - self.y_min) / self.cell], axis=-1)
 
     def cell_centres(self) -> np.ndarray:
-        """Metric ``(x, y)`` of every cell centre, shape ``(rows, cols, 2)``."""
-        rows, cols = self.shape
-        xs = self.x_min + (np.arange(cols) + 0.5) * self.cell
-        ys = self.y_min + (np.arange(rows) + 0.5) * self.cell
-        gx, gy = np.meshgrid(xs, ys)
-        return np.stack([gx, gy], axis=-1)
+        """Metric ``(x, y)`` of every cell centre, shape ``(rows, cols, 2)``; read-only, made once
+        per grid (several stages of every frame read it)."""
+        return _cell_centres(self)
+
+
+@functools.lru_cache(maxsize=8)
+def _cell_centres(grid: BevGrid) -> np.ndarray:
+    rows, cols = grid.shape
+    xs = grid.x_min + (np.arange(cols) + 0.5) * grid.cell
+    ys = grid.y_min + (np.arange(rows) + 0.5) * grid.cell
+    gx, gy = np.meshgrid(xs, ys)
+    centres = np.stack([gx, gy], axis=-1)
+    centres.setflags(write=False)
+    return centres
 
 
 VEHICLE_GRID = BevGrid(-50.0, 50.0, -50.0, 50.0)

@@ -21,6 +21,7 @@ Every drop and down-weighting is counted; the vehicle reports the counts.
 """
 from __future__ import annotations
 
+import functools
 from collections import Counter
 from dataclasses import dataclass, field, replace
 
@@ -103,10 +104,9 @@ class FrameChecks:
 def seen_free(obstacles: np.ndarray, grid: BevGrid) -> np.ndarray:
     """Cells within FREE_SPACE_RANGE_M of the ego's sensor that it sees empty: outside the
     obstacles' footprints (grown by SEEN_MARGIN_M) and the shadows they cast from the sensor."""
-    centres = grid.cell_centres()
-    rng = np.hypot(centres[..., 0], centres[..., 1])
-    free = rng <= FREE_SPACE_RANGE_M
-    angle = np.arctan2(centres[..., 1], centres[..., 0])
+    rows, cols, rng, angle = _cells_in_range(grid)
+    free = np.zeros(grid.shape, bool)
+    free[rows, cols] = True
     casting = np.array(obstacles, np.float64).reshape(-1, 7)
     casting[:, 3:5] += 2 * SEEN_MARGIN_M
     if len(casting):
@@ -117,11 +117,23 @@ def seen_free(obstacles: np.ndarray, grid: BevGrid) -> np.ndarray:
         near = np.hypot(corners[..., 0], corners[..., 1]).min(axis=1)
         close = near <= FREE_SPACE_RANGE_M  # one further away shades nothing in range
         centre_angle, half_span, near = centre_angle[close], half_span[close], near[close]
-        rows, cols = np.nonzero(free)
-        within = np.abs(wrap_angle(angle[rows, cols][:, None] - centre_angle[None])) <= half_span[None]
-        hidden = (within & (rng[rows, cols][:, None] >= near[None])).any(axis=1)
+        within = np.abs(wrap_angle(angle[:, None] - centre_angle[None])) <= half_span[None]
+        hidden = (within & (rng[:, None] >= near[None])).any(axis=1)
         free[rows[hidden], cols[hidden]] = False
     return free
+
+
+@functools.lru_cache(maxsize=4)
+def _cells_in_range(grid: BevGrid) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The cells within FREE_SPACE_RANGE_M of the sensor: rows, columns, range and bearing (the
+    same in every frame, so made once per grid)."""
+    centres = grid.cell_centres()
+    rng = np.hypot(centres[..., 0], centres[..., 1])
+    rows, cols = np.nonzero(rng <= FREE_SPACE_RANGE_M)
+    cells = rows, cols, rng[rows, cols], np.arctan2(centres[rows, cols, 1], centres[rows, cols, 0])
+    for array in cells:
+        array.setflags(write=False)
+    return cells
 
 
 def down_weight_seen_free(infra: np.ndarray, obstacles: np.ndarray, grid: BevGrid) -> tuple[np.ndarray, int]:
