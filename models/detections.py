@@ -9,6 +9,9 @@ from scenarios.classes import CLASSES
 from scenarios.geometry import transform_boxes
 
 
+_FIELDS = ("boxes", "velocities", "scores", "classes", "track_ids")
+
+
 @dataclass(frozen=True)
 class Detections:
     """N tracked objects in one frame.
@@ -44,6 +47,13 @@ class Detections:
         return Detections(self.boxes[keep], self.velocities[keep], self.scores[keep], self.classes[keep],
                           self.track_ids[keep])
 
+    def with_rows(self, rows, replacement: "Detections") -> "Detections":
+        """These detections with ``rows`` (a mask or indices) replaced by ``replacement``'s, in order."""
+        fields = [getattr(self, f).copy() for f in _FIELDS]
+        for field, new in zip(fields, (getattr(replacement, f) for f in _FIELDS)):
+            field[rows] = new
+        return Detections(*fields)
+
     def transformed(self, T: np.ndarray) -> "Detections":
         """The same objects in another frame: boxes through ``T``, velocities rotated by it."""
         return Detections(transform_boxes(T, self.boxes), self.velocities @ T[:2, :2].T, self.scores,
@@ -60,5 +70,4 @@ class Detections:
         parts = [p for p in parts if len(p)]
         if not parts:
             return Detections.empty()
-        return Detections(*(np.concatenate([getattr(p, f) for p in parts])
-                            for f in ("boxes", "velocities", "scores", "classes", "track_ids")))
+        return Detections(*(np.concatenate([getattr(p, f) for p in parts]) for f in _FIELDS))

@@ -221,3 +221,17 @@ def test_short_training_run_lowers_every_loss():
         assert curve["loss"][-1] < curve["loss"][0], stage
     out = QueryModules(modules).encode_agents(trace.infra.detections[5])[0]
     assert np.isfinite(out).all()
+
+
+def test_detections_with_rows_replaces_exactly_those_rows_in_order():
+    def dets(first_id: int, n: int) -> Detections:
+        k = np.arange(n, dtype=float)
+        return Detections(np.tile(k[:, None], 7) + first_id, np.tile(k[:, None], 2), k / 10, np.zeros(n, np.int64),
+                          np.arange(first_id, first_id + n))
+    base, other = dets(0, 4), dets(100, 2)
+    for rows in (np.array([False, True, False, True]), np.array([1, 3])):
+        out = base.with_rows(rows, other)
+        assert out.track_ids.tolist() == [0, 100, 2, 101]
+        np.testing.assert_array_equal(out.boxes[[1, 3]], other.boxes)
+        np.testing.assert_array_equal(out.boxes[[0, 2]], base.boxes[[0, 2]])
+        assert base.track_ids.tolist() == [0, 1, 2, 3]  # the original is left as it was

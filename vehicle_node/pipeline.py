@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import functools
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -52,16 +52,12 @@ class FusedScene:
     infra_cells_seen_free: int = 0   # infrastructure-occupied cells the ego's own sensor sees empty
 
 
-@dataclass(frozen=True)
-class FrameResult:
-    own: Detections
-    detections: Detections
-    from_infra: np.ndarray
-    lanes: MapElements
-    occupancy: np.ndarray
+@dataclass(frozen=True, kw_only=True)
+class FrameResult(FusedScene):
+    """A whole vehicle frame: the fused scene, its plan and what each stage took."""
+
     plan: np.ndarray                 # (10, 2) waypoints, vehicle frame
     stage_ms: dict[str, float]
-    infra_cells_seen_free: int = 0
 
 
 class _Stopwatch:
@@ -103,8 +99,7 @@ class VehiclePipeline:
         plan = self.planner.plan(np.stack([T for _, T in self.history]), np.array([t for t, _ in self.history]),
                                  command, scene.occupancy, scene.detections, scene.lanes)
         clock.lap("plan")
-        return FrameResult(scene.own, scene.detections, scene.from_infra, scene.lanes, scene.occupancy, plan, clock.ms,
-                           scene.infra_cells_seen_free)
+        return FrameResult(**{f.name: getattr(scene, f.name) for f in fields(scene)}, plan=plan, stage_ms=clock.ms)
 
     def fuse(self, sensor: SensorFrame, infra: HybridFrame | None, T_inf_veh: np.ndarray | None,
              clock: _Stopwatch | None = None) -> FusedScene:
@@ -179,17 +174,13 @@ class VehiclePipeline:
         out = self.queries.fuse_agent_queries(own_q, own_ref, own.track_ids, q[away], ref[away],
                                               infra.agents.track_ids[away], matched=lambda: clock.lap("match"))
         vehicle_ids = np.where(out.from_infra, -1, out.track_ids)
-        fused = out.detections
         # what only the vehicle saw stays as it perceived it, not as its query decodes
         alone = (out.infra_ids < 0) & ~out.from_infra
         row_of = {t: r for r, t in enumerate(own.track_ids.tolist())}
         rows = np.array([row_of[t] for t in vehicle_ids[alone].tolist()], np.int64)
-        boxes, velocities, scores, classes = fused.boxes.copy(), fused.velocities.copy(), fused.scores.copy(), \
-            fused.classes.copy()
-        boxes[alone], velocities[alone], scores[alone], classes[alone] = \
-            own.boxes[rows], own.velocities[rows], own.scores[rows], own.classes[rows]
-        return Detections(boxes, velocities, scores, classes, self.handover.ids(vehicle_ids, out.infra_ids)), \
-            out.from_infra
+        fused = out.detections.with_rows(alone, own.subset(rows))
+        return Detections(fused.boxes, fused.velocities, fused.scores, fused.classes,
+                          self.handover.ids(vehicle_ids, out.infra_ids)), out.from_infra
 
     def _own_only(self, own: Detections) -> Detections:
         """The vehicle's own detections under the ids the handover has shown them with."""

@@ -228,14 +228,6 @@ def _rotation(R: np.ndarray) -> torch.Tensor:
     return _tensor(np.asarray(R, np.float64).reshape(3, 3), 9)
 
 
-def _with_rows(dets: Detections, rows: np.ndarray, replacement: Detections) -> Detections:
-    fields = [getattr(dets, f).copy() for f in ("boxes", "velocities", "scores", "classes", "track_ids")]
-    for field, new in zip(fields, (replacement.boxes, replacement.velocities, replacement.scores, replacement.classes,
-                                   replacement.track_ids)):
-        field[rows] = new
-    return Detections(*fields)
-
-
 class FusedQueries(NamedTuple):
     queries: np.ndarray       # (K, 256) float32, vehicle frame
     ref_points: np.ndarray    # (K, 3) float32
@@ -329,7 +321,7 @@ class QueryModules:
         if len(rows):
             queries[rows] = self.fuse_pairs(vehicle_q[rows], infra_q[cols], di.boxes[cols, :3] - dv.boxes[rows, :3])
             refs[rows] = fused_ref_points(dv.boxes[rows, :3], dv.scores[rows], di.boxes[cols, :3], di.scores[cols])
-            decoded = _with_rows(dv, rows, self._decoded(queries[rows], refs[rows]))
+            decoded = dv.with_rows(rows, self._decoded(queries[rows], refs[rows]))
         extra = np.setdiff1d(np.arange(len(infra_q)), cols)
         queries = np.concatenate([queries, infra_q[extra]])
         refs = np.concatenate([refs, infra_ref[extra]])
