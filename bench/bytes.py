@@ -26,6 +26,7 @@ from infra_node.producer import HybridProducer
 from protocol.budget import PRECISION_LADDER
 from protocol.codec import encode
 from protocol.messages import CHANNEL_TYPES, FUSION_CHANNELS, HybridFrame
+from scenarios.dataset import INFRASTRUCTURE
 
 CHANNELS = FUSION_CHANNELS["univ2x"]
 QUICK_FRAMES = 10
@@ -57,7 +58,8 @@ def variant_sizes(whole: HybridFrame, compact: HybridFrame) -> dict[str, dict[st
 def measure(frames: int | None) -> dict[str, dict[str, float]]:
     scene = BenchScene.open(BENCH_SCENE)
     scene.stage_file_labels()
-    producers = [HybridProducer(scene.dataset, scene.sequence, RSU_ID, BENCH_SEED, compact_flow=compact)
+    producers = [HybridProducer(scene.dataset, scene.sequence, RSU_ID, BENCH_SEED,
+                                scene.perception(INFRASTRUCTURE, BENCH_SEED), compact_flow=compact)
                  for compact in (False, True)]
     samples: dict[str, dict[str, list[int]]] = {}
     for seq, pair in enumerate(scene.pairs[:frames]):

@@ -31,6 +31,7 @@ from models.learned.weights import use_node_threads
 from models.fusion import UNIV2X
 from models.perception import SensorFrame
 from protocol.codec import decode, encode
+from scenarios.dataset import INFRASTRUCTURE, VEHICLE
 from vehicle_node.pipeline import STAGES, VehiclePipeline
 
 WARMUP_FRAMES = 5        # left out of the figures: tracks are being created and caches filled
@@ -61,13 +62,14 @@ def time_pairs(scene: BenchScene, frames: int) -> dict:
     """Both nodes over the staged labels of the sequence's first pairs, timed per stage.
 
     A fresh producer and pipeline per point, so that no tracks carry over from another point."""
-    producer = HybridProducer(scene.dataset, scene.sequence, RSU_ID, BENCH_SEED)
-    pipeline = VehiclePipeline(UNIV2X, scene.dataset.hd_map(scene.sequence), BENCH_SEED)
+    producer = HybridProducer(scene.dataset, scene.sequence, RSU_ID, BENCH_SEED,
+                              scene.perception(INFRASTRUCTURE, BENCH_SEED))
+    pipeline = VehiclePipeline(UNIV2X, scene.dataset.hd_map(scene.sequence), BENCH_SEED,
+                               scene.perception(VEHICLE, BENCH_SEED))
     samples: dict[tuple[str, str], list[float]] = {}
     counts: dict[str, list[int]] = {"payload_bytes": [], "infra_agents_sent": [], "vehicle_own_detections": []}
     for seq, pair in enumerate(scene.pairs[:WARMUP_FRAMES + frames]):
-        calib = scene.dataset.calibration(pair.vehicle)
-        sensor = SensorFrame(scene.dataset.labels(pair.vehicle), calib.T_sensor_world, pair.vehicle.pointcloud_timestamp)
+        sensor = SensorFrame.of(scene.dataset, pair.vehicle)
         command = scene.track.command(pair.vehicle_index)
         laps = _Laps()
         capture = producer.perceive(pair.infra)

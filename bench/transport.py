@@ -49,6 +49,7 @@ from infra_node.producer import HybridProducer
 from protocol.codec import decode, encode
 from protocol.messages import CHANNEL_TYPES, HybridFrame, WireError
 from protocol.transport import INFRA, VEHICLE, add_zenoh_arguments, hybrid_key, open_session
+from scenarios.dataset import INFRASTRUCTURE
 from vehicle_node.inbox import Inbox
 
 VARIANTS = ("raw", "unchecked", "project")
@@ -232,7 +233,8 @@ def measure(payloads: dict[str, bytes], count: int) -> dict[str, dict]:
 # --- payloads -----------------------------------------------------------------------------------
 def largest_payload(scene: BenchScene, pairs) -> bytes:
     """The largest univ2x frame a fresh producer builds over ``pairs`` (each one perceived, as the node does)."""
-    producer = HybridProducer(scene.dataset, scene.sequence, RSU_ID, BENCH_SEED)
+    producer = HybridProducer(scene.dataset, scene.sequence, RSU_ID, BENCH_SEED,
+                              scene.perception(INFRASTRUCTURE, BENCH_SEED))
     largest = b""
     for seq, pair in enumerate(pairs):
         capture = producer.perceive(pair.infra)

@@ -30,6 +30,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
+from models.perception import DEFAULT as DEFAULT_PERCEPTION  # noqa: E402
+from models.perception import add_perception_argument  # noqa: E402
 from scenarios.resolve import resolve_scene  # noqa: E402
 from scenarios.synthetic.scenes import BUILTIN_SCENES, DEFAULT_SCENE  # noqa: E402
 
@@ -114,8 +116,10 @@ def _mean_spread(values: list) -> tuple[float | None, float | None]:
     return statistics.fmean(values), (statistics.pstdev(values) if len(values) > 1 else 0.0)
 
 
-def run_points(points: list[Point], scenes: list[str], seeds: list[int], desc: str) -> dict[str, list[PairRun]]:
-    """Both nodes for every point on every scene and seed: the runs of each point, by label."""
+def run_points(points: list[Point], scenes: list[str], seeds: list[int], desc: str,
+               perception: str = DEFAULT_PERCEPTION) -> dict[str, list[PairRun]]:
+    """Both nodes for every point on every scene and seed, each side perceiving with the
+    ``perception`` backend: the runs of each point, by label."""
     runs: dict[str, list[PairRun]] = {p.label: [] for p in points}
     with tempfile.TemporaryDirectory() as scratch:
         for scene in scenes:
@@ -123,7 +127,7 @@ def run_points(points: list[Point], scenes: list[str], seeds: list[int], desc: s
                 resolve_scene(f"{scene}:{seed}")  # generate each scene once, before both nodes ask for it
         for point, scene, seed in tqdm([(p, sc, se) for p in points for sc in scenes for se in seeds],
                                        desc=desc, unit="run"):
-            seeded = ("--seed", str(seed))
+            seeded = ("--seed", str(seed), "--perception", perception)
             runs[point.label].append(run_pair(f"{scene}:{seed}", Path(scratch), [*point.infra_args, *seeded],
                                               [*point.vehicle_args, *seeded], tag=f"{scene}-{seed}"))
     return runs
@@ -134,18 +138,20 @@ def _quick(name: str, points: list[Point]) -> list[Point]:
     return [p for p in points if name not in QUICK_AXIS or p.x is None or p.x in QUICK_AXIS[name]]
 
 
-def run_suite(name: str, scenes: list[str], seeds: list[int], out: Path, quick: bool = False) -> dict:
+def run_suite(name: str, scenes: list[str], seeds: list[int], out: Path, quick: bool = False,
+              perception: str = DEFAULT_PERCEPTION) -> dict:
     axis, points = _suite(name)
     points = _quick(name, points) if quick else points
     out.mkdir(parents=True, exist_ok=True)
-    reports = {label: [run.vehicle for run in runs] for label, runs in run_points(points, scenes, seeds, name).items()}
+    reports = {label: [run.vehicle for run in runs] for label, runs in run_points(points, scenes, seeds, name, perception).items()}
     rows = []
     for p in points:
         figures = {f: _mean_spread([figure_of(r, path) for r in reports[p.label]]) for f, path in FIGURES.items()}
         rows.append({"label": p.label, "x": p.x, "series": p.series, "runs": len(reports[p.label]),
                      "mean": {f: m for f, (m, _) in figures.items()}, "spread": {f: s for f, (_, s) in figures.items()},
                      "metrics": [r["metrics"] for r in reports[p.label]]})
-    results = {"suite": name, "axis": axis, "scenes": scenes, "seeds": seeds, "points": rows}
+    results = {"suite": name, "axis": axis, "perception": perception, "scenes": scenes, "seeds": seeds,
+               "points": rows}
     if name == "bandwidth":
         results["gain_kept"] = gains_kept(rows)
     (out / "results.json").write_text(json.dumps(results, indent=2))
@@ -230,10 +236,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scenes", nargs="+", choices=sorted(BUILTIN_SCENES))
     parser.add_argument("--seeds", nargs="+", type=int)
     parser.add_argument("--out", type=Path, required=True)
+    add_perception_argument(parser)
     args = parser.parse_args(argv)
     scenes = args.scenes or ([DEFAULT_SCENE] if args.quick else sorted(BUILTIN_SCENES))
     seeds = args.seeds or ([100] if args.quick else [100, 101, 102])
-    results = run_suite(args.suite, scenes, seeds, args.out, args.quick)
+    results = run_suite(args.suite, scenes, seeds, args.out, args.quick, args.perception)
     print((args.out / "results.md").read_text())
     print(f"results, table and plots in {args.out} ({len(results['points'])} points)")
     return 0

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from models.mapping import MapPerception
-from models.perception import CLASS_INDEX
+from scenarios.classes import CLASS_INDEX
 from scenarios.dataset import VEHICLE, Dataset
 from scenarios.ego import EgoTrack
 from scenarios.geometry import VEHICLE_GRID, invert, transform_boxes, transform_points

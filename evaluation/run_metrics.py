@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from models.perception import CLASS_INDEX
+from scenarios.classes import CLASS_INDEX
 from scenarios.classes import CLASSES
 from scenarios.dataset import Dataset
 from scenarios.geometry import VEHICLE_GRID

@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from models.bev_features import USED_CHANNELS
+from models.perception import PerceptionError, add_perception_argument
 from protocol.auth import Signer
 from protocol.budget import BURST_SLOTS
 from protocol.messages import FUSION_KINDS, MAX_FEATURE_CHANNELS
@@ -36,6 +37,7 @@ def parse(argv: list[str] | None = None) -> InfraConfig:
                         help="what to send: univ2x hybrid frames, late decoded boxes, early dense feature maps")
     parser.add_argument("--feature-channels", type=int, default=64, metavar="C",
                         help=f"channels of the early-fusion map ({USED_CHANNELS} to {MAX_FEATURE_CHANNELS})")
+    add_perception_argument(parser)
     parser.add_argument("--key", type=Path, help="Ed25519 private key (python -m protocol keygen): sign every frame")
     parser.add_argument("--report", type=Path, help="write what was sent as JSON")
     parser.add_argument("--verbose", action="store_true", help="one line per published frame")
@@ -52,7 +54,8 @@ def parse(argv: list[str] | None = None) -> InfraConfig:
     except ValueError as e:
         parser.error(str(e))
     return InfraConfig(args.scene, args.rsu_id, args.hz, args.rate, args.budget_bps, args.clock, args.seed,
-                       args.fusion, args.feature_channels, signer, args.report, args.verbose, args, args.budget_burst)
+                       args.fusion, args.feature_channels, signer, args.report, args.verbose, args, args.budget_burst,
+                       perception=args.perception)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -62,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     def replay() -> int:
         run(config)
         return 0
-    return node_main("infra-node", replay, (SceneError, DatasetError, WeightsError))
+    return node_main("infra-node", replay, (SceneError, DatasetError, WeightsError, PerceptionError))
 
 
 if __name__ == "__main__":

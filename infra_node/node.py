@@ -18,6 +18,8 @@ import numpy as np
 import zenoh
 from tqdm import tqdm
 
+from models.perception import DEFAULT as DEFAULT_PERCEPTION
+from models.perception import PerceptionSource, build_perception
 from protocol.budget import BURST_SLOTS, ByteBudget, LaneSchedule, select
 from protocol.codec import encode
 from protocol.messages import CHANNELS, Tick, WireError
@@ -50,6 +52,7 @@ class InfraConfig:
     verbose: bool = False
     zenoh: object = None   # the argparse namespace of the zenoh flags
     budget_burst: float = BURST_SLOTS   # the budget's token bucket, in publish slots' worth of bytes
+    perception: str = DEFAULT_PERCEPTION   # the backend, NAME[:ARG] (models.perception)
 
 
 @dataclass
@@ -124,8 +127,10 @@ def run(config: InfraConfig) -> dict:
     if not frames:
         raise SystemExit(f"infra-node: sequence {resolved.sequence!r} has no infrastructure frames")
     # under a budget the query flow travels in the shipped basis: 32 coefficients, not 256 numbers
-    producer = HybridProducer(dataset, resolved.sequence, config.rsu_id, config.seed, config.fusion,
-                              config.feature_channels, compact_flow=config.budget_bps is not None)
+    perception = build_perception(config.perception,
+                                  PerceptionSource(dataset, INFRASTRUCTURE, config.seed, config.scene, say=_say))
+    producer = HybridProducer(dataset, resolved.sequence, config.rsu_id, config.seed, perception, fusion=config.fusion,
+                              feature_channels=config.feature_channels, compact_flow=config.budget_bps is not None)
     vehicle_frames = dataset.sequence_frames(VEHICLE_SIDE, resolved.sequence)
     t0 = min(frames[0].pointcloud_timestamp, vehicle_frames[0].pointcloud_timestamp if vehicle_frames else frames[0].pointcloud_timestamp)
     budget = None if config.budget_bps is None else ByteBudget(int(config.budget_bps / config.hz), config.budget_burst)
@@ -227,7 +232,8 @@ def run(config: InfraConfig) -> dict:
         deadline = time.monotonic() + LINGER_S
         while vehicles.any() and time.monotonic() < deadline:
             time.sleep(0.05)
-    report = _report(config, resolved, ledger, t0, dataset.sequence_frames(INFRASTRUCTURE, resolved.sequence))
+    report = _report(config, resolved, ledger, t0, dataset.sequence_frames(INFRASTRUCTURE, resolved.sequence),
+                     perception.summary())
     _say(f"sent {ledger.messages} frames, {ledger.bytes_total} B "
          f"({', '.join(f'{k} {v}' for k, v in ledger.bytes_by_channel.items())}); budget cut {ledger.budget_cut}")
     if config.report is not None:
@@ -236,11 +242,11 @@ def run(config: InfraConfig) -> dict:
     return report
 
 
-def _report(config: InfraConfig, resolved, ledger: SentLedger, t0: int, frames) -> dict:
+def _report(config: InfraConfig, resolved, ledger: SentLedger, t0: int, frames, perception: dict) -> dict:
     seconds = (frames[-1].pointcloud_timestamp - frames[0].pointcloud_timestamp) / 1e6
     return {
         "scene": config.scene, "sequence": resolved.sequence, "rsu_id": config.rsu_id, "clock": config.clock,
-        "fusion": config.fusion, "signed": config.signer is not None,
+        "fusion": config.fusion, "perception": perception, "signed": config.signer is not None,
         "hz": config.hz, "budget_bps": config.budget_bps, "budget_burst": config.budget_burst,
         "captures": ledger.captures, "messages_sent": ledger.messages, "ticks_sent": ledger.ticks,
         "bytes_sent": ledger.bytes_total, "bytes_by_channel": ledger.bytes_by_channel,

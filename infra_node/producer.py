@@ -9,7 +9,7 @@ from models import bev_features
 from models.detections import Detections
 from models.fusion import EARLY, LATE, UNIV2X
 from models.mapping import MapPerception
-from models.perception import INFRA_NOISE, EmulatedPerception, SensorFrame
+from models.perception import Perception, SensorFrame
 from models.learned.occupancy import LearnedOccupancy
 from models.learned.queries import QUERY_DIM, QueryModules, previous_by_track
 from protocol.messages import AgentChannel, BoxChannel, FeatureChannel, HybridFrame, LaneChannel, OccupancyChannel
@@ -43,12 +43,12 @@ class HybridProducer:
     sequence: str | None
     rsu_id: str
     seed: int
+    perception: Perception       # the unit's own, in its virtual LiDAR frame
     fusion: str = UNIV2X
     feature_channels: int = bev_features.DEFAULT_CHANNELS
     compact_flow: bool = False   # the query flow as its coefficients in the flow basis (an eighth of the bytes)
 
     def __post_init__(self):
-        self.perception = EmulatedPerception(INFRA_NOISE, self.seed)
         self.mapper = MapPerception(self.dataset.hd_map(self.sequence), INFRA_GRID, self.seed + 1) \
             if self.dataset.map_path_or_none(self.sequence) else None
         self.queries = QueryModules.load() if self.fusion == UNIV2X else None
@@ -56,17 +56,16 @@ class HybridProducer:
         self._previous = (np.zeros(0, np.int64), np.zeros((0, QUERY_DIM), np.float32))  # the last frame's ids, queries
 
     def perceive(self, frame: SideFrame) -> Capture:
-        calib = self.dataset.calibration(frame)
-        dets = self.perception.perceive(SensorFrame(self.dataset.labels(frame), calib.T_sensor_world,
-                                                    frame.pointcloud_timestamp))
+        sensor = SensorFrame.of(self.dataset, frame)
+        dets = self.perception.perceive(sensor)
         dets = dets.subset(np.argsort(-dets.scores, kind="stable"))
         if self.queries is None:
-            return Capture(dets, calib.T_sensor_world)
+            return Capture(dets, sensor.T_sensor_world)
         queries, ref_points = self.queries.encode_agents(dets)
         # QueryFlowNet pairs each query with its track's in the previous frame, 0.1 s before
         flow = self.queries.agent_flow(queries, previous_by_track(dets.track_ids, queries, *self._previous))
         self._previous = (dets.track_ids, queries)
-        return Capture(dets, calib.T_sensor_world, queries, ref_points, flow)
+        return Capture(dets, sensor.T_sensor_world, queries, ref_points, flow)
 
     def frame(self, seq: int, frame: SideFrame, capture: Capture) -> HybridFrame:
         dets, T_inf_world, t_i = capture.detections, capture.T_inf_world, frame.pointcloud_timestamp

@@ -24,6 +24,7 @@ from pathlib import Path
 import torch
 
 from models.learned import weights
+from models.perception import add_perception_argument
 from models.training import flow_basis, occupancy, planner, queries
 from models.training.samples import TRAIN_SEED_BASE, scene_trace, training_scenes
 
@@ -42,6 +43,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--per-scene", type=int, default=6, help="training seeds per built-in scene")
     parser.add_argument("--budget-s", type=float, default=None, help="per group (default: each group's own)")
     parser.add_argument("--seed", type=int, default=0)
+    add_perception_argument(parser)
     parser.add_argument("--out", type=Path, default=None, help="weights folder (default: the shipped one)")
     args = parser.parse_args(argv)
     out = args.out or weights.weights_dir()
@@ -49,9 +51,9 @@ def main(argv: list[str] | None = None) -> None:
     threads = min(TRAINING_THREADS, torch.get_num_threads())
     started = time.monotonic()
     scenes = training_scenes(args.per_scene)
-    traces = [scene_trace(name, seed) for name, seed in scenes]
+    traces = [scene_trace(name, seed, args.perception) for name, seed in scenes]
     record = {"command": "python -m models.train " + " ".join(sys.argv[1:] if argv is None else argv), "machine": platform.platform(),
-              "seed": args.seed, "training_scenes": scenes, "train_seed_base": TRAIN_SEED_BASE,
+              "seed": args.seed, "perception": args.perception, "training_scenes": scenes, "train_seed_base": TRAIN_SEED_BASE,
               "trace_building_s": round(time.monotonic() - started, 1), "groups": {}}
     print(f"built {len(traces)} training traces in {record['trace_building_s']} s", flush=True)
     for group in GROUPS if args.all else args.group:

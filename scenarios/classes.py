@@ -2,6 +2,9 @@
 from __future__ import annotations
 
 CLASSES = ("car", "bicycle", "pedestrian", "traffic_cone")
+CLASS_INDEX = {name: i for i, name in enumerate(CLASSES)}
+# the data-set type a file names each class by, where the project writes label-schema files
+CLASS_TYPE = {"car": "Car", "bicycle": "Cyclist", "pedestrian": "Pedestrian", "traffic_cone": "Trafficcone"}
 
 TYPE_TO_CLASS = {
     "car": "car", "van": "car", "truck": "car", "bus": "car",

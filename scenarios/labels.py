@@ -69,7 +69,14 @@ def _optional_int(obj: dict, key: str, path: Path, where: str) -> int | None:
     return None if value is None or value == "" else integer(value, path, f"{where}.{key}")
 
 
-def _box_from_dims(obj: dict, path: Path, where: str) -> np.ndarray:
+def box_fields(box) -> dict:
+    """A box ``(x, y, z, l, w, h, yaw)`` as the label schema's fields."""
+    x, y, z, l, w, h, yaw = (float(v) for v in box)
+    return {"3d_dimensions": {"h": h, "w": w, "l": l}, "3d_location": {"x": x, "y": y, "z": z}, "rotation": yaw}
+
+
+def box_of(obj: dict, path: Path, where: str) -> np.ndarray:
+    """The box of a label-schema object (``3d_location``, ``3d_dimensions``, ``rotation``)."""
     dims = get(obj, "3d_dimensions", path, f"{where}.3d_dimensions")
     loc = get(obj, "3d_location", path, f"{where}.3d_location")
     values = [number(get(loc, k, path, f"{where}.3d_location.{k}"), path, f"{where}.3d_location.{k}") for k in "xyz"]
@@ -119,7 +126,7 @@ def read_labels(path: Path, T_file_frame: np.ndarray | None = None) -> LabelSet:
                 hint = number(obj["rotation"], path, f"{where}.rotation") if "rotation" in obj else None
                 box = box_from_8_points(pts, hint)
             else:
-                box = _box_from_dims(obj, path, where)
+                box = box_of(obj, path, where)
             if np.any(box[3:6] <= 0.0):
                 zero += 1
                 continue

@@ -11,7 +11,7 @@ from models.detections import Detections
 from models.learned.planner import LearnedPlanner, PlanRefiner, ReferencePath, ego_state
 from models.learned.weights import WeightsError
 from models.mapping import LANE, POLYLINE_POINTS, MapElements
-from models.perception import CLASS_INDEX
+from scenarios.classes import CLASS_INDEX
 from models.training import planner as training
 from models.training.samples import scene_trace
 from scenarios.geometry import VEHICLE_GRID, make_transform

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from infra_node.producer import HybridProducer
+from models.perception import PerceptionSource, build_perception
 from protocol.codec import WireError, decode_channels, encode
 from protocol.messages import AgentChannel, HybridFrame, OccupancyChannel
 from protocol.transport import hybrid_key
@@ -97,7 +98,8 @@ def test_infrastructure_occupancy_where_the_ego_sees_free_space_is_down_weighted
 def real_frames() -> list[HybridFrame]:
     resolved = resolve_scene(SCENE)
     dataset = resolved.open()
-    producer = HybridProducer(dataset, resolved.sequence, "rsu-0", 0)
+    producer = HybridProducer(dataset, resolved.sequence, "rsu-0", 0,
+                              build_perception("emulated", PerceptionSource(dataset, INFRASTRUCTURE, 0, SCENE)))
     out = []
     for i, f in enumerate(dataset.sequence_frames(INFRASTRUCTURE, resolved.sequence)[:25]):
         capture = producer.perceive(f)

@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from models.fusion import FUSION_MODES, UNIV2X
+from models.perception import PerceptionError, add_perception_argument
 from protocol.auth import Verifier
 from protocol.transport import VEHICLE, add_zenoh_arguments, node_main
 from models.learned.weights import WeightsError, use_node_threads
@@ -23,6 +24,7 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
                                         "(default: ask the infrastructure)")
     parser.add_argument("--report", type=Path, help="write the run's report as JSON")
     parser.add_argument("--fusion", choices=FUSION_MODES, default=UNIV2X)
+    add_perception_argument(parser)
     parser.add_argument("--latency-ms", type=float, default=0.0, help="emulated link latency")
     parser.add_argument("--jitter-ms", type=float, default=0.0, help="uniform jitter around the latency")
     parser.add_argument("--drop", type=float, default=0.0, help="share of frames lost")
@@ -63,14 +65,14 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
     return VehicleConfig(args.scene, args.report, args.fusion, link, corruption, not args.no_flow, args.dump,
                          args.video, args.record, args.replay, verifier, args.max_age_ms, args.clock, args.rate,
                          args.seed, args.vehicle_id, args.wait_infra, args.verbose, args,
-                         rotation_aware=not args.no_rotation_aware)
+                         rotation_aware=not args.no_rotation_aware, perception=args.perception)
 
 
 def main(argv: list[str] | None = None) -> int:
     config = parse(argv)
     use_node_threads()
     return node_main("vehicle-node", lambda: 130 if VehicleNode(config).run()["interrupted"] else 0,
-                     (SceneError, DatasetError, RecordingError, WeightsError))
+                     (SceneError, DatasetError, RecordingError, WeightsError, PerceptionError))
 
 
 if __name__ == "__main__":

@@ -22,7 +22,8 @@ from tqdm import tqdm
 from evaluation.render import BevVideo, FrameView
 from evaluation.run_metrics import RunMetrics
 from models.fusion import FUSION_MODES, NONE
-from models.perception import SensorFrame
+from models.perception import DEFAULT as DEFAULT_PERCEPTION
+from models.perception import PerceptionSource, SensorFrame, build_perception
 from protocol.codec import decode_channels
 from protocol.messages import CHANNELS, HybridFrame, Tick, WireError
 from protocol.auth import AuthError, Verifier
@@ -69,6 +70,7 @@ class VehicleConfig:
     verbose: bool = False
     zenoh: object = None
     rotation_aware: bool = True        # univ2x: the rotation-aware query transform (the ablation turns it off)
+    perception: str = DEFAULT_PERCEPTION   # the backend, NAME[:ARG] (models.perception)
 
 
 @dataclass
@@ -294,8 +296,10 @@ class VehicleNode:
         t0 = spec.t0_us if spec else frames[0].pointcloud_timestamp
         epoch = spec.epoch_wall_us if spec else time.time_ns() // 1000
         to_scene_us = lambda wall_us: t0 + int((wall_us - epoch) * rate)  # noqa: E731
+        perception = build_perception(config.perception,
+                                      PerceptionSource(dataset, VEHICLE_SIDE, config.seed, scene, say=_say))
         run = _Run(dataset, frames, EgoTrack.of(dataset, resolved.sequence),
-                   VehiclePipeline(config.fusion, hd_map, config.seed, flow=config.flow,
+                   VehiclePipeline(config.fusion, hd_map, config.seed, perception, flow=config.flow,
                                    rotation_aware=config.rotation_aware),
                    RunMetrics(dataset, resolved.sequence), t0,
                    open(config.dump, "w") if config.dump else None, BevVideo(config.video) if config.video else None)
@@ -362,7 +366,7 @@ class VehicleNode:
         if held is not None:
             T_inf_veh = PoseChain(run.dataset.variant, calib.links["lidar_to_novatel"], calib.links["novatel_to_world"],
                                   held.frame.T_inf_world, pair.system_error_offset if pair else (0.0, 0.0)).T_inf_veh
-        sensor = SensorFrame(run.dataset.labels(frame), calib.T_sensor_world, t_v)
+        sensor = SensorFrame.of(run.dataset, frame)
         infra = self.lanes.with_held_lanes(held.frame) if held else None
         result = run.pipeline.step(sensor, run.track.command(k), infra, T_inf_veh)
         run.frame_ms.append((time.perf_counter() - started) * 1e3)
@@ -416,6 +420,7 @@ class VehicleNode:
         report = {
             "scene": scene, "sequence": resolved.sequence, "fusion": config.fusion, "clock": self.clock,
             "flow": config.flow, "rotation_aware": config.rotation_aware,
+            "perception": run.pipeline.perception.summary(),
             "interrupted": run.interrupted,
             "frames": {"vehicle": run.processed, "in_sequence": len(run.frames), "with_infra": run.with_infra,
                        "without_infra": run.processed - run.with_infra},

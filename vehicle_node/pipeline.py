@@ -28,7 +28,7 @@ from models.learned.occupancy import LearnedOccupancy
 from models.learned.planner import LearnedPlanner
 from models.learned.queries import QueryModules
 from models.mapping import POLYLINE_POINTS, MapElements, MapPerception
-from models.perception import VEHICLE_NOISE, EmulatedPerception, SensorFrame
+from models.perception import Perception, SensorFrame
 from protocol.messages import HybridFrame
 from scenarios.geometry import INFRA_GRID, VEHICLE_GRID, transform_points
 from scenarios.maps import HDMap
@@ -76,13 +76,13 @@ class VehiclePipeline:
     fusion: str
     hd_map: HDMap | None
     seed: int
+    perception: Perception           # the vehicle's own, in its LiDAR frame
     flow: bool = True                # univ2x latency compensation (off: --no-flow)
     rotation_aware: bool = True      # univ2x rotation-aware query transform (off: --no-rotation-aware)
     history: list = field(default_factory=list)   # (t_us, T_veh_world) of past frames
     next_id: int = field(default=2_000_000)        # ids of detections only early fusion's decoder made
 
     def __post_init__(self):
-        self.perception = EmulatedPerception(VEHICLE_NOISE, self.seed)
         self.mapper = MapPerception(self.hd_map, VEHICLE_GRID, self.seed + 1, reach_m=MAPPING_REACH_M) if self.hd_map else None
         self.occupancy = LearnedOccupancy.load()
         self.queries = QueryModules.load() if self.fusion == UNIV2X else None

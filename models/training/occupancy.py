@@ -198,9 +198,9 @@ def evaluate(maps: MapsFn, traces: list[SceneTrace], side: str, times_s=EVAL_TIM
 
 
 @functools.lru_cache(maxsize=2)
-def heldout_traces(seeds: tuple[int, ...] = EVAL_SEEDS) -> tuple[SceneTrace, ...]:
+def heldout_traces(seeds: tuple[int, ...], perception: str) -> tuple[SceneTrace, ...]:
     """Every built-in scene at evaluation seeds (disjoint from training seeds); built once per process."""
-    return tuple(scene_trace(name, seed) for name in BUILTIN_SCENES for seed in seeds)
+    return tuple(scene_trace(name, seed, perception) for name in BUILTIN_SCENES for seed in seeds)
 
 
 def evaluate_against_analytic(model: LearnedOccupancy, traces: list[SceneTrace]) -> dict:
@@ -221,7 +221,7 @@ def train(traces: list[SceneTrace], budget_s: float, seed: int,
     report = {"train_seconds": round(time.monotonic() - start, 1), "curves": curves}
     if eval_seeds:
         report["heldout"] = {"seeds": list(eval_seeds),
-                             **evaluate_against_analytic(LearnedOccupancy(heads), list(heldout_traces(eval_seeds)))}
+                             **evaluate_against_analytic(LearnedOccupancy(heads), list(heldout_traces(eval_seeds, traces[0].perception)))}
     report["seconds"] = round(time.monotonic() - start, 1)
     return heads, report
 

@@ -31,7 +31,7 @@ from models.perception import SensorFrame
 from models.planner import BaselinePlanner
 from models.training.occupancy import EVAL_SEEDS, heldout_traces
 from models.training.loop import descend
-from models.training.samples import SceneTrace
+from models.training.samples import SceneTrace, side_perception
 from scenarios.geometry import VEHICLE_GRID
 from scenarios.maps import HDMap
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE
@@ -71,7 +71,9 @@ def fused_frames(trace: SceneTrace) -> list[FusedFrame]:
     """Every vehicle frame with an expert future and a map, fused as the pipeline fuses it (univ2x)."""
     if trace.hd_map is None:
         return []
-    producer = HybridProducer(trace.dataset, trace.sequence, "rsu-0", trace.seed)
+    scene = f"{trace.name}:{trace.seed}"
+    producer = HybridProducer(trace.dataset, trace.sequence, "rsu-0", trace.seed,
+                              side_perception(trace.perception, trace.dataset, INFRASTRUCTURE, trace.seed, scene))
     infra_frames = trace.dataset.sequence_frames(INFRASTRUCTURE, trace.sequence)
     published = set(_published(trace.infra.t_us).tolist())
     sent = {}  # the producer perceives every frame, in order (tracking and the query flow need them)
@@ -79,7 +81,8 @@ def fused_frames(trace: SceneTrace) -> list[FusedFrame]:
         capture = producer.perceive(frame)
         if j in published:
             sent[j] = producer.frame(len(sent), frame, capture)
-    pipeline = VehiclePipeline(UNIV2X, trace.hd_map, trace.seed)
+    pipeline = VehiclePipeline(UNIV2X, trace.hd_map, trace.seed,
+                               side_perception(trace.perception, trace.dataset, VEHICLE, trace.seed, scene))
     vehicle, t_sent = trace.vehicle, np.array(sorted(sent))
     pair_of = {p.vehicle_index: p for p in trace.pairs}
     out = []
@@ -87,14 +90,13 @@ def fused_frames(trace: SceneTrace) -> list[FusedFrame]:
         arrived = t_sent[trace.infra.t_us[t_sent] <= vehicle.t_us[k]]
         pair = pair_of.get(k)
         infra = sent[int(arrived[-1])] if pair is not None and len(arrived) else None
-        sensor = SensorFrame(trace.dataset.labels(frame), vehicle.T_sensor_world[k], vehicle.t_us[k])
-        scene = pipeline.fuse(sensor, infra, pair.T_inf_veh if infra is not None else None)
+        fused = pipeline.fuse(SensorFrame.of(trace.dataset, frame), infra, pair.T_inf_veh if infra is not None else None)
         truth = trace.truth.at(k)
         if pair is None or truth is None or truth.expert is None or truth.drivable is None:
             continue
         first = max(0, k - HISTORY_FRAMES + 1)
         out.append(FusedFrame(k, vehicle.T_sensor_world[first:k + 1], vehicle.t_us[first:k + 1], pair.command,
-                              scene.occupancy, scene.detections, scene.lanes, truth.expert, truth.future_boxes,
+                              fused.occupancy, fused.detections, fused.lanes, truth.expert, truth.future_boxes,
                               truth.drivable))
     return out
 
@@ -184,7 +186,7 @@ def train(traces: list[SceneTrace], budget_s: float, seed: int,
               "train_seconds": round(time.monotonic() - start - samples_s, 1), "l2_loss": curve,
               "curve_every_steps": CURVE_EVERY}
     if eval_seeds:
-        scenes = [(trace.hd_map, fused_frames(trace)) for trace in heldout_traces(eval_seeds) if trace.hd_map is not None]
+        scenes = [(trace.hd_map, fused_frames(trace)) for trace in heldout_traces(eval_seeds, traces[0].perception) if trace.hd_map is not None]
         report["heldout"] = {"seeds": list(eval_seeds), **evaluate(net, scenes)}
     report["seconds"] = round(time.monotonic() - start, 1)
     return {"net": net}, report

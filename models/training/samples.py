@@ -13,7 +13,8 @@ from scipy.optimize import linear_sum_assignment
 
 from evaluation.ground_truth import SequenceTruth
 from models.detections import Detections
-from models.perception import CLASS_INDEX, INFRA_NOISE, VEHICLE_NOISE, EmulatedPerception, SensorFrame
+from models.perception import DEFAULT, Perception, PerceptionSource, SensorFrame, build_perception
+from scenarios.classes import CLASS_INDEX
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE, Dataset
 from scenarios.maps import HDMap
 from scenarios.resolve import resolve_scene
@@ -49,6 +50,7 @@ class PairedFrame:
 class SceneTrace:
     name: str
     seed: int
+    perception: str                  # the backend both sides ran, NAME[:ARG]
     dataset: Dataset
     sequence: str | None
     hd_map: HDMap | None
@@ -71,14 +73,14 @@ def assign_truth(dets: Detections, boxes: np.ndarray, classes: np.ndarray, gate_
     return out
 
 
-def side_trace(dataset: Dataset, sequence: str | None, side: str, seed: int) -> SideTrace:
-    """Run that side's emulated perception over every frame, as its node does (same noise seeds)."""
-    perception = EmulatedPerception(VEHICLE_NOISE if side == VEHICLE else INFRA_NOISE, seed)
+def side_trace(dataset: Dataset, sequence: str | None, side: str, seed: int, perception: Perception) -> SideTrace:
+    """Run that side's perception over every frame, as its node does."""
     t_us, poses, dets, boxes, classes, truth_of = [], [], [], [], [], []
     for frame in dataset.sequence_frames(side, sequence):
-        labels = dataset.labels(frame)
-        T = dataset.calibration(frame).T_sensor_world
-        d = perception.perceive(SensorFrame(labels, T, frame.pointcloud_timestamp))
+        labels = dataset.labels(frame)  # the truth each module learns from, never the backend's input
+        sensor = SensorFrame.of(dataset, frame)
+        T = sensor.T_sensor_world
+        d = perception.perceive(sensor)
         objects = [o for o in labels.objects if o.category is not None]
         b = np.array([o.box for o in objects], np.float64).reshape(-1, 7)
         c = np.array([CLASS_INDEX[o.category] for o in objects], np.int64)
@@ -92,13 +94,15 @@ def side_trace(dataset: Dataset, sequence: str | None, side: str, seed: int) -> 
                      classes, truth_of)
 
 
-def scene_trace(name: str, seed: int) -> SceneTrace:
-    """A built-in scene at a training seed, generated (or taken from the scene cache) and replayed.
-    Both nodes seed their perception with the scene seed, so training sees the same noise process."""
-    resolved = resolve_scene(f"{name}:{seed}")
+def scene_trace(name: str, seed: int, perception: str = DEFAULT) -> SceneTrace:
+    """A built-in scene at a training seed, generated (or taken from the scene cache) and replayed
+    with the ``perception`` backend. Both nodes seed their perception with the scene seed, so
+    training sees the same noise process."""
+    scene = f"{name}:{seed}"
+    resolved = resolve_scene(scene)
     dataset, sequence = resolved.open(), resolved.sequence
-    vehicle = side_trace(dataset, sequence, VEHICLE, seed)
-    infra = side_trace(dataset, sequence, INFRASTRUCTURE, seed)
+    vehicle, infra = (side_trace(dataset, sequence, side, seed, side_perception(perception, dataset, side, seed, scene))
+                      for side in (VEHICLE, INFRASTRUCTURE))
     vehicle_index = {f.frame_id: i for i, f in enumerate(dataset.sequence_frames(VEHICLE, sequence))}
     infra_index = {f.frame_id: i for i, f in enumerate(dataset.sequence_frames(INFRASTRUCTURE, sequence))}
     truth = SequenceTruth(dataset, sequence)
@@ -110,7 +114,12 @@ def scene_trace(name: str, seed: int) -> SceneTrace:
         pairs.append(PairedFrame(k, infra_index[pair.infrastructure_frame], dataset.pose_chain(pair).T_inf_veh,
                                  truth.track.command(k)))
     hd_map = dataset.hd_map(sequence) if dataset.map_path_or_none(sequence) else None
-    return SceneTrace(name, seed, dataset, sequence, hd_map, vehicle, infra, pairs, truth)
+    return SceneTrace(name, seed, perception, dataset, sequence, hd_map, vehicle, infra, pairs, truth)
+
+
+def side_perception(perception: str, dataset: Dataset, side: str, seed: int, scene: str) -> Perception:
+    """A fresh backend for one side's replay of a scene, as that side's node builds it."""
+    return build_perception(perception, PerceptionSource(dataset, side, seed, scene))
 
 
 def training_scenes(per_scene: int, names: tuple[str, ...] = tuple(BUILTIN_SCENES)) -> list[tuple[str, int]]:

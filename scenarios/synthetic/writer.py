@@ -16,6 +16,7 @@ import numpy as np
 
 from ..classes import class_of
 from ..geometry import box_corners_3d, invert, make_transform, transform_boxes, transform_points, wrap_angle, yaw_transform
+from ..labels import box_fields
 from ..maps import write_map
 from .scenes import INFRA_SENSOR, LIDAR_TO_NOVATEL, NOVATEL_HEIGHT, VEHICLE_SENSOR, Scene, build_scene, scene_rng
 from .sensors import Visibility, visibility
@@ -125,9 +126,7 @@ def _label(raw_type: str, box: np.ndarray, track_id: str, token: str, vis: Visib
         # KITTI's observation angle: camera-frame rotation_y minus the ray's angle
         "alpha": float(wrap_angle(-box[6] - np.pi / 2 - ray)),
         "2d_box": image_box or {"xmin": 0.0, "ymin": 0.0, "xmax": 0.0, "ymax": 0.0},
-        "3d_dimensions": {"h": float(box[5]), "w": float(box[4]), "l": float(box[3])},
-        "3d_location": {"x": float(box[0]), "y": float(box[1]), "z": float(box[2])},
-        "rotation": float(box[6]),
+        **box_fields(box),
     }
 
 

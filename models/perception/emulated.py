@@ -1,19 +1,8 @@
-"""Perception backends. ``emulated`` (the default) turns a side's own labels into what a
-detector and tracker would output, with a documented, seeded noise model.
+"""The ``emulated`` backend: a side's own labels turned into what a detector and tracker would
+output, with a documented, seeded noise model. It is the only backend that reads labels, through
+the loader it is built with.
 
-The backend interface (what a learned backend on real sensor data must provide):
-
-    perceive(frame: SensorFrame) -> Detections
-    obstacles(frame: SensorFrame) -> (M, 7) boxes: what the sensor got returns from, whether
-        or not it detected them; the ego's free space (the vehicle's plausibility check) is
-        what lies in front of them. A LiDAR backend takes them from its ray casting.
-
-``SensorFrame`` carries the side's own labels of the current frame (the emulated backend
-reads them; a learned backend would read ``pointcloud_path`` / ``image_path`` instead),
-the sensor's world pose, which it may use for its own odometry-aided tracking, and the
-capture time. Nothing else: never the other side's labels, nor future frames.
-
-Noise model of ``emulated`` (r = range from the sensor, R = the sensor's nominal range):
+Noise model (r = range from the sensor, R = the sensor's nominal range):
     detection probability  p_detect * (1 - 0.5 (r / R)^2) * (1 - 0.2 occluded_state)
     position noise         N(0, sigma_pos + 0.004 r) per axis, metres
     size noise             N(0, 3 %) relative;  heading noise N(0, 0.02 + 0.0005 r) rad
@@ -23,27 +12,23 @@ Noise model of ``emulated`` (r = range from the sensor, R = the sensor's nominal
     tracking               an id per labelled track, re-drawn with probability id_switch per
                            frame (an id switch) or after a miss longer than 1.5 s; velocity from
                            an exponential filter over the noisy world positions (gain 0.3)
+
+``obstacles`` are the labels themselves: the data set labels what the side's sensor saw.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
-from scenarios.classes import CLASSES
+from scenarios.classes import CLASS_INDEX
+from scenarios.dataset import INFRASTRUCTURE, VEHICLE
 from scenarios.geometry import transform_points
 from scenarios.labels import LabelSet
 
-from .detections import Detections
-
-CLASS_INDEX = {name: i for i, name in enumerate(CLASSES)}
-
-
-@dataclass(frozen=True)
-class SensorFrame:
-    labels: LabelSet
-    T_sensor_world: np.ndarray
-    t_us: int
+from ..detections import Detections
+from .base import PerceptionSource, SensorFrame
 
 
 @dataclass(frozen=True)
@@ -57,6 +42,7 @@ class NoiseModel:
 
 VEHICLE_NOISE = NoiseModel(nominal_range=80.0)
 INFRA_NOISE = NoiseModel(nominal_range=120.0, sigma_pos=0.06, false_positives=0.5)
+NOISE = {VEHICLE: VEHICLE_NOISE, INFRASTRUCTURE: INFRA_NOISE}
 
 
 @dataclass
@@ -71,12 +57,20 @@ class _Track:
 class EmulatedPerception:
     noise: NoiseModel
     seed: int
+    read_labels: Callable[[SensorFrame], LabelSet]   # the side's own labels of a frame
     rng: np.random.Generator = field(init=False, repr=False)
     tracks: dict[str, _Track] = field(init=False, default_factory=dict, repr=False)
     next_id: int = field(init=False, default=1)
 
     def __post_init__(self):
         self.rng = np.random.default_rng(self.seed)
+        self._last: tuple[str, LabelSet] | None = None
+
+    def labels(self, frame: SensorFrame) -> LabelSet:
+        """A frame's labels, read once for its detections and its obstacles."""
+        if self._last is None or self._last[0] != frame.frame_id:
+            self._last = (frame.frame_id, self.read_labels(frame))
+        return self._last[1]
 
     def _new_id(self) -> int:
         self.next_id += 1
@@ -84,7 +78,7 @@ class EmulatedPerception:
 
     def perceive(self, frame: SensorFrame) -> Detections:
         rng, noise = self.rng, self.noise
-        objects = [o for o in frame.labels.objects if o.category is not None]
+        objects = [o for o in self.labels(frame).objects if o.category is not None]
         boxes = np.array([o.box for o in objects]).reshape(-1, 7)
         occluded = np.array([o.occluded_state or 0 for o in objects], dtype=float)
         r = np.hypot(boxes[:, 0], boxes[:, 1])
@@ -123,7 +117,10 @@ class EmulatedPerception:
 
     def obstacles(self, frame: SensorFrame) -> np.ndarray:
         """The labels are what the side's sensor sees (its visibility is in the data set)."""
-        return frame.labels.boxes()
+        return self.labels(frame).boxes()
+
+    def summary(self) -> dict:
+        return {"backend": "emulated"}
 
     def _false_positives(self) -> Detections:
         n = int(self.rng.poisson(self.noise.false_positives))
@@ -137,3 +134,10 @@ class EmulatedPerception:
         return Detections(boxes, np.zeros((n, 2)), rng.uniform(0.05, 0.45, n),
                           np.full(n, CLASS_INDEX["car"], dtype=np.int64),
                           np.array([self._new_id() for _ in range(n)], dtype=np.int64))
+
+
+def build(source: PerceptionSource, arg: str | None) -> EmulatedPerception:
+    if arg:
+        raise ValueError(f"the emulated backend takes no argument, got {arg!r}")
+    dataset, side = source.dataset, source.side
+    return EmulatedPerception(NOISE[side], source.seed, lambda f: dataset.labels(dataset.frame(side, f.frame_id)))

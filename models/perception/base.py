@@ -1,0 +1,74 @@
+"""What every perception backend takes and gives.
+
+A backend sees only what a sensor has: ``SensorFrame`` (the frame's point-cloud and image
+paths, the sensor's world pose, which it may use for odometry-aided tracking, and the capture
+time). It never sees labels, the other side's data or future frames; ``emulated`` reads its
+side's labels through a loader of its own.
+
+    perceive(frame) -> Detections   tracked 3-D detections in the sensor frame, frames in time
+                                    order (tracking carries over)
+    obstacles(frame) -> (M, 7)      boxes the sensor got returns from, whether or not they were
+                                    detected: the ego's free space (the vehicle's plausibility
+                                    check) is what lies in front of them; called after perceive
+                                    for the same frame
+    summary() -> dict               what the run's report says of the backend: ``backend`` and
+                                    what it counted
+"""
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Protocol
+
+import numpy as np
+
+from scenarios.dataset import Dataset, SideFrame
+
+from ..detections import Detections
+
+
+class PerceptionError(ValueError):
+    """A ``--perception`` value that names no usable backend."""
+
+
+@dataclass(frozen=True)
+class SensorFrame:
+    side: str
+    frame_id: str
+    T_sensor_world: np.ndarray
+    t_us: int
+    pointcloud_path: Path | None = None
+    image_path: Path | None = None
+
+    @classmethod
+    def of(cls, dataset: Dataset, frame: SideFrame) -> "SensorFrame":
+        """A data-set frame as its sensors give it (the files may not exist)."""
+        image = dataset.side_path(frame, frame.image_path) if frame.image_path else None
+        return cls(frame.side, frame.frame_id, dataset.calibration(frame).T_sensor_world, frame.pointcloud_timestamp,
+                   dataset.side_path(frame, frame.pointcloud_path), image)
+
+
+class Perception(Protocol):
+    def perceive(self, frame: SensorFrame) -> Detections: ...
+
+    def obstacles(self, frame: SensorFrame) -> np.ndarray: ...
+
+    def summary(self) -> dict: ...
+
+
+def _say_on_stderr(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+@dataclass(frozen=True)
+class PerceptionSource:
+    """What a backend is built from: the run's data set (for ``emulated``'s labels and the frames'
+    paths), the side it perceives, the run's seed and scene, and where it tells the operator of
+    a problem once."""
+
+    dataset: Dataset
+    side: str
+    seed: int
+    scene: str
+    say: Callable[[str], None] = field(default=_say_on_stderr)

@@ -1,0 +1,43 @@
+"""The perception backends by name: a new backend is one module with a ``build(source, arg)``
+and one line here."""
+from __future__ import annotations
+
+import argparse
+
+from . import emulated, results
+from .base import Perception, PerceptionError, PerceptionSource
+
+BACKENDS = {
+    "emulated": emulated.build,   # the side's labels through a seeded noise model
+    "results": results.build,     # an external detector's per-frame files: results:DIR
+}
+DEFAULT = "emulated"
+
+
+def split(value: str) -> tuple[str, str | None]:
+    """``NAME[:ARG]`` checked against the registry (the argument is checked when built)."""
+    name, sep, arg = value.partition(":")
+    if name not in BACKENDS:
+        raise PerceptionError(f"--perception {value!r}: unknown backend {name!r} (backends: {', '.join(BACKENDS)})")
+    return name, arg if sep else None
+
+
+def build_perception(value: str, source: PerceptionSource) -> Perception:
+    name, arg = split(value)
+    try:
+        return BACKENDS[name](source, arg)
+    except ValueError as e:
+        raise PerceptionError(f"--perception {value!r}: {e}") from None
+
+
+def add_perception_argument(parser: argparse.ArgumentParser, flag: str = "--perception") -> None:
+    """``--perception NAME[:ARG]`` (or ``flag``), checked against the registry as it is parsed."""
+    def checked(value: str) -> str:
+        try:
+            split(value)
+        except PerceptionError as e:
+            raise argparse.ArgumentTypeError(str(e)) from None
+        return value
+    parser.add_argument(flag, dest="perception", type=checked, default=DEFAULT, metavar="NAME[:ARG]",
+                        help=f"perception backend: {', '.join(BACKENDS)} (results:DIR reads an external "
+                             "detector's per-frame files, DIR may name {side} and {scene}; default: %(default)s)")
