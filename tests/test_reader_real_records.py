@@ -1,6 +1,6 @@
 """The reader over the real cooperative pairing records of DAIR-V2X-C and V2X-Seq-SPD.
 
-The records live in ``shared/fixtures/dair-v2x-real/`` beside the repository (see its README.md).
+The records live in ``tests/fixtures/dair-v2x-real/`` (its README.md says where each came from).
 """
 from __future__ import annotations
 
@@ -14,10 +14,7 @@ import pytest
 from scenarios.calib import DAIR_V2X_C, SPD, read_offset
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE, CooperativePair, read_pairs
 
-FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "dair-v2x-real"
-if not FIXTURES.is_dir():
-    pytest.skip(f"real DAIR-V2X records not found: expected shared/ beside the repository, at {FIXTURES}",
-                allow_module_level=True)
+FIXTURES = Path(__file__).resolve().parent / "fixtures" / "dair-v2x-real"
 
 SPD_FILE = FIXTURES / "derived_excerpts" / "v2x-seq-spd__cooperative__data_info.first20_val.json"
 DAIR_FILE = FIXTURES / "derived_excerpts" / "dair-v2x-c-example__cooperative__data_info.subset.json"
