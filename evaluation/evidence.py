@@ -2,11 +2,12 @@
 processes over Zenoh (lockstep) on test seeds of every built-in scene, and the paper's claims
 checked on them.
 
-    python -m evaluation.evidence [--seeds 100 101 102] [--scenes ...] [--out DIR] [--readme README.md]
+    python -m evaluation.evidence [--seeds 100 101 102] [--scenes ...] [--out DIR] [--readme docs/results.md]
 
 Points: ``none``, ``univ2x``, ``univ2x --no-rotation-aware``, ``univ2x`` at 500 ms latency with
 and without ``--no-flow``. Writes ``DIR/evidence.json`` and ``DIR/evidence.md`` and, with
-``--readme``, replaces the README's text between the evidence markers with the markdown.
+``--readme PATH``, replaces the text between the evidence markers in PATH (``docs/results.md`` holds
+them) with the markdown.
 """
 from __future__ import annotations
 
