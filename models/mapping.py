@@ -12,6 +12,7 @@ from scenarios.maps import HDMap
 
 LANE, CROSSWALK = 0, 1
 POLYLINE_POINTS = 20
+MAPPING_REACH_M = 30.0  # the vehicle's own online mapping sees this far
 
 
 def resample(points: np.ndarray, n: int = POLYLINE_POINTS) -> np.ndarray:

@@ -10,8 +10,8 @@ from models.detections import Detections
 from models.learned.occupancy import GROUP, LearnedOccupancy, cell_features
 from models.learned.weights import NODE_THREADS, WeightsError, save, use_node_threads
 from models.perception import CLASS_INDEX
-from models.training import occupancy as training
-from models.training.samples import scene_trace
+from training import occupancy as training
+from training.samples import scene_trace
 from scenarios.geometry import INFRA_GRID, VEHICLE_GRID, BevGrid
 
 

@@ -13,8 +13,8 @@ from models.fusion import INFRA_TRACK_OFFSET, MIN_FUSED_SCORE
 from models.learned.queries import FLOW_BASIS_DIM, QUERY_DIM, QueryModules, previous_by_track
 from models.learned.weights import WeightsError, weights_dir
 from models.mapping import POLYLINE_POINTS, MapElements
-from models.training import queries as training
-from models.training.samples import SceneTrace, SideTrace, scene_trace, training_scenes
+from training import queries as training
+from training.samples import SceneTrace, SideTrace, scene_trace, training_scenes
 from scenarios.geometry import wrap_angle
 
 EVALUATION_SCENE = ("occluded-crossing", 0)   # an evaluation seed: never trained on

@@ -27,8 +27,9 @@ from models.fusion import (EARLY, LATE, MIN_FUSED_SCORE, NONE, UNIV2X, TrackHand
 from models.learned.occupancy import LearnedOccupancy
 from models.learned.planner import LearnedPlanner
 from models.learned.queries import QueryModules
-from models.mapping import POLYLINE_POINTS, MapElements, MapPerception
+from models.mapping import MAPPING_REACH_M, POLYLINE_POINTS, MapElements, MapPerception
 from models.perception import VEHICLE_NOISE, EmulatedPerception, SensorFrame
+from models.planner import HISTORY_FRAMES
 from protocol.messages import HybridFrame
 from scenarios.geometry import INFRA_GRID, VEHICLE_GRID, transform_points
 from scenarios.maps import HDMap
@@ -36,8 +37,6 @@ from scenarios.maps import HDMap
 from .plausibility import down_weight_seen_free
 
 STAGES = ("perception", "sync", "match", "fuse", "occupancy", "plan")  # match: univ2x's, the others' is in fuse
-HISTORY_FRAMES = 6  # the past poses the planner reads its speed from (0.5 s at 10 Hz)
-MAPPING_REACH_M = 30.0  # the vehicle's own online mapping sees this far
 
 
 @dataclass(frozen=True)

@@ -33,7 +33,7 @@ from . import weights
 
 WEIGHTS_GROUP = "queries"
 FLOW_BASIS_GROUP = "flow_basis"
-FLOW_BASIS_DIM = 32              # the query flow lies close to a subspace this small (models.training.flow_basis)
+FLOW_BASIS_DIM = 32              # the query flow lies close to a subspace this small (training.flow_basis)
 QUERY_DIM = 256                  # as UniV2X
 HIDDEN = 256
 NUM_CLASSES = len(CLASSES)

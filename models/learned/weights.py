@@ -46,7 +46,7 @@ def load_into(group: str, modules: dict[str, nn.Module], directory: Path | None 
     """Fill ``modules`` from the group's file and put them in eval mode; returns the file's meta."""
     path = weights_path(group, directory)
     if not path.is_file():
-        raise WeightsError(path, "weights file missing (train with `python -m models.train --all`)")
+        raise WeightsError(path, "weights file missing (train with `python -m training --all`)")
     try:
         blob = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises many types for a damaged file: all mean the same here

@@ -1,7 +1,7 @@
 """Train the learned UniV2X modules from synthetic scenes the command generates itself.
 
-    python -m models.train --all [--per-scene 6] [--seed 0] [--out DIR]
-    python -m models.train --group queries [--group planner ...] [--budget-s S]
+    python -m training --all [--per-scene 6] [--seed 0] [--out DIR]
+    python -m training --group queries [--group planner ...] [--budget-s S]
 
 Training scenes are the built-in scenes at seeds from ``TRAIN_SEED_BASE`` (1000), never one the
 tests or the sweeps evaluate on. The traces (both sides' perception replayed over each scene)
@@ -24,8 +24,8 @@ from pathlib import Path
 import torch
 
 from models.learned import weights
-from models.training import flow_basis, occupancy, planner, queries
-from models.training.samples import TRAIN_SEED_BASE, scene_trace, training_scenes
+from training import flow_basis, occupancy, planner, queries
+from training.samples import TRAIN_SEED_BASE, scene_trace, training_scenes
 
 # group -> (trainer, default budget in seconds, whether it runs the learned modules as the nodes
 # do); together well inside 30 minutes on 2 cores
@@ -35,7 +35,8 @@ TRAINING_THREADS = 2  # at most, for the groups that train from scratch
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(prog="python -m training", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     chosen = parser.add_mutually_exclusive_group(required=True)
     chosen.add_argument("--all", action="store_true", help="every group, in order")
     chosen.add_argument("--group", action="append", choices=list(GROUPS), help="this group (repeatable)")
@@ -50,7 +51,7 @@ def main(argv: list[str] | None = None) -> None:
     started = time.monotonic()
     scenes = training_scenes(args.per_scene)
     traces = [scene_trace(name, seed) for name, seed in scenes]
-    record = {"command": "python -m models.train " + " ".join(sys.argv[1:] if argv is None else argv), "machine": platform.platform(),
+    record = {"command": "python -m training " + " ".join(sys.argv[1:] if argv is None else argv), "machine": platform.platform(),
               "seed": args.seed, "training_scenes": scenes, "train_seed_base": TRAIN_SEED_BASE,
               "trace_building_s": round(time.monotonic() - started, 1), "groups": {}}
     print(f"built {len(traces)} training traces in {record['trace_building_s']} s", flush=True)

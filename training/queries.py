@@ -15,7 +15,7 @@ The step count of each stage follows from the budget at a fixed rate, so a run i
 deterministic; a deadline only guards a slower machine (the curves then say so). The highest
 seed of every scene with more than one trace is held out for the evaluation figures.
 
-    python -m models.training.queries --per-scene N --budget-s S --out DIR
+    python -m training.queries --per-scene N --budget-s S --out DIR
 """
 from __future__ import annotations
 
@@ -39,8 +39,7 @@ from models.learned.queries import (AGENT_IN, CLASS, HEADING, LANE_CLASS, LANE_I
                                     OFFSET_SCALE, QUERY_DIM, RANGE, SCORE, SIZE, VELOCITY,
                                     WEIGHTS_GROUP, QueryModules, agent_attributes, build_modules, fused_ref_points,
                                     lane_attributes, match_gated, previous_by_track)
-from models.mapping import POLYLINE_POINTS, MapPerception
-from models.training.samples import SceneTrace, scene_trace, training_scenes
+from models.mapping import MAPPING_REACH_M, POLYLINE_POINTS, MapPerception
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE
 from scenarios.geometry import (
     INFRA_GRID,
@@ -51,7 +50,7 @@ from scenarios.geometry import (
     wrap_angle,
     yaw_transform,
 )
-from vehicle_node.pipeline import MAPPING_REACH_M
+from training.samples import SceneTrace, scene_trace, training_scenes
 
 GROUP = WEIGHTS_GROUP
 

@@ -1,4 +1,4 @@
-"""Training of the occupancy heads (``python -m models.train --group occupancy``).
+"""Training of the occupancy heads (``python -m training --group occupancy``).
 
 Two stages per side, each head in its own grid:
 
@@ -32,12 +32,12 @@ from torch import nn
 
 from evaluation.occupancy import OccupancyAccumulator, occupancy_of_boxes
 from models.detections import Detections
-from models.learned.occupancy import GROUP, SIDE_GRIDS, LearnedOccupancy, OccupancyHead, cell_features  # noqa: F401 - GROUP: what models.train saves under
+from models.learned.occupancy import GROUP, SIDE_GRIDS, LearnedOccupancy, OccupancyHead, cell_features  # noqa: F401 - GROUP: what `python -m training` saves under
 from models.occupancy import occupancy_from_detections
-from models.training.loop import descend
-from models.training.samples import SceneTrace, SideTrace, scene_trace
 from scenarios.geometry import BevGrid, invert, transform_boxes, transform_points
 from scenarios.synthetic.scenes import BUILTIN_SCENES
+from training.loop import descend
+from training.samples import SceneTrace, SideTrace, scene_trace
 
 SAMPLE_STRIDE = 3          # frames between training samples of one side
 CELLS_PER_FRAME = 1024     # cells drawn per sample frame (neighbouring cells are much alike)

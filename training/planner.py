@@ -1,4 +1,4 @@
-"""Training of the planner by imitation of the expert (``python -m models.train --group planner``).
+"""Training of the planner by imitation of the expert (``python -m training --group planner``).
 
 The fused scene of every vehicle frame is the one the vehicle's own pipeline fuses
 (``VehiclePipeline.fuse``, univ2x, the learned modules of the weights folder): the
@@ -22,20 +22,20 @@ import torch
 from torch import nn
 
 from evaluation.planning import PlanningAccumulator
-from models.detections import Detections
 from infra_node.producer import HybridProducer
+from models.detections import Detections
 from models.fusion import UNIV2X
 from models.learned.planner import GROUP, STEPS, LearnedPlanner, PlannerInputs, PlannerNet, PlanRefiner, batch  # noqa: F401
 from models.mapping import MapElements
 from models.perception import SensorFrame
-from models.planner import BaselinePlanner
-from models.training.occupancy import EVAL_SEEDS, heldout_traces
-from models.training.loop import descend
-from models.training.samples import SceneTrace
+from models.planner import HISTORY_FRAMES, BaselinePlanner
+from scenarios.dataset import INFRASTRUCTURE, VEHICLE
 from scenarios.geometry import VEHICLE_GRID
 from scenarios.maps import HDMap
-from scenarios.dataset import INFRASTRUCTURE, VEHICLE
-from vehicle_node.pipeline import HISTORY_FRAMES, VehiclePipeline
+from training.loop import descend
+from training.occupancy import EVAL_SEEDS, heldout_traces
+from training.samples import SceneTrace
+from vehicle_node.pipeline import VehiclePipeline
 
 PUBLISH_PERIOD_US = 500_000
 BATCH = 128

@@ -1,4 +1,4 @@
-"""The flow basis (``python -m models.train --group flow_basis``): the principal components of
+"""The flow basis (``python -m training --group flow_basis``): the principal components of
 the infrastructure's query flow over the training traces, from the query modules just trained.
 
 A track's flow is how its query changes per second: a few degrees of freedom of motion (speed,
@@ -12,8 +12,8 @@ import numpy as np
 import torch
 
 from models.learned.queries import FLOW_BASIS_DIM, FLOW_BASIS_GROUP, FlowBasis, QueryModules
-from models.training.queries import infra_queries
-from models.training.samples import SceneTrace
+from training.queries import infra_queries
+from training.samples import SceneTrace
 
 GROUP = FLOW_BASIS_GROUP
 

@@ -1,1 +1,0 @@
-"""Training of the learned UniV2X modules from synthetic scenes (``python -m models.train``)."""
