@@ -9,7 +9,7 @@ from models.bev_features import USED_CHANNELS
 from models.perception import PerceptionError, add_perception_argument
 from protocol.auth import Signer
 from protocol.budget import BURST_SLOTS
-from protocol.messages import FUSION_KINDS, MAX_FEATURE_CHANNELS
+from protocol.messages import FUSION_KINDS, MAX_FEATURE_CHANNELS, Fusion
 from protocol.transport import INFRA, add_zenoh_arguments, node_main
 from models.learned.weights import WeightsError, use_node_threads
 from scenarios.errors import DatasetError
@@ -33,7 +33,7 @@ def parse(argv: list[str] | None = None) -> InfraConfig:
                              "(default: %(default)g)")
     parser.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
     parser.add_argument("--seed", type=int, default=0, help="seed of the perception noise")
-    parser.add_argument("--fusion", choices=FUSION_KINDS, default="univ2x",
+    parser.add_argument("--fusion", type=Fusion, choices=FUSION_KINDS, default=Fusion.UNIV2X,
                         help="what to send: univ2x hybrid frames, late decoded boxes, early dense feature maps")
     parser.add_argument("--feature-channels", type=int, default=64, metavar="C",
                         help=f"channels of the early-fusion map ({USED_CHANNELS} to {MAX_FEATURE_CHANNELS})")

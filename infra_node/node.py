@@ -22,7 +22,7 @@ from models.perception import DEFAULT as DEFAULT_PERCEPTION
 from models.perception import PerceptionSource, build_perception
 from protocol.budget import BURST_SLOTS, ByteBudget, LaneSchedule, select
 from protocol.codec import encode
-from protocol.messages import CHANNELS, Tick, WireError
+from protocol.messages import CHANNELS, Fusion, Tick, WireError
 from protocol.auth import Signer
 from protocol.spec import LOCKSTEP_LEAD_US, ReplaySpec
 from protocol.transport import (INFRA, VEHICLE, LivelinessWatch, alive_key, hybrid_key, open_session, progress_key,
@@ -45,7 +45,7 @@ class InfraConfig:
     budget_bps: float | None = None
     clock: str = "realtime"
     seed: int = 0
-    fusion: str = "univ2x"         # what it sends: univ2x hybrid frames, late boxes, early feature maps
+    fusion: Fusion = Fusion.UNIV2X  # what it sends: univ2x hybrid frames, late boxes, early feature maps
     feature_channels: int = 64
     signer: Signer | None = None   # signs every frame and tick
     report: Path | None = None

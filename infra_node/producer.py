@@ -7,12 +7,12 @@ import numpy as np
 
 from models import bev_features
 from models.detections import Detections
-from models.fusion import EARLY, LATE, UNIV2X
 from models.mapping import MapPerception
 from models.perception import Perception, SensorFrame
 from models.learned.occupancy import LearnedOccupancy
 from models.learned.queries import QUERY_DIM, QueryModules, previous_by_track
-from protocol.messages import AgentChannel, BoxChannel, FeatureChannel, HybridFrame, LaneChannel, OccupancyChannel
+from protocol.messages import (AgentChannel, BoxChannel, FeatureChannel, Fusion, HybridFrame, LaneChannel,
+                               OccupancyChannel)
 from scenarios.dataset import Dataset, SideFrame
 from scenarios.geometry import INFRA_GRID
 
@@ -44,15 +44,15 @@ class HybridProducer:
     rsu_id: str
     seed: int
     perception: Perception       # the unit's own, in its virtual LiDAR frame
-    fusion: str = UNIV2X
+    fusion: Fusion = Fusion.UNIV2X
     feature_channels: int = bev_features.DEFAULT_CHANNELS
     compact_flow: bool = False   # the query flow as its coefficients in the flow basis (an eighth of the bytes)
 
     def __post_init__(self):
         self.mapper = MapPerception(self.dataset.hd_map(self.sequence), INFRA_GRID, self.seed + 1) \
             if self.dataset.map_path_or_none(self.sequence) else None
-        self.queries = QueryModules.load() if self.fusion == UNIV2X else None
-        self.occupancy = LearnedOccupancy.load() if self.fusion == UNIV2X else None
+        self.queries = QueryModules.load() if self.fusion == Fusion.UNIV2X else None
+        self.occupancy = LearnedOccupancy.load() if self.fusion == Fusion.UNIV2X else None
         self._previous = (np.zeros(0, np.int64), np.zeros((0, QUERY_DIM), np.float32))  # the last frame's ids, queries
 
     def perceive(self, frame: SideFrame) -> Capture:
@@ -68,14 +68,20 @@ class HybridProducer:
         return Capture(dets, sensor.T_sensor_world, queries, ref_points, flow)
 
     def frame(self, seq: int, frame: SideFrame, capture: Capture) -> HybridFrame:
-        dets, T_inf_world, t_i = capture.detections, capture.T_inf_world, frame.pointcloud_timestamp
-        if self.fusion == LATE:
-            boxes = BoxChannel(dets.boxes.astype(np.float32), dets.track_ids.astype(np.int32),
-                               dets.scores.astype(np.float32), dets.classes.astype(np.uint8)) if len(dets) else None
-            return HybridFrame(self.rsu_id, seq, t_i, T_inf_world, boxes=boxes, fusion=LATE)
-        if self.fusion == EARLY:
-            features = FeatureChannel(bev_features.render(dets, INFRA_GRID, self.feature_channels))
-            return HybridFrame(self.rsu_id, seq, t_i, T_inf_world, features=features, fusion=EARLY)
+        return self._BUILDERS[self.fusion](self, seq, frame.pointcloud_timestamp, capture)
+
+    def _late_frame(self, seq: int, t_i: int, capture: Capture) -> HybridFrame:
+        dets = capture.detections
+        boxes = BoxChannel(dets.boxes.astype(np.float32), dets.track_ids.astype(np.int32),
+                           dets.scores.astype(np.float32), dets.classes.astype(np.uint8)) if len(dets) else None
+        return HybridFrame(self.rsu_id, seq, t_i, capture.T_inf_world, boxes=boxes, fusion=Fusion.LATE)
+
+    def _early_frame(self, seq: int, t_i: int, capture: Capture) -> HybridFrame:
+        features = FeatureChannel(bev_features.render(capture.detections, INFRA_GRID, self.feature_channels))
+        return HybridFrame(self.rsu_id, seq, t_i, capture.T_inf_world, features=features, fusion=Fusion.EARLY)
+
+    def _univ2x_frame(self, seq: int, t_i: int, capture: Capture) -> HybridFrame:
+        dets, T_inf_world = capture.detections, capture.T_inf_world
         flow = {"flow_coefficients": self.queries.flow_basis.coefficients(capture.flow)} if self.compact_flow else \
             {"flow": capture.flow}
         agents = AgentChannel(capture.queries, capture.ref_points, dets.track_ids.astype(np.int32),
@@ -89,4 +95,6 @@ class HybridProducer:
                                     elements.ids)
         p0, p1 = self.occupancy.occupancy_maps(dets, INFRA_GRID)
         occupancy = OccupancyChannel.quantised(p0, p1, OCCUPANCY_PRECISION)
-        return HybridFrame(self.rsu_id, seq, t_i, T_inf_world, agents, lanes, occupancy)
+        return HybridFrame(self.rsu_id, seq, t_i, T_inf_world, agents, lanes, occupancy, fusion=Fusion.UNIV2X)
+
+    _BUILDERS = {Fusion.UNIV2X: _univ2x_frame, Fusion.LATE: _late_frame, Fusion.EARLY: _early_frame}

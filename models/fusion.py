@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from protocol.messages import Fusion
 from scenarios.geometry import BevGrid, invert, transform_points
 
 from .detections import Detections
@@ -26,8 +27,6 @@ MIN_FUSED_SCORE = 0.1
 LATE_SCORE_FACTOR = 0.8          # DAIR-V2X late fusion lowers the score of infra-only boxes
 INFRA_TRACK_OFFSET = 1_000_000   # infra track ids kept apart from the vehicle's own
 HANDOVER_TRACK_BASE = 3_000_000  # and ids made up when a handover would repeat one (early fusion's: 2_000_000)
-NONE, LATE, EARLY, UNIV2X = "none", "late", "early", "univ2x"
-FUSION_MODES = (NONE, LATE, EARLY, UNIV2X)
 
 
 def temporal_sync(agents: Detections, dt_s: float) -> Detections:
@@ -82,7 +81,7 @@ def fuse_agents(vehicle: Detections, infra: Detections, mode: str) -> Detections
     """
     pairs = match(vehicle, infra)
     boxes, velocities, scores = vehicle.boxes.copy(), vehicle.velocities.copy(), vehicle.scores.copy()
-    if mode == UNIV2X:
+    if mode == Fusion.UNIV2X:
         for v, i in pairs:
             wv, wi = vehicle.scores[v], infra.scores[i]
             w = wi / (wv + wi)
@@ -95,7 +94,7 @@ def fuse_agents(vehicle: Detections, infra: Detections, mode: str) -> Detections
     unmatched = np.setdiff1d(np.arange(len(infra)), [i for _, i in pairs])
     extra = infra.subset(unmatched)
     extra = Detections(extra.boxes, extra.velocities,
-                       extra.scores * (LATE_SCORE_FACTOR if mode == LATE else 1.0), extra.classes,
+                       extra.scores * (LATE_SCORE_FACTOR if mode == Fusion.LATE else 1.0), extra.classes,
                        extra.track_ids + INFRA_TRACK_OFFSET)
     return Detections.concatenate([fused, extra])
 

@@ -27,11 +27,24 @@ MAX_QUERY_DIM = 1024
 OCCUPANCY_SHAPE = (200, 200)
 MAX_SENDER_LEN = 64
 MAX_FEATURE_CHANNELS = 128
-FUSION_KINDS = ("univ2x", "late", "early")  # what an infrastructure frame carries, by the fusion it serves
 
 LANE_CLASSES = ("lane", "crosswalk")
 _MAX_INT = 2**63 - 1  # seq and t_i fit int64, so that receivers can do time arithmetic in numpy
 _MAX_FLOW = float(np.finfo(np.float32).max) / 2  # headroom for rounding p1_scale to float32
+
+
+class Fusion(enum.StrEnum):
+    """The fusion modes, one vocabulary for the wire, both nodes and the reports: what an
+    infrastructure frame carries, and what the vehicle does with it (``none`` uses nothing from
+    the wire, so no frame is ever a ``none`` frame)."""
+
+    NONE = "none"
+    LATE = "late"
+    EARLY = "early"
+    UNIV2X = "univ2x"
+
+
+FUSION_KINDS = (Fusion.UNIV2X, Fusion.LATE, Fusion.EARLY)  # what an infrastructure frame can carry
 
 
 class Reason(str, enum.Enum):
@@ -394,7 +407,7 @@ class FeatureChannel(Channel):
 CHANNEL_TYPES: dict[str, type[Channel]] = {
     cls.NAME: cls for cls in (AgentChannel, LaneChannel, OccupancyChannel, BoxChannel, FeatureChannel)}
 CHANNELS = tuple(CHANNEL_TYPES)  # in priority order within a frame's fusion kind
-FUSION_CHANNELS = {"univ2x": ("agents", "lanes", "occupancy"), "late": ("boxes",), "early": ("features",)}
+FUSION_CHANNELS = {Fusion.UNIV2X: ("agents", "lanes", "occupancy"), Fusion.LATE: ("boxes",), Fusion.EARLY: ("features",)}
 
 
 @dataclass(frozen=True, eq=False)  # a generated __eq__ here would call frames equal by their header alone
@@ -434,7 +447,7 @@ class HybridFrame(Message):
     occupancy: OccupancyChannel | None = None
     boxes: BoxChannel | None = None
     features: FeatureChannel | None = None
-    fusion: str = "univ2x"
+    fusion: str = Fusion.UNIV2X
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -24,11 +24,11 @@ from torch import nn
 from evaluation.planning import PlanningAccumulator
 from infra_node.producer import HybridProducer
 from models.detections import Detections
-from models.fusion import UNIV2X
 from models.learned.planner import GROUP, STEPS, LearnedPlanner, PlannerInputs, PlannerNet, PlanRefiner, batch  # noqa: F401
 from models.mapping import MapElements
 from models.perception import SensorFrame
 from models.planner import HISTORY_FRAMES, BaselinePlanner
+from protocol.messages import Fusion
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE
 from scenarios.geometry import VEHICLE_GRID
 from scenarios.maps import HDMap
@@ -81,7 +81,7 @@ def fused_frames(trace: SceneTrace) -> list[FusedFrame]:
         capture = producer.perceive(frame)
         if j in published:
             sent[j] = producer.frame(len(sent), frame, capture)
-    pipeline = VehiclePipeline(UNIV2X, trace.hd_map, trace.seed,
+    pipeline = VehiclePipeline(Fusion.UNIV2X, trace.hd_map, trace.seed,
                                side_perception(trace.perception, trace.dataset, VEHICLE, trace.seed, scene))
     vehicle, t_sent = trace.vehicle, np.array(sorted(sent))
     pair_of = {p.vehicle_index: p for p in trace.pairs}

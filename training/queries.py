@@ -33,7 +33,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from models.detections import Detections
-from models.fusion import UNIV2X, fuse_agents, spatial_sync, temporal_sync
+from models.fusion import fuse_agents, spatial_sync, temporal_sync
+from protocol.messages import Fusion
 from models.learned import weights
 from models.learned.queries import (AGENT_IN, CLASS, HEADING, LANE_CLASS, LANE_IN, LANE_POINTS, LANE_SCALE, OFFSET,
                                     OFFSET_SCALE, QUERY_DIM, RANGE, SCORE, SIZE, VELOCITY,
@@ -661,7 +662,7 @@ def evaluate_fusion(qm: QueryModules, traces: list[SceneTrace], labels: list[Tra
             out = qm.fuse_agent_queries(qv, rv, own.track_ids, frame.queries, frame.ref_points, infra.track_ids)
             learned = out.detections
             row_of = {int(t): r for r, t in enumerate(learned.track_ids)}
-            interim = fuse_agents(own, frame.interim, UNIV2X)
+            interim = fuse_agents(own, frame.interim, Fusion.UNIV2X)
             infra_learned = qm.decode_agents(frame.queries, frame.ref_points, infra.track_ids)
             matches = set(zip(*(r.tolist() for r in match_gated(qm.decode_agents(qv, rv, own.track_ids),
                                                                  infra_learned))))

@@ -5,9 +5,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from models.fusion import FUSION_MODES, UNIV2X
 from models.perception import PerceptionError, add_perception_argument
 from protocol.auth import Verifier
+from protocol.messages import Fusion
 from protocol.transport import VEHICLE, add_zenoh_arguments, node_main
 from models.learned.weights import WeightsError, use_node_threads
 from scenarios.errors import DatasetError
@@ -23,7 +23,7 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
     parser.add_argument("--scene", help="built-in scene NAME[:SEED] or data-set root PATH[:SEQUENCE] "
                                         "(default: ask the infrastructure)")
     parser.add_argument("--report", type=Path, help="write the run's report as JSON")
-    parser.add_argument("--fusion", choices=FUSION_MODES, default=UNIV2X)
+    parser.add_argument("--fusion", type=Fusion, choices=list(Fusion), default=Fusion.UNIV2X)
     add_perception_argument(parser)
     parser.add_argument("--latency-ms", type=float, default=0.0, help="emulated link latency")
     parser.add_argument("--jitter-ms", type=float, default=0.0, help="uniform jitter around the latency")

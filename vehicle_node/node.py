@@ -21,11 +21,10 @@ from tqdm import tqdm
 
 from evaluation.render import BevVideo, FrameView
 from evaluation.run_metrics import RunMetrics
-from models.fusion import FUSION_MODES, NONE
 from models.perception import DEFAULT as DEFAULT_PERCEPTION
 from models.perception import PerceptionSource, SensorFrame, build_perception
 from protocol.codec import decode_channels
-from protocol.messages import CHANNELS, HybridFrame, Tick, WireError
+from protocol.messages import CHANNELS, Fusion, HybridFrame, Tick, WireError
 from protocol.auth import AuthError, Verifier
 from protocol.spec import LOCKSTEP_LEAD_US, ReplaySpec
 from protocol.transport import (INFRA, VEHICLE, LivelinessWatch, alive_key, hybrid_key, open_session, progress_key,
@@ -52,7 +51,7 @@ FRAME_GRACE_S = 2.0     # lockstep: how long an announced frame may lag its tick
 class VehicleConfig:
     scene: str | None = None
     report: Path | None = None
-    fusion: str = "univ2x"
+    fusion: Fusion = Fusion.UNIV2X
     link: LinkModel = field(default_factory=LinkModel)
     corruption: Corruption = field(default_factory=Corruption)
     flow: bool = True
@@ -132,8 +131,7 @@ def _fetch_spec(session, scene: str | None, wait_s: float, need_epoch: bool) -> 
 
 class VehicleNode:
     def __init__(self, config: VehicleConfig):
-        if config.fusion not in FUSION_MODES:
-            raise ValueError(f"--fusion must be one of {FUSION_MODES}")
+        Fusion(config.fusion)  # a ValueError naming the value where it is none of the modes
         self.config = config
         self.inbox = Inbox()
         self.wire = WireLedger()
@@ -200,7 +198,7 @@ class VehicleNode:
         if message.t_i < now_us - self.config.max_age_ms * 1000:
             self.wire.reject("stale", item.key)
             return
-        if self.config.fusion != NONE and message.fusion != self.config.fusion:
+        if self.config.fusion != Fusion.NONE and message.fusion != self.config.fusion:
             if not self.wire.rejected["fusion_mismatch"]:
                 _say(f"{message.sender} sends {message.fusion} frames but this vehicle fuses "
                      f"{self.config.fusion}: not using them")
@@ -359,7 +357,7 @@ class VehicleNode:
         """Perceive, fuse, plan and score one vehicle frame."""
         config, t_v = self.config, frame.pointcloud_timestamp
         started = time.perf_counter()
-        held = self._newest_usable(t_v) if config.fusion != NONE else None
+        held = self._newest_usable(t_v) if config.fusion != Fusion.NONE else None
         pair = run.dataset.pair_or_none(frame.frame_id)
         calib = run.dataset.calibration(frame)
         T_inf_veh = None

@@ -16,21 +16,21 @@ from __future__ import annotations
 
 import functools
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
 from models import bev_features
 from models.detections import Detections
-from models.fusion import (EARLY, LATE, MIN_FUSED_SCORE, NONE, UNIV2X, TrackHandover, clear_ego_cells, fuse_agents,
-                           fuse_lanes, fuse_occupancy, in_ego_region, match, remove_ego, spatial_sync, warp_to_vehicle)
+from models.fusion import (MIN_FUSED_SCORE, TrackHandover, clear_ego_cells, fuse_agents, fuse_lanes, fuse_occupancy,
+                           in_ego_region, match, remove_ego, spatial_sync, warp_to_vehicle)
 from models.learned.occupancy import LearnedOccupancy
 from models.learned.planner import LearnedPlanner
 from models.learned.queries import QueryModules
 from models.mapping import MAPPING_REACH_M, POLYLINE_POINTS, MapElements, MapPerception
 from models.perception import Perception, SensorFrame
 from models.planner import HISTORY_FRAMES
-from protocol.messages import HybridFrame
+from protocol.messages import Fusion, HybridFrame
 from scenarios.geometry import INFRA_GRID, VEHICLE_GRID, transform_points
 from scenarios.maps import HDMap
 
@@ -49,6 +49,17 @@ class FusedScene:
     lanes: MapElements
     occupancy: np.ndarray            # fused P(t_v), vehicle grid
     infra_cells_seen_free: int = 0   # infrastructure-occupied cells the ego's own sensor sees empty
+
+
+@dataclass(frozen=True)
+class _Fused:
+    """What a fusion mode makes of the vehicle's own perception and one infrastructure frame."""
+
+    detections: Detections
+    from_infra: np.ndarray | None    # None: told apart by the vehicle's own track ids
+    lanes: MapElements
+    occupancy: np.ndarray
+    seen_free_cells: int = 0
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -72,7 +83,7 @@ class _Stopwatch:
 
 @dataclass
 class VehiclePipeline:
-    fusion: str
+    fusion: Fusion
     hd_map: HDMap | None
     seed: int
     perception: Perception           # the vehicle's own, in its LiDAR frame
@@ -84,7 +95,7 @@ class VehiclePipeline:
     def __post_init__(self):
         self.mapper = MapPerception(self.hd_map, VEHICLE_GRID, self.seed + 1, reach_m=MAPPING_REACH_M) if self.hd_map else None
         self.occupancy = LearnedOccupancy.load()
-        self.queries = QueryModules.load() if self.fusion == UNIV2X else None
+        self.queries = QueryModules.load() if self.fusion == Fusion.UNIV2X else None
         self.handover = TrackHandover()
 
     @functools.cached_property
@@ -110,34 +121,71 @@ class VehiclePipeline:
             MapElements(np.zeros((0, POLYLINE_POINTS, 2), np.float32), np.zeros(0, np.uint8))
         occupancy, _ = self.occupancy.occupancy_maps(own, VEHICLE_GRID)
         clock.lap("perception")
-        fused, seen_free_cells, from_infra = own, 0, None
-        if infra is not None and self.fusion != NONE:
+        alone = _Fused(own, None, lanes, occupancy)
+        if infra is not None and self.fusion != Fusion.NONE:
             dt_s = (sensor.t_us - infra.t_i) / 1e6 if self.flow else 0.0
-            if self.fusion == EARLY:
-                fused, occupancy = self._early(own, infra, T_inf_veh, clock)
-            elif self.fusion == LATE:
-                fused = fuse_agents(own, self._late_agents(infra, T_inf_veh), LATE)
-                clock.lap("fuse")
-                occupancy, _ = self.occupancy.occupancy_maps(fused, VEHICLE_GRID)
-                clock.lap("occupancy")
-            else:
-                fused, from_infra = self._univ2x_agents(own, infra, dt_s, T_inf_veh, clock)
-                if infra.lanes is not None:
-                    lanes = fuse_lanes(lanes, self._infra_lanes(infra, T_inf_veh))
-                clock.lap("fuse")
-                if infra.occupancy is not None:
-                    warped = warp_to_vehicle(infra.occupancy.at(dt_s), T_inf_veh, INFRA_GRID, VEHICLE_GRID)
-                    warped, seen_free_cells = down_weight_seen_free(clear_ego_cells(warped, VEHICLE_GRID),
-                                                                    self.perception.obstacles(sensor), VEHICLE_GRID)
-                    occupancy = fuse_occupancy(occupancy, warped)
-                clock.lap("occupancy")
-        if self.fusion == UNIV2X and from_infra is None:  # no infrastructure frame: the ids still stay
-            fused, from_infra = self._own_only(own), np.zeros(len(own), bool)
+            fused = self._FUSERS[self.fusion](self, sensor, alone, infra, T_inf_veh, dt_s, clock)
+        elif self.fusion == Fusion.UNIV2X:  # no infrastructure frame: the ids the handover showed still stay
+            fused = replace(alone, detections=self._own_only(own), from_infra=np.zeros(len(own), bool))
+        else:
+            fused = alone
+        detections, from_infra = fused.detections, fused.from_infra
         if from_infra is None:  # late and early fusion keep the vehicle's ids for what it saw itself
             own_ids = set(own.track_ids.tolist())
-            from_infra = np.array([t not in own_ids for t in fused.track_ids.tolist()], bool).reshape(-1)
-        keep = fused.scores >= MIN_FUSED_SCORE  # the filter every mode ends with (models.fusion.confident)
-        return FusedScene(own, fused.subset(keep), from_infra[keep], lanes, occupancy, seen_free_cells)
+            from_infra = np.array([t not in own_ids for t in detections.track_ids.tolist()], bool).reshape(-1)
+        keep = detections.scores >= MIN_FUSED_SCORE  # the filter every mode ends with (models.fusion.confident)
+        return FusedScene(own, detections.subset(keep), from_infra[keep], fused.lanes, fused.occupancy,
+                          fused.seen_free_cells)
+
+    def _fuse_univ2x(self, sensor: SensorFrame, alone: _Fused, infra: HybridFrame, T_inf_veh: np.ndarray,
+                     dt_s: float, clock: _Stopwatch) -> _Fused:
+        detections, from_infra = self._univ2x_agents(alone.detections, infra, dt_s, T_inf_veh, clock)
+        lanes = alone.lanes if infra.lanes is None else fuse_lanes(alone.lanes, self._infra_lanes(infra, T_inf_veh))
+        clock.lap("fuse")
+        occupancy, seen_free_cells = alone.occupancy, 0
+        if infra.occupancy is not None:
+            warped = warp_to_vehicle(infra.occupancy.at(dt_s), T_inf_veh, INFRA_GRID, VEHICLE_GRID)
+            warped, seen_free_cells = down_weight_seen_free(clear_ego_cells(warped, VEHICLE_GRID),
+                                                            self.perception.obstacles(sensor), VEHICLE_GRID)
+            occupancy = fuse_occupancy(occupancy, warped)
+        clock.lap("occupancy")
+        return _Fused(detections, from_infra, lanes, occupancy, seen_free_cells)
+
+    def _fuse_late(self, sensor: SensorFrame, alone: _Fused, infra: HybridFrame, T_inf_veh: np.ndarray,
+                   dt_s: float, clock: _Stopwatch) -> _Fused:
+        detections = fuse_agents(alone.detections, self._late_agents(infra, T_inf_veh), Fusion.LATE)
+        clock.lap("fuse")
+        occupancy, _ = self.occupancy.occupancy_maps(detections, VEHICLE_GRID)
+        clock.lap("occupancy")
+        return replace(alone, detections=detections, occupancy=occupancy)
+
+    def _fuse_early(self, sensor: SensorFrame, alone: _Fused, infra: HybridFrame, T_inf_veh: np.ndarray,
+                    dt_s: float, clock: _Stopwatch) -> _Fused:
+        own = alone.detections
+        mine = bev_features.render(own, VEHICLE_GRID)
+        clock.lap("perception")
+        fused_map = mine
+        if infra.features is not None:
+            warped = warp_to_vehicle(infra.features.features, T_inf_veh, INFRA_GRID, VEHICLE_GRID, nearest=True)
+            theirs = bev_features.to_frame(warped, T_inf_veh)
+            theirs[..., bev_features.HEAT] = clear_ego_cells(theirs[..., bev_features.HEAT], VEHICLE_GRID)
+            fused_map = bev_features.fuse(mine, theirs)
+        clock.lap("sync")
+        decoded = bev_features.decode(fused_map, VEHICLE_GRID)
+        # keep the vehicle's own track ids where a decoded object is one it tracks
+        ids = np.full(len(decoded), -1, np.int64)
+        for d, o in match(decoded, own):
+            ids[d] = own.track_ids[o]
+        fresh = ids < 0
+        ids[fresh] = np.arange(self.next_id, self.next_id + fresh.sum())
+        self.next_id += int(fresh.sum())
+        detections = Detections(decoded.boxes, decoded.velocities, decoded.scores, decoded.classes, ids)
+        clock.lap("fuse")
+        occupancy, _ = self.occupancy.occupancy_maps(detections, VEHICLE_GRID)
+        clock.lap("occupancy")
+        return replace(alone, detections=detections, occupancy=occupancy)
+
+    _FUSERS = {Fusion.UNIV2X: _fuse_univ2x, Fusion.LATE: _fuse_late, Fusion.EARLY: _fuse_early}
 
     @staticmethod
     def _late_agents(infra: HybridFrame, T_inf_veh: np.ndarray) -> Detections:
@@ -193,27 +241,3 @@ class VehiclePipeline:
             q = self.queries.rotate_lanes(q, T_inf_veh[:3, :3])
         ref = transform_points(T_inf_veh, infra.lanes.ref_points.astype(np.float64))
         return self.queries.decode_lanes(q, ref)
-
-    def _early(self, own: Detections, infra: HybridFrame, T_inf_veh: np.ndarray, clock: _Stopwatch):
-        mine = bev_features.render(own, VEHICLE_GRID)
-        clock.lap("perception")
-        fused_map = mine
-        if infra.features is not None:
-            warped = warp_to_vehicle(infra.features.features, T_inf_veh, INFRA_GRID, VEHICLE_GRID, nearest=True)
-            theirs = bev_features.to_frame(warped, T_inf_veh)
-            theirs[..., bev_features.HEAT] = clear_ego_cells(theirs[..., bev_features.HEAT], VEHICLE_GRID)
-            fused_map = bev_features.fuse(mine, theirs)
-        clock.lap("sync")
-        decoded = bev_features.decode(fused_map, VEHICLE_GRID)
-        # keep the vehicle's own track ids where a decoded object is one it tracks
-        ids = np.full(len(decoded), -1, np.int64)
-        for d, o in match(decoded, own):
-            ids[d] = own.track_ids[o]
-        fresh = ids < 0
-        ids[fresh] = np.arange(self.next_id, self.next_id + fresh.sum())
-        self.next_id += int(fresh.sum())
-        fused = Detections(decoded.boxes, decoded.velocities, decoded.scores, decoded.classes, ids)
-        clock.lap("fuse")
-        occupancy, _ = self.occupancy.occupancy_maps(fused, VEHICLE_GRID)
-        clock.lap("occupancy")
-        return fused, occupancy
