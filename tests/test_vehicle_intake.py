@@ -12,12 +12,14 @@ import pytest
 from infra_node.producer import HybridProducer
 from protocol.codec import WireError, decode_channels, encode
 from protocol.messages import AgentChannel, HybridFrame, OccupancyChannel
+from protocol.process import Timeline
 from protocol.transport import hybrid_key
 from scenarios.dataset import INFRASTRUCTURE
 from scenarios.geometry import VEHICLE_GRID, yaw_transform
 from scenarios.resolve import resolve_scene
 from vehicle_node.inbox import Arrival, Inbox
-from vehicle_node.node import HELD_MAX, MAX_FUTURE_US, VehicleConfig, VehicleNode
+from vehicle_node.config import VehicleConfig
+from vehicle_node.intake import HELD_MAX, MAX_FUTURE_US, Intake
 from vehicle_node.plausibility import (COVERAGE_RANGE_M, FREE_SPACE_RANGE_M, POSE_SETTLE_FRAMES, SEEN_FREE_WEIGHT,
                                        FrameChecks, down_weight_seen_free, seen_free)
 
@@ -106,12 +108,11 @@ def real_frames() -> list[HybridFrame]:
     return out
 
 
-def intake(payloads: list[bytes], now_us: int) -> VehicleNode:
+def intake(payloads: list[bytes], now_us: int) -> Intake:
     """The vehicle's intake of these payloads, at scene time ``now_us``, unauthenticated."""
-    node = VehicleNode(VehicleConfig(scene=SCENE, max_age_ms=60_000))
-    node.clock = "lockstep"
+    node = Intake(VehicleConfig(scene=SCENE, max_age_ms=60_000), Timeline("lockstep", t0_us=now_us, epoch_wall_us=0))
     for payload in payloads:
-        node._take_in(Arrival(hybrid_key(SCENE, "rsu-0"), payload, None, 0), now_us, lambda wall_us: now_us)
+        node.take_in(Arrival(hybrid_key(SCENE, "rsu-0"), payload, None, 0), now_us)
     return node
 
 
@@ -232,8 +233,8 @@ def test_a_vehicle_that_cannot_keep_up_keeps_only_the_newest_and_counts_the_rest
 def test_freshness_sender_and_replays_are_checked_even_unauthenticated(real_frames):
     sent = real_frames[0]
     now = sent.t_i
-    node = VehicleNode(VehicleConfig(scene=SCENE, max_age_ms=1500))
-    node.clock = "realtime"
+    # arrivals at wall time 0, which this timeline puts at scene time ``now``
+    node = Intake(VehicleConfig(scene=SCENE, max_age_ms=1500), Timeline("realtime", t0_us=now, epoch_wall_us=0))
     arrivals = [
         (hybrid_key(SCENE, "rsu-9"), sent),                                          # sender_mismatch
         (hybrid_key(SCENE, "rsu-0"), replace(sent, seq=1, t_i=now + MAX_FUTURE_US + 1)),  # from_future
@@ -242,6 +243,6 @@ def test_freshness_sender_and_replays_are_checked_even_unauthenticated(real_fram
         (hybrid_key(SCENE, "rsu-0"), replace(sent, seq=3)),                           # duplicate_seq
     ]
     for key, message in arrivals:
-        node._take_in(Arrival(key, encode(message).payload, None, 0), now, lambda wall_us: now)
+        node.take_in(Arrival(key, encode(message).payload, None, 0), now)
     assert dict(node.wire.rejected) == {"sender_mismatch": 1, "from_future": 1, "stale": 1, "duplicate_seq": 1}
     assert [h.frame.seq for h in node.held] == [3]

@@ -1,1 +1,4 @@
 """The vehicle process."""
+from protocol.process import Console
+
+CONSOLE = Console("vehicle-node")

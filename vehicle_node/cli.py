@@ -13,7 +13,8 @@ from scenarios.errors import DatasetError
 from scenarios.resolve import SceneError
 
 from .link import Corruption, LinkModel
-from .node import VehicleConfig, VehicleNode
+from .config import VehicleConfig
+from .node import VehicleNode
 from .recording import RecordingError
 
 
@@ -60,6 +61,8 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
         parser.error(str(e))
     if args.max_age_ms <= 0:
         parser.error("--max-age-ms must be > 0")
+    if args.rate is not None and args.rate <= 0:
+        parser.error("--rate must be > 0")
     return VehicleConfig(args.scene, args.report, args.fusion, link, corruption, not args.no_flow, args.dump,
                          args.video, args.record, args.replay, verifier, args.max_age_ms, args.clock, args.rate,
                          args.seed, args.vehicle_id, args.wait_infra, args.verbose, args,

@@ -1,0 +1,33 @@
+"""What a vehicle-node run is asked to do (``vehicle-node``'s flags)."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from protocol.auth import Verifier
+
+from .link import Corruption, LinkModel
+
+
+@dataclass
+class VehicleConfig:
+    scene: str | None = None
+    report: Path | None = None
+    fusion: str = "univ2x"
+    link: LinkModel = field(default_factory=LinkModel)
+    corruption: Corruption = field(default_factory=Corruption)
+    flow: bool = True
+    dump: Path | None = None
+    video: Path | None = None
+    record: Path | None = None         # store every received message as it arrived
+    replay: Path | None = None         # rerun from such a recording, without zenoh
+    verifier: Verifier | None = None   # accept only frames signed by a trusted key
+    max_age_ms: float = 1500.0         # older frames are never used
+    clock: str | None = None       # None: the infrastructure's
+    rate: float | None = None
+    seed: int = 0
+    vehicle_id: str = "ego"
+    wait_infra_s: float = 15.0
+    verbose: bool = False
+    zenoh: object = None
+    rotation_aware: bool = True        # univ2x: the rotation-aware query transform (the ablation turns it off)

@@ -1,0 +1,185 @@
+"""The vehicle's intake: it takes in what arrived, checks and decodes it, applies the link model,
+and holds the frames that may be used until a vehicle frame uses or outgrows them.
+
+Where an arrival lands on the scene's timeline is the clock's: in lockstep at its capture time,
+in realtime at the scene time it arrived at; the link model's delay comes on top of either.
+"""
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+
+from models.fusion import NONE
+from protocol.auth import AuthError
+from protocol.codec import decode_channels
+from protocol.messages import CHANNELS, HybridFrame, Tick, WireError
+from protocol.process import Timeline
+from protocol.spec import LOCKSTEP_LEAD_US
+from protocol.transport import rsu_of
+
+from . import CONSOLE
+from .config import VehicleConfig
+from .inbox import Arrival, Inbox
+from .lane_cache import LaneCache
+from .plausibility import FrameChecks
+from .recording import Recorder
+
+MAX_FUTURE_US = 500_000  # beyond clock offsets and jitter: a capture time this far ahead of the vehicle is refused
+HELD_MAX = 64           # hybrid frames held (pending or usable); beyond it the oldest go, counted
+
+
+@dataclass
+class Held:
+    frame: HybridFrame
+    channel_bytes: dict
+    arrival_us: int                # scene time it is usable from, under the link model
+    lanes_taken: bool = False      # its lanes are in the lane cache
+
+
+@dataclass
+class WireLedger:
+    arrived: int = 0
+    received: int = 0
+    rejected: Counter = field(default_factory=Counter)
+    bytes_received: int = 0
+    bytes_by_channel: dict = field(default_factory=lambda: {c: 0 for c in (*CHANNELS, "header")})
+    link_dropped: int = 0
+    link_dropped_bytes: int = 0
+    seen: dict = field(default_factory=dict)        # sender -> set of hybrid seqs that arrived
+    published: dict = field(default_factory=dict)   # sender -> set of seqs its ticks say were published
+    ticks: int = 0                                  # ticks taken in, from any sender
+    watermark_us: int = -1
+    final: set = field(default_factory=set)
+    held_overflowed: int = 0
+    message_bytes: list = field(default_factory=list)   # size of every received frame
+    channels_rejected: dict = field(default_factory=dict)  # channel -> reason -> count; the frame's other channels used
+
+    def reject(self, reason: str, key: str) -> None:
+        """Count a refused message; the first of each reason is said, so an operator sees it at once."""
+        if not self.rejected[reason]:
+            CONSOLE.say(f"refusing a message on {key}: {reason} (further ones are only counted)")
+        self.rejected[reason] += 1
+
+    def lost(self) -> int:
+        """Frames the infrastructure says it published that never arrived: sequence gaps."""
+        return sum(len(self.published[s] - self.seen.get(s, set())) for s in self.published)
+
+
+class Intake:
+    """Every message the vehicle takes in, checked, counted on the wire ledger, and held if usable."""
+
+    def __init__(self, config: VehicleConfig, timeline: Timeline, inbox: Inbox | None = None,
+                 recorder: Recorder | None = None):
+        self.config = config
+        self.timeline = timeline
+        self.inbox = inbox or Inbox()
+        self.recorder = recorder           # stores what the inbox gave, as it gave it
+        self.wire = WireLedger()
+        self.held: list[Held] = []
+        self.checks = FrameChecks()
+        self.lanes = LaneCache()
+
+    def absorb(self, now_us: int, items: list[Arrival] | None = None) -> None:
+        """Take in what arrived: the inbox's, or ``items`` replayed from a recording."""
+        if items is None:
+            items = self.inbox.drain()
+            if self.recorder is not None:
+                self.recorder.took_in(items)
+        for item in items:
+            self.take_in(item, now_us)
+
+    def take_in(self, item: Arrival, now_us: int) -> None:
+        """Check and decode one message, apply the link model, hold it if it may be used.
+
+        ``now_us`` is the scene time the vehicle is at: in lockstep the infrastructure may be up to
+        ``LOCKSTEP_LEAD_US`` ahead of it, in realtime only clock offsets apart."""
+        sender_in_key = rsu_of(item.key)
+        try:
+            if self.config.verifier is not None:  # before parsing anything a stranger sent
+                self.config.verifier.verify(item.payload, item.attachment)
+            decoded = decode_channels(item.payload)
+        except WireError as e:
+            self.wire.reject(e.reason.value, item.key)
+            return
+        except AuthError as e:
+            self.wire.reject(e.reason, item.key)
+            return
+        message, sizes = decoded.message, decoded.channel_bytes
+        for name, error in decoded.refused_channels.items():
+            by_reason = self.wire.channels_rejected.setdefault(name, Counter())
+            if not by_reason:
+                CONSOLE.say(f"refusing the {name} channel of a frame on {item.key}: {error} (the other channels are used)")
+            by_reason[error.reason.value] += 1
+        horizon = now_us + MAX_FUTURE_US + (LOCKSTEP_LEAD_US if self.timeline.lockstep else 0)
+        if message.t_i > horizon:
+            self.wire.reject("from_future", item.key)
+            return
+        if message.sender != sender_in_key:
+            self.wire.reject("sender_mismatch", item.key)
+            return
+        if isinstance(message, Tick):
+            self.wire.ticks += 1
+            self.wire.watermark_us = max(self.wire.watermark_us, message.t_i)
+            if message.published:
+                self.wire.published.setdefault(message.sender, set()).add(message.seq)
+            if message.final:
+                self.wire.final.add(message.sender)
+            return
+        self.wire.arrived += 1
+        seen = self.wire.seen.setdefault(message.sender, set())
+        if message.seq in seen:
+            self.wire.reject("duplicate_seq", item.key)
+            return
+        seen.add(message.seq)
+        if message.t_i < now_us - self.config.max_age_ms * 1000:
+            self.wire.reject("stale", item.key)
+            return
+        if self.config.fusion != NONE and message.fusion != self.config.fusion:
+            if not self.wire.rejected["fusion_mismatch"]:
+                CONSOLE.say(f"{message.sender} sends {message.fusion} frames but this vehicle fuses "
+                            f"{self.config.fusion}: not using them")
+            self.wire.reject("fusion_mismatch", item.key)
+            return
+        delay = self.config.link.delay_us(message.sender, message.seq)
+        if delay is None:
+            self.wire.link_dropped += 1
+            self.wire.link_dropped_bytes += len(item.payload)
+            return
+        message = self.checks.check(message)
+        if message is None:
+            self.wire.reject("pose_jump", item.key)
+            return
+        if self.config.link.duplicated(message.sender, message.seq):  # the link delivers a copy: refused
+            self.wire.arrived += 1
+            self.wire.reject("duplicate_seq", item.key)
+        self.wire.received += 1
+        self.wire.bytes_received += len(item.payload)
+        self.wire.message_bytes.append(len(item.payload))
+        for name, size in sizes.items():
+            self.wire.bytes_by_channel[name] += size
+        base = message.t_i if self.timeline.lockstep else self.timeline.scene_us(item.wall_us)
+        if self.config.corruption:
+            message = self.config.corruption.apply(message)
+        self.held.append(Held(message, sizes, base + delay))
+        if len(self.held) > HELD_MAX:
+            self.held.pop(0)
+            self.wire.held_overflowed += 1
+
+    def newest_usable(self, t_v: int) -> Held | None:
+        """The newest frame that has arrived by ``t_v`` and is not too old; older ones are let go."""
+        oldest = t_v - self.config.max_age_ms * 1000
+        usable = sorted((h for h in self.held if h.arrival_us <= t_v and oldest <= h.frame.t_i <= t_v),
+                        key=lambda h: h.frame.t_i)
+        for h in usable:  # also the lanes of frames a newer one supersedes
+            if not h.lanes_taken:
+                self.lanes.take_in(h.frame)
+                h.lanes_taken = True
+        newest = usable[-1] if usable else None
+        if newest is not None:
+            self.held = [h for h in self.held if h is newest or h.arrival_us > t_v]
+        return newest
+
+    def forget(self) -> None:
+        """Let go of everything held: what a vanished infrastructure sent is not used."""
+        self.held.clear()
+        self.lanes.forget()
