@@ -1,1 +1,4 @@
 """The infrastructure (roadside) process."""
+from protocol.process import Console
+
+CONSOLE = Console("infra-node")

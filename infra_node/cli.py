@@ -9,7 +9,8 @@ from models.bev_features import USED_CHANNELS
 from protocol.auth import Signer
 from protocol.budget import BURST_SLOTS
 from protocol.messages import FUSION_KINDS, MAX_FEATURE_CHANNELS
-from protocol.transport import INFRA, add_zenoh_arguments, node_main
+from protocol.process import node_main
+from protocol.transport import INFRA, add_zenoh_arguments
 from models.learned.weights import WeightsError, use_node_threads
 from scenarios.errors import DatasetError
 from scenarios.resolve import SceneError

@@ -14,7 +14,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import zenoh
 from tqdm import tqdm
 
@@ -22,12 +21,14 @@ from protocol.budget import BURST_SLOTS, ByteBudget, LaneSchedule, select
 from protocol.codec import encode
 from protocol.messages import CHANNELS, Tick, WireError
 from protocol.auth import Signer
+from protocol.process import Timeline, percentiles, write_json
 from protocol.spec import LOCKSTEP_LEAD_US, ReplaySpec
 from protocol.transport import (INFRA, VEHICLE, LivelinessWatch, alive_key, hybrid_key, open_session, progress_key,
                                 spec_key, tick_key, timeline_key)
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE as VEHICLE_SIDE
 from scenarios.resolve import resolve_scene
 
+from . import CONSOLE
 from .producer import HybridProducer
 
 START_LEAD_S = 0.5     # between starting the clock and the first capture, for the vehicle to catch the spec
@@ -109,14 +110,6 @@ def _running_timeline(session, config: InfraConfig) -> ReplaySpec | None:
     return None
 
 
-def _percentiles(ms: list[float]) -> dict:
-    return {"p50": float(np.percentile(ms, 50)) if ms else None, "p95": float(np.percentile(ms, 95)) if ms else None}
-
-
-def _say(message: str) -> None:
-    print(f"infra-node: {message}", file=sys.stderr, flush=True)
-
-
 def run(config: InfraConfig) -> dict:
     resolved = resolve_scene(config.scene)
     dataset = resolved.open()
@@ -135,7 +128,7 @@ def run(config: InfraConfig) -> dict:
     lane_schedule = LaneSchedule()
     signer = config.signer
     if signer is None:
-        _say("WARNING: no --key: frames go out UNSIGNED and vehicles cannot tell them from forgeries")
+        CONSOLE.say("WARNING: no --key: frames go out UNSIGNED and vehicles cannot tell them from forgeries")
 
     def put(publisher, payload: bytes) -> None:
         publisher.put(payload, attachment=signer.attachment(payload) if signer else None)
@@ -150,29 +143,28 @@ def run(config: InfraConfig) -> dict:
         tick_pub = session.declare_publisher(tick_key(config.scene, config.rsu_id), **publish)
         vehicles = LivelinessWatch(session, alive_key(config.scene, VEHICLE))
         progress = VehicleProgress(session, config.scene)
-        _say(f"scene {config.scene} sequence {resolved.sequence}: {len(frames)} frames, "
-             f"publishing at {config.hz:g} Hz ({config.clock}); waiting for a vehicle")
+        CONSOLE.say(f"scene {config.scene} sequence {resolved.sequence}: {len(frames)} frames, "
+                    f"publishing at {config.hz:g} Hz ({config.clock}); waiting for a vehicle")
         while not (vehicles.any() and hybrid_pub.matching_status.matching and tick_pub.matching_status.matching):
             time.sleep(0.05)
         first_us = frames[0].pointcloud_timestamp  # slot 0 of the publish schedule, whatever part is replayed
         running = _running_timeline(session, config) if config.clock == "realtime" else None
         if running is not None:  # a vehicle is mid-replay (this node restarted): join its timeline
-            epoch_us = running.epoch_wall_us
-            now_scene = t0 + (time.time_ns() // 1000 - epoch_us) * config.rate
+            timeline = Timeline(config.clock, t0, running.epoch_wall_us, config.rate)
+            now_scene = timeline.scene_us(time.time_ns() // 1000)
             frames = [f for f in frames if f.pointcloud_timestamp >= now_scene]
-            _say(f"joining the running timeline at scene time {(now_scene - t0) / 1e6:.2f} s")
+            CONSOLE.say(f"joining the running timeline at scene time {(now_scene - t0) / 1e6:.2f} s")
         else:
-            epoch_us = time.time_ns() // 1000 + int(START_LEAD_S * 1e6)
-            _say("vehicle present, replay starts")
-        state["spec"] = ReplaySpec(**{**spec.__dict__, "epoch_wall_us": epoch_us})
+            timeline = Timeline(config.clock, t0, time.time_ns() // 1000 + int(START_LEAD_S * 1e6), config.rate)
+            CONSOLE.say("vehicle present, replay starts")
+        state["spec"] = ReplaySpec(**{**spec.__dict__, "epoch_wall_us": timeline.epoch_wall_us})
 
         period_us = 1e6 / config.hz
         last_slot = -1
         bar = None if config.verbose else tqdm(total=len(frames), unit="frame", desc="infra", file=sys.stderr)
         for frame in frames:
-            if config.clock == "realtime":  # the capture happens at its own time on the shared timeline
-                due = epoch_us + (frame.pointcloud_timestamp - t0) / config.rate
-                time.sleep(max(0.0, (due - time.time_ns() / 1000) / 1e6))
+            if not timeline.lockstep:  # the capture happens at its own time on the shared timeline
+                timeline.sleep_until(frame.pointcloud_timestamp)
             else:  # never run far ahead of the vehicles: what they hold stays bounded
                 while vehicles.any() and progress.slowest() < frame.pointcloud_timestamp - LOCKSTEP_LEAD_US:
                     progress.wait(0.05)
@@ -217,9 +209,9 @@ def run(config: InfraConfig) -> dict:
             ledger.ticks += 1
             if config.verbose:
                 size = selection.encoded.total if published else 0
-                _say(f"seq {seq} t_i {frame.pointcloud_timestamp} sent {size} B "
-                     f"({config.fusion}: agents {selection.agents_sent}, lanes {selection.lanes_sent}, boxes {selection.boxes_sent}, "
-                     f"queries {selection.query_precision or 'cut'}, occupancy {selection.occupancy_precision or 'cut'})")
+                CONSOLE.say(f"seq {seq} t_i {frame.pointcloud_timestamp} sent {size} B "
+                            f"({config.fusion}: agents {selection.agents_sent}, lanes {selection.lanes_sent}, boxes {selection.boxes_sent}, "
+                            f"queries {selection.query_precision or 'cut'}, occupancy {selection.occupancy_precision or 'cut'})")
         if bar:
             bar.close()
         put(tick_pub, encode(Tick(config.rsu_id, last_slot + 1, frames[-1].pointcloud_timestamp if frames else t0,
@@ -228,11 +220,9 @@ def run(config: InfraConfig) -> dict:
         while vehicles.any() and time.monotonic() < deadline:
             time.sleep(0.05)
     report = _report(config, resolved, ledger, t0, dataset.sequence_frames(INFRASTRUCTURE, resolved.sequence))
-    _say(f"sent {ledger.messages} frames, {ledger.bytes_total} B "
-         f"({', '.join(f'{k} {v}' for k, v in ledger.bytes_by_channel.items())}); budget cut {ledger.budget_cut}")
     if config.report is not None:
-        config.report.parent.mkdir(parents=True, exist_ok=True)
-        config.report.write_text(json.dumps(report, indent=2))
+        write_json(config.report, report)
+    CONSOLE.summary(_summary_rows(report, config.report))
     return report
 
 
@@ -248,6 +238,17 @@ def _report(config: InfraConfig, resolved, ledger: SentLedger, t0: int, frames) 
         "budget_cut": ledger.budget_cut, "lanes_refreshed": ledger.lanes_refreshed,
         "occupancy_precision": ledger.occupancy_precision,
         "query_precision": ledger.query_precision,
-        "compute_ms": {"perceive": _percentiles(ledger.perceive_ms), "infra_frame": _percentiles(ledger.frame_ms)},
+        "compute_ms": {"perceive": percentiles(ledger.perceive_ms), "infra_frame": percentiles(ledger.frame_ms)},
         "sent": [{"seq": s, "t_i": t, "bytes": b} for s, t, b in ledger.sent],
+    }
+
+
+def _summary_rows(report: dict, path: Path | None) -> dict[str, str]:
+    """The figures an operator looks for first, from the report."""
+    return {
+        "frames": f"{report['captures']} captured, {report['messages_sent']} sent",
+        "sent": f"{report['bps']:.0f} B/s ({report['bytes_sent']} B: "
+                f"{', '.join(f'{k} {v}' for k, v in report['bytes_by_channel'].items())})",
+        "budget cut": ", ".join(f"{k} {v}" for k, v in report["budget_cut"].items()),
+        "report": str(path) if path is not None else "not written (no --report)",
     }

@@ -1,16 +1,41 @@
-"""What both node processes do besides the wire, in one place: their messages to the operator
-and their pacing on the scene's shared timeline.
+"""What both node processes do besides the wire, in one place: the process around a node's run
+(its exit codes and signals), its messages to the operator, its pacing on the scene's shared
+timeline, the percentiles and the atomic write of its report.
 
 Here rather than in a package of its own: both nodes already stand on ``protocol``, and none of
 this needs more than the standard library and the spec's clocks.
 """
 from __future__ import annotations
 
+import json
+import os
+import signal
 import sys
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
 
 from .spec import CLOCKS
+
+
+def _stop(signum, frame) -> None:
+    raise KeyboardInterrupt  # SIGTERM ends a node the way Ctrl-C does: its session closed, its report written
+
+
+def node_main(name: str, body: Callable[[], int], errors: tuple[type[Exception], ...]) -> int:
+    """A node process around ``body`` (which returns the exit code): SIGTERM and Ctrl-C exit with
+    130, an expected error (bad scene, bad file) with one line naming what was wrong and 2."""
+    signal.signal(signal.SIGTERM, _stop)
+    try:
+        return body()
+    except KeyboardInterrupt:
+        return 130
+    except errors as e:
+        print(f"{name}: {e}")
+        return 2
 
 
 @dataclass(frozen=True)
@@ -21,6 +46,13 @@ class Console:
 
     def say(self, message: str) -> None:
         print(f"{self.node}: {message}", file=sys.stderr, flush=True)
+
+    def summary(self, rows: dict[str, str]) -> None:
+        """A run's last words: its figures a row each, aligned, on one screen."""
+        width = max(map(len, rows))
+        self.say("summary")
+        for name, value in rows.items():
+            self.say(f"  {name:<{width}}  {value}")
 
 
 @dataclass(frozen=True)
@@ -52,3 +84,16 @@ class Timeline:
         """Pacing: until the wall time scene time ``scene_us`` is due at (at once if it has passed)."""
         due_wall_us = self.epoch_wall_us + (scene_us - self.t0_us) / self.rate
         time.sleep(max(0.0, (due_wall_us - time.time_ns() / 1000) / 1e6))
+
+
+def percentiles(values: Sequence[float], *qs: int) -> dict[str, float | None]:
+    """``{"p50": ..., "p95": ...}`` (or the percentiles ``qs``) of ``values``; None where there are none."""
+    return {f"p{q}": float(np.percentile(values, q)) if len(values) else None for q in qs or (50, 95)}
+
+
+def write_json(path: Path, document: dict) -> None:
+    """Atomically: a reader (a test, a sweep, an operator) never sees half a report."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(document, indent=2))
+    os.replace(tmp, path)

@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import re
-import signal
 import threading
 
 import zenoh
@@ -100,23 +99,6 @@ def session_config(args: argparse.Namespace) -> zenoh.Config:
     config.insert_json5("scouting/multicast/enabled", json.dumps(bool(args.multicast_scouting)))
     config.insert_json5("transport/shared_memory/enabled", json.dumps(bool(args.shared_memory)))
     return config
-
-
-def _stop(signum, frame) -> None:
-    raise KeyboardInterrupt  # SIGTERM ends a node the way Ctrl-C does: its session closed, its report written
-
-
-def node_main(name: str, body, errors: tuple[type[Exception], ...]) -> int:
-    """A node process around ``body`` (which returns the exit code): SIGTERM and Ctrl-C exit with
-    130, an expected error (bad scene, bad file) with one line naming what was wrong and 2."""
-    signal.signal(signal.SIGTERM, _stop)
-    try:
-        return body()
-    except KeyboardInterrupt:
-        return 130
-    except errors as e:
-        print(f"{name}: {e}")
-        return 2
 
 
 def open_session(args: argparse.Namespace) -> zenoh.Session:

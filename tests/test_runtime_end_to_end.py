@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -66,6 +67,33 @@ def test_lockstep_runs_are_identical_whatever_the_start_order(runs):
     for key in ("frames", "metrics", "latency_ms", "link"):
         assert a[key] == b[key]
     assert a["wire"] == b["wire"]
+
+
+def _summary(log: str, node: str) -> dict[str, str]:
+    """The rows of the summary a node's log ends with."""
+    rows = {}
+    for line in log[log.rindex(f"{node}: summary\n"):].splitlines()[1:]:
+        if not line.startswith(f"{node}:   "):
+            break
+        name, value = re.split(r"\s{2,}", line.removeprefix(f"{node}:").strip(), maxsplit=1)
+        rows[name] = value
+    return rows
+
+
+def test_both_nodes_end_with_a_summary_of_their_reports(runs):
+    run = runs["univ2x"]
+    vehicle, frames, metrics = _summary(run.vehicle_log, "vehicle-node"), run.vehicle["frames"], run.vehicle["metrics"]
+    latency = run.vehicle["latency_ms"]
+    assert vehicle["frames"] == (f"{frames['vehicle']} of {frames['in_sequence']}: {frames['with_infra']} with "
+                                 f"infrastructure, {frames['without_infra']} without")
+    assert vehicle["received"].startswith(f"{run.vehicle['wire']['bps']:.0f} B/s")
+    assert vehicle["latency"] == f"p50 {latency['p50']:.0f} ms, p95 {latency['p95']:.0f} ms"
+    assert vehicle["car AP"] == f"{metrics['detection']['car_ap']:.3f}"
+    assert vehicle["collision rate"].startswith(f"{metrics['planning']['collision_rate']['avg']:.2f} %")
+    assert vehicle["report"].endswith("univ2x.vehicle.json")
+    infra = _summary(run.infra_log, "infra-node")
+    assert infra["frames"] == f"{run.infra['captures']} captured, {run.infra['messages_sent']} sent"
+    assert infra["report"].endswith("univ2x.infra.json")
 
 
 def _node(args, endpoint_flag, endpoint):

@@ -7,7 +7,8 @@ from pathlib import Path
 
 from models.fusion import FUSION_MODES, UNIV2X
 from protocol.auth import Verifier
-from protocol.transport import VEHICLE, add_zenoh_arguments, node_main
+from protocol.process import node_main
+from protocol.transport import VEHICLE, add_zenoh_arguments
 from models.learned.weights import WeightsError, use_node_threads
 from scenarios.errors import DatasetError
 from scenarios.resolve import SceneError

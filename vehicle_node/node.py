@@ -9,7 +9,6 @@ Publishes: its liveliness token ``v2x/<scene>/alive/vehicle/<id>``.
 from __future__ import annotations
 
 import json
-import os
 import sys
 import time
 from dataclasses import dataclass
@@ -22,7 +21,7 @@ from evaluation.run_metrics import RunMetrics
 from models.fusion import FUSION_MODES, NONE
 from models.perception import SensorFrame
 from protocol.messages import WireError
-from protocol.process import Timeline
+from protocol.process import Timeline, write_json
 from protocol.spec import ReplaySpec
 from protocol.transport import (INFRA, VEHICLE, LivelinessWatch, alive_key, hybrid_key, open_session, progress_key,
                                 spec_key, tick_key, timeline_key)
@@ -37,7 +36,7 @@ from .inbox import Inbox
 from .intake import Intake
 from .pipeline import STAGES, VehiclePipeline
 from .recording import Playback, Recorder
-from .report import RunTally, build_report
+from .report import RunTally, build_report, summary_rows
 
 STALL_S = 10.0          # lockstep: longest wait for the infrastructure's clock before going on alone
 FRAME_GRACE_S = 2.0     # lockstep: how long an announced frame may lag its tick before it counts as lost
@@ -172,11 +171,9 @@ class VehicleNode:
             self.recorder.frame_done(None, False)
             self.recorder.close()
         report = build_report(config, scene, resolved.sequence, run, intake)
-        if config.report is not None:  # atomically: a reader never sees half a report
-            config.report.parent.mkdir(parents=True, exist_ok=True)
-            tmp = config.report.with_suffix(config.report.suffix + ".tmp")
-            tmp.write_text(json.dumps(report, indent=2))
-            os.replace(tmp, config.report)
+        if config.report is not None:
+            write_json(config.report, report)
+        CONSOLE.summary(summary_rows(report, config.report))
         return report
 
     def _frame(self, run: "_Run", k: int, frame) -> None:

@@ -2,11 +2,11 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-
-import numpy as np
+from pathlib import Path
 
 from evaluation.run_metrics import RunMetrics
 from protocol.messages import CHANNELS
+from protocol.process import percentiles
 from scenarios.dataset import Dataset
 
 from . import CONSOLE
@@ -50,7 +50,6 @@ def build_report(config: VehicleConfig, scene: str, sequence: str | None, run: R
     w = intake.wire
     done = run.frames[:run.processed]
     seconds = (done[-1].pointcloud_timestamp - done[0].pointcloud_timestamp) / 1e6 if len(done) > 1 else 0.0
-    pct = lambda xs, q: float(np.percentile(xs, q)) if len(xs) else None  # noqa: E731
     return {
         "scene": scene, "sequence": sequence, "fusion": config.fusion, "clock": intake.timeline.clock,
         "flow": config.flow, "rotation_aware": config.rotation_aware,
@@ -64,7 +63,7 @@ def build_report(config: VehicleConfig, scene: str, sequence: str | None, run: R
             "bps": w.bytes_received / seconds if seconds else 0.0,
             "bps_by_channel": {c: w.bytes_by_channel[c] / seconds if seconds else 0.0 for c in CHANNELS},
             "bytes_by_channel": dict(w.bytes_by_channel),
-            "bytes_per_message": {"p50": pct(w.message_bytes, 50), "max": max(w.message_bytes, default=None)},
+            "bytes_per_message": {**percentiles(w.message_bytes, 50), "max": max(w.message_bytes, default=None)},
             "channels_rejected": {c: dict(r) for c, r in w.channels_rejected.items()},
             "inbox_overflowed": intake.inbox.overflowed, "held_overflowed": w.held_overflowed,
         },
@@ -75,17 +74,31 @@ def build_report(config: VehicleConfig, scene: str, sequence: str | None, run: R
                  "duplicate": config.link.duplicate, "seed": config.link.seed,
                  "messages_dropped": w.link_dropped, "bytes_dropped": w.link_dropped_bytes,
                  "outages": run.outages},
-        "infra_lanes": {"p50": pct(run.infra_lanes, 50), "min": min(run.infra_lanes, default=None),
+        "infra_lanes": {**percentiles(run.infra_lanes, 50), "min": min(run.infra_lanes, default=None),
                         "max": max(run.infra_lanes, default=None)},
-        "latency_ms": {"p50": pct(run.latencies, 50), "p95": pct(run.latencies, 95),
-                       "max": max(run.latencies, default=None)},
-        "compute_ms": {"vehicle_frame": {"p50": pct(run.frame_ms, 50), "p95": pct(run.frame_ms, 95)},
-                       "fusion_and_planning": {"p50": pct(run.fusion_ms, 50), "p95": pct(run.fusion_ms, 95)},
-                       **{s: {"p50": pct(v, 50), "p95": pct(v, 95)} for s, v in run.stage_ms.items()}},
+        "latency_ms": {**percentiles(run.latencies), "max": max(run.latencies, default=None)},
+        "compute_ms": {"vehicle_frame": percentiles(run.frame_ms), "fusion_and_planning": percentiles(run.fusion_ms),
+                       **{s: percentiles(v) for s, v in run.stage_ms.items()}},
         "metrics": run.metrics.summary(),
         "not_counted": {"frames_without_infra": run.processed - run.with_infra,
                         "frames_not_processed": len(run.frames) - run.processed,
                         "messages_rejected": sum(w.rejected.values()),
                         "frames_without_ground_truth": sum(run.dataset.pair_or_none(f.frame_id) is None
                                                            for f in done)},
+    }
+
+
+def summary_rows(report: dict, path: Path | None) -> dict[str, str]:
+    """The figures an operator looks for first, from the report."""
+    frames, wire, latency = report["frames"], report["wire"], report["latency_ms"]
+    car_ap, collisions = report["metrics"]["detection"]["car_ap"], report["metrics"]["planning"]["collision_rate"]["avg"]
+    return {
+        "frames": f"{frames['vehicle']} of {frames['in_sequence']}{' (interrupted)' if report['interrupted'] else ''}: "
+                  f"{frames['with_infra']} with infrastructure, {frames['without_infra']} without",
+        "received": f"{wire['bps']:.0f} B/s ({wire['bytes_received']} B in {wire['scene_seconds']:.1f} s of scene)",
+        "latency": "no infrastructure frame used" if latency["p50"] is None else
+                   f"p50 {latency['p50']:.0f} ms, p95 {latency['p95']:.0f} ms",
+        "car AP": "no ground truth" if car_ap is None else f"{car_ap:.3f}",
+        "collision rate": "no ground truth" if collisions is None else f"{collisions:.2f} % (mean over 2.5, 3.5 and 4.5 s)",
+        "report": str(path) if path is not None else "not written (no --report)",
     }
