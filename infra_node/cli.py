@@ -52,8 +52,10 @@ def parse(argv: list[str] | None = None) -> InfraConfig:
         signer = Signer(args.key) if args.key else None
     except ValueError as e:
         parser.error(str(e))
-    return InfraConfig(args.scene, args.rsu_id, args.hz, args.rate, args.budget_bps, args.clock, args.seed,
-                       args.fusion, args.feature_channels, signer, args.report, args.verbose, args, args.budget_burst)
+    return InfraConfig(scene=args.scene, rsu_id=args.rsu_id, hz=args.hz, rate=args.rate, budget_bps=args.budget_bps,
+                       clock=args.clock, seed=args.seed, fusion=args.fusion, feature_channels=args.feature_channels,
+                       signer=signer, report=args.report, verbose=args.verbose, zenoh=args,
+                       budget_burst=args.budget_burst)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -35,7 +35,7 @@ START_LEAD_S = 0.5     # between starting the clock and the first capture, for t
 LINGER_S = 10.0        # after the last frame, how long to wait for vehicles to leave
 
 
-@dataclass
+@dataclass(kw_only=True)
 class InfraConfig:
     scene: str
     rsu_id: str = "rsu-0"

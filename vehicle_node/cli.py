@@ -55,8 +55,10 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
     add_zenoh_arguments(parser, VEHICLE)
     args = parser.parse_args(argv)
     try:
-        link = LinkModel(args.latency_ms, args.jitter_ms, args.drop, args.burst, args.duplicate, args.seed)
-        corruption = Corruption(args.query_drop, args.pose_noise_m, args.pose_noise_deg, args.seed)
+        link = LinkModel(latency_ms=args.latency_ms, jitter_ms=args.jitter_ms, drop=args.drop, burst=args.burst,
+                         duplicate=args.duplicate, seed=args.seed)
+        corruption = Corruption(query_drop=args.query_drop, pose_noise_m=args.pose_noise_m,
+                                pose_noise_deg=args.pose_noise_deg, seed=args.seed)
         verifier = Verifier(args.trust) if args.trust else None
     except ValueError as e:
         parser.error(str(e))
@@ -64,10 +66,11 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
         parser.error("--max-age-ms must be > 0")
     if args.rate is not None and args.rate <= 0:
         parser.error("--rate must be > 0")
-    return VehicleConfig(args.scene, args.report, args.fusion, link, corruption, not args.no_flow, args.dump,
-                         args.video, args.record, args.replay, verifier, args.max_age_ms, args.clock, args.rate,
-                         args.seed, args.vehicle_id, args.wait_infra, args.verbose, args,
-                         rotation_aware=not args.no_rotation_aware)
+    return VehicleConfig(scene=args.scene, report=args.report, fusion=args.fusion, link=link, corruption=corruption,
+                         flow=not args.no_flow, dump=args.dump, video=args.video, record=args.record,
+                         replay=args.replay, verifier=verifier, max_age_ms=args.max_age_ms, clock=args.clock,
+                         rate=args.rate, seed=args.seed, vehicle_id=args.vehicle_id, wait_infra_s=args.wait_infra,
+                         verbose=args.verbose, zenoh=args, rotation_aware=not args.no_rotation_aware)
 
 
 def main(argv: list[str] | None = None) -> int:

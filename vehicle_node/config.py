@@ -9,7 +9,7 @@ from protocol.auth import Verifier
 from .link import Corruption, LinkModel
 
 
-@dataclass
+@dataclass(kw_only=True)
 class VehicleConfig:
     scene: str | None = None
     report: Path | None = None

@@ -12,7 +12,7 @@ from protocol.messages import HybridFrame
 from scenarios.geometry import yaw_transform
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class LinkModel:
     """Loss, in bursts of ``burst`` messages: each sequence number starts a burst with probability
     ``drop / burst`` (so about ``drop`` of the messages go), and a message is lost when one of the
@@ -50,7 +50,7 @@ class LinkModel:
         return bool(self._draws(sender, seq)[2] < self.duplicate)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class Corruption:
     """What the robustness sweeps do to a frame that arrived, seeded per message.
 
