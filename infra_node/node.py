@@ -11,13 +11,14 @@ import json
 import sys
 import threading
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import zenoh
 from tqdm import tqdm
 
-from protocol.budget import BURST_SLOTS, ByteBudget, LaneSchedule, select
+from protocol.budget import BURST_SLOTS, CUT, ByteBudget, LaneSchedule, select
 from protocol.codec import encode
 from protocol.messages import CHANNELS, Tick, WireError
 from protocol.auth import Signer
@@ -60,8 +61,7 @@ class SentLedger:
     bytes_total: int = 0
     bytes_by_channel: dict = field(default_factory=lambda: {c: 0 for c in (*CHANNELS, "header")})
     captures: int = 0
-    budget_cut: dict = field(default_factory=lambda: {"agents": 0, "flow": 0, "lanes": 0, "occupancy": 0, "boxes": 0,
-                                                      "features": 0, "frames": 0})
+    budget_cut: Counter = field(default_factory=lambda: Counter(dict.fromkeys((*CUT, "frames"), 0)))
     occupancy_precision: dict = field(default_factory=dict)
     query_precision: dict = field(default_factory=dict)
     lanes_refreshed: int = 0   # lanes re-sent that the vehicles held (LaneSchedule), with room to spare
@@ -197,21 +197,16 @@ def run(config: InfraConfig) -> dict:
                 for counts, precision in ((ledger.occupancy_precision, selection.occupancy_precision),
                                           (ledger.query_precision, selection.query_precision)):
                     counts[precision or "cut"] = counts.get(precision or "cut", 0) + 1
-            ledger.budget_cut["agents"] += selection.agents_cut
-            ledger.budget_cut["lanes"] += selection.lanes_cut
+            ledger.budget_cut.update({**selection.cut, "frames": int(not published)})
             ledger.lanes_refreshed += selection.lanes_refreshed
-            ledger.budget_cut["flow"] += int(selection.flow_cut)
-            ledger.budget_cut["occupancy"] += int(selection.occupancy_cut)
-            ledger.budget_cut["boxes"] += selection.boxes_cut
-            ledger.budget_cut["features"] += int(selection.features_cut)
-            ledger.budget_cut["frames"] += int(not published)
             put(tick_pub, encode(Tick(config.rsu_id, seq, frame.pointcloud_timestamp, published, False)).payload)
             ledger.ticks += 1
             if config.verbose:
                 size = selection.encoded.total if published else 0
                 CONSOLE.say(f"seq {seq} t_i {frame.pointcloud_timestamp} sent {size} B "
-                            f"({config.fusion}: agents {selection.agents_sent}, lanes {selection.lanes_sent}, boxes {selection.boxes_sent}, "
-                            f"queries {selection.query_precision or 'cut'}, occupancy {selection.occupancy_precision or 'cut'})")
+                            f"({config.fusion}: {', '.join(f'{k} {v}' for k, v in selection.sent.items())}, "
+                            f"queries {selection.query_precision or 'cut'}, "
+                            f"occupancy {selection.occupancy_precision or 'cut'})")
         if bar:
             bar.close()
         put(tick_pub, encode(Tick(config.rsu_id, last_slot + 1, frames[-1].pointcloud_timestamp if frames else t0,
@@ -235,7 +230,7 @@ def _report(config: InfraConfig, resolved, ledger: SentLedger, t0: int, frames) 
         "captures": ledger.captures, "messages_sent": ledger.messages, "ticks_sent": ledger.ticks,
         "bytes_sent": ledger.bytes_total, "bytes_by_channel": ledger.bytes_by_channel,
         "bps": ledger.bytes_total / seconds if seconds > 0 else 0.0,
-        "budget_cut": ledger.budget_cut, "lanes_refreshed": ledger.lanes_refreshed,
+        "budget_cut": dict(ledger.budget_cut), "lanes_refreshed": ledger.lanes_refreshed,
         "occupancy_precision": ledger.occupancy_precision,
         "query_precision": ledger.query_precision,
         "compute_ms": {"perceive": percentiles(ledger.perceive_ms), "infra_frame": percentiles(ledger.frame_ms)},

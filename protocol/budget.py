@@ -33,24 +33,27 @@ PRECISION_LADDER = (("float32", "float32"), ("float32", "float16"), ("float32", 
                     ("int8", "uint8"))
 
 
-@dataclass(frozen=True)
+ROWS_SENT = ("agents", "lanes", "boxes")   # the channels select sends rows of
+# what select cuts: rows of the row channels; 1 where a part goes whole (the agents' query flow,
+# the occupancy map, the early-fusion features)
+CUT = ("agents", "flow", "lanes", "occupancy", "boxes", "features")
+
+
+@dataclass(frozen=True, kw_only=True)
 class Selection:
-    """What :func:`select` sent of a frame, and what it cut."""
+    """What :func:`select` sent of a frame, and what it cut, by channel (``ROWS_SENT``, ``CUT``)."""
 
     frame: HybridFrame | None  # None when not even the header fits
     encoded: Encoded | None
-    agents_sent: int
-    agents_cut: int
-    lanes_sent: int
-    lanes_cut: int
-    occupancy_precision: str | None  # one of PRECISIONS; None when the map was cut or absent
-    occupancy_cut: bool
-    boxes_sent: int = 0
-    boxes_cut: int = 0
-    features_cut: bool = False
+    sent: dict[str, int]
+    cut: dict[str, int]
+    occupancy_precision: str | None = None  # one of PRECISIONS; None when the map was cut or absent
     query_precision: str | None = None  # one of QUERY_PRECISIONS, that of the queries sent
-    lanes_refreshed: int = 0  # lanes sent of those the receivers held (counted in lanes_sent too)
-    flow_cut: bool = False    # the agents went without their query flow
+    lanes_refreshed: int = 0  # lanes sent of those the receivers held (counted in sent["lanes"] too)
+
+
+def _by_channel(names: tuple[str, ...], **counts: int | bool) -> dict[str, int]:
+    return {name: int(counts.get(name, 0)) for name in names}
 
 
 def select(frame: HybridFrame, budget_bytes: int | None, lanes_held: int = 0, refresh_bytes: int | None = None,
@@ -69,7 +72,9 @@ def select(frame: HybridFrame, budget_bytes: int | None, lanes_held: int = 0, re
     if budget_bytes is None:
         precision = None if occupancy is None else occupancy.precision
         queries = agents or lanes
-        return Selection(frame, encode(frame), agents_total, 0, lanes_total, 0, precision, False, boxes_total,
+        return Selection(frame=frame, encoded=encode(frame), cut=_by_channel(CUT),
+                         sent=_by_channel(ROWS_SENT, agents=agents_total, lanes=lanes_total, boxes=boxes_total),
+                         occupancy_precision=precision,
                          query_precision=queries.query_precision if queries is not None else None)
 
     burst_bytes = budget_bytes if burst_bytes is None else max(burst_bytes, budget_bytes)
@@ -78,8 +83,9 @@ def select(frame: HybridFrame, budget_bytes: int | None, lanes_held: int = 0, re
     encoded = encode(kept)
     lanes_due = lanes_total - lanes_held
     if encoded.total > burst_bytes:
-        return Selection(None, None, 0, agents_total, 0, lanes_due, None, occupancy is not None,
-                         0, boxes_total, frame.features is not None)
+        return Selection(frame=None, encoded=None, sent=_by_channel(ROWS_SENT),
+                         cut=_by_channel(CUT, agents=agents_total, lanes=lanes_due, occupancy=occupancy is not None,
+                                         boxes=boxes_total, features=frame.features is not None))
     boxes_sent = 0
     if frame.boxes is not None:
         by_score = frame.boxes.take(np.argsort(-frame.boxes.scores, kind="stable"))
@@ -94,11 +100,16 @@ def select(frame: HybridFrame, budget_bytes: int | None, lanes_held: int = 0, re
     by_score = None if agents is None else agents.take(np.argsort(-agents.scores, kind="stable"))
     sent = _univ2x(kept, encoded, by_score, lanes, lanes_due, occupancy, budget_bytes, burst_bytes, refresh_bytes)
     kept, encoded, agents_sent, lanes_sent, query_precision, precision = sent
-    return Selection(kept, encoded, agents_sent, agents_total - agents_sent, lanes_sent,
-                     max(lanes_due - lanes_sent, 0), precision, occupancy is not None and precision is None,
-                     boxes_sent, boxes_total - boxes_sent, features_cut,
-                     query_precision if agents_sent or lanes_sent else None, max(lanes_sent - lanes_due, 0),
-                     agents_sent > 0 and agents.has_flow and not kept.agents.has_flow)
+    return Selection(frame=kept, encoded=encoded,
+                     sent=_by_channel(ROWS_SENT, agents=agents_sent, lanes=lanes_sent, boxes=boxes_sent),
+                     cut=_by_channel(CUT, agents=agents_total - agents_sent,
+                                     flow=agents_sent > 0 and agents.has_flow and not kept.agents.has_flow,
+                                     lanes=max(lanes_due - lanes_sent, 0),
+                                     occupancy=occupancy is not None and precision is None,
+                                     boxes=boxes_total - boxes_sent, features=features_cut),
+                     occupancy_precision=precision,
+                     query_precision=query_precision if agents_sent or lanes_sent else None,
+                     lanes_refreshed=max(lanes_sent - lanes_due, 0))
 
 
 def _univ2x(kept: HybridFrame, encoded: Encoded, agents: RowChannel | None, lanes: RowChannel | None, lanes_due: int,

@@ -44,34 +44,34 @@ def occupancy_rank(selection) -> int:
 
 def assert_consistent(selection, budget: int) -> None:
     """Within budget, counts that add up, an encoding of the frame sent, lower priorities only after higher ones."""
-    assert selection.agents_sent + selection.agents_cut == 100
-    assert selection.lanes_sent + selection.lanes_cut == 50
-    assert selection.occupancy_cut == (selection.occupancy_precision is None)
+    assert selection.sent["agents"] + selection.cut["agents"] == 100
+    assert selection.sent["lanes"] + selection.cut["lanes"] == 50
+    assert selection.cut["occupancy"] == (selection.occupancy_precision is None)
     if selection.frame is None:
-        assert selection.encoded is None and selection.agents_sent == selection.lanes_sent == 0
+        assert selection.encoded is None and selection.sent["agents"] == selection.sent["lanes"] == 0
         return
     assert selection.encoded.total <= budget
     received, channel_bytes = decode(selection.encoded.payload)
     assert_same(selection.frame, received)
     assert channel_bytes == selection.encoded.channel_bytes
-    if selection.lanes_sent:
-        assert selection.agents_cut == 0
-    if not selection.occupancy_cut:
-        assert selection.agents_cut == selection.lanes_cut == 0
+    if selection.sent["lanes"]:
+        assert selection.cut["agents"] == 0
+    if not selection.cut["occupancy"]:
+        assert selection.cut["agents"] == selection.cut["lanes"] == 0
 
 
 def test_no_budget_sends_everything_as_is():
     selection = select(FRAME, None)
     assert selection.frame is FRAME and selection.encoded.payload == encode(FRAME).payload
-    assert (selection.agents_sent, selection.agents_cut, selection.lanes_sent, selection.lanes_cut) == (100, 0, 50, 0)
-    assert selection.occupancy_precision == "float32" and not selection.occupancy_cut
+    assert selection.sent == {"agents": 100, "lanes": 50, "boxes": 0} and not any(selection.cut.values())
+    assert selection.occupancy_precision == "float32" and not selection.cut["occupancy"]
 
 
 @pytest.mark.parametrize("budget", [0, -1, encode(replace(FRAME, agents=None, lanes=None, occupancy=None)).total - 1])
 def test_a_budget_below_the_header_sends_nothing(budget):
     selection = select(FRAME, budget)
     assert selection.frame is None and selection.encoded is None
-    assert (selection.agents_cut, selection.lanes_cut, selection.occupancy_cut) == (100, 50, True)
+    assert (selection.cut["agents"], selection.cut["lanes"], selection.cut["occupancy"]) == (100, 50, True)
     assert_consistent(selection, budget)
 
 
@@ -86,12 +86,12 @@ def test_a_budget_for_half_the_agents_sends_the_highest_scored_half_in_score_ord
     budget = encode(replace(FRAME, agents=top_agents(50, COARSEST[0]), lanes=None, occupancy=None)).total
     for slack in (0, 1, 200):  # one int8 agent more takes over 260 bytes
         selection = select(FRAME, budget + slack)
-        assert (selection.agents_sent, selection.agents_cut, selection.lanes_sent) == (50, 50, 0)
+        assert (selection.sent["agents"], selection.cut["agents"], selection.sent["lanes"]) == (50, 50, 0)
         assert selection.query_precision == COARSEST[0]
         assert_same(top_agents(50, COARSEST[0]), selection.frame.agents)
         assert np.all(np.diff(selection.frame.agents.scores) <= 0)
         assert_consistent(selection, budget + slack)
-    assert select(FRAME, budget - 1).agents_sent == 49
+    assert select(FRAME, budget - 1).sent["agents"] == 49
 
 
 @pytest.mark.parametrize("step", range(len(PRECISION_LADDER)))
@@ -100,7 +100,7 @@ def test_the_whole_frame_goes_at_the_finest_precisions_that_fit(step):
     assert step == 0 or needed < encode(at(PRECISION_LADDER[step - 1])).total
     selection = select(FRAME, needed)
     assert (selection.query_precision, selection.occupancy_precision) == PRECISION_LADDER[step]
-    assert (selection.agents_sent, selection.lanes_sent, selection.occupancy_cut) == (100, 50, False)
+    assert (selection.sent["agents"], selection.sent["lanes"], selection.cut["occupancy"]) == (100, 50, False)
     assert selection.encoded.total == needed
     assert_consistent(selection, needed)
     if step + 1 < len(PRECISION_LADDER):
@@ -121,15 +121,15 @@ def test_what_is_sent_grows_with_the_budget_and_is_the_most_that_fits():
     for budget in np.linspace(0, full, 41).astype(int).tolist():
         selection = select(FRAME, budget)
         assert_consistent(selection, budget)
-        sent = (selection.agents_sent, selection.lanes_sent, occupancy_rank(selection) > 0,
+        sent = (selection.sent["agents"], selection.sent["lanes"], occupancy_rank(selection) > 0,
                 -QUERY_PRECISIONS.index(selection.query_precision or QUERY_PRECISIONS[-1]))
         assert previous is None or all(now >= before for now, before in zip(sent, previous))
         previous = sent
-        if selection.frame is not None and 0 < selection.agents_cut:  # one agent more would not have fit
-            more = top_agents(selection.agents_sent + 1, COARSEST[0])
+        if selection.frame is not None and 0 < selection.cut["agents"]:  # one agent more would not have fit
+            more = top_agents(selection.sent["agents"] + 1, COARSEST[0])
             assert encode(replace(selection.frame, agents=more)).total > budget
-        if selection.frame is not None and selection.agents_cut == 0 < selection.lanes_cut:
-            lanes = leading(FRAME.lanes, selection.lanes_sent + 1).quantised(COARSEST[0])
+        if selection.frame is not None and selection.cut["agents"] == 0 < selection.cut["lanes"]:
+            lanes = leading(FRAME.lanes, selection.sent["lanes"] + 1).quantised(COARSEST[0])
             assert encode(replace(selection.frame, lanes=lanes)).total > budget
     assert previous == (100, 50, True, 0)
 
@@ -145,10 +145,10 @@ def test_late_fusion_boxes_are_kept_by_score_under_the_budget():
     frame = make_frame(agents=40, channels=("boxes",))
     full = select(frame, None)
     half = select(frame, full.encoded.total // 2)
-    assert 0 < half.boxes_sent < 40 and half.boxes_sent + half.boxes_cut == 40
+    assert 0 < half.sent["boxes"] < 40 and half.sent["boxes"] + half.cut["boxes"] == 40
     assert half.encoded.total <= full.encoded.total // 2
     kept = half.frame.boxes.scores
-    assert np.all(np.diff(kept) <= 0) and kept.min() >= np.sort(frame.boxes.scores)[-half.boxes_sent]
+    assert np.all(np.diff(kept) <= 0) and kept.min() >= np.sort(frame.boxes.scores)[-half.sent["boxes"]]
 
 
 def test_the_early_fusion_map_travels_whole_or_not_at_all():
@@ -156,7 +156,7 @@ def test_the_early_fusion_map_travels_whole_or_not_at_all():
     full = select(frame, None)
     assert select(frame, full.encoded.total).frame.features is not None
     short = select(frame, full.encoded.total - 1)
-    assert short.features_cut and short.frame.features is None and short.encoded.channel_bytes["features"] == 0
+    assert short.cut["features"] and short.frame.features is None and short.encoded.channel_bytes["features"] == 0
 
 
 # --- map elements the receivers hold, and the query flow ------------------------------------------
@@ -170,13 +170,13 @@ def test_held_lanes_go_after_the_map_and_are_never_counted_cut():
     due_only = replace(at(COARSEST), lanes=leading(FRAME.lanes, 20).quantised(COARSEST[0]))
     budget = encode(due_only).total
     selection = select(FRAME, budget, lanes_held=held)
-    assert (selection.agents_sent, selection.lanes_sent, selection.lanes_cut) == (100, 20, 0)
-    assert not selection.occupancy_cut and selection.lanes_refreshed == 0
+    assert (selection.sent["agents"], selection.sent["lanes"], selection.cut["lanes"]) == (100, 20, 0)
+    assert not selection.cut["occupancy"] and selection.lanes_refreshed == 0
     # room for a few more: the first held lanes in the order given
     roomy = select(FRAME, budget + 3 * 300, lanes_held=held)
-    assert roomy.lanes_refreshed == roomy.lanes_sent - 20 >= 2 and roomy.lanes_cut == 0
-    assert_same(leading(FRAME.lanes, roomy.lanes_sent).quantised(COARSEST[0]), roomy.frame.lanes)
-    assert select(FRAME, budget - 1, lanes_held=held).occupancy_cut  # what is due comes before the map
+    assert roomy.lanes_refreshed == roomy.sent["lanes"] - 20 >= 2 and roomy.cut["lanes"] == 0
+    assert_same(leading(FRAME.lanes, roomy.sent["lanes"]).quantised(COARSEST[0]), roomy.frame.lanes)
+    assert select(FRAME, budget - 1, lanes_held=held).cut["occupancy"]  # what is due comes before the map
     # every lane held: the whole frame of agents and map fits at the finest precision that takes it
     finest = replace(FRAME, lanes=None)
     assert select(FRAME, encode(finest).total, lanes_held=50).query_precision == "float32"
@@ -187,13 +187,13 @@ def test_at_the_coarsest_the_query_flow_goes_before_any_agent_or_the_map():
     coarsest = replace(at(COARSEST), agents=leading(frame.agents, np.argsort(-frame.agents.scores, kind="stable"))
                        .quantised(COARSEST[0]))
     with_it = select(frame, encode(coarsest).total)
-    assert not with_it.flow_cut and with_it.frame.agents.flow is not None
+    assert not with_it.cut["flow"] and with_it.frame.agents.flow is not None
     flowless = replace(coarsest, agents=replace(coarsest.agents, flow=None, flow_scales=None))
     without = select(frame, encode(coarsest).total - 1)
-    assert without.flow_cut and without.frame.agents.flow is None
-    assert (without.agents_sent, without.lanes_sent, without.occupancy_cut) == (100, 50, False)
+    assert without.cut["flow"] and without.frame.agents.flow is None
+    assert (without.sent["agents"], without.sent["lanes"], without.cut["occupancy"]) == (100, 50, False)
     assert without.encoded.total == encode(flowless).total
-    assert not select(FRAME, 10**4).flow_cut  # a frame that had no flow loses none
+    assert not select(FRAME, 10**4).cut["flow"]  # a frame that had no flow loses none
 
 
 def test_the_lane_schedule_puts_the_longest_unsent_first_and_holds_what_went_out_recently():

@@ -108,7 +108,8 @@ class Intake:
         for name, error in decoded.refused_channels.items():
             by_reason = self.wire.channels_rejected.setdefault(name, Counter())
             if not by_reason:
-                CONSOLE.say(f"refusing the {name} channel of a frame on {item.key}: {error} (the other channels are used)")
+                CONSOLE.say(f"refusing the {name} channel of a frame on {item.key}: {error} "
+                            "(the other channels are used)")
             by_reason[error.reason.value] += 1
         horizon = now_us + MAX_FUTURE_US + (LOCKSTEP_LEAD_US if self.timeline.lockstep else 0)
         if message.t_i > horizon:

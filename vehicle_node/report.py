@@ -91,7 +91,8 @@ def build_report(config: VehicleConfig, scene: str, sequence: str | None, run: R
 def summary_rows(report: dict, path: Path | None) -> dict[str, str]:
     """The figures an operator looks for first, from the report."""
     frames, wire, latency = report["frames"], report["wire"], report["latency_ms"]
-    car_ap, collisions = report["metrics"]["detection"]["car_ap"], report["metrics"]["planning"]["collision_rate"]["avg"]
+    metrics = report["metrics"]
+    car_ap, collisions = metrics["detection"]["car_ap"], metrics["planning"]["collision_rate"]["avg"]
     return {
         "frames": f"{frames['vehicle']} of {frames['in_sequence']}{' (interrupted)' if report['interrupted'] else ''}: "
                   f"{frames['with_infra']} with infrastructure, {frames['without_infra']} without",
@@ -99,6 +100,7 @@ def summary_rows(report: dict, path: Path | None) -> dict[str, str]:
         "latency": "no infrastructure frame used" if latency["p50"] is None else
                    f"p50 {latency['p50']:.0f} ms, p95 {latency['p95']:.0f} ms",
         "car AP": "no ground truth" if car_ap is None else f"{car_ap:.3f}",
-        "collision rate": "no ground truth" if collisions is None else f"{collisions:.2f} % (mean over 2.5, 3.5 and 4.5 s)",
+        "collision rate": "no ground truth" if collisions is None else
+                          f"{collisions:.2f} % (mean over 2.5, 3.5 and 4.5 s)",
         "report": str(path) if path is not None else "not written (no --report)",
     }
