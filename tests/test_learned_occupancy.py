@@ -10,9 +10,9 @@ from models.detections import Detections
 from models.learned.occupancy import GROUP, LearnedOccupancy, cell_features
 from models.learned.weights import NODE_THREADS, WeightsError, save, use_node_threads
 from models.perception import CLASS_INDEX
+from scenarios.geometry import INFRA_GRID, VEHICLE_GRID, BevGrid
 from training import occupancy as training
 from training.samples import scene_trace
-from scenarios.geometry import INFRA_GRID, VEHICLE_GRID, BevGrid
 
 
 def _cars(xy, velocity, score=0.9) -> Detections:

@@ -12,10 +12,10 @@ from models.learned.planner import LearnedPlanner, PlanRefiner, ReferencePath, e
 from models.learned.weights import WeightsError
 from models.mapping import LANE, POLYLINE_POINTS, MapElements
 from models.perception import CLASS_INDEX
-from training import planner as training
-from training.samples import scene_trace
 from scenarios.geometry import VEHICLE_GRID, make_transform
 from scenarios.maps import HDMap, Lane
+from training import planner as training
+from training.samples import scene_trace
 
 STEP_US = 100_000
 

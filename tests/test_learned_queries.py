@@ -13,9 +13,13 @@ from models.fusion import INFRA_TRACK_OFFSET, MIN_FUSED_SCORE
 from models.learned.queries import FLOW_BASIS_DIM, QUERY_DIM, QueryModules, previous_by_track
 from models.learned.weights import WeightsError, weights_dir
 from models.mapping import POLYLINE_POINTS, MapElements
-from training import queries as training
-from training.samples import SceneTrace, SideTrace, scene_trace, training_scenes
 from scenarios.geometry import wrap_angle
+from training import queries as training
+from training.queries.evaluation import evaluate_agent_codec, evaluate_flow, evaluate_lanes
+from training.queries.labels import track_labels
+from training.queries.samples import lane_pool
+from training.queries.schedule import STAGE_SHARE
+from training.samples import SceneTrace, SideTrace, scene_trace, training_scenes
 
 EVALUATION_SCENE = ("occluded-crossing", 0)   # an evaluation seed: never trained on
 
@@ -173,7 +177,7 @@ def test_agent_round_trip_accuracy(qm, evaluation_trace):
     """Both sides' detections of an evaluation scene through encode and decode (3867 of them).
     Measured with the shipped weights: heading error mean 0.039 deg, size 0.105 %, velocity
     0.013 m/s, class accuracy 1.0; after a random yaw, heading 0.13 deg and velocity 0.036 m/s."""
-    figures = training.evaluate_agent_codec(qm, [evaluation_trace], seed=1)
+    figures = evaluate_agent_codec(qm, [evaluation_trace], seed=1)
     assert figures["heading_error_deg"]["mean"] < 0.2
     assert figures["size_error_pct"]["mean"] < 0.5
     assert figures["velocity_error_mps"]["mean"] < 0.05
@@ -186,7 +190,7 @@ def test_lane_round_trip_accuracy(qm, evaluation_trace):
     """Polylines of the evaluation scene's map through encode and decode, per point (1031
     polylines). Measured with the shipped weights: mean 0.074 m, p95 0.148 m; after a random yaw
     mean 0.135 m; class accuracy 1.0."""
-    figures = training.evaluate_lanes(qm, training.lane_pool([evaluation_trace], seed=7), seed=7)
+    figures = evaluate_lanes(qm, lane_pool([evaluation_trace], seed=7), seed=7)
     assert figures["roundtrip_point_error_m"]["mean"] < 0.15
     assert figures["roundtrip_point_error_m"]["p95"] < 0.3
     assert figures["rotated_point_error_m"]["mean"] < 0.25
@@ -198,7 +202,7 @@ def test_flow_compensation_beats_no_compensation(qm, evaluation_trace):
     centre error mean 0.63 m with the flow, 0.99 m moved along the captured velocity (the interim
     rule), 1.69 m not moved."""
     short = truncated(evaluation_trace, 60)
-    figures = training.evaluate_flow(qm, [short], [training.track_labels(short)])
+    figures = evaluate_flow(qm, [short], [track_labels(short)])
     learned = figures["learned_flow"]["centre_m"]["mean"]
     assert learned < 0.8 * figures["interim_velocity"]["centre_m"]["mean"]
     assert learned < 0.5 * figures["no_sync"]["centre_m"]["mean"]
@@ -216,7 +220,7 @@ def truncated(trace: SceneTrace, frames: int) -> SceneTrace:
 def test_short_training_run_lowers_every_loss():
     trace = truncated(scene_trace(*training_scenes(1)[0]), 40)
     modules, record = training.train([trace], budget_s=4.0, seed=3)
-    assert set(record["curves"]) == set(training.STAGE_SHARE)
+    assert set(record["curves"]) == set(STAGE_SHARE)
     for stage, curve in record["curves"].items():
         assert curve["loss"][-1] < curve["loss"][0], stage
     out = QueryModules(modules).encode_agents(trace.infra.detections[5])[0]

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from models.learned.queries import FLOW_BASIS_DIM, FLOW_BASIS_GROUP, FlowBasis, QueryModules
-from training.queries import infra_queries
+from training.queries.samples import infra_queries
 from training.samples import SceneTrace
 
 GROUP = FLOW_BASIS_GROUP

@@ -1,4 +1,4 @@
-"""The gradient-descent loop the occupancy and planner trainers share."""
+"""The gradient-descent loop every group's trainer shares."""
 from __future__ import annotations
 
 import time
@@ -9,12 +9,13 @@ import torch
 
 
 def descend(loss_of: Callable[[], torch.Tensor], optimiser: torch.optim.Optimizer, schedule, steps: int,
-            deadline: float, curve_every: int) -> list[float]:
+            deadline: float, curve_every: int, min_steps: int = 0) -> list[float]:
     """Up to ``steps`` optimiser (and schedule) steps on ``loss_of()``, stopping at ``deadline``
-    (``time.monotonic``); the loss curve as the mean of every ``curve_every`` steps."""
+    (``time.monotonic``) once ``min_steps`` are done; the loss curve as the mean of every
+    ``curve_every`` steps."""
     curve, running = [], []
-    for _ in range(steps):
-        if time.monotonic() > deadline:
+    for step in range(steps):
+        if step >= min_steps and time.monotonic() > deadline:
             break
         loss = loss_of()
         optimiser.zero_grad()

@@ -1,0 +1,94 @@
+"""Training of the learned query modules (``models.learned.queries``) from scene traces.
+
+Stages, each on the frozen modules of the ones before it:
+    agent codec     encoder + decoder on both sides' detections, headings and velocities turned
+                    by a random yaw, sizes jittered, random centre offsets, noise on the queries
+    agent rotation  rotate(encode(d), R) towards encode(R d), and its decoding towards R d
+    query flow      self-supervised on the infrastructure's tracks:
+                    Q(t) + dt flow(Q(t), Q(t - 0.1 s)) towards Q(t + dt), dt from 0.1 s to 1 s
+    agent fusion    matched (vehicle, synchronised infrastructure) queries of one labelled object
+                    towards the vehicle's own label of it at t_v (its box; score 1), with the
+                    true velocity from the static infrastructure's labels
+    lane codec, lane rotation   the same for polylines of the training maps seen from random poses
+
+The step count of each stage follows from the budget at a fixed rate, so a run is
+deterministic; a deadline only guards a slower machine (the curves then say so). The highest
+seed of every scene with more than one trace is held out for the evaluation figures.
+
+    schedule      each stage's share of the budget, and its fit on the shared loop
+    augmentation, losses, labels, samples    what the stages train on and against
+    stages        the stages themselves
+    evaluation    the held-out figures
+"""
+from __future__ import annotations
+
+import time
+
+import torch
+from torch import nn
+
+from models.learned.queries import WEIGHTS_GROUP, QueryModules, build_modules
+from training.samples import SceneTrace
+
+from .evaluation import evaluate_agent_codec, evaluate_flow, evaluate_fusion, evaluate_lanes
+from .labels import track_labels
+from .samples import agent_pool, flow_samples, fusion_samples, lane_pool
+from .schedule import EVALUATION_SHARE, Schedule
+from .stages import (train_agent_codec, train_agent_fusion, train_agent_rotation, train_lane_codec, train_lane_rotation,
+                     train_query_flow)
+
+GROUP = WEIGHTS_GROUP
+
+
+def held_out_split(traces: list[SceneTrace]) -> tuple[list[SceneTrace], list[SceneTrace]]:
+    """The highest seed of every scene with more than one trace is held out; with none held
+    out the figures are on the training traces (the curves say so)."""
+    held = set()
+    for name in {t.name for t in traces}:
+        seeds = sorted(t.seed for t in traces if t.name == name)
+        if len(seeds) > 1:
+            held.add((name, seeds[-1]))
+    train = [t for t in traces if (t.name, t.seed) not in held]
+    return train, [t for t in traces if (t.name, t.seed) in held]
+
+
+def train(traces: list[SceneTrace], budget_s: float, seed: int) -> tuple[dict[str, nn.Module], dict]:
+    """The query modules trained on ``traces`` within about ``budget_s`` seconds, and a JSON-able
+    record: loss curves per stage, sample counts, held-out figures."""
+    started = time.monotonic()
+    torch.manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed)
+    schedule = Schedule(budget_s, started + (1.0 - EVALUATION_SHARE) * budget_s)
+    training, held_out = held_out_split(traces)
+    evaluation = held_out or training
+    modules = build_modules()
+    qm = QueryModules(modules)
+    curves: dict = {}
+    record: dict = {"seed": seed, "budget_s": budget_s, "training_traces": [[t.name, t.seed] for t in training],
+                    "held_out_traces": [[t.name, t.seed] for t in held_out], "curves": curves}
+    labels = [track_labels(t) for t in training]
+    pool = agent_pool(training)
+    record["agent_detections"] = len(pool)
+    train_agent_codec(modules, pool, gen, schedule, curves)
+    train_agent_rotation(modules, pool, gen, schedule, curves)
+    flow = flow_samples(qm, training)
+    record["flow_samples"] = len(flow.current)
+    train_query_flow(modules, flow, gen, schedule, curves)
+    fusion, record["fusion_pairs"] = fusion_samples(qm, training, labels)
+    train_agent_fusion(modules, fusion, gen, schedule, curves)
+    lanes = lane_pool(training, seed)
+    record["lane_polylines"] = len(lanes)
+    if len(lanes):
+        train_lane_codec(modules, lanes, gen, schedule, curves)
+        train_lane_rotation(modules, lanes, gen, schedule, curves)
+    record["training_s"] = round(time.monotonic() - started, 1)
+    held_labels = [track_labels(t) for t in evaluation]
+    record["evaluation"] = {"held_out": bool(held_out),
+                            "agent_codec": evaluate_agent_codec(qm, evaluation, seed + 1),
+                            "flow": evaluate_flow(qm, evaluation, held_labels),
+                            "fusion": evaluate_fusion(qm, evaluation, held_labels)}
+    held_lanes = lane_pool(evaluation, seed + 1)
+    if len(held_lanes):
+        record["evaluation"]["lanes"] = evaluate_lanes(qm, held_lanes, seed + 1)
+    record["total_s"] = round(time.monotonic() - started, 1)
+    return modules, record

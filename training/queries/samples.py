@@ -1,0 +1,205 @@
+"""What each stage trains on, built from the traces with the modules of the stages before it:
+the agent and lane pools, the query flow's (query, later query) samples, and the fusion's
+matched pairs of synchronised queries."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from models.detections import Detections
+from models.fusion import spatial_sync, temporal_sync
+from models.learned.queries import (AGENT_IN, CLASS, LANE_IN, OFFSET, OFFSET_SCALE, QUERY_DIM, SCORE, QueryModules,
+                                    agent_attributes, fused_ref_points, lane_attributes, match_gated,
+                                    previous_by_track)
+from models.mapping import MAPPING_REACH_M, MapPerception
+from scenarios.geometry import INFRA_GRID, VEHICLE_GRID, transform_points
+from training.samples import SceneTrace
+
+from .labels import TrackLabels, infra_label_velocity, same_object
+
+FLOW_HORIZON_FRAMES = 10          # flow targets 1 to 10 infrastructure frames (0.1 s to ~1 s) later
+LATENCY_FRAMES = (0, 1, 2, 3, 4, 5)   # infrastructure frames older than the pair's, for fusion samples
+FUSION_FRAME_STRIDE = 2           # every second vehicle frame
+LANE_POSES_PER_TRACE = 40
+LANE_POSE_SHIFT_M = 20.0
+
+
+def agent_pool(traces: list[SceneTrace]) -> torch.Tensor:
+    dets = Detections.concatenate([d for t in traces for side in (t.vehicle, t.infra) for d in side.detections])
+    return torch.from_numpy(agent_attributes(dets))
+
+
+@dataclass(frozen=True)
+class FlowSamples:
+    """Rows into ``queries``: a query, its track's previous one, the same track later, dt (s)."""
+
+    queries: torch.Tensor
+    current: torch.Tensor
+    previous: torch.Tensor
+    later: torch.Tensor
+    dt_s: torch.Tensor
+
+
+def infra_queries(qm: QueryModules, trace: SceneTrace) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+    """Every infrastructure frame's queries, reference points and previous-frame queries."""
+    queries, refs, previous = [], [], []
+    for j, dets in enumerate(trace.infra.detections):
+        q, r = qm.encode_agents(dets)
+        last = trace.infra.detections[j - 1] if j else Detections.empty()
+        previous.append(previous_by_track(dets.track_ids, q, last.track_ids, queries[-1] if j else q[:0]))
+        queries.append(q)
+        refs.append(r)
+    return queries, refs, previous
+
+
+def flow_samples(qm: QueryModules, traces: list[SceneTrace]) -> FlowSamples:
+    """Every infrastructure detection whose track is still there 1 to ``FLOW_HORIZON_FRAMES``
+    frames later, once per later frame."""
+    blocks, current, previous, later, dt = [], [], [], [], []
+    base = 0
+    for trace in traces:
+        queries, _, prev = infra_queries(qm, trace)
+        start = np.cumsum([0] + [len(q) for q in queries])
+        n = int(start[-1])
+        rows_of = [{int(t): r for r, t in enumerate(d.track_ids)} for d in trace.infra.detections]
+        for j, rows in enumerate(rows_of):
+            for track, r in rows.items():
+                for k in range(j + 1, min(j + FLOW_HORIZON_FRAMES + 1, len(rows_of))):
+                    if track in rows_of[k]:
+                        current.append(base + start[j] + r)
+                        previous.append(base + n + start[j] + r)   # the previous queries follow the trace's queries
+                        later.append(base + start[k] + rows_of[k][track])
+                        dt.append((trace.infra.t_us[k] - trace.infra.t_us[j]) / 1e6)
+        blocks += queries + prev
+        base += 2 * n
+    return FlowSamples(torch.from_numpy(np.concatenate(blocks)), torch.tensor(current), torch.tensor(previous),
+                       torch.tensor(later), torch.tensor(dt, dtype=torch.float32))
+
+
+@dataclass(frozen=True)
+class SyncedFrame:
+    """The infrastructure's agents of frame ``j`` synchronised to vehicle frame ``k``, both ways."""
+
+    k: int
+    j: int
+    dt_s: float
+    T_inf_veh: np.ndarray
+    queries: np.ndarray          # learned: flow, rotation-aware transform, T_inf_veh on the reference points
+    ref_points: np.ndarray
+    interim: Detections          # the interim rule: moved along the captured velocity, then transformed
+
+
+def synced_frames(qm: QueryModules, trace: SceneTrace) -> list[SyncedFrame]:
+    queries, refs, previous = infra_queries(qm, trace)
+    frames = []
+    for pair in trace.pairs[::FUSION_FRAME_STRIDE]:
+        k, R = pair.vehicle_index, pair.T_inf_veh[:3, :3]
+        for j in (pair.infra_index - lag for lag in LATENCY_FRAMES if pair.infra_index >= lag):
+            dt = (trace.vehicle.t_us[k] - trace.infra.t_us[j]) / 1e6
+            compensated = queries[j] + dt * qm.agent_flow(queries[j], previous[j])
+            moved = qm.moved_ref_points(refs[j], compensated, dt)
+            interim = spatial_sync(temporal_sync(trace.infra.detections[j], dt), pair.T_inf_veh)
+            frames.append(SyncedFrame(k, j, dt, pair.T_inf_veh, qm.rotate_agents(compensated, R),
+                                      transform_points(pair.T_inf_veh, moved).astype(np.float32), interim))
+    return frames
+
+
+def truth_velocity(trace: SceneTrace, labels: TrackLabels, frame: SyncedFrame, j_now: int,
+                   i: int) -> np.ndarray | None:
+    """The true velocity at ``t_v`` (vehicle axes) of the object infrastructure detection ``i`` of
+    ``frame.j`` is; ``j_now`` the infrastructure frame paired with the vehicle frame."""
+    truth = trace.infra.truth_of[frame.j][i]
+    if truth < 0:
+        return None
+    v = infra_label_velocity(trace, labels, j_now, labels.infra[frame.j][truth])
+    return None if v is None else frame.T_inf_veh[:2, :2] @ v
+
+
+@dataclass(frozen=True)
+class FusionSamples:
+    vehicle: torch.Tensor        # (K, 256)
+    infra: torch.Tensor          # (K, 256) synchronised
+    vehicle_attributes: torch.Tensor   # (K, AGENT_IN) what the vehicle query encodes
+    infra_attributes: torch.Tensor     # (K, AGENT_IN) what the synchronised query decodes to
+    centre_diff: torch.Tensor    # (K, 3) metres
+    target: torch.Tensor         # (K, AGENT_IN): the label box about the fused reference point, score 1
+    velocity_known: torch.Tensor  # (K,)
+
+
+def attributes_of_decoded(raw: torch.Tensor) -> torch.Tensor:
+    """Decoder output in the encoder's input layout: the score from its logit, the class one-hot."""
+    a = raw.clone()
+    a[:, SCORE] = torch.sigmoid(raw[:, SCORE])
+    a[:, CLASS] = F.one_hot(raw[:, CLASS].argmax(1), CLASS.stop - CLASS.start).float()
+    return a
+
+
+def fusion_samples(qm: QueryModules, traces: list[SceneTrace], labels: list[TrackLabels]) -> tuple[FusionSamples, dict]:
+    rows = {"vehicle": [], "infra": [], "diff": [], "target": [], "known": []}
+    counts = {"matched_same_object": 0, "matched_other": 0}
+    for trace, lab in zip(traces, labels):
+        paired_infra = {p.vehicle_index: p.infra_index for p in trace.pairs}
+        vehicle_queries = {}
+        for frame in synced_frames(qm, trace):
+            k = frame.k
+            own = trace.vehicle.detections[k]
+            if k not in vehicle_queries:
+                vehicle_queries[k] = qm.encode_agents(own)
+            qv, rv = vehicle_queries[k]
+            dv = qm.decode_agents(qv, rv, own.track_ids)
+            di = qm.decode_agents(frame.queries, frame.ref_points, trace.infra.detections[frame.j].track_ids)
+            for v, i in zip(*match_gated(dv, di)):
+                if not same_object(trace, lab, k, v, frame.j, i):
+                    counts["matched_other"] += 1
+                    continue
+                counts["matched_same_object"] += 1
+                label = trace.vehicle.truth_boxes[k][trace.vehicle.truth_of[k][v]]
+                ref = fused_ref_points(dv.boxes[[v], :3], dv.scores[[v]], di.boxes[[i], :3], di.scores[[i]])[0]
+                velocity = truth_velocity(trace, lab, frame, paired_infra[k], i)
+                known = np.zeros((1, 2)) if velocity is None else velocity[None]
+                target = agent_attributes(Detections(label[None], known, np.ones(1), own.classes[[v]],
+                                                     own.track_ids[[v]]))[0]
+                target[OFFSET] = (label[:3] - ref) / OFFSET_SCALE
+                rows["vehicle"].append(qv[v])
+                rows["infra"].append(frame.queries[i])
+                rows["diff"].append(di.boxes[i, :3] - dv.boxes[v, :3])
+                rows["target"].append(target)
+                rows["known"].append(velocity is not None)
+
+    def as_tensor(key: str, shape: tuple[int, ...]) -> torch.Tensor:
+        return torch.from_numpy(np.asarray(rows[key], np.float32).reshape(shape))
+
+    vehicle, infra = as_tensor("vehicle", (-1, QUERY_DIM)), as_tensor("infra", (-1, QUERY_DIM))
+    decoder = qm.modules["agent_decoder"]
+    with torch.no_grad():
+        samples = FusionSamples(vehicle, infra, attributes_of_decoded(decoder(vehicle)),
+                                attributes_of_decoded(decoder(infra)), as_tensor("diff", (-1, 3)),
+                                as_tensor("target", (-1, AGENT_IN)), as_tensor("known", (-1,)))
+    return samples, counts
+
+
+def lane_pool(traces: list[SceneTrace], seed: int) -> torch.Tensor:
+    """Lane attributes of the traces' maps seen by the vehicle's and the infrastructure's mapping
+    heads from the traces' own poses turned by a random yaw and shifted (rotation and
+    translation augmentation)."""
+    rng = np.random.default_rng(seed)
+    parts = []
+    for n, trace in enumerate(traces):
+        if trace.hd_map is None:
+            continue
+        heads = [MapPerception(trace.hd_map, VEHICLE_GRID, seed + n, reach_m=MAPPING_REACH_M),
+                 MapPerception(trace.hd_map, VEHICLE_GRID, seed + n), MapPerception(trace.hd_map, INFRA_GRID, seed + n)]
+        poses = np.concatenate([trace.vehicle.T_sensor_world, trace.infra.T_sensor_world])
+        for _ in range(LANE_POSES_PER_TRACE):
+            T = poses[rng.integers(len(poses))].copy()
+            yaw = rng.uniform(-np.pi, np.pi)
+            c, s = np.cos(yaw), np.sin(yaw)
+            T[:3, :3] = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ T[:3, :3]
+            T[:2, 3] += rng.normal(0.0, LANE_POSE_SHIFT_M, 2)
+            elements = heads[rng.integers(len(heads))].perceive(T)
+            if len(elements):
+                parts.append(lane_attributes(elements.polylines, elements.classes)[0])
+    return torch.from_numpy(np.concatenate(parts)) if parts else torch.zeros(0, LANE_IN)
