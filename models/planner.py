@@ -17,6 +17,7 @@ from .fusion import EGO_FOOTPRINT
 from .mapping import resample
 
 STEPS, STEP_S = 10, 0.5
+TIMES_S = STEP_S * np.arange(1, STEPS + 1)   # the waypoints' times ahead of now
 HISTORY_FRAMES = 6  # the past poses a planner reads the ego's speed from (0.5 s at 10 Hz)
 CORRIDOR_HALF_WIDTH = 1.2
 OCCUPIED = 0.5

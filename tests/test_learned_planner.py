@@ -8,10 +8,11 @@ import torch
 
 from evaluation.planning import PlanningAccumulator
 from models.detections import Detections
-from models.learned.planner import LearnedPlanner, PlanRefiner, ReferencePath, ego_state
+from models.learned.planner import LearnedPlanner, ReferencePath, ego_state
 from models.learned.weights import WeightsError
 from models.mapping import LANE, POLYLINE_POINTS, MapElements
 from models.perception import CLASS_INDEX
+from models.plan_refinement import PlanRefiner
 from scenarios.geometry import VEHICLE_GRID, make_transform
 from scenarios.maps import HDMap, Lane
 from training import planner as training

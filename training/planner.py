@@ -25,9 +25,10 @@ from evaluation.planning import PlanningAccumulator
 from infra_node.producer import HybridProducer
 from models.detections import Detections
 from models.fusion import UNIV2X
-from models.learned.planner import GROUP, STEPS, LearnedPlanner, PlannerInputs, PlannerNet, PlanRefiner, batch  # noqa: F401
+from models.learned.planner import GROUP, STEPS, LearnedPlanner, PlannerInputs, PlannerNet, batch  # noqa: F401
 from models.mapping import MapElements
 from models.perception import SensorFrame
+from models.plan_refinement import PlanRefiner
 from models.planner import HISTORY_FRAMES, BaselinePlanner
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE
 from scenarios.geometry import VEHICLE_GRID
