@@ -10,7 +10,8 @@ from models.perception import PerceptionError, add_perception_argument
 from protocol.auth import Signer
 from protocol.budget import BURST_SLOTS
 from protocol.messages import FUSION_KINDS, MAX_FEATURE_CHANNELS, Fusion
-from protocol.transport import INFRA, add_zenoh_arguments, node_main
+from protocol.process import node_main
+from protocol.transport import INFRA, add_zenoh_arguments
 from models.learned.weights import WeightsError, use_node_threads
 from scenarios.errors import DatasetError
 from scenarios.resolve import SceneError
@@ -53,9 +54,10 @@ def parse(argv: list[str] | None = None) -> InfraConfig:
         signer = Signer(args.key) if args.key else None
     except ValueError as e:
         parser.error(str(e))
-    return InfraConfig(args.scene, args.rsu_id, args.hz, args.rate, args.budget_bps, args.clock, args.seed,
-                       args.fusion, args.feature_channels, signer, args.report, args.verbose, args, args.budget_burst,
-                       perception=args.perception)
+    return InfraConfig(scene=args.scene, rsu_id=args.rsu_id, hz=args.hz, rate=args.rate, budget_bps=args.budget_bps,
+                       clock=args.clock, seed=args.seed, fusion=args.fusion, feature_channels=args.feature_channels,
+                       signer=signer, report=args.report, verbose=args.verbose, zenoh=args,
+                       budget_burst=args.budget_burst, perception=args.perception)
 
 
 def main(argv: list[str] | None = None) -> int:

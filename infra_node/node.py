@@ -11,32 +11,34 @@ import json
 import sys
 import threading
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import zenoh
 from tqdm import tqdm
 
 from models.perception import DEFAULT as DEFAULT_PERCEPTION
 from models.perception import PerceptionSource, build_perception
-from protocol.budget import BURST_SLOTS, ByteBudget, LaneSchedule, select
+from protocol.budget import BURST_SLOTS, CUT, ByteBudget, LaneSchedule, select
 from protocol.codec import encode
 from protocol.messages import CHANNELS, Fusion, Tick, WireError
 from protocol.auth import Signer
+from protocol.process import Timeline, percentiles, write_json
 from protocol.spec import LOCKSTEP_LEAD_US, ReplaySpec
 from protocol.transport import (INFRA, VEHICLE, LivelinessWatch, alive_key, hybrid_key, open_session, progress_key,
                                 spec_key, tick_key, timeline_key)
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE as VEHICLE_SIDE
 from scenarios.resolve import resolve_scene
 
+from . import CONSOLE
 from .producer import HybridProducer
 
 START_LEAD_S = 0.5     # between starting the clock and the first capture, for the vehicle to catch the spec
 LINGER_S = 10.0        # after the last frame, how long to wait for vehicles to leave
 
 
-@dataclass
+@dataclass(kw_only=True)
 class InfraConfig:
     scene: str
     rsu_id: str = "rsu-0"
@@ -62,8 +64,7 @@ class SentLedger:
     bytes_total: int = 0
     bytes_by_channel: dict = field(default_factory=lambda: {c: 0 for c in (*CHANNELS, "header")})
     captures: int = 0
-    budget_cut: dict = field(default_factory=lambda: {"agents": 0, "flow": 0, "lanes": 0, "occupancy": 0, "boxes": 0,
-                                                      "features": 0, "frames": 0})
+    budget_cut: Counter = field(default_factory=lambda: Counter(dict.fromkeys((*CUT, "frames"), 0)))
     occupancy_precision: dict = field(default_factory=dict)
     query_precision: dict = field(default_factory=dict)
     lanes_refreshed: int = 0   # lanes re-sent that the vehicles held (LaneSchedule), with room to spare
@@ -112,14 +113,6 @@ def _running_timeline(session, config: InfraConfig) -> ReplaySpec | None:
     return None
 
 
-def _percentiles(ms: list[float]) -> dict:
-    return {"p50": float(np.percentile(ms, 50)) if ms else None, "p95": float(np.percentile(ms, 95)) if ms else None}
-
-
-def _say(message: str) -> None:
-    print(f"infra-node: {message}", file=sys.stderr, flush=True)
-
-
 def run(config: InfraConfig) -> dict:
     resolved = resolve_scene(config.scene)
     dataset = resolved.open()
@@ -128,7 +121,7 @@ def run(config: InfraConfig) -> dict:
         raise SystemExit(f"infra-node: sequence {resolved.sequence!r} has no infrastructure frames")
     # under a budget the query flow travels in the shipped basis: 32 coefficients, not 256 numbers
     perception = build_perception(config.perception,
-                                  PerceptionSource(dataset, INFRASTRUCTURE, config.seed, config.scene, say=_say))
+                                  PerceptionSource(dataset, INFRASTRUCTURE, config.seed, config.scene, say=CONSOLE.say))
     producer = HybridProducer(dataset, resolved.sequence, config.rsu_id, config.seed, perception, fusion=config.fusion,
                               feature_channels=config.feature_channels, compact_flow=config.budget_bps is not None)
     vehicle_frames = dataset.sequence_frames(VEHICLE_SIDE, resolved.sequence)
@@ -140,7 +133,7 @@ def run(config: InfraConfig) -> dict:
     lane_schedule = LaneSchedule()
     signer = config.signer
     if signer is None:
-        _say("WARNING: no --key: frames go out UNSIGNED and vehicles cannot tell them from forgeries")
+        CONSOLE.say("WARNING: no --key: frames go out UNSIGNED and vehicles cannot tell them from forgeries")
 
     def put(publisher, payload: bytes) -> None:
         publisher.put(payload, attachment=signer.attachment(payload) if signer else None)
@@ -155,29 +148,28 @@ def run(config: InfraConfig) -> dict:
         tick_pub = session.declare_publisher(tick_key(config.scene, config.rsu_id), **publish)
         vehicles = LivelinessWatch(session, alive_key(config.scene, VEHICLE))
         progress = VehicleProgress(session, config.scene)
-        _say(f"scene {config.scene} sequence {resolved.sequence}: {len(frames)} frames, "
-             f"publishing at {config.hz:g} Hz ({config.clock}); waiting for a vehicle")
+        CONSOLE.say(f"scene {config.scene} sequence {resolved.sequence}: {len(frames)} frames, "
+                    f"publishing at {config.hz:g} Hz ({config.clock}); waiting for a vehicle")
         while not (vehicles.any() and hybrid_pub.matching_status.matching and tick_pub.matching_status.matching):
             time.sleep(0.05)
         first_us = frames[0].pointcloud_timestamp  # slot 0 of the publish schedule, whatever part is replayed
         running = _running_timeline(session, config) if config.clock == "realtime" else None
         if running is not None:  # a vehicle is mid-replay (this node restarted): join its timeline
-            epoch_us = running.epoch_wall_us
-            now_scene = t0 + (time.time_ns() // 1000 - epoch_us) * config.rate
+            timeline = Timeline(config.clock, t0, running.epoch_wall_us, config.rate)
+            now_scene = timeline.scene_us(time.time_ns() // 1000)
             frames = [f for f in frames if f.pointcloud_timestamp >= now_scene]
-            _say(f"joining the running timeline at scene time {(now_scene - t0) / 1e6:.2f} s")
+            CONSOLE.say(f"joining the running timeline at scene time {(now_scene - t0) / 1e6:.2f} s")
         else:
-            epoch_us = time.time_ns() // 1000 + int(START_LEAD_S * 1e6)
-            _say("vehicle present, replay starts")
-        state["spec"] = ReplaySpec(**{**spec.__dict__, "epoch_wall_us": epoch_us})
+            timeline = Timeline(config.clock, t0, time.time_ns() // 1000 + int(START_LEAD_S * 1e6), config.rate)
+            CONSOLE.say("vehicle present, replay starts")
+        state["spec"] = ReplaySpec(**{**spec.__dict__, "epoch_wall_us": timeline.epoch_wall_us})
 
         period_us = 1e6 / config.hz
         last_slot = -1
         bar = None if config.verbose else tqdm(total=len(frames), unit="frame", desc="infra", file=sys.stderr)
         for frame in frames:
-            if config.clock == "realtime":  # the capture happens at its own time on the shared timeline
-                due = epoch_us + (frame.pointcloud_timestamp - t0) / config.rate
-                time.sleep(max(0.0, (due - time.time_ns() / 1000) / 1e6))
+            if not timeline.lockstep:  # the capture happens at its own time on the shared timeline
+                timeline.sleep_until(frame.pointcloud_timestamp)
             else:  # never run far ahead of the vehicles: what they hold stays bounded
                 while vehicles.any() and progress.slowest() < frame.pointcloud_timestamp - LOCKSTEP_LEAD_US:
                     progress.wait(0.05)
@@ -210,21 +202,16 @@ def run(config: InfraConfig) -> dict:
                 for counts, precision in ((ledger.occupancy_precision, selection.occupancy_precision),
                                           (ledger.query_precision, selection.query_precision)):
                     counts[precision or "cut"] = counts.get(precision or "cut", 0) + 1
-            ledger.budget_cut["agents"] += selection.agents_cut
-            ledger.budget_cut["lanes"] += selection.lanes_cut
+            ledger.budget_cut.update({**selection.cut, "frames": int(not published)})
             ledger.lanes_refreshed += selection.lanes_refreshed
-            ledger.budget_cut["flow"] += int(selection.flow_cut)
-            ledger.budget_cut["occupancy"] += int(selection.occupancy_cut)
-            ledger.budget_cut["boxes"] += selection.boxes_cut
-            ledger.budget_cut["features"] += int(selection.features_cut)
-            ledger.budget_cut["frames"] += int(not published)
             put(tick_pub, encode(Tick(config.rsu_id, seq, frame.pointcloud_timestamp, published, False)).payload)
             ledger.ticks += 1
             if config.verbose:
                 size = selection.encoded.total if published else 0
-                _say(f"seq {seq} t_i {frame.pointcloud_timestamp} sent {size} B "
-                     f"({config.fusion}: agents {selection.agents_sent}, lanes {selection.lanes_sent}, boxes {selection.boxes_sent}, "
-                     f"queries {selection.query_precision or 'cut'}, occupancy {selection.occupancy_precision or 'cut'})")
+                CONSOLE.say(f"seq {seq} t_i {frame.pointcloud_timestamp} sent {size} B "
+                            f"({config.fusion}: {', '.join(f'{k} {v}' for k, v in selection.sent.items())}, "
+                            f"queries {selection.query_precision or 'cut'}, "
+                            f"occupancy {selection.occupancy_precision or 'cut'})")
         if bar:
             bar.close()
         put(tick_pub, encode(Tick(config.rsu_id, last_slot + 1, frames[-1].pointcloud_timestamp if frames else t0,
@@ -234,11 +221,9 @@ def run(config: InfraConfig) -> dict:
             time.sleep(0.05)
     report = _report(config, resolved, ledger, t0, dataset.sequence_frames(INFRASTRUCTURE, resolved.sequence),
                      perception.summary())
-    _say(f"sent {ledger.messages} frames, {ledger.bytes_total} B "
-         f"({', '.join(f'{k} {v}' for k, v in ledger.bytes_by_channel.items())}); budget cut {ledger.budget_cut}")
     if config.report is not None:
-        config.report.parent.mkdir(parents=True, exist_ok=True)
-        config.report.write_text(json.dumps(report, indent=2))
+        write_json(config.report, report)
+    CONSOLE.summary(_summary_rows(report, config.report))
     return report
 
 
@@ -251,9 +236,20 @@ def _report(config: InfraConfig, resolved, ledger: SentLedger, t0: int, frames, 
         "captures": ledger.captures, "messages_sent": ledger.messages, "ticks_sent": ledger.ticks,
         "bytes_sent": ledger.bytes_total, "bytes_by_channel": ledger.bytes_by_channel,
         "bps": ledger.bytes_total / seconds if seconds > 0 else 0.0,
-        "budget_cut": ledger.budget_cut, "lanes_refreshed": ledger.lanes_refreshed,
+        "budget_cut": dict(ledger.budget_cut), "lanes_refreshed": ledger.lanes_refreshed,
         "occupancy_precision": ledger.occupancy_precision,
         "query_precision": ledger.query_precision,
-        "compute_ms": {"perceive": _percentiles(ledger.perceive_ms), "infra_frame": _percentiles(ledger.frame_ms)},
+        "compute_ms": {"perceive": percentiles(ledger.perceive_ms), "infra_frame": percentiles(ledger.frame_ms)},
         "sent": [{"seq": s, "t_i": t, "bytes": b} for s, t, b in ledger.sent],
+    }
+
+
+def _summary_rows(report: dict, path: Path | None) -> dict[str, str]:
+    """The figures an operator looks for first, from the report."""
+    return {
+        "frames": f"{report['captures']} captured, {report['messages_sent']} sent",
+        "sent": f"{report['bps']:.0f} B/s ({report['bytes_sent']} B: "
+                f"{', '.join(f'{k} {v}' for k, v in report['bytes_by_channel'].items())})",
+        "budget cut": ", ".join(f"{k} {v}" for k, v in report["budget_cut"].items()),
+        "report": str(path) if path is not None else "not written (no --report)",
     }

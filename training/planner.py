@@ -24,9 +24,10 @@ from torch import nn
 from evaluation.planning import PlanningAccumulator
 from infra_node.producer import HybridProducer
 from models.detections import Detections
-from models.learned.planner import GROUP, STEPS, LearnedPlanner, PlannerInputs, PlannerNet, PlanRefiner, batch  # noqa: F401
+from models.learned.planner import GROUP, STEPS, LearnedPlanner, PlannerInputs, PlannerNet, batch  # noqa: F401
 from models.mapping import MapElements
 from models.perception import SensorFrame
+from models.plan_refinement import PlanRefiner
 from models.planner import HISTORY_FRAMES, BaselinePlanner
 from protocol.messages import Fusion
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE

@@ -8,13 +8,15 @@ from pathlib import Path
 from models.perception import PerceptionError, add_perception_argument
 from protocol.auth import Verifier
 from protocol.messages import Fusion
-from protocol.transport import VEHICLE, add_zenoh_arguments, node_main
+from protocol.process import node_main
+from protocol.transport import VEHICLE, add_zenoh_arguments
 from models.learned.weights import WeightsError, use_node_threads
 from scenarios.errors import DatasetError
 from scenarios.resolve import SceneError
 
 from .link import Corruption, LinkModel
-from .node import VehicleConfig, VehicleNode
+from .config import VehicleConfig
+from .node import VehicleNode
 from .recording import RecordingError
 
 
@@ -55,17 +57,23 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
     add_zenoh_arguments(parser, VEHICLE)
     args = parser.parse_args(argv)
     try:
-        link = LinkModel(args.latency_ms, args.jitter_ms, args.drop, args.burst, args.duplicate, args.seed)
-        corruption = Corruption(args.query_drop, args.pose_noise_m, args.pose_noise_deg, args.seed)
+        link = LinkModel(latency_ms=args.latency_ms, jitter_ms=args.jitter_ms, drop=args.drop, burst=args.burst,
+                         duplicate=args.duplicate, seed=args.seed)
+        corruption = Corruption(query_drop=args.query_drop, pose_noise_m=args.pose_noise_m,
+                                pose_noise_deg=args.pose_noise_deg, seed=args.seed)
         verifier = Verifier(args.trust) if args.trust else None
     except ValueError as e:
         parser.error(str(e))
     if args.max_age_ms <= 0:
         parser.error("--max-age-ms must be > 0")
-    return VehicleConfig(args.scene, args.report, args.fusion, link, corruption, not args.no_flow, args.dump,
-                         args.video, args.record, args.replay, verifier, args.max_age_ms, args.clock, args.rate,
-                         args.seed, args.vehicle_id, args.wait_infra, args.verbose, args,
-                         rotation_aware=not args.no_rotation_aware, perception=args.perception)
+    if args.rate is not None and args.rate <= 0:
+        parser.error("--rate must be > 0")
+    return VehicleConfig(scene=args.scene, report=args.report, fusion=args.fusion, link=link, corruption=corruption,
+                         flow=not args.no_flow, dump=args.dump, video=args.video, record=args.record,
+                         replay=args.replay, verifier=verifier, max_age_ms=args.max_age_ms, clock=args.clock,
+                         rate=args.rate, seed=args.seed, vehicle_id=args.vehicle_id, wait_infra_s=args.wait_infra,
+                         verbose=args.verbose, zenoh=args, rotation_aware=not args.no_rotation_aware,
+                         perception=args.perception)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -16,13 +16,13 @@ side's labels through a loader of its own.
 """
 from __future__ import annotations
 
-import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Protocol
 
 import numpy as np
 
+from protocol.process import Console
 from scenarios.dataset import Dataset, SideFrame
 
 from ..detections import Detections
@@ -57,10 +57,6 @@ class Perception(Protocol):
     def summary(self) -> dict: ...
 
 
-def _say_on_stderr(message: str) -> None:
-    print(message, file=sys.stderr, flush=True)
-
-
 @dataclass(frozen=True)
 class PerceptionSource:
     """What a backend is built from: the run's data set (for ``emulated``'s labels and the frames'
@@ -71,4 +67,4 @@ class PerceptionSource:
     side: str
     seed: int
     scene: str
-    say: Callable[[str], None] = field(default=_say_on_stderr)
+    say: Callable[[str], None] = Console("perception").say

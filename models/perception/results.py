@@ -152,7 +152,7 @@ class ResultsPerception:
     def _read(self, path: Path, frame: SensorFrame) -> ResultsFrame | None:
         if not path.is_file():
             if not self.counts["frames_missing"]:
-                self.say(f"perception: no detections file for {frame.side} frame {frame.frame_id} in {self.directory} "
+                self.say(f"no detections file for {frame.side} frame {frame.frame_id} in {self.directory} "
                          f"(such frames have no detections; further ones are only counted)")
             self.counts["frames_missing"] += 1
             return None
@@ -166,7 +166,7 @@ class ResultsPerception:
         self.counts[count] += 1
         if self.counts[count] <= NAMED_PROBLEMS:
             more = " (further ones are only counted)" if self.counts[count] == NAMED_PROBLEMS else ""
-            self.say(f"perception: ignoring a malformed file: {error}{more}")
+            self.say(f"ignoring a malformed file: {error}{more}")
 
 
 def build(source: PerceptionSource, arg: str | None) -> ResultsPerception:

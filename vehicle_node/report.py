@@ -1,0 +1,106 @@
+"""The vehicle's report: what a run did, on the wire, in its fusion and planning, and how well."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from evaluation.run_metrics import RunMetrics
+from protocol.messages import CHANNELS
+from protocol.process import percentiles
+from scenarios.dataset import Dataset
+
+from . import CONSOLE
+from .config import VehicleConfig
+from .intake import Intake
+from .pipeline import STAGES
+from .plausibility import PLAUSIBILITY_COUNTS
+
+
+@dataclass(kw_only=True)
+class RunTally:
+    """What one replay accumulates, so that it can be reported whenever it stops."""
+
+    dataset: Dataset
+    frames: list
+    metrics: RunMetrics
+    t0: int
+    processed: int = 0
+    with_infra: int = 0
+    interrupted: bool = False
+    latencies: list = field(default_factory=list)
+    frame_ms: list = field(default_factory=list)
+    fusion_ms: list = field(default_factory=list)   # the frame less the vehicle's own perception
+    stage_ms: dict = field(default_factory=lambda: {s: [] for s in STAGES})
+    outages: list = field(default_factory=list)    # [start, end] scene seconds; end None while it lasts
+    cells_seen_free: int = 0                       # infrastructure occupancy the ego saw empty
+    infra_lanes: list = field(default_factory=list)  # map elements of the infrastructure's a frame used
+
+    def watch_link(self, t_v: int, gone: bool) -> None:
+        """Open an outage when the infrastructure's liveliness goes, close it when it is back."""
+        now = (t_v - self.t0) / 1e6
+        if gone and (not self.outages or self.outages[-1][1] is not None):
+            self.outages.append([now, None])
+            CONSOLE.say(f"infrastructure gone at scene time {now:.2f} s; going on alone")
+        elif not gone and self.outages and self.outages[-1][1] is None:
+            self.outages[-1][1] = now
+            CONSOLE.say(f"infrastructure back at scene time {now:.2f} s")
+
+
+def build_report(config: VehicleConfig, scene: str, sequence: str | None, run: RunTally, intake: Intake) -> dict:
+    w = intake.wire
+    done = run.frames[:run.processed]
+    seconds = (done[-1].pointcloud_timestamp - done[0].pointcloud_timestamp) / 1e6 if len(done) > 1 else 0.0
+    return {
+        "scene": scene, "sequence": sequence, "fusion": config.fusion, "clock": intake.timeline.clock,
+        "flow": config.flow, "rotation_aware": config.rotation_aware, "perception": run.pipeline.perception.summary(),
+        "interrupted": run.interrupted,
+        "frames": {"vehicle": run.processed, "in_sequence": len(run.frames), "with_infra": run.with_infra,
+                   "without_infra": run.processed - run.with_infra},
+        "wire": {
+            "messages_arrived": w.arrived, "messages_received": w.received, "messages_lost": w.lost(),
+            "messages_rejected": dict(w.rejected), "bytes_received": w.bytes_received,
+            "scene_seconds": seconds,
+            "bps": w.bytes_received / seconds if seconds else 0.0,
+            "bps_by_channel": {c: w.bytes_by_channel[c] / seconds if seconds else 0.0 for c in CHANNELS},
+            "bytes_by_channel": dict(w.bytes_by_channel),
+            "bytes_per_message": {**percentiles(w.message_bytes, 50), "max": max(w.message_bytes, default=None)},
+            "channels_rejected": {c: dict(r) for c, r in w.channels_rejected.items()},
+            "inbox_overflowed": intake.inbox.overflowed, "held_overflowed": w.held_overflowed,
+        },
+        "plausibility": {**{k: intake.checks.counts[k] for k in PLAUSIBILITY_COUNTS},
+                         "occupancy_cells_seen_free": run.cells_seen_free},
+        "link": {"authenticated": config.verifier is not None, "latency_ms": config.link.latency_ms,
+                 "jitter_ms": config.link.jitter_ms, "drop": config.link.drop, "burst": config.link.burst,
+                 "duplicate": config.link.duplicate, "seed": config.link.seed,
+                 "messages_dropped": w.link_dropped, "bytes_dropped": w.link_dropped_bytes,
+                 "outages": run.outages},
+        "infra_lanes": {**percentiles(run.infra_lanes, 50), "min": min(run.infra_lanes, default=None),
+                        "max": max(run.infra_lanes, default=None)},
+        "latency_ms": {**percentiles(run.latencies), "max": max(run.latencies, default=None)},
+        "compute_ms": {"vehicle_frame": percentiles(run.frame_ms), "fusion_and_planning": percentiles(run.fusion_ms),
+                       **{s: percentiles(v) for s, v in run.stage_ms.items()}},
+        "metrics": run.metrics.summary(),
+        "not_counted": {"frames_without_infra": run.processed - run.with_infra,
+                        "frames_not_processed": len(run.frames) - run.processed,
+                        "messages_rejected": sum(w.rejected.values()),
+                        "frames_without_ground_truth": sum(run.dataset.pair_or_none(f.frame_id) is None
+                                                           for f in done)},
+    }
+
+
+def summary_rows(report: dict, path: Path | None) -> dict[str, str]:
+    """The figures an operator looks for first, from the report."""
+    frames, wire, latency = report["frames"], report["wire"], report["latency_ms"]
+    metrics = report["metrics"]
+    car_ap, collisions = metrics["detection"]["car_ap"], metrics["planning"]["collision_rate"]["avg"]
+    return {
+        "frames": f"{frames['vehicle']} of {frames['in_sequence']}{' (interrupted)' if report['interrupted'] else ''}: "
+                  f"{frames['with_infra']} with infrastructure, {frames['without_infra']} without",
+        "received": f"{wire['bps']:.0f} B/s ({wire['bytes_received']} B in {wire['scene_seconds']:.1f} s of scene)",
+        "latency": "no infrastructure frame used" if latency["p50"] is None else
+                   f"p50 {latency['p50']:.0f} ms, p95 {latency['p95']:.0f} ms",
+        "car AP": "no ground truth" if car_ap is None else f"{car_ap:.3f}",
+        "collision rate": "no ground truth" if collisions is None else
+                          f"{collisions:.2f} % (mean over 2.5, 3.5 and 4.5 s)",
+        "report": str(path) if path is not None else "not written (no --report)",
+    }
