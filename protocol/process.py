@@ -3,7 +3,7 @@
 timeline, the percentiles and the atomic write of its report.
 
 Here rather than in a package of its own: both nodes already stand on ``protocol``, and none of
-this needs more than the standard library and the spec's clocks.
+this needs more than numpy and the spec's clocks.
 """
 from __future__ import annotations
 
