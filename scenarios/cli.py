@@ -13,7 +13,10 @@ from .errors import DatasetError
 from .resolve import SceneError, resolve_scene
 from .summary import format_summary, summarize
 from .synthetic.scenes import BUILTIN_SCENES, DEFAULT_SCENE
+from .synthetic.dair_layout import rewrite_as_dair_v2x_c
 from .synthetic.writer import generate
+
+LAYOUTS = ("spd", "dair-v2x-c")  # what ``make --layout`` writes: V2X-Seq-SPD, or DAIR-V2X-C as released
 
 
 def _make(args) -> int:
@@ -22,7 +25,9 @@ def _make(args) -> int:
         raise SceneError(f"{out} exists and is not empty; choose a new folder")
     start = time.perf_counter()
     generate(args.scene, args.seed, out)
-    print(f"wrote {args.scene} seed {args.seed} to {out} in {time.perf_counter() - start:.1f} s")
+    if args.layout == "dair-v2x-c":
+        rewrite_as_dair_v2x_c(out)
+    print(f"wrote {args.scene} seed {args.seed} to {out} ({args.layout}) in {time.perf_counter() - start:.1f} s")
     return 0
 
 
@@ -53,10 +58,12 @@ def _pose(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m scenarios", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
-    make = sub.add_parser("make", help="write a synthetic scene as a V2X-Seq-SPD root")
+    make = sub.add_parser("make", help="write a synthetic scene as a V2X-Seq-SPD or DAIR-V2X-C root")
     make.add_argument("--scene", choices=sorted(BUILTIN_SCENES), default=DEFAULT_SCENE)
     make.add_argument("--seed", type=int, default=0)
     make.add_argument("--out", required=True, help="folder to write (new or empty)")
+    make.add_argument("--layout", choices=LAYOUTS, default="spd",
+                      help="the data set's layout: V2X-Seq-SPD (default) or DAIR-V2X-C as that release ships it")
     make.set_defaults(run=_make)
     info = sub.add_parser("info", help="summarise a data-set root")
     info.add_argument("root", help="data-set root, or a built-in scene NAME[:SEED] (generated on demand)")

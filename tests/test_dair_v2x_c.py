@@ -1,0 +1,76 @@
+"""DAIR-V2X-C roots: the synthetic writer's DAIR-V2X-C layout, and what a root of it lacks
+(track ids, maps) through perception, the metrics and both nodes."""
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from scenarios.calib import DAIR_V2X_C, SPD
+from scenarios.dataset import INFRASTRUCTURE, VEHICLE, Dataset
+from scenarios.resolve import resolve_scene
+from scenarios.synthetic.dair_layout import rewrite_as_dair_v2x_c
+
+SCENE = "occluded-crossing"   # the built-in scene, its V2X-Seq-SPD root; the same scene rewritten is the DAIR-V2X-C one
+COOPERATIVE_KEYS = {"infrastructure_image_path", "infrastructure_pointcloud_path", "vehicle_image_path",
+                    "vehicle_pointcloud_path", "cooperative_label_path", "system_error_offset"}
+
+
+@pytest.fixture(scope="module")
+def roots(tmp_path_factory):
+    spd = resolve_scene(SCENE).root
+    dair = tmp_path_factory.mktemp("dair") / "root"
+    shutil.copytree(spd, dair)
+    rewrite_as_dair_v2x_c(dair)
+    return {SPD: spd, DAIR_V2X_C: dair}
+
+
+def _json(path):
+    return json.loads(path.read_text())
+
+
+# --- the layout --------------------------------------------------------------------
+def test_the_rewritten_root_is_laid_out_as_the_dair_v2x_c_release(roots):
+    root = roots[DAIR_V2X_C]
+    assert not (root / "maps").exists() and not (root / "cooperative" / "label").exists()
+    pairs = _json(root / "cooperative" / "data_info.json")
+    assert all(set(p) == COOPERATIVE_KEYS for p in pairs)
+    assert pairs[0]["cooperative_label_path"].startswith("cooperative/label_world/")
+    vehicle, infra = (_json(root / side / "data_info.json") for side in ("vehicle-side", "infrastructure-side"))
+    for record in vehicle + infra:
+        assert {"batch_id", "batch_start_id", "batch_end_id"} <= set(record)
+        assert not {"frame_id", "sequence_id", "num_frames"} & set(record)
+    assert all("label_lidar_std_path" in r for r in vehicle)   # the key the release's code reads
+    assert all("label_lidar_path" in r and "label_lidar_std_path" not in r and "valid_batch_splits" in r
+               for r in infra)                                   # the key its README documents
+    label = _json(root / "vehicle-side" / vehicle[50]["label_lidar_std_path"])[0]
+    assert "track_id" not in label and "token" not in label
+    assert isinstance(label["3d_location"]["x"], str) and isinstance(label["rotation"], str)
+    assert "relative_error" in _json(root / "infrastructure-side" / infra[0]["calib_virtuallidar_to_world_path"])
+    world = _json(root / pairs[50]["cooperative_label_path"])[0]
+    assert np.array(world["world_8_points"]).shape == (8, 3) and "track_id" not in world
+
+
+def test_both_layouts_hold_the_same_frames_pose_chain_and_labels(roots):
+    spd, dair = Dataset(roots[SPD]), Dataset(roots[DAIR_V2X_C])
+    assert (spd.variant, dair.variant) == (SPD, DAIR_V2X_C)
+    assert spd.sequences == dair.sequences
+    for side in (VEHICLE, INFRASTRUCTURE):
+        assert [f.pointcloud_timestamp for f in spd.frames[side].values()] == \
+            [f.pointcloud_timestamp for f in dair.frames[side].values()]
+    assert len(spd.pairs) == len(dair.pairs) > 100
+    for a, b in zip(spd.pairs, dair.pairs):
+        assert (a.vehicle_frame, a.infrastructure_frame) == (b.vehicle_frame, b.infrastructure_frame)
+        np.testing.assert_allclose(dair.pose_chain(b).T_inf_veh, spd.pose_chain(a).T_inf_veh, rtol=0, atol=1e-9)
+        ours, theirs = spd.cooperative_labels(a).objects, dair.cooperative_labels(b).objects
+        assert [o.category for o in ours] == [o.category for o in theirs]
+        assert all(o.track_id is None for o in theirs)
+        cars = [i for i, o in enumerate(ours) if o.category == "car"]  # l > w: the 8 corners give the same box
+        np.testing.assert_allclose([theirs[i].box for i in cars], [ours[i].box for i in cars], rtol=0, atol=1e-6)
+    for side in (VEHICLE, INFRASTRUCTURE):  # the side labels' numbers, stored as strings, read back exactly
+        frame = next(iter(spd.frames[side].values()))
+        theirs = dair.labels(dair.frame(side, frame.frame_id)).objects
+        assert [o.box for o in spd.labels(frame).objects] == [o.box for o in theirs]
+        assert all(o.track_id is None for o in theirs)
