@@ -11,7 +11,8 @@ three figures.
   collides is not counted as a collision, but stays in the total: the labels, not the plan, are
   at fault there.
 - ``offroad_rate``: percent of frame-steps whose footprint leaves the drivable area: its centre or
-  a corner in a non-drivable cell or outside the grid.
+  a corner in a non-drivable cell or outside the grid. Only frames given a drivable area count;
+  without one (a data set with no map) L2 and collisions are still scored, off-road is None.
 
 The ego footprint is 4.084 m x 1.85 m, centred on the waypoint and heading along the trajectory:
 from the previous waypoint (the first from the origin), keeping the previous heading over steps
@@ -104,8 +105,9 @@ class PlanningAccumulator:
     _offroad: list[np.ndarray] = field(default_factory=list, init=False, repr=False)
 
     def add_frame(self, plan: ArrayLike, expert: ArrayLike, future_boxes: Sequence[ArrayLike],
-                  drivable: Drivable) -> None:
-        """``future_boxes[k]``: ``(M_k, 7)`` ground-truth boxes at ``t + 0.5 (k + 1)`` s in the frame at ``t``."""
+                  drivable: Drivable | None) -> None:
+        """``future_boxes[k]``: ``(M_k, 7)`` ground-truth boxes at ``t + 0.5 (k + 1)`` s in the frame at ``t``;
+        ``drivable`` None where there is no map: the frame counts for L2 and collisions only."""
         plan, expert = np.asarray(plan, dtype=np.float64), np.asarray(expert, dtype=np.float64)
         for name, trajectory in (("plan", plan), ("expert", expert)):
             if trajectory.shape != (NUM_WAYPOINTS, 2):
@@ -113,20 +115,21 @@ class PlanningAccumulator:
         if len(future_boxes) != NUM_WAYPOINTS:
             raise ValueError(f"future_boxes must hold {NUM_WAYPOINTS} steps, not {len(future_boxes)}")
         boxes_per_step = [np.asarray(b, dtype=np.float64).reshape(-1, 7) for b in future_boxes]
-        if callable(drivable):
-            is_drivable = drivable
-        else:
-            mask = np.asarray(drivable, dtype=bool)
-            if mask.shape != self.grid.shape:
-                raise ValueError(f"drivable mask {mask.shape} does not fit the grid {self.grid.shape}")
-            is_drivable = _mask_test(mask, self.grid)
         footprints = ego_footprints(plan)
-        # Centre then the four corners of each step: (10, 5, 2).
-        probes = np.concatenate([plan[:, None, :], box_corners_bev(footprints)], axis=1)
-        on_road = np.asarray(is_drivable(probes.reshape(-1, 2)), dtype=bool).reshape(NUM_WAYPOINTS, -1)
+        if drivable is not None:
+            if callable(drivable):
+                is_drivable = drivable
+            else:
+                mask = np.asarray(drivable, dtype=bool)
+                if mask.shape != self.grid.shape:
+                    raise ValueError(f"drivable mask {mask.shape} does not fit the grid {self.grid.shape}")
+                is_drivable = _mask_test(mask, self.grid)
+            # Centre then the four corners of each step: (10, 5, 2).
+            probes = np.concatenate([plan[:, None, :], box_corners_bev(footprints)], axis=1)
+            on_road = np.asarray(is_drivable(probes.reshape(-1, 2)), dtype=bool).reshape(NUM_WAYPOINTS, -1)
+            self._offroad.append(~on_road.all(axis=1))
         self._l2_m.append(np.linalg.norm(plan - expert, axis=1))
         self._collision.append(_collides(footprints, boxes_per_step) & ~_collides(ego_footprints(expert), boxes_per_step))
-        self._offroad.append(~on_road.all(axis=1))
         self.num_frames += 1
 
     def summary(self) -> dict:

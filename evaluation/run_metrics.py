@@ -1,7 +1,9 @@
 """Every metric of one vehicle run, accumulated frame by frame, and the per-frame dump record.
 
 Detection and tracking are scored within the vehicle grid (|x|, |y| <= 50 m); planning on the
-frames whose recorded future covers the 5 s horizon.
+frames whose recorded future covers the 5 s horizon. What a data set cannot score (tracking
+without track ids in its labels; mapping and off-road without a map, as on DAIR-V2X-C) is None,
+and its section's ``unavailable`` says why.
 """
 from __future__ import annotations
 
@@ -20,6 +22,8 @@ from .planning import PlanningAccumulator
 from .tracking import TrackingAccumulator
 
 CAR = CLASS_INDEX["car"]
+NO_TRACK_IDS = "the ground truth has no track ids"
+NO_MAP = "the data set has no map"
 
 
 def _in_grid(boxes: np.ndarray) -> np.ndarray:
@@ -30,7 +34,8 @@ def _in_grid(boxes: np.ndarray) -> np.ndarray:
 def _objects(boxes, classes, ids, scores=None) -> list[dict]:
     out = []
     for i, box in enumerate(boxes):
-        item = {"box": [round(float(v), 4) for v in box], "class": CLASSES[int(classes[i])], "track_id": str(ids[i])}
+        item = {"box": [round(float(v), 4) for v in box], "class": CLASSES[int(classes[i])],
+                "track_id": None if ids[i] is None else str(ids[i])}
         if scores is not None:
             item["score"] = round(float(scores[i]), 4)
         out.append(item)
@@ -46,6 +51,7 @@ class RunMetrics:
         self.mapping = MappingAccumulator()
         self.occupancy = OccupancyAccumulator()
         self.planning = PlanningAccumulator()
+        self.tracking_unavailable: str | None = None
 
     def add(self, k: int, t_v: int, result) -> dict | None:
         """Score frame ``k``'s result; returns its dump record (None without ground truth)."""
@@ -58,12 +64,16 @@ class RunMetrics:
                                  truth.boxes[gt_keep], truth.classes[gt_keep])
         cars, gt_cars = keep & (det.classes == CAR), gt_keep & (truth.classes == CAR)
         self.infra_heading.add_frame(det.boxes[cars & result.from_infra], truth.boxes[gt_cars])
-        self.tracking.add_frame(truth.boxes[gt_cars], [truth.track_ids[i] for i in np.flatnonzero(gt_cars)],
-                                det.boxes[cars], det.scores[cars], det.track_ids[cars])
+        gt_ids = [truth.track_ids[i] for i in np.flatnonzero(gt_cars)]
+        if not all(gt_ids):  # an object without an id (None, or an empty string) cannot be tracked
+            self.tracking_unavailable = NO_TRACK_IDS
+        if self.tracking_unavailable is None:
+            self.tracking.add_frame(truth.boxes[gt_cars], gt_ids, det.boxes[cars], det.scores[cars],
+                                    det.track_ids[cars])
         self.occupancy.add_frame(result.occupancy, truth.boxes)
         if truth.map_masks is not None:
             self.mapping.add_frame(rasterize_elements(result.lanes, VEHICLE_GRID), truth.map_masks)
-        if truth.expert is not None and truth.drivable is not None:
+        if truth.expert is not None:
             self.planning.add_frame(result.plan, truth.expert, truth.future_boxes, truth.drivable)
         return {"t_v": t_v,
                 "detections": _objects(det.boxes, det.classes, det.track_ids, det.scores),
@@ -72,6 +82,12 @@ class RunMetrics:
                 "expert": None if truth.expert is None else np.round(truth.expert, 4).tolist()}
 
     def summary(self) -> dict:
-        return {"detection": {**self.detection.summary(), "infra_heading_error": self.infra_heading.summary()}, "tracking": self.tracking.summary(),
-                "mapping": self.mapping.summary(), "occupancy": self.occupancy.summary(),
-                "planning": self.planning.summary()}
+        tracking = self.tracking.summary()
+        if self.tracking_unavailable is not None:  # the figures of no frames: each None
+            tracking = {**TrackingAccumulator().summary(), "unavailable": self.tracking_unavailable}
+        mapping, planning = self.mapping.summary(), self.planning.summary()
+        if self.truth.hd_map is None:
+            mapping["unavailable"] = f"{NO_MAP}: no lanes or crosswalks, neither perceived nor to score"
+            planning["unavailable"] = f"offroad_rate: {NO_MAP}, so no drivable area"
+        return {"detection": {**self.detection.summary(), "infra_heading_error": self.infra_heading.summary()},
+                "tracking": tracking, "mapping": mapping, "occupancy": self.occupancy.summary(), "planning": planning}

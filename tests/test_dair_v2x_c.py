@@ -8,8 +8,10 @@ import shutil
 import numpy as np
 import pytest
 
+from evaluation.planning import PlanningAccumulator
 from scenarios.calib import DAIR_V2X_C, SPD
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE, Dataset
+from scenarios.geometry import VEHICLE_GRID
 from scenarios.resolve import resolve_scene
 from scenarios.synthetic.dair_layout import rewrite_as_dair_v2x_c
 
@@ -74,3 +76,18 @@ def test_both_layouts_hold_the_same_frames_pose_chain_and_labels(roots):
         theirs = dair.labels(dair.frame(side, frame.frame_id)).objects
         assert [o.box for o in spd.labels(frame).objects] == [o.box for o in theirs]
         assert all(o.track_id is None for o in theirs)
+
+
+# --- metrics without a map ----------------------------------------------------------
+def test_planning_without_a_drivable_area_scores_l2_and_collisions_and_not_off_road():
+    expert = np.stack([2.5 * np.arange(1, 11), np.zeros(10)], axis=1)
+    plan = expert + [0.0, 1.0]   # a metre to the left: into the box the expert passes at step 4
+    future = [np.array([[12.5, 2.5, 0.8, 4.0, 2.0, 1.6, 0.0]]) if k == 4 else np.zeros((0, 7)) for k in range(10)]
+    with_map, without = PlanningAccumulator(), PlanningAccumulator()
+    with_map.add_frame(plan, expert, future, np.ones(VEHICLE_GRID.shape, bool))
+    without.add_frame(plan, expert, future, None)
+    scored, unscored = with_map.summary(), without.summary()
+    assert unscored["l2_m"] == scored["l2_m"] and unscored["l2_m"]["avg"] == pytest.approx(1.0)
+    assert unscored["collision_rate"] == scored["collision_rate"] and unscored["collision_rate"]["2.5s"] == 20.0
+    assert scored["offroad_rate"]["avg"] == 0.0
+    assert unscored["offroad_rate"] == {"2.5s": None, "3.5s": None, "4.5s": None, "avg": None}
