@@ -124,6 +124,8 @@ def run(config: InfraConfig) -> dict:
                                   PerceptionSource(dataset, INFRASTRUCTURE, config.seed, config.scene, say=CONSOLE.say))
     producer = HybridProducer(dataset, resolved.sequence, config.rsu_id, config.seed, perception, fusion=config.fusion,
                               feature_channels=config.feature_channels, compact_flow=config.budget_bps is not None)
+    if producer.mapper is None and config.fusion == Fusion.UNIV2X:
+        CONSOLE.say("the data set has no map: no lane channel is sent")
     vehicle_frames = dataset.sequence_frames(VEHICLE_SIDE, resolved.sequence)
     t0 = min(frames[0].pointcloud_timestamp, vehicle_frames[0].pointcloud_timestamp if vehicle_frames else frames[0].pointcloud_timestamp)
     budget = None if config.budget_bps is None else ByteBudget(int(config.budget_bps / config.hz), config.budget_burst)

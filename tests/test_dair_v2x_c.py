@@ -9,9 +9,12 @@ import numpy as np
 import pytest
 
 from evaluation.planning import PlanningAccumulator
+from models.perception import PerceptionSource, SensorFrame, build_perception
+from models.perception.emulated import EmulatedPerception, NoiseModel
 from scenarios.calib import DAIR_V2X_C, SPD
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE, Dataset
 from scenarios.geometry import VEHICLE_GRID
+from scenarios.labels import LabelSet, ObjectLabel
 from scenarios.resolve import resolve_scene
 from scenarios.synthetic.dair_layout import rewrite_as_dair_v2x_c
 
@@ -91,3 +94,42 @@ def test_planning_without_a_drivable_area_scores_l2_and_collisions_and_not_off_r
     assert unscored["collision_rate"] == scored["collision_rate"] and unscored["collision_rate"]["2.5s"] == 20.0
     assert scored["offroad_rate"]["avg"] == 0.0
     assert unscored["offroad_rate"] == {"2.5s": None, "3.5s": None, "4.5s": None, "avg": None}
+
+
+# --- perception without label ids -------------------------------------------------------
+def test_without_label_ids_the_emulated_backend_follows_the_objects_not_their_places_in_the_list():
+    """Two cars 8 m apart at 10 m/s, listed in a new order every frame: each keeps its id and
+    gets its velocity (list positions would hand the ids back and forth)."""
+    labels, frames = {}, []
+    for k in range(40):
+        cars = [ObjectLabel("Car", "car", (20.0 + k, y, -1.0, 4.5, 1.8, 1.5, 0.0)) for y in (-4.0, 4.0)]
+        labels[f"{k:06d}"] = LabelSet("", tuple(cars[::-1] if k % 2 else cars))
+        frames.append(SensorFrame(VEHICLE, f"{k:06d}", np.eye(4), 100_000 * k))
+    perception = EmulatedPerception(NoiseModel(nominal_range=80.0, false_positives=0.0, id_switch=0.0), 3,
+                                    lambda frame: labels[frame.frame_id])
+    object_of_id, detected = {}, 0
+    for frame in frames:
+        dets = perception.perceive(frame)
+        detected += len(dets)
+        for track, y in zip(dets.track_ids.tolist(), dets.boxes[:, 1]):
+            assert object_of_id.setdefault(track, int(y > 0)) == int(y > 0)
+    assert len(object_of_id) == 2
+    np.testing.assert_allclose(dets.velocities, [[10.0, 0.0]] * len(dets), atol=1.0)
+    assert perception.summary() == {"backend": "emulated", "ids_from_labels": 0, "ids_from_tracker": detected}
+
+
+def test_where_the_tracker_agrees_with_the_label_ids_the_noise_is_the_same_draw_for_draw(roots):
+    """On this scene the tracker continues a track wherever the label ids do, so the vehicle's
+    perception of the two layouts draws the same noise: the same boxes and scores in every frame."""
+    perceived = {}
+    for variant, root in roots.items():
+        dataset = Dataset(root)
+        perception = build_perception("emulated", PerceptionSource(dataset, VEHICLE, 0, SCENE))
+        perceived[variant] = [perception.perceive(SensorFrame.of(dataset, f))
+                              for f in dataset.sequence_frames(VEHICLE, dataset.sequences[0])]
+        counts = perception.summary()
+        assert counts["ids_from_tracker" if variant == DAIR_V2X_C else "ids_from_labels"] > 1000
+        assert counts["ids_from_labels" if variant == DAIR_V2X_C else "ids_from_tracker"] == 0
+    for ours, theirs in zip(perceived[SPD], perceived[DAIR_V2X_C]):
+        np.testing.assert_array_equal(theirs.boxes, ours.boxes)
+        np.testing.assert_array_equal(theirs.scores, ours.scores)

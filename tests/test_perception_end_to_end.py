@@ -25,7 +25,9 @@ def runs(tmp_path_factory):
 
 
 def test_the_reports_name_the_backend_that_ran(runs):
-    assert runs["emulated"].vehicle["perception"] == runs["emulated"].infra["perception"] == {"backend": "emulated"}
+    for report in (runs["emulated"].vehicle, runs["emulated"].infra):  # every label has a track id here
+        seen = report["perception"]
+        assert seen["backend"] == "emulated" and seen["ids_from_labels"] > 0 and seen["ids_from_tracker"] == 0
     for report in (runs["tracked"].vehicle, runs["tracked"].infra):
         seen = report["perception"]
         assert seen["backend"] == "results" and seen["frames_missing"] == seen["frames_malformed"] == 0

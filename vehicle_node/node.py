@@ -109,6 +109,9 @@ class VehicleNode:
         dataset = resolved.open()
         frames = dataset.sequence_frames(VEHICLE_SIDE, resolved.sequence)
         hd_map = dataset.hd_map(resolved.sequence) if dataset.map_path_or_none(resolved.sequence) else None
+        if hd_map is None:
+            CONSOLE.say("the data set has no map: no lanes, and the planner runs without a drivable area "
+                        "(its refinement's off-road term off; off-road is not scored)")
         timeline = Timeline(config.clock or (spec.clock if spec else "realtime"),
                             spec.t0_us if spec else frames[0].pointcloud_timestamp,
                             spec.epoch_wall_us if spec else time.time_ns() // 1000,

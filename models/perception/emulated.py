@@ -11,7 +11,11 @@ Noise model (r = range from the sensor, R = the sensor's nominal range):
                            scores U(0.05, 0.45)
     tracking               an id per labelled track, re-drawn with probability id_switch per
                            frame (an id switch) or after a miss longer than 1.5 s; velocity from
-                           an exponential filter over the noisy world positions (gain 0.3)
+                           an exponential filter over the noisy world positions (gain 0.3).
+                           Objects whose label has no track id (DAIR-V2X-C's) are associated by
+                           the multi-object tracker (models.tracker), as a detector without ids
+                           is, and take its velocities; each of its tracks is shown under an id
+                           of this backend's, re-drawn with probability id_switch per frame
 
 ``obstacles`` are the labels themselves: the data set labels what the side's sensor saw.
 """
@@ -28,6 +32,7 @@ from scenarios.geometry import transform_points
 from scenarios.labels import LabelSet
 
 from ..detections import Detections
+from ..tracker import MultiObjectTracker
 from .base import PerceptionSource, SensorFrame
 
 
@@ -59,8 +64,11 @@ class EmulatedPerception:
     seed: int
     read_labels: Callable[[SensorFrame], LabelSet]   # the side's own labels of a frame
     rng: np.random.Generator = field(init=False, repr=False)
-    tracks: dict[str, _Track] = field(init=False, default_factory=dict, repr=False)
+    tracks: dict[str, _Track] = field(init=False, default_factory=dict, repr=False)   # by label track id
+    tracker: MultiObjectTracker = field(init=False, default_factory=MultiObjectTracker, repr=False)
+    shown: dict[int, int] = field(init=False, default_factory=dict, repr=False)       # tracker id -> id shown
     next_id: int = field(init=False, default=1)
+    counts: dict = field(init=False, default_factory=lambda: {"ids_from_labels": 0, "ids_from_tracker": 0})
 
     def __post_init__(self):
         self.rng = np.random.default_rng(self.seed)
@@ -94,9 +102,21 @@ class EmulatedPerception:
 
         keep = np.flatnonzero(detected)
         world_xy = transform_points(frame.T_sensor_world, noisy[keep, :3])[:, :2]
+        classes = np.array([CLASS_INDEX[objects[i].category] for i in keep], dtype=np.int64)
+        unlabelled = np.array([not objects[i].track_id for i in keep], bool)
+        by_tracker = iter(zip(*self._track(frame.t_us, world_xy[unlabelled], classes[unlabelled])))
         ids, velocities = [], []
+        # a continued track draws for an id switch as a continued labelled one does: where the tracker
+        # continues exactly the tracks the label ids would, a root without them draws the same noise
         for j, i in enumerate(keep):
-            label_track = objects[i].track_id or f"untracked-{i}"
+            if unlabelled[j]:
+                tracker_id, velocity, continued = next(by_tracker)
+                if not continued or rng.random() < noise.id_switch:
+                    self.shown[tracker_id] = self._new_id()
+                ids.append(self.shown[tracker_id])
+                velocities.append(velocity)
+                continue
+            label_track = objects[i].track_id
             track = self.tracks.get(label_track)
             stale = track is None or frame.t_us - track.last_us > 1_500_000 or rng.random() < noise.id_switch
             if stale:
@@ -109,18 +129,29 @@ class EmulatedPerception:
             self.tracks[label_track] = track
             ids.append(track.det_id)
             velocities.append(track.velocity)
+        self.counts["ids_from_tracker"] += int(unlabelled.sum())
+        self.counts["ids_from_labels"] += int((~unlabelled).sum())
         velocities = np.array(velocities).reshape(-1, 2) @ frame.T_sensor_world[:2, :2]  # world -> sensor axes
-        real = Detections(noisy[keep], velocities, scores[keep],
-                          np.array([CLASS_INDEX[objects[i].category] for i in keep], dtype=np.int64),
-                          np.array(ids, dtype=np.int64))
+        real = Detections(noisy[keep], velocities, scores[keep], classes, np.array(ids, dtype=np.int64))
         return Detections.concatenate([real, self._false_positives()])
+
+    def _track(self, t_us: int, world_xy: np.ndarray, classes: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The tracker's ids and world velocities of detections without a label id, and whether
+        each continues a track (a new one gets a new id shown)."""
+        if len(world_xy) == 0:
+            return np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0, bool)
+        ids, velocities = self.tracker.update(t_us, world_xy, classes)
+        continued = np.array([t in self.shown for t in ids.tolist()], bool)
+        alive = set(self.tracker.ids.tolist())
+        self.shown = {t: shown for t, shown in self.shown.items() if t in alive}
+        return ids, velocities, continued
 
     def obstacles(self, frame: SensorFrame) -> np.ndarray:
         """The labels are what the side's sensor sees (its visibility is in the data set)."""
         return self.labels(frame).boxes()
 
     def summary(self) -> dict:
-        return {"backend": "emulated"}
+        return {"backend": "emulated", **self.counts}
 
     def _false_positives(self) -> Detections:
         n = int(self.rng.poisson(self.noise.false_positives))
