@@ -4,7 +4,7 @@ the infrastructure's query flow over the training traces, from the query modules
 A track's flow is how its query changes per second: a few degrees of freedom of motion (speed,
 turning, an object entering or leaving view), spread over 256 numbers. Under a byte budget it
 travels as its FLOW_BASIS_DIM coefficients in this basis, an eighth of the bytes. The highest
-seed of each scene is held out for the figures: the flow's relative error once projected.
+seed of each scene is held out (``held_out_split``) for the figures: the flow's relative error once projected.
 """
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import torch
 
 from models.learned.queries import FLOW_BASIS_DIM, FLOW_BASIS_GROUP, FlowBasis, QueryModules
 from training.queries.samples import infra_queries
-from training.samples import SceneTrace
+from training.samples import SceneTrace, held_out_split
 
 GROUP = FLOW_BASIS_GROUP
 
@@ -31,9 +31,8 @@ def relative_error(basis: FlowBasis, flows: np.ndarray) -> np.ndarray:
 
 def train(traces: list[SceneTrace], budget_s: float, seed: int) -> tuple[dict[str, torch.nn.Module], dict]:
     qm = QueryModules.load(with_flow_basis=False)
-    last_seed = {t.name: max(u.seed for u in traces if u.name == t.name) for t in traces}
-    held = [t for t in traces if t.seed == last_seed[t.name] and sum(u.name == t.name for u in traces) > 1]
-    fitted = np.concatenate([trace_flows(qm, t) for t in traces if t not in held]).astype(np.float64)
+    fitting, held = held_out_split(traces)
+    fitted = np.concatenate([trace_flows(qm, t) for t in fitting]).astype(np.float64)
     mean = fitted.mean(axis=0)
     _, singular, components = np.linalg.svd(fitted - mean, full_matrices=False)
     basis = FlowBasis()

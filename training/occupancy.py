@@ -15,13 +15,12 @@ Two stages per side, each head in its own grid:
    does) plus 0.05 x binary cross-entropy against the target. Cross-entropy alone calibrates,
    and a calibrated flow hedges a fast car's future below 0.5 everywhere. P0 is frozen here.
 
-Evaluation (held-out seeds, never trained on): IoU near and far (``evaluation.occupancy``) of
+Evaluation (the held-out training seeds, ``training.samples.held_out_split``): IoU near and far (``evaluation.occupancy``) of
 P(t) = clip(P0 + t P1, 0, 1) against the side's labels at t = 0, 0.5, 1, 1.5, 2 s, moved into the
 frame at capture, beside the interim analytic ``models.occupancy.occupancy_from_detections``.
 """
 from __future__ import annotations
 
-import functools
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -35,9 +34,8 @@ from models.detections import Detections
 from models.learned.occupancy import GROUP, SIDE_GRIDS, LearnedOccupancy, OccupancyHead, cell_features  # noqa: F401 - GROUP: what `python -m training` saves under
 from models.occupancy import occupancy_from_detections
 from scenarios.geometry import BevGrid, invert, transform_boxes, transform_points
-from scenarios.synthetic.scenes import BUILTIN_SCENES
 from training.loop import descend
-from training.samples import SceneTrace, SideTrace, scene_trace
+from training.samples import SceneTrace, SideTrace, held_out_split
 
 SAMPLE_STRIDE = 3          # frames between training samples of one side
 CELLS_PER_FRAME = 1024     # cells drawn per sample frame (neighbouring cells are much alike)
@@ -47,7 +45,6 @@ LEARNING_RATE = 3e-3
 MAX_STEPS = {"p0": 4000, "flow": 4000}   # per side; the time budget may stop it earlier
 MARGIN_SHARPNESS = 10.0
 FLOW_BCE_WEIGHT = 0.05  # mostly soft IoU: cross-entropy alone makes the flow hedge below 0.5
-EVAL_SEEDS = (100,)
 EVAL_STRIDE = 5
 EVAL_TIMES_S = (0.0, 0.5, 1.0, 1.5, 2.0)
 CURVE_EVERY = 100
@@ -197,21 +194,15 @@ def evaluate(maps: MapsFn, traces: list[SceneTrace], side: str, times_s=EVAL_TIM
     return {"by_time": per_time, "mean": mean}
 
 
-@functools.lru_cache(maxsize=2)
-def heldout_traces(seeds: tuple[int, ...], perception: str) -> tuple[SceneTrace, ...]:
-    """Every built-in scene at evaluation seeds (disjoint from training seeds); built once per process."""
-    return tuple(scene_trace(name, seed, perception) for name in BUILTIN_SCENES for seed in seeds)
-
-
 def evaluate_against_analytic(model: LearnedOccupancy, traces: list[SceneTrace]) -> dict:
     return {side: {"learned": evaluate(model.occupancy_maps, traces, side),
                    "analytic": evaluate(occupancy_from_detections, traces, side)} for side in SIDE_GRIDS}
 
 
-def train(traces: list[SceneTrace], budget_s: float, seed: int,
-          eval_seeds: tuple[int, ...] = EVAL_SEEDS) -> tuple[dict[str, nn.Module], dict]:
+def train(traces: list[SceneTrace], budget_s: float, seed: int) -> tuple[dict[str, nn.Module], dict]:
     """Both sides' heads within ``budget_s`` (sample building and held-out evaluation included)."""
     start = time.monotonic()
+    traces, held_out = held_out_split(traces)
     evaluation_reserve = 0.15 * budget_s
     share = (budget_s - evaluation_reserve) / len(SIDE_GRIDS)
     heads, curves = {}, {}
@@ -219,9 +210,9 @@ def train(traces: list[SceneTrace], budget_s: float, seed: int,
         side_start = start + i * share
         heads[side], curves[side] = train_side(traces, side, side_start + 0.55 * share, side_start + share, seed + i)
     report = {"train_seconds": round(time.monotonic() - start, 1), "curves": curves}
-    if eval_seeds:
-        report["heldout"] = {"seeds": list(eval_seeds),
-                             **evaluate_against_analytic(LearnedOccupancy(heads), list(heldout_traces(eval_seeds, traces[0].perception)))}
+    if held_out:
+        report["heldout"] = {"traces": [[t.name, t.seed] for t in held_out],
+                             **evaluate_against_analytic(LearnedOccupancy(heads), held_out)}
     report["seconds"] = round(time.monotonic() - start, 1)
     return heads, report
 

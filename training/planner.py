@@ -34,8 +34,7 @@ from scenarios.dataset import INFRASTRUCTURE, VEHICLE
 from scenarios.geometry import VEHICLE_GRID
 from scenarios.maps import HDMap
 from training.loop import descend
-from training.occupancy import EVAL_SEEDS, heldout_traces
-from training.samples import SceneTrace, side_perception
+from training.samples import SceneTrace, held_out_split, side_perception
 from vehicle_node.pipeline import VehiclePipeline
 
 PUBLISH_PERIOD_US = 500_000
@@ -173,22 +172,22 @@ def evaluate(net: PlannerNet, scenes: list[tuple[HDMap, list[FusedFrame]]], refi
     return {"frames": scores["learned"].num_frames, **{v: s.summary() for v, s in scores.items()}, "timing": timing}
 
 
-def train(traces: list[SceneTrace], budget_s: float, seed: int,
-          eval_seeds: tuple[int, ...] = EVAL_SEEDS) -> tuple[dict[str, nn.Module], dict]:
+def train(traces: list[SceneTrace], budget_s: float, seed: int) -> tuple[dict[str, nn.Module], dict]:
     """The planner network within ``budget_s`` (fused scenes, training and held-out evaluation included)."""
     start = time.monotonic()
+    traces, held_out = held_out_split(traces)
     parts = [samples_of(fused_frames(trace), LearnedPlanner(trace.hd_map, VEHICLE_GRID)) for trace in traces]
     samples = Samples([x for p in parts for x in p.inputs], np.concatenate([p.along for p in parts]),
                       np.concatenate([p.across for p in parts]))
     samples_s = time.monotonic() - start
-    evaluation_reserve = 0.2 * budget_s if eval_seeds else 0.0
+    evaluation_reserve = 0.2 * budget_s if held_out else 0.0
     net, curve = fit(samples, max(budget_s - samples_s - evaluation_reserve, 1.0), seed)
     report = {"samples": len(samples.inputs), "sample_seconds": round(samples_s, 1),
               "train_seconds": round(time.monotonic() - start - samples_s, 1), "l2_loss": curve,
               "curve_every_steps": CURVE_EVERY}
-    if eval_seeds:
-        scenes = [(trace.hd_map, fused_frames(trace)) for trace in heldout_traces(eval_seeds, traces[0].perception) if trace.hd_map is not None]
-        report["heldout"] = {"seeds": list(eval_seeds), **evaluate(net, scenes)}
+    if held_out:
+        scenes = [(trace.hd_map, fused_frames(trace)) for trace in held_out if trace.hd_map is not None]
+        report["heldout"] = {"traces": [[t.name, t.seed] for t in held_out], **evaluate(net, scenes)}
     report["seconds"] = round(time.monotonic() - start, 1)
     return {"net": net}, report
 

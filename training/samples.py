@@ -2,7 +2,8 @@
 scene exactly as the nodes run it, with the ground truth each module learns from.
 
 Training seeds start at ``TRAIN_SEED_BASE``, far from every seed the tests and the sweeps
-evaluate on (0-9 and 100-102), so no evaluated scene is ever seen in training.
+evaluate on (0-9 and 100-102), so no evaluated scene is ever seen in training; each group's
+held-out figures come from the training range too (``held_out_split``).
 """
 from __future__ import annotations
 
@@ -125,3 +126,17 @@ def side_perception(perception: str, dataset: Dataset, side: str, seed: int, sce
 def training_scenes(per_scene: int, names: tuple[str, ...] = tuple(BUILTIN_SCENES)) -> list[tuple[str, int]]:
     """``per_scene`` training seeds of every built-in scene."""
     return [(name, TRAIN_SEED_BASE + i) for name in names for i in range(per_scene)]
+
+
+def held_out_split(traces: list[SceneTrace]) -> tuple[list[SceneTrace], list[SceneTrace]]:
+    """The one held-out policy of every training group: the highest training seed of every scene
+    with more than one trace is left out of the fitting and scored on; with none held out a group's
+    figures are on its training traces (its record says so). Held-out seeds are drawn from the
+    training range, so that no seed the tests, sweeps or evidence report on is ever looked at."""
+    held = set()
+    for name in {t.name for t in traces}:
+        seeds = sorted(t.seed for t in traces if t.name == name)
+        if len(seeds) > 1:
+            held.add((name, seeds[-1]))
+    train = [t for t in traces if (t.name, t.seed) not in held]
+    return train, [t for t in traces if (t.name, t.seed) in held]

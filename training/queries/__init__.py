@@ -28,7 +28,7 @@ import torch
 from torch import nn
 
 from models.learned.queries import WEIGHTS_GROUP, QueryModules, build_modules
-from training.samples import SceneTrace
+from training.samples import SceneTrace, held_out_split
 
 from .evaluation import evaluate_agent_codec, evaluate_flow, evaluate_fusion, evaluate_lanes
 from .labels import track_labels
@@ -38,18 +38,6 @@ from .stages import (train_agent_codec, train_agent_fusion, train_agent_rotation
                      train_query_flow)
 
 GROUP = WEIGHTS_GROUP
-
-
-def held_out_split(traces: list[SceneTrace]) -> tuple[list[SceneTrace], list[SceneTrace]]:
-    """The highest seed of every scene with more than one trace is held out; with none held
-    out the figures are on the training traces (the curves say so)."""
-    held = set()
-    for name in {t.name for t in traces}:
-        seeds = sorted(t.seed for t in traces if t.name == name)
-        if len(seeds) > 1:
-            held.add((name, seeds[-1]))
-    train = [t for t in traces if (t.name, t.seed) not in held]
-    return train, [t for t in traces if (t.name, t.seed) in held]
 
 
 def train(traces: list[SceneTrace], budget_s: float, seed: int) -> tuple[dict[str, nn.Module], dict]:
