@@ -1,11 +1,19 @@
 """Run an infra-node and a vehicle-node as two OS processes over Zenoh on loopback and
-collect both reports: the building block of the demo, the tests and the sweeps."""
+collect both reports: the building block of the demo, the tests and the sweeps.
+
+``NodeProcess`` is one such process whose output is read line by line as it comes, so that a
+caller orders what it does by what the node says (a log line, with a bounded time-out), never
+by a guessed sleep."""
 from __future__ import annotations
 
+import contextlib
 import json
+import re
+import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,6 +25,102 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+class NodeTimeout(RuntimeError):
+    """A node did not say what was awaited in time, or ended before it did."""
+
+
+@dataclass(frozen=True)
+class LogLine:
+    at: float    # time.monotonic() when the line was read
+    text: str
+
+
+def _default_sigint() -> None:
+    # Ctrl-C as a terminal sends it: a shell that ran us in the background hands its children
+    # SIGINT ignored, and Python then leaves it so
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+class NodeProcess:
+    """A program as an OS process, stdout and stderr together read line by line by a thread as
+    they come (so a full pipe never blocks it), each line stamped with when it was read and
+    copied to ``log`` if given."""
+
+    def __init__(self, command: list[str], log: Path | None = None, env: dict | None = None):
+        self.command = command
+        self.started = time.monotonic()
+        self._lines: list[LogLine] = []
+        self._ended = False
+        self._cond = threading.Condition()
+        self.proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                     env=env, preexec_fn=_default_sigint)
+        self._reader = threading.Thread(target=self._read, args=(log,), daemon=True)
+        self._reader.start()
+
+    def _read(self, log: Path | None) -> None:
+        with open(log, "w") if log is not None else contextlib.nullcontext() as sink:
+            for text in self.proc.stdout:
+                line = LogLine(time.monotonic(), text.rstrip("\n"))
+                if sink is not None:
+                    sink.write(text)
+                    sink.flush()
+                with self._cond:
+                    self._lines.append(line)
+                    self._cond.notify_all()
+        with self._cond:
+            self._ended = True
+            self._cond.notify_all()
+
+    @property
+    def lines(self) -> list[LogLine]:
+        with self._cond:
+            return list(self._lines)
+
+    @property
+    def output(self) -> str:
+        return "".join(line.text + "\n" for line in self.lines)
+
+    def wait_for(self, pattern: str, timeout_s: float, start: int = 0) -> tuple[int, LogLine, re.Match]:
+        """The first line from index ``start`` on that matches ``pattern`` (a regular expression):
+        its index, the line and the match. ``NodeTimeout`` with the output's tail if none comes
+        within ``timeout_s`` or the process ends first."""
+        regex = re.compile(pattern)
+        deadline = time.monotonic() + timeout_s
+        k = start
+        with self._cond:
+            while True:
+                for k in range(k, len(self._lines)):
+                    match = regex.search(self._lines[k].text)
+                    if match:
+                        return k, self._lines[k], match
+                k = len(self._lines)
+                left = deadline - time.monotonic()
+                if self._ended or left <= 0:
+                    why = "ended" if self._ended else f"said nothing like it within {timeout_s:g} s"
+                    tail = "".join(line.text + "\n" for line in self._lines[-30:])
+                    raise NodeTimeout(f"{' '.join(self.command[:3])}: waiting for {pattern!r}, it {why}; "
+                                      f"its last lines:\n{tail}")
+                self._cond.wait(left)
+
+    def poll(self) -> int | None:
+        return self.proc.poll()
+
+    def send_signal(self, signum: int) -> None:
+        self.proc.send_signal(signum)
+
+    def wait(self, timeout_s: float) -> int:
+        """The exit code, once the process has ended and all its output is read."""
+        code = self.proc.wait(timeout=timeout_s)
+        self._reader.join(timeout=timeout_s)
+        return code
+
+    def stop(self) -> None:
+        """Kill it if it still runs, and reap it."""
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.wait(30.0)
+
+
 @dataclass(frozen=True)
 class PairRun:
     infra: dict
@@ -25,12 +129,17 @@ class PairRun:
     vehicle_log: str
 
 
+# what a vehicle-node says once its session is open and it looks for an infrastructure
+VEHICLE_LOOKING = r"asking the infrastructure|waiting up to .* for an infrastructure"
+
+
 def run_pair(scene: str, out_dir: Path, infra_args: list[str] = (), vehicle_args: list[str] = (),
              timeout_s: float = 120.0, tag: str = "run", vehicle_first: bool = False,
              vehicle_told_scene: bool = True) -> PairRun:
     """Both nodes, lockstep unless the arguments say otherwise; raises if either fails.
-    ``vehicle_first`` starts the vehicle a moment before the infrastructure; without
-    ``vehicle_told_scene`` the vehicle asks the infrastructure what to replay."""
+    ``vehicle_first`` starts the infrastructure only once the vehicle looks for one; without
+    ``vehicle_told_scene`` the vehicle asks the infrastructure what to replay. Each node's
+    output goes to ``<tag>.<node>.log`` in ``out_dir`` as it comes."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -42,31 +151,24 @@ def run_pair(scene: str, out_dir: Path, infra_args: list[str] = (), vehicle_args
         "vehicle": [sys.executable, "-m", "vehicle_node.cli", *(["--scene", scene] if vehicle_told_scene else []),
                     "--connect", endpoint,
                     "--report", str(vehicle_report), "--verbose", *common, *vehicle_args]}
-    order = ("vehicle", "infra") if vehicle_first else ("infra", "vehicle")
-    procs = {}
-    log_paths = {name: out_dir / f"{tag}.{name}.log" for name in commands}  # files: a full pipe would block a node
+    nodes: dict[str, NodeProcess] = {}
+    deadline = time.monotonic() + timeout_s
     try:
-        for name in order:
-            with open(log_paths[name], "w") as log:
-                procs[name] = subprocess.Popen(commands[name], stdout=log, stderr=subprocess.STDOUT, text=True)
-            time.sleep(0.5)
-        deadline = time.monotonic() + timeout_s
+        for name in ("vehicle", "infra") if vehicle_first else ("infra", "vehicle"):
+            nodes[name] = NodeProcess(commands[name], out_dir / f"{tag}.{name}.log")
+            if vehicle_first and name == "vehicle":
+                nodes[name].wait_for(VEHICLE_LOOKING, timeout_s)
         # a node that fails ends the pair at once rather than leaving its peer waiting for it
-        while time.monotonic() < deadline and all(p.poll() is None for p in procs.values()):
+        while time.monotonic() < deadline and all(n.poll() is None for n in nodes.values()):
             time.sleep(0.1)
-        if any(p.poll() not in (None, 0) for p in procs.values()):
-            for p in procs.values():
-                if p.poll() is None:
-                    p.kill()
-        for p in procs.values():
-            p.wait(timeout=max(deadline - time.monotonic(), 30.0))
-        logs = {name: path.read_text() for name, path in log_paths.items()}
+        if any(n.poll() not in (None, 0) for n in nodes.values()):
+            for n in nodes.values():
+                n.stop()
+        codes = {name: n.wait(max(deadline - time.monotonic(), 30.0)) for name, n in nodes.items()}
     finally:
-        for p in procs.values():
-            if p.poll() is None:
-                p.kill()
-                p.wait()
-    codes = {name: p.returncode for name, p in procs.items()}
+        for n in nodes.values():
+            n.stop()
+    logs = {name: n.output for name, n in nodes.items()}
     if any(codes.values()):
         raise RuntimeError(f"{tag}: exit codes {codes}\n--- vehicle ---\n{logs['vehicle'][-3000:]}\n"
                            f"--- infra ---\n{logs['infra'][-3000:]}")

@@ -264,6 +264,7 @@ class VehicleNode:
             infra = LivelinessWatch(session, alive_key(scene, INFRA), on_change=self.inbox.notify)
             token = session.liveliness().declare_token(alive_key(scene, VEHICLE, config.vehicle_id))  # noqa: F841
             self.progress = session.declare_publisher(progress_key(scene, config.vehicle_id))
+            _say(f"scene {scene}: waiting up to {config.wait_infra_s:g} s for an infrastructure")
             spec = _fetch_spec(session, scene, config.wait_infra_s, need_epoch=True)
             if spec is None:
                 _say(f"no infrastructure for scene {scene} within {config.wait_infra_s:g} s: driving alone")
