@@ -21,8 +21,12 @@ def _make(args) -> int:
     if out.exists() and any(out.iterdir()):
         raise SceneError(f"{out} exists and is not empty; choose a new folder")
     start = time.perf_counter()
-    generate(args.scene, args.seed, out)
-    print(f"wrote {args.scene} seed {args.seed} to {out} in {time.perf_counter() - start:.1f} s")
+    try:
+        generate(args.scene, args.seed, out, args.seconds)
+    except ValueError as e:  # seconds outside the scene
+        raise SceneError(str(e)) from None
+    part = "" if args.seconds is None else f" (its first {args.seconds:g} s)"
+    print(f"wrote {args.scene} seed {args.seed}{part} to {out} in {time.perf_counter() - start:.1f} s")
     return 0
 
 
@@ -56,6 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     make = sub.add_parser("make", help="write a synthetic scene as a V2X-Seq-SPD root")
     make.add_argument("--scene", choices=sorted(BUILTIN_SCENES), default=DEFAULT_SCENE)
     make.add_argument("--seed", type=int, default=0)
+    make.add_argument("--seconds", type=float, metavar="S", help="only the scene's first S seconds (default: all)")
     make.add_argument("--out", required=True, help="folder to write (new or empty)")
     make.set_defaults(run=_make)
     info = sub.add_parser("info", help="summarise a data-set root")

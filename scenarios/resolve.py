@@ -1,6 +1,7 @@
 """What a ``--scene`` value names: a built-in scene (generated on demand) or a data-set root.
 
-    NAME | NAME:SEED      built-in scene, seed 0 by default, cached
+    NAME[:SEED][@Ss]      built-in scene, seed 0 by default, cached; ``@6s`` its first 6 seconds
+                          only (the same agents and traffic: for runs where length does not matter)
     PATH | PATH:SEQUENCE  data-set root, its first sequence by default
 """
 from __future__ import annotations
@@ -38,8 +39,9 @@ def cache_dir() -> Path:
     return base / "v2x-runtime" / "scenes"
 
 
-def _cached_scene(name: str, seed: int) -> Path:
-    root = cache_dir() / f"{name}-seed{seed}-v{GENERATOR_VERSION}"
+def _cached_scene(name: str, seed: int, first_s: float | None) -> Path:
+    part = "" if first_s is None else f"-first{first_s:g}s"
+    root = cache_dir() / f"{name}-seed{seed}{part}-v{GENERATOR_VERSION}"
     meta = root / METADATA_FILE
     if meta.is_file():
         try:
@@ -51,7 +53,7 @@ def _cached_scene(name: str, seed: int) -> Path:
     # generate beside the cache entry and rename, so two processes resolving at once never see half a scene
     staging = Path(tempfile.mkdtemp(prefix=f".{root.name}-", dir=root.parent))
     try:
-        generate(name, seed, staging)
+        generate(name, seed, staging, first_s)
         try:
             os.rename(staging, root)
         except OSError:
@@ -63,10 +65,18 @@ def _cached_scene(name: str, seed: int) -> Path:
     return root
 
 
+def _first_seconds(value: str, text: str) -> float:
+    try:
+        if not text.endswith("s"):
+            raise ValueError
+        return float(text[:-1])
+    except ValueError:
+        raise SceneError(f"scene {value!r}: {text!r} is not a number of seconds (use NAME@6s)") from None
+
+
 def resolve_scene(value: str) -> ResolvedScene:
-    name, sep, tail = value.rpartition(":")
-    if not sep:
-        name, tail = value, ""
+    builtin, at, seconds = value.partition("@")
+    name, sep, tail = builtin.partition(":")
     if name in BUILTIN_SCENES:
         try:
             seed = int(tail) if sep else 0
@@ -74,8 +84,15 @@ def resolve_scene(value: str) -> ResolvedScene:
             raise SceneError(f"scene {value!r}: seed {tail!r} is not an integer (use NAME:SEED)") from None
         if seed < 0:
             raise SceneError(f"scene {value!r}: seed must be >= 0")
-        root = _cached_scene(name, seed)
+        first_s = _first_seconds(value, seconds) if at else None
+        try:
+            root = _cached_scene(name, seed, first_s)
+        except ValueError as e:  # the generator's: seconds outside the scene
+            raise SceneError(f"scene {value!r}: {e}") from None
         return ResolvedScene(value, root, Dataset(root).sequences[0])
+    name, sep, tail = value.rpartition(":")
+    if not sep:
+        name, tail = value, ""
     candidates = [(Path(value), None)] + ([(Path(name), tail)] if sep else [])
     for root, sequence in candidates:
         if (root / "cooperative" / "data_info.json").is_file():
@@ -87,6 +104,6 @@ def resolve_scene(value: str) -> ResolvedScene:
                                  f"(sequences: {', '.join(str(s) for s in dataset.sequences)})")
             return ResolvedScene(value, root, sequence)
     raise SceneError(f"scene {value!r} is neither a built-in scene ({', '.join(sorted(BUILTIN_SCENES))}, "
-                     f"optionally NAME:SEED) nor a data-set root (a folder with cooperative/data_info.json, "
-                     f"optionally PATH:SEQUENCE)")
+                     f"optionally NAME:SEED, and @Ss for its first S seconds) nor a data-set root (a folder with "
+                     f"cooperative/data_info.json, optionally PATH:SEQUENCE)")
 

@@ -21,8 +21,8 @@ def cache(tmp_path, monkeypatch):
 
 
 @pytest.fixture(scope="module")
-def root(tmp_path_factory):
-    return generate("occluded-crossing", 0, tmp_path_factory.mktemp("scene"))
+def root():
+    return resolve_scene("occluded-crossing").root  # the session's, which other modules' runs share
 
 
 def _run(*args, env=None):
@@ -31,14 +31,27 @@ def _run(*args, env=None):
 
 
 def test_builtin_scene_is_generated_once_then_reused(cache):
-    first = resolve_scene("right-turn:4")
+    first = resolve_scene("right-turn:4@2s")
     assert first.root.parent == cache and first.sequence == "0004"
     stamp = (first.root / "cooperative" / "data_info.json").stat().st_mtime_ns
-    again = resolve_scene("right-turn:4")
+    again = resolve_scene("right-turn:4@2s")
     assert again.root == first.root
     assert (again.root / "cooperative" / "data_info.json").stat().st_mtime_ns == stamp
     assert not [p for p in cache.iterdir() if p.name.startswith(".")]  # no staging folder left behind
-    assert resolve_scene("right-turn").root != first.root  # seed 0 by default
+    assert resolve_scene("right-turn@2s").root == resolve_scene("right-turn:0@2s").root != first.root  # seed 0
+    assert resolve_scene("right-turn:4@1s").root != first.root  # its length is part of the key
+
+
+def test_a_scene_s_first_seconds_are_the_whole_scene_s_frames(root, tmp_path):
+    """The same agents, traffic and capture times: every frame's files as in the whole scene."""
+    short = generate("occluded-crossing", 0, tmp_path / "short", first_s=3.0)
+    whole, cut = Dataset(root), Dataset(short)
+    assert len(cut.frames["vehicle"]) == 30 and 0 < len(cut.frames["infrastructure"]) <= 31
+    assert list(cut.frames["vehicle"]) == list(whole.frames["vehicle"])[:30]
+    per_frame = [p.relative_to(short) for p in short.rglob("*.json") if p.parent.name != short.name
+                 and p.name != "data_info.json"]
+    assert len(per_frame) > 30 * 6
+    assert all((short / rel).read_bytes() == (root / rel).read_bytes() for rel in per_frame)
 
 
 def test_dataset_root_and_sequence(root):
@@ -51,7 +64,11 @@ def test_dataset_root_and_sequence(root):
 @pytest.mark.parametrize("value, message", [("nowhere", "neither a built-in scene"),
                                             ("straight:abc", "not an integer"),
                                             ("straight:-1", ">= 0"),
-                                            ("/no/such/dir:0000", "neither a built-in scene")])
+                                            ("/no/such/dir:0000", "neither a built-in scene"),
+                                            ("straight@6", "not a number of seconds"),
+                                            ("straight:1@6m", "not a number of seconds"),
+                                            ("straight@0s", r"must be in \(0, 18\]"),
+                                            ("straight@18.5s", r"must be in \(0, 18\]")])
 def test_bad_scene_values_say_what_is_wrong(cache, value, message):
     with pytest.raises(SceneError, match=message):
         resolve_scene(value)
@@ -102,7 +119,9 @@ def test_errors_are_one_line_not_tracebacks(tmp_path, root):
 
 
 def test_make_writes_a_root_the_reader_loads(tmp_path):
-    out = _run("make", "--scene", "straight", "--seed", "5", "--out", str(tmp_path / "s"))
+    out = _run("make", "--scene", "straight", "--seed", "5", "--seconds", "4", "--out", str(tmp_path / "s"))
     assert out.returncode == 0, out.stderr
     ds = Dataset(tmp_path / "s")
-    assert ds.variant == "v2x-seq-spd" and ds.sequences == ["0005"] and len(ds.pairs) == 180
+    assert ds.variant == "v2x-seq-spd" and ds.sequences == ["0005"] and len(ds.pairs) == 40
+    out = _run("make", "--seconds", "40", "--out", str(tmp_path / "long"))
+    assert out.returncode == 2 and "lasts 18 s" in out.stderr and "Traceback" not in out.stderr

@@ -173,8 +173,10 @@ def _occluded_crossing(rng, layout: IntersectionLayout, spec: SceneSpec) -> list
     return [bus, pedestrian]
 
 
-def build_scene(name: str, seed: int, spec: SceneSpec | None = None) -> Scene:
-    """Scene ``name`` with ``seed``; ``spec`` replaces the built-in one (a longer duration, say)."""
+def build_scene(name: str, seed: int, spec: SceneSpec | None = None, first_s: float | None = None) -> Scene:
+    """Scene ``name`` with ``seed``; ``spec`` replaces the built-in one (a longer duration, say).
+    ``first_s`` simulates the traffic for the first seconds only: the simulation runs forward in
+    time, so they are the whole run's first seconds."""
     if name not in BUILTIN_SCENES:
         raise ValueError(f"unknown scene {name!r}; built-in scenes: {', '.join(sorted(BUILTIN_SCENES))}")
     spec = spec or BUILTIN_SCENES[name]
@@ -205,6 +207,6 @@ def build_scene(name: str, seed: int, spec: SceneSpec | None = None) -> Scene:
         agents.append(agent)
         if agent.appear == 0.0:
             placer.add(agent)
-    trajectories = simulate(agents, spec.duration + 0.5)
+    trajectories = simulate(agents, (spec.duration if first_s is None else first_s) + 0.5)
     T_inf_world = layout.T_local_world @ yaw_transform(*INFRA_POLE_LOCAL, INFRA_SENSOR.height, INFRA_YAW_LOCAL)
     return Scene(name, seed, spec, layout, agents, trajectories, T_inf_world)

@@ -17,7 +17,7 @@ import numpy as np
 from ..classes import class_of
 from ..geometry import box_corners_3d, invert, make_transform, transform_boxes, transform_points, wrap_angle, yaw_transform
 from ..maps import write_map
-from .scenes import INFRA_SENSOR, LIDAR_TO_NOVATEL, NOVATEL_HEIGHT, VEHICLE_SENSOR, Scene, build_scene, scene_rng
+from .scenes import BUILTIN_SCENES, INFRA_SENSOR, LIDAR_TO_NOVATEL, NOVATEL_HEIGHT, VEHICLE_SENSOR, Scene, build_scene, scene_rng
 from .sensors import Visibility, visibility
 
 FRAME_HZ = 10.0
@@ -136,17 +136,22 @@ def track_id(side: str, agent: int) -> str:
     return f"{({'veh': 10000, 'inf': 20000, 'coop': 0})[side] + agent:06d}"
 
 
-def write_scene(scene: Scene, root: Path) -> dict[str, dict[str, float]]:
-    """Write the root; returns each side's frame ids with their true capture times (scene seconds)."""
+def write_scene(scene: Scene, root: Path, first_s: float | None = None) -> dict[str, dict[str, float]]:
+    """Write the root, or with ``first_s`` the same scene's first seconds only (its agents, traffic
+    and capture times, the later frames left out); returns each side's frame ids with their true
+    capture times (scene seconds)."""
     root = Path(root)
     rng = scene_rng(scene.name, scene.seed, "timing")
     world = GroundTruth(scene)
     duration = scene.spec.duration
     sequence = f"{scene.seed % 10000:04d}"
     location = f"synthetic-{scene.name}"
+    # every capture is drawn, so that what the stream draws next is the whole scene's
     veh_caps = _captures(rng, duration, 0, 0.0, 0.002, 0.0)
     inf_caps = _captures(rng, duration, INFRA_FIRST_FRAME, float(rng.uniform(0.0, 0.1)), 0.003,
                          clock_offset=float(rng.uniform(-0.015, 0.015)))
+    if first_s is not None:
+        veh_caps, inf_caps = ([c for c in caps if c.true_time <= first_s] for caps in (veh_caps, inf_caps))
     # slowly drifting ego localisation error in the world frame, metres
     periods, phases = rng.uniform(6.0, 14.0, 2), rng.uniform(0.0, 2 * np.pi, 2)
     bias = rng.normal(0.0, 0.3, 2)
@@ -268,12 +273,17 @@ GENERATOR_VERSION = 1
 METADATA_FILE = "synthetic.json"  # beside the data set's own folders; the reader ignores it
 
 
-def generate(name: str, seed: int, root: Path) -> Path:
-    """Build scene ``name`` with ``seed`` and write it as a V2X-Seq-SPD root at ``root``."""
-    scene = build_scene(name, seed)
+def generate(name: str, seed: int, root: Path, first_s: float | None = None) -> Path:
+    """Build scene ``name`` with ``seed`` and write it, or its first ``first_s`` seconds, as a
+    V2X-Seq-SPD root at ``root``."""
+    duration = BUILTIN_SCENES[name].duration if name in BUILTIN_SCENES else None
+    if first_s is not None and duration is not None and not 0 < first_s <= duration:
+        raise ValueError(f"scene {name} lasts {duration:g} s: its first seconds must be in (0, {duration:g}], "
+                         f"got {first_s:g}")
+    scene = build_scene(name, seed, first_s=first_s)
     root = Path(root)
-    write_scene(scene, root)
+    write_scene(scene, root, first_s)
     _write(root / METADATA_FILE, {"generator": "v2x-runtime synthetic scenes", "version": GENERATOR_VERSION,
-                                  "scene": name, "seed": seed, "duration_s": scene.spec.duration,
+                                  "scene": name, "seed": seed, "duration_s": first_s or scene.spec.duration,
                                   "agents": len(scene.agents) - 1})
     return root
