@@ -107,7 +107,7 @@ def measure(restarts: int) -> list[dict]:
                 results.append(figures)
                 print(f"restart {len(results)}: {figures['total_s']:.2f} s", file=sys.stderr, flush=True)
         except NodeTimeout as e:
-            if vehicle.poll() is None:
+            if not e.ended:  # every line awaited is the vehicle's
                 raise
             print(f"the scene ended before a restart was done; another pair ({str(e).splitlines()[0]})",
                   file=sys.stderr)

@@ -26,7 +26,11 @@ def free_port() -> int:
 
 
 class NodeTimeout(RuntimeError):
-    """A node did not say what was awaited in time, or ended before it did."""
+    """A node did not say what was awaited in time (``ended`` False), or ended before it did."""
+
+    def __init__(self, message: str, ended: bool):
+        super().__init__(message)
+        self.ended = ended
 
 
 @dataclass(frozen=True)
@@ -99,7 +103,7 @@ class NodeProcess:
                     why = "ended" if self._ended else f"said nothing like it within {timeout_s:g} s"
                     tail = "".join(line.text + "\n" for line in self._lines[-30:])
                     raise NodeTimeout(f"{' '.join(self.command[:3])}: waiting for {pattern!r}, it {why}; "
-                                      f"its last lines:\n{tail}")
+                                      f"its last lines:\n{tail}", self._ended)
                 self._cond.wait(left)
 
     def poll(self) -> int | None:

@@ -10,7 +10,7 @@ from protocol.auth import Signer
 from protocol.budget import BURST_SLOTS
 from protocol.messages import FUSION_KINDS, MAX_FEATURE_CHANNELS
 from protocol.transport import INFRA, add_zenoh_arguments, node_main
-from models.learned.weights import WeightsError, use_node_threads
+from models.learned.weights import WeightsError
 from scenarios.errors import DatasetError
 from scenarios.resolve import SceneError
 
@@ -56,8 +56,7 @@ def parse(argv: list[str] | None = None) -> InfraConfig:
 
 
 def main(argv: list[str] | None = None) -> int:
-    config = parse(argv)
-    use_node_threads()
+    config = parse(argv)  # torch's threads are set once the session is open (node.run)
 
     def replay() -> int:
         run(config)

@@ -18,6 +18,7 @@ import numpy as np
 import zenoh
 from tqdm import tqdm
 
+from models.learned.weights import use_node_threads
 from protocol.budget import BURST_SLOTS, ByteBudget, LaneSchedule, select
 from protocol.codec import encode
 from protocol.messages import CHANNELS, Tick, WireError
@@ -27,8 +28,6 @@ from protocol.transport import (INFRA, VEHICLE, LivelinessWatch, alive_key, hybr
                                 spec_key, tick_key, timeline_key)
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE as VEHICLE_SIDE
 from scenarios.resolve import resolve_scene
-
-from .producer import HybridProducer
 
 START_LEAD_S = 0.5     # between starting the clock and the first capture, for the vehicle to catch the spec
 LINGER_S = 10.0        # after the last frame, how long to wait for vehicles to leave
@@ -118,42 +117,52 @@ def _say(message: str) -> None:
 
 
 def run(config: InfraConfig) -> dict:
-    resolved = resolve_scene(config.scene)
-    dataset = resolved.open()
-    frames = dataset.sequence_frames(INFRASTRUCTURE, resolved.sequence)
-    if not frames:
-        raise SystemExit(f"infra-node: sequence {resolved.sequence!r} has no infrastructure frames")
-    # under a budget the query flow travels in the shipped basis: 32 coefficients, not 256 numbers
-    producer = HybridProducer(dataset, resolved.sequence, config.rsu_id, config.seed, config.fusion,
-                              config.feature_channels, compact_flow=config.budget_bps is not None)
-    vehicle_frames = dataset.sequence_frames(VEHICLE_SIDE, resolved.sequence)
-    t0 = min(frames[0].pointcloud_timestamp, vehicle_frames[0].pointcloud_timestamp if vehicle_frames else frames[0].pointcloud_timestamp)
-    budget = None if config.budget_bps is None else ByteBudget(int(config.budget_bps / config.hz), config.budget_burst)
-    spec = ReplaySpec(config.scene, resolved.sequence, config.rsu_id, config.clock, config.rate, config.hz, t0, None,
-                      dataset.calibration(frames[0]).T_sensor_world.tolist())
-    ledger = SentLedger()
-    lane_schedule = LaneSchedule()
-    signer = config.signer
-    if signer is None:
-        _say("WARNING: no --key: frames go out UNSIGNED and vehicles cannot tell them from forgeries")
-
-    def put(publisher, payload: bytes) -> None:
-        publisher.put(payload, attachment=signer.attachment(payload) if signer else None)
-
+    # the session first: a vehicle connects (after a restart, reconnects) while torch and the
+    # perception weights load, which is most of a start
     with open_session(config.zenoh) as session:
+        ready = threading.Event()   # set on any news of vehicles or subscribers, to look again
+        vehicles = LivelinessWatch(session, alive_key(config.scene, VEHICLE), on_change=ready.set)
+        publish = dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.DATA)
+        hybrid_pub = session.declare_publisher(hybrid_key(config.scene, config.rsu_id), **publish)
+        tick_pub = session.declare_publisher(tick_key(config.scene, config.rsu_id), **publish)
+        matching = [pub.declare_matching_listener(lambda status: ready.set())  # noqa: F841 - kept while the session runs
+                    for pub in (hybrid_pub, tick_pub)]
+        progress = VehicleProgress(session, config.scene)
+        _say(f"loading scene {config.scene} and the perception weights")
+        from .producer import HybridProducer  # torch: imported once the session is open, see above
+
+        use_node_threads()
+        resolved = resolve_scene(config.scene)
+        dataset = resolved.open()
+        frames = dataset.sequence_frames(INFRASTRUCTURE, resolved.sequence)
+        if not frames:
+            raise SystemExit(f"infra-node: sequence {resolved.sequence!r} has no infrastructure frames")
+        # under a budget the query flow travels in the shipped basis: 32 coefficients, not 256 numbers
+        producer = HybridProducer(dataset, resolved.sequence, config.rsu_id, config.seed, config.fusion,
+                                  config.feature_channels, compact_flow=config.budget_bps is not None)
+        vehicle_frames = dataset.sequence_frames(VEHICLE_SIDE, resolved.sequence)
+        t0 = min(frames[0].pointcloud_timestamp, vehicle_frames[0].pointcloud_timestamp if vehicle_frames else frames[0].pointcloud_timestamp)
+        budget = None if config.budget_bps is None else ByteBudget(int(config.budget_bps / config.hz), config.budget_burst)
+        spec = ReplaySpec(config.scene, resolved.sequence, config.rsu_id, config.clock, config.rate, config.hz, t0, None,
+                          dataset.calibration(frames[0]).T_sensor_world.tolist())
+        ledger = SentLedger()
+        lane_schedule = LaneSchedule()
+        signer = config.signer
+        if signer is None:
+            _say("WARNING: no --key: frames go out UNSIGNED and vehicles cannot tell them from forgeries")
+
+        def put(publisher, payload: bytes) -> None:
+            publisher.put(payload, attachment=signer.attachment(payload) if signer else None)
+
         state = {"spec": spec}
         queryable = session.declare_queryable(  # noqa: F841 - kept alive while the session runs
             spec_key(config.scene, config.rsu_id), lambda query: query.reply(query.key_expr, state["spec"].to_json()))
         token = session.liveliness().declare_token(alive_key(config.scene, INFRA, config.rsu_id))  # noqa: F841
-        publish = dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.DATA)
-        hybrid_pub = session.declare_publisher(hybrid_key(config.scene, config.rsu_id), **publish)
-        tick_pub = session.declare_publisher(tick_key(config.scene, config.rsu_id), **publish)
-        vehicles = LivelinessWatch(session, alive_key(config.scene, VEHICLE))
-        progress = VehicleProgress(session, config.scene)
         _say(f"scene {config.scene} sequence {resolved.sequence}: {len(frames)} frames, "
              f"publishing at {config.hz:g} Hz ({config.clock}); waiting for a vehicle")
         while not (vehicles.any() and hybrid_pub.matching_status.matching and tick_pub.matching_status.matching):
-            time.sleep(0.05)
+            ready.wait(1.0)  # the timeout only bounds a missed notification
+            ready.clear()
         first_us = frames[0].pointcloud_timestamp  # slot 0 of the publish schedule, whatever part is replayed
         running = _running_timeline(session, config) if config.clock == "realtime" else None
         if running is not None:  # a vehicle is mid-replay (this node restarted): join its timeline

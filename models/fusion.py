@@ -12,7 +12,6 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from scenarios.geometry import BevGrid, invert, transform_points
 
@@ -65,6 +64,9 @@ def _ego_cells(grid: BevGrid) -> np.ndarray:
 
 def match(vehicle: Detections, infra: Detections, gate_m: float = MATCH_GATE_M) -> list[tuple[int, int]]:
     """Hungarian matching on centre distance, same class only, pairs within the gate."""
+    # imported here: scipy.optimize takes most of a second to import, and the infra-node never matches
+    from scipy.optimize import linear_sum_assignment
+
     if len(vehicle) == 0 or len(infra) == 0:
         return []
     cost = np.linalg.norm(vehicle.boxes[:, None, :2] - infra.boxes[None, :, :2], axis=2)
@@ -145,6 +147,9 @@ def transform_map(elements: MapElements, T: np.ndarray) -> MapElements:
 def fuse_lanes(vehicle: MapElements, infra: MapElements, gate_m: float = 1.5) -> MapElements:
     """Infrastructure lanes matched to the vehicle's by mean point distance are the same lane
     (the vehicle's is kept); the others extend the vehicle's map."""
+    # imported here: scipy.optimize takes most of a second to import, and the infra-node never matches
+    from scipy.optimize import linear_sum_assignment
+
     if len(infra) == 0:
         return vehicle
     if len(vehicle) == 0:

@@ -21,7 +21,6 @@ from typing import NamedTuple
 
 import numpy as np
 import torch
-from scipy.optimize import linear_sum_assignment
 from torch import nn
 
 from models.detections import Detections
@@ -180,6 +179,9 @@ def lane_attributes(polylines: np.ndarray, classes: np.ndarray) -> tuple[np.ndar
 def match_gated(vehicle: Detections, infra: Detections) -> tuple[np.ndarray, np.ndarray]:
     """Hungarian on centre distance (the reference points of unfused queries), same class, inside
     the size gate (see ``GATE_MARGIN_M``); returns the matched vehicle and infrastructure rows."""
+    # imported here: scipy.optimize takes most of a second to import, and the infra-node never matches
+    from scipy.optimize import linear_sum_assignment
+
     if len(vehicle) == 0 or len(infra) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     diff = infra.boxes[None, :, :2] - vehicle.boxes[:, None, :2]

@@ -4,14 +4,18 @@
 A file holds ``{"format": FORMAT, "meta": {...}, "state": {module name: state_dict}}`` and is
 read with ``weights_only=True``, so loading never runs code from the file. A missing, corrupt
 or mismatched file is a ``WeightsError`` that names the file and what is wrong with it.
+
+torch is imported by the functions that need it, not by this module: a node names
+``WeightsError`` and opens its zenoh session before it pays the second or more torch takes.
 """
 from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import torch
-from torch import nn
+if TYPE_CHECKING:
+    from torch import nn
 
 FORMAT = 1
 NODE_THREADS = 1  # a node's inference batches are small, and the two nodes may share a machine
@@ -34,6 +38,8 @@ def weights_path(group: str, directory: Path | None = None) -> Path:
 
 def save(group: str, modules: dict[str, nn.Module], meta: dict, directory: Path | None = None) -> Path:
     """Write atomically, so a reader never loads half a file."""
+    import torch
+
     path = weights_path(group, directory)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".pt.tmp")
@@ -44,6 +50,8 @@ def save(group: str, modules: dict[str, nn.Module], meta: dict, directory: Path 
 
 def load_into(group: str, modules: dict[str, nn.Module], directory: Path | None = None) -> dict:
     """Fill ``modules`` from the group's file and put them in eval mode; returns the file's meta."""
+    import torch
+
     path = weights_path(group, directory)
     if not path.is_file():
         raise WeightsError(path, "weights file missing (train with `python -m models.train --all`)")
@@ -68,4 +76,6 @@ def use_node_threads() -> None:
     """Torch's threads as a node process runs its modules. Each node sets them at start (and so
     does what times or trains on the nodes' path); loading weights never does, so a program
     that imports the modules keeps its own setting."""
+    import torch
+
     torch.set_num_threads(NODE_THREADS)
