@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import NoReturn
 
 from models.bev_features import USED_CHANNELS
 from protocol.auth import Signer
@@ -55,14 +56,14 @@ def parse(argv: list[str] | None = None) -> InfraConfig:
                        args.fusion, args.feature_channels, signer, args.report, args.verbose, args, args.budget_burst)
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None) -> NoReturn:
     config = parse(argv)  # torch's threads are set once the session is open (node.run)
 
     def replay() -> int:
         run(config)
         return 0
-    return node_main("infra-node", replay, (SceneError, DatasetError, WeightsError))
+    node_main("infra-node", replay, (SceneError, DatasetError, WeightsError))
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    main()

@@ -19,9 +19,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import signal
+import sys
 import threading
+from typing import NoReturn
 
 import zenoh
 
@@ -106,17 +109,24 @@ def _stop(signum, frame) -> None:
     raise KeyboardInterrupt  # SIGTERM ends a node the way Ctrl-C does: its session closed, its report written
 
 
-def node_main(name: str, body, errors: tuple[type[Exception], ...]) -> int:
+def node_main(name: str, body, errors: tuple[type[Exception], ...]) -> NoReturn:
     """A node process around ``body`` (which returns the exit code): SIGTERM and Ctrl-C exit with
-    130, an expected error (bad scene, bad file) with one line naming what was wrong and 2."""
+    130, an expected error (bad scene, bad file) with one line naming what was wrong and 2.
+
+    The process then ends at once, without the interpreter's teardown: unloading torch and the
+    rest takes most of a second on a small machine, more under load, and does nothing a node
+    needs (its reports are written, its files and its session closed by then)."""
     signal.signal(signal.SIGTERM, _stop)
     try:
-        return body()
+        code = body()
     except KeyboardInterrupt:
-        return 130
+        code = 130
     except errors as e:
         print(f"{name}: {e}")
-        return 2
+        code = 2
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def open_session(args: argparse.Namespace) -> zenoh.Session:

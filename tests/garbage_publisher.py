@@ -44,6 +44,7 @@ sent = 0
 with zenoh.open(config) as session:
     keys = [hybrid_key(scene, "rsu-0"), tick_key(scene, "rsu-0"), hybrid_key(scene, "rsu-evil")]
     publishers = [session.declare_publisher(k) for k in keys]
+    print(f"listening on {endpoint}", flush=True)
     deadline = time.monotonic() + seconds
     while time.monotonic() < deadline and sent < 5000:
         publishers[sent % len(publishers)].put(garbage())

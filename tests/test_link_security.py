@@ -1,19 +1,19 @@
-"""Authenticated frames and hostile input on the wire: keys, signatures, and garbage mid-run."""
+"""Authenticated frames and hostile input on the wire: keys, signatures, and garbage mid-run.
+(An unauthenticated run says so: test_runtime_end_to_end.)"""
 from __future__ import annotations
 
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 
-from evaluation.pair import free_port, run_pair
+from evaluation.pair import NodeProcess, free_port, run_pair
 from protocol.auth import BAD_SIGNATURE, UNKNOWN_KEY, UNSIGNED, AuthError, Signer, Verifier, generate_keypair
 from scenarios.resolve import resolve_scene
 
-SCENE = "occluded-crossing"
+SCENE = "occluded-crossing@6s"   # the scene's first seconds: what these runs check needs no more
 
 
 @pytest.fixture(scope="module")
@@ -68,7 +68,7 @@ def test_a_signed_run_is_authenticated_and_loses_nothing(signed):
     v = signed.vehicle
     assert v["link"]["authenticated"] and signed.infra["signed"]
     assert v["wire"]["messages_rejected"] == {} and v["wire"]["messages_received"] == signed.infra["messages_sent"]
-    assert v["frames"]["with_infra"] > 150
+    assert v["frames"]["with_infra"] > v["frames"]["vehicle"] * 5 // 6
 
 
 def test_frames_signed_by_an_untrusted_key_never_enter_fusion(keys, signed, tmp_path):
@@ -81,25 +81,18 @@ def test_frames_signed_by_an_untrusted_key_never_enter_fusion(keys, signed, tmp_
     assert "unknown_key" in run.vehicle_log
 
 
-def test_an_unauthenticated_link_is_said_loudly(tmp_path):
-    run = run_pair(SCENE, tmp_path)
-    assert "UNAUTHENTICATED" in run.vehicle_log and "UNSIGNED" in run.infra_log
-    assert run.vehicle["link"]["authenticated"] is False
-
-
 def test_garbage_on_the_infrastructure_keys_changes_nothing_and_is_counted(keys, signed, tmp_path):
     """A hostile peer publishes garbage on the same keys while an authenticated run goes on."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])}
-    garbage = subprocess.Popen([sys.executable, str(Path(__file__).with_name("garbage_publisher.py")), endpoint,
-                                SCENE, "20"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    garbage = NodeProcess([sys.executable, str(Path(__file__).with_name("garbage_publisher.py")), endpoint,
+                           SCENE, "20"], env=env)
     try:
-        time.sleep(1.0)  # listening
+        garbage.wait_for("listening", 60.0)
         run = run_pair(SCENE, tmp_path, infra_args=["--key", str(keys / "rsu" / "infra.key")],
                        vehicle_args=["--trust", str(keys / "rsu" / "infra.pub"), "--connect", endpoint], tag="garbage")
     finally:
-        garbage.kill()
-        garbage.communicate(timeout=30)
+        garbage.stop()
     v, clean = run.vehicle, signed.vehicle
     assert v["metrics"] == clean["metrics"] and v["frames"] == clean["frames"]
     rejected = v["wire"]["messages_rejected"]

@@ -1,4 +1,8 @@
-"""The two nodes as separate OS processes over Zenoh on loopback, end to end."""
+"""The two nodes as separate OS processes over Zenoh on loopback, end to end.
+
+Each step waits for what a node says (a log line, its exit), with a bounded time-out: never
+for a guessed time. Speed (how soon a restarted infrastructure is fused again) is measured by
+``bench/restart.py``, not asserted here."""
 from __future__ import annotations
 
 import contextlib
@@ -10,27 +14,40 @@ import time
 
 import pytest
 
-from evaluation.pair import free_port, run_pair
+from evaluation.pair import NodeProcess, free_port, run_pair
 from scenarios.resolve import resolve_scene
 
-SCENE = "occluded-crossing"
+SCENE = "occluded-crossing@6s"   # the scene's first seconds: what these runs check needs no more
+WHOLE_SCENE = "occluded-crossing"   # a restart needs room in the scene for the new node to start
 LINK = ["--latency-ms", "100", "--jitter-ms", "30", "--drop", "0.2", "--seed", "3"]
+# the same perception noise (seed 3), over a link that also loses in bursts and duplicates
+BURSTY_LINK = ["--drop", "0.2", "--burst", "3", "--duplicate", "0.3", "--seed", "3"]
+LINE_TIMEOUT_S = 60.0   # for any one line a node should print, however busy the machine
+FUSED = r"^vehicle-node: t_v \d+: .*infra seq (\d+)"
+GONE = r"infrastructure gone at scene time"
 
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     out = tmp_path_factory.mktemp("runs")
     resolve_scene(SCENE)  # generate the scene once, before two processes ask for it
-    return {"univ2x": run_pair(SCENE, out, vehicle_args=["--fusion", "univ2x", *LINK], tag="univ2x"),
-            "none": run_pair(SCENE, out, vehicle_args=["--fusion", "none", *LINK], tag="none"),
+    return {"univ2x": run_pair(SCENE, out, vehicle_args=["--fusion", "univ2x", *LINK,
+                                                          "--record", str(out / "univ2x.rec")], tag="univ2x"),
+            "none": run_pair(SCENE, out, vehicle_args=["--fusion", "none", *BURSTY_LINK], tag="none"),
             # started the other way round, and the vehicle asks the infrastructure what to replay
             "again": run_pair(SCENE, out, vehicle_args=["--fusion", "univ2x", *LINK], tag="again",
-                              vehicle_first=True, vehicle_told_scene=False)}
+                              vehicle_first=True, vehicle_told_scene=False),
+            "recording": out / "univ2x.rec"}
+
+
+def _frames_in_scene(scene: str) -> int:
+    resolved = resolve_scene(scene)
+    return len(resolved.open().sequence_frames("vehicle", resolved.sequence))
 
 
 def test_every_vehicle_frame_is_accounted_for(runs):
     frames = runs["univ2x"].vehicle["frames"]
-    n = len(resolve_scene(SCENE).open().sequence_frames("vehicle", "0000"))
+    n = _frames_in_scene(SCENE)
     assert frames["vehicle"] == n
     assert frames["with_infra"] + frames["without_infra"] == n
     assert frames["with_infra"] > n // 2 and runs["none"].vehicle["frames"]["with_infra"] == 0
@@ -39,7 +56,8 @@ def test_every_vehicle_frame_is_accounted_for(runs):
 def test_bytes_received_are_what_was_sent_minus_what_the_link_dropped(runs):
     infra, vehicle = runs["univ2x"].infra, runs["univ2x"].vehicle
     wire, link = vehicle["wire"], vehicle["link"]
-    assert infra["messages_sent"] > 30 and link["messages_dropped"] > 0  # the link model did drop frames
+    # unbudgeted, every publish slot sends a frame; and the link model did drop some
+    assert infra["messages_sent"] == infra["ticks_sent"] > 10 and link["messages_dropped"] > 0
     assert wire["messages_lost"] == 0 and wire["messages_rejected"] == {} and wire["channels_rejected"] == {}
     # an honest infrastructure trips none of the plausibility checks that drop things
     assert {k: v for k, v in vehicle["plausibility"].items() if k != "occupancy_cells_seen_free"} == {
@@ -52,6 +70,15 @@ def test_bytes_received_are_what_was_sent_minus_what_the_link_dropped(runs):
     assert min(sizes) <= wire["bytes_per_message"]["p50"] <= wire["bytes_per_message"]["max"] <= max(sizes)
     lat = vehicle["latency_ms"]
     assert 70.0 <= lat["p50"] <= lat["p95"] <= lat["max"]  # at least the link's latency minus its jitter
+
+
+def test_bursts_and_duplicates_on_the_link_are_counted_and_never_used_twice(runs):
+    run = runs["none"]  # counting on the wire does not depend on what the vehicle fuses
+    wire, link, sent = run.vehicle["wire"], run.vehicle["link"], run.infra["messages_sent"]
+    assert link["burst"] == 3 and link["messages_dropped"] > 0 and wire["messages_rejected"]["duplicate_seq"] > 0
+    assert wire["messages_received"] == sent - link["messages_dropped"]
+    assert wire["messages_arrived"] == sent + wire["messages_rejected"]["duplicate_seq"]
+    assert wire["bytes_received"] == run.infra["bytes_sent"] - link["bytes_dropped"]
 
 
 def test_fusion_sees_what_the_ego_cannot(runs):
@@ -68,65 +95,117 @@ def test_lockstep_runs_are_identical_whatever_the_start_order(runs):
     assert a["wire"] == b["wire"]
 
 
-def _node(args, endpoint_flag, endpoint):
-    # Ctrl-C as a terminal sends it: a shell that ran the tests in the background hands its
-    # children SIGINT ignored, and Python then leaves it so
-    return subprocess.Popen([sys.executable, "-m", *args, endpoint_flag, endpoint], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+def test_an_unauthenticated_link_is_said_loudly(runs):
+    run = runs["univ2x"]  # neither --key nor --trust
+    assert "UNAUTHENTICATED" in run.vehicle_log and "UNSIGNED" in run.infra_log
+    assert run.vehicle["link"]["authenticated"] is False
+
+
+def test_a_recorded_run_replays_offline_with_identical_results(runs, tmp_path):
+    replayed = tmp_path / "replayed.json"
+    done = subprocess.run([sys.executable, "-m", "vehicle_node.cli", "--replay", str(runs["recording"]),
+                           "--clock", "lockstep", "--report", str(replayed), *LINK],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    again = json.loads(replayed.read_text())
+    for key in ("frames", "metrics", "latency_ms", "link", "wire"):
+        assert again[key] == runs["univ2x"].vehicle[key], key
+    broken = tmp_path / "broken.rec"
+    broken.write_bytes(b"not a recording")
+    done = subprocess.run([sys.executable, "-m", "vehicle_node.cli", "--replay", str(broken)],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "broken.rec" in done.stdout and "Traceback" not in done.stdout + done.stderr
 
 
 @contextlib.contextmanager
-def realtime_pair(report, rate: float, *vehicle_args: str):
-    """An infra-node and a vehicle-node replaying in realtime at ``rate``; every process the
-    block starts (``nodes``) is killed at the end if it is still running."""
-    resolve_scene(SCENE)
+def realtime_pair(scene: str, report, rate: float, *vehicle_args: str):
+    """An infra-node and a vehicle-node replaying ``scene`` in realtime at ``rate``, both verbose;
+    ``nodes["restart_infra"](*extra)`` starts another infra-node on the same endpoint. Every
+    process the block starts is killed at its end if it still runs."""
+    resolve_scene(scene)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    infra_args = ["infra_node.cli", "--scene", SCENE, "--rate", str(rate)]
-    nodes = {"infra": _node(infra_args, "--listen", endpoint),
-             "vehicle": _node(["vehicle_node.cli", "--scene", SCENE, "--report", str(report), *vehicle_args],
-                              "--connect", endpoint)}
-    nodes["restart_infra"] = lambda *extra: _node([*infra_args, *extra], "--listen", endpoint)
+    infra_args = [sys.executable, "-m", "infra_node.cli", "--scene", scene, "--rate", str(rate), "--verbose",
+                  "--listen", endpoint]
+    nodes = {"infra": NodeProcess(infra_args),
+             "vehicle": NodeProcess([sys.executable, "-m", "vehicle_node.cli", "--scene", scene, "--verbose",
+                                     "--report", str(report), "--connect", endpoint, *vehicle_args])}
+    nodes["restart_infra"] = lambda *extra: NodeProcess([*infra_args, *extra])
     try:
         yield nodes
     finally:
-        for p in nodes.values():
-            if isinstance(p, subprocess.Popen) and p.poll() is None:
-                p.kill()
-                p.communicate()
+        for node in nodes.values():
+            if isinstance(node, NodeProcess):
+                node.stop()
 
 
-@pytest.mark.parametrize("args, flag", [(["infra_node.cli", "--scene", SCENE], "--listen"),
-                                        (["vehicle_node.cli", "--scene", SCENE, "--wait-infra", "30"], "--connect")])
-def test_ctrl_c_exits_within_a_second(args, flag):
+@pytest.mark.parametrize("args, flag, ready", [
+    (["infra_node.cli", "--scene", SCENE], "--listen", "waiting for a vehicle"),
+    (["vehicle_node.cli", "--scene", SCENE, "--wait-infra", "30"], "--connect", "waiting up to 30 s")])
+def test_ctrl_c_exits_within_a_second(args, flag, ready):
     resolve_scene(SCENE)
-    proc = _node(args, flag, f"tcp/127.0.0.1:{free_port()}")
-    time.sleep(3.0)  # started, waiting for its peer
-    assert proc.poll() is None
-    proc.send_signal(signal.SIGINT)
-    start = time.monotonic()
-    proc.communicate(timeout=10)
-    assert time.monotonic() - start < 1.0
-    assert proc.returncode in (0, 130)
+    node = NodeProcess([sys.executable, "-m", *args, flag, f"tcp/127.0.0.1:{free_port()}"])
+    try:
+        node.wait_for(ready, LINE_TIMEOUT_S)  # started, waiting for its peer
+        start = time.monotonic()
+        node.send_signal(signal.SIGINT)
+        assert node.wait(10) in (0, 130)
+        assert time.monotonic() - start < 1.0
+    finally:
+        node.stop()
 
 
 def test_the_vehicle_goes_on_when_the_infrastructure_vanishes(tmp_path):
     report, dump = tmp_path / "vehicle.json", tmp_path / "frames.jsonl"
-    with realtime_pair(report, 3, "--dump", str(dump)) as nodes:
-        time.sleep(5.0)  # the replay runs for about 6 s of wall time at 3x
-        nodes["infra"].kill()
-        nodes["vehicle"].communicate(timeout=60)
-    assert nodes["vehicle"].returncode == 0
+    with realtime_pair(SCENE, report, 2, "--dump", str(dump)) as nodes:
+        nodes["vehicle"].wait_for(FUSED, LINE_TIMEOUT_S)  # it fuses the infrastructure's frames
+        nodes["infra"].proc.kill()
+        assert nodes["vehicle"].wait(LINE_TIMEOUT_S) == 0
     result = json.loads(report.read_text())
     [(gone, back)] = result["link"]["outages"]
-    assert 0.0 < gone < 18.0 and back is None  # it never came back
+    assert 0.0 < gone < result["wire"]["scene_seconds"] and back is None  # it never came back
     assert result["frames"]["with_infra"] > 0 and result["frames"]["without_infra"] > 0
+    assert result["frames"]["vehicle"] == result["frames"]["in_sequence"]  # it drove the scene to its end
     assert result["frames"]["vehicle"] == result["frames"]["with_infra"] + result["frames"]["without_infra"]
     # ego-only from the frame the vehicle noticed, though what it held was not yet too old to use
     records = [json.loads(line) for line in dump.read_text().splitlines()]
     after = [r for r in records if r["scene_s"] >= gone]
     assert after and all(r["infra_seq"] is None for r in after)
     assert any(r["infra_seq"] is not None for r in records)
+
+
+def test_sigterm_still_writes_the_report_atomically(tmp_path):
+    report = tmp_path / "vehicle.json"
+    with realtime_pair(SCENE, report, 2) as nodes:
+        nodes["vehicle"].wait_for(FUSED, LINE_TIMEOUT_S)  # into the replay
+        nodes["vehicle"].send_signal(signal.SIGTERM)
+        assert nodes["vehicle"].wait(30) == 130
+    result = json.loads(report.read_text())
+    assert result["interrupted"] and 0 < result["frames"]["vehicle"] < result["frames"]["in_sequence"]
+    assert result["not_counted"]["frames_not_processed"] == result["frames"]["in_sequence"] - result["frames"]["vehicle"]
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_a_restarted_infrastructure_rejoins_the_running_timeline(tmp_path):
+    report, dump = tmp_path / "vehicle.json", tmp_path / "frames.jsonl"
+    with realtime_pair(WHOLE_SCENE, report, 1, "--dump", str(dump)) as nodes:
+        vehicle = nodes["vehicle"]
+        fused, _, _ = vehicle.wait_for(FUSED, LINE_TIMEOUT_S)
+        nodes["infra"].proc.kill()
+        gone, _, _ = vehicle.wait_for(GONE, LINE_TIMEOUT_S, start=fused)
+        second = nodes["second"] = nodes["restart_infra"]()
+        _, _, joined = second.wait_for(r"joining the running timeline at scene time ([\d.]+) s", LINE_TIMEOUT_S)
+        vehicle.wait_for(FUSED, LINE_TIMEOUT_S, start=gone)  # its frames fused
+        vehicle.send_signal(signal.SIGTERM)  # the rest of the scene would show nothing more
+        assert vehicle.wait(30) == 130
+    result = json.loads(report.read_text())
+    [(gone_s, back_s)] = result["link"]["outages"]
+    assert back_s is not None and 0.0 < gone_s < back_s
+    assert float(joined.group(1)) > gone_s  # it joined mid-scene rather than starting over
+    assert "duplicate_seq" not in result["wire"]["messages_rejected"]
+    records = [json.loads(line) for line in dump.read_text().splitlines()]
+    before = [r["infra_seq"] for r in records if r["scene_s"] < gone_s and r["infra_seq"] is not None]
+    since = [r["infra_seq"] for r in records if r["scene_s"] >= back_s and r["infra_seq"] is not None]
+    assert before and since and min(since) > max(before)  # no sequence number used again
 
 
 @pytest.fixture(scope="module")
@@ -139,9 +218,10 @@ def baselines(tmp_path_factory):
 
 def test_baselines_are_real_wire_modes(runs, baselines):
     univ2x, late, early = runs["univ2x"], baselines["late"], baselines["early"]
+    n = _frames_in_scene(SCENE)
     assert late.infra["fusion"] == "late" and early.infra["fusion"] == "early"
     for run in (late, early):
-        assert run.vehicle["frames"]["with_infra"] > 150 and run.vehicle["wire"]["messages_rejected"] == {}
+        assert run.vehicle["frames"]["with_infra"] > n * 5 // 6 and run.vehicle["wire"]["messages_rejected"] == {}
     bps = {name: run.vehicle["wire"]["bps_by_channel"] for name, run in
            (("univ2x", univ2x), ("late", late), ("early", early))}
     assert bps["late"]["boxes"] > 0 and bps["late"]["agents"] == bps["late"]["occupancy"] == 0
@@ -157,63 +237,3 @@ def test_a_vehicle_fusing_otherwise_says_so_and_counts_it(tmp_path):
     assert wire["messages_rejected"] == {"fusion_mismatch": run.infra["messages_sent"]}
     assert run.vehicle["frames"]["with_infra"] == 0
     assert "sends late frames but this vehicle fuses univ2x" in run.vehicle_log
-
-
-def test_sigterm_still_writes_the_report_atomically(tmp_path):
-    report = tmp_path / "vehicle.json"
-    with realtime_pair(report, rate=2) as nodes:
-        time.sleep(6.0)  # a few seconds into the replay
-        nodes["vehicle"].send_signal(signal.SIGTERM)
-        nodes["vehicle"].communicate(timeout=30)
-    assert nodes["vehicle"].returncode == 130
-    result = json.loads(report.read_text())
-    assert result["interrupted"] and 0 < result["frames"]["vehicle"] < result["frames"]["in_sequence"]
-    assert result["not_counted"]["frames_not_processed"] == result["frames"]["in_sequence"] - result["frames"]["vehicle"]
-    assert not list(tmp_path.glob("*.tmp"))
-
-
-def test_a_restarted_infrastructure_rejoins_the_running_timeline(tmp_path):
-    report = tmp_path / "vehicle.json"
-    with realtime_pair(report, rate=2) as nodes:
-        time.sleep(4.0)
-        nodes["infra"].kill()
-        nodes["infra"].communicate()
-        time.sleep(1.5)
-        nodes["second"] = nodes["restart_infra"]("--report", str(tmp_path / "second.json"))
-        nodes["vehicle"].communicate(timeout=60)
-        nodes["second"].communicate(timeout=30)
-    assert nodes["vehicle"].returncode == 0
-    result = json.loads(report.read_text())
-    [(gone, back)] = result["link"]["outages"]
-    # down 1.5 s of wall time, then fusion resumes within 3 s more of the restart (x 2 in scene time)
-    assert back is not None and 0.0 < gone < back < gone + (1.5 + 3.0) * 2
-    joined = json.loads((tmp_path / "second.json").read_text())
-    assert 0 < joined["captures"] < 180  # it joined mid-scene rather than starting over
-    assert "duplicate_seq" not in result["wire"]["messages_rejected"]
-    assert result["frames"]["with_infra"] > 0
-
-
-def test_a_recorded_run_replays_offline_with_identical_results(tmp_path):
-    recording = tmp_path / "run.rec"
-    run = run_pair(SCENE, tmp_path, vehicle_args=[*LINK, "--record", str(recording)], tag="recorded")
-    replayed = tmp_path / "replayed.json"
-    done = subprocess.run([sys.executable, "-m", "vehicle_node.cli", "--replay", str(recording), "--clock", "lockstep",
-                           "--report", str(replayed), *LINK], capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stderr[-2000:]
-    again = json.loads(replayed.read_text())
-    for key in ("frames", "metrics", "latency_ms", "link", "wire"):
-        assert again[key] == run.vehicle[key], key
-    broken = tmp_path / "broken.rec"
-    broken.write_bytes(b"not a recording")
-    done = subprocess.run([sys.executable, "-m", "vehicle_node.cli", "--replay", str(broken)],
-                          capture_output=True, text=True, timeout=60)
-    assert done.returncode == 2 and "broken.rec" in done.stdout and "Traceback" not in done.stdout + done.stderr
-
-
-def test_bursts_and_duplicates_on_the_link_are_counted_and_never_used_twice(tmp_path):
-    run = run_pair(SCENE, tmp_path, vehicle_args=["--drop", "0.2", "--burst", "3", "--duplicate", "0.3", "--seed", "4"])
-    wire, link, sent = run.vehicle["wire"], run.vehicle["link"], run.infra["messages_sent"]
-    assert link["messages_dropped"] > 0 and wire["messages_rejected"]["duplicate_seq"] > 0
-    assert wire["messages_received"] == sent - link["messages_dropped"]
-    assert wire["messages_arrived"] == sent + wire["messages_rejected"]["duplicate_seq"]
-    assert wire["bytes_received"] == run.infra["bytes_sent"] - link["bytes_dropped"]

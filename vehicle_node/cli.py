@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import NoReturn
 
 from models.fusion import FUSION_MODES, UNIV2X
 from protocol.auth import Verifier
@@ -66,12 +67,12 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
                          rotation_aware=not args.no_rotation_aware)
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None) -> NoReturn:
     config = parse(argv)
     use_node_threads()
-    return node_main("vehicle-node", lambda: 130 if VehicleNode(config).run()["interrupted"] else 0,
-                     (SceneError, DatasetError, RecordingError, WeightsError))
+    node_main("vehicle-node", lambda: 130 if VehicleNode(config).run()["interrupted"] else 0,
+              (SceneError, DatasetError, RecordingError, WeightsError))
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    main()
