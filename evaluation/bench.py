@@ -1,7 +1,7 @@
 """``v2x-bench``: the robustness and baseline sweeps, each point both nodes as OS processes over
 Zenoh on loopback (lockstep), over scenes and seeds; writes results.json, results.md and PNG plots.
 
-    v2x-bench --suite fusion|bandwidth|latency|corruption|pose-noise|rotation [--quick]
+    v2x-bench --suite fusion|bandwidth|latency|corruption|pose-noise|rotation [...] [--quick]
               [--scenes NAME ...] [--seeds N ...] --out DIR
 
 Suites:
@@ -12,8 +12,10 @@ Suites:
     corruption  univ2x with 0, 10, 30, 50, 70, 100 % of the infrastructure's queries dropped, and none
     pose-noise  univ2x with Gaussian error of 0, 0.2, 0.4, 0.6 m and degrees on the infrastructure pose
     rotation    univ2x with and without the rotation-aware query transform
-``--quick`` runs one scene and one seed, and of a sweep along an axis its ends and middle only
-(QUICK_AXIS; the bandwidth suite at 2e4 and 1e5 B/s). A scene seed also seeds both nodes' noise.
+``--quick`` runs one scene and one seed, its first QUICK_SECONDS only, and of a sweep along an
+axis its ends and middle only (QUICK_AXIS; the bandwidth suite at 2e4 and 1e5 B/s). A scene
+seed also seeds both nodes' noise. Several suites at once write to OUT/<suite> each, and a run
+two of them share (the same point, scene and seed: plain univ2x, or none) is run once.
 """
 from __future__ import annotations
 
@@ -38,6 +40,7 @@ from .pair import PairRun, run_pair  # noqa: E402
 BANDWIDTH_BUDGETS = (20_000, 50_000, 100_000)   # B/s; 2e4 is an ETSI CPM stream of about 50 objects at 10 Hz
 QUICK_AXIS = {"latency": (0, 500), "corruption": (0.0, 50.0, 100.0), "pose-noise": (0.0, 0.6),
               "bandwidth": (20_000, 100_000)}   # the points --quick keeps (x, or the budget)
+QUICK_SECONDS = 6.0   # of the scene, under --quick
 # the figures whose cooperative gain a budget should keep, and which way is better
 GAIN_FIGURES = {"car AP": 1.0, "occ IoU far": 1.0, "collision avg %": -1.0}
 # the figures a table shows: name -> path in the vehicle report
@@ -71,20 +74,27 @@ class Point:
 _NONE = Point("none", None, "none", ("--budget-bps", "0"), ("--fusion", "none"))
 
 
+def _nonzero(flag: str, value: float) -> tuple[str, ...]:
+    """``flag value``, or nothing at 0 (each such flag's default): that point is then the plain
+    univ2x run of every suite, run once where suites run together."""
+    return (flag, f"{value:g}") if value else ()
+
+
 def _suite(name: str) -> tuple[str, list[Point]]:
     """The x-axis label and the points of a suite."""
     if name == "fusion":
         return "fusion", [replace(_NONE, series="fusion"),
-                          *(Point(m, None, "fusion", ("--fusion", m), ("--fusion", m)) for m in ("late", "early", "univ2x"))]
+                          *(Point(m, None, "fusion", ("--fusion", m), ("--fusion", m)) for m in ("late", "early")),
+                          Point("univ2x", None, "fusion")]  # the nodes' own default
     if name == "bandwidth":
         return "BPS", [_NONE, *(Point(f"{bps} B/s", bps, "univ2x", ("--budget-bps", str(bps))) for bps in BANDWIDTH_BUDGETS),
                        Point("unbudgeted", None, "univ2x")]
     if name == "latency":
         return "latency ms", [Point(f"{ms} ms{'' if flow else ' no flow'}", ms, "flow" if flow else "no flow", (),
-                                    ("--latency-ms", str(ms), *(() if flow else ("--no-flow",))))
+                                    (*_nonzero("--latency-ms", ms), *(() if flow else ("--no-flow",))))
                               for flow in (True, False) for ms in (0, 100, 200, 300, 500)]
     if name == "corruption":
-        return "queries dropped %", [*(Point(f"{p:.0%} dropped", 100 * p, "univ2x", (), ("--query-drop", f"{p:g}"))
+        return "queries dropped %", [*(Point(f"{p:.0%} dropped", 100 * p, "univ2x", (), _nonzero("--query-drop", p))
                                        for p in (0.0, 0.1, 0.3, 0.5, 0.7, 1.0)),
                                      replace(_NONE, x=100.0)]
     if name == "rotation":
@@ -92,7 +102,7 @@ def _suite(name: str) -> tuple[str, list[Point]]:
                                   Point("no rotation-aware", None, "univ2x", (), ("--no-rotation-aware",))]
     if name == "pose-noise":
         return "pose noise (m and deg)", [Point(f"{s:g} m / {s:g} deg", s, "univ2x", (),
-                                                ("--pose-noise-m", f"{s:g}", "--pose-noise-deg", f"{s:g}"))
+                                                (*_nonzero("--pose-noise-m", s), *_nonzero("--pose-noise-deg", s)))
                                           for s in (0.0, 0.2, 0.4, 0.6)]
     raise ValueError(f"unknown suite {name!r}")
 
@@ -114,18 +124,26 @@ def _mean_spread(values: list) -> tuple[float | None, float | None]:
     return statistics.fmean(values), (statistics.pstdev(values) if len(values) > 1 else 0.0)
 
 
-def run_points(points: list[Point], scenes: list[str], seeds: list[int], desc: str) -> dict[str, list[PairRun]]:
-    """Both nodes for every point on every scene and seed: the runs of each point, by label."""
+def run_points(points: list[Point], scenes: list[str], seeds: list[int], desc: str, seconds: float | None = None,
+               done: dict | None = None) -> dict[str, list[PairRun]]:
+    """Both nodes for every point on every scene (its first ``seconds`` if given) and seed: the
+    runs of each point, by label. ``done`` holds the runs already made, by scene, seed and the
+    point's arguments, and takes the new ones."""
     runs: dict[str, list[PairRun]] = {p.label: [] for p in points}
+    done = {} if done is None else done
+    values = {(scene, seed): f"{scene}:{seed}" + ("" if seconds is None else f"@{seconds:g}s")
+              for scene in scenes for seed in seeds}
     with tempfile.TemporaryDirectory() as scratch:
-        for scene in scenes:
-            for seed in seeds:
-                resolve_scene(f"{scene}:{seed}")  # generate each scene once, before both nodes ask for it
+        for value in values.values():
+            resolve_scene(value)  # generate each scene once, before both nodes ask for it
         for point, scene, seed in tqdm([(p, sc, se) for p in points for sc in scenes for se in seeds],
                                        desc=desc, unit="run"):
-            seeded = ("--seed", str(seed))
-            runs[point.label].append(run_pair(f"{scene}:{seed}", Path(scratch), [*point.infra_args, *seeded],
-                                              [*point.vehicle_args, *seeded], tag=f"{scene}-{seed}"))
+            key = (values[scene, seed], point.infra_args, point.vehicle_args)
+            if key not in done:
+                seeded = ("--seed", str(seed))
+                done[key] = run_pair(values[scene, seed], Path(scratch), [*point.infra_args, *seeded],
+                                     [*point.vehicle_args, *seeded], tag=f"{scene}-{seed}")
+            runs[point.label].append(done[key])
     return runs
 
 
@@ -134,18 +152,22 @@ def _quick(name: str, points: list[Point]) -> list[Point]:
     return [p for p in points if name not in QUICK_AXIS or p.x is None or p.x in QUICK_AXIS[name]]
 
 
-def run_suite(name: str, scenes: list[str], seeds: list[int], out: Path, quick: bool = False) -> dict:
+def run_suite(name: str, scenes: list[str], seeds: list[int], out: Path, quick: bool = False,
+              done: dict | None = None) -> dict:
+    """One suite's runs (those in ``done`` taken from it, see ``run_points``), table and plots."""
     axis, points = _suite(name)
     points = _quick(name, points) if quick else points
+    seconds = QUICK_SECONDS if quick else None
     out.mkdir(parents=True, exist_ok=True)
-    reports = {label: [run.vehicle for run in runs] for label, runs in run_points(points, scenes, seeds, name).items()}
+    reports = {label: [run.vehicle for run in runs]
+               for label, runs in run_points(points, scenes, seeds, name, seconds, done).items()}
     rows = []
     for p in points:
         figures = {f: _mean_spread([figure_of(r, path) for r in reports[p.label]]) for f, path in FIGURES.items()}
         rows.append({"label": p.label, "x": p.x, "series": p.series, "runs": len(reports[p.label]),
                      "mean": {f: m for f, (m, _) in figures.items()}, "spread": {f: s for f, (_, s) in figures.items()},
                      "metrics": [r["metrics"] for r in reports[p.label]]})
-    results = {"suite": name, "axis": axis, "scenes": scenes, "seeds": seeds, "points": rows}
+    results = {"suite": name, "axis": axis, "scenes": scenes, "seeds": seeds, "seconds": seconds, "points": rows}
     if name == "bandwidth":
         results["gain_kept"] = gains_kept(rows)
     (out / "results.json").write_text(json.dumps(results, indent=2))
@@ -180,7 +202,8 @@ def _cell(mean, spread) -> str:
 
 
 def _markdown(results: dict) -> str:
-    head = f"{results['suite']}: scenes {', '.join(results['scenes'])}; seeds {results['seeds']}; mean ± spread\n\n"
+    part = "" if results["seconds"] is None else f" (their first {results['seconds']:g} s)"
+    head = f"{results['suite']}: scenes {', '.join(results['scenes'])}{part}; seeds {results['seeds']}; mean ± spread\n\n"
     lines = ["| point | " + " | ".join(FIGURES) + " |", "|---" * (len(FIGURES) + 1) + "|"]
     for row in results["points"]:
         lines.append(f"| {row['label']} | " + " | ".join(_cell(row["mean"][f], row["spread"][f]) for f in FIGURES) + " |")
@@ -224,18 +247,23 @@ def _plot(results: dict, out: Path) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="v2x-bench", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--suite", choices=SUITES, required=True)
+    parser.add_argument("--suite", choices=SUITES, nargs="+", required=True,
+                        help="one or more; with several, each writes to OUT/<suite>, and a run they share is run once")
     parser.add_argument("--quick", action="store_true",
-                        help=f"one scene ({DEFAULT_SCENE}), one seed, and the ends and middle of an axis")
+                        help=f"one scene ({DEFAULT_SCENE}), its first {QUICK_SECONDS:g} s, one seed, and the ends "
+                             f"and middle of an axis")
     parser.add_argument("--scenes", nargs="+", choices=sorted(BUILTIN_SCENES))
     parser.add_argument("--seeds", nargs="+", type=int)
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
     scenes = args.scenes or ([DEFAULT_SCENE] if args.quick else sorted(BUILTIN_SCENES))
     seeds = args.seeds or ([100] if args.quick else [100, 101, 102])
-    results = run_suite(args.suite, scenes, seeds, args.out, args.quick)
-    print((args.out / "results.md").read_text())
-    print(f"results, table and plots in {args.out} ({len(results['points'])} points)")
+    done: dict = {}
+    for suite in args.suite:
+        out = args.out / suite if len(args.suite) > 1 else args.out
+        results = run_suite(suite, scenes, seeds, out, args.quick, done)
+        print((out / "results.md").read_text())
+        print(f"results, table and plots in {out} ({len(results['points'])} points)")
     return 0
 
 

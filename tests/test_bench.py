@@ -7,25 +7,23 @@ import sys
 
 import pytest
 
-from evaluation.bench import BANDWIDTH_BUDGETS, FIGURES, GAIN_FIGURES, QUICK_AXIS, SUITES, gain_kept
+from evaluation.bench import BANDWIDTH_BUDGETS, FIGURES, GAIN_FIGURES, QUICK_AXIS, QUICK_SECONDS, SUITES, gain_kept
 
 
 @pytest.fixture(scope="module")
 def suites(tmp_path_factory):
+    """Every suite at once: the runs they share (plain univ2x, none) are run once."""
     out = tmp_path_factory.mktemp("bench")
-    results = {}
-    for suite in SUITES:
-        done = subprocess.run([sys.executable, "-m", "evaluation.bench", "--suite", suite, "--quick",
-                               "--out", str(out / suite)], capture_output=True, text=True, timeout=300)
-        assert done.returncode == 0, done.stderr[-3000:]
-        results[suite] = (out / suite, json.loads((out / suite / "results.json").read_text()))
-    return results
+    done = subprocess.run([sys.executable, "-m", "evaluation.bench", "--suite", *SUITES, "--quick", "--out", str(out)],
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return {suite: (out / suite, json.loads((out / suite / "results.json").read_text())) for suite in SUITES}
 
 
 @pytest.mark.parametrize("suite", SUITES)
 def test_each_suite_writes_its_table_and_plots(suites, suite):
     folder, results = suites[suite]
-    assert results["suite"] == suite and results["points"]
+    assert results["suite"] == suite and results["points"] and results["seconds"] == QUICK_SECONDS
     table = (folder / "results.md").read_text()
     assert all(figure in table for figure in FIGURES)
     figures, _, gains = table.partition("\n\nCooperative gain")
