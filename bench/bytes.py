@@ -19,7 +19,7 @@ from __future__ import annotations
 import argparse
 import statistics
 
-from common import BENCH_SCENE, BENCH_SEED, RSU_ID, BenchScene, add_output_arguments, machine, machine_line, \
+from common import BENCH_SCENE, BENCH_SEED, QUICK_SCENE, RSU_ID, BenchScene, add_output_arguments, machine, machine_line, \
     markdown_table, write_results
 
 from infra_node.producer import HybridProducer
@@ -54,8 +54,8 @@ def variant_sizes(whole: HybridFrame, compact: HybridFrame) -> dict[str, dict[st
     return sizes
 
 
-def measure(frames: int | None) -> dict[str, dict[str, float]]:
-    scene = BenchScene.open(BENCH_SCENE)
+def measure(scene_name: str, frames: int | None) -> dict[str, dict[str, float]]:
+    scene = BenchScene.open(scene_name)
     scene.stage_file_labels()
     producers = [HybridProducer(scene.dataset, scene.sequence, RSU_ID, BENCH_SEED, compact_flow=compact)
                  for compact in (False, True)]
@@ -75,13 +75,14 @@ def main() -> None:
     args = parser.parse_args()
     description = machine()
     frames = QUICK_FRAMES if args.quick else None
-    medians = measure(frames)
-    print(f"Bytes per channel of {BENCH_SCENE}'s univ2x frames, medians ({machine_line(description)})\n")
+    scene = QUICK_SCENE if args.quick else BENCH_SCENE
+    medians = measure(scene, frames)
+    print(f"Bytes per channel of {scene}'s univ2x frames, medians ({machine_line(description)})\n")
     print(markdown_table(["variant", *(f"{c} kB" for c in CHANNELS), "total kB", "of the arrays"],
                          [[variant, *(f"{sizes[c] / 1e3:.1f}" for c in CHANNELS), f"{sizes['total'] / 1e3:.1f}",
                            f"{sizes['total'] / medians[ARRAYS]['total']:.1%}"]
                           for variant, sizes in medians.items()]))
-    write_results(args.json, {"bench": "bytes", "scene": BENCH_SCENE, "quick": args.quick, "machine": description,
+    write_results(args.json, {"bench": "bytes", "scene": scene, "quick": args.quick, "machine": description,
                               "medians": medians})
 
 

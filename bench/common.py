@@ -29,6 +29,7 @@ from scenarios.synthetic.scenes import (BICYCLE_TYPES, CONE_SIZE, DEFAULT_SCENE,
 
 BENCH_SEED = 100
 BENCH_SCENE = f"{DEFAULT_SCENE}:{BENCH_SEED}"
+QUICK_SCENE = f"{BENCH_SCENE}@6s"   # what --quick runs on: the scene's first seconds, plenty for the tests
 AGENT_COUNTS = (10, 50, 100, 200)   # agents per side
 RSU_ID = "rsu-0"
 GRID_MARGIN_M = 1.0                 # agents keep their centre this far inside a grid's edge

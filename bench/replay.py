@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 from typing import Self
 
-from common import BENCH_SCENE, BENCH_SEED, add_output_arguments, machine, machine_line, markdown_table, write_results
+from common import BENCH_SCENE, BENCH_SEED, QUICK_SCENE, add_output_arguments, machine, machine_line, markdown_table, write_results
 
 from evaluation.pair import run_pair
 from scenarios.resolve import resolve_scene
@@ -70,11 +70,11 @@ class FrameLog:
             self.frames += [(seen, int(t_v)) for t_v in self.pattern.findall(lines)]
 
 
-def timed_run(out_dir: Path, tag: str) -> dict:
+def timed_run(scene: str, out_dir: Path, tag: str) -> dict:
     seeded = ["--seed", str(BENCH_SEED)]
     with FrameLog(out_dir / f"{tag}.vehicle.log", VEHICLE_FRAME) as log:  # run_pair's log file name for the vehicle
         started = time.monotonic()
-        run = run_pair(BENCH_SCENE, out_dir, seeded, seeded, timeout_s=RUN_TIMEOUT_S, tag=tag)
+        run = run_pair(scene, out_dir, seeded, seeded, timeout_s=RUN_TIMEOUT_S, tag=tag)
         wall_s = time.monotonic() - started
     scene_s = run.vehicle["wire"]["scene_seconds"]
     (first_seen, first_tv), (last_seen, last_tv) = log.frames[0], log.frames[-1]
@@ -97,14 +97,15 @@ def main() -> None:
     args = parser.parse_args()
     runs = args.runs or (QUICK_RUNS if args.quick else FULL_RUNS)
     description = machine()
-    resolve_scene(BENCH_SCENE)  # generated (or found in the cache) before any run is timed
+    scene = QUICK_SCENE if args.quick else BENCH_SCENE
+    resolve_scene(scene)  # generated (or found in the cache) before any run is timed
     with tempfile.TemporaryDirectory() as scratch:
-        results = [timed_run(Path(scratch), f"run{k}") for k in range(runs)]
+        results = [timed_run(scene, Path(scratch), f"run{k}") for k in range(runs)]
     median = {key: statistics.median(r[key] for r in results)
               for key in ("scene_s", "wall_s", "end_to_end_speed", "startup_s", "steady_speed", "shutdown_s",
                           "steady_ms_per_frame")}
     median["reported_vehicle_frame_p50_ms"] = statistics.median(r["reported_vehicle_frame_ms"]["p50"] for r in results)
-    print(f"Lockstep replay of {BENCH_SCENE}, both nodes as processes, median of {runs} run(s) "
+    print(f"Lockstep replay of {scene}, both nodes as processes, median of {runs} run(s) "
           f"({machine_line(description)})\n")
     print(markdown_table(["scene s", "wall s", "end to end x", "startup s", "steady state x", "shutdown s",
                           "steady ms / frame", "reported vehicle frame p50 ms"],
@@ -112,7 +113,7 @@ def main() -> None:
                            f"{median['startup_s']:.2f}", f"{median['steady_speed']:.1f}", f"{median['shutdown_s']:.2f}",
                            f"{median['steady_ms_per_frame']:.1f}", f"{median['reported_vehicle_frame_p50_ms']:.1f}"]]))
     print(f"\ntarget: >= {TARGET_SPEED:g} x real time")
-    write_results(args.json, {"bench": "replay", "scene": BENCH_SCENE, "quick": args.quick, "target_speed": TARGET_SPEED,
+    write_results(args.json, {"bench": "replay", "scene": scene, "quick": args.quick, "target_speed": TARGET_SPEED,
                               "machine": description, "median": median, "runs": results})
 
 

@@ -23,7 +23,7 @@ from __future__ import annotations
 import argparse
 import time
 
-from common import (AGENT_COUNTS, BENCH_SCENE, BENCH_SEED, RSU_ID, BenchScene, add_output_arguments, machine,
+from common import (AGENT_COUNTS, BENCH_SCENE, BENCH_SEED, QUICK_SCENE, RSU_ID, BenchScene, add_output_arguments, machine,
                     machine_line, markdown_table, percentiles, write_results)
 
 from infra_node.producer import HybridProducer
@@ -99,9 +99,9 @@ def time_pairs(scene: BenchScene, frames: int) -> dict:
     return point | {name: percentiles(values)["p50"] for name, values in counts.items()}
 
 
-def measure(frames: int | None) -> list[dict]:
+def measure(scene_name: str, frames: int | None) -> list[dict]:
     """Every point, timed over ``frames`` pairs each (None: all the sequence's after the warm-up)."""
-    scene = BenchScene.open(BENCH_SCENE)
+    scene = BenchScene.open(scene_name)
     frames = min(frames or len(scene.pairs), len(scene.pairs) - WARMUP_FRAMES)
     scene.stage_file_labels()
     points = [{"agents": SCENE_POINT, "shared_agents": None, **time_pairs(scene, frames)}]
@@ -142,18 +142,19 @@ def main() -> None:
     add_output_arguments(parser, "stages")
     args = parser.parse_args()
     frames = args.frames or (QUICK_FRAMES if args.quick else None)
+    scene = QUICK_SCENE if args.quick else BENCH_SCENE
     use_node_threads()  # both nodes' code runs here as in its own process
     description = machine()
-    points = measure(frames)
+    points = measure(scene, frames)
     targets = check_targets(points)
-    print(f"Per-stage cost on {BENCH_SCENE}, {points[0]['infra']['perception']['n']} pairs per point "
+    print(f"Per-stage cost on {scene}, {points[0]['infra']['perception']['n']} pairs per point "
           f"({machine_line(description)})\n")
     print(_tables(points))
     print("\nTargets (p95)\n")
     print(markdown_table(["target", "limit ms", "p95 ms", "met"],
                          [[t["target"], f"{t['limit_ms']:g}", f"{t['p95_ms']:.2f}", "yes" if t["met"] else "NO"]
                           for t in targets]))
-    write_results(args.json, {"bench": "stages", "scene": BENCH_SCENE, "quick": args.quick,
+    write_results(args.json, {"bench": "stages", "scene": scene, "quick": args.quick,
                               "warmup_frames": WARMUP_FRAMES, "stages": {"infra": list(INFRA_STAGES),
                                                                          "vehicle": list(STAGES)},
                               "machine": description, "points": points, "targets": targets})

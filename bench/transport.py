@@ -41,7 +41,7 @@ import msgpack
 import numpy as np
 import zenoh
 import zstandard
-from common import (BENCH_SCENE, BENCH_SEED, RSU_ID, BenchScene, add_output_arguments, machine, machine_line,
+from common import (BENCH_SCENE, BENCH_SEED, QUICK_SCENE, RSU_ID, BenchScene, add_output_arguments, machine, machine_line,
                     markdown_table, percentiles, write_results)
 
 from evaluation.pair import free_port
@@ -241,8 +241,8 @@ def largest_payload(scene: BenchScene, pairs) -> bytes:
     return largest
 
 
-def hybrid_payloads() -> dict[str, bytes]:
-    scene = BenchScene.open(BENCH_SCENE)
+def hybrid_payloads(scene_name: str) -> dict[str, bytes]:
+    scene = BenchScene.open(scene_name)
     scene.stage_file_labels()
     payloads = {"scene frame": largest_payload(scene, scene.pairs)}
     for n in PAYLOAD_AGENTS:
@@ -263,7 +263,8 @@ def main() -> None:
     args = parser.parse_args()
     count = args.count or (QUICK_COUNT if args.quick else FULL_COUNT)
     description = machine()
-    results = measure(hybrid_payloads(), count)
+    scene = QUICK_SCENE if args.quick else BENCH_SCENE
+    results = measure(hybrid_payloads(scene), count)
     print(f"One-way publish to receive over loopback TCP, two processes, {count} messages per variant, "
           f"interleaved ({machine_line(description)})\n")
     print(markdown_table(["payload", "kB", "raw ms", "unchecked ms", "project ms", "ratio p50 unchecked / project",
@@ -273,7 +274,7 @@ def main() -> None:
                            _cell(r["project"]["before_decode"]), _cell(r["project"]["decode"]),
                            " / ".join(str(r[v]["lost"]) for v in VARIANTS)] for name, r in results.items()]))
     print("\nms as p50 / p95; target: project p50 <= 1.5 x raw p50")
-    write_results(args.json, {"bench": "transport", "scene": BENCH_SCENE, "quick": args.quick, "count": count,
+    write_results(args.json, {"bench": "transport", "scene": scene, "quick": args.quick, "count": count,
                               "warmup_messages": WARMUP_MESSAGES, "gap_s": GAP_S, "clock": "CLOCK_MONOTONIC",
                               "processes": 2, "target_ratio_p50": 1.5, "machine": description, "payloads": results})
 

@@ -14,7 +14,8 @@ import pytest
 from vehicle_node.pipeline import STAGES
 
 ROOT = Path(__file__).resolve().parents[1]
-SCRIPTS = ("stages", "transport", "replay", "bytes")
+RESTART_PHASES = ("imports", "weights", "rejoin", "first_frame", "fused")
+SCRIPTS = ("stages", "transport", "replay", "bytes", "restart")
 MACHINE_KEYS = {"platform", "machine", "processor", "cpu_count", "load_average", "python", "numpy", "torch", "zenoh"}
 
 
@@ -100,3 +101,14 @@ def test_bytes_shrink_down_the_precision_ladder_from_the_raw_arrays(results):
                                                   "int8 queries, uint8 map", "int8 queries, uint8 map, flow in the basis"))
     assert f32["agents"] > f16["agents"] > i8["agents"] > basis["agents"] and basis["lanes"] == i8["lanes"]
     assert f32["occupancy"] == f16["occupancy"] == i8["occupancy"] < medians["float32 queries, float32 map"]["occupancy"]
+
+
+def test_restart_splits_a_restarted_infrastructure_s_way_back_into_its_phases(results):
+    result = results["restart"]
+    (restart,) = result["restarts"]
+    phases = [restart[f"{p}_s"] for p in RESTART_PHASES]
+    assert all(math.isfinite(t) and t >= 0 for t in phases) and restart["total_s"] > 0
+    assert sum(phases) == pytest.approx(restart["total_s"])  # every phase this node prints a line for, in order
+    assert restart["imports_s"] > 0 and restart["weights_s"] > 0
+    assert restart["reference_s"] > 0 and restart["torch_import_s"] > 0
+    assert result["median"]["total_s"] == restart["total_s"] and result["median"]["ratio_to_reference"] > 0
