@@ -25,6 +25,7 @@ bench: $(STAMP)
 	$(PY) bench/transport.py
 	$(PY) bench/replay.py
 	$(PY) bench/bytes.py
+	$(PY) bench/restart.py
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache
