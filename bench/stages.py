@@ -23,8 +23,8 @@ from __future__ import annotations
 import argparse
 import time
 
-from common import (AGENT_COUNTS, BENCH_SCENE, BENCH_SEED, QUICK_SCENE, RSU_ID, BenchScene, add_output_arguments,
-                    machine, machine_line, markdown_table, percentiles, write_results)
+from common import (AGENT_COUNTS, BENCH_SCENE, BENCH_SEED, QUICK_SCENE, RSU_ID, BenchScene, add_output_arguments, machine,
+                    machine_line, markdown_table, percentiles, write_results)
 
 from infra_node.producer import HybridProducer
 from models.learned.weights import use_node_threads
@@ -67,8 +67,7 @@ def time_pairs(scene: BenchScene, frames: int) -> dict:
     counts: dict[str, list[int]] = {"payload_bytes": [], "infra_agents_sent": [], "vehicle_own_detections": []}
     for seq, pair in enumerate(scene.pairs[:WARMUP_FRAMES + frames]):
         calib = scene.dataset.calibration(pair.vehicle)
-        sensor = SensorFrame(scene.dataset.labels(pair.vehicle), calib.T_sensor_world,
-                             pair.vehicle.pointcloud_timestamp)
+        sensor = SensorFrame(scene.dataset.labels(pair.vehicle), calib.T_sensor_world, pair.vehicle.pointcloud_timestamp)
         command = scene.track.command(pair.vehicle_index)
         laps = _Laps()
         capture = producer.perceive(pair.infra)
@@ -120,9 +119,8 @@ def _tables(points: list[dict]) -> str:
     infra_names = (*INFRA_STAGES, "whole_frame")
     vehicle_names = ("decode", *STAGES, "step", "whole_frame", "fusion_and_planning")
     infra = markdown_table(["agents per side", "sent", *infra_names, "codec round trip", "payload kB"],
-                           [[str(p["agents"]), f"{p['infra_agents_sent']:.0f}",
-                             *(_cell(p["infra"][s]) for s in infra_names), _cell(p["codec"]["round_trip"]),
-                             f"{p['payload_bytes'] / 1e3:.1f}"] for p in points])
+                           [[str(p["agents"]), f"{p['infra_agents_sent']:.0f}", *(_cell(p["infra"][s]) for s in infra_names),
+                             _cell(p["codec"]["round_trip"]), f"{p['payload_bytes'] / 1e3:.1f}"] for p in points])
     vehicle = markdown_table(["agents per side", "own dets", "shared", *vehicle_names],
                              [[str(p["agents"]), f"{p['vehicle_own_detections']:.0f}",
                                "-" if p["shared_agents"] is None else f"{p['shared_agents']:.0f}",

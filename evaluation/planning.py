@@ -125,8 +125,7 @@ class PlanningAccumulator:
         probes = np.concatenate([plan[:, None, :], box_corners_bev(footprints)], axis=1)
         on_road = np.asarray(is_drivable(probes.reshape(-1, 2)), dtype=bool).reshape(NUM_WAYPOINTS, -1)
         self._l2_m.append(np.linalg.norm(plan - expert, axis=1))
-        self._collision.append(_collides(footprints, boxes_per_step)
-                               & ~_collides(ego_footprints(expert), boxes_per_step))
+        self._collision.append(_collides(footprints, boxes_per_step) & ~_collides(ego_footprints(expert), boxes_per_step))
         self._offroad.append(~on_road.all(axis=1))
         self.num_frames += 1
 

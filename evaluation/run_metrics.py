@@ -72,7 +72,6 @@ class RunMetrics:
                 "expert": None if truth.expert is None else np.round(truth.expert, 4).tolist()}
 
     def summary(self) -> dict:
-        return {"detection": {**self.detection.summary(), "infra_heading_error": self.infra_heading.summary()},
-                "tracking": self.tracking.summary(),
+        return {"detection": {**self.detection.summary(), "infra_heading_error": self.infra_heading.summary()}, "tracking": self.tracking.summary(),
                 "mapping": self.mapping.summary(), "occupancy": self.occupancy.summary(),
                 "planning": self.planning.summary()}

@@ -141,12 +141,10 @@ def run(config: InfraConfig) -> dict:
         producer = HybridProducer(dataset, resolved.sequence, config.rsu_id, config.seed, config.fusion,
                                   config.feature_channels, compact_flow=config.budget_bps is not None)
         vehicle_frames = dataset.sequence_frames(VEHICLE_SIDE, resolved.sequence)
-        t0 = min(frames[0].pointcloud_timestamp,
-                 vehicle_frames[0].pointcloud_timestamp if vehicle_frames else frames[0].pointcloud_timestamp)
-        budget = None if config.budget_bps is None else ByteBudget(int(config.budget_bps / config.hz),
-                                                                   config.budget_burst)
-        spec = ReplaySpec(config.scene, resolved.sequence, config.rsu_id, config.clock, config.rate, config.hz, t0,
-                          None, dataset.calibration(frames[0]).T_sensor_world.tolist())
+        t0 = min(frames[0].pointcloud_timestamp, vehicle_frames[0].pointcloud_timestamp if vehicle_frames else frames[0].pointcloud_timestamp)
+        budget = None if config.budget_bps is None else ByteBudget(int(config.budget_bps / config.hz), config.budget_burst)
+        spec = ReplaySpec(config.scene, resolved.sequence, config.rsu_id, config.clock, config.rate, config.hz, t0, None,
+                          dataset.calibration(frames[0]).T_sensor_world.tolist())
         ledger = SentLedger()
         lane_schedule = LaneSchedule()
         signer = config.signer
@@ -200,8 +198,7 @@ def run(config: InfraConfig) -> dict:
                 continue
             last_slot = seq = slot
             built, lanes_held = lane_schedule.arrange(producer.frame(seq, frame, capture))
-            selection = select(built, lanes_held=lanes_held,
-                               **(budget.at_slot(seq) if budget else {"budget_bytes": None}))
+            selection = select(built, lanes_held=lanes_held, **(budget.at_slot(seq) if budget else {"budget_bytes": None}))
             lane_schedule.sent(selection.frame)
             ledger.frame_ms.append((time.perf_counter() - started) * 1e3)
             published = selection.encoded is not None
@@ -230,9 +227,8 @@ def run(config: InfraConfig) -> dict:
             if config.verbose:
                 size = selection.encoded.total if published else 0
                 _say(f"seq {seq} t_i {frame.pointcloud_timestamp} sent {size} B "
-                     f"({config.fusion}: agents {selection.agents_sent}, lanes {selection.lanes_sent}, "
-                     f"boxes {selection.boxes_sent}, queries {selection.query_precision or 'cut'}, "
-                     f"occupancy {selection.occupancy_precision or 'cut'})")
+                     f"({config.fusion}: agents {selection.agents_sent}, lanes {selection.lanes_sent}, boxes {selection.boxes_sent}, "
+                     f"queries {selection.query_precision or 'cut'}, occupancy {selection.occupancy_precision or 'cut'})")
         if bar:
             bar.close()
         put(tick_pub, encode(Tick(config.rsu_id, last_slot + 1, frames[-1].pointcloud_timestamp if frames else t0,

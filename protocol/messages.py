@@ -177,8 +177,7 @@ class Channel:
                 spec.check(f"{self.NAME}.{name}", getattr(self, name), sizes)
         for name, spec in self.ARRAYS.items():
             if spec.scaled_by is not None:
-                value, scales = getattr(self, name), getattr(self, spec.scaled_by)
-                field = f"{self.NAME}.{spec.scaled_by}"
+                value, scales, field = getattr(self, name), getattr(self, spec.scaled_by), f"{self.NAME}.{spec.scaled_by}"
                 if (value is not None and value.dtype == np.int8) != (scales is not None):
                     raise WireError(Reason.DTYPE, f"{field}: int8 {name} need their scales, and only they have them")
                 if scales is not None:

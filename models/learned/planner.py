@@ -204,9 +204,8 @@ def _element_rows(path: ReferencePath, lanes: MapElements) -> tuple[np.ndarray, 
     s, d = (a.reshape(m, p) for a in path.to_path_frame(lanes.polylines.reshape(-1, 2)))
     closest = np.argmin(np.abs(d), axis=1)
     picked = list(ELEMENT_POINTS)
-    rows = np.column_stack([lanes.classes == LANE, lanes.classes != LANE, s[:, picked] / S_SCALE,
-                            d[:, picked] / D_SCALE, s[np.arange(m), closest] / S_SCALE,
-                            d[np.arange(m), closest] / D_SCALE])
+    rows = np.column_stack([lanes.classes == LANE, lanes.classes != LANE, s[:, picked] / S_SCALE, d[:, picked] / D_SCALE,
+                            s[np.arange(m), closest] / S_SCALE, d[np.arange(m), closest] / D_SCALE])
     near = np.flatnonzero(_in_scene(s, d).any(axis=1))
     return rows, near[np.argsort(np.abs(d[near, closest[near]]), kind="stable")]
 
@@ -371,8 +370,7 @@ class PlanRefiner:
     circle_radius_m: float = 1.15
     max_evaluations: int = 8
 
-    def refine(self, plan: np.ndarray, occupancy: np.ndarray, dets: Detections,
-               drivable: np.ndarray | None) -> np.ndarray:
+    def refine(self, plan: np.ndarray, occupancy: np.ndarray, dets: Detections, drivable: np.ndarray | None) -> np.ndarray:
         headings = _headings(plan)
         forward = np.column_stack([np.cos(headings), np.sin(headings)])
         left = np.column_stack([-forward[:, 1], forward[:, 0]])
@@ -401,9 +399,8 @@ class PlanRefiner:
                 points = np.concatenate([centres.reshape(-1, 2), (w[:, None, :] + probes).reshape(-1, 2)])
                 sd, g = fields.at(points)
                 n = centres.shape[0] * 3
-                crash.append((*_hinge_rows((reach - sd[:n, 0]).reshape(2 * STEPS, 3),
-                                           -g[:n, 0].reshape(2 * STEPS, 3, 2), self.crash_weight, CRASH_MIX),
-                              np.repeat(np.arange(2 * STEPS), 3)))
+                crash.append((*_hinge_rows((reach - sd[:n, 0]).reshape(2 * STEPS, 3), -g[:n, 0].reshape(2 * STEPS, 3, 2),
+                                           self.crash_weight, CRASH_MIX), np.repeat(np.arange(2 * STEPS), 3)))
                 road.append(_hinge_rows((self.road_gap_m - sd[n:, 1]).reshape(STEPS, 5), -g[n:, 1].reshape(STEPS, 5, 2),
                                         self.road_weight, np.eye(STEPS)))
             return crash, road
@@ -460,8 +457,7 @@ class PlanRefiner:
         left = np.column_stack([-forward[:, 1], forward[:, 0]])
         half_l, half_w = EGO_FOOTPRINT[0] / 2, EGO_FOOTPRINT[1] / 2
         corners = [a * half_l * forward + b * half_w * left for a, b in ((1, 1), (-1, 1), (-1, -1), (1, -1))]
-        return (self.circle_offsets_m[None, :, None] * forward[:, None, :],
-                np.stack([np.zeros_like(forward)] + corners, axis=1))
+        return self.circle_offsets_m[None, :, None] * forward[:, None, :], np.stack([np.zeros_like(forward)] + corners, axis=1)
 
     def _steady_rows(self, forward: np.ndarray, left: np.ndarray) -> np.ndarray:
         """The linear residuals' Jacobian: moving along the plan, across it, and bending it."""
@@ -502,8 +498,7 @@ class PlanRefiner:
         if not occupied.any() and drivable is None:
             return None
         clearance = -_signed_distance(occupied, sub.cell) if occupied.any() else np.full(occupied.shape, 1e3)
-        depth = (_signed_distance(drivable[rows, cols], sub.cell) if drivable is not None
-                 else np.full(occupied.shape, 1e3))
+        depth = _signed_distance(drivable[rows, cols], sub.cell) if drivable is not None else np.full(occupied.shape, 1e3)
         return _Fields(np.stack([clearance, depth], axis=-1), sub)
 
 
@@ -522,8 +517,7 @@ class LearnedPlanner:
         self._routes = BaselinePlanner(self.hd_map, self.grid) if self.hd_map is not None else None
 
     @classmethod
-    def load(cls, hd_map: HDMap | None, grid: BevGrid, directory: Path | None = None,
-             refine: bool = True) -> "LearnedPlanner":
+    def load(cls, hd_map: HDMap | None, grid: BevGrid, directory: Path | None = None, refine: bool = True) -> "LearnedPlanner":
         net = PlannerNet()
         weights.load_into(GROUP, {"net": net}, directory)
         return cls(hd_map, grid, net, refine)
@@ -553,6 +547,5 @@ class LearnedPlanner:
         plan = self.network_plan(path, inputs)
         if not self.refine:
             return plan
-        drivable = (self.hd_map.rasterize(invert(history[-1]), self.grid)["drivable"] if self.hd_map is not None
-                    else None)
+        drivable = self.hd_map.rasterize(invert(history[-1]), self.grid)["drivable"] if self.hd_map is not None else None
         return self.refiner.refine(plan, occupancy, detections, drivable)

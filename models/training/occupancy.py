@@ -160,8 +160,7 @@ def train_side(traces: list[SceneTrace], side: str, deadline_p0: float, deadline
     def flow_loss(idx: np.ndarray) -> torch.Tensor:
         margin = p0[idx, None] + dt[idx] * head.flow(x[idx], p0[idx])[:, None] - 0.5
         logit, y, w = MARGIN_SHARPNESS * margin, target[idx], valid[idx]
-        bce = ((nn.functional.binary_cross_entropy_with_logits(logit, y, reduction="none") * w).sum()
-               / w.sum().clamp(min=1.0))
+        bce = (nn.functional.binary_cross_entropy_with_logits(logit, y, reduction="none") * w).sum() / w.sum().clamp(min=1.0)
         p = torch.sigmoid(logit) * w
         soft_iou = (p * y).sum() / (p + y * w - p * y).sum().clamp(min=1e-6)
         return FLOW_BCE_WEIGHT * bce + (1.0 - soft_iou)

@@ -114,8 +114,7 @@ def samples_of(frames: list[FusedFrame], planner: LearnedPlanner) -> Samples:
         inputs.append(x)
         along.append(s)
         across.append(d)
-    return Samples(inputs, np.array(along, np.float32).reshape(-1, STEPS),
-                   np.array(across, np.float32).reshape(-1, STEPS))
+    return Samples(inputs, np.array(along, np.float32).reshape(-1, STEPS), np.array(across, np.float32).reshape(-1, STEPS))
 
 
 def _l2(net: PlannerNet, x: dict[str, torch.Tensor], along: torch.Tensor, across: torch.Tensor) -> torch.Tensor:
@@ -185,8 +184,7 @@ def train(traces: list[SceneTrace], budget_s: float, seed: int,
               "train_seconds": round(time.monotonic() - start - samples_s, 1), "l2_loss": curve,
               "curve_every_steps": CURVE_EVERY}
     if eval_seeds:
-        scenes = [(trace.hd_map, fused_frames(trace)) for trace in heldout_traces(eval_seeds)
-                  if trace.hd_map is not None]
+        scenes = [(trace.hd_map, fused_frames(trace)) for trace in heldout_traces(eval_seeds) if trace.hd_map is not None]
         report["heldout"] = {"seeds": list(eval_seeds), **evaluate(net, scenes)}
     report["seconds"] = round(time.monotonic() - start, 1)
     return {"net": net}, report
