@@ -13,6 +13,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 test: $(STAMP)
+	$(PY) -m ruff check .
 	$(PY) -m pytest -q
 
 demo: $(STAMP)
@@ -25,6 +26,7 @@ bench: $(STAMP)
 	$(PY) bench/replay.py
 	$(PY) bench/bytes.py
 	$(PY) bench/queries.py
+	$(PY) bench/restart.py
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache

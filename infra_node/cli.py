@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import NoReturn
 
 from models.bev_features import USED_CHANNELS
 from models.perception import PerceptionError, add_perception_argument
@@ -12,7 +13,7 @@ from protocol.budget import BURST_SLOTS
 from protocol.messages import FUSION_KINDS, MAX_FEATURE_CHANNELS, Fusion
 from protocol.process import node_main
 from protocol.transport import INFRA, add_zenoh_arguments
-from models.learned.weights import WeightsError, use_node_threads
+from models.learned.weights import WeightsError
 from scenarios.errors import DatasetError
 from scenarios.resolve import SceneError
 
@@ -60,15 +61,14 @@ def parse(argv: list[str] | None = None) -> InfraConfig:
                        budget_burst=args.budget_burst, perception=args.perception)
 
 
-def main(argv: list[str] | None = None) -> int:
-    config = parse(argv)
-    use_node_threads()
+def main(argv: list[str] | None = None) -> NoReturn:
+    config = parse(argv)  # torch's threads are set once the session is open (node.run)
 
     def replay() -> int:
         run(config)
         return 0
-    return node_main("infra-node", replay, (SceneError, DatasetError, WeightsError, PerceptionError))
+    node_main("infra-node", replay, (SceneError, DatasetError, WeightsError, PerceptionError))
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    main()

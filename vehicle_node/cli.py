@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import NoReturn
 
 from models.perception import PerceptionError, add_perception_argument
 from protocol.auth import Verifier
@@ -76,12 +77,12 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
                          perception=args.perception)
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None) -> NoReturn:
     config = parse(argv)
     use_node_threads()
-    return node_main("vehicle-node", lambda: 130 if VehicleNode(config).run()["interrupted"] else 0,
-                     (SceneError, DatasetError, RecordingError, WeightsError, PerceptionError))
+    node_main("vehicle-node", lambda: 130 if VehicleNode(config).run()["interrupted"] else 0,
+              (SceneError, DatasetError, RecordingError, WeightsError, PerceptionError))
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    main()

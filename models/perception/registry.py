@@ -1,15 +1,16 @@
-"""The perception backends by name: a new backend is one module with a ``build(source, arg)``
-and one line here."""
+"""The perception backends by name: a new backend is one module of this package with a
+``build(source, arg)`` and one line here. A backend's module is imported only when it is built,
+so that naming one on a command line costs nothing (a learned backend's framework included)."""
 from __future__ import annotations
 
 import argparse
+import importlib
 
-from . import emulated, results
 from .base import Perception, PerceptionError, PerceptionSource
 
 BACKENDS = {
-    "emulated": emulated.build,   # the side's labels through a seeded noise model
-    "results": results.build,     # an external detector's per-frame files: results:DIR
+    "emulated": "emulated",   # the side's labels through a seeded noise model
+    "results": "results",     # an external detector's per-frame files: results:DIR
 }
 DEFAULT = "emulated"
 
@@ -24,8 +25,9 @@ def split(value: str) -> tuple[str, str | None]:
 
 def build_perception(value: str, source: PerceptionSource) -> Perception:
     name, arg = split(value)
+    build = importlib.import_module(f"{__package__}.{BACKENDS[name]}").build
     try:
-        return BACKENDS[name](source, arg)
+        return build(source, arg)
     except ValueError as e:
         raise PerceptionError(f"--perception {value!r}: {e}") from None
 

@@ -9,6 +9,7 @@ from models.detections import Detections
 from models.fusion import fuse_agents
 from models.learned.queries import LANE_CLASS, LANE_POINTS, LANE_SCALE, QueryModules, match_gated
 from models.mapping import POLYLINE_POINTS
+from protocol.messages import Fusion
 from scenarios.geometry import transform_boxes, wrap_angle
 from training.samples import SceneTrace
 
