@@ -19,8 +19,8 @@ from __future__ import annotations
 import argparse
 import statistics
 
-from common import BENCH_SCENE, BENCH_SEED, QUICK_SCENE, RSU_ID, BenchScene, add_output_arguments, machine, machine_line, \
-    markdown_table, write_results
+from common import BENCH_SCENE, BENCH_SEED, QUICK_SCENE, RSU_ID, BenchScene, add_output_arguments, machine, \
+    machine_line, markdown_table, write_results
 
 from infra_node.producer import HybridProducer
 from protocol.budget import PRECISION_LADDER

@@ -143,7 +143,8 @@ class BenchScene:
         dataset = StagedDataset(resolved.root)
         track = EgoTrack.of(dataset, resolved.sequence)
         index = {frame_id: k for k, frame_id in enumerate(track.frame_ids)}
-        pairs = [CoopFrame(dataset.frame(VEHICLE, p.vehicle_frame), dataset.frame(INFRASTRUCTURE, p.infrastructure_frame),
+        pairs = [CoopFrame(dataset.frame(VEHICLE, p.vehicle_frame),
+                           dataset.frame(INFRASTRUCTURE, p.infrastructure_frame),
                            index[p.vehicle_frame], dataset.pose_chain(p).T_inf_veh)
                  for p in dataset.sequence_pairs(resolved.sequence)]
         return cls(dataset, resolved.sequence, track, pairs)
@@ -192,7 +193,8 @@ def _ego_region(xy: np.ndarray) -> np.ndarray:
 def _random_agents(rng: np.random.Generator, n: int, grid: BevGrid, sensor_height: float,
                    keep_clear=None) -> tuple[list[str], np.ndarray]:
     """N boxes on the ground (``sensor_height`` below the sensor) at uniform places in ``grid``."""
-    types = list(rng.choice(list(TYPE_WEIGHTS), n, p=np.array(list(TYPE_WEIGHTS.values())) / sum(TYPE_WEIGHTS.values())))
+    types = list(rng.choice(list(TYPE_WEIGHTS), n,
+                            p=np.array(list(TYPE_WEIGHTS.values())) / sum(TYPE_WEIGHTS.values())))
     xy = np.zeros((0, 2))
     while len(xy) < n:  # a few draws at most: the ego's region is a small part of the grid
         draw = rng.uniform((grid.x_min + GRID_MARGIN_M, grid.y_min + GRID_MARGIN_M),

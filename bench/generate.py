@@ -42,11 +42,13 @@ def main() -> None:
     for name in BUILTIN_SCENES:
         rows = [r for r in runs if r["scene"] == name]
         med = {k: statistics.median(r[k] for r in rows) for k in ("agents", "simulate_s", "write_s", "total_s")}
-        print(f"| {name} | {med['agents']:.0f} | {med['simulate_s']:.2f} | {med['write_s']:.2f} | {med['total_s']:.2f} |")
+        print(f"| {name} | {med['agents']:.0f} | {med['simulate_s']:.2f} | "
+              f"{med['write_s']:.2f} | {med['total_s']:.2f} |")
     overall = statistics.median(r["total_s"] for r in runs)
     print(f"\nmedian over all {len(runs)} runs: {overall:.2f} s (max {max(r['total_s'] for r in runs):.2f} s)")
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps({"duration_s": args.duration, "median_total_s": overall, "runs": runs}, indent=2))
+    Path(args.json).write_text(json.dumps({"duration_s": args.duration, "median_total_s": overall, "runs": runs},
+                                          indent=2))
 
 
 if __name__ == "__main__":

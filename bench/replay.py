@@ -26,7 +26,8 @@ import time
 from pathlib import Path
 from typing import Self
 
-from common import BENCH_SCENE, BENCH_SEED, QUICK_SCENE, add_output_arguments, machine, machine_line, markdown_table, write_results
+from common import (BENCH_SCENE, BENCH_SEED, QUICK_SCENE, add_output_arguments, machine, machine_line, markdown_table,
+                    write_results)
 
 from evaluation.pair import run_pair
 from scenarios.resolve import resolve_scene

@@ -23,8 +23,8 @@ from __future__ import annotations
 import argparse
 import time
 
-from common import (AGENT_COUNTS, BENCH_SCENE, BENCH_SEED, QUICK_SCENE, RSU_ID, BenchScene, add_output_arguments, machine,
-                    machine_line, markdown_table, percentiles, write_results)
+from common import (AGENT_COUNTS, BENCH_SCENE, BENCH_SEED, QUICK_SCENE, RSU_ID, BenchScene, add_output_arguments,
+                    machine, machine_line, markdown_table, percentiles, write_results)
 
 from infra_node.producer import HybridProducer
 from models.learned.weights import use_node_threads
@@ -121,7 +121,8 @@ def _tables(points: list[dict]) -> str:
     infra_names = (*INFRA_STAGES, "whole_frame")
     vehicle_names = ("decode", *STAGES, "step", "whole_frame", "fusion_and_planning")
     infra = markdown_table(["agents per side", "sent", *infra_names, "codec round trip", "payload kB"],
-                           [[str(p["agents"]), f"{p['infra_agents_sent']:.0f}", *(_cell(p["infra"][s]) for s in infra_names),
+                           [[str(p["agents"]), f"{p['infra_agents_sent']:.0f}",
+                             *(_cell(p["infra"][s]) for s in infra_names),
                              _cell(p["codec"]["round_trip"]), f"{p['payload_bytes'] / 1e3:.1f}"] for p in points])
     vehicle = markdown_table(["agents per side", "own dets", "shared", *vehicle_names],
                              [[str(p["agents"]), f"{p['vehicle_own_detections']:.0f}",

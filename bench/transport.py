@@ -41,8 +41,8 @@ import msgpack
 import numpy as np
 import zenoh
 import zstandard
-from common import (BENCH_SCENE, BENCH_SEED, QUICK_SCENE, RSU_ID, BenchScene, add_output_arguments, machine, machine_line,
-                    markdown_table, percentiles, write_results)
+from common import (BENCH_SCENE, BENCH_SEED, QUICK_SCENE, RSU_ID, BenchScene, add_output_arguments, machine,
+                    machine_line, markdown_table, percentiles, write_results)
 
 from evaluation.pair import free_port
 from infra_node.producer import HybridProducer

@@ -89,7 +89,8 @@ def _suite(name: str) -> tuple[str, list[Point]]:
                           *(Point(m, None, "fusion", ("--fusion", m), ("--fusion", m)) for m in ("late", "early")),
                           Point("univ2x", None, "fusion")]  # the nodes' own default
     if name == "bandwidth":
-        return "BPS", [_NONE, *(Point(f"{bps} B/s", bps, "univ2x", ("--budget-bps", str(bps))) for bps in BANDWIDTH_BUDGETS),
+        return "BPS", [_NONE,
+                       *(Point(f"{bps} B/s", bps, "univ2x", ("--budget-bps", str(bps))) for bps in BANDWIDTH_BUDGETS),
                        Point("unbudgeted", None, "univ2x")]
     if name == "latency":
         return "latency ms", [Point(f"{ms} ms{'' if flow else ' no flow'}", ms, "flow" if flow else "no flow", (),
@@ -206,16 +207,19 @@ def _cell(mean, spread) -> str:
 
 def _markdown(results: dict) -> str:
     part = "" if results["seconds"] is None else f" (their first {results['seconds']:g} s)"
-    head = f"{results['suite']}: scenes {', '.join(results['scenes'])}{part}; seeds {results['seeds']}; mean ± spread\n\n"
+    head = (f"{results['suite']}: scenes {', '.join(results['scenes'])}{part}; "
+            f"seeds {results['seeds']}; mean ± spread\n\n")
     lines = ["| point | " + " | ".join(FIGURES) + " |", "|---" * (len(FIGURES) + 1) + "|"]
     for row in results["points"]:
-        lines.append(f"| {row['label']} | " + " | ".join(_cell(row["mean"][f], row["spread"][f]) for f in FIGURES) + " |")
+        lines.append(f"| {row['label']} | "
+                     + " | ".join(_cell(row["mean"][f], row["spread"][f]) for f in FIGURES) + " |")
     table = head + "\n".join(lines) + "\n"
     if "gain_kept" in results:
         kept = results["gain_kept"]
         table += ("\nCooperative gain of unbudgeted univ2x over none kept (means over the runs)\n\n| budget | "
                   + " | ".join(GAIN_FIGURES) + " |\n" + "|---" * (len(GAIN_FIGURES) + 1) + "|\n"
-                  + "".join(f"| {label} | " + " | ".join("n/a" if v is None else f"{v:.0%}" for v in shares.values()) + " |\n"
+                  + "".join(f"| {label} | "
+                            + " | ".join("n/a" if v is None else f"{v:.0%}" for v in shares.values()) + " |\n"
                             for label, shares in kept.items()))
     return table
 

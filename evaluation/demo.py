@@ -40,7 +40,8 @@ def main(argv: list[str] | None = None) -> int:
                      v["wire"]["bps_by_channel"], v["latency_ms"]["p50"], v["metrics"]["detection"],
                      v["compute_ms"]["vehicle_frame"]["p95"], args.out / f"{tag}.vehicle.json"))
     print(f"\nscene {args.scene}, lockstep, both nodes over Zenoh on loopback\n")
-    print("| fusion | budget B/s | BPS | agents / lanes / occupancy B/s | latency p50 ms | car AP | car recall | vehicle frame p95 ms |")
+    print("| fusion | budget B/s | BPS | agents / lanes / occupancy B/s | latency p50 ms | car AP | car recall "
+          "| vehicle frame p95 ms |")
     print("|---|---|---|---|---|---|---|---|")
     for fusion, budget, bps, by_channel, latency, det, frame_ms, _ in rows:
         channels = " / ".join(f"{by_channel[c]:.2e}" for c in ("agents", "lanes", "occupancy"))

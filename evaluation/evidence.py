@@ -89,8 +89,9 @@ def markdown(summary: dict, scenes: list[str], seeds: list[int]) -> str:
     c = summary["compute"]
     lines += ["", f"Compute on this machine, from the reports' `compute_ms` (the scenes' own agent counts): "
               f"vehicle fusion and planning p95 {_number(c['fusion_and_planning_p95_ms'])} ms (target 25; the whole "
-              f"frame with the vehicle's own perception p95 {_number(c['vehicle_frame_p95_ms'])} ms), infrastructure frame "
-              f"p95 {_number(c['infra_frame_p95_ms'])} ms (target 15); `bench/stages.py` times 100 + 100 agents."]
+              f"frame with the vehicle's own perception p95 {_number(c['vehicle_frame_p95_ms'])} ms), "
+              f"infrastructure frame p95 {_number(c['infra_frame_p95_ms'])} ms (target 15); "
+              f"`bench/stages.py` times 100 + 100 agents."]
     return "\n".join(lines) + "\n"
 
 

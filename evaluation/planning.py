@@ -129,7 +129,8 @@ class PlanningAccumulator:
             on_road = np.asarray(is_drivable(probes.reshape(-1, 2)), dtype=bool).reshape(NUM_WAYPOINTS, -1)
             self._offroad.append(~on_road.all(axis=1))
         self._l2_m.append(np.linalg.norm(plan - expert, axis=1))
-        self._collision.append(_collides(footprints, boxes_per_step) & ~_collides(ego_footprints(expert), boxes_per_step))
+        self._collision.append(_collides(footprints, boxes_per_step)
+                               & ~_collides(ego_footprints(expert), boxes_per_step))
         self.num_frames += 1
 
     def summary(self) -> dict:

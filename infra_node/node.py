@@ -135,7 +135,8 @@ def run(config: InfraConfig) -> dict:
         if not frames:
             raise SystemExit(f"infra-node: sequence {resolved.sequence!r} has no infrastructure frames")
         perception = build_perception(config.perception,
-                                      PerceptionSource(dataset, INFRASTRUCTURE, config.seed, config.scene, say=CONSOLE.say))
+                                      PerceptionSource(dataset, INFRASTRUCTURE, config.seed, config.scene,
+                                                       say=CONSOLE.say))
         # under a budget the query flow travels in the shipped basis: 32 coefficients, not 256 numbers
         producer = HybridProducer(dataset, resolved.sequence, config.rsu_id, config.seed, perception,
                                   fusion=config.fusion, feature_channels=config.feature_channels,
@@ -201,7 +202,8 @@ def run(config: InfraConfig) -> dict:
                 continue
             last_slot = seq = slot
             built, lanes_held = lane_schedule.arrange(producer.frame(seq, frame, capture))
-            selection = select(built, lanes_held=lanes_held, **(budget.at_slot(seq) if budget else {"budget_bytes": None}))
+            selection = select(built, lanes_held=lanes_held,
+                               **(budget.at_slot(seq) if budget else {"budget_bytes": None}))
             lane_schedule.sent(selection.frame)
             ledger.frame_ms.append((time.perf_counter() - started) * 1e3)
             published = selection.encoded is not None

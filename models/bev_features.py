@@ -39,7 +39,8 @@ def render(dets: Detections, grid: BevGrid, channels: int = DEFAULT_CHANNELS) ->
         sigma = max(box[3] / 4.0, box[4] / 4.0, grid.cell)  # at least a cell, or small objects fall between centres
         reach = int(np.ceil(3 * sigma / grid.cell)) + 1
         col, row = np.floor(grid.to_pixels(box[:2])).astype(int)
-        r0, r1, c0, c1 = max(row - reach, 0), min(row + reach + 1, rows), max(col - reach, 0), min(col + reach + 1, cols)
+        r0, r1, c0, c1 = (max(row - reach, 0), min(row + reach + 1, rows),
+                          max(col - reach, 0), min(col + reach + 1, cols))
         if r0 >= r1 or c0 >= c1:
             continue
         d2 = ((centres[r0:r1, c0:c1] - box[:2]) ** 2).sum(-1)

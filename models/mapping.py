@@ -49,7 +49,8 @@ class MapPerception:
     def __post_init__(self):
         self.rng = np.random.default_rng(self.seed)
         # the map is static: its elements, densely resampled in the world once
-        lanes = [(l.centerline if l.centerline is not None else 0.5 * (resample(l.left_boundary) + resample(l.right_boundary)), LANE)
+        lanes = [(l.centerline if l.centerline is not None
+                  else 0.5 * (resample(l.left_boundary) + resample(l.right_boundary)), LANE)
                  for l in self.hd_map.lanes.values()]
         crosswalks = [(np.concatenate([a.polygon, a.polygon[:1]]), CROSSWALK) for a in self.hd_map.crosswalks.values()]
         sources = [(resample(points, 4 * POLYLINE_POINTS), cls) for points, cls in lanes + crosswalks]

@@ -145,7 +145,8 @@ class PlanRefiner:
     circle_radius_m: float = 1.15
     max_evaluations: int = 8
 
-    def refine(self, plan: np.ndarray, occupancy: np.ndarray, dets: Detections, drivable: np.ndarray | None) -> np.ndarray:
+    def refine(self, plan: np.ndarray, occupancy: np.ndarray, dets: Detections,
+               drivable: np.ndarray | None) -> np.ndarray:
         headings = _headings(plan)
         forward = np.column_stack([np.cos(headings), np.sin(headings)])
         left = np.column_stack([-forward[:, 1], forward[:, 0]])
@@ -174,7 +175,8 @@ class PlanRefiner:
                 points = np.concatenate([centres.reshape(-1, 2), (w[:, None, :] + probes).reshape(-1, 2)])
                 sd, g = fields.at(points)
                 n = centres.shape[0] * 3
-                crash.append((*_hinge_rows((reach - sd[:n, 0]).reshape(2 * STEPS, 3), -g[:n, 0].reshape(2 * STEPS, 3, 2),
+                crash.append((*_hinge_rows((reach - sd[:n, 0]).reshape(2 * STEPS, 3),
+                                           -g[:n, 0].reshape(2 * STEPS, 3, 2),
                                            self.crash_weight, CRASH_MIX), np.repeat(np.arange(2 * STEPS), 3)))
                 road.append(_hinge_rows((self.road_gap_m - sd[n:, 1]).reshape(STEPS, 5), -g[n:, 1].reshape(STEPS, 5, 2),
                                         self.road_weight, np.eye(STEPS)))
@@ -232,7 +234,8 @@ class PlanRefiner:
         left = np.column_stack([-forward[:, 1], forward[:, 0]])
         half_l, half_w = EGO_FOOTPRINT[0] / 2, EGO_FOOTPRINT[1] / 2
         corners = [a * half_l * forward + b * half_w * left for a, b in ((1, 1), (-1, 1), (-1, -1), (1, -1))]
-        return self.circle_offsets_m[None, :, None] * forward[:, None, :], np.stack([np.zeros_like(forward)] + corners, axis=1)
+        return (self.circle_offsets_m[None, :, None] * forward[:, None, :],
+                np.stack([np.zeros_like(forward)] + corners, axis=1))
 
     def _steady_rows(self, forward: np.ndarray, left: np.ndarray) -> np.ndarray:
         """The linear residuals' Jacobian: moving along the plan, across it, and bending it."""
@@ -273,5 +276,6 @@ class PlanRefiner:
         if not occupied.any() and drivable is None:
             return None
         clearance = -_signed_distance(occupied, sub.cell) if occupied.any() else np.full(occupied.shape, 1e3)
-        depth = _signed_distance(drivable[rows, cols], sub.cell) if drivable is not None else np.full(occupied.shape, 1e3)
+        depth = (_signed_distance(drivable[rows, cols], sub.cell) if drivable is not None
+                 else np.full(occupied.shape, 1e3))
         return _Fields(np.stack([clearance, depth], axis=-1), sub)

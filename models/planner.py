@@ -36,7 +36,8 @@ class BaselinePlanner:
         xy, heading = T_veh_world[:2, 3], np.arctan2(T_veh_world[1, 0], T_veh_world[0, 0])
         best, best_cost = None, np.inf
         for lane in self.hd_map.lanes.values():
-            line = lane.centerline if lane.centerline is not None else 0.5 * (resample(lane.left_boundary) + resample(lane.right_boundary))
+            line = (lane.centerline if lane.centerline is not None
+                    else 0.5 * (resample(lane.left_boundary) + resample(lane.right_boundary)))
             d = np.linalg.norm(line - xy, axis=1)
             k = int(np.argmin(d))
             seg = line[min(k + 1, len(line) - 1)] - line[max(k - 1, 0)]
@@ -84,7 +85,8 @@ class BaselinePlanner:
             return np.inf
         centre = np.column_stack([np.interp(probe_s, s, path[:, 0]), np.interp(probe_s, s, path[:, 1])])
         tangent = np.gradient(centre, axis=0)
-        normal = np.column_stack([-tangent[:, 1], tangent[:, 0]]) / np.maximum(np.linalg.norm(tangent, axis=1), 1e-9)[:, None]
+        normal = (np.column_stack([-tangent[:, 1], tangent[:, 0]])
+                  / np.maximum(np.linalg.norm(tangent, axis=1), 1e-9)[:, None])
         offsets = np.linspace(-CORRIDOR_HALF_WIDTH, CORRIDOR_HALF_WIDTH, 5)
         probes = centre[:, None, :] + offsets[None, :, None] * normal[:, None, :]
         pix = np.floor(self.grid.to_pixels(probes)).astype(int)

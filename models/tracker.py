@@ -102,7 +102,8 @@ class MultiObjectTracker:
             for name in ("states", "covariances", "classes", "ids", "last_us", "updates", "keyed"):
                 setattr(self, name, getattr(self, name)[alive])
 
-    def _associate(self, world_xy: np.ndarray, classes: np.ndarray, tracks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _associate(self, world_xy: np.ndarray, classes: np.ndarray,
+                   tracks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Hungarian on centre distance between detections and ``tracks`` (indices), same class
         only, each track inside its own gate: (detection rows, positions in ``tracks``)."""
         if len(world_xy) == 0 or len(tracks) == 0:

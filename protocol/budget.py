@@ -5,10 +5,10 @@ float16, int8 with a scale per row; the occupancy map float32, float16, uint8): 
 decodes almost as well as at float32, a cut one not at all. When not even the coarsest step fits
 whole, at that step: first without the agents' query flow (the vehicle then moves reference
 points along the velocity the queries decode to, without updating the queries); then agents,
-highest score first; then lanes, in the order given; the occupancy map only with every query sent. late: boxes, highest score first. early: the feature
-map whole or not at all (it crosses the wire as it is). A channel gets bytes only once every
-channel above it is sent whole. Sizes are those of the exact encoding, found by binary search:
-O(log n) encodings per channel.
+highest score first; then lanes, in the order given; the occupancy map only with every query sent.
+late: boxes, highest score first. early: the feature map whole or not at all (it crosses the wire
+as it is). A channel gets bytes only once every channel above it is sent whole. Sizes are those
+of the exact encoding, found by binary search: O(log n) encodings per channel.
 
 Map elements are static for a roadside unit, and a vehicle holds what it was sent
 (``vehicle_node.lane_cache``). Under a budget, ``LaneSchedule`` orders a frame's lanes by when
@@ -122,7 +122,8 @@ def _univ2x(kept: HybridFrame, encoded: Encoded, agents: RowChannel | None, lane
     own = (agents or lanes).query_precision if (agents or lanes) is not None else QUERY_PRECISIONS[0]
     own_map = occupancy.precision if occupancy is not None else PRECISIONS[0]
     ladder = [(q, o) for q, o in PRECISION_LADDER  # never finer than the frame came
-              if QUERY_PRECISIONS.index(q) >= QUERY_PRECISIONS.index(own) and PRECISIONS.index(o) >= PRECISIONS.index(own_map)]
+              if QUERY_PRECISIONS.index(q) >= QUERY_PRECISIONS.index(own)
+              and PRECISIONS.index(o) >= PRECISIONS.index(own_map)]
 
     def with_held_lanes(frame: HybridFrame, frame_encoded: Encoded, precision: str, due_sent: int) -> tuple:
         if lanes is None or due_sent < lanes_due or frame_encoded.total > refresh_bytes:
@@ -147,8 +148,8 @@ def _univ2x(kept: HybridFrame, encoded: Encoded, agents: RowChannel | None, lane
     if agents is not None:
         agents_sent, kept, encoded = _fill(kept, encoded, "agents", agents.quantised(query_precision), burst_bytes)
     if agents_sent == _rows(agents) and lanes is not None:
-        lanes_sent, kept, encoded = _fill(kept, encoded, "lanes", lanes.take(slice(lanes_due)).quantised(query_precision),
-                                          burst_bytes)
+        lanes_sent, kept, encoded = _fill(kept, encoded, "lanes",
+                                          lanes.take(slice(lanes_due)).quantised(query_precision), burst_bytes)
         # (with every query due sent, the whole frame at the coarsest level did not fit: the map is cut)
         lanes_sent, kept, encoded = with_held_lanes(kept, encoded, query_precision, lanes_sent)
     return kept, encoded, agents_sent, lanes_sent, query_precision, None

@@ -190,7 +190,8 @@ class Channel:
                 spec.check(f"{self.NAME}.{name}", getattr(self, name), sizes)
         for name, spec in self.ARRAYS.items():
             if spec.scaled_by is not None:
-                value, scales, field = getattr(self, name), getattr(self, spec.scaled_by), f"{self.NAME}.{spec.scaled_by}"
+                value, scales, field = (getattr(self, name), getattr(self, spec.scaled_by),
+                                        f"{self.NAME}.{spec.scaled_by}")
                 if (value is not None and value.dtype == np.int8) != (scales is not None):
                     raise WireError(Reason.DTYPE, f"{field}: int8 {name} need their scales, and only they have them")
                 if scales is not None:
@@ -407,7 +408,8 @@ class FeatureChannel(Channel):
 CHANNEL_TYPES: dict[str, type[Channel]] = {
     cls.NAME: cls for cls in (AgentChannel, LaneChannel, OccupancyChannel, BoxChannel, FeatureChannel)}
 CHANNELS = tuple(CHANNEL_TYPES)  # in priority order within a frame's fusion kind
-FUSION_CHANNELS = {Fusion.UNIV2X: ("agents", "lanes", "occupancy"), Fusion.LATE: ("boxes",), Fusion.EARLY: ("features",)}
+FUSION_CHANNELS = {Fusion.UNIV2X: ("agents", "lanes", "occupancy"), Fusion.LATE: ("boxes",),
+                   Fusion.EARLY: ("features",)}
 
 
 @dataclass(frozen=True, eq=False)  # a generated __eq__ here would call frames equal by their header alone

@@ -48,14 +48,17 @@ def _pose(args) -> int:
         print(json.dumps(chain.as_dict(), indent=2))
         return 0
     pair = dataset.pair(args.vehicle_frame)
-    print(f"pair: vehicle frame {pair.vehicle_frame} <-> infrastructure frame {pair.infrastructure_frame} ({chain.variant})")
+    print(f"pair: vehicle frame {pair.vehicle_frame} <-> infrastructure frame {pair.infrastructure_frame} "
+          f"({chain.variant})")
     with np.printoptions(precision=6, suppress=True, linewidth=120):
         for name, value in chain.as_dict().items():
             if isinstance(value, list):
                 print(f"{name}:\n{np.array(value)}")
             elif name == "system_error_offset":
-                where = "T_inf_veh translation" if chain.variant == "v2x-seq-spd" else "infrastructure world translation"
-                print(f"system_error_offset: dx {value['delta_x']:+.4f} m, dy {value['delta_y']:+.4f} m (added to the {where})")
+                where = ("T_inf_veh translation" if chain.variant == "v2x-seq-spd"
+                         else "infrastructure world translation")
+                print(f"system_error_offset: dx {value['delta_x']:+.4f} m, dy {value['delta_y']:+.4f} m "
+                      f"(added to the {where})")
     return 0
 
 

@@ -118,7 +118,8 @@ def _parse_pair(record: Any, path: Path, i: int) -> tuple[str, CooperativePair]:
         inf = _stem(_path_field(record, ("infrastructure_pointcloud_path", "infrastructure_image_path"), path, where))
         label = str(record.get("cooperative_label_path") or f"cooperative/label_world/{veh}.json")
         return DAIR_V2X_C, CooperativePair(veh, inf, None, None, offset, label)
-    raise DatasetError(path, where, "neither a V2X-Seq-SPD (vehicle_frame) nor a DAIR-V2X-C (vehicle_pointcloud_path) record")
+    raise DatasetError(path, where,
+                       "neither a V2X-Seq-SPD (vehicle_frame) nor a DAIR-V2X-C (vehicle_pointcloud_path) record")
 
 
 def _path_field(record: dict, keys: tuple[str, ...], path: Path, where: str) -> str:

@@ -80,7 +80,8 @@ def box_of(obj: dict, path: Path, where: str) -> np.ndarray:
     dims = get(obj, "3d_dimensions", path, f"{where}.3d_dimensions")
     loc = get(obj, "3d_location", path, f"{where}.3d_location")
     values = [number(get(loc, k, path, f"{where}.3d_location.{k}"), path, f"{where}.3d_location.{k}") for k in "xyz"]
-    values += [number(get(dims, k, path, f"{where}.3d_dimensions.{k}"), path, f"{where}.3d_dimensions.{k}") for k in "lwh"]
+    values += [number(get(dims, k, path, f"{where}.3d_dimensions.{k}"), path, f"{where}.3d_dimensions.{k}")
+               for k in "lwh"]
     values.append(number(get(obj, "rotation", path, f"{where}.rotation"), path, f"{where}.rotation"))
     return np.array(values)
 

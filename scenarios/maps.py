@@ -126,8 +126,10 @@ def read_map(path: Path, world_offset: tuple[float, float] = (0.0, 0.0)) -> HDMa
         centerline = lane.get("centerline")
         lanes[str(lane_id)] = Lane(
             id=str(lane_id), lane_type=lane_type,
-            left_boundary=_points(get(lane, "left_boundary", path, f"{where}.left_boundary"), path, f"{where}.left_boundary") + shift,
-            right_boundary=_points(get(lane, "right_boundary", path, f"{where}.right_boundary"), path, f"{where}.right_boundary") + shift,
+            left_boundary=_points(get(lane, "left_boundary", path, f"{where}.left_boundary"),
+                                  path, f"{where}.left_boundary") + shift,
+            right_boundary=_points(get(lane, "right_boundary", path, f"{where}.right_boundary"),
+                                   path, f"{where}.right_boundary") + shift,
             centerline=None if centerline is None else _points(centerline, path, f"{where}.centerline") + shift,
             turn_direction=str(lane.get("turn_direction", "NONE")),
             is_intersection=bool(lane.get("is_intersection", False)),
@@ -135,7 +137,8 @@ def read_map(path: Path, world_offset: tuple[float, float] = (0.0, 0.0)) -> HDMa
             successors=tuple(str(x) for x in lane.get("successors") or ()))
 
     def areas(name: str) -> dict[str, Area]:
-        return {str(k): Area(str(k), _points(get(v, "polygon", path, f"{name}.{k}.polygon"), path, f"{name}.{k}.polygon") + shift)
+        return {str(k): Area(str(k), _points(get(v, "polygon", path, f"{name}.{k}.polygon"),
+                                             path, f"{name}.{k}.polygon") + shift)
                 for k, v in section(name).items()}
 
     return HDMap(lanes, areas("CROSSWALK"), areas("JUNCTION"))

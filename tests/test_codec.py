@@ -60,7 +60,8 @@ def make_frame(agents: int = 100, lanes: int = 50, query_dim: int = 256,
             rng.permutation(agents).astype(np.int32),
             rng.uniform(0, 1, agents).astype(np.float32),
             rng.integers(0, 4, agents).astype(np.uint8)),
-        "features": lambda: FeatureChannel(rng.standard_normal((*OCCUPANCY_SHAPE, feature_channels)).astype(np.float32)),
+        "features": lambda: FeatureChannel(
+            rng.standard_normal((*OCCUPANCY_SHAPE, feature_channels)).astype(np.float32)),
     }
     fusion = next(kind for kind, names in FUSION_CHANNELS.items() if set(channels) <= set(names))
     return HybridFrame("rsu-0", 42, 1626155122940118, T_inf_world,
@@ -153,7 +154,8 @@ def test_channel_bytes_are_the_channel_bins_and_add_up_to_the_payload():
         assert encoded.channel_bytes[name] == len(document[name] or b"")
     raw = sum(getattr(frame.agents, name).nbytes for name in AgentChannel.ARRAYS
               if getattr(frame.agents, name) is not None)
-    assert raw < encoded.channel_bytes["agents"] < raw + 300  # the rest: five small array headers, five nils and their keys
+    # the rest: five small array headers, five nils and their keys
+    assert raw < encoded.channel_bytes["agents"] < raw + 300
 
 
 @pytest.mark.parametrize("precision, bytes_per_value", [("float32", 4), ("float16", 2), ("int8", 1)])
@@ -161,7 +163,8 @@ def test_queries_and_their_flow_travel_at_each_precision_with_per_row_scales(pre
     rng = np.random.default_rng(1)
     full = make_frame().agents
     full = AgentChannel(full.queries * rng.uniform(0.1, 10, (100, 1)).astype(np.float32), full.ref_points,
-                        full.track_ids, full.scores, full.classes, flow=rng.standard_normal((100, 256)).astype(np.float32))
+                        full.track_ids, full.scores, full.classes,
+                        flow=rng.standard_normal((100, 256)).astype(np.float32))
     sent = full.quantised(precision)
     assert sent.query_precision == precision
     frame = replace(make_frame(), agents=sent)
@@ -368,7 +371,8 @@ CASES = [
                  setting("occupancy", "p0", value=with_data(compressed_zeros(4 * MAP_CELLS), lambda data: data[:-3])),
                  id="p0-zstd-cut-short"),
     pytest.param(Reason.MALFORMED, "occupancy.p0",
-                 setting("occupancy", "p0", value=with_data(compressed_zeros(4 * MAP_CELLS), lambda data: data + b"\0")),
+                 setting("occupancy", "p0",
+                         value=with_data(compressed_zeros(4 * MAP_CELLS), lambda data: data + b"\0")),
                  id="p0-zstd-trailing-bytes"),
     # a zstd bomb: 16 MB of zeros in a few hundred bytes, as a 200 x 200 map; refused from its header, unopened
     pytest.param(Reason.SHAPE, "occupancy.p0",

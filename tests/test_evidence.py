@@ -35,9 +35,11 @@ def test_the_checks_hold_only_where_the_figures_say_so():
     assert not checks["occ IoU far: univ2x above none"]  # equal is not higher
     assert all(v for k, v in checks.items() if k.startswith(("rotation", "500 ms")))
     summary = summarise(good)
-    assert summary["compute"] == {"vehicle_frame_p95_ms": 12.0, "fusion_and_planning_p95_ms": 7.0, "infra_frame_p95_ms": 3.0}
+    assert summary["compute"] == {"vehicle_frame_p95_ms": 12.0, "fusion_and_planning_p95_ms": 7.0,
+                                  "infra_frame_p95_ms": 3.0}
     # flow costs 0.02 of AP, no flow 0.1: within a third; at 0.04 it is not
-    worse = runs(**{"univ2x": {"car AP": 0.8}, "univ2x, 500 ms": {"car AP": 0.76}, "univ2x, 500 ms, no flow": {"car AP": 0.7}})
+    worse = runs(**{"univ2x": {"car AP": 0.8}, "univ2x, 500 ms": {"car AP": 0.76},
+                    "univ2x, 500 ms, no flow": {"car AP": 0.7}})
     assert not next(c for c in summarise(worse)["checks"] if c["claim"].startswith("500 ms"))["holds"]
     assert "| univ2x |" in markdown(summary, ["straight"], [100])
 

@@ -146,7 +146,8 @@ def test_refinement_leaves_a_clear_on_road_plan_alone():
     plan = np.column_stack([2.0 * np.arange(1, 11), np.zeros(10)])
     drivable = np.zeros(VEHICLE_GRID.shape, bool)
     drivable[80:120, :] = True  # |y| < 10 m
-    refined = PlanRefiner(VEHICLE_GRID).refine(plan, np.zeros(VEHICLE_GRID.shape, np.float32), Detections.empty(), drivable)
+    refined = PlanRefiner(VEHICLE_GRID).refine(plan, np.zeros(VEHICLE_GRID.shape, np.float32), Detections.empty(),
+                                               drivable)
     np.testing.assert_array_equal(refined, plan)
 
 

@@ -31,7 +31,8 @@ def lane_along_x(y: float) -> tuple[int, list]:
 
 # x in [20.2, 23.8] -> columns 140..147; y in [-3.8, 3.8] -> rows 92..107: 8 x 16 cells. The closed
 # outline's points repeated to make 20 keep its corners, which resampling would cut.
-CROSSWALK_OUTLINE = (CROSSWALK, np.repeat([(20.2, -3.8), (23.8, -3.8), (23.8, 3.8), (20.2, 3.8), (20.2, -3.8)], 4, axis=0))
+CROSSWALK_OUTLINE = (CROSSWALK,
+                     np.repeat([(20.2, -3.8), (23.8, -3.8), (23.8, 3.8), (20.2, 3.8), (20.2, -3.8)], 4, axis=0))
 
 
 def cells(mask: np.ndarray) -> tuple[list[int], list[int]]:
@@ -58,10 +59,12 @@ def test_a_crosswalk_is_filled_not_outlined():
 
 
 # A right-angle bend given as its 20 points, so that resampling does not round it off.
-BENT_LANE = (LANE, np.concatenate([np.linspace((0.1, 0.1), (10.1, 0.1), 10), np.linspace((10.1, 0.1), (10.1, 10.1), 11)[1:]]))
+BENT_LANE = (LANE, np.concatenate([np.linspace((0.1, 0.1), (10.1, 0.1), 10),
+                                   np.linspace((10.1, 0.1), (10.1, 10.1), 11)[1:]]))
 
 
-@pytest.mark.parametrize("lane", [BENT_LANE, (LANE, [(0.1, 0.1), (10.1, 0.1), (10.1, 10.1)])], ids=["sharp", "resampled"])
+@pytest.mark.parametrize("lane", [BENT_LANE, (LANE, [(0.1, 0.1), (10.1, 0.1), (10.1, 10.1)])],
+                         ids=["sharp", "resampled"])
 @pytest.mark.parametrize("width", [1.0, 3.0])
 def test_a_bent_lane_has_no_gap_at_its_bend_and_stays_within_its_width(lane, width):
     lane = elements(lane)

@@ -92,15 +92,17 @@ def test_bytes_shrink_down_the_precision_ladder_from_the_raw_arrays(results):
     medians = results["bytes"]["medians"]
     arrays = medians.pop("arrays, float32")
     assert arrays["occupancy"] == 2 * 200 * 200 * 4  # P0 and P1 as float32, uncompressed
-    assert list(medians) == ["float32 queries, float32 map", "float32 queries, float16 map", "float32 queries, uint8 map",
-                             "float16 queries, uint8 map", "int8 queries, uint8 map",
+    assert list(medians) == ["float32 queries, float32 map", "float32 queries, float16 map",
+                             "float32 queries, uint8 map", "float16 queries, uint8 map", "int8 queries, uint8 map",
                              "int8 queries, uint8 map, flow in the basis"]
     totals = [sizes["total"] for sizes in medians.values()]
     assert all(a > b for a, b in zip([arrays["total"], *totals], totals))
     f32, f16, i8, basis = (medians[v] for v in ("float32 queries, uint8 map", "float16 queries, uint8 map",
-                                                  "int8 queries, uint8 map", "int8 queries, uint8 map, flow in the basis"))
+                                                  "int8 queries, uint8 map",
+                                                  "int8 queries, uint8 map, flow in the basis"))
     assert f32["agents"] > f16["agents"] > i8["agents"] > basis["agents"] and basis["lanes"] == i8["lanes"]
-    assert f32["occupancy"] == f16["occupancy"] == i8["occupancy"] < medians["float32 queries, float32 map"]["occupancy"]
+    assert (f32["occupancy"] == f16["occupancy"] == i8["occupancy"]
+            < medians["float32 queries, float32 map"]["occupancy"])
 
 
 def test_restart_splits_a_restarted_infrastructure_s_way_back_into_its_phases(results):

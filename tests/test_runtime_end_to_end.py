@@ -209,7 +209,8 @@ def test_sigterm_still_writes_the_report_atomically(tmp_path):
         assert nodes["vehicle"].wait(30) == 130
     result = json.loads(report.read_text())
     assert result["interrupted"] and 0 < result["frames"]["vehicle"] < result["frames"]["in_sequence"]
-    assert result["not_counted"]["frames_not_processed"] == result["frames"]["in_sequence"] - result["frames"]["vehicle"]
+    assert (result["not_counted"]["frames_not_processed"]
+            == result["frames"]["in_sequence"] - result["frames"]["vehicle"])
     assert not list(tmp_path.glob("*.tmp"))
 
 
@@ -256,7 +257,8 @@ def test_baselines_are_real_wire_modes(runs, baselines):
     assert bps["early"]["features"] > 0 and bps["early"]["boxes"] == bps["early"]["agents"] == 0
     # what crossed the wire, measured: dense features cost far more than boxes or queries
     assert early.vehicle["wire"]["bps"] > 20 * univ2x.infra["bps"] > 20 * late.vehicle["wire"]["bps"]
-    assert late.vehicle["metrics"]["detection"]["car_recall"] > runs["none"].vehicle["metrics"]["detection"]["car_recall"]
+    assert (late.vehicle["metrics"]["detection"]["car_recall"]
+            > runs["none"].vehicle["metrics"]["detection"]["car_recall"])
 
 
 def test_a_vehicle_fusing_otherwise_says_so_and_counts_it(tmp_path):

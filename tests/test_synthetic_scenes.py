@@ -161,7 +161,8 @@ def test_labels_hold_only_what_each_sensor_can_see(occluded):
         for o in ds.labels(frame).objects:
             assert np.hypot(o.box[0], o.box[1]) <= 120.0 + 1e-6
             # anything labelled has part of it inside the 100 degree field of view
-            assert abs(np.arctan2(o.box[1], o.box[0])) < np.deg2rad(50.0) + np.arctan2(o.box[3], np.hypot(o.box[0], o.box[1]))
+            assert (abs(np.arctan2(o.box[1], o.box[0]))
+                    < np.deg2rad(50.0) + np.arctan2(o.box[3], np.hypot(o.box[0], o.box[1])))
 
 
 def test_timing_is_realistic(occluded):

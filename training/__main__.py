@@ -53,8 +53,9 @@ def main(argv: list[str] | None = None) -> None:
     started = time.monotonic()
     scenes = training_scenes(args.per_scene)
     traces = [scene_trace(name, seed, args.perception) for name, seed in scenes]
-    record = {"command": "python -m training " + " ".join(sys.argv[1:] if argv is None else argv), "machine": platform.platform(),
-              "seed": args.seed, "perception": args.perception, "training_scenes": scenes, "train_seed_base": TRAIN_SEED_BASE,
+    record = {"command": "python -m training " + " ".join(sys.argv[1:] if argv is None else argv),
+              "machine": platform.platform(), "seed": args.seed, "perception": args.perception,
+              "training_scenes": scenes, "train_seed_base": TRAIN_SEED_BASE,
               "trace_building_s": round(time.monotonic() - started, 1), "groups": {}}
     print(f"built {len(traces)} training traces in {record['trace_building_s']} s", flush=True)
     for group in GROUPS if args.all else args.group:

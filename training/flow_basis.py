@@ -44,5 +44,6 @@ def train(traces: list[SceneTrace], budget_s: float, seed: int) -> tuple[dict[st
     if held:
         error = relative_error(basis, np.concatenate([trace_flows(qm, t) for t in held]))
         report["heldout"] = {"seeds": sorted({t.seed for t in held}), "flows": len(error),
-                             "relative_error": {"median": float(np.median(error)), "p90": float(np.percentile(error, 90))}}
+                             "relative_error": {"median": float(np.median(error)),
+                                                "p90": float(np.percentile(error, 90))}}
     return {"basis": basis}, report

@@ -15,9 +15,10 @@ Two stages per side, each head in its own grid:
    does) plus 0.05 x binary cross-entropy against the target. Cross-entropy alone calibrates,
    and a calibrated flow hedges a fast car's future below 0.5 everywhere. P0 is frozen here.
 
-Evaluation (the held-out training seeds, ``training.samples.held_out_split``): IoU near and far (``evaluation.occupancy``) of
-P(t) = clip(P0 + t P1, 0, 1) against the side's labels at t = 0, 0.5, 1, 1.5, 2 s, moved into the
-frame at capture, beside the interim analytic ``models.occupancy.occupancy_from_detections``.
+Evaluation (the held-out training seeds, ``training.samples.held_out_split``): IoU near and far
+(``evaluation.occupancy``) of P(t) = clip(P0 + t P1, 0, 1) against the side's labels at t = 0, 0.5,
+1, 1.5, 2 s, moved into the frame at capture, beside the interim analytic
+``models.occupancy.occupancy_from_detections``.
 """
 from __future__ import annotations
 
@@ -157,7 +158,8 @@ def train_side(traces: list[SceneTrace], side: str, deadline_p0: float, deadline
     def flow_loss(idx: np.ndarray) -> torch.Tensor:
         margin = p0[idx, None] + dt[idx] * head.flow(x[idx], p0[idx])[:, None] - 0.5
         logit, y, w = MARGIN_SHARPNESS * margin, target[idx], valid[idx]
-        bce = (nn.functional.binary_cross_entropy_with_logits(logit, y, reduction="none") * w).sum() / w.sum().clamp(min=1.0)
+        bce = ((nn.functional.binary_cross_entropy_with_logits(logit, y, reduction="none") * w).sum()
+               / w.sum().clamp(min=1.0))
         p = torch.sigmoid(logit) * w
         soft_iou = (p * y).sum() / (p + y * w - p * y).sum().clamp(min=1e-6)
         return FLOW_BCE_WEIGHT * bce + (1.0 - soft_iou)

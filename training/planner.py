@@ -90,7 +90,8 @@ def fused_frames(trace: SceneTrace) -> list[FusedFrame]:
         arrived = t_sent[trace.infra.t_us[t_sent] <= vehicle.t_us[k]]
         pair = pair_of.get(k)
         infra = sent[int(arrived[-1])] if pair is not None and len(arrived) else None
-        fused = pipeline.fuse(SensorFrame.of(trace.dataset, frame), infra, pair.T_inf_veh if infra is not None else None)
+        fused = pipeline.fuse(SensorFrame.of(trace.dataset, frame), infra,
+                              pair.T_inf_veh if infra is not None else None)
         truth = trace.truth.at(k)
         if pair is None or truth is None or truth.expert is None or truth.drivable is None:
             continue
@@ -116,7 +117,8 @@ def samples_of(frames: list[FusedFrame], planner: LearnedPlanner) -> Samples:
         inputs.append(x)
         along.append(s)
         across.append(d)
-    return Samples(inputs, np.array(along, np.float32).reshape(-1, STEPS), np.array(across, np.float32).reshape(-1, STEPS))
+    return Samples(inputs, np.array(along, np.float32).reshape(-1, STEPS),
+                   np.array(across, np.float32).reshape(-1, STEPS))
 
 
 def _l2(net: PlannerNet, x: dict[str, torch.Tensor], along: torch.Tensor, across: torch.Tensor) -> torch.Tensor:

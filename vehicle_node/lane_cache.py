@@ -63,7 +63,8 @@ class LaneCache:
         if not state.elements:
             return replace(frame, lanes=None)
         ids, held = zip(*sorted(state.elements.items()))
-        return replace(frame, lanes=LaneChannel(np.stack([h.query for h in held]), np.stack([h.ref_point for h in held]),
+        return replace(frame, lanes=LaneChannel(np.stack([h.query for h in held]),
+                                                np.stack([h.ref_point for h in held]),
                                                 np.array([h.lane_class for h in held], np.uint8),
                                                 np.array(ids, np.int32)))
 

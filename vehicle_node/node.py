@@ -106,7 +106,8 @@ class VehicleNode:
         config = self.config
         resolved = resolve_scene(scene)
         if spec is not None and spec.sequence != resolved.sequence:
-            raise SystemExit(f"vehicle-node: the infrastructure replays sequence {spec.sequence}, not {resolved.sequence}")
+            raise SystemExit(f"vehicle-node: the infrastructure replays sequence {spec.sequence}, "
+                             f"not {resolved.sequence}")
         dataset = resolved.open()
         frames = dataset.sequence_frames(VEHICLE_SIDE, resolved.sequence)
         hd_map = dataset.hd_map(resolved.sequence) if dataset.map_path_or_none(resolved.sequence) else None

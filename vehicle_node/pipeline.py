@@ -93,7 +93,8 @@ class VehiclePipeline:
     next_id: int = field(default=2_000_000)        # ids of detections only early fusion's decoder made
 
     def __post_init__(self):
-        self.mapper = MapPerception(self.hd_map, VEHICLE_GRID, self.seed + 1, reach_m=MAPPING_REACH_M) if self.hd_map else None
+        self.mapper = (MapPerception(self.hd_map, VEHICLE_GRID, self.seed + 1, reach_m=MAPPING_REACH_M)
+                       if self.hd_map else None)
         self.occupancy = LearnedOccupancy.load()
         self.queries = QueryModules.load() if self.fusion == Fusion.UNIV2X else None
         self.handover = TrackHandover()
@@ -102,7 +103,8 @@ class VehiclePipeline:
     def planner(self) -> LearnedPlanner:  # loaded when first planned with: training fuses without one
         return LearnedPlanner.load(self.hd_map, VEHICLE_GRID)
 
-    def step(self, sensor: SensorFrame, command: str, infra: HybridFrame | None, T_inf_veh: np.ndarray | None) -> FrameResult:
+    def step(self, sensor: SensorFrame, command: str, infra: HybridFrame | None,
+             T_inf_veh: np.ndarray | None) -> FrameResult:
         clock = _Stopwatch()
         scene = self.fuse(sensor, infra, T_inf_veh, clock)
         self.history = (self.history + [(sensor.t_us, sensor.T_sensor_world)])[-HISTORY_FRAMES:]

@@ -181,7 +181,8 @@ def _element_rows(path: ReferencePath, lanes: MapElements) -> tuple[np.ndarray, 
     s, d = (a.reshape(m, p) for a in path.to_path_frame(lanes.polylines.reshape(-1, 2)))
     closest = np.argmin(np.abs(d), axis=1)
     picked = list(ELEMENT_POINTS)
-    rows = np.column_stack([lanes.classes == LANE, lanes.classes != LANE, s[:, picked] / S_SCALE, d[:, picked] / D_SCALE,
+    rows = np.column_stack([lanes.classes == LANE, lanes.classes != LANE,
+                            s[:, picked] / S_SCALE, d[:, picked] / D_SCALE,
                             s[np.arange(m), closest] / S_SCALE, d[np.arange(m), closest] / D_SCALE])
     near = np.flatnonzero(_in_scene(s, d).any(axis=1))
     return rows, near[np.argsort(np.abs(d[near, closest[near]]), kind="stable")]
@@ -253,7 +254,8 @@ class LearnedPlanner:
         self._routes = BaselinePlanner(self.hd_map, self.grid) if self.hd_map is not None else None
 
     @classmethod
-    def load(cls, hd_map: HDMap | None, grid: BevGrid, directory: Path | None = None, refine: bool = True) -> "LearnedPlanner":
+    def load(cls, hd_map: HDMap | None, grid: BevGrid, directory: Path | None = None,
+             refine: bool = True) -> "LearnedPlanner":
         net = PlannerNet()
         weights.load_into(GROUP, {"net": net}, directory)
         return cls(hd_map, grid, net, refine)
@@ -283,5 +285,6 @@ class LearnedPlanner:
         plan = self.network_plan(path, inputs)
         if not self.refine:
             return plan
-        drivable = self.hd_map.rasterize(invert(history[-1]), self.grid)["drivable"] if self.hd_map is not None else None
+        drivable = (self.hd_map.rasterize(invert(history[-1]), self.grid)["drivable"]
+                    if self.hd_map is not None else None)
         return self.refiner.refine(plan, occupancy, detections, drivable)

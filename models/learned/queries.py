@@ -336,7 +336,8 @@ class QueryModules:
         infra_ids = np.asarray(infra_ids, np.int64).reshape(-1)
         partners[rows], partners[len(vehicle_q):] = infra_ids[cols], infra_ids[extra]
         keep = decoded.scores >= MIN_FUSED_SCORE
-        return FusedQueries(queries[keep], refs[keep], ids[keep], from_infra[keep], partners[keep], decoded.subset(keep))
+        return FusedQueries(queries[keep], refs[keep], ids[keep], from_infra[keep], partners[keep],
+                            decoded.subset(keep))
 
     @torch.inference_mode()
     def fuse_pairs(self, vehicle_q: np.ndarray, infra_q: np.ndarray, centre_diff: np.ndarray) -> np.ndarray:

@@ -131,7 +131,8 @@ class IntersectionLayout:
             u = np.array(u)
             n = _rot90(u) * (self.road_half + 1.0)
             near, far = self.crosswalk_near * u, self.crosswalk_far * u
-            crosswalks[f"crosswalk_{arm}"] = Area(f"crosswalk_{arm}", self.to_world(np.array([near - n, far - n, far + n, near + n])))
+            crosswalks[f"crosswalk_{arm}"] = Area(f"crosswalk_{arm}",
+                                                  self.to_world(np.array([near - n, far - n, far + n, near + n])))
         j, h = self.junction_half, self.road_half
         octagon = np.array([[j, -h], [j, h], [h, j], [-h, j], [-j, h], [-j, -h], [-h, -j], [h, -j]])
         return HDMap(lanes, crosswalks, {"junction_0": Area("junction_0", self.to_world(octagon))})

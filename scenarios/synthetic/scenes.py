@@ -135,7 +135,8 @@ def _random_vehicle(rng, layout: IntersectionLayout, duration: float, bicycle: b
     path = layout.route(*routes[rng.integers(len(routes))])
     if rng.random() < 0.5:  # on the road from the start, outside the junction
         inbound = layout.arm_length - layout.crosswalk_far - 3.0
-        s0 = float(rng.uniform(0.0, inbound)) if rng.random() < 0.6 else float(rng.uniform(path.length - 90.0, path.length - 10.0))
+        s0 = (float(rng.uniform(0.0, inbound)) if rng.random() < 0.6
+              else float(rng.uniform(path.length - 90.0, path.length - 10.0)))
         return AgentSpec(raw_type, VEHICLE, size, path, s0, speed)
     return AgentSpec(raw_type, VEHICLE, size, path, 0.0, speed, appear=float(rng.uniform(0.0, duration - 4.0)))
 

@@ -74,8 +74,10 @@ def visibility(sensor_xy: np.ndarray, sensor_yaw: float, spec: SensorSpec, boxes
     # angular extent of each target from its footprint corners, relative to the sensor heading
     c, s = np.cos(boxes[:, 5]), np.sin(boxes[:, 5])
     corners_local = np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]]) * 0.5
-    cx = boxes[:, None, 0] + corners_local[None, :, 0] * boxes[:, None, 2] * c[:, None] - corners_local[None, :, 1] * boxes[:, None, 3] * s[:, None]
-    cy = boxes[:, None, 1] + corners_local[None, :, 0] * boxes[:, None, 2] * s[:, None] + corners_local[None, :, 1] * boxes[:, None, 3] * c[:, None]
+    cx = (boxes[:, None, 0] + corners_local[None, :, 0] * boxes[:, None, 2] * c[:, None]
+          - corners_local[None, :, 1] * boxes[:, None, 3] * s[:, None])
+    cy = (boxes[:, None, 1] + corners_local[None, :, 0] * boxes[:, None, 2] * s[:, None]
+          + corners_local[None, :, 1] * boxes[:, None, 3] * c[:, None])
     centre_angle = np.arctan2(boxes[:, 1] - sensor_xy[1], boxes[:, 0] - sensor_xy[0])
     corner_angle = np.arctan2(cy - sensor_xy[1], cx - sensor_xy[0])
     rel = (corner_angle - centre_angle[:, None] + np.pi) % (2 * np.pi) - np.pi

@@ -15,10 +15,12 @@ from pathlib import Path
 import numpy as np
 
 from ..classes import class_of
-from ..geometry import box_corners_3d, invert, make_transform, transform_boxes, transform_points, wrap_angle, yaw_transform
+from ..geometry import (box_corners_3d, invert, make_transform, transform_boxes, transform_points, wrap_angle,
+                        yaw_transform)
 from ..labels import box_fields
 from ..maps import write_map
-from .scenes import BUILTIN_SCENES, INFRA_SENSOR, LIDAR_TO_NOVATEL, NOVATEL_HEIGHT, VEHICLE_SENSOR, Scene, build_scene, scene_rng
+from .scenes import (BUILTIN_SCENES, INFRA_SENSOR, LIDAR_TO_NOVATEL, NOVATEL_HEIGHT, VEHICLE_SENSOR, Scene, build_scene,
+                     scene_rng)
 from .sensors import Visibility, visibility
 
 FRAME_HZ = 10.0
@@ -91,7 +93,8 @@ class GroundTruth:
         x, y, _, _, _, _, yaw = boxes[0]
         return yaw_transform(x, y, self.ground_z + NOVATEL_HEIGHT, yaw) @ LIDAR_TO_NOVATEL
 
-    def seen_by(self, T_sensor_world: np.ndarray, spec, t: float, carrier: int | None) -> tuple[np.ndarray, np.ndarray, Visibility]:
+    def seen_by(self, T_sensor_world: np.ndarray, spec, t: float,
+                carrier: int | None) -> tuple[np.ndarray, np.ndarray, Visibility]:
         boxes, _, active = self.at(t)
         idx = np.flatnonzero(active)
         ground = boxes[idx][:, [0, 1, 3, 4, 5, 6]]
@@ -185,7 +188,8 @@ def write_scene(scene: Scene, root: Path, first_s: float | None = None) -> dict[
         _write(inf_dir / "calib" / "virtuallidar_to_world" / f"{fid}.json",
                {**_transform_json(scene.T_inf_world), "relative_error": {"delta_x": "", "delta_y": ""}})
         _write(inf_dir / "calib" / "virtuallidar_to_camera" / f"{fid}.json", _transform_json(T_INF_LIDAR_CAMERA))
-        _write(inf_dir / "calib" / "camera_intrinsic" / f"{fid}.json", {"cam_D": CAMERA_D, "cam_K": CAMERA_K.ravel().tolist()})
+        _write(inf_dir / "calib" / "camera_intrinsic" / f"{fid}.json",
+               {"cam_D": CAMERA_D, "cam_K": CAMERA_K.ravel().tolist()})
         inf_info.append({
             "image_path": f"image/{fid}.jpg", "pointcloud_path": f"velodyne/{fid}.pcd",
             "calib_virtuallidar_to_world_path": f"calib/virtuallidar_to_world/{fid}.json",
@@ -246,7 +250,8 @@ def write_scene(scene: Scene, root: Path, first_s: float | None = None) -> dict[
         _write(veh_dir / "calib" / "lidar_to_novatel" / f"{fid}.json", {"transform": _transform_json(LIDAR_TO_NOVATEL)})
         _write(veh_dir / "calib" / "novatel_to_world" / f"{fid}.json", _transform_json(novatel_to_world))
         _write(veh_dir / "calib" / "lidar_to_camera" / f"{fid}.json", _transform_json(T_VEH_LIDAR_CAMERA))
-        _write(veh_dir / "calib" / "camera_intrinsic" / f"{fid}.json", {"cam_D": CAMERA_D, "cam_K": CAMERA_K.ravel().tolist()})
+        _write(veh_dir / "calib" / "camera_intrinsic" / f"{fid}.json",
+               {"cam_D": CAMERA_D, "cam_K": CAMERA_K.ravel().tolist()})
         veh_info.append({
             "image_path": f"image/{fid}.jpg", "pointcloud_path": f"velodyne/{fid}.pcd",
             "calib_camera_intrinsic_path": f"calib/camera_intrinsic/{fid}.json",
