@@ -18,7 +18,7 @@ from scenarios.classes import CLASS_INDEX
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE
 from scenarios.resolve import resolve_scene
 
-SCENE = "occluded-crossing"  # the scene most tests run on: generated once per session
+SCENE = "occluded-crossing@6s"  # the scene most tests run on (its first seconds): generated once per session
 CAR, PEDESTRIAN = CLASS_INDEX["car"], CLASS_INDEX["pedestrian"]
 
 

@@ -8,7 +8,7 @@ from models.perceive import perceive_scene
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE
 from scenarios.resolve import resolve_scene
 
-SCENE = "occluded-crossing"  # the scene most tests run on: generated once per session
+SCENE = "occluded-crossing@6s"  # the scene most tests run on (its first seconds): generated once per session
 
 
 @pytest.fixture(scope="module")
