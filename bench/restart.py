@@ -19,9 +19,9 @@ is read (the phase of a line a node does not print is counted in the next):
 
 Each pair of nodes serves up to RESTARTS_PER_PAIR restarts, then a new pair starts. The host's
 speed drifts (other work shares it), so every restart is followed by a fixed reference
-workload of the same kind, a fresh interpreter importing numpy (``REFERENCE``), and by a bare
-``import torch``, the floor under any start-up that loads torch; the table gives medians and
-the median of the restart's ratio to the reference.
+workload, ``import torch`` in a fresh interpreter (``REFERENCE``): the floor under any start-up
+that loads torch, as the infra-node must before it perceives. The table gives medians, and the
+median of each restart's ratio to the reference beside it.
 """
 from __future__ import annotations
 
@@ -30,7 +30,6 @@ import re
 import statistics
 import subprocess
 import sys
-import time
 
 from common import BENCH_SCENE, add_output_arguments, machine, machine_line, markdown_table, write_results
 
@@ -42,9 +41,8 @@ RESTARTS_PER_PAIR = 2      # what fits in the scene's 18 s with room to spare
 QUICK_RESTARTS, FULL_RESTARTS = 1, 6
 NODE_TIMEOUT_S = 60.0      # for any one line a node should print
 TARGET_S = 1.5
-REFERENCE = [sys.executable, "-c", "import numpy"]
-TORCH_IMPORT = [sys.executable, "-c", "import time; t = time.perf_counter(); import torch; "
-                                      "print(time.perf_counter() - t)"]
+REFERENCE = [sys.executable, "-c", "import time; t = time.perf_counter(); import torch; "
+                                   "print(time.perf_counter() - t)"]
 # the infra-node's lines, in the order it prints them; each ends the phase named
 INFRA_MARKS = (("imports", r"loading scene"), ("weights", r"waiting for a vehicle"),
                ("rejoin", r"joining the running timeline"), ("first_frame", r"^infra-node: seq \d+ "))
@@ -58,14 +56,16 @@ def _infra(endpoint: str) -> NodeProcess:
                         "--listen", endpoint, "--verbose"])
 
 
-def _restart(vehicle: NodeProcess, infra: NodeProcess, endpoint: str, since: int) -> tuple[NodeProcess, int, dict]:
-    """Kill ``infra`` once the vehicle fuses its frames (a line from ``since`` on), start another;
-    the new one, the index of the vehicle's line fusing its first frame, and the times."""
+def _restart(vehicle: NodeProcess, nodes: list[NodeProcess], endpoint: str, since: int) -> tuple[int, dict]:
+    """Kill the last of ``nodes``, an infra-node, once the vehicle fuses its frames (a line from
+    ``since`` on), and start another, added to ``nodes``; the index of the vehicle's line fusing
+    the new one's first frame, and the times."""
     seen, _, _ = vehicle.wait_for(FUSED, NODE_TIMEOUT_S, start=since)
-    infra.proc.kill()
-    infra.wait(30.0)
+    nodes[-1].proc.kill()
+    nodes[-1].wait(30.0)
     gone, _, _ = vehicle.wait_for(GONE, NODE_TIMEOUT_S, start=seen)
     new = _infra(endpoint)
+    nodes.append(new)
     back, fused, _ = vehicle.wait_for(FUSED, NODE_TIMEOUT_S, start=gone)
     marks, at = {}, new.started
     for name, pattern in INFRA_MARKS:
@@ -74,18 +74,8 @@ def _restart(vehicle: NodeProcess, infra: NodeProcess, endpoint: str, since: int
             marks[name], at = line.at - at, line.at
     marks["fused"] = fused.at - at
     total = fused.at - new.started
-    return new, back, {"total_s": total, **{f"{p}_s": marks.get(p, 0.0) for p in PHASES},
-                 "reference_s": _timed(REFERENCE), "torch_import_s": float(_run(TORCH_IMPORT))}
-
-
-def _run(command: list[str]) -> str:
-    return subprocess.run(command, check=True, capture_output=True, text=True, timeout=120).stdout
-
-
-def _timed(command: list[str]) -> float:
-    started = time.monotonic()
-    _run(command)
-    return time.monotonic() - started
+    reference = float(subprocess.run(REFERENCE, check=True, capture_output=True, text=True, timeout=120).stdout)
+    return back, {"total_s": total, **{f"{p}_s": marks.get(p, 0.0) for p in PHASES}, "reference_s": reference}
 
 
 def measure(restarts: int) -> list[dict]:
@@ -102,8 +92,7 @@ def measure(restarts: int) -> list[dict]:
         try:
             since = 0
             for _ in range(min(RESTARTS_PER_PAIR, restarts - len(results))):
-                infra, since, figures = _restart(vehicle, nodes[-1], endpoint, since)
-                nodes.append(infra)
+                since, figures = _restart(vehicle, nodes, endpoint, since)
                 results.append(figures)
                 print(f"restart {len(results)}: {figures['total_s']:.2f} s", file=sys.stderr, flush=True)
         except NodeTimeout as e:
@@ -129,17 +118,15 @@ def main() -> None:
     description = machine()
     resolve_scene(BENCH_SCENE)  # generated (or found in the cache) before anything is timed
     results = measure(restarts)
-    keys = ("total_s", *(f"{p}_s" for p in PHASES), "reference_s", "torch_import_s")
+    keys = ("total_s", *(f"{p}_s" for p in PHASES), "reference_s")
     median = {key: statistics.median(r[key] for r in results) for key in keys}
     median["ratio_to_reference"] = statistics.median(r["total_s"] / r["reference_s"] for r in results)
     print(f"Restarted infra-node to the vehicle's first fused frame from it, {BENCH_SCENE} in realtime "
           f"(x {RATE:g}), median of {restarts} restart(s) ({machine_line(description)})\n")
-    print(markdown_table(["total s", "imports s", "weights s", "rejoin s", "first frame s", "fused s", "reference s",
-                          "total / reference", "import torch s"],
-                         [[f"{median[k]:.2f}" for k in keys[:-2]]
-                          + [f"{median['reference_s']:.2f}", f"{median['ratio_to_reference']:.1f}",
-                             f"{median['torch_import_s']:.2f}"]]))
-    print(f"\ntarget: <= {TARGET_S:g} s; reference: {' '.join(REFERENCE[1:])} in a fresh interpreter")
+    print(markdown_table(["total s", "imports s", "weights s", "rejoin s", "first frame s", "fused s",
+                          "import torch s (reference)", "total / reference"],
+                         [[f"{median[k]:.2f}" for k in keys] + [f"{median['ratio_to_reference']:.2f}"]]))
+    print(f"\ntarget: <= {TARGET_S:g} s; reference: import torch in a fresh interpreter")
     write_results(args.json, {"bench": "restart", "scene": BENCH_SCENE, "rate": RATE, "quick": args.quick,
                               "target_s": TARGET_S, "machine": description, "median": median, "restarts": results})
 

@@ -112,5 +112,5 @@ def test_restart_splits_a_restarted_infrastructure_s_way_back_into_its_phases(re
     assert all(math.isfinite(t) and t >= 0 for t in phases) and restart["total_s"] > 0
     assert sum(phases) == pytest.approx(restart["total_s"])  # every phase this node prints a line for, in order
     assert restart["imports_s"] > 0 and restart["weights_s"] > 0
-    assert restart["reference_s"] > 0 and restart["torch_import_s"] > 0
+    assert restart["reference_s"] > 0
     assert result["median"]["total_s"] == restart["total_s"] and result["median"]["ratio_to_reference"] > 0
