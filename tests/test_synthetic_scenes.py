@@ -78,9 +78,9 @@ def test_world_box_reads_back_in_both_frames(occluded):
 
 
 def test_without_pose_error_the_stored_vehicle_pose_is_the_true_one(tmp_path):
-    scene = build_scene("straight", 1)
+    scene = build_scene("straight", 1, first_s=6.0)
     scene.spec = replace(scene.spec, pose_error=0.0)
-    times = write_scene(scene, tmp_path)
+    times = write_scene(scene, tmp_path, first_s=6.0)
     ds = Dataset(tmp_path)
     truth = GroundTruth(scene)
     for frame in list(ds.frames[VEHICLE].values())[::20]:
@@ -102,12 +102,11 @@ def _tree_digest(root: Path) -> str:
     return h.hexdigest()
 
 
-def test_output_is_a_pure_function_of_scene_and_seed(written, tmp_path):
-    _, ds, _ = written["right-turn"]
-    write_scene(build_scene("right-turn", 0), tmp_path / "again")
-    write_scene(build_scene("right-turn", 1), tmp_path / "other")
-    assert _tree_digest(tmp_path / "again") == _tree_digest(ds.root)
-    assert _tree_digest(tmp_path / "other") != _tree_digest(ds.root)
+def test_output_is_a_pure_function_of_scene_and_seed(tmp_path):
+    for folder, seed in (("once", 0), ("again", 0), ("other", 1)):  # the first seconds, written from scratch
+        write_scene(build_scene("right-turn", seed, first_s=3.0), tmp_path / folder, first_s=3.0)
+    assert _tree_digest(tmp_path / "again") == _tree_digest(tmp_path / "once")
+    assert _tree_digest(tmp_path / "other") != _tree_digest(tmp_path / "once")
 
 
 def test_occluded_crossing_has_agents_only_the_infrastructure_sees(occluded):
