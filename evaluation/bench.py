@@ -2,7 +2,7 @@
 Zenoh on loopback (lockstep), over scenes and seeds; writes results.json, results.md and PNG plots.
 
     v2x-bench --suite fusion|bandwidth|latency|corruption|pose-noise|rotation [...] [--quick]
-              [--scenes NAME ...] [--seeds N ...] --out DIR
+              [--scenes NAME ...] [--seeds N ...] [--jobs N] --out DIR
 
 Suites:
     fusion      none / late / early / univ2x
@@ -30,12 +30,11 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-from tqdm import tqdm  # noqa: E402
 
 from scenarios.resolve import resolve_scene  # noqa: E402
 from scenarios.synthetic.scenes import BUILTIN_SCENES, DEFAULT_SCENE  # noqa: E402
 
-from .pair import PairRun, run_pair  # noqa: E402
+from .pair import PairRun, run_pairs  # noqa: E402
 
 BANDWIDTH_BUDGETS = (20_000, 50_000, 100_000)   # B/s; 2e4 is an ETSI CPM stream of about 50 objects at 10 Hz
 QUICK_AXIS = {"latency": (0, 500), "corruption": (0.0, 50.0, 100.0), "pose-noise": (0.0, 0.6),
@@ -126,25 +125,27 @@ def _mean_spread(values: list) -> tuple[float | None, float | None]:
 
 
 def run_points(points: list[Point], scenes: list[str], seeds: list[int], desc: str, seconds: float | None = None,
-               done: dict | None = None) -> dict[str, list[PairRun]]:
-    """Both nodes for every point on every scene (its first ``seconds`` if given) and seed: the
-    runs of each point, by label. ``done`` holds the runs already made, by scene, seed and the
-    point's arguments, and takes the new ones."""
-    runs: dict[str, list[PairRun]] = {p.label: [] for p in points}
+               done: dict | None = None, jobs: int = 1) -> dict[str, list[PairRun]]:
+    """Both nodes for every point on every scene (its first ``seconds`` if given) and seed, ``jobs``
+    runs at a time: the runs of each point, by label. ``done`` holds the runs already made, by
+    scene, seed and the point's arguments, and takes the new ones."""
     done = {} if done is None else done
     values = {(scene, seed): f"{scene}:{seed}" + ("" if seconds is None else f"@{seconds:g}s")
               for scene in scenes for seed in seeds}
+    keyed = [(p, (values[sc, se], p.infra_args, p.vehicle_args), se) for p in points for sc in scenes for se in seeds]
     with tempfile.TemporaryDirectory() as scratch:
         for value in values.values():
             resolve_scene(value)  # generate each scene once, before both nodes ask for it
-        for point, scene, seed in tqdm([(p, sc, se) for p in points for sc in scenes for se in seeds],
-                                       desc=desc, unit="run"):
-            key = (values[scene, seed], point.infra_args, point.vehicle_args)
-            if key not in done:
+        todo = {}
+        for point, key, seed in keyed:
+            if key not in done and key not in todo:
                 seeded = ("--seed", str(seed))
-                done[key] = run_pair(values[scene, seed], Path(scratch), [*point.infra_args, *seeded],
-                                     [*point.vehicle_args, *seeded], tag=f"{scene}-{seed}")
-            runs[point.label].append(done[key])
+                todo[key] = {"scene": key[0], "out_dir": Path(scratch), "infra_args": [*point.infra_args, *seeded],
+                             "vehicle_args": [*point.vehicle_args, *seeded], "tag": f"run{len(todo)}"}
+        done.update(run_pairs(todo, jobs, desc))
+    runs: dict[str, list[PairRun]] = {p.label: [] for p in points}
+    for point, key, _ in keyed:
+        runs[point.label].append(done[key])
     return runs
 
 
@@ -154,14 +155,14 @@ def _quick(name: str, points: list[Point]) -> list[Point]:
 
 
 def run_suite(name: str, scenes: list[str], seeds: list[int], out: Path, quick: bool = False,
-              done: dict | None = None) -> dict:
+              done: dict | None = None, jobs: int = 1) -> dict:
     """One suite's runs (those in ``done`` taken from it, see ``run_points``), table and plots."""
     axis, points = _suite(name)
     points = _quick(name, points) if quick else points
     seconds = QUICK_SECONDS if quick else None
     out.mkdir(parents=True, exist_ok=True)
     reports = {label: [run.vehicle for run in runs]
-               for label, runs in run_points(points, scenes, seeds, name, seconds, done).items()}
+               for label, runs in run_points(points, scenes, seeds, name, seconds, done, jobs).items()}
     rows = []
     for p in points:
         figures = {f: _mean_spread([figure_of(r, path) for r in reports[p.label]]) for f, path in FIGURES.items()}
@@ -257,14 +258,18 @@ def main(argv: list[str] | None = None) -> int:
                              f"and middle of an axis")
     parser.add_argument("--scenes", nargs="+", choices=sorted(BUILTIN_SCENES))
     parser.add_argument("--seeds", nargs="+", type=int)
+    parser.add_argument("--jobs", type=int, default=1, metavar="N",
+                        help="pair runs at a time (lockstep: the same results, sooner, on a machine with the cores)")
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
+    if args.jobs < 1:
+        parser.error("--jobs must be >= 1")
     scenes = args.scenes or ([DEFAULT_SCENE] if args.quick else sorted(BUILTIN_SCENES))
     seeds = args.seeds or ([100] if args.quick else [100, 101, 102])
     done: dict = {}
     for suite in args.suite:
         out = args.out / suite if len(args.suite) > 1 else args.out
-        results = run_suite(suite, scenes, seeds, out, args.quick, done)
+        results = run_suite(suite, scenes, seeds, out, args.quick, done, args.jobs)
         print((out / "results.md").read_text())
         print(f"results, table and plots in {out} ({len(results['points'])} points)")
     return 0

@@ -15,8 +15,11 @@ import subprocess
 import sys
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
+
+from tqdm import tqdm
 
 
 def free_port() -> int:
@@ -142,8 +145,10 @@ def run_pair(scene: str, out_dir: Path, infra_args: list[str] = (), vehicle_args
              vehicle_told_scene: bool = True) -> PairRun:
     """Both nodes, lockstep unless the arguments say otherwise; raises if either fails.
     ``vehicle_first`` starts the infrastructure only once the vehicle looks for one; without
-    ``vehicle_told_scene`` the vehicle asks the infrastructure what to replay. Each node's
-    output goes to ``<tag>.<node>.log`` in ``out_dir`` as it comes."""
+    ``vehicle_told_scene`` the vehicle asks the infrastructure what to replay. The vehicle waits
+    for the infrastructure as long as the run may take, so that a node slow to start on a busy
+    machine never leaves it driving alone. Each node's output goes to ``<tag>.<node>.log`` in
+    ``out_dir`` as it comes."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -153,7 +158,7 @@ def run_pair(scene: str, out_dir: Path, infra_args: list[str] = (), vehicle_args
         "infra": [sys.executable, "-m", "infra_node.cli", "--scene", scene, "--listen", endpoint,
                   "--report", str(infra_report), "--verbose", *common, *infra_args],
         "vehicle": [sys.executable, "-m", "vehicle_node.cli", *(["--scene", scene] if vehicle_told_scene else []),
-                    "--connect", endpoint,
+                    "--connect", endpoint, "--wait-infra", f"{timeout_s:g}",
                     "--report", str(vehicle_report), "--verbose", *common, *vehicle_args]}
     nodes: dict[str, NodeProcess] = {}
     deadline = time.monotonic() + timeout_s
@@ -178,3 +183,17 @@ def run_pair(scene: str, out_dir: Path, infra_args: list[str] = (), vehicle_args
                            f"--- infra ---\n{logs['infra'][-3000:]}")
     return PairRun(json.loads(infra_report.read_text()), json.loads(vehicle_report.read_text()),
                    logs["infra"], logs["vehicle"])
+
+
+def run_pairs(runs: dict, jobs: int = 2, progress: str | None = None) -> dict:
+    """``run_pair(**arguments)`` for each of ``runs`` (key -> arguments), ``jobs`` at a time, with a
+    progress bar named ``progress`` if given. A lockstep run decides nothing by the machine's
+    speed, so runs side by side give the results each gives alone, sooner (not so the compute
+    times they report)."""
+    with ThreadPoolExecutor(jobs) as pool:
+        started = {pool.submit(run_pair, **arguments): key for key, arguments in runs.items()}
+        finished = as_completed(started)
+        if progress is not None:
+            finished = tqdm(finished, total=len(started), desc=progress, unit="run")
+        done = {started[run]: run.result() for run in finished}
+    return {key: done[key] for key in runs}

@@ -12,10 +12,10 @@ from evaluation.bench import BANDWIDTH_BUDGETS, FIGURES, GAIN_FIGURES, QUICK_AXI
 
 @pytest.fixture(scope="module")
 def suites(tmp_path_factory):
-    """Every suite at once: the runs they share (plain univ2x, none) are run once."""
+    """Every suite at once: the runs they share (plain univ2x, none) are run once, two at a time."""
     out = tmp_path_factory.mktemp("bench")
-    done = subprocess.run([sys.executable, "-m", "evaluation.bench", "--suite", *SUITES, "--quick", "--out", str(out)],
-                          capture_output=True, text=True, timeout=600)
+    done = subprocess.run([sys.executable, "-m", "evaluation.bench", "--suite", *SUITES, "--quick", "--jobs", "2",
+                           "--out", str(out)], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     return {suite: (out / suite, json.loads((out / suite / "results.json").read_text())) for suite in SUITES}
 

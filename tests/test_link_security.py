@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from evaluation.pair import NodeProcess, free_port, run_pair
+from evaluation.pair import NodeProcess, free_port, run_pairs
 from protocol.auth import BAD_SIGNATURE, UNKNOWN_KEY, UNSIGNED, AuthError, Signer, Verifier, generate_keypair
 from scenarios.resolve import resolve_scene
 
@@ -57,23 +57,36 @@ def test_a_bad_key_file_is_named(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def signed(keys, tmp_path_factory):
+def runs(keys, tmp_path_factory):
+    """The signed runs, two at a time (lockstep: the same results as alone): trusted, trusting
+    another key, and trusted while a hostile peer publishes garbage on the same keys."""
     out = tmp_path_factory.mktemp("signed")
     resolve_scene(SCENE)
-    return run_pair(SCENE, out, infra_args=["--key", str(keys / "rsu" / "infra.key")],
-                    vehicle_args=["--trust", str(keys / "rsu" / "infra.pub")], tag="signed")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])}
+    garbage = NodeProcess([sys.executable, str(Path(__file__).with_name("garbage_publisher.py")), endpoint,
+                           SCENE, "120"], env=env)
+    signing = ["--key", str(keys / "rsu" / "infra.key")]
+    trusting = {who: ["--trust", str(keys / who / "infra.pub")] for who in ("rsu", "other")}
+    try:
+        garbage.wait_for("listening", 60.0)
+        return run_pairs({name: {"scene": SCENE, "out_dir": out, "tag": name, "infra_args": signing, "vehicle_args": v}
+                          for name, v in (("garbage", [*trusting["rsu"], "--connect", endpoint]),  # while it publishes
+                                          ("signed", trusting["rsu"]), ("untrusted", trusting["other"]))})
+    finally:
+        garbage.stop()
 
 
-def test_a_signed_run_is_authenticated_and_loses_nothing(signed):
+def test_a_signed_run_is_authenticated_and_loses_nothing(runs):
+    signed = runs["signed"]
     v = signed.vehicle
     assert v["link"]["authenticated"] and signed.infra["signed"]
     assert v["wire"]["messages_rejected"] == {} and v["wire"]["messages_received"] == signed.infra["messages_sent"]
     assert v["frames"]["with_infra"] > v["frames"]["vehicle"] * 5 // 6
 
 
-def test_frames_signed_by_an_untrusted_key_never_enter_fusion(keys, signed, tmp_path):
-    run = run_pair(SCENE, tmp_path, infra_args=["--key", str(keys / "rsu" / "infra.key")],
-                   vehicle_args=["--trust", str(keys / "other" / "infra.pub")])
+def test_frames_signed_by_an_untrusted_key_never_enter_fusion(runs):
+    run = runs["untrusted"]
     v = run.vehicle
     assert v["frames"]["with_infra"] == 0
     assert set(v["wire"]["messages_rejected"]) == {UNKNOWN_KEY}
@@ -81,19 +94,9 @@ def test_frames_signed_by_an_untrusted_key_never_enter_fusion(keys, signed, tmp_
     assert "unknown_key" in run.vehicle_log
 
 
-def test_garbage_on_the_infrastructure_keys_changes_nothing_and_is_counted(keys, signed, tmp_path):
+def test_garbage_on_the_infrastructure_keys_changes_nothing_and_is_counted(runs):
     """A hostile peer publishes garbage on the same keys while an authenticated run goes on."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])}
-    garbage = NodeProcess([sys.executable, str(Path(__file__).with_name("garbage_publisher.py")), endpoint,
-                           SCENE, "20"], env=env)
-    try:
-        garbage.wait_for("listening", 60.0)
-        run = run_pair(SCENE, tmp_path, infra_args=["--key", str(keys / "rsu" / "infra.key")],
-                       vehicle_args=["--trust", str(keys / "rsu" / "infra.pub"), "--connect", endpoint], tag="garbage")
-    finally:
-        garbage.stop()
-    v, clean = run.vehicle, signed.vehicle
+    v, clean = runs["garbage"].vehicle, runs["signed"].vehicle
     assert v["metrics"] == clean["metrics"] and v["frames"] == clean["frames"]
     rejected = v["wire"]["messages_rejected"]
     assert rejected.get(UNSIGNED, 0) > 50 and set(rejected) == {UNSIGNED}  # refused before anything is parsed

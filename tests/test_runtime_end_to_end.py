@@ -14,7 +14,7 @@ import time
 
 import pytest
 
-from evaluation.pair import NodeProcess, free_port, run_pair
+from evaluation.pair import NodeProcess, free_port, run_pairs
 from scenarios.resolve import resolve_scene
 
 SCENE = "occluded-crossing@6s"   # the scene's first seconds: what these runs check needs no more
@@ -29,15 +29,20 @@ GONE = r"infrastructure gone at scene time"
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
+    """Every lockstep run of this module, two at a time (lockstep: the same results as alone)."""
     out = tmp_path_factory.mktemp("runs")
-    resolve_scene(SCENE)  # generate the scene once, before two processes ask for it
-    return {"univ2x": run_pair(SCENE, out, vehicle_args=["--fusion", "univ2x", *LINK,
-                                                          "--record", str(out / "univ2x.rec")], tag="univ2x"),
-            "none": run_pair(SCENE, out, vehicle_args=["--fusion", "none", *BURSTY_LINK], tag="none"),
-            # started the other way round, and the vehicle asks the infrastructure what to replay
-            "again": run_pair(SCENE, out, vehicle_args=["--fusion", "univ2x", *LINK], tag="again",
-                              vehicle_first=True, vehicle_told_scene=False),
-            "recording": out / "univ2x.rec"}
+    resolve_scene(SCENE)  # generate the scene once, before the processes ask for it
+    fusion = {mode: {"infra_args": ["--fusion", mode], "vehicle_args": ["--fusion", mode]}
+              for mode in ("late", "early")}
+    arguments = {"univ2x": {"vehicle_args": ["--fusion", "univ2x", *LINK, "--record", str(out / "univ2x.rec")]},
+                 "none": {"vehicle_args": ["--fusion", "none", *BURSTY_LINK]},
+                 # started the other way round, and the vehicle asks the infrastructure what to replay
+                 "again": {"vehicle_args": ["--fusion", "univ2x", *LINK], "vehicle_first": True,
+                           "vehicle_told_scene": False},
+                 **fusion,
+                 "otherwise": {"infra_args": ["--fusion", "late"], "vehicle_args": ["--fusion", "univ2x"]}}
+    done = run_pairs({name: {"scene": SCENE, "out_dir": out, "tag": name, **a} for name, a in arguments.items()})
+    return {**done, "recording": out / "univ2x.rec"}
 
 
 def _frames_in_scene(scene: str) -> int:
@@ -209,16 +214,8 @@ def test_a_restarted_infrastructure_rejoins_the_running_timeline(tmp_path):
     assert before and since and min(since) > max(before)  # no sequence number used again
 
 
-@pytest.fixture(scope="module")
-def baselines(tmp_path_factory):
-    out = tmp_path_factory.mktemp("baselines")
-    resolve_scene(SCENE)
-    return {mode: run_pair(SCENE, out, infra_args=["--fusion", mode], vehicle_args=["--fusion", mode], tag=mode)
-            for mode in ("late", "early")}
-
-
-def test_baselines_are_real_wire_modes(runs, baselines):
-    univ2x, late, early = runs["univ2x"], baselines["late"], baselines["early"]
+def test_baselines_are_real_wire_modes(runs):
+    univ2x, late, early = runs["univ2x"], runs["late"], runs["early"]
     n = _frames_in_scene(SCENE)
     assert late.infra["fusion"] == "late" and early.infra["fusion"] == "early"
     for run in (late, early):
@@ -233,8 +230,8 @@ def test_baselines_are_real_wire_modes(runs, baselines):
             > runs["none"].vehicle["metrics"]["detection"]["car_recall"])
 
 
-def test_a_vehicle_fusing_otherwise_says_so_and_counts_it(tmp_path):
-    run = run_pair(SCENE, tmp_path, infra_args=["--fusion", "late"], vehicle_args=["--fusion", "univ2x"])
+def test_a_vehicle_fusing_otherwise_says_so_and_counts_it(runs):
+    run = runs["otherwise"]
     wire = run.vehicle["wire"]
     assert wire["messages_rejected"] == {"fusion_mismatch": run.infra["messages_sent"]}
     assert run.vehicle["frames"]["with_infra"] == 0
