@@ -7,6 +7,7 @@ import json
 import math
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -21,16 +22,22 @@ MACHINE_KEYS = {"platform", "machine", "processor", "cpu_count", "load_average",
 
 @pytest.fixture(scope="module")
 def results(tmp_path_factory):
+    """Every script's quick form, two at a time (no figure here is asserted), but the restart
+    benchmark alone: its nodes replay in realtime, and its vehicle must keep up."""
     out = tmp_path_factory.mktemp("perf")
-    found = {}
-    for script in SCRIPTS:
+
+    def run(script: str) -> dict:
         path = out / f"{script}.json"
         done = subprocess.run([sys.executable, str(ROOT / "bench" / f"{script}.py"), "--quick", "--json", str(path)],
-                              check=False, cwd=ROOT, capture_output=True, text=True, timeout=120)
+                              check=False, cwd=ROOT, capture_output=True, text=True, timeout=180)
         assert done.returncode == 0, done.stderr[-3000:]
         assert "| " in done.stdout  # the markdown table
-        found[script] = json.loads(path.read_text())
-    return found
+        return json.loads(path.read_text())
+
+    lockstep = [script for script in SCRIPTS if script != "restart"]
+    with ThreadPoolExecutor(2) as pool:
+        found = dict(zip(lockstep, pool.map(run, lockstep)))
+    return {**found, "restart": run("restart")}
 
 
 def assert_figure(figure: dict) -> None:

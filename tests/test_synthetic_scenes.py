@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import hashlib
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
@@ -18,16 +20,20 @@ from scenarios.synthetic.traffic import PEDESTRIAN
 from scenarios.synthetic.writer import GroundTruth, track_id, write_scene
 
 
+def _built_and_written(name: str, root: Path):
+    scene = build_scene(name, 0)
+    return scene, write_scene(scene, root)
+
+
 @pytest.fixture(scope="module")
 def written(tmp_path_factory):
-    """Every built-in scene at seed 0, built and written once: name -> (scene, dataset, capture times)."""
-    out = {}
-    for name in BUILTIN_SCENES:
-        scene = build_scene(name, 0)
-        root = tmp_path_factory.mktemp(name)
-        times = write_scene(scene, root)
-        out[name] = (scene, Dataset(root), times)
-    return out
+    """Every built-in scene at seed 0, built and written once, two at a time (each takes seconds):
+    name -> (scene, dataset, capture times)."""
+    roots = {name: tmp_path_factory.mktemp(name) for name in BUILTIN_SCENES}
+    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
+        runs = {name: pool.submit(_built_and_written, name, root) for name, root in roots.items()}
+        scenes_and_times = {name: run.result() for name, run in runs.items()}
+    return {name: (scene, Dataset(roots[name]), times) for name, (scene, times) in scenes_and_times.items()}
 
 
 @pytest.fixture(scope="module")
