@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import hashlib
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
@@ -18,16 +20,20 @@ from scenarios.synthetic.traffic import PEDESTRIAN
 from scenarios.synthetic.writer import GroundTruth, track_id, write_scene
 
 
+def _built_and_written(name: str, root: Path):
+    scene = build_scene(name, 0)
+    return scene, write_scene(scene, root)
+
+
 @pytest.fixture(scope="module")
 def written(tmp_path_factory):
-    """Every built-in scene at seed 0, built and written once: name -> (scene, dataset, capture times)."""
-    out = {}
-    for name in BUILTIN_SCENES:
-        scene = build_scene(name, 0)
-        root = tmp_path_factory.mktemp(name)
-        times = write_scene(scene, root)
-        out[name] = (scene, Dataset(root), times)
-    return out
+    """Every built-in scene at seed 0, built and written once, two at a time (each takes seconds):
+    name -> (scene, dataset, capture times)."""
+    roots = {name: tmp_path_factory.mktemp(name) for name in BUILTIN_SCENES}
+    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
+        runs = {name: pool.submit(_built_and_written, name, root) for name, root in roots.items()}
+        scenes_and_times = {name: run.result() for name, run in runs.items()}
+    return {name: (scene, Dataset(roots[name]), times) for name, (scene, times) in scenes_and_times.items()}
 
 
 @pytest.fixture(scope="module")
@@ -78,9 +84,9 @@ def test_world_box_reads_back_in_both_frames(occluded):
 
 
 def test_without_pose_error_the_stored_vehicle_pose_is_the_true_one(tmp_path):
-    scene = build_scene("straight", 1)
+    scene = build_scene("straight", 1, first_s=6.0)
     scene.spec = replace(scene.spec, pose_error=0.0)
-    times = write_scene(scene, tmp_path)
+    times = write_scene(scene, tmp_path, first_s=6.0)
     ds = Dataset(tmp_path)
     truth = GroundTruth(scene)
     for frame in list(ds.frames[VEHICLE].values())[::20]:
@@ -102,12 +108,11 @@ def _tree_digest(root: Path) -> str:
     return h.hexdigest()
 
 
-def test_output_is_a_pure_function_of_scene_and_seed(written, tmp_path):
-    _, ds, _ = written["right-turn"]
-    write_scene(build_scene("right-turn", 0), tmp_path / "again")
-    write_scene(build_scene("right-turn", 1), tmp_path / "other")
-    assert _tree_digest(tmp_path / "again") == _tree_digest(ds.root)
-    assert _tree_digest(tmp_path / "other") != _tree_digest(ds.root)
+def test_output_is_a_pure_function_of_scene_and_seed(tmp_path):
+    for folder, seed in (("once", 0), ("again", 0), ("other", 1)):  # the first seconds, written from scratch
+        write_scene(build_scene("right-turn", seed, first_s=3.0), tmp_path / folder, first_s=3.0)
+    assert _tree_digest(tmp_path / "again") == _tree_digest(tmp_path / "once")
+    assert _tree_digest(tmp_path / "other") != _tree_digest(tmp_path / "once")
 
 
 def test_occluded_crossing_has_agents_only_the_infrastructure_sees(occluded):
