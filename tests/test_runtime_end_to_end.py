@@ -8,7 +8,6 @@ from __future__ import annotations
 import contextlib
 import json
 import signal
-import subprocess
 import sys
 import time
 
@@ -107,19 +106,20 @@ def test_an_unauthenticated_link_is_said_loudly(runs):
 
 
 def test_a_recorded_run_replays_offline_with_identical_results(runs, tmp_path):
-    replayed = tmp_path / "replayed.json"
-    done = subprocess.run([sys.executable, "-m", "vehicle_node.cli", "--replay", str(runs["recording"]),
-                           "--clock", "lockstep", "--report", str(replayed), *LINK],
-                          capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stderr[-2000:]
+    replayed, broken = tmp_path / "replayed.json", tmp_path / "broken.rec"
+    broken.write_bytes(b"not a recording")
+    vehicle = [sys.executable, "-m", "vehicle_node.cli", "--replay"]
+    replay = NodeProcess([*vehicle, str(runs["recording"]), "--clock", "lockstep", "--report", str(replayed), *LINK])
+    refused = NodeProcess([*vehicle, str(broken)])  # beside it: both only read
+    try:
+        assert replay.wait(120) == 0, replay.output[-2000:]
+        assert refused.wait(60) == 2 and "broken.rec" in refused.output and "Traceback" not in refused.output
+    finally:
+        replay.stop()
+        refused.stop()
     again = json.loads(replayed.read_text())
     for key in ("frames", "metrics", "latency_ms", "link", "wire"):
         assert again[key] == runs["univ2x"].vehicle[key], key
-    broken = tmp_path / "broken.rec"
-    broken.write_bytes(b"not a recording")
-    done = subprocess.run([sys.executable, "-m", "vehicle_node.cli", "--replay", str(broken)],
-                          capture_output=True, text=True, timeout=60)
-    assert done.returncode == 2 and "broken.rec" in done.stdout and "Traceback" not in done.stdout + done.stderr
 
 
 @contextlib.contextmanager
@@ -143,20 +143,22 @@ def realtime_pair(scene: str, report, rate: float, *vehicle_args: str):
                 node.stop()
 
 
-@pytest.mark.parametrize("args, flag, ready", [
-    (["infra_node.cli", "--scene", SCENE], "--listen", "waiting for a vehicle"),
-    (["vehicle_node.cli", "--scene", SCENE, "--wait-infra", "30"], "--connect", "waiting up to 30 s")])
-def test_ctrl_c_exits_within_a_second(args, flag, ready):
+def test_ctrl_c_exits_within_a_second():
     resolve_scene(SCENE)
-    node = NodeProcess([sys.executable, "-m", *args, flag, f"tcp/127.0.0.1:{free_port()}"])
+    waiting = {"waiting for a vehicle": ["infra_node.cli", "--scene", SCENE, "--listen"],  # each on its own
+               "waiting up to 30 s": ["vehicle_node.cli", "--scene", SCENE, "--wait-infra", "30", "--connect"]}
+    nodes = {ready: NodeProcess([sys.executable, "-m", *args, f"tcp/127.0.0.1:{free_port()}"])
+             for ready, args in waiting.items()}
     try:
-        node.wait_for(ready, LINE_TIMEOUT_S)  # started, waiting for its peer
-        start = time.monotonic()
-        node.send_signal(signal.SIGINT)
-        assert node.wait(10) in (0, 130)
-        assert time.monotonic() - start < 1.0
+        for ready, node in nodes.items():
+            node.wait_for(ready, LINE_TIMEOUT_S)  # started, waiting for its peer
+            start = time.monotonic()
+            node.send_signal(signal.SIGINT)
+            assert node.wait(10) in (0, 130)
+            assert time.monotonic() - start < 1.0
     finally:
-        node.stop()
+        for node in nodes.values():
+            node.stop()
 
 
 def test_the_vehicle_goes_on_when_the_infrastructure_vanishes(tmp_path):
