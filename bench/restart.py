@@ -41,8 +41,8 @@ RESTARTS_PER_PAIR = 2      # what fits in the scene's 18 s with room to spare
 QUICK_RESTARTS, FULL_RESTARTS = 1, 6
 NODE_TIMEOUT_S = 60.0      # for any one line a node should print
 TARGET_S = 1.5
-REFERENCE = [sys.executable, "-c", "import time; t = time.perf_counter(); import torch; "
-                                   "print(time.perf_counter() - t)"]
+REFERENCE = [sys.executable, "-c", "import os, time; t = time.perf_counter(); import torch; "
+                                   "print(time.perf_counter() - t, flush=True); os._exit(0)"]  # no teardown
 # the infra-node's lines, in the order it prints them; each ends the phase named
 INFRA_MARKS = (("imports", r"loading scene"), ("weights", r"waiting for a vehicle"),
                ("rejoin", r"joining the running timeline"), ("first_frame", r"^infra-node: seq \d+ "))
