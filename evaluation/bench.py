@@ -13,7 +13,7 @@ Suites:
     pose-noise  univ2x with Gaussian error of 0, 0.2, 0.4, 0.6 m and degrees on the infrastructure pose
     rotation    univ2x with and without the rotation-aware query transform
 ``--quick`` runs one scene and one seed, its first QUICK_SECONDS only, and of a sweep along an
-axis its ends and middle only (QUICK_AXIS; the bandwidth suite at 2e4 and 1e5 B/s). A scene
+axis its ends only (QUICK_AXIS; the bandwidth suite at 2e4 and 1e5 B/s). A scene
 seed also seeds both nodes' noise. Several suites at once write to OUT/<suite> each, and a run
 two of them share (the same point, scene and seed: plain univ2x, or none) is run once.
 """
@@ -37,8 +37,8 @@ from scenarios.synthetic.scenes import BUILTIN_SCENES, DEFAULT_SCENE  # noqa: E4
 from .pair import PairRun, run_pairs  # noqa: E402
 
 BANDWIDTH_BUDGETS = (20_000, 50_000, 100_000)   # B/s; 2e4 is an ETSI CPM stream of about 50 objects at 10 Hz
-QUICK_AXIS = {"latency": (0, 500), "corruption": (0.0, 50.0, 100.0), "pose-noise": (0.0, 0.6),
-              "bandwidth": (20_000, 100_000)}   # the points --quick keeps (x, or the budget)
+QUICK_AXIS = {"latency": (0, 500), "corruption": (0.0, 100.0), "pose-noise": (0.0, 0.6),
+              "bandwidth": (20_000, 100_000)}   # the points --quick keeps (x, or the budget): an axis' ends
 QUICK_SECONDS = 6.0   # of the scene, under --quick
 # the figures whose cooperative gain a budget should keep, and which way is better
 GAIN_FIGURES = {"car AP": 1.0, "occ IoU far": 1.0, "collision avg %": -1.0}
@@ -255,7 +255,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="one or more; with several, each writes to OUT/<suite>, and a run they share is run once")
     parser.add_argument("--quick", action="store_true",
                         help=f"one scene ({DEFAULT_SCENE}), its first {QUICK_SECONDS:g} s, one seed, and the ends "
-                             f"and middle of an axis")
+                             f"of an axis")
     parser.add_argument("--scenes", nargs="+", choices=sorted(BUILTIN_SCENES))
     parser.add_argument("--seeds", nargs="+", type=int)
     parser.add_argument("--jobs", type=int, default=1, metavar="N",

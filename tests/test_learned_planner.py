@@ -188,7 +188,7 @@ def test_refinement_brings_a_plan_back_onto_the_road():
 
 def test_a_short_training_run_lowers_the_loss():
     torch.set_num_threads(1)
-    trace = scene_trace("left-turn", 1000)
+    trace = scene_trace("straight", 1000)  # the training scene the other groups' tests use: generated once
     samples = training.samples_of(training.fused_frames(trace), LearnedPlanner(trace.hd_map, VEHICLE_GRID))
     assert len(samples.inputs) > 50
     _, curve = training.fit(samples, budget_s=float("inf"), seed=0, steps=300)
