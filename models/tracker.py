@@ -17,7 +17,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 
 @dataclass(frozen=True)
@@ -108,6 +107,10 @@ class MultiObjectTracker:
         only, each track inside its own gate: (detection rows, positions in ``tracks``)."""
         if len(world_xy) == 0 or len(tracks) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        # imported here: scipy.optimize takes most of a second to import, and a side whose labels
+        # or detector give every id (the infra-node on SPD data) never associates
+        from scipy.optimize import linear_sum_assignment
+
         cfg = self.config
         distance = np.linalg.norm(world_xy[:, None, :] - self.states[None, tracks, :2], axis=2)
         P = self.covariances[tracks]
