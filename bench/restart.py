@@ -9,9 +9,9 @@ the same endpoint. Measured: the wall time from starting the new process to the 
 frame fused with its data, split by the lines the nodes print on the way, each stamped when it
 is read (the phase of a line a node does not print is counted in the next):
 
-    imports       start to the infra-node's "loading scene": the interpreter, every import,
-                  torch's among them, and the zenoh session opened
-    weights       to "waiting for a vehicle": the scene read, the perception weights loaded
+    imports       start to the infra-node's "loading the perception weights": the interpreter,
+                  every import but torch's, the zenoh session opened, the scene read
+    weights       to "waiting for a vehicle": torch imported, the perception weights loaded
     rejoin        to "joining the running timeline": the vehicle found, its timeline asked
     first frame   to the infra-node's first "seq N" line: its first capture perceived, published
     fused         to the vehicle's first "t_v ...: ... infra seq" line after the restart: that
@@ -44,7 +44,7 @@ TARGET_S = 1.5
 REFERENCE = [sys.executable, "-c", "import os, time; t = time.perf_counter(); import torch; "
                                    "print(time.perf_counter() - t, flush=True); os._exit(0)"]  # no teardown
 # the infra-node's lines, in the order it prints them; each ends the phase named
-INFRA_MARKS = (("imports", r"loading scene"), ("weights", r"waiting for a vehicle"),
+INFRA_MARKS = (("imports", r"loading the perception weights"), ("weights", r"waiting for a vehicle"),
                ("rejoin", r"joining the running timeline"), ("first_frame", r"^infra-node: seq \d+ "))
 PHASES = (*(name for name, _ in INFRA_MARKS), "fused")
 FUSED = r"^vehicle-node: t_v \d+: .*infra seq \d+"

@@ -125,15 +125,15 @@ def run(config: InfraConfig) -> dict:
         matching = [pub.declare_matching_listener(lambda status: ready.set())  # noqa: F841 - kept while the session runs
                     for pub in (hybrid_pub, tick_pub)]
         progress = VehicleProgress(session, config.scene)
-        CONSOLE.say(f"loading scene {config.scene} and the perception weights")
-        from .producer import HybridProducer  # torch: imported once the session is open, see above
-
-        use_node_threads()
         resolved = resolve_scene(config.scene)
         dataset = resolved.open()
         frames = dataset.sequence_frames(INFRASTRUCTURE, resolved.sequence)
         if not frames:
             raise SystemExit(f"infra-node: sequence {resolved.sequence!r} has no infrastructure frames")
+        CONSOLE.say(f"loading the perception weights for scene {config.scene}")
+        from .producer import HybridProducer  # torch: imported once the session is open, see above
+
+        use_node_threads()
         perception = build_perception(config.perception,
                                       PerceptionSource(dataset, INFRASTRUCTURE, config.seed, config.scene,
                                                        say=CONSOLE.say))
