@@ -10,8 +10,8 @@ frame fused with its data, split by the lines the nodes print on the way, each s
 is read (the phase of a line a node does not print is counted in the next):
 
     imports       start to the infra-node's "loading the perception weights": the interpreter,
-                  every import but torch's, the zenoh session opened, the scene read
-    weights       to "waiting for a vehicle": torch imported, the perception weights loaded
+                  the node's imports, the zenoh session opened, the scene read
+    weights       to "waiting for a vehicle": the models imported, the perception weights loaded
     rejoin        to "joining the running timeline": the vehicle found, its timeline asked
     first frame   to the infra-node's first "seq N" line: its first capture perceived, published
     fused         to the vehicle's first "t_v ...: ... infra seq" line after the restart: that
@@ -19,8 +19,8 @@ is read (the phase of a line a node does not print is counted in the next):
 
 Each pair of nodes serves up to RESTARTS_PER_PAIR restarts, then a new pair starts. The host's
 speed drifts (other work shares it), so every restart is followed by a fixed reference
-workload, ``import torch`` in a fresh interpreter (``REFERENCE``): the floor under any start-up
-that loads torch, as the infra-node must before it perceives. The table gives medians, and the
+workload, ``import numpy, zenoh`` in a fresh interpreter (``REFERENCE``): the floor under any
+node's start. The table gives medians, and the
 median of each restart's ratio to the reference beside it.
 """
 from __future__ import annotations
@@ -41,7 +41,7 @@ RESTARTS_PER_PAIR = 2      # what fits in the scene's 18 s with room to spare
 QUICK_RESTARTS, FULL_RESTARTS = 1, 6
 NODE_TIMEOUT_S = 60.0      # for any one line a node should print
 TARGET_S = 1.5
-REFERENCE = [sys.executable, "-c", "import os, time; t = time.perf_counter(); import torch; "
+REFERENCE = [sys.executable, "-c", "import os, time; t = time.perf_counter(); import numpy, zenoh; "
                                    "print(time.perf_counter() - t, flush=True); os._exit(0)"]  # no teardown
 # the infra-node's lines, in the order it prints them; each ends the phase named
 INFRA_MARKS = (("imports", r"loading the perception weights"), ("weights", r"waiting for a vehicle"),
@@ -124,9 +124,9 @@ def main() -> None:
     print(f"Restarted infra-node to the vehicle's first fused frame from it, {BENCH_SCENE} in realtime "
           f"(x {RATE:g}), median of {restarts} restart(s) ({machine_line(description)})\n")
     print(markdown_table(["total s", "imports s", "weights s", "rejoin s", "first frame s", "fused s",
-                          "import torch s (reference)", "total / reference"],
+                          "import numpy, zenoh s (reference)", "total / reference"],
                          [[f"{median[k]:.2f}" for k in keys] + [f"{median['ratio_to_reference']:.2f}"]]))
-    print(f"\ntarget: <= {TARGET_S:g} s; reference: import torch in a fresh interpreter")
+    print(f"\ntarget: <= {TARGET_S:g} s; reference: import numpy, zenoh in a fresh interpreter")
     write_results(args.json, {"bench": "restart", "scene": BENCH_SCENE, "rate": RATE, "quick": args.quick,
                               "target_s": TARGET_S, "machine": description, "median": median, "restarts": results})
 

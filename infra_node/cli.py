@@ -62,7 +62,7 @@ def parse(argv: list[str] | None = None) -> InfraConfig:
 
 
 def main(argv: list[str] | None = None) -> NoReturn:
-    config = parse(argv)  # torch's threads are set once the session is open (node.run)
+    config = parse(argv)
 
     def replay() -> int:
         run(config)

@@ -114,8 +114,8 @@ def _running_timeline(session, config: InfraConfig) -> ReplaySpec | None:
 
 
 def run(config: InfraConfig) -> dict:
-    # the session first: a vehicle connects (after a restart, reconnects) while torch and the
-    # perception weights load, which is most of a start
+    # the session first: a vehicle connects (after a restart, reconnects) while the models and
+    # the perception weights load
     with open_session(config.zenoh) as session:
         ready = threading.Event()   # set on any news of vehicles or subscribers, to look again
         vehicles = LivelinessWatch(session, alive_key(config.scene, VEHICLE), on_change=ready.set)
@@ -131,7 +131,7 @@ def run(config: InfraConfig) -> dict:
         if not frames:
             raise SystemExit(f"infra-node: sequence {resolved.sequence!r} has no infrastructure frames")
         CONSOLE.say(f"loading the perception weights for scene {config.scene}")
-        from .producer import HybridProducer  # torch: imported once the session is open, see above
+        from .producer import HybridProducer  # the models: imported once the session is open, see above
 
         use_node_threads()
         perception = build_perception(config.perception,

@@ -30,8 +30,8 @@ def node_main(name: str, body: Callable[[], int], errors: tuple[type[Exception],
     """A node process around ``body`` (which returns the exit code): SIGTERM and Ctrl-C exit with
     130, an expected error (bad scene, bad file) with one line naming what was wrong and 2.
 
-    The process then ends at once, without the interpreter's teardown: unloading torch and the
-    rest takes most of a second on a small machine, more under load, and does nothing a node
+    The process then ends at once, without the interpreter's teardown: unloading the libraries
+    takes a good part of a second on a small machine, more under load, and does nothing a node
     needs (its reports are written, its files and its session closed by then)."""
     signal.signal(signal.SIGTERM, _stop)
     try:

@@ -17,8 +17,16 @@ from typing import Any, Callable
 import numpy as np
 import pytest
 
+from models.learned.weights import use_node_threads
 from scenarios.calib import DAIR_V2X_C, SPD
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE, Dataset
+
+
+@pytest.fixture(scope="session", autouse=True)
+def node_threads():
+    """The networks run in the test process as in the nodes, on one BLAS thread; two BLAS threads
+    spinning between torch's training steps slow the training tests several times."""
+    use_node_threads()
 
 
 @pytest.fixture(scope="session", autouse=True)

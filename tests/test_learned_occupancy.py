@@ -5,9 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from threadpoolctl import threadpool_info, threadpool_limits
 
 from models.detections import Detections
-from models.learned.occupancy import GROUP, LearnedOccupancy, cell_features
+from models.learned.occupancy import GROUP, HEADS, LearnedOccupancy, cell_features
+from models.learned.trainable import OccupancyHead, params_of
 from models.learned.weights import NODE_THREADS, WeightsError, save, use_node_threads
 from scenarios.classes import CLASS_INDEX
 from scenarios.geometry import INFRA_GRID, VEHICLE_GRID, BevGrid
@@ -32,6 +34,11 @@ def _crowd(n: int, grid: BevGrid, seed: int = 0) -> Detections:
                       np.arange(n))
 
 
+def _untrained() -> tuple[dict[str, OccupancyHead], LearnedOccupancy]:
+    heads = {side: OccupancyHead() for side in HEADS}
+    return heads, LearnedOccupancy({side: params_of(head) for side, head in heads.items()})
+
+
 @pytest.fixture(scope="module")
 def shipped() -> LearnedOccupancy:
     return LearnedOccupancy.load()
@@ -39,7 +46,7 @@ def shipped() -> LearnedOccupancy:
 
 @pytest.mark.parametrize("grid", [VEHICLE_GRID, INFRA_GRID])
 def test_maps_have_the_grid_shape_and_probabilities_stay_in_range(grid):
-    p0, p1 = LearnedOccupancy().occupancy_maps(_crowd(100, grid), grid)
+    p0, p1 = _untrained()[1].occupancy_maps(_crowd(100, grid), grid)
     assert p0.shape == p1.shape == grid.shape
     assert p0.dtype == p1.dtype == np.float32
     assert np.isfinite(p0).all() and np.isfinite(p1).all()
@@ -54,7 +61,7 @@ def test_no_detections_give_empty_maps(grid, shipped):
 
 def test_a_grid_without_a_head_is_refused():
     with pytest.raises(ValueError, match="no occupancy head"):
-        LearnedOccupancy().occupancy_maps(_cars([0, 0], [0, 0]), BevGrid(0.0, 10.0, 0.0, 10.0))
+        _untrained()[1].occupancy_maps(_cars([0, 0], [0, 0]), BevGrid(0.0, 10.0, 0.0, 10.0))
 
 
 def test_cells_far_from_every_detection_stay_exactly_zero(shipped):
@@ -101,17 +108,17 @@ def test_a_parked_car_stays_occupied(shipped):
 
 
 def test_missing_and_corrupt_weights_name_the_file(tmp_path):
-    with pytest.raises(WeightsError, match="occupancy.pt") as missing:
+    with pytest.raises(WeightsError, match="occupancy.npz") as missing:
         LearnedOccupancy.load(tmp_path)
-    assert missing.value.path == tmp_path / "occupancy.pt"
-    (tmp_path / "occupancy.pt").write_bytes(b"\x00not a torch file")
-    with pytest.raises(WeightsError, match="occupancy.pt"):
+    assert missing.value.path == tmp_path / "occupancy.npz"
+    (tmp_path / "occupancy.npz").write_bytes(b"\x00not a weights file")
+    with pytest.raises(WeightsError, match="occupancy.npz"):
         LearnedOccupancy.load(tmp_path)
 
 
 def test_saved_heads_load_back(tmp_path):
-    model = LearnedOccupancy()
-    save(GROUP, model.heads, {"note": "test"}, tmp_path)
+    heads, model = _untrained()
+    save(GROUP, heads, {"note": "test"}, tmp_path)
     loaded = LearnedOccupancy.load(tmp_path)
     dets = _crowd(30, VEHICLE_GRID, seed=5)
     for a, b in zip(model.occupancy_maps(dets, VEHICLE_GRID), loaded.occupancy_maps(dets, VEHICLE_GRID)):
@@ -127,13 +134,12 @@ def test_a_short_training_run_lowers_both_losses():
     assert curves["flow_loss"][-1] < curves["flow_loss"][0]
 
 
-def test_loading_weights_leaves_torch_threads_as_the_program_set_them():
-    before = torch.get_num_threads()
-    try:
-        torch.set_num_threads(NODE_THREADS + 1)
+def test_loading_weights_leaves_the_blas_threads_as_the_program_set_them():
+    def blas_threads() -> set[int]:
+        return {pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"}
+
+    with threadpool_limits(NODE_THREADS + 1, user_api="blas"):
         LearnedOccupancy.load()
-        assert torch.get_num_threads() == NODE_THREADS + 1
+        assert blas_threads() == {NODE_THREADS + 1}
         use_node_threads()  # what each node does at start
-        assert torch.get_num_threads() == NODE_THREADS
-    finally:
-        torch.set_num_threads(before)
+        assert blas_threads() == {NODE_THREADS}

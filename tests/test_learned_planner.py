@@ -9,6 +9,7 @@ import torch
 from evaluation.planning import PlanningAccumulator
 from models.detections import Detections
 from models.learned.planner import LearnedPlanner, ReferencePath, ego_state
+from models.learned.trainable import PlannerNet, params_of
 from models.learned.weights import WeightsError
 from models.mapping import LANE, POLYLINE_POINTS, MapElements
 from models.plan_refinement import PlanRefiner
@@ -83,7 +84,8 @@ def test_plan_is_ten_finite_waypoints(hd_map, scene):
     dets, lanes = (Detections.empty(), _no_lanes()) if scene == "empty" else (_crowd(200), _lanes(60))
     if scene == "crowded":
         occupancy[90:110, 120:140] = 0.9
-    plan = LearnedPlanner(hd_map, VEHICLE_GRID).plan(history, history_us, "straight", occupancy, dets, lanes)
+    untrained = params_of(PlannerNet())
+    plan = LearnedPlanner(hd_map, VEHICLE_GRID, untrained).plan(history, history_us, "straight", occupancy, dets, lanes)
     assert plan.shape == (10, 2) and plan.dtype == np.float64 and np.isfinite(plan).all()
 
 
@@ -115,11 +117,11 @@ def test_shipped_planner_stops_short_of_a_blocked_lane(shipped):
 
 
 def test_missing_and_corrupt_weights_name_the_file(tmp_path):
-    with pytest.raises(WeightsError, match="planner.pt") as missing:
+    with pytest.raises(WeightsError, match="planner.npz") as missing:
         LearnedPlanner.load(_road(), VEHICLE_GRID, tmp_path)
-    assert missing.value.path == tmp_path / "planner.pt"
-    (tmp_path / "planner.pt").write_bytes(b"garbage")
-    with pytest.raises(WeightsError, match="planner.pt"):
+    assert missing.value.path == tmp_path / "planner.npz"
+    (tmp_path / "planner.npz").write_bytes(b"garbage")
+    with pytest.raises(WeightsError, match="planner.npz"):
         LearnedPlanner.load(_road(), VEHICLE_GRID, tmp_path)
 
 

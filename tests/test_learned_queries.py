@@ -11,6 +11,7 @@ import torch
 from models.detections import Detections
 from models.fusion import INFRA_TRACK_OFFSET, MIN_FUSED_SCORE
 from models.learned.queries import FLOW_BASIS_DIM, QUERY_DIM, QueryModules, previous_by_track
+from models.learned.trainable import query_modules
 from models.learned.weights import WeightsError, weights_dir
 from models.mapping import POLYLINE_POINTS, MapElements
 from scenarios.geometry import wrap_angle
@@ -118,13 +119,13 @@ def test_lane_api_shapes_and_types(qm, m):
 
 
 def test_missing_weights_file_names_it(tmp_path):
-    with pytest.raises(WeightsError, match="queries.pt"):
+    with pytest.raises(WeightsError, match="queries.npz"):
         QueryModules.load(tmp_path)
 
 
 def test_a_missing_flow_basis_names_its_file(tmp_path):
-    (tmp_path / "queries.pt").write_bytes((weights_dir() / "queries.pt").read_bytes())
-    with pytest.raises(WeightsError, match="flow_basis.pt"):
+    (tmp_path / "queries.npz").write_bytes((weights_dir() / "queries.npz").read_bytes())
+    with pytest.raises(WeightsError, match="flow_basis.npz"):
         QueryModules.load(tmp_path)
 
 
@@ -142,14 +143,14 @@ def test_the_flow_in_its_basis_keeps_the_flow(qm):
     error = np.linalg.norm(back - flow, axis=1) / np.linalg.norm(flow, axis=1)
     assert np.median(error) < 0.1
     noise = np.random.default_rng(0).standard_normal((40, QUERY_DIM)).astype(np.float32)
-    random = noise + qm.flow_basis.mean.numpy()
+    random = noise + qm.flow_basis.mean
     kept = qm.flow_basis.flow(qm.flow_basis.coefficients(random))
     assert np.median(np.linalg.norm(kept - random, axis=1) / np.linalg.norm(noise, axis=1)) > 0.5
 
 
 def test_corrupt_weights_file_names_it(tmp_path):
-    (tmp_path / "queries.pt").write_bytes(b"not a torch file" * 10)
-    with pytest.raises(WeightsError, match="queries.pt"):
+    (tmp_path / "queries.npz").write_bytes(b"not a weights file" * 10)
+    with pytest.raises(WeightsError, match="queries.npz"):
         QueryModules.load(tmp_path)
 
 
@@ -223,7 +224,7 @@ def test_short_training_run_lowers_every_loss():
     assert set(record["curves"]) == set(STAGE_SHARE)
     for stage, curve in record["curves"].items():
         assert curve["loss"][-1] < curve["loss"][0], stage
-    out = QueryModules(modules).encode_agents(trace.infra.detections[5])[0]
+    out = query_modules(modules).encode_agents(trace.infra.detections[5])[0]
     assert np.isfinite(out).all()
 
 

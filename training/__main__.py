@@ -50,6 +50,9 @@ def main(argv: list[str] | None = None) -> None:
     out = args.out or weights.weights_dir()
     os.environ["V2X_WEIGHTS"] = str(out)  # a later group (the planner's fused scene) runs the earlier ones' weights
     threads = min(TRAINING_THREADS, torch.get_num_threads())
+    # numpy runs the networks between torch's steps: its BLAS threads, spinning once a call
+    # is done, would take the cores torch's threads need
+    weights.use_node_threads()
     started = time.monotonic()
     scenes = training_scenes(args.per_scene)
     traces = [scene_trace(name, seed, args.perception) for name, seed in scenes]
@@ -63,10 +66,7 @@ def main(argv: list[str] | None = None) -> None:
         # the flow basis (from QueryFlowNet's flows) and the planner (on the pipeline's fused
         # scene) run the shipped modules as the nodes do; the same threads on every machine,
         # so that the weights do not depend on it
-        if on_node_path:
-            weights.use_node_threads()
-        else:
-            torch.set_num_threads(threads)
+        torch.set_num_threads(weights.NODE_THREADS if on_node_path else threads)
         group_started = time.monotonic()
         modules, curves = trainer(traces, args.budget_s or budget_s, args.seed)
         path = weights.save(group, modules, {"seed": args.seed, "training_scenes": scenes}, out)

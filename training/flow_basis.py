@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from models.learned import trainable
 from models.learned.queries import FLOW_BASIS_DIM, FLOW_BASIS_GROUP, FlowBasis, QueryModules
 from training.queries.samples import infra_queries
 from training.samples import SceneTrace, held_out_split
@@ -35,9 +36,10 @@ def train(traces: list[SceneTrace], budget_s: float, seed: int) -> tuple[dict[st
     fitted = np.concatenate([trace_flows(qm, t) for t in fitting]).astype(np.float64)
     mean = fitted.mean(axis=0)
     _, singular, components = np.linalg.svd(fitted - mean, full_matrices=False)
-    basis = FlowBasis()
-    basis.mean.copy_(torch.from_numpy(mean.astype(np.float32)))
-    basis.components.copy_(torch.from_numpy(components[:FLOW_BASIS_DIM].astype(np.float32)))
+    buffers = trainable.FlowBasis()
+    buffers.mean.copy_(torch.from_numpy(mean.astype(np.float32)))
+    buffers.components.copy_(torch.from_numpy(components[:FLOW_BASIS_DIM].astype(np.float32)))
+    basis = FlowBasis.of(trainable.params_of(buffers))
     energy = singular ** 2
     report = {"flows": len(fitted), "dim": FLOW_BASIS_DIM,
               "variance_kept": float(energy[:FLOW_BASIS_DIM].sum() / energy.sum())}
@@ -46,4 +48,4 @@ def train(traces: list[SceneTrace], budget_s: float, seed: int) -> tuple[dict[st
         report["heldout"] = {"seeds": sorted({t.seed for t in held}), "flows": len(error),
                              "relative_error": {"median": float(np.median(error)),
                                                 "p90": float(np.percentile(error, 90))}}
-    return {"basis": basis}, report
+    return {"basis": buffers}, report

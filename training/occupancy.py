@@ -32,7 +32,8 @@ from torch import nn
 
 from evaluation.occupancy import OccupancyAccumulator, occupancy_of_boxes
 from models.detections import Detections
-from models.learned.occupancy import GROUP, SIDE_GRIDS, LearnedOccupancy, OccupancyHead, cell_features  # noqa: F401 - GROUP: what `python -m training` saves under
+from models.learned.occupancy import GROUP, SIDE_GRIDS, LearnedOccupancy, cell_features  # noqa: F401 - GROUP: what `python -m training` saves under
+from models.learned.trainable import OccupancyHead, params_of
 from models.occupancy import occupancy_from_detections
 from scenarios.geometry import BevGrid, invert, transform_boxes, transform_points
 from training.loop import descend
@@ -106,7 +107,7 @@ def _flow_targets(head: OccupancyHead, traces: list[SceneTrace], side: str, samp
     """Per training cell and later step: the head's own P0 there at t_k', Δ in seconds, and
     whether frame k' exists. Labels-free: only the side's detections and sensor poses."""
     grid = SIDE_GRIDS[side]
-    model = LearnedOccupancy({side: head})
+    model = LearnedOccupancy({side: params_of(head)})
     n = len(samples.occupied)
     target, dt, valid = (np.zeros((n, len(FLOW_STEPS)), np.float32) for _ in range(3))
     by_trace: dict[int, list[int]] = {}
@@ -213,8 +214,9 @@ def train(traces: list[SceneTrace], budget_s: float, seed: int) -> tuple[dict[st
         heads[side], curves[side] = train_side(traces, side, side_start + 0.55 * share, side_start + share, seed + i)
     report = {"train_seconds": round(time.monotonic() - start, 1), "curves": curves}
     if held_out:
+        learned = LearnedOccupancy({s: params_of(h) for s, h in heads.items()})
         report["heldout"] = {"traces": [[t.name, t.seed] for t in held_out],
-                             **evaluate_against_analytic(LearnedOccupancy(heads), held_out)}
+                             **evaluate_against_analytic(learned, held_out)}
     report["seconds"] = round(time.monotonic() - start, 1)
     return heads, report
 

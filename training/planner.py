@@ -19,16 +19,16 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from torch import nn
 
 from evaluation.planning import PlanningAccumulator
 from infra_node.producer import HybridProducer
 from models.detections import Detections
-from models.learned.planner import GROUP, STEPS, LearnedPlanner, PlannerInputs, PlannerNet, batch  # noqa: F401
+from models.learned.planner import GROUP, LearnedPlanner, PlannerInputs  # noqa: F401
+from models.learned.trainable import PlannerNet, params_of, torch_batch
 from models.mapping import MapElements
 from models.perception import SensorFrame
 from models.plan_refinement import PlanRefiner
-from models.planner import HISTORY_FRAMES, BaselinePlanner
+from models.planner import HISTORY_FRAMES, STEPS, BaselinePlanner
 from protocol.messages import Fusion
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE
 from scenarios.geometry import VEHICLE_GRID
@@ -130,7 +130,7 @@ def fit(samples: Samples, budget_s: float, seed: int, steps: int = MAX_STEPS) ->
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     net = PlannerNet()
-    x = batch(samples.inputs)
+    x = torch_batch(samples.inputs)
     along, across = torch.from_numpy(samples.along), torch.from_numpy(samples.across)
     optimiser = torch.optim.AdamW(net.parameters(), lr=LEARNING_RATE, weight_decay=WEIGHT_DECAY)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, steps)
@@ -155,7 +155,7 @@ def evaluate(net: PlannerNet, scenes: list[tuple[HDMap, list[FusedFrame]]], refi
     network_ms, refine_ms = [], []
     for hd_map, frames in scenes:
         baseline = BaselinePlanner(hd_map, VEHICLE_GRID)
-        learned = LearnedPlanner(hd_map, VEHICLE_GRID, net, refine=False)
+        learned = LearnedPlanner(hd_map, VEHICLE_GRID, params_of(net), refine=False)
         for f in frames:
             plans = {"baseline": baseline.plan(f.history, f.history_us, f.command, f.occupancy)}
             started = time.perf_counter()
@@ -174,7 +174,7 @@ def evaluate(net: PlannerNet, scenes: list[tuple[HDMap, list[FusedFrame]]], refi
     return {"frames": scores["learned"].num_frames, **{v: s.summary() for v, s in scores.items()}, "timing": timing}
 
 
-def train(traces: list[SceneTrace], budget_s: float, seed: int) -> tuple[dict[str, nn.Module], dict]:
+def train(traces: list[SceneTrace], budget_s: float, seed: int) -> tuple[dict[str, torch.nn.Module], dict]:
     """The planner network within ``budget_s`` (fused scenes, training and held-out evaluation included)."""
     start = time.monotonic()
     traces, held_out = held_out_split(traces)

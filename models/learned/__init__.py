@@ -1,1 +1,1 @@
-"""The learned UniV2X modules (torch) and their shipped weights."""
+"""The learned UniV2X modules, run on numpy (``nets``), trained on torch (``trainable``), and their shipped weights."""

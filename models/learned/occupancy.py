@@ -24,14 +24,13 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import torch
-from torch import nn
 
 from scenarios.classes import CLASSES
 from scenarios.geometry import INFRA_GRID, VEHICLE_GRID, BevGrid, box_corners_bev
 
 from ..detections import Detections
 from . import weights
+from .nets import NUMPY, Params, mlp
 
 GROUP = "occupancy"
 SIDE_GRIDS = {"vehicle": VEHICLE_GRID, "infra": INFRA_GRID}
@@ -163,29 +162,30 @@ def _interpolated(maps: np.ndarray, features: CellFeatures, grid: BevGrid) -> np
     return np.stack([t.reshape(-1)[features.between] for t in total]) / np.maximum(w, 1e-6)
 
 
-def _mlp(inputs: int, outputs: int) -> nn.Sequential:
-    return nn.Sequential(nn.Linear(inputs, HIDDEN), nn.ReLU(), nn.Linear(HIDDEN, HIDDEN), nn.ReLU(),
-                         nn.Linear(HIDDEN, outputs))
+HEADS = tuple(SIDE_GRIDS)
+NET_LAYERS = 3
 
 
-class OccupancyHead(nn.Module):
+# the forward passes (``nets``) of a side's head: ``p.p0_net`` and ``p.flow_net``
+def p0_logit(ops, p, x):
+    return mlp(ops, p.p0_net, x, NET_LAYERS, ops.relu)[:, 0]
+
+
+def flow(ops, p, x, p0):
+    # the flow reads P0 but never trains it: P0 answers to the labels alone
+    inputs = ops.cat([x, ops.stop_gradient(p0)[:, None]])
+    return MAX_FLOW * ops.tanh(mlp(ops, p.flow_net, inputs, NET_LAYERS, ops.relu)[:, 0])
+
+
+def occupancy(ops, p, x):
     """Per-cell P0 (a probability) and P1 (per second) from ``CELL_FEATURES`` features."""
+    p0 = ops.sigmoid(p0_logit(ops, p, x))
+    return p0, flow(ops, p, x, p0)
 
-    def __init__(self):
-        super().__init__()
-        self.p0_net = _mlp(CELL_FEATURES, 1)
-        self.flow_net = _mlp(CELL_FEATURES + 1, 1)
 
-    def p0_logit(self, x: torch.Tensor) -> torch.Tensor:
-        return self.p0_net(x)[:, 0]
-
-    def flow(self, x: torch.Tensor, p0: torch.Tensor) -> torch.Tensor:
-        # the flow reads P0 but never trains it: P0 answers to the labels alone
-        return MAX_FLOW * torch.tanh(self.flow_net(torch.cat([x, p0.detach()[:, None]], dim=1))[:, 0])
-
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        p0 = torch.sigmoid(self.p0_logit(x))
-        return p0, self.flow(x, p0)
+def _probes(heads: dict[str, Params]) -> list[weights.Probe]:
+    x = np.zeros((1, CELL_FEATURES), np.float32)
+    return [(side, lambda p=p: np.stack(occupancy(NUMPY, p, x), axis=1), 2) for side, p in heads.items()]
 
 
 def side_of(grid: BevGrid) -> str:
@@ -198,21 +198,18 @@ def side_of(grid: BevGrid) -> str:
 class LearnedOccupancy:
     """The heads of both sides; ``occupancy_maps`` picks the one of the grid it is given."""
 
-    def __init__(self, heads: dict[str, OccupancyHead] | None = None):
-        self.heads = heads or {side: OccupancyHead() for side in SIDE_GRIDS}
+    def __init__(self, heads: dict[str, Params]):
+        self.heads = heads
 
     @classmethod
     def load(cls, directory: Path | None = None) -> "LearnedOccupancy":
-        model = cls()
-        weights.load_into(GROUP, model.heads, directory)
-        return model
+        return cls(weights.read_params(GROUP, list(HEADS), _probes, directory)[0])
 
     def maps_from_features(self, features: CellFeatures, grid: BevGrid) -> tuple[np.ndarray, np.ndarray]:
         maps = np.zeros((2, grid.shape[0] * grid.shape[1]), np.float32)
         if len(features.cells):
-            with torch.inference_mode():
-                p0, p1 = self.heads[side_of(grid)](torch.from_numpy(features.values))
-            maps[:, features.cells] = np.stack([p0.numpy(), p1.numpy()])
+            p0, p1 = occupancy(NUMPY, self.heads[side_of(grid)], features.values)
+            maps[:, features.cells] = np.stack([p0, p1])
             maps[:, features.between] = _interpolated(maps, features, grid)
         return maps[0].reshape(grid.shape), maps[1].reshape(grid.shape)
 

@@ -14,13 +14,11 @@ The plan is then refined against obstacles and the road (``models.plan_refinemen
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 from scipy.spatial import cKDTree
-from torch import nn
 
 from scenarios.classes import CLASSES
 from scenarios.ego import COMMANDS
@@ -30,8 +28,9 @@ from scenarios.maps import HDMap
 from ..detections import Detections
 from ..mapping import LANE, MapElements
 from ..plan_refinement import PlanRefiner
-from ..planner import OCCUPIED, STEPS, TIMES_S, BaselinePlanner
+from ..planner import OCCUPIED, TIMES_S, BaselinePlanner
 from . import weights
+from .nets import NUMPY, Params, mlp
 
 GROUP = "planner"
 PATH_STEP_M, PATH_SAMPLES = 1.0, 81          # the reference path: 80 m from the ego, a point a metre
@@ -203,40 +202,37 @@ def planner_inputs(path: ReferencePath, ego: EgoState, command: str, occupancy: 
     return PlannerInputs(ego_row, agents, agent_mask, elements, element_mask, corridor.reshape(-1), ego.speed)
 
 
-def _mlp(*sizes: int) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for a, b in zip(sizes[:-1], sizes[1:]):
-        layers += [nn.Linear(a, b), nn.ReLU()]
-    return nn.Sequential(*layers[:-1])
+INPUTS = ("ego", "agents", "agent_mask", "elements", "element_mask", "corridor", "speed")
+# linear layers of each set encoder and of the head (``trainable.PlannerNet`` holds their sizes)
+AGENT_LAYERS, ELEMENT_LAYERS, CORRIDOR_LAYERS, HEAD_LAYERS = 2, 2, 1, 3
 
 
-def _pooled(encoder: nn.Module, rows: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+def _pooled(ops, p, rows, mask, layers: int):
     """Max over the set's rows; an empty set pools to zeros."""
-    encoded = torch.relu(encoder(rows))
-    return (encoded * mask[..., None]).max(dim=1).values
+    encoded = ops.relu(mlp(ops, p, rows, layers, ops.relu))
+    return ops.max_over(encoded * mask[..., None], 1)
 
 
-class PlannerNet(nn.Module):
-    """Batched inputs -> (B, STEPS) arc lengths along the reference path."""
-
-    def __init__(self, hidden: int = 128):
-        super().__init__()
-        self.agents = _mlp(AGENT_FEATURES, 64, 64)
-        self.elements = _mlp(ELEMENT_FEATURES, 32, 32)
-        self.corridor = _mlp(CORRIDOR_FEATURES, 64)
-        self.head = _mlp(EGO_FEATURES + 64 + 32 + 64, hidden, hidden, STEPS)
-
-    def forward(self, ego, agents, agent_mask, elements, element_mask, corridor, speed):
-        scene = torch.cat([ego, _pooled(self.agents, agents, agent_mask),
-                           _pooled(self.elements, elements, element_mask), torch.relu(self.corridor(corridor))], dim=1)
-        along = speed[:, None] * torch.as_tensor(TIMES_S, dtype=torch.float32) + ALONG_SCALE_M * self.head(scene)
-        # the ego never backs up: each waypoint at least as far along as the one before
-        return torch.cummax(torch.relu(along), dim=1).values
+def plan_along(ops, p, ego, agents, agent_mask, elements, element_mask, corridor, speed):
+    """The forward pass (``nets``): batched inputs -> (B, STEPS) arc lengths along the reference path."""
+    scene = ops.cat([ego, _pooled(ops, p.agents, agents, agent_mask, AGENT_LAYERS),
+                     _pooled(ops, p.elements, elements, element_mask, ELEMENT_LAYERS),
+                     ops.relu(mlp(ops, p.corridor, corridor, CORRIDOR_LAYERS, ops.relu))])
+    along = speed[:, None] * ops.array(TIMES_S) + ALONG_SCALE_M * mlp(ops, p.head, scene, HEAD_LAYERS, ops.relu)
+    # the ego never backs up: each waypoint at least as far along as the one before
+    return ops.cummax(ops.relu(along), 1)
 
 
-def batch(inputs: list[PlannerInputs]) -> dict[str, torch.Tensor]:
-    return {name: torch.from_numpy(np.stack([getattr(i, name) for i in inputs]).astype(np.float32))
-            for name in ("ego", "agents", "agent_mask", "elements", "element_mask", "corridor", "speed")}
+def batch(inputs: list[PlannerInputs]) -> dict[str, np.ndarray]:
+    return {name: np.stack([getattr(i, name) for i in inputs]).astype(np.float32) for name in INPUTS}
+
+
+def _probes(p: dict[str, Params]) -> list[weights.Probe]:
+    zeros = {"ego": (EGO_FEATURES,), "agents": (MAX_AGENTS, AGENT_FEATURES), "agent_mask": (MAX_AGENTS,),
+             "elements": (MAX_ELEMENTS, ELEMENT_FEATURES), "element_mask": (MAX_ELEMENTS,),
+             "corridor": (CORRIDOR_FEATURES,), "speed": ()}
+    inputs = {name: np.zeros((1, *shape), np.float32) for name, shape in zeros.items()}
+    return [("net", lambda: plan_along(NUMPY, p["net"], **inputs), len(TIMES_S))]
 
 
 @dataclass
@@ -245,20 +241,17 @@ class LearnedPlanner:
 
     hd_map: HDMap | None
     grid: BevGrid
-    net: PlannerNet = field(default_factory=PlannerNet)
+    net: Params | None = None    # None: only the inputs and the reference path, never a plan
     refine: bool = True
 
     def __post_init__(self):
-        self.net.eval()
         self.refiner = PlanRefiner(self.grid)
         self._routes = BaselinePlanner(self.hd_map, self.grid) if self.hd_map is not None else None
 
     @classmethod
     def load(cls, hd_map: HDMap | None, grid: BevGrid, directory: Path | None = None,
              refine: bool = True) -> "LearnedPlanner":
-        net = PlannerNet()
-        weights.load_into(GROUP, {"net": net}, directory)
-        return cls(hd_map, grid, net, refine)
+        return cls(hd_map, grid, weights.read_params(GROUP, ["net"], _probes, directory)[0]["net"], refine)
 
     def reference_path(self, T_now: np.ndarray, command: str) -> ReferencePath:
         """The route ``BaselinePlanner`` follows, in the vehicle frame from the ego on; straight on off the map."""
@@ -274,8 +267,7 @@ class LearnedPlanner:
                                     detections, lanes)
 
     def network_plan(self, path: ReferencePath, inputs: PlannerInputs) -> np.ndarray:
-        with torch.inference_mode():
-            along = self.net(**batch([inputs]))[0].numpy().astype(np.float64)
+        along = plan_along(NUMPY, self.net, **batch([inputs]))[0].astype(np.float64)
         return path.frame_at(along)[0]
 
     def plan(self, history: np.ndarray, history_us: np.ndarray, command: str, occupancy: np.ndarray,

@@ -1,6 +1,6 @@
 """The learned UniV2X query modules behind numpy functions: agent and lane query codecs, the
-rotation-aware query transform, QueryFlowNet and agent fusion. Callers pass and get numpy
-arrays; no torch type leaves this module.
+rotation-aware query transform, QueryFlowNet and agent fusion. They run on numpy; torch
+only trains them (``models.learned.trainable``).
 
 An agent query (256-d) holds, in its sensor's frame, what UniV2X keeps inside the feature:
 size, heading, velocity, score, class, a position uncertainty (the range from the sensor, since
@@ -16,12 +16,11 @@ unit-variance shell: noise, flows and residual updates have one scale for all qu
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
-import torch
-from torch import nn
 
 from models.detections import Detections
 from models.fusion import INFRA_TRACK_OFFSET, MIN_FUSED_SCORE
@@ -29,6 +28,7 @@ from models.mapping import POLYLINE_POINTS, MapElements
 from scenarios.classes import CLASSES
 
 from . import weights
+from .nets import NUMPY, Params, mlp
 
 WEIGHTS_GROUP = "queries"
 FLOW_BASIS_GROUP = "flow_basis"
@@ -61,96 +61,75 @@ LANE_IN = LANE_OUT = 2 * POLYLINE_POINTS + LANE_CLASSES
 GATE_MARGIN_M = 1.0
 
 
-def mlp(sizes: list[int]) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for n_in, n_out in zip(sizes[:-1], sizes[1:]):
-        layers += [nn.Linear(n_in, n_out), nn.GELU()]
-    return nn.Sequential(*layers[:-1])
+MODULES = ("agent_encoder", "agent_decoder", "agent_rotation", "query_flow", "agent_fusion",
+           "lane_encoder", "lane_decoder", "lane_rotation")
 
 
-class QueryEncoder(nn.Module):
+# the forward passes (``nets``): ``p`` a module's parameters, the torch layout in ``trainable``
+def encode(ops, p, attributes):
     """Attributes to a query. The linear path keeps attributes nearly linearly readable, which a
     pure MLP reaches only after a long training."""
-
-    def __init__(self, n_in: int):
-        super().__init__()
-        self.linear = nn.Linear(n_in, QUERY_DIM)
-        self.net = mlp([n_in, HIDDEN, QUERY_DIM])
-        self.norm = nn.LayerNorm(QUERY_DIM, elementwise_affine=False)
-
-    def forward(self, attributes: torch.Tensor) -> torch.Tensor:
-        return self.norm(self.linear(attributes) + self.net(attributes))
+    return ops.layer_norm(ops.linear(p.linear, attributes) + mlp(ops, p.net, attributes, 2, ops.gelu))
 
 
-class QueryDecoder(nn.Module):
-    def __init__(self, n_out: int):
-        super().__init__()
-        self.linear = nn.Linear(QUERY_DIM, n_out)
-        self.net = mlp([QUERY_DIM, HIDDEN, n_out])
-
-    def forward(self, queries: torch.Tensor) -> torch.Tensor:
-        return self.linear(queries) + self.net(queries)
+def decode(ops, p, queries):
+    return ops.linear(p.linear, queries) + mlp(ops, p.net, queries, 2, ops.gelu)
 
 
-class RotationAware(nn.Module):
-    """UniV2X's rotation-aware query transform, in residual form: ``Q + MLP([Q, R.flatten()])``."""
-
-    def __init__(self):
-        super().__init__()
-        self.net = mlp([QUERY_DIM + 9, HIDDEN, HIDDEN, QUERY_DIM])
-
-    def forward(self, queries: torch.Tensor, rotations: torch.Tensor) -> torch.Tensor:
-        """``rotations`` (N, 9) or (1, 9), row-major 3x3."""
-        return queries + self.net(torch.cat([queries, rotations.expand(len(queries), 9)], dim=1))
+def rotate(ops, p, queries, rotations):
+    """UniV2X's rotation-aware query transform, in residual form: ``Q + MLP([Q, R.flatten()])``;
+    ``rotations`` (N, 9) or (1, 9), row-major 3x3."""
+    return queries + mlp(ops, p.net, ops.cat([queries, ops.rows(rotations, len(queries))]), 3, ops.gelu)
 
 
-class QueryFlowNet(nn.Module):
+def query_flow(ops, p, queries, previous):
     """Query flow per second from a query and its track's query one frame earlier."""
-
-    def __init__(self):
-        super().__init__()
-        self.net = mlp([2 * QUERY_DIM, HIDDEN, HIDDEN, QUERY_DIM])
-
-    def forward(self, queries: torch.Tensor, previous: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat([queries, previous], dim=1))
+    return mlp(ops, p.net, ops.cat([queries, previous]), 3, ops.gelu)
 
 
-class AgentFusionNet(nn.Module):
+def fuse(ops, p, vehicle, infra, centre_diff):
     """A matched pair to one query, as a residual on the pair's mean (an untrained net averages).
     Beside the two queries it reads where the infrastructure's decoded box centre lies from the
     vehicle's: without it the decoder's offset could not correct the fused reference point."""
-
-    def __init__(self):
-        super().__init__()
-        self.net = mlp([2 * QUERY_DIM + 3, HIDDEN, HIDDEN, QUERY_DIM])
-
-    def forward(self, vehicle: torch.Tensor, infra: torch.Tensor, centre_diff: torch.Tensor) -> torch.Tensor:
-        return 0.5 * (vehicle + infra) + self.net(torch.cat([vehicle, infra, centre_diff / CENTRE_DIFF_SCALE], dim=1))
+    return 0.5 * (vehicle + infra) + mlp(ops, p.net, ops.cat([vehicle, infra, centre_diff / CENTRE_DIFF_SCALE]), 3,
+                                         ops.gelu)
 
 
-class FlowBasis(nn.Module):
+def _probes(p: dict[str, Params]) -> list[weights.Probe]:
+    q, R, diff = np.zeros((1, QUERY_DIM), np.float32), np.eye(3, dtype=np.float32).reshape(1, 9), np.zeros((1, 3))
+    agents, lanes = np.zeros((1, AGENT_IN), np.float32), np.zeros((1, LANE_IN), np.float32)
+    return [("agent_encoder", lambda: encode(NUMPY, p["agent_encoder"], agents), QUERY_DIM),
+            ("agent_decoder", lambda: decode(NUMPY, p["agent_decoder"], q), AGENT_OUT),
+            ("agent_rotation", lambda: rotate(NUMPY, p["agent_rotation"], q, R), QUERY_DIM),
+            ("query_flow", lambda: query_flow(NUMPY, p["query_flow"], q, q), QUERY_DIM),
+            ("agent_fusion", lambda: fuse(NUMPY, p["agent_fusion"], q, q, diff), QUERY_DIM),
+            ("lane_encoder", lambda: encode(NUMPY, p["lane_encoder"], lanes), QUERY_DIM),
+            ("lane_decoder", lambda: decode(NUMPY, p["lane_decoder"], q), LANE_OUT),
+            ("lane_rotation", lambda: rotate(NUMPY, p["lane_rotation"], q, R), QUERY_DIM)]
+
+
+def _basis_probes(p: dict[str, Params]) -> list[weights.Probe]:
+    return [("basis", lambda: FlowBasis.of(p["basis"]).flow(np.zeros((1, FLOW_BASIS_DIM), np.float32)), QUERY_DIM)]
+
+
+@dataclass(frozen=True)
+class FlowBasis:
     """The principal directions of the query flow: a flow is ``mean + coefficients @ components``."""
 
-    def __init__(self, dim: int = FLOW_BASIS_DIM):
-        super().__init__()
-        self.register_buffer("mean", torch.zeros(QUERY_DIM))
-        self.register_buffer("components", torch.zeros(dim, QUERY_DIM))
+    mean: np.ndarray          # (256,) float32
+    components: np.ndarray    # (FLOW_BASIS_DIM, 256) float32
+
+    @classmethod
+    def of(cls, p: Params) -> "FlowBasis":
+        return cls(np.asarray(p.mean, np.float32), np.asarray(p.components, np.float32))
 
     def coefficients(self, flow: np.ndarray) -> np.ndarray:
         """``(N, FLOW_BASIS_DIM)`` float32: the flow in the basis (what travels under a budget)."""
-        return ((_queries(flow) - self.mean.numpy()) @ self.components.numpy().T).astype(np.float32)
+        return ((_queries(flow) - self.mean) @ self.components.T).astype(np.float32)
 
     def flow(self, coefficients: np.ndarray) -> np.ndarray:
         """``(N, 256)`` float32: the flow the coefficients stand for."""
-        return (np.asarray(coefficients, np.float32) @ self.components.numpy() + self.mean.numpy()).astype(np.float32)
-
-
-def build_modules() -> dict[str, nn.Module]:
-    """Freshly initialised modules under the names their weights are stored by."""
-    return {"agent_encoder": QueryEncoder(AGENT_IN), "agent_decoder": QueryDecoder(AGENT_OUT),
-            "agent_rotation": RotationAware(), "query_flow": QueryFlowNet(), "agent_fusion": AgentFusionNet(),
-            "lane_encoder": QueryEncoder(LANE_IN), "lane_decoder": QueryDecoder(LANE_OUT),
-            "lane_rotation": RotationAware()}
+        return (np.asarray(coefficients, np.float32) @ self.components + self.mean).astype(np.float32)
 
 
 def agent_attributes(dets: Detections) -> np.ndarray:
@@ -217,17 +196,16 @@ def previous_by_track(track_ids: np.ndarray, queries: np.ndarray, last_track_ids
     return previous
 
 
-def _tensor(x: np.ndarray, width: int | None = None) -> torch.Tensor:
-    t = torch.from_numpy(np.ascontiguousarray(x, np.float32))
-    return t.reshape(-1, width) if width is not None else t
-
-
 def _queries(x: np.ndarray) -> np.ndarray:
     return np.asarray(x, np.float32).reshape(-1, QUERY_DIM)
 
 
-def _rotation(R: np.ndarray) -> torch.Tensor:
-    return _tensor(np.asarray(R, np.float64).reshape(3, 3), 9)
+def _rows(x: np.ndarray, width: int) -> np.ndarray:
+    return np.ascontiguousarray(x, np.float32).reshape(-1, width)
+
+
+def _rotation(R: np.ndarray) -> np.ndarray:
+    return _rows(np.asarray(R, np.float64).reshape(3, 3), 9)
 
 
 class FusedQueries(NamedTuple):
@@ -240,36 +218,33 @@ class FusedQueries(NamedTuple):
 
 
 class QueryModules:
-    """All learned query modules; every method takes and returns numpy arrays."""
+    """All learned query modules; every method takes and returns numpy arrays. ``params`` the
+    modules' parameters by name (``MODULES``): read from a weights file, or numpy views of torch
+    modules in training (``trainable.query_modules``)."""
 
-    def __init__(self, modules: dict[str, nn.Module], meta: dict | None = None, flow_basis: FlowBasis | None = None):
-        self.modules = modules
+    def __init__(self, params: dict[str, Params], meta: dict | None = None, flow_basis: FlowBasis | None = None):
+        self.params = params
         self.meta = meta or {}
         self.flow_basis = flow_basis
-        for module in self.modules.values():
-            module.eval()
 
     @classmethod
     def load(cls, directory: Path | None = None, with_flow_basis: bool = True) -> "QueryModules":
         """The shipped (or ``directory``'s) weights; ``weights.WeightsError`` naming the file if
         it is missing, corrupt or does not fit."""
-        modules = build_modules()
-        meta = weights.load_into(WEIGHTS_GROUP, modules, directory)
-        basis = FlowBasis() if with_flow_basis else None
-        if basis is not None:
-            weights.load_into(FLOW_BASIS_GROUP, {"basis": basis}, directory)
-        return cls(modules, meta, basis)
+        params, meta = weights.read_params(WEIGHTS_GROUP, list(MODULES), _probes, directory)
+        basis = None
+        if with_flow_basis:
+            basis = FlowBasis.of(weights.read_params(FLOW_BASIS_GROUP, ["basis"], _basis_probes, directory)[0]["basis"])
+        return cls(params, meta, basis)
 
-    @torch.inference_mode()
     def encode_agents(self, dets: Detections) -> tuple[np.ndarray, np.ndarray]:
         """Queries ``(N, 256)`` float32 and reference points ``(N, 3)`` float32 (the box centres)."""
-        queries = self.modules["agent_encoder"](_tensor(agent_attributes(dets), AGENT_IN))
-        return queries.numpy(), np.asarray(dets.boxes[:, :3], np.float32).reshape(-1, 3)
+        queries = encode(NUMPY, self.params["agent_encoder"], _rows(agent_attributes(dets), AGENT_IN))
+        return queries, np.asarray(dets.boxes[:, :3], np.float32).reshape(-1, 3)
 
-    @torch.inference_mode()
     def decode_agents(self, queries: np.ndarray, ref_points: np.ndarray, track_ids: np.ndarray) -> Detections:
         """Box centre = reference point + decoded offset."""
-        raw = self.modules["agent_decoder"](_tensor(queries, QUERY_DIM)).numpy().astype(np.float64)
+        raw = decode(NUMPY, self.params["agent_decoder"], _rows(queries, QUERY_DIM)).astype(np.float64)
         centres = np.asarray(ref_points, np.float64).reshape(-1, 3) + raw[:, OFFSET] * OFFSET_SCALE
         heading = np.arctan2(raw[:, HEADING.start], raw[:, HEADING.start + 1])
         boxes = np.column_stack([centres, np.exp(raw[:, SIZE]), heading]).reshape(-1, 7)
@@ -279,19 +254,17 @@ class QueryModules:
     def _decoded(self, queries: np.ndarray, ref_points: np.ndarray) -> Detections:
         return self.decode_agents(queries, ref_points, np.zeros(len(queries), np.int64))
 
-    @torch.inference_mode()
     def rotate_agents(self, queries: np.ndarray, R: np.ndarray) -> np.ndarray:
         """Queries of one frame rotated by ``R`` (the rotation of ``T_inf_veh``): their decoded
         heading, velocity and offset become those of the target frame."""
-        return self.modules["agent_rotation"](_tensor(queries, QUERY_DIM), _rotation(R)).numpy()
+        return rotate(NUMPY, self.params["agent_rotation"], _rows(queries, QUERY_DIM), _rotation(R))
 
-    @torch.inference_mode()
     def agent_flow(self, queries: np.ndarray, previous_queries: np.ndarray) -> np.ndarray:
         """Query flow per second: ``Q(t_v) = Q(t_i) + (t_v - t_i) * flow``. ``previous_queries``
         row by row the same track one frame (0.1 s) earlier, the query itself for a new track
         (``previous_by_track``)."""
-        flow = self.modules["query_flow"](_tensor(queries, QUERY_DIM), _tensor(previous_queries, QUERY_DIM))
-        return flow.numpy()
+        return query_flow(NUMPY, self.params["query_flow"], _rows(queries, QUERY_DIM),
+                          _rows(previous_queries, QUERY_DIM))
 
     def moved_ref_points(self, ref_points: np.ndarray, queries: np.ndarray, dt_s: float) -> np.ndarray:
         """Reference points moved ``dt_s`` along the ground velocity decoded from ``queries``
@@ -339,29 +312,25 @@ class QueryModules:
         return FusedQueries(queries[keep], refs[keep], ids[keep], from_infra[keep], partners[keep],
                             decoded.subset(keep))
 
-    @torch.inference_mode()
     def fuse_pairs(self, vehicle_q: np.ndarray, infra_q: np.ndarray, centre_diff: np.ndarray) -> np.ndarray:
         """The fusion MLP on matched rows; ``centre_diff`` (K, 3) the infrastructure's decoded
         centre minus the vehicle's, metres."""
-        return self.modules["agent_fusion"](_tensor(vehicle_q, QUERY_DIM), _tensor(infra_q, QUERY_DIM),
-                                            _tensor(centre_diff, 3)).numpy()
+        return fuse(NUMPY, self.params["agent_fusion"], _rows(vehicle_q, QUERY_DIM), _rows(infra_q, QUERY_DIM),
+                    _rows(centre_diff, 3))
 
-    @torch.inference_mode()
     def encode_lanes(self, polylines: np.ndarray, classes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Lane queries ``(M, 256)`` float32 and reference points ``(M, 2)`` float32 (centroids) of
         polylines ``(M, 20, 2)`` in the sensor frame, class 0 (lane) or 1 (crosswalk)."""
         attributes, refs = lane_attributes(polylines, classes)
-        return self.modules["lane_encoder"](_tensor(attributes, LANE_IN)).numpy(), refs
+        return encode(NUMPY, self.params["lane_encoder"], _rows(attributes, LANE_IN)), refs
 
-    @torch.inference_mode()
     def decode_lanes(self, queries: np.ndarray, ref_points: np.ndarray) -> MapElements:
-        raw = self.modules["lane_decoder"](_tensor(queries, QUERY_DIM)).numpy()
+        raw = decode(NUMPY, self.params["lane_decoder"], _rows(queries, QUERY_DIM))
         points = raw[:, LANE_POINTS].reshape(-1, POLYLINE_POINTS, 2) * LANE_SCALE
         polylines = points + np.asarray(ref_points, np.float32).reshape(-1, 1, 2)
         return MapElements(polylines.astype(np.float32), raw[:, LANE_CLASS].argmax(axis=1).astype(np.uint8))
 
-    @torch.inference_mode()
     def rotate_lanes(self, queries: np.ndarray, R: np.ndarray) -> np.ndarray:
         """Lane queries rotated by ``R``: the decoded polyline about its reference point turns
         with the ground-plane part of ``R``, as ``models.fusion.transform_map`` moves points."""
-        return self.modules["lane_rotation"](_tensor(queries, QUERY_DIM), _rotation(R)).numpy()
+        return rotate(NUMPY, self.params["lane_rotation"], _rows(queries, QUERY_DIM), _rotation(R))

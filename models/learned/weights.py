@@ -1,25 +1,29 @@
-"""The shipped weights of the learned modules: one torch file per module group in
+"""The shipped weights of the learned modules: one numpy ``.npz`` file per module group in
 ``models/weights/`` (or the folder ``$V2X_WEIGHTS`` names), loaded by default.
 
-A file holds ``{"format": FORMAT, "meta": {...}, "state": {module name: state_dict}}`` and is
-read with ``weights_only=True``, so loading never runs code from the file. A missing, corrupt
-or mismatched file is a ``WeightsError`` that names the file and what is wrong with it.
-
-torch is imported by the functions that need it, not by this module: a node names
-``WeightsError`` and opens its zenoh session before it pays the second or more torch takes.
+A file holds one array per parameter under ``<module>/<state_dict key>`` and the group's meta as
+JSON under ``__meta__``, with the format number beside it. It is read with
+``allow_pickle=False``, so loading never runs code from the file, and without torch: the nodes
+run the networks on numpy (``models.learned.nets``). A missing, corrupt or mismatched file is a
+``WeightsError`` that names the file and what is wrong with it.
 """
 from __future__ import annotations
 
+import json
 import os
+import zipfile
+from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Any
 
-if TYPE_CHECKING:
-    from torch import nn
+import numpy as np
 
-FORMAT = 1
+from .nets import Params
+
+FORMAT = 2
 NODE_THREADS = 1  # a node's inference batches are small, and the two nodes may share a machine
 SHIPPED_DIR = Path(__file__).resolve().parent.parent / "weights"
+_META, _FORMAT = "__meta__", "__format__"
 
 
 class WeightsError(RuntimeError):
@@ -33,49 +37,69 @@ def weights_dir() -> Path:
 
 
 def weights_path(group: str, directory: Path | None = None) -> Path:
-    return (directory or weights_dir()) / f"{group}.pt"
+    return (directory or weights_dir()) / f"{group}.npz"
 
 
-def save(group: str, modules: dict[str, nn.Module], meta: dict, directory: Path | None = None) -> Path:
-    """Write atomically, so a reader never loads half a file."""
-    import torch
-
+def save(group: str, modules: dict[str, Any], meta: dict, directory: Path | None = None) -> Path:
+    """Write torch ``modules``' ``state_dict``s atomically, so a reader never loads half a file."""
     path = weights_path(group, directory)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".pt.tmp")
-    torch.save({"format": FORMAT, "meta": meta, "state": {k: m.state_dict() for k, m in modules.items()}}, tmp)
+    arrays = {f"{name}/{key}": value.detach().cpu().numpy()
+              for name, module in modules.items() for key, value in module.state_dict().items()}
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(tmp, **arrays, **{_META: np.array(json.dumps(meta)), _FORMAT: np.array(FORMAT)})
     os.replace(tmp, path)
     return path
 
 
-def load_into(group: str, modules: dict[str, nn.Module], directory: Path | None = None) -> dict:
-    """Fill ``modules`` from the group's file and put them in eval mode; returns the file's meta."""
-    import torch
-
+def read(group: str, names: list[str], directory: Path | None = None) -> tuple[dict[str, dict[str, np.ndarray]], dict]:
+    """The state of each module in ``names`` (key -> float32 array) and the file's meta."""
     path = weights_path(group, directory)
     if not path.is_file():
         raise WeightsError(path, "weights file missing (train with `python -m training --all`)")
     try:
-        blob = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # torch raises many types for a damaged file: all mean the same here
+        with np.load(path, allow_pickle=False) as blob:
+            arrays = {key: blob[key] for key in blob.files}
+        fmt, meta = int(arrays.pop(_FORMAT)), json.loads(str(arrays.pop(_META)))
+    except (OSError, ValueError, KeyError, TypeError, zipfile.BadZipFile, EOFError) as e:
         raise WeightsError(path, f"not a readable weights file ({type(e).__name__}: {e})") from None
-    if not isinstance(blob, dict) or blob.get("format") != FORMAT or not isinstance(blob.get("state"), dict):
-        raise WeightsError(path, f"not a weights file of format {FORMAT}")
-    for name, module in modules.items():
-        if name not in blob["state"]:
-            raise WeightsError(path, f"no weights for module {name!r} (has {sorted(blob['state'])})")
+    if fmt != FORMAT:
+        raise WeightsError(path, f"weights file of format {fmt}, not {FORMAT}")
+    state: dict[str, dict[str, np.ndarray]] = {}
+    for key, value in arrays.items():
+        name, _, param = key.partition("/")
+        state.setdefault(name, {})[param] = value
+    for name in names:
+        if name not in state:
+            raise WeightsError(path, f"no weights for module {name!r} (has {sorted(state)})")
+    return {name: state[name] for name in names}, meta
+
+
+# a network's name, its forward pass on one row of zeros, and the width that row's output must have
+Probe = tuple[str, Callable[[], np.ndarray], int]
+
+
+def read_params(group: str, names: list[str], probes: Callable[[dict[str, Params]], list[Probe]],
+                directory: Path | None = None) -> tuple[dict[str, Params], dict]:
+    """``read``, each module's state as the tree its forward pass takes. Every probe runs once:
+    weights that do not fit their networks are found here, not in the middle of a run."""
+    state, meta = read(group, names, directory)
+    params = {name: Params(arrays) for name, arrays in state.items()}
+    for name, forward, width in probes(params):
         try:
-            module.load_state_dict(blob["state"][name])
-        except (RuntimeError, TypeError, ValueError) as e:
-            raise WeightsError(path, f"weights of {name!r} do not fit the module: {e}") from None
-        module.eval()
-    return blob.get("meta", {})
+            shape = forward().shape
+        except (ValueError, AttributeError, KeyError, IndexError) as e:
+            raise WeightsError(weights_path(group, directory), f"weights of {name!r} do not fit the network: {e}") \
+                from None
+        if shape != (1, width):
+            raise WeightsError(weights_path(group, directory), f"{name!r} gives shape {shape}, not (1, {width})")
+    return params, meta
 
 
 def use_node_threads() -> None:
-    """Torch's threads as a node process runs its modules. Each node sets them at start (and so
-    does what times or trains on the nodes' path); loading weights never does, so a program
-    that imports the modules keeps its own setting."""
-    import torch
+    """The BLAS threads a node process runs its networks with. Each node sets them at start (and
+    so does what times the nodes' path); loading weights never does, so a program that imports
+    the modules keeps its own setting."""
+    from threadpoolctl import threadpool_limits
 
-    torch.set_num_threads(NODE_THREADS)
+    threadpool_limits(NODE_THREADS, user_api="blas")

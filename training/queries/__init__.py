@@ -27,7 +27,8 @@ import time
 import torch
 from torch import nn
 
-from models.learned.queries import WEIGHTS_GROUP, QueryModules, build_modules
+from models.learned.queries import WEIGHTS_GROUP
+from models.learned.trainable import build_query_modules, query_modules
 from training.samples import SceneTrace, held_out_split
 
 from .evaluation import evaluate_agent_codec, evaluate_flow, evaluate_fusion, evaluate_lanes
@@ -49,8 +50,8 @@ def train(traces: list[SceneTrace], budget_s: float, seed: int) -> tuple[dict[st
     schedule = Schedule(budget_s, started + (1.0 - EVALUATION_SHARE) * budget_s)
     training, held_out = held_out_split(traces)
     evaluation = held_out or training
-    modules = build_modules()
-    qm = QueryModules(modules)
+    modules = build_query_modules()
+    qm = query_modules(modules)
     curves: dict = {}
     record: dict = {"seed": seed, "budget_s": budget_s, "training_traces": [[t.name, t.seed] for t in training],
                     "held_out_traces": [[t.name, t.seed] for t in held_out], "curves": curves}

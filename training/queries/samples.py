@@ -11,8 +11,9 @@ import torch.nn.functional as F
 
 from models.detections import Detections
 from models.fusion import spatial_sync, temporal_sync
+from models.learned.nets import NUMPY
 from models.learned.queries import (AGENT_IN, CLASS, LANE_IN, OFFSET, OFFSET_SCALE, QUERY_DIM, SCORE, QueryModules,
-                                    agent_attributes, fused_ref_points, lane_attributes, match_gated,
+                                    agent_attributes, decode, fused_ref_points, lane_attributes, match_gated,
                                     previous_by_track)
 from models.mapping import MAPPING_REACH_M, MapPerception
 from scenarios.geometry import INFRA_GRID, VEHICLE_GRID, transform_points
@@ -173,11 +174,12 @@ def fusion_samples(qm: QueryModules, traces: list[SceneTrace], labels: list[Trac
         return torch.from_numpy(np.asarray(rows[key], np.float32).reshape(shape))
 
     vehicle, infra = as_tensor("vehicle", (-1, QUERY_DIM)), as_tensor("infra", (-1, QUERY_DIM))
-    decoder = qm.modules["agent_decoder"]
-    with torch.no_grad():
-        samples = FusionSamples(vehicle, infra, attributes_of_decoded(decoder(vehicle)),
-                                attributes_of_decoded(decoder(infra)), as_tensor("diff", (-1, 3)),
-                                as_tensor("target", (-1, AGENT_IN)), as_tensor("known", (-1,)))
+
+    def decoded(queries: torch.Tensor) -> torch.Tensor:
+        return attributes_of_decoded(torch.from_numpy(decode(NUMPY, qm.params["agent_decoder"], queries.numpy())))
+
+    samples = FusionSamples(vehicle, infra, decoded(vehicle), decoded(infra), as_tensor("diff", (-1, 3)),
+                            as_tensor("target", (-1, AGENT_IN)), as_tensor("known", (-1,)))
     return samples, counts
 
 
