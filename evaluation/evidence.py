@@ -2,7 +2,7 @@
 processes over Zenoh (lockstep) on test seeds of every built-in scene, and the paper's claims
 checked on them.
 
-    python -m evaluation.evidence [--seeds 100 101 102] [--scenes ...] [--out DIR] [--readme docs/results.md]
+    python -m evaluation.evidence [--seeds 100 101 102] [--scenes ...] [--jobs N] [--out DIR] [--readme docs/results.md]
 
 Points: ``none``, ``univ2x``, ``univ2x --no-rotation-aware``, ``univ2x`` at 500 ms latency with
 and without ``--no-flow``. Writes ``DIR/evidence.json`` and ``DIR/evidence.md`` and, with
@@ -109,8 +109,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", nargs="+", type=int, default=list(TEST_SEEDS))
     parser.add_argument("--out", type=Path, default=Path("docs"))
     parser.add_argument("--readme", type=Path, default=None)
+    parser.add_argument("--jobs", type=int, default=1, metavar="N", help="pairs of nodes run at once (lockstep: "
+                        "the same results as one at a time)")
     args = parser.parse_args(argv)
-    summary = summarise(run_points(POINTS, args.scenes, args.seeds, "evidence"))
+    if args.jobs < 1:
+        parser.error("--jobs must be >= 1")
+    summary = summarise(run_points(POINTS, args.scenes, args.seeds, "evidence", jobs=args.jobs))
     text = markdown(summary, args.scenes, args.seeds)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "evidence.json").write_text(json.dumps({"scenes": args.scenes, "seeds": args.seeds, **summary},
