@@ -5,7 +5,7 @@
     <root>/cooperative/label/<vehicle_frame>.json           + data_info.json
     <root>/maps/<name>.json                                  (SPD only)
 
-Everything is read lazily per frame and cached; every malformed file or
+Everything is read lazily per frame and cached (point clouds read per call); every malformed file or
 field ends as a ``DatasetError`` naming it.
 """
 from __future__ import annotations
@@ -23,6 +23,7 @@ from .geometry import invert
 from .jsonfields import get, integer, load_json, timestamp_us
 from .labels import LabelSet, read_labels
 from .maps import HDMap, read_map
+from .pcd import read_pcd
 
 VEHICLE, INFRASTRUCTURE = "vehicle", "infrastructure"
 SIDE_DIRS = {VEHICLE: "vehicle-side", INFRASTRUCTURE: "infrastructure-side"}
@@ -226,6 +227,14 @@ class Dataset:
     def labels(self, frame: SideFrame) -> LabelSet:
         """That side's labels in its own sensor frame."""
         return read_labels(self.side_path(frame, frame.label_path))
+
+    def points(self, frame: SideFrame) -> np.ndarray:
+        """That side's point cloud in its own sensor frame: ``(N, 4)`` float32 ``x y z intensity``
+        (intensity as stored, 0-255), read from any PCD encoding each call (clouds are large: not cached)."""
+        return read_pcd(self.side_path(frame, frame.pointcloud_path))
+
+    def has_points(self, frame: SideFrame) -> bool:
+        return self.side_path(frame, frame.pointcloud_path).is_file()
 
     def pose_chain(self, pair: CooperativePair) -> PoseChain:
         veh = self.calibration(self.frame(VEHICLE, pair.vehicle_frame)).links

@@ -1,0 +1,58 @@
+"""Point clouds as PCD files, the way the data set's own tools write and read them (through ``pypcd4``).
+
+Written: ``VERSION 0.7``, ``FIELDS x y z intensity``, ``SIZE 4 4 4 4``, ``TYPE F F F F``,
+``DATA binary_compressed``, intensity stored 0-255. Read: every PCD encoding (ascii, binary,
+binary_compressed), fields beyond ``x y z intensity`` (``ring``, ``timestamp``...) ignored,
+rows holding a NaN dropped, as the data set's readers drop them.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .errors import DatasetError
+
+FIELDS = ("x", "y", "z", "intensity")
+ENCODINGS = ("ascii", "binary", "binary_compressed")
+WRITTEN_ENCODING = "binary_compressed"  # the data set's writers
+
+
+def write_pcd(path: str | Path, points: np.ndarray, encoding: str = WRITTEN_ENCODING) -> None:
+    """Write ``(N, 4)`` points ``x y z intensity`` as float32 in ``encoding``."""
+    if encoding not in ENCODINGS:
+        raise ValueError(f"unknown PCD encoding {encoding!r}; one of {', '.join(ENCODINGS)}")
+    points = np.asarray(points, dtype=np.float32)
+    if points.ndim != 2 or points.shape[1] != len(FIELDS):
+        raise ValueError(f"expected (N, {len(FIELDS)}) points x y z intensity, got shape {points.shape}")
+    from pypcd4 import Encoding, PointCloud  # here, not at the top: it imports pydantic (0.2 s), which a node
+                                            # reading no clouds should not wait for
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    PointCloud.from_xyzi_points(points).save(path, encoding=Encoding(encoding))
+
+
+def read_pcd(path: str | Path) -> np.ndarray:
+    """The ``(N, 4)`` float32 points ``x y z intensity`` of a PCD file in any encoding, without NaN rows.
+
+    A missing, unreadable or malformed file is a ``DatasetError`` naming it.
+    """
+    from pypcd4 import PointCloud  # here, not at the top: see write_pcd
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(path, None, "point cloud file not found")
+    try:
+        cloud = PointCloud.from_path(path)
+        missing = [f for f in FIELDS if f not in cloud.fields]
+        if missing:
+            raise DatasetError(path, "FIELDS", f"no {' '.join(missing)} field (has {' '.join(cloud.fields)})")
+        columns = [np.asarray(cloud.pc_data[f]) for f in FIELDS]
+    except DatasetError:
+        raise
+    except Exception as e:  # pypcd4 and lzf raise what they meet: a bad header, short data, bad compression
+        raise DatasetError(path, None, f"not a readable PCD file ({type(e).__name__}: {e})") from None
+    if any(c.ndim != 1 for c in columns):
+        raise DatasetError(path, "COUNT", "x y z intensity must have COUNT 1")
+    points = np.stack(columns, axis=1).astype(np.float32, copy=False)
+    finite = ~np.isnan(points).any(axis=1)
+    return points if finite.all() else points[finite]
