@@ -56,3 +56,21 @@ def read_pcd(path: str | Path) -> np.ndarray:
     points = np.stack(columns, axis=1).astype(np.float32, copy=False)
     finite = ~np.isnan(points).any(axis=1)
     return points if finite.all() else points[finite]
+
+
+def pcd_header(path: str | Path) -> dict[str, str]:
+    """The header of a PCD file, keyword -> the rest of its line (``FIELDS``, ``DATA``...)."""
+    path = Path(path)
+    header: dict[str, str] = {}
+    try:
+        with path.open("rb") as f:
+            for _ in range(32):  # a header is a dozen lines; DATA ends it
+                line = f.readline().decode("ascii").strip()
+                if line and not line.startswith("#"):
+                    key, _, value = line.partition(" ")
+                    header[key.upper()] = value.strip()
+                if line.upper().startswith("DATA"):
+                    return header
+    except (OSError, UnicodeDecodeError) as e:
+        raise DatasetError(path, None, f"not a readable PCD header ({type(e).__name__}: {e})") from None
+    raise DatasetError(path, "DATA", "no DATA line in the header")

@@ -3,6 +3,10 @@
     NAME[:SEED][@Ss]      built-in scene, seed 0 by default, cached; ``@6s`` its first 6 seconds
                           only (the same agents and traffic: for runs where length does not matter)
     PATH | PATH:SEQUENCE  data-set root, its first sequence by default
+
+A built-in scene is generated with both sides' point clouds, unless ``V2X_SCENE_POINTCLOUDS=0``
+asks for its labels alone (the same labels; for runs whose perception reads none, such as the
+``emulated`` backend's): a cached root with clouds serves both, one without only the latter.
 """
 from __future__ import annotations
 
@@ -39,21 +43,34 @@ def cache_dir() -> Path:
     return base / "v2x-runtime" / "scenes"
 
 
-def _cached_scene(name: str, seed: int, first_s: float | None) -> Path:
+POINTCLOUDS_ENV = "V2X_SCENE_POINTCLOUDS"
+
+
+def pointclouds_wanted() -> bool:
+    """Whether built-in scenes are generated with their point clouds (``V2X_SCENE_POINTCLOUDS``, default 1)."""
+    return os.environ.get(POINTCLOUDS_ENV, "1").strip() not in ("0", "false", "no")
+
+
+def _complete(root: Path) -> bool:
+    try:
+        return json.loads((root / METADATA_FILE).read_text()).get("version") == GENERATOR_VERSION
+    except (OSError, json.JSONDecodeError):
+        return False
+
+
+def _cached_scene(name: str, seed: int, first_s: float | None, pointclouds: bool) -> Path:
     part = "" if first_s is None else f"-first{first_s:g}s"
-    root = cache_dir() / f"{name}-seed{seed}{part}-v{GENERATOR_VERSION}"
-    meta = root / METADATA_FILE
-    if meta.is_file():
-        try:
-            if json.loads(meta.read_text()).get("version") == GENERATOR_VERSION:
-                return root
-        except (OSError, json.JSONDecodeError):
-            pass
+    with_clouds = cache_dir() / f"{name}-seed{seed}{part}-v{GENERATOR_VERSION}"
+    if _complete(with_clouds):
+        return with_clouds
+    root = with_clouds if pointclouds else with_clouds.with_name(with_clouds.name + "-labels")
+    if _complete(root):
+        return root
     root.parent.mkdir(parents=True, exist_ok=True)
     # generate beside the cache entry and rename, so two processes resolving at once never see half a scene
     staging = Path(tempfile.mkdtemp(prefix=f".{root.name}-", dir=root.parent))
     try:
-        generate(name, seed, staging, first_s)
+        generate(name, seed, staging, first_s, pointclouds)
         try:
             os.rename(staging, root)
         except OSError:
@@ -86,7 +103,7 @@ def resolve_scene(value: str) -> ResolvedScene:
             raise SceneError(f"scene {value!r}: seed must be >= 0")
         first_s = _first_seconds(value, seconds) if at else None
         try:
-            root = _cached_scene(name, seed, first_s)
+            root = _cached_scene(name, seed, first_s, pointclouds_wanted())
         except ValueError as e:  # the generator's: seconds outside the scene
             raise SceneError(f"scene {value!r}: {e}") from None
         return ResolvedScene(value, root, Dataset(root).sequences[0])

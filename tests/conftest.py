@@ -19,15 +19,20 @@ import pytest
 
 from scenarios.calib import DAIR_V2X_C, SPD
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE, Dataset
+from scenarios.resolve import POINTCLOUDS_ENV
 
 
 @pytest.fixture(scope="session", autouse=True)
 def scene_cache(tmp_path_factory):
-    """Built-in scenes are generated into a cache of the test run's own, never the user's;
-    the node processes the tests start inherit it."""
+    """Built-in scenes are generated into a cache of the test run's own, never the user's, and
+    without their point clouds (the labels are the same; no node here reads points, and writing
+    them would add seconds and tens of megabytes a scene); the node processes the tests start
+    inherit both. A test that reads points generates its scene with them."""
     os.environ["V2X_SCENE_CACHE"] = str(tmp_path_factory.mktemp("scene-cache"))
+    os.environ[POINTCLOUDS_ENV] = "0"
     yield
     os.environ.pop("V2X_SCENE_CACHE", None)
+    os.environ.pop(POINTCLOUDS_ENV, None)
 
 
 def rotation(yaw: float, pitch: float = 0.0, roll: float = 0.0) -> np.ndarray:

@@ -44,7 +44,7 @@ def test_builtin_scene_is_generated_once_then_reused(cache):
 
 def test_a_scene_s_first_seconds_are_the_whole_scene_s_frames(root, tmp_path):
     """The same agents, traffic and capture times: every frame's files as in the whole scene."""
-    short = generate("occluded-crossing", 0, tmp_path / "short", first_s=3.0)
+    short = generate("occluded-crossing", 0, tmp_path / "short", first_s=3.0, pointclouds=False)
     whole, cut = Dataset(root), Dataset(short)
     assert len(cut.frames["vehicle"]) == 30 and 0 < len(cut.frames["infrastructure"]) <= 31
     assert list(cut.frames["vehicle"]) == list(whole.frames["vehicle"])[:30]
@@ -119,9 +119,59 @@ def test_errors_are_one_line_not_tracebacks(tmp_path, root):
 
 
 def test_make_writes_a_root_the_reader_loads(tmp_path):
-    out = _run("make", "--scene", "straight", "--seed", "5", "--seconds", "4", "--out", str(tmp_path / "s"))
+    out = _run("make", "--scene", "straight", "--seed", "5", "--seconds", "4", "--out", str(tmp_path / "s"),
+               "--no-pointclouds")
     assert out.returncode == 0, out.stderr
     ds = Dataset(tmp_path / "s")
     assert ds.variant == "v2x-seq-spd" and ds.sequences == ["0005"] and len(ds.pairs) == 40
+    assert not list((tmp_path / "s").rglob("*.pcd"))
     out = _run("make", "--seconds", "40", "--out", str(tmp_path / "long"))
     assert out.returncode == 2 and "lasts 18 s" in out.stderr and "Traceback" not in out.stderr
+
+
+@pytest.fixture(scope="module")
+def with_clouds(tmp_path_factory):
+    """A short root written by ``make`` with both sides' point clouds."""
+    out = tmp_path_factory.mktemp("clouds") / "root"
+    done = _run("make", "--scene", "occluded-crossing", "--seconds", "1.5", "--out", str(out))
+    assert done.returncode == 0 and "with point clouds" in done.stdout, done.stderr
+    return Dataset(out)
+
+
+@pytest.mark.parametrize("side", ["vehicle", "infrastructure"])
+def test_points_json_counts_and_ranges_a_frame(with_clouds, side):
+    frame = next(iter(with_clouds.frames[side].values()))
+    out = _run("points", str(with_clouds.root), "--side", side, frame.frame_id, "--json")
+    assert out.returncode == 0, out.stderr
+    summary = json.loads(out.stdout)
+    points = with_clouds.points(frame)
+    assert summary["count"] == len(points) > 20_000 and summary["fields"] == ["x", "y", "z", "intensity"]
+    assert summary["encoding"] == "binary_compressed"
+    for k, field in enumerate(summary["fields"]):
+        assert summary["min"][field] == pytest.approx(float(points[:, k].min()))
+        assert summary["max"][field] == pytest.approx(float(points[:, k].max()))
+    assert 0.0 <= summary["min"]["intensity"] and summary["max"]["intensity"] <= 255.0
+
+
+def test_view_draws_both_clouds_and_every_side_s_labels(with_clouds, tmp_path):
+    import cv2
+
+    pair = with_clouds.pairs[-1]
+    out = _run("view", str(with_clouds.root), pair.vehicle_frame, "--out", str(tmp_path / "pair.png"))
+    assert out.returncode == 0, out.stderr
+    for what in ("vehicle points", "infrastructure points", "vehicle labels", "infrastructure labels",
+                 "cooperative labels"):
+        assert what in out.stdout
+    image = cv2.imread(str(tmp_path / "pair.png"))
+    assert image is not None and image.shape[0] > 500 and image.std() > 5
+
+
+def test_a_missing_cloud_is_one_line_naming_the_file(with_clouds, tmp_path):
+    frame = next(iter(with_clouds.frames["vehicle"].values()))
+    out = _run("points", str(tmp_path / "no-root"), frame.frame_id)
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    made = _run("make", "--scene", "straight", "--seconds", "0.3", "--out", str(tmp_path / "bare"), "--no-pointclouds")
+    assert made.returncode == 0, made.stderr
+    out = _run("points", str(tmp_path / "bare"), "000000")
+    assert out.returncode == 2 and "velodyne/000000.pcd" in out.stderr and "not found" in out.stderr
+    assert "Traceback" not in out.stderr

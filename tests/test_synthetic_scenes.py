@@ -10,26 +10,36 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from scenarios.dataset import INFRASTRUCTURE, VEHICLE, Dataset
+from scenarios.dataset import INFRASTRUCTURE, SIDE_DIRS, VEHICLE, Dataset
 from scenarios.ego import EgoTrack
 from evaluation.detection import bev_iou
 from scenarios.geometry import VEHICLE_GRID, invert, transform_boxes, wrap_angle
 from scenarios.summary import summarize
-from scenarios.synthetic.scenes import BUILTIN_SCENES, build_scene
+from scenarios.synthetic.lidar import inside_box
+from scenarios.synthetic.scenes import BUILTIN_SCENES, INFRA_SENSOR, VEHICLE_SENSOR, build_scene
+from scenarios.synthetic.sensors import MIN_POINTS
 from scenarios.synthetic.traffic import PEDESTRIAN
 from scenarios.synthetic.writer import GroundTruth, track_id, write_scene
 
 
+CLOUDS = "occluded-crossing@6s+clouds"  # the hidden pedestrian's frames, with both sides' point clouds
+
+
 def _built_and_written(name: str, root: Path):
+    if name == CLOUDS:
+        scene = build_scene("occluded-crossing", 0, first_s=6.0)
+        return scene, write_scene(scene, root, first_s=6.0, pointclouds=True)
     scene = build_scene(name, 0)
-    return scene, write_scene(scene, root)
+    return scene, write_scene(scene, root, pointclouds=False)
 
 
 @pytest.fixture(scope="module")
 def written(tmp_path_factory):
-    """Every built-in scene at seed 0, built and written once, two at a time (each takes seconds):
+    """Every built-in scene at seed 0, built and written once without point clouds, and
+    occluded-crossing's first 6 s with them, two at a time (each takes seconds):
     name -> (scene, dataset, capture times)."""
-    roots = {name: tmp_path_factory.mktemp(name) for name in BUILTIN_SCENES}
+    roots = {name: tmp_path_factory.mktemp(name.replace("@", "-").replace("+", "-"))
+             for name in [*BUILTIN_SCENES, CLOUDS]}
     with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
         runs = {name: pool.submit(_built_and_written, name, root) for name, root in roots.items()}
         scenes_and_times = {name: run.result() for name, run in runs.items()}
@@ -86,7 +96,7 @@ def test_world_box_reads_back_in_both_frames(occluded):
 def test_without_pose_error_the_stored_vehicle_pose_is_the_true_one(tmp_path):
     scene = build_scene("straight", 1, first_s=6.0)
     scene.spec = replace(scene.spec, pose_error=0.0)
-    times = write_scene(scene, tmp_path, first_s=6.0)
+    times = write_scene(scene, tmp_path, first_s=6.0, pointclouds=False)
     ds = Dataset(tmp_path)
     truth = GroundTruth(scene)
     for frame in list(ds.frames[VEHICLE].values())[::20]:
@@ -110,7 +120,8 @@ def _tree_digest(root: Path) -> str:
 
 def test_output_is_a_pure_function_of_scene_and_seed(tmp_path):
     for folder, seed in (("once", 0), ("again", 0), ("other", 1)):  # the first seconds, written from scratch
-        write_scene(build_scene("right-turn", seed, first_s=3.0), tmp_path / folder, first_s=3.0)
+        write_scene(build_scene("right-turn", seed, first_s=1.0), tmp_path / folder, first_s=1.0)
+    assert len(list((tmp_path / "once").rglob("*.pcd"))) >= 18  # the point clouds too
     assert _tree_digest(tmp_path / "again") == _tree_digest(tmp_path / "once")
     assert _tree_digest(tmp_path / "other") != _tree_digest(tmp_path / "once")
 
@@ -224,3 +235,71 @@ def test_the_ego_drives_on_the_drivable_area(occluded):
         rows, cols = VEHICLE_GRID.shape
         assert layers["drivable"][rows // 2, cols // 2]  # the ego stands at the grid centre
         assert 0.05 < layers["drivable"].mean() < 0.6
+
+
+@pytest.fixture(scope="module")
+def clouds(written):
+    return written[CLOUDS]
+
+
+def test_the_hidden_pedestrian_has_no_vehicle_points_and_many_infrastructure_points(clouds):
+    scene, ds, _ = clouds
+    hidden = 0
+    for pair in ds.pairs:
+        ped = [o for o in ds.cooperative_labels(pair).objects if o.track_id == track_id("coop", 2)]
+        # hidden from the vehicle within its pedestrians' annotated range: behind the bus, not too far
+        if not ped or ped[0].from_side != "inf" or np.hypot(*ped[0].box[:2]) > VEHICLE_SENSOR.range_of("pedestrian"):
+            continue
+        hidden += 1
+        veh_points = ds.points(ds.frame(VEHICLE, pair.vehicle_frame))
+        assert inside_box(ped[0].box, veh_points).sum() == 0, pair.vehicle_frame
+        inf_frame = ds.frame(INFRASTRUCTURE, pair.infrastructure_frame)
+        seen = _label_of(ds.labels(inf_frame), track_id("inf", 2))
+        assert inside_box(seen, ds.points(inf_frame)).sum() >= 20, pair.infrastructure_frame
+    assert hidden >= 20  # two seconds of frames
+    assert scene.agents[1].raw_type == "Bus"
+
+
+@pytest.mark.parametrize("side", [VEHICLE, INFRASTRUCTURE])
+def test_a_side_labels_what_its_cloud_has_min_points_on(clouds, side):
+    """Every label holds at least MIN_POINTS of its side's points; every agent the labels leave out
+    within the side's annotated range (the carrying ego aside) holds fewer."""
+    scene, ds, times = clouds
+    truth = GroundTruth(scene)
+    spec, prefix = (VEHICLE_SENSOR, "veh") if side == VEHICLE else (INFRA_SENSOR, "inf")
+    checked = left_out = 0
+    for frame in list(ds.frames[side].values())[::3]:
+        points = ds.points(frame)
+        assert points.dtype == np.float32 and points.shape[1] == 4 and len(points) > 20_000
+        labelled = {int(o.track_id) - int(track_id(prefix, 0)) for o in ds.labels(frame).objects}
+        for o in ds.labels(frame).objects:
+            assert inside_box(o.box, points).sum() >= MIN_POINTS, (frame.frame_id, o.track_id)
+            checked += 1
+        boxes, _, active = truth.at(times[side][frame.frame_id])
+        local = transform_boxes(invert(ds.calibration(frame).T_sensor_world), boxes)
+        for agent in np.flatnonzero(active):
+            in_range = np.hypot(*local[agent, :2]) <= spec.range_of(truth.categories[agent])
+            if agent in labelled or not in_range or (side == VEHICLE and agent == 0):
+                continue
+            assert inside_box(local[agent], points).sum() <= MIN_POINTS - 1, (frame.frame_id, agent)
+            left_out += 1
+    assert checked > 80 and left_out > 20
+
+
+def test_the_labels_are_the_same_without_the_point_clouds(written, clouds):
+    _, with_points, _ = clouds
+    _, without, _ = written["occluded-crossing"]
+    assert not list(without.root.rglob("*.pcd"))
+    compared = 0
+    for side in (VEHICLE, INFRASTRUCTURE):
+        for frame in with_points.frames[side].values():
+            assert with_points.has_points(frame)
+            rel = f"{SIDE_DIRS[side]}/{frame.label_path}"
+            assert (with_points.root / rel).read_bytes() == (without.root / rel).read_bytes(), rel
+            compared += 1
+    for pair in with_points.pairs:
+        if without.pair(pair.vehicle_frame).infrastructure_frame == pair.infrastructure_frame:
+            rel = pair.label_path
+            assert (with_points.root / rel).read_bytes() == (without.root / rel).read_bytes(), rel
+            compared += 1
+    assert compared > 150

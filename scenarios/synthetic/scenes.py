@@ -15,6 +15,7 @@ from .layout import ARMS, IntersectionLayout
 from .polyline import Polyline
 from .sensors import SensorSpec
 from .traffic import PEDESTRIAN, STATIC, VEHICLE, AgentSpec, Trajectories, simulate
+from .world import parked_cars
 
 EGO_SIZE = (4.084, 1.85, 1.6)  # the planning footprint of the brief
 VEHICLE_SENSOR = SensorSpec(height=1.95, fov=2 * np.pi, default_range=80.0,
@@ -208,6 +209,7 @@ def build_scene(name: str, seed: int, spec: SceneSpec | None = None, first_s: fl
         agents.append(agent)
         if agent.appear == 0.0:
             placer.add(agent)
+    agents.extend(parked_cars(scene_rng(name, seed, "parked"), layout))  # off the lanes, in a stream of their own
     trajectories = simulate(agents, (spec.duration if first_s is None else first_s) + 0.5)
     T_inf_world = layout.T_local_world @ yaw_transform(*INFRA_POLE_LOCAL, INFRA_SENSOR.height, INFRA_YAW_LOCAL)
     return Scene(name, seed, spec, layout, agents, trajectories, T_inf_world)

@@ -19,9 +19,12 @@ from ..geometry import (box_corners_3d, invert, make_transform, transform_boxes,
                         yaw_transform)
 from ..labels import box_fields
 from ..maps import write_map
+from ..pcd import write_pcd
 from .scenes import (BUILTIN_SCENES, INFRA_SENSOR, LIDAR_TO_NOVATEL, NOVATEL_HEIGHT, VEHICLE_SENSOR, Scene, build_scene,
                      scene_rng)
+from .lidar import AGENT_MARGIN, PANDAR40, ROADSIDE300, LidarModel, Scan, cast
 from .sensors import Visibility, visibility
+from .world import AGENT_REFLECTIVITY, GroundPaint, structures
 
 FRAME_HZ = 10.0
 IMAGE_SIZE = (1920, 1080)
@@ -75,13 +78,19 @@ def _captures(rng: np.random.Generator, duration: float, first: int, phase: floa
 
 
 class GroundTruth:
-    """The scene's ground-truth boxes at any time, in the world frame."""
+    """The scene's ground-truth boxes at any time, in the world frame, and what each side's LiDAR
+    makes of them."""
 
     def __init__(self, scene: Scene):
         self.scene = scene
         self.size = np.array([a.size for a in scene.agents])
         self.ground_z = scene.layout.origin[2]
         self.categories = [class_of(a.raw_type) for a in scene.agents]
+        self.structures = structures(scene.layout)
+        self.paint = GroundPaint(scene.layout)
+        # each agent's surface: its class's reflectivity, scaled per agent (paint colours differ)
+        spread = 0.7 + 0.6 * ((np.arange(len(scene.agents)) * 0.6180339887) % 1.0)
+        self.reflectivity = np.array([AGENT_REFLECTIVITY.get(c, 0.3) for c in self.categories]) * spread
 
     def at(self, t: float):
         xy, yaw, speed, active = self.scene.trajectories.poses_at(self.scene.agents, t)
@@ -93,15 +102,29 @@ class GroundTruth:
         x, y, _, _, _, _, yaw = boxes[0]
         return yaw_transform(x, y, self.ground_z + NOVATEL_HEIGHT, yaw) @ LIDAR_TO_NOVATEL
 
-    def seen_by(self, T_sensor_world: np.ndarray, spec, t: float,
-                carrier: int | None) -> tuple[np.ndarray, np.ndarray, Visibility]:
+    def seen_by(self, T_sensor_world: np.ndarray, spec, model: LidarModel, t: float, carrier: int | None,
+                rng: np.random.Generator, with_points: bool = True) -> tuple[np.ndarray, np.ndarray, Visibility, Scan]:
+        """The active agents, their world boxes, what the side's labels make of them, and the scan
+        (in the sensor frame; its points only ``with_points``). The carrier's box holds the sensor:
+        the rays leave it unmet."""
         boxes, _, active = self.at(t)
         idx = np.flatnonzero(active)
-        ground = boxes[idx][:, [0, 1, 3, 4, 5, 6]]
-        exclude = None if carrier is None or carrier not in idx else int(np.flatnonzero(idx == carrier)[0])
-        sensor_yaw = float(np.arctan2(T_sensor_world[1, 0], T_sensor_world[0, 0]))
-        vis = visibility(T_sensor_world[:2, 3], sensor_yaw, spec, ground, [self.categories[i] for i in idx], exclude)
-        return idx, boxes[idx], vis
+        if carrier is not None:
+            idx = idx[idx != carrier]
+        T_world_sensor = invert(T_sensor_world)
+        local = transform_boxes(T_world_sensor, np.concatenate([boxes[idx], self.structures.boxes]))
+        refl = np.concatenate([self.reflectivity[idx], self.structures.reflectivity])
+        margins = np.concatenate([np.full(len(idx), AGENT_MARGIN), np.zeros(len(self.structures.boxes))])
+
+        def ground(xy: np.ndarray) -> np.ndarray:
+            return self.paint.reflectivity(transform_points(T_sensor_world, xy))
+
+        # without the points, what lies beyond the farthest labelled object (and its size) is not cast
+        reach = max(spec.default_range, *spec.ranges.values()) + 10.0
+        scan = cast(model, T_sensor_world[2, 3] - self.ground_z, local, refl, margins, ground, rng, with_points,
+                    targets=len(idx), reach=reach)
+        vis = visibility(scan, spec, local[:len(idx)], [self.categories[i] for i in idx])
+        return idx, boxes[idx], vis, scan
 
 
 def _image_boxes(T_sensor_camera: np.ndarray, boxes: np.ndarray) -> list[dict | None]:
@@ -138,10 +161,12 @@ def track_id(side: str, agent: int) -> str:
     return f"{({'veh': 10000, 'inf': 20000, 'coop': 0})[side] + agent:06d}"
 
 
-def write_scene(scene: Scene, root: Path, first_s: float | None = None) -> dict[str, dict[str, float]]:
+def write_scene(scene: Scene, root: Path, first_s: float | None = None,
+                pointclouds: bool = True) -> dict[str, dict[str, float]]:
     """Write the root, or with ``first_s`` the same scene's first seconds only (its agents, traffic
     and capture times, the later frames left out); returns each side's frame ids with their true
-    capture times (scene seconds)."""
+    capture times (scene seconds). Each frame's scan is cast either way (the labels are what it
+    hit); ``pointclouds=False`` leaves its ``velodyne/<frame>.pcd`` unwritten."""
     root = Path(root)
     rng = scene_rng(scene.name, scene.seed, "timing")
     world = GroundTruth(scene)
@@ -168,7 +193,11 @@ def write_scene(scene: Scene, root: Path, first_s: float | None = None) -> dict[
     # --- infrastructure side ---------------------------------------------------
     inf_dir, inf_info, inf_seen = root / "infrastructure-side", [], {}
     for cap in inf_caps:
-        idx, boxes, vis = world.seen_by(scene.T_inf_world, INFRA_SENSOR, cap.true_time, carrier=None)
+        rng = scene_rng(scene.name, scene.seed, f"lidar/inf/{cap.frame_id}")  # per frame: the same in a shorter root
+        idx, boxes, vis, scan = world.seen_by(scene.T_inf_world, INFRA_SENSOR, ROADSIDE300, cap.true_time, None, rng,
+                                              pointclouds)
+        if pointclouds:
+            write_pcd(inf_dir / "velodyne" / f"{cap.frame_id}.pcd", scan.points)
         local = transform_boxes(invert(scene.T_inf_world), boxes)
         image_boxes = _image_boxes(T_INF_LIDAR_CAMERA, local)
         labels, camera = [], []
@@ -210,15 +239,16 @@ def write_scene(scene: Scene, root: Path, first_s: float | None = None) -> dict[
     for cap in veh_caps:
         fid = cap.frame_id
         T_veh_world = world.ego_lidar_pose(cap.true_time)
-        idx, boxes, vis = world.seen_by(T_veh_world, VEHICLE_SENSOR, cap.true_time, carrier=0)
+        rng = scene_rng(scene.name, scene.seed, f"lidar/veh/{fid}")
+        idx, boxes, vis, scan = world.seen_by(T_veh_world, VEHICLE_SENSOR, PANDAR40, cap.true_time, 0, rng, pointclouds)
+        if pointclouds:
+            write_pcd(veh_dir / "velodyne" / f"{fid}.pcd", scan.points)
         local = transform_boxes(invert(T_veh_world), boxes)
         image_boxes = _image_boxes(T_VEH_LIDAR_CAMERA, local)
         paired = inf_caps[int(np.argmin(np.abs(inf_stamps - cap.timestamp)))]
         seen_inf = inf_seen[paired.frame_id]
         labels, camera, coop = [], [], []
-        for j, a in enumerate(idx):
-            if a == 0:
-                continue  # the ego is not its own label, nor a cooperative one
+        for j, a in enumerate(idx):  # the ego carries the sensor: it is not its own label, nor a cooperative one
             veh_seen = bool(vis.visible[j])
             inf_seen_now = int(a) in seen_inf
             if veh_seen:
@@ -273,21 +303,22 @@ def write_scene(scene: Scene, root: Path, first_s: float | None = None) -> dict[
             "infrastructure": {c.frame_id: c.true_time for c in inf_caps}}
 
 
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2  # 2: labels from LiDAR ray casts, point clouds, structures and parked cars
 METADATA_FILE = "synthetic.json"  # beside the data set's own folders; the reader ignores it
 
 
-def generate(name: str, seed: int, root: Path, first_s: float | None = None) -> Path:
+def generate(name: str, seed: int, root: Path, first_s: float | None = None, pointclouds: bool = True) -> Path:
     """Build scene ``name`` with ``seed`` and write it, or its first ``first_s`` seconds, as a
-    V2X-Seq-SPD root at ``root``."""
+    V2X-Seq-SPD root at ``root``, with both sides' point clouds unless ``pointclouds`` is False
+    (the labels are the same either way)."""
     duration = BUILTIN_SCENES[name].duration if name in BUILTIN_SCENES else None
     if first_s is not None and duration is not None and not 0 < first_s <= duration:
         raise ValueError(f"scene {name} lasts {duration:g} s: its first seconds must be in (0, {duration:g}], "
                          f"got {first_s:g}")
     scene = build_scene(name, seed, first_s=first_s)
     root = Path(root)
-    write_scene(scene, root, first_s)
+    write_scene(scene, root, first_s, pointclouds)
     _write(root / METADATA_FILE, {"generator": "v2x-runtime synthetic scenes", "version": GENERATOR_VERSION,
                                   "scene": name, "seed": seed, "duration_s": first_s or scene.spec.duration,
-                                  "agents": len(scene.agents) - 1})
+                                  "agents": len(scene.agents) - 1, "pointclouds": pointclouds})
     return root
