@@ -130,3 +130,27 @@ def test_a_scan_is_a_function_of_its_generator():
     a, b, c = (scan(PANDAR40, ROOF_HEIGHT, boxes, seed) for seed in (5, 5, 6))
     np.testing.assert_array_equal(a.points, b.points)
     assert len(a.points) != len(c.points) or not np.array_equal(a.points, c.points)
+
+
+@pytest.mark.parametrize("model, height", [(PANDAR40, ROOF_HEIGHT), (ROADSIDE300, POLE_HEIGHT)])
+def test_the_figures_are_the_same_without_the_points(model, height):
+    """Tracing only the targets' windows gives what the whole sweep gives, boxes behind the
+    spinning sensor's seam, beyond reach and merely occluding ones included."""
+    rng = np.random.default_rng(7)
+    n = 40
+    xy = rng.uniform(-90.0, 90.0, (n, 2))
+    xy[:3] = [[-20.0, 0.3], [-35.0, -0.2], [8.0, 30.0]]  # across the seam at 180 degrees, and near
+    sizes = np.array([CAR, BUS, PED])[rng.integers(0, 3, n)]
+    boxes = boxes_on_ground(height, *[(x, y, tuple(sz), yaw) for (x, y), sz, yaw in
+                                      zip(xy, sizes, rng.uniform(-np.pi, np.pi, n))])
+    figures = []
+    for with_points in (True, False):
+        result = cast(model, height, boxes, np.full(n, 0.3), np.full(n, AGENT_MARGIN),
+                      lambda q: np.where(np.abs(q[:, 1]) < 3.0, 0.55, ASPHALT), np.random.default_rng(11),
+                      with_points, targets=30, reach=70.0)
+        figures.append(result)
+    whole, windows_only = figures
+    assert len(whole.points) > 10_000 and len(windows_only.points) == 0
+    for name in ("in_box", "silhouette", "first_hit", "truncated"):
+        np.testing.assert_array_equal(getattr(whole, name), getattr(windows_only, name), err_msg=name)
+    assert (whole.in_box[:30] >= MIN_POINTS).sum() >= 3 and whole.in_box[30:].sum() == 0

@@ -21,13 +21,13 @@ from typing import Callable
 
 import numpy as np
 
-# how far inside its labelled box an agent's surface is: above every model's range_clip, so that
-# a noisy return off an agent stays inside its box
-AGENT_MARGIN = 0.06  # the noise's clip plus the storage rounding (below) stay inside it
-INTENSITY_SCALE = 255.0
+# how far inside its labelled box an agent's surface is: more than every model's range_clip plus
+# the storage rounding, so that a noisy return off an agent stays inside its box
+AGENT_MARGIN = 0.06
+INTENSITY_SCALE = 255.0   # intensities are stored 0-255, as on the data set
 # coordinates are stored on a 1/256 m grid (3.9 mm, a fifth of the range noise, near the real sensors'
 # distance resolution): the low bits of a float32 then hold zeros, which the files' LZF compresses
-COORDINATE_STEP = 1.0 / 256.0   # intensities are stored 0-255, as on the data set
+COORDINATE_STEP = 1.0 / 256.0
 _FADE_REFLECTIVITY = 0.1  # reference_range is where a 10 % reflector at normal incidence fades
 
 
@@ -277,10 +277,10 @@ def cast(model: LidarModel, height: float, boxes: np.ndarray, reflectivity: np.n
 
     ``reflectivity`` (N,) in (0, 1] per box, ``margins`` (N,) how far inside its box each box's
     surface is, ``ground_reflectivity`` maps ground points ``(M, 2)`` (sensor frame) to theirs.
-    The figures are for the first ``targets`` boxes (all by default; the rest only occlude).
-    ``with_points=False`` traces only the rays of the targets within ``reach`` (the others' figures
-    are zero) and leaves ``points`` empty: every ray's draws are made either way, and a ray's outcome
-    is its own, so those figures are the same as with the points.
+    The figures are for the first ``targets`` boxes (all by default; the rest only occlude) within
+    ``reach`` (the others' are zero). ``with_points=False`` traces only the rays of those targets'
+    windows and leaves ``points`` empty: every ray's draws are made either way, and a ray's outcome
+    is its own, so the figures are the same as with the points.
     """
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
     reflectivity = np.asarray(reflectivity, dtype=np.float64)
@@ -293,6 +293,8 @@ def cast(model: LidarModel, height: float, boxes: np.ndarray, reflectivity: np.n
     noise = rng.standard_normal(model.shape, dtype=np.float32)
     in_box, silhouette, first_hit = np.zeros(n, np.int64), np.zeros(n, np.int64), np.zeros(n, np.int64)
     truncated = np.zeros(n, bool)
+    far = np.hypot(boxes[:, 0], boxes[:, 1]) - np.hypot(boxes[:, 3], boxes[:, 4]) / 2 > reach
+    counted = np.flatnonzero(~far[:targets])
 
     def count(i: int, region: _Window, got: _Returns) -> None:
         """Box ``i``'s figures over the region's rays."""
@@ -311,13 +313,12 @@ def cast(model: LidarModel, height: float, boxes: np.ndarray, reflectivity: np.n
         points[:, :3] = got.xyz
         glow = INTENSITY_SCALE * got.reflectivity * (0.35 + 0.65 * got.incidence)
         points[:, 3] = np.clip(np.round(glow + rng.normal(0.0, 1.5, len(got.rays))), 0.0, INTENSITY_SCALE)
-        for i in range(targets):
+        for i in counted:
             count(i, whole, got)
     else:
         points = np.zeros((0, 4), np.float32)
-        far = np.hypot(boxes[:, 0], boxes[:, 1]) - np.hypot(boxes[:, 3], boxes[:, 4]) / 2 > reach
         bounds = np.array([[w.rows.start, w.rows.stop, w.cols.start, w.cols.stop] for _, w in parts]).reshape(-1, 4)
-        for i in np.flatnonzero(~far[:targets]):
+        for i in counted:
             for region in windows[i]:
                 meets = ((bounds[:, 0] < region.rows.stop) & (bounds[:, 1] > region.rows.start)
                          & (bounds[:, 2] < region.cols.stop) & (bounds[:, 3] > region.cols.start))
@@ -325,7 +326,7 @@ def cast(model: LidarModel, height: float, boxes: np.ndarray, reflectivity: np.n
                 got = _trace(model, height, boxes, margins, reflectivity, ground_reflectivity, near, region,
                              chance, noise)
                 count(i, region, got)
-    for i in range(targets):
+    for i in counted:
         truncated[i] = any(w.truncated for w in windows[i])
     return Scan(points, in_box, silhouette, first_hit, truncated)
 

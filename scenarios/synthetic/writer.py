@@ -23,7 +23,7 @@ from ..pcd import write_pcd
 from .scenes import (BUILTIN_SCENES, INFRA_SENSOR, LIDAR_TO_NOVATEL, NOVATEL_HEIGHT, VEHICLE_SENSOR, Scene, build_scene,
                      scene_rng)
 from .lidar import AGENT_MARGIN, PANDAR40, ROADSIDE300, LidarModel, Scan, cast
-from .sensors import Visibility, visibility
+from .sensors import SensorSpec, Visibility, visibility
 from .world import AGENT_REFLECTIVITY, GroundPaint, structures
 
 FRAME_HZ = 10.0
@@ -102,7 +102,7 @@ class GroundTruth:
         x, y, _, _, _, _, yaw = boxes[0]
         return yaw_transform(x, y, self.ground_z + NOVATEL_HEIGHT, yaw) @ LIDAR_TO_NOVATEL
 
-    def seen_by(self, T_sensor_world: np.ndarray, spec, model: LidarModel, t: float, carrier: int | None,
+    def seen_by(self, T_sensor_world: np.ndarray, spec: SensorSpec, model: LidarModel, t: float, carrier: int | None,
                 rng: np.random.Generator, with_points: bool = True) -> tuple[np.ndarray, np.ndarray, Visibility, Scan]:
         """The active agents, their world boxes, what the side's labels make of them, and the scan
         (in the sensor frame; its points only ``with_points``). The carrier's box holds the sensor:
@@ -119,8 +119,8 @@ class GroundTruth:
         def ground(xy: np.ndarray) -> np.ndarray:
             return self.paint.reflectivity(transform_points(T_sensor_world, xy))
 
-        # without the points, what lies beyond the farthest labelled object (and its size) is not cast
-        reach = max(spec.default_range, *spec.ranges.values()) + 10.0
+        # without the points, objects beyond every class's annotated range are not traced: never labelled
+        reach = max(spec.default_range, *spec.ranges.values())
         scan = cast(model, T_sensor_world[2, 3] - self.ground_z, local, refl, margins, ground, rng, with_points,
                     targets=len(idx), reach=reach)
         vis = visibility(scan, spec, local[:len(idx)], [self.categories[i] for i in idx])
