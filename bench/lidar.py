@@ -43,16 +43,18 @@ def _scene(name: str, seed: int) -> dict:
                    for rel in (p.relative_to(root) for p in root.rglob("label/**/*.json")))
         sides = {}
         for side in (VEHICLE, INFRASTRUCTURE):
-            counts, reads = [], []
+            counts, reads, cpu = [], [], []
             for frame in ds.frames[side].values():
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 points = ds.points(frame)
                 reads.append(time.perf_counter() - t0)
+                cpu.append(time.process_time() - c0)
                 counts.append(len(points))
             sides[side] = {"frames": len(counts), "points_median": statistics.median(counts),
                            "points_min": min(counts), "points_max": max(counts),
                            "read_ms_median": 1e3 * statistics.median(reads),
-                           "read_ms_p95": 1e3 * float(np.percentile(reads, 95))}
+                           "read_ms_p95": 1e3 * float(np.percentile(reads, 95)),
+                           "read_cpu_ms_median": 1e3 * statistics.median(cpu)}
         summary = summarize(ds)
         return {"scene": name, "seed": seed, "generate_with_clouds_s": clouds_s, "generate_labels_only_s": labels_s,
                 "labels_same_without_clouds": same, "pcd_mb": _disk_mb(root, "*.pcd"), "root_mb": _disk_mb(root, "*"),
@@ -68,7 +70,7 @@ def main() -> None:
     args = parser.parse_args()
     runs = [_scene(name, args.seed) for name in args.scenes]
     print(f"Point clouds of the built-in scenes, 18 s, seed {args.seed} "
-          f"({platform.processor() or platform.machine()}; read times are medians / p95 per frame)\n")
+          f"({platform.processor() or platform.machine()}; reads per frame: wall median / wall p95 / CPU median)\n")
     print("| scene | generate s (clouds / labels only) | disk MB (clouds / root) | vehicle points per frame | "
           "infra points per frame | read ms vehicle | read ms infra | infra-only share |")
     print("|---|---|---|---|---|---|---|---|")
@@ -78,8 +80,9 @@ def main() -> None:
                  f"{r['pcd_mb']:.0f} / {r['root_mb']:.0f}",
                  f"{v['points_median']:.0f} ({v['points_min']}-{v['points_max']})",
                  f"{i['points_median']:.0f} ({i['points_min']}-{i['points_max']})",
-                 f"{v['read_ms_median']:.2f} / {v['read_ms_p95']:.2f}",
-                 f"{i['read_ms_median']:.2f} / {i['read_ms_p95']:.2f}", f"{r['infra_only_share']:.3f}"]
+                 f"{v['read_ms_median']:.2f} / {v['read_ms_p95']:.2f} / {v['read_cpu_ms_median']:.2f}",
+                 f"{i['read_ms_median']:.2f} / {i['read_ms_p95']:.2f} / {i['read_cpu_ms_median']:.2f}",
+                 f"{r['infra_only_share']:.3f}"]
         print("| " + " | ".join(cells) + " |")
     print(f"\nlabels the same with and without clouds: {all(r['labels_same_without_clouds'] for r in runs)}")
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
