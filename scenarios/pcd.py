@@ -111,16 +111,8 @@ def _any_layout(path: Path, header: dict[str, str]) -> np.ndarray:
 def pcd_header(path: str | Path) -> dict[str, str]:
     """The header of a PCD file, keyword -> the rest of its line (``FIELDS``, ``DATA``...)."""
     path = Path(path)
-    header: dict[str, str] = {}
     try:
         with path.open("rb") as f:
-            for _ in range(32):  # a header is a dozen lines; DATA ends it
-                line = f.readline().decode("ascii").strip()
-                if line and not line.startswith("#"):
-                    key, _, value = line.partition(" ")
-                    header[key.upper()] = value.strip()
-                if line.upper().startswith("DATA"):
-                    return header
-    except (OSError, UnicodeDecodeError) as e:
+            return _split_header(f.read(8192))[0]  # a header is a dozen short lines
+    except (OSError, UnicodeDecodeError, ValueError) as e:
         raise DatasetError(path, None, f"not a readable PCD header ({type(e).__name__}: {e})") from None
-    raise DatasetError(path, "DATA", "no DATA line in the header")
