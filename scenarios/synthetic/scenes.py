@@ -47,6 +47,9 @@ class SceneSpec:
     cyclists: tuple[int, int] = (2, 6)
     cones: tuple[int, int] = (0, 4)
     occluded_crossing: bool = False
+    # cars parked along each arm's kerb (labelled, static): none until the learned modules, trained
+    # on scenes without them, are retrained (QueryFlowNet moves them: 0.65 -> 0.80 m at 0.5 s)
+    parked_per_arm: tuple[int, int] = (0, 0)
     pose_error: float = 0.5             # amplitude of the ego localisation error, metres
 
 
@@ -209,7 +212,7 @@ def build_scene(name: str, seed: int, spec: SceneSpec | None = None, first_s: fl
         agents.append(agent)
         if agent.appear == 0.0:
             placer.add(agent)
-    agents.extend(parked_cars(scene_rng(name, seed, "parked"), layout))  # off the lanes, in a stream of their own
+    agents.extend(parked_cars(scene_rng(name, seed, "parked"), layout, spec.parked_per_arm))  # a stream of their own
     trajectories = simulate(agents, (spec.duration if first_s is None else first_s) + 0.5)
     T_inf_world = layout.T_local_world @ yaw_transform(*INFRA_POLE_LOCAL, INFRA_SENSOR.height, INFRA_YAW_LOCAL)
     return Scene(name, seed, spec, layout, agents, trajectories, T_inf_world)

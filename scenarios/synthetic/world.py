@@ -3,7 +3,8 @@ parked along the kerbs, and the ground with its paint.
 
 All of it is part of the scene (a function of the layout, and of (name, seed) for the parked cars),
 so the labels' visibility and the point clouds come from the same world. Buildings and poles are
-structures, never labelled; parked cars are agents like any other (static, labelled when seen).
+structures, never labelled; parked cars are agents like any other (static, labelled when seen;
+the built-in scenes have none yet, ``SceneSpec.parked_per_arm``).
 Reflectivities are in (0, 1]; the sensor model turns them into 0-255 intensities.
 """
 from __future__ import annotations
@@ -60,11 +61,12 @@ def structures(layout: IntersectionLayout) -> Structures:
     return Structures(world, np.array(refl))
 
 
-def parked_cars(rng: np.random.Generator, layout: IntersectionLayout) -> list[AgentSpec]:
-    """One to two cars parked along the inbound kerb of each arm, away from the crosswalks."""
+def parked_cars(rng: np.random.Generator, layout: IntersectionLayout, per_arm: tuple[int, int]) -> list[AgentSpec]:
+    """``per_arm`` (lowest, highest) cars parked along the inbound kerb of each arm, away from the
+    crosswalks and clear of the lanes, the cones and the poles."""
     cars = []
     for arm in ARMS:
-        for r in sorted(rng.uniform(32.0, 100.0, int(rng.integers(1, 3)))):
+        for r in sorted(rng.uniform(32.0, 100.0, int(rng.integers(per_arm[0], per_arm[1] + 1)))):
             length, width, height = (float(v * np.clip(1 + 0.05 * rng.standard_normal(), 0.85, 1.15))
                                      for v in (4.5, 1.85, 1.5))
             lateral = layout.road_half + 0.4 + width / 2
