@@ -199,8 +199,8 @@ def test_lane_round_trip_accuracy(qm, evaluation_trace):
 
 def test_flow_compensation_beats_no_compensation(qm, evaluation_trace):
     """0.5 s ahead on the first 6 s of an evaluation scene. Measured with the shipped weights:
-    centre error mean 0.63 m with the flow, 0.99 m moved along the captured velocity (the interim
-    rule), 1.69 m not moved."""
+    centre error mean 0.645 m with the flow, 1.002 m moved along the captured velocity (the interim
+    rule), 1.726 m not moved (0.63, 0.99 and 1.69 m on generator version 1's labels)."""
     short = truncated(evaluation_trace, 60)
     figures = evaluate_flow(qm, [short], [track_labels(short)])
     learned = figures["learned_flow"]["centre_m"]["mean"]
