@@ -12,7 +12,8 @@ import numpy as np
 from .errors import DatasetError
 from .resolve import SceneError, resolve_scene
 from .summary import format_summary, summarize
-from .synthetic.scenes import BUILTIN_SCENES, DEFAULT_SCENE
+from .synthetic.scenes import DEFAULT_SCENE
+from .synthetic.writer import SCENE_NAMES
 from .synthetic.dair_layout import rewrite_as_dair_v2x_c
 from .synthetic.writer import generate
 
@@ -66,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m scenarios", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     make = sub.add_parser("make", help="write a synthetic scene as a V2X-Seq-SPD or DAIR-V2X-C root")
-    make.add_argument("--scene", choices=sorted(BUILTIN_SCENES), default=DEFAULT_SCENE)
+    make.add_argument("--scene", choices=sorted(SCENE_NAMES), default=DEFAULT_SCENE)
     make.add_argument("--seed", type=int, default=0)
     make.add_argument("--seconds", type=float, metavar="S", help="only the scene's first S seconds (default: all)")
     make.add_argument("--out", required=True, help="folder to write (new or empty)")

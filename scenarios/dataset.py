@@ -167,7 +167,12 @@ class Dataset:
                             key=lambda f: f.pointcloud_timestamp)
             self.frames[side] = {f.frame_id: f for f in frames}
         self.variant, self.pairs = read_pairs(self.root / "cooperative" / "data_info.json")
-        self._pair_by_vehicle = {p.vehicle_frame: p for p in self.pairs}
+        # a vehicle frame has one pairing record per roadside unit; the first one read is its pair
+        # where a single one is asked for (a root with one unit has no other)
+        self._pairs_by_vehicle: dict[str, list[CooperativePair]] = {}
+        for p in self.pairs:
+            self._pairs_by_vehicle.setdefault(p.vehicle_frame, []).append(p)
+        self._pair_by_vehicle = {frame: pairs[0] for frame, pairs in self._pairs_by_vehicle.items()}
 
     # --- frames -----------------------------------------------------------------
     def frame(self, side: str, frame_id: str) -> SideFrame:
@@ -192,6 +197,18 @@ class Dataset:
         """Pairs whose vehicle frame belongs to the sequence, in vehicle time order."""
         frames = self.sequence_frames(VEHICLE, sequence)
         return [self._pair_by_vehicle[f.frame_id] for f in frames if f.frame_id in self._pair_by_vehicle]
+
+    def units(self, sequence: str | None) -> list[str | None]:
+        """The roadside units a vehicle sequence is paired with: the infrastructure sequences its
+        pairing records name, in sorted order (unit ``rsu-<k>`` is the k-th); where the records
+        name none (DAIR-V2X-C), the one unit of the vehicle's own sequence."""
+        named = {p.infrastructure_sequence for f in self.sequence_frames(VEHICLE, sequence)
+                 for p in self._pairs_by_vehicle.get(f.frame_id, ()) if p.infrastructure_sequence is not None}
+        return sorted(named) or [sequence]
+
+    def pairs_of(self, vehicle_frame: str) -> list[CooperativePair]:
+        """Every pairing record of a vehicle frame, one per roadside unit (none: an empty list)."""
+        return list(self._pairs_by_vehicle.get(vehicle_frame, ()))
 
     def pair(self, vehicle_frame: str) -> CooperativePair:
         try:

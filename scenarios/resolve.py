@@ -8,14 +8,14 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 from .dataset import Dataset
-from .synthetic.scenes import BUILTIN_SCENES
-from .synthetic.writer import GENERATOR_VERSION, METADATA_FILE, generate
+from .synthetic.writer import GENERATOR_VERSION, METADATA_FILE, SCENE_NAMES, generate
 
 
 class SceneError(ValueError):
@@ -30,6 +30,36 @@ class ResolvedScene:
 
     def open(self) -> Dataset:
         return Dataset(self.root)
+
+    def for_vehicle(self, vehicle_id: str) -> "ResolvedScene":
+        """The scene as vehicle ``vehicle_id`` replays it: ``veh-<k>`` is the root's k-th vehicle
+        sequence (a root with several connected vehicles); any other id drives this sequence."""
+        k = _numbered(vehicle_id, "veh")
+        if k is None:
+            return self
+        sequences = sorted(self.open().sequences, key=str)
+        if k >= len(sequences):
+            raise SceneError(f"scene {self.name!r} has {len(sequences)} vehicle sequence(s) "
+                             f"(veh-0 to veh-{len(sequences) - 1}), not {vehicle_id!r}")
+        return ResolvedScene(self.name, self.root, sequences[k])
+
+    def unit_sequence(self, rsu_id: str) -> str | None:
+        """The infrastructure sequence roadside unit ``rsu_id`` replays: ``rsu-<k>`` is the k-th
+        unit the vehicle sequence is paired with; where there is one unit, any id names it."""
+        units = self.open().units(self.sequence)
+        if len(units) == 1:
+            return units[0]
+        k = _numbered(rsu_id, "rsu")
+        if k is None or k >= len(units):
+            raise SceneError(f"scene {self.name!r} has {len(units)} roadside units "
+                             f"({', '.join(f'rsu-{i}' for i in range(len(units)))}), not {rsu_id!r}")
+        return units[k]
+
+
+def _numbered(node_id: str, prefix: str) -> int | None:
+    """k of an id ``<prefix>-<k>``, else None."""
+    match = re.fullmatch(rf"{prefix}-(\d+)", node_id)
+    return int(match.group(1)) if match else None
 
 
 def cache_dir() -> Path:
@@ -77,7 +107,7 @@ def _first_seconds(value: str, text: str) -> float:
 def resolve_scene(value: str) -> ResolvedScene:
     builtin, at, seconds = value.partition("@")
     name, sep, tail = builtin.partition(":")
-    if name in BUILTIN_SCENES:
+    if name in SCENE_NAMES:
         try:
             seed = int(tail) if sep else 0
         except ValueError:
@@ -89,7 +119,8 @@ def resolve_scene(value: str) -> ResolvedScene:
             root = _cached_scene(name, seed, first_s)
         except ValueError as e:  # the generator's: seconds outside the scene
             raise SceneError(f"scene {value!r}: {e}") from None
-        return ResolvedScene(value, root, Dataset(root).sequences[0])
+        # several connected vehicles: the first vehicle's sequence (veh-0), whichever captured first
+        return ResolvedScene(value, root, min(Dataset(root).sequences))
     name, sep, tail = value.rpartition(":")
     if not sep:
         name, tail = value, ""
@@ -103,7 +134,7 @@ def resolve_scene(value: str) -> ResolvedScene:
                 raise SceneError(f"scene {value!r}: no sequence {sequence!r} in {root} "
                                  f"(sequences: {', '.join(str(s) for s in dataset.sequences)})")
             return ResolvedScene(value, root, sequence)
-    raise SceneError(f"scene {value!r} is neither a built-in scene ({', '.join(sorted(BUILTIN_SCENES))}, "
+    raise SceneError(f"scene {value!r} is neither a built-in scene ({', '.join(sorted(SCENE_NAMES))}, "
                      f"optionally NAME:SEED, and @Ss for its first S seconds) nor a data-set root (a folder with "
                      f"cooperative/data_info.json, optionally PATH:SEQUENCE)")
 

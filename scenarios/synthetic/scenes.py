@@ -73,10 +73,22 @@ class Scene:
     agents: list[AgentSpec]             # agents[0] is the ego
     trajectories: Trajectories
     T_inf_world: np.ndarray
+    rsu_poses: tuple[np.ndarray, ...] = ()   # several roadside units: each one's pose (the first T_inf_world)
+    connected_agents: tuple[int, ...] = ()   # several connected vehicles: their agent indices (the first 0)
 
     @property
     def ego(self) -> AgentSpec:
         return self.agents[0]
+
+    @property
+    def units(self) -> tuple[np.ndarray, ...]:
+        """Every roadside unit's T_inf_world, in unit order."""
+        return self.rsu_poses or (self.T_inf_world,)
+
+    @property
+    def connected(self) -> tuple[int, ...]:
+        """The agents that are connected vehicles, each a vehicle sequence, in vehicle order."""
+        return self.connected_agents or (0,)
 
 
 def scene_rng(name: str, seed: int, stream: str) -> np.random.Generator:
@@ -174,6 +186,29 @@ def _occluded_crossing(rng, layout: IntersectionLayout, spec: SceneSpec) -> list
     return [bus, pedestrian]
 
 
+def random_traffic(rng: np.random.Generator, layout: IntersectionLayout, spec: SceneSpec,
+                   placer: _Placer) -> list[AgentSpec]:
+    """An intersection's random traffic in the numbers ``spec`` draws, placed clear of what ``placer`` holds."""
+    count = lambda lo_hi: int(rng.integers(lo_hi[0], lo_hi[1] + 1))  # noqa: E731
+    candidates = ([lambda: _random_vehicle(rng, layout, spec.duration, False, large=True)] * count(spec.large_vehicles)
+                  + [lambda: _random_vehicle(rng, layout, spec.duration, False)] * count(spec.vehicles)
+                  + [lambda: _random_vehicle(rng, layout, spec.duration, True)] * count(spec.cyclists)
+                  + [lambda: _pedestrian(rng, layout, spec.duration)] * count(spec.pedestrians)
+                  + [lambda: _cone(rng, layout)] * count(spec.cones))
+    agents = []
+    for make in candidates:
+        for _ in range(20):  # a few tries for a free spot, then go without
+            agent = make()
+            if agent.appear > 0.0 or agent.kind == PEDESTRIAN or placer.ok(agent):
+                break
+        else:
+            continue
+        agents.append(agent)
+        if agent.appear == 0.0:
+            placer.add(agent)
+    return agents
+
+
 def build_scene(name: str, seed: int, spec: SceneSpec | None = None, first_s: float | None = None) -> Scene:
     """Scene ``name`` with ``seed``; ``spec`` replaces the built-in one (a longer duration, say).
     ``first_s`` simulates the traffic for the first seconds only: the simulation runs forward in
@@ -192,22 +227,7 @@ def build_scene(name: str, seed: int, spec: SceneSpec | None = None, first_s: fl
         for scripted in _occluded_crossing(rng, layout, spec):
             agents.append(scripted)
             placer.add(scripted)
-    count = lambda lo_hi: int(rng.integers(lo_hi[0], lo_hi[1] + 1))  # noqa: E731
-    candidates = ([lambda: _random_vehicle(rng, layout, spec.duration, False, large=True)] * count(spec.large_vehicles)
-                  + [lambda: _random_vehicle(rng, layout, spec.duration, False)] * count(spec.vehicles)
-                  + [lambda: _random_vehicle(rng, layout, spec.duration, True)] * count(spec.cyclists)
-                  + [lambda: _pedestrian(rng, layout, spec.duration)] * count(spec.pedestrians)
-                  + [lambda: _cone(rng, layout)] * count(spec.cones))
-    for make in candidates:
-        for _ in range(20):  # a few tries for a free spot, then go without
-            agent = make()
-            if agent.appear > 0.0 or agent.kind == PEDESTRIAN or placer.ok(agent):
-                break
-        else:
-            continue
-        agents.append(agent)
-        if agent.appear == 0.0:
-            placer.add(agent)
+    agents += random_traffic(rng, layout, spec, placer)
     trajectories = simulate(agents, (spec.duration if first_s is None else first_s) + 0.5)
     T_inf_world = layout.T_local_world @ yaw_transform(*INFRA_POLE_LOCAL, INFRA_SENSOR.height, INFRA_YAW_LOCAL)
     return Scene(name, seed, spec, layout, agents, trajectories, T_inf_world)

@@ -21,6 +21,7 @@ from ..labels import box_fields
 from ..maps import write_map
 from .scenes import (BUILTIN_SCENES, INFRA_SENSOR, LIDAR_TO_NOVATEL, NOVATEL_HEIGHT, VEHICLE_SENSOR, Scene, build_scene,
                      scene_rng)
+from .corridor import CORRIDOR_SCENES, build_corridor
 from .sensors import Visibility, visibility
 
 FRAME_HZ = 10.0
@@ -88,9 +89,10 @@ class GroundTruth:
         boxes = np.column_stack([xy, self.ground_z + self.size[:, 2] / 2, self.size, yaw])
         return boxes, speed, active
 
-    def ego_lidar_pose(self, t: float) -> np.ndarray:
+    def ego_lidar_pose(self, t: float, ego: int = 0) -> np.ndarray:
+        """The LiDAR pose of connected vehicle agent ``ego`` (the scene's ego by default)."""
         boxes, _, _ = self.at(t)
-        x, y, _, _, _, _, yaw = boxes[0]
+        x, y, _, _, _, _, yaw = boxes[ego]
         return yaw_transform(x, y, self.ground_z + NOVATEL_HEIGHT, yaw) @ LIDAR_TO_NOVATEL
 
     def seen_by(self, T_sensor_world: np.ndarray, spec, t: float,
@@ -133,60 +135,113 @@ def _label(raw_type: str, box: np.ndarray, track_id: str, token: str, vis: Visib
     }
 
 
-def track_id(side: str, agent: int) -> str:
-    """Each side numbers its tracks in its own range; the cooperative labels in a third."""
-    return f"{({'veh': 10000, 'inf': 20000, 'coop': 0})[side] + agent:06d}"
+def track_id(side: str, agent: int, unit: int = 0) -> str:
+    """Each side numbers its tracks in its own range, each roadside unit in its own; the
+    cooperative labels in a third."""
+    return f"{({'veh': 10000, 'inf': 20000, 'coop': 0})[side] + UNIT_TRACK_STRIDE * unit + agent:06d}"
+
+
+UNIT_TRACK_STRIDE = 10000     # a second roadside unit's track ids start at 030000
+SEQUENCE_FRAME_STRIDE = 1000  # a side's next sequence numbers its frames from here on (a scene has < 1000)
+
+
+@dataclass(frozen=True)
+class _Unit:
+    """A roadside unit as written: its sequence, captures, and which agents each frame sees."""
+
+    index: int
+    sequence: str
+    captures: list[_Capture]
+    seen: dict[str, set[int]]   # frame id -> agents its labels hold
+
+    def paired(self, timestamp: int) -> _Capture:
+        """The unit's capture nearest a vehicle capture time."""
+        stamps = np.array([c.timestamp for c in self.captures])
+        return self.captures[int(np.argmin(np.abs(stamps - timestamp)))]
 
 
 def write_scene(scene: Scene, root: Path, first_s: float | None = None) -> dict[str, dict[str, float]]:
     """Write the root, or with ``first_s`` the same scene's first seconds only (its agents, traffic
     and capture times, the later frames left out); returns each side's frame ids with their true
-    capture times (scene seconds)."""
+    capture times (scene seconds).
+
+    Each roadside unit is an infrastructure sequence and each connected vehicle a vehicle
+    sequence, numbered on from the seed's; every vehicle frame has one pairing record per unit
+    and one cooperative label file (what the vehicle or any unit sees)."""
     root = Path(root)
     rng = scene_rng(scene.name, scene.seed, "timing")
     world = GroundTruth(scene)
     duration = scene.spec.duration
-    sequence = f"{scene.seed % 10000:04d}"
     location = f"synthetic-{scene.name}"
-    # every capture is drawn, so that what the stream draws next is the whole scene's
-    veh_caps = _captures(rng, duration, 0, 0.0, 0.002, 0.0)
-    inf_caps = _captures(rng, duration, INFRA_FIRST_FRAME, float(rng.uniform(0.0, 0.1)), 0.003,
-                         clock_offset=float(rng.uniform(-0.015, 0.015)))
+    # every capture is drawn, so that what the stream draws next is the whole scene's: the
+    # vehicles' clocks, the units' clocks, then each vehicle's localisation error
+    veh_caps = [_captures(rng, duration, SEQUENCE_FRAME_STRIDE * v, 0.0, 0.002, 0.0)
+                for v in range(len(scene.connected))]
+    inf_caps = [_captures(rng, duration, INFRA_FIRST_FRAME + SEQUENCE_FRAME_STRIDE * u, float(rng.uniform(0.0, 0.1)),
+                          0.003, clock_offset=float(rng.uniform(-0.015, 0.015))) for u in range(len(scene.units))]
     if first_s is not None:
-        veh_caps, inf_caps = ([c for c in caps if c.true_time <= first_s] for caps in (veh_caps, inf_caps))
-    # slowly drifting ego localisation error in the world frame, metres
+        veh_caps, inf_caps = ([[c for c in caps if c.true_time <= first_s] for caps in side]
+                              for side in (veh_caps, inf_caps))
+    errors = [_pose_error(rng, scene.spec.pose_error) for _ in scene.connected]
+
+    (root / "maps").mkdir(parents=True, exist_ok=True)
+    write_map(root / "maps" / f"{location}.json", scene.layout.hd_map)
+    inf_info, veh_info, pairs, units = [], [], [], []
+    for u, caps in enumerate(inf_caps):
+        unit = _Unit(u, _sequence_id(scene, u), caps, {})
+        inf_info += _write_unit(scene, root, world, unit, location)
+        units.append(unit)
+    for v, caps in enumerate(veh_caps):
+        info, paired = _write_vehicle(scene, root, world, v, caps, units, errors[v], location)
+        veh_info += info
+        pairs += paired
+    _write(root / "infrastructure-side" / "data_info.json", inf_info)
+    _write(root / "vehicle-side" / "data_info.json", veh_info)
+    _write(root / "cooperative" / "data_info.json", pairs)
+    return {"vehicle": {c.frame_id: c.true_time for caps in veh_caps for c in caps},
+            "infrastructure": {c.frame_id: c.true_time for caps in inf_caps for c in caps}}
+
+
+def _sequence_id(scene: Scene, k: int) -> str:
+    """The k-th sequence of a side: the seed's, then the ones after it."""
+    return f"{(scene.seed + k) % 10000:04d}"
+
+
+def _pose_error(rng: np.random.Generator, amplitude: float):
+    """A slowly drifting ego localisation error in the world frame, metres, as a function of time."""
     periods, phases = rng.uniform(6.0, 14.0, 2), rng.uniform(0.0, 2 * np.pi, 2)
     bias = rng.normal(0.0, 0.3, 2)
 
     def pose_error(t: float) -> np.ndarray:
         wave = np.sin(2 * np.pi * t / periods + phases)
-        return scene.spec.pose_error * (bias + wave) / 1.3
+        return amplitude * (bias + wave) / 1.3
+    return pose_error
 
-    (root / "maps").mkdir(parents=True, exist_ok=True)
-    write_map(root / "maps" / f"{location}.json", scene.layout.hd_map)
 
-    # --- infrastructure side ---------------------------------------------------
-    inf_dir, inf_info, inf_seen = root / "infrastructure-side", [], {}
+def _write_unit(scene: Scene, root: Path, world: GroundTruth, unit: _Unit, location: str) -> list[dict]:
+    """One roadside unit's frames: labels, calibration, its ``data_info.json`` records."""
+    inf_dir, inf_info, inf_caps, sequence = root / "infrastructure-side", [], unit.captures, unit.sequence
+    T_inf_world = scene.units[unit.index]
     for cap in inf_caps:
-        idx, boxes, vis = world.seen_by(scene.T_inf_world, INFRA_SENSOR, cap.true_time, carrier=None)
-        local = transform_boxes(invert(scene.T_inf_world), boxes)
+        idx, boxes, vis = world.seen_by(T_inf_world, INFRA_SENSOR, cap.true_time, carrier=None)
+        local = transform_boxes(invert(T_inf_world), boxes)
         image_boxes = _image_boxes(T_INF_LIDAR_CAMERA, local)
         labels, camera = [], []
         for j, a in enumerate(idx):
             if not vis.visible[j]:
                 continue
-            lab = _label(scene.agents[a].raw_type, local[j], track_id("inf", a),
-                         str(uuid.uuid5(_TOKEN_NS, f"inf/{cap.frame_id}/{a}")), vis, j, T_INF_LIDAR_CAMERA,
-                         image_boxes[j])
+            lab = _label(scene.agents[a].raw_type, local[j], track_id("inf", a, unit.index),
+                         str(uuid.uuid5(_TOKEN_NS, f"inf{unit.index or ''}/{cap.frame_id}/{a}")), vis, j,
+                         T_INF_LIDAR_CAMERA, image_boxes[j])
             labels.append(lab)
             if image_boxes[j] is not None:
                 camera.append(lab)
-        inf_seen[cap.frame_id] = {int(a) for j, a in enumerate(idx) if vis.visible[j]}
+        unit.seen[cap.frame_id] = {int(a) for j, a in enumerate(idx) if vis.visible[j]}
         fid = cap.frame_id
         _write(inf_dir / "label" / "virtuallidar" / f"{fid}.json", labels)
         _write(inf_dir / "label" / "camera" / f"{fid}.json", camera)
         _write(inf_dir / "calib" / "virtuallidar_to_world" / f"{fid}.json",
-               {**_transform_json(scene.T_inf_world), "relative_error": {"delta_x": "", "delta_y": ""}})
+               {**_transform_json(T_inf_world), "relative_error": {"delta_x": "", "delta_y": ""}})
         _write(inf_dir / "calib" / "virtuallidar_to_camera" / f"{fid}.json", _transform_json(T_INF_LIDAR_CAMERA))
         _write(inf_dir / "calib" / "camera_intrinsic" / f"{fid}.json",
                {"cam_D": CAMERA_D, "cam_K": CAMERA_K.ravel().tolist()})
@@ -197,47 +252,53 @@ def write_scene(scene: Scene, root: Path, first_s: float | None = None) -> dict[
             "calib_camera_intrinsic_path": f"calib/camera_intrinsic/{fid}.json",
             "label_camera_std_path": f"label/camera/{fid}.json",
             "label_lidar_std_path": f"label/virtuallidar/{fid}.json",
-            "intersection_loc": location, "camera_ip": "10.0.0.1", "camera_id": "0", "lidar_id": "0",
+            "intersection_loc": location, "camera_ip": f"10.0.0.{1 + unit.index}", "camera_id": "0", "lidar_id": "0",
             "image_timestamp": str(cap.image_timestamp), "pointcloud_timestamp": str(cap.timestamp),
             "frame_id": fid, "valid_frames_splits": [{"start_frame_id": inf_caps[0].frame_id,
                                                       "end_frame_id": inf_caps[-1].frame_id}],
             "num_frames": str(len(inf_caps)), "sequence_id": sequence})
-    _write(inf_dir / "data_info.json", inf_info)
+    return inf_info
 
-    # --- vehicle side and cooperative labels ---------------------------------------
+
+def _write_vehicle(scene: Scene, root: Path, world: GroundTruth, v: int, veh_caps: list[_Capture],
+                   units: list[_Unit], pose_error, location: str) -> tuple[list[dict], list[dict]]:
+    """One connected vehicle's frames and cooperative labels: its ``data_info.json`` records and
+    its pairing records, one per vehicle frame and unit."""
     veh_dir, veh_info, pairs = root / "vehicle-side", [], []
-    inf_stamps = np.array([c.timestamp for c in inf_caps])
+    ego, sequence = scene.connected[v], _sequence_id(scene, v)
     for cap in veh_caps:
         fid = cap.frame_id
-        T_veh_world = world.ego_lidar_pose(cap.true_time)
-        idx, boxes, vis = world.seen_by(T_veh_world, VEHICLE_SENSOR, cap.true_time, carrier=0)
+        T_veh_world = world.ego_lidar_pose(cap.true_time, ego)
+        idx, boxes, vis = world.seen_by(T_veh_world, VEHICLE_SENSOR, cap.true_time, carrier=ego)
         local = transform_boxes(invert(T_veh_world), boxes)
         image_boxes = _image_boxes(T_VEH_LIDAR_CAMERA, local)
-        paired = inf_caps[int(np.argmin(np.abs(inf_stamps - cap.timestamp)))]
-        seen_inf = inf_seen[paired.frame_id]
+        paired = [unit.paired(cap.timestamp) for unit in units]
         labels, camera, coop = [], [], []
         for j, a in enumerate(idx):
-            if a == 0:
+            if a == ego:
                 continue  # the ego is not its own label, nor a cooperative one
             veh_seen = bool(vis.visible[j])
-            inf_seen_now = int(a) in seen_inf
+            # the units that see it; the cooperative record names the first (a root with one unit has no other)
+            seeing = [u for u, unit in enumerate(units) if int(a) in unit.seen[paired[u].frame_id]]
+            inf_seen_now = bool(seeing)
+            first = seeing[0] if seeing else 0
             if veh_seen:
                 lab = _label(scene.agents[a].raw_type, local[j], track_id("veh", a),
-                             str(uuid.uuid5(_TOKEN_NS, f"veh/{fid}/{a}")), vis, j, T_VEH_LIDAR_CAMERA,
+                             str(uuid.uuid5(_TOKEN_NS, f"veh{v or ''}/{fid}/{a}")), vis, j, T_VEH_LIDAR_CAMERA,
                              image_boxes[j])
                 labels.append(lab)
                 if image_boxes[j] is not None:
                     camera.append(lab)
             if veh_seen or inf_seen_now:
                 lab = _label(scene.agents[a].raw_type, local[j], track_id("coop", a),
-                             str(uuid.uuid5(_TOKEN_NS, f"coop/{fid}/{a}")), vis, j, T_VEH_LIDAR_CAMERA,
+                             str(uuid.uuid5(_TOKEN_NS, f"coop{v or ''}/{fid}/{a}")), vis, j, T_VEH_LIDAR_CAMERA,
                              image_boxes[j])
                 lab.update({"from_side": "coop" if veh_seen and inf_seen_now else ("veh" if veh_seen else "inf"),
-                            "veh_frame_id": fid, "inf_frame_id": paired.frame_id,
+                            "veh_frame_id": fid, "inf_frame_id": paired[first].frame_id,
                             "veh_track_id": track_id("veh", a) if veh_seen else "-1",
-                            "inf_track_id": track_id("inf", a) if inf_seen_now else "-1",
+                            "inf_track_id": track_id("inf", a, first) if inf_seen_now else "-1",
                             "veh_pointcloud_timestamp": str(cap.timestamp),
-                            "inf_pointcloud_timestamp": str(paired.timestamp)})
+                            "inf_pointcloud_timestamp": str(paired[first].timestamp)})
                 coop.append(lab)
         # the stored pose is off by the localisation error; the pair's offset corrects T_inf_veh
         error = np.array([*pose_error(cap.true_time), 0.0])
@@ -264,27 +325,27 @@ def write_scene(scene: Scene, root: Path, first_s: float | None = None) -> dict[
             "pointcloud_timestamp": str(cap.timestamp), "frame_id": fid,
             "start_frame_id": veh_caps[0].frame_id, "end_frame_id": veh_caps[-1].frame_id,
             "num_frames": len(veh_caps), "sequence_id": sequence})
-        pairs.append({"vehicle_frame": fid, "infrastructure_frame": paired.frame_id,
-                      "vehicle_sequence": sequence, "infrastructure_sequence": sequence,
-                      "system_error_offset": {"delta_x": float(offset[0]), "delta_y": float(offset[1])}})
-    _write(veh_dir / "data_info.json", veh_info)
-    _write(root / "cooperative" / "data_info.json", pairs)
-    return {"vehicle": {c.frame_id: c.true_time for c in veh_caps},
-            "infrastructure": {c.frame_id: c.true_time for c in inf_caps}}
+        pairs += [{"vehicle_frame": fid, "infrastructure_frame": p.frame_id,
+                   "vehicle_sequence": sequence, "infrastructure_sequence": unit.sequence,
+                   "system_error_offset": {"delta_x": float(offset[0]), "delta_y": float(offset[1])}}
+                  for unit, p in zip(units, paired)]
+    return veh_info, pairs
 
 
 GENERATOR_VERSION = 1
+SCENE_NAMES = (*BUILTIN_SCENES, *CORRIDOR_SCENES)  # every scene ``generate`` builds
 METADATA_FILE = "synthetic.json"  # beside the data set's own folders; the reader ignores it
 
 
 def generate(name: str, seed: int, root: Path, first_s: float | None = None) -> Path:
     """Build scene ``name`` with ``seed`` and write it, or its first ``first_s`` seconds, as a
     V2X-Seq-SPD root at ``root``."""
-    duration = BUILTIN_SCENES[name].duration if name in BUILTIN_SCENES else None
+    spec = BUILTIN_SCENES.get(name) or CORRIDOR_SCENES.get(name)
+    duration = spec.duration if spec else None
     if first_s is not None and duration is not None and not 0 < first_s <= duration:
         raise ValueError(f"scene {name} lasts {duration:g} s: its first seconds must be in (0, {duration:g}], "
                          f"got {first_s:g}")
-    scene = build_scene(name, seed, first_s=first_s)
+    scene = build_corridor(name, seed, first_s) if name in CORRIDOR_SCENES else build_scene(name, seed, first_s=first_s)
     root = Path(root)
     write_scene(scene, root, first_s)
     _write(root / METADATA_FILE, {"generator": "v2x-runtime synthetic scenes", "version": GENERATOR_VERSION,
