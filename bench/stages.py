@@ -32,7 +32,7 @@ from models.perception import SensorFrame
 from protocol.codec import decode, encode
 from protocol.messages import Fusion
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE
-from vehicle_node.pipeline import STAGES, VehiclePipeline
+from vehicle_node.pipeline import STAGES, UnitView, VehiclePipeline
 
 WARMUP_FRAMES = 5        # left out of the figures: tracks are being created and caches filled
 QUICK_FRAMES = 4
@@ -80,7 +80,7 @@ def time_pairs(scene: BenchScene, frames: int) -> dict:
         laps.mark("encode")
         received, _ = decode(encoded.payload)
         laps.mark("decode")
-        result = pipeline.step(sensor, command, received, pair.T_inf_veh)
+        result = pipeline.step(sensor, command, [UnitView(received, pair.T_inf_veh)])
         laps.mark("step")
         if seq < WARMUP_FRAMES:
             continue

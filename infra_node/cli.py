@@ -12,7 +12,7 @@ from protocol.auth import Signer
 from protocol.budget import BURST_SLOTS
 from protocol.messages import FUSION_KINDS, MAX_FEATURE_CHANNELS, Fusion
 from protocol.process import node_main
-from protocol.transport import INFRA, add_zenoh_arguments
+from protocol.transport import INFRA, TransportError, add_zenoh_arguments
 from models.learned.weights import WeightsError
 from scenarios.errors import DatasetError
 from scenarios.resolve import SceneError
@@ -40,6 +40,9 @@ def parse(argv: list[str] | None = None) -> InfraConfig:
     parser.add_argument("--feature-channels", type=int, default=64, metavar="C",
                         help=f"channels of the early-fusion map ({USED_CHANNELS} to {MAX_FEATURE_CHANNELS})")
     add_perception_argument(parser)
+    parser.add_argument("--vehicles", type=int, default=1, metavar="N",
+                        help="how many vehicles to wait for before the replay starts (lockstep with several: "
+                             "every one from the first frame on; default: %(default)s)")
     parser.add_argument("--key", type=Path, help="Ed25519 private key (python -m protocol keygen): sign every frame")
     parser.add_argument("--report", type=Path, help="write what was sent as JSON")
     parser.add_argument("--verbose", action="store_true", help="one line per published frame")
@@ -47,6 +50,8 @@ def parse(argv: list[str] | None = None) -> InfraConfig:
     args = parser.parse_args(argv)
     if args.hz <= 0 or args.rate <= 0 or (args.budget_bps is not None and args.budget_bps < 0) or args.budget_burst < 1:
         parser.error("--hz and --rate must be > 0, --budget-bps >= 0 and --budget-burst >= 1")
+    if args.vehicles < 1:
+        parser.error("--vehicles must be >= 1")
     if not USED_CHANNELS <= args.feature_channels <= MAX_FEATURE_CHANNELS:
         parser.error(f"--feature-channels must be in [{USED_CHANNELS}, {MAX_FEATURE_CHANNELS}]")
     if not args.rsu_id or any(c in args.rsu_id for c in "/*$?#"):
@@ -57,7 +62,7 @@ def parse(argv: list[str] | None = None) -> InfraConfig:
         parser.error(str(e))
     return InfraConfig(scene=args.scene, rsu_id=args.rsu_id, hz=args.hz, rate=args.rate, budget_bps=args.budget_bps,
                        clock=args.clock, seed=args.seed, fusion=args.fusion, feature_channels=args.feature_channels,
-                       signer=signer, report=args.report, verbose=args.verbose, zenoh=args,
+                       signer=signer, vehicles=args.vehicles, report=args.report, verbose=args.verbose, zenoh=args,
                        budget_burst=args.budget_burst, perception=args.perception)
 
 
@@ -67,7 +72,7 @@ def main(argv: list[str] | None = None) -> NoReturn:
     def replay() -> int:
         run(config)
         return 0
-    node_main("infra-node", replay, (SceneError, DatasetError, WeightsError, PerceptionError))
+    node_main("infra-node", replay, (SceneError, DatasetError, WeightsError, PerceptionError, TransportError))
 
 
 if __name__ == "__main__":

@@ -27,8 +27,8 @@ from protocol.messages import CHANNELS, Fusion, Tick, WireError
 from protocol.auth import Signer
 from protocol.process import Timeline, percentiles, write_json
 from protocol.spec import LOCKSTEP_LEAD_US, ReplaySpec
-from protocol.transport import (INFRA, VEHICLE, LivelinessWatch, alive_key, hybrid_key, open_session, progress_key,
-                                spec_key, tick_key, timeline_key)
+from protocol.transport import (INFRA, VEHICLE, LivelinessWatch, alive_key, hybrid_key, node_of, open_session,
+                                progress_key, spec_key, tick_key, timeline_key)
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE as VEHICLE_SIDE
 from scenarios.resolve import resolve_scene
 
@@ -50,6 +50,7 @@ class InfraConfig:
     fusion: Fusion = Fusion.UNIV2X  # what it sends: univ2x hybrid frames, late boxes, early feature maps
     feature_channels: int = 64
     signer: Signer | None = None   # signs every frame and tick
+    vehicles: int = 1              # how many vehicles to wait for before the replay starts
     report: Path | None = None
     verbose: bool = False
     zenoh: object = None   # the argparse namespace of the zenoh flags
@@ -68,13 +69,15 @@ class SentLedger:
     occupancy_precision: dict = field(default_factory=dict)
     query_precision: dict = field(default_factory=dict)
     lanes_refreshed: int = 0   # lanes re-sent that the vehicles held (LaneSchedule), with room to spare
-    sent: list = field(default_factory=list)   # (seq, t_i, bytes) of every published frame
+    sent: list = field(default_factory=list)   # (seq, t_i, bytes, wall µs as put) of every published frame
+    publish_ms: list = field(default_factory=list)    # a slot's puts: its frame (if any) and its tick
     perceive_ms: list = field(default_factory=list)   # every capture's perception heads
     frame_ms: list = field(default_factory=list)      # a published capture's: perception, building, budget, encode
 
 
 class VehicleProgress:
-    """The lockstep progress each vehicle reports; the slowest one paces the replay."""
+    """The lockstep progress each vehicle reports; the slowest one present paces the replay (one
+    that is present but has not reported yet holds it at its start)."""
 
     def __init__(self, session, scene: str):
         self._cond = threading.Condition()
@@ -87,12 +90,13 @@ class VehicleProgress:
         except (ValueError, TypeError):
             return  # not a progress report; nothing to pace by
         with self._cond:
-            self._by_vehicle[str(sample.key_expr)] = t_us
+            self._by_vehicle[node_of(str(sample.key_expr), VEHICLE)] = t_us
             self._cond.notify_all()
 
-    def slowest(self) -> int:
+    def slowest(self, present: set[str]) -> int:
+        """The scene time the slowest of the ``present`` vehicles (ids) has reached."""
         with self._cond:
-            return min(self._by_vehicle.values(), default=-1)
+            return min((self._by_vehicle.get(v, -1) for v in present), default=-1)
 
     def wait(self, timeout_s: float) -> None:
         with self._cond:
@@ -100,16 +104,19 @@ class VehicleProgress:
 
 
 def _running_timeline(session, config: InfraConfig) -> ReplaySpec | None:
-    """The realtime timeline a vehicle is already replaying on, if one is."""
-    for reply in session.get(timeline_key(config.scene), timeout=1.0):
-        if reply.ok is None:
-            continue
-        try:
-            spec = ReplaySpec.from_json(reply.ok.payload.to_bytes())
-        except WireError:
-            continue
-        if spec.epoch_wall_us is not None and spec.clock == "realtime" and time.time_ns() // 1000 > spec.epoch_wall_us:
-            return spec
+    """The realtime timeline a vehicle is already replaying on, if one is, else the one another
+    roadside unit of the scene has set: every unit and vehicle of a scene shares one."""
+    for key, of_units in ((timeline_key(config.scene), False), (spec_key(config.scene), True)):
+        for reply in session.get(key, timeout=1.0):
+            if reply.ok is None:
+                continue
+            try:
+                spec = ReplaySpec.from_json(reply.ok.payload.to_bytes())
+            except WireError:
+                continue
+            if spec.epoch_wall_us is not None and spec.clock == "realtime" and not (of_units and
+                                                                                   spec.rsu_id == config.rsu_id):
+                return spec
     return None
 
 
@@ -127,9 +134,10 @@ def run(config: InfraConfig) -> dict:
         progress = VehicleProgress(session, config.scene)
         resolved = resolve_scene(config.scene)
         dataset = resolved.open()
-        frames = dataset.sequence_frames(INFRASTRUCTURE, resolved.sequence)
+        sequence = resolved.unit_sequence(config.rsu_id)   # this unit's infrastructure sequence
+        frames = dataset.sequence_frames(INFRASTRUCTURE, sequence)
         if not frames:
-            raise SystemExit(f"infra-node: sequence {resolved.sequence!r} has no infrastructure frames")
+            raise SystemExit(f"infra-node: sequence {sequence!r} has no infrastructure frames")
         CONSOLE.say(f"loading the perception weights for scene {config.scene}")
         from .producer import HybridProducer  # torch: imported once the session is open, see above
 
@@ -143,12 +151,13 @@ def run(config: InfraConfig) -> dict:
                                   compact_flow=config.budget_bps is not None)
         if producer.mapper is None and config.fusion == Fusion.UNIV2X:
             CONSOLE.say("the data set has no map: no lane channel is sent")
-        vehicle_frames = dataset.sequence_frames(VEHICLE_SIDE, resolved.sequence)
-        t0 = min(frames[0].pointcloud_timestamp,
-                 vehicle_frames[0].pointcloud_timestamp if vehicle_frames else frames[0].pointcloud_timestamp)
+        # scene time zero, the same for every unit of the scene: the first capture of any of them or the vehicle
+        sides = [dataset.sequence_frames(INFRASTRUCTURE, u) for u in dataset.units(resolved.sequence)]
+        sides += [frames, dataset.sequence_frames(VEHICLE_SIDE, resolved.sequence)]
+        t0 = min(side[0].pointcloud_timestamp for side in sides if side)
         budget = None if config.budget_bps is None else \
             ByteBudget(int(config.budget_bps / config.hz), config.budget_burst)
-        spec = ReplaySpec(config.scene, resolved.sequence, config.rsu_id, config.clock, config.rate, config.hz, t0,
+        spec = ReplaySpec(config.scene, sequence, config.rsu_id, config.clock, config.rate, config.hz, t0,
                           None, dataset.calibration(frames[0]).T_sensor_world.tolist())
         ledger = SentLedger()
         lane_schedule = LaneSchedule()
@@ -163,15 +172,17 @@ def run(config: InfraConfig) -> dict:
         queryable = session.declare_queryable(  # noqa: F841 - kept alive while the session runs
             spec_key(config.scene, config.rsu_id), lambda query: query.reply(query.key_expr, state["spec"].to_json()))
         token = session.liveliness().declare_token(alive_key(config.scene, INFRA, config.rsu_id))  # noqa: F841
-        CONSOLE.say(f"scene {config.scene} sequence {resolved.sequence}: {len(frames)} frames, "
-                    f"publishing at {config.hz:g} Hz ({config.clock}); waiting for a vehicle")
-        while not (vehicles.any() and hybrid_pub.matching_status.matching and tick_pub.matching_status.matching):
+        waiting = "a vehicle" if config.vehicles == 1 else f"{config.vehicles} vehicles"
+        CONSOLE.say(f"scene {config.scene} sequence {sequence}: {len(frames)} frames, "
+                    f"publishing at {config.hz:g} Hz ({config.clock}); waiting for {waiting}")
+        while not (len(vehicles.ids()) >= config.vehicles and hybrid_pub.matching_status.matching
+                   and tick_pub.matching_status.matching):
             ready.wait(1.0)  # the timeout only bounds a missed notification
             ready.clear()
         first_us = frames[0].pointcloud_timestamp  # slot 0 of the publish schedule, whatever part is replayed
         running = _running_timeline(session, config) if config.clock == "realtime" else None
         if running is not None:  # a vehicle is mid-replay (this node restarted): join its timeline
-            timeline = Timeline(config.clock, t0, running.epoch_wall_us, config.rate)
+            timeline = Timeline(config.clock, running.t0_us, running.epoch_wall_us, config.rate)
             now_scene = timeline.scene_us(time.time_ns() // 1000)
             frames = [f for f in frames if f.pointcloud_timestamp >= now_scene]
             CONSOLE.say(f"joining the running timeline at scene time {(now_scene - t0) / 1e6:.2f} s")
@@ -187,7 +198,8 @@ def run(config: InfraConfig) -> dict:
             if not timeline.lockstep:  # the capture happens at its own time on the shared timeline
                 timeline.sleep_until(frame.pointcloud_timestamp)
             else:  # never run far ahead of the vehicles: what they hold stays bounded
-                while vehicles.any() and progress.slowest() < frame.pointcloud_timestamp - LOCKSTEP_LEAD_US:
+                while vehicles.any() and \
+                        progress.slowest(vehicles.ids()) < frame.pointcloud_timestamp - LOCKSTEP_LEAD_US:
                     progress.wait(0.05)
             started = time.perf_counter()
             capture = producer.perceive(frame)
@@ -207,21 +219,24 @@ def run(config: InfraConfig) -> dict:
             lane_schedule.sent(selection.frame)
             ledger.frame_ms.append((time.perf_counter() - started) * 1e3)
             published = selection.encoded is not None
+            putting = time.perf_counter()
             if published:
                 if budget:
                     budget.spend(selection.encoded.total)
+                wall_us = time.time_ns() // 1000
                 put(hybrid_pub, selection.encoded.payload)
                 ledger.messages += 1
                 ledger.bytes_total += selection.encoded.total
                 for name, size in selection.encoded.channel_bytes.items():
                     ledger.bytes_by_channel[name] += size
-                ledger.sent.append((seq, frame.pointcloud_timestamp, selection.encoded.total))
+                ledger.sent.append((seq, frame.pointcloud_timestamp, selection.encoded.total, wall_us))
                 for counts, precision in ((ledger.occupancy_precision, selection.occupancy_precision),
                                           (ledger.query_precision, selection.query_precision)):
                     counts[precision or "cut"] = counts.get(precision or "cut", 0) + 1
             ledger.budget_cut.update({**selection.cut, "frames": int(not published)})
             ledger.lanes_refreshed += selection.lanes_refreshed
             put(tick_pub, encode(Tick(config.rsu_id, seq, frame.pointcloud_timestamp, published, False)).payload)
+            ledger.publish_ms.append((time.perf_counter() - putting) * 1e3)
             ledger.ticks += 1
             if config.verbose:
                 size = selection.encoded.total if published else 0
@@ -236,7 +251,7 @@ def run(config: InfraConfig) -> dict:
         deadline = time.monotonic() + LINGER_S
         while vehicles.any() and time.monotonic() < deadline:
             time.sleep(0.05)
-    report = _report(config, resolved, ledger, t0, dataset.sequence_frames(INFRASTRUCTURE, resolved.sequence),
+    report = _report(config, sequence, ledger, t0, dataset.sequence_frames(INFRASTRUCTURE, sequence),
                      perception.summary())
     if config.report is not None:
         write_json(config.report, report)
@@ -244,10 +259,10 @@ def run(config: InfraConfig) -> dict:
     return report
 
 
-def _report(config: InfraConfig, resolved, ledger: SentLedger, t0: int, frames, perception: dict) -> dict:
+def _report(config: InfraConfig, sequence: str | None, ledger: SentLedger, t0: int, frames, perception: dict) -> dict:
     seconds = (frames[-1].pointcloud_timestamp - frames[0].pointcloud_timestamp) / 1e6
     return {
-        "scene": config.scene, "sequence": resolved.sequence, "rsu_id": config.rsu_id, "clock": config.clock,
+        "scene": config.scene, "sequence": sequence, "rsu_id": config.rsu_id, "clock": config.clock,
         "fusion": config.fusion, "perception": perception, "signed": config.signer is not None,
         "hz": config.hz, "budget_bps": config.budget_bps, "budget_burst": config.budget_burst,
         "captures": ledger.captures, "messages_sent": ledger.messages, "ticks_sent": ledger.ticks,
@@ -256,8 +271,10 @@ def _report(config: InfraConfig, resolved, ledger: SentLedger, t0: int, frames, 
         "budget_cut": dict(ledger.budget_cut), "lanes_refreshed": ledger.lanes_refreshed,
         "occupancy_precision": ledger.occupancy_precision,
         "query_precision": ledger.query_precision,
-        "compute_ms": {"perceive": percentiles(ledger.perceive_ms), "infra_frame": percentiles(ledger.frame_ms)},
-        "sent": [{"seq": s, "t_i": t, "bytes": b} for s, t, b in ledger.sent],
+        "compute_ms": {"perceive": percentiles(ledger.perceive_ms), "infra_frame": percentiles(ledger.frame_ms),
+                       # signing, encoding the tick and the puts, once per slot whatever the number of vehicles
+                       "publish": percentiles(ledger.publish_ms)},
+        "sent": [{"seq": s, "t_i": t, "bytes": b, "wall_us": w} for s, t, b, w in ledger.sent],
     }
 
 

@@ -103,31 +103,36 @@ def fuse_agents(vehicle: Detections, infra: Detections, mode: str) -> Detections
 
 @dataclass
 class TrackHandover:
-    """Ids that stay with an object when one side's track of it takes over from the other's: a
-    row keeps the id its vehicle track, else its infrastructure track, was last shown under, so
-    a car first seen only by the infrastructure keeps its id once the vehicle sees it too (and
-    the other way round). Rows are given the vehicle track and the infrastructure track they
-    hold, -1 for none; a row with neither id shown before gets the vehicle's id, or the
-    infrastructure's plus INFRA_TRACK_OFFSET; an id never repeats within a frame."""
+    """Ids that stay with an object when one side's track of it takes over from another's: a
+    row keeps the id its vehicle track, else one of its infrastructure tracks (each unit's in
+    the units' order), was last shown under, so a car first seen only by one unit keeps its id
+    once the vehicle or the next unit sees it too (and the other way round). Rows are given the
+    vehicle track and the track of each unit they hold, -1 for none; a row with none of its ids
+    shown before gets the vehicle's id, or its first unit's plus INFRA_TRACK_OFFSET; an id never
+    repeats within a frame."""
 
     by_vehicle: dict = field(default_factory=dict)
-    by_infra: dict = field(default_factory=dict)
+    by_infra: dict = field(default_factory=dict)    # (unit, its track id) -> the id shown
     next_fresh: int = HANDOVER_TRACK_BASE   # for a row whose every earlier id another row holds now
 
-    def ids(self, vehicle_ids: np.ndarray, infra_ids: np.ndarray) -> np.ndarray:
+    def ids(self, vehicle_ids: np.ndarray, infra_ids: np.ndarray | dict) -> np.ndarray:
+        """``infra_ids``: one unit's track per row, or per unit (in the units' order) each row's track."""
+        units = {unit: np.asarray(ids).tolist() for unit, ids in
+                 (infra_ids.items() if isinstance(infra_ids, dict) else [(None, infra_ids)])}
         shown = np.empty(len(vehicle_ids), np.int64)
         used: set[int] = set()
-        for k, (v, i) in enumerate(zip(vehicle_ids.tolist(), infra_ids.tolist())):
-            candidates = [self.by_vehicle.get(v) if v >= 0 else None, self.by_infra.get(i) if i >= 0 else None,
-                          v if v >= 0 else i + INFRA_TRACK_OFFSET]
+        for k, v in enumerate(vehicle_ids.tolist()):
+            held = [(unit, ids[k]) for unit, ids in units.items() if ids[k] >= 0]
+            candidates = [self.by_vehicle.get(v) if v >= 0 else None, *(self.by_infra.get(h) for h in held),
+                          v if v >= 0 else (held[0][1] + INFRA_TRACK_OFFSET if held else None)]
             shown[k] = next((c for c in candidates if c is not None and c not in used), self.next_fresh)
             if shown[k] == self.next_fresh:
                 self.next_fresh += 1
             used.add(int(shown[k]))
             if v >= 0:
                 self.by_vehicle[v] = int(shown[k])
-            if i >= 0:
-                self.by_infra[i] = int(shown[k])
+            for h in held:
+                self.by_infra[h] = int(shown[k])
         return shown
 
 

@@ -26,6 +26,7 @@ SIGNATURE_BYTES = 64
 ATTACHMENT_BYTES = KEY_ID_BYTES + SIGNATURE_BYTES
 # why a vehicle refuses a frame on authentication grounds (counted beside the codec's reasons)
 UNSIGNED, UNKNOWN_KEY, BAD_SIGNATURE = "unsigned", "unknown_key", "bad_signature"
+WRONG_UNIT = "wrong_unit"   # a trusted key, bound to one unit, signing for another
 
 
 class AuthError(ValueError):
@@ -78,18 +79,43 @@ class Signer:
 
 
 class Verifier:
-    """Accepts only payloads signed by one of the trusted public keys."""
+    """Accepts only payloads signed by one of the trusted public keys; a key bound to a unit
+    (``units``: path -> rsu id) only for that unit's key expressions, so that one unit's key
+    cannot speak for another."""
 
-    def __init__(self, public_key_paths: list[Path]):
-        keys = [_load(p, serialization.load_pem_public_key, Ed25519PublicKey, "public key") for p in public_key_paths]
-        self._keys = {key_id(k): k for k in keys}
+    def __init__(self, public_key_paths: list[Path], units: dict[Path, str] | None = None):
+        units = units or {}
+        self._keys, self._units = {}, {}
+        for p in public_key_paths:
+            key = _load(p, serialization.load_pem_public_key, Ed25519PublicKey, "public key")
+            self._keys[key_id(key)] = key
+            if p in units:
+                self._units[key_id(key)] = units[p]
 
-    def verify(self, payload: bytes, attachment: bytes | None) -> None:
+    @classmethod
+    def from_arguments(cls, values: list[str]) -> "Verifier":
+        """From ``--trust`` values: ``PATH`` (any unit) or ``RSU_ID=PATH`` (that unit only)."""
+        paths, units = [], {}
+        for value in values:
+            unit, sep, path = value.partition("=")
+            if not sep or "/" in unit or not unit:
+                unit, path = None, value
+            paths.append(Path(path))
+            if unit is not None:
+                units[Path(path)] = unit
+        return cls(paths, units)
+
+    def verify(self, payload: bytes, attachment: bytes | None, unit: str | None = None) -> None:
+        """Raises ``AuthError`` unless ``payload`` carries a trusted signature, by a key that may
+        sign for ``unit`` (the sender its key expression names)."""
         if attachment is None or len(attachment) != ATTACHMENT_BYTES:
             raise AuthError(UNSIGNED, f"no {ATTACHMENT_BYTES}-byte signature attached")
         key = self._keys.get(attachment[:KEY_ID_BYTES])
         if key is None:
             raise AuthError(UNKNOWN_KEY, f"signed by key {attachment[:KEY_ID_BYTES].hex()}, which is not trusted")
+        bound = self._units.get(attachment[:KEY_ID_BYTES])
+        if bound is not None and unit != bound:
+            raise AuthError(WRONG_UNIT, f"signed by the key of {bound}, on the key expression of {unit}")
         try:
             key.verify(attachment[KEY_ID_BYTES:], payload)
         except InvalidSignature:

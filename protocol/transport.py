@@ -63,10 +63,15 @@ def alive_key(scene: str | None, role: str, node_id: str = "*") -> str:
     return f"{PREFIX}/{scene_key(scene)}/alive/{role}/{node_id}"
 
 
+def node_of(key: str, role: str) -> str:
+    """The node chunk after ``<role>`` in a key: ``infra/<rsu_id>/...``, ``alive/vehicle/<id>``."""
+    parts = str(key).split("/")
+    return parts[parts.index(role) + 1] if role in parts[:-1] else ""
+
+
 def rsu_of(key: str) -> str:
     """The sender chunk of an ``infra/<rsu_id>/...`` key."""
-    parts = str(key).split("/")
-    return parts[parts.index("infra") + 1] if "infra" in parts[:-1] else ""
+    return node_of(key, INFRA)
 
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser, role: str) -> None:
@@ -88,22 +93,39 @@ def session_config(args: argparse.Namespace) -> zenoh.Config:
     listen, connect = args.listen, args.connect
     if listen is None and connect is None:
         listen, connect = ([DEFAULT_ENDPOINT], []) if args.zenoh_role == INFRA else ([], [DEFAULT_ENDPOINT])
+    return zenoh_config(args.mode, listen or [], connect or [], args.multicast_scouting, args.shared_memory)
+
+
+def zenoh_config(mode: str, listen: list[str], connect: list[str], multicast_scouting: bool = False,
+                 shared_memory: bool = False) -> zenoh.Config:
+    """A session's config: a node's (peer or client) or a router's, on explicit endpoints."""
     config = zenoh.Config()
-    config.insert_json5("mode", json.dumps(args.mode))
-    config.insert_json5("listen/endpoints", json.dumps(listen or []))
-    config.insert_json5("connect/endpoints", json.dumps(connect or []))
+    config.insert_json5("mode", json.dumps(mode))
+    config.insert_json5("listen/endpoints", json.dumps(listen))
+    config.insert_json5("connect/endpoints", json.dumps(connect))
     # retry a lost peer every second at most (zenoh's default backs off to 4 s), so that a restarted
-    # infra-node is picked up again within about a second
+    # infra-node (or router) is picked up again within about a second
     config.insert_json5("connect/retry", json.dumps({"period_init_ms": 250, "period_max_ms": 1000,
                                                       "period_increase_factor": 2}))
-    config.insert_json5("scouting/multicast/enabled", json.dumps(bool(args.multicast_scouting)))
-    config.insert_json5("transport/shared_memory/enabled", json.dumps(bool(args.shared_memory)))
+    config.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
+    config.insert_json5("transport/shared_memory/enabled", json.dumps(bool(shared_memory)))
     return config
 
 
-def open_session(args: argparse.Namespace) -> zenoh.Session:
+class TransportError(RuntimeError):
+    """A session that could not be opened: a bad endpoint, or (a client) no router to reach."""
+
+
+def open_session(args: argparse.Namespace | zenoh.Config) -> zenoh.Session:
     zenoh.init_log_from_env_or("error")
-    return zenoh.open(session_config(args))
+    config = args if isinstance(args, zenoh.Config) else session_config(args)
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as e:
+        endpoints = {k: config.get_json(f"{k}/endpoints") for k in ("listen", "connect")}
+        raise TransportError(f"cannot open a zenoh {config.get_json('mode')} session "
+                             f"(listen {endpoints['listen']}, connect {endpoints['connect']}): "
+                             f"{str(e).split(' at ')[0]}") from None
 
 
 class LivelinessWatch:
@@ -130,6 +152,11 @@ class LivelinessWatch:
     def any(self) -> bool:
         with self._lock:
             return bool(self.alive)
+
+    def ids(self) -> set[str]:
+        """The ids of the live nodes (the last chunk of their tokens' keys)."""
+        with self._lock:
+            return {key.rsplit("/", 1)[-1] for key in self.alive}
 
     def vanished(self) -> bool:
         """Every token seen so far has gone (False while none has been seen yet)."""

@@ -35,7 +35,7 @@ from scenarios.geometry import VEHICLE_GRID
 from scenarios.maps import HDMap
 from training.loop import descend
 from training.samples import SceneTrace, held_out_split, side_perception
-from vehicle_node.pipeline import VehiclePipeline
+from vehicle_node.pipeline import UnitView, VehiclePipeline
 
 PUBLISH_PERIOD_US = 500_000
 BATCH = 128
@@ -90,8 +90,8 @@ def fused_frames(trace: SceneTrace) -> list[FusedFrame]:
         arrived = t_sent[trace.infra.t_us[t_sent] <= vehicle.t_us[k]]
         pair = pair_of.get(k)
         infra = sent[int(arrived[-1])] if pair is not None and len(arrived) else None
-        fused = pipeline.fuse(SensorFrame.of(trace.dataset, frame), infra,
-                              pair.T_inf_veh if infra is not None else None)
+        fused = pipeline.fuse(SensorFrame.of(trace.dataset, frame),
+                              [UnitView(infra, pair.T_inf_veh)] if infra is not None else [])
         truth = trace.truth.at(k)
         if pair is None or truth is None or truth.expert is None or truth.drivable is None:
             continue

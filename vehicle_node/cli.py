@@ -10,7 +10,7 @@ from models.perception import PerceptionError, add_perception_argument
 from protocol.auth import Verifier
 from protocol.messages import Fusion
 from protocol.process import node_main
-from protocol.transport import VEHICLE, add_zenoh_arguments
+from protocol.transport import VEHICLE, TransportError, add_zenoh_arguments
 from models.learned.weights import WeightsError, use_node_threads
 from scenarios.errors import DatasetError
 from scenarios.resolve import SceneError
@@ -47,11 +47,16 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
     parser.add_argument("--record", type=Path, help="store every received message as it arrived")
     parser.add_argument("--replay", type=Path, help="rerun offline from a --record file (same other flags)")
     parser.add_argument("--video", type=Path, help="a bird's-eye-view video of the run (mp4, or avi where mp4 fails)")
-    parser.add_argument("--trust", type=Path, action="append", metavar="PUB",
-                        help="an infrastructure's public key (repeatable): accept only frames it signed")
+    parser.add_argument("--trust", action="append", metavar="[RSU_ID=]PUB",
+                        help="an infrastructure's public key (repeatable): accept only frames it signed; with "
+                             "RSU_ID= only on that unit's keys")
     parser.add_argument("--max-age-ms", type=float, default=1500.0, help="never use a frame older than this")
     parser.add_argument("--seed", type=int, default=0, help="seed of perception noise, link model and corruption")
-    parser.add_argument("--vehicle-id", default="ego")
+    parser.add_argument("--vehicle-id", default="ego",
+                        help="this vehicle's id (one key chunk); veh-<k> replays the scene's k-th vehicle sequence")
+    parser.add_argument("--units", type=int, metavar="N",
+                        help="lockstep: how many roadside units to wait for in every frame (default: as many as "
+                             "the data set pairs this vehicle with)")
     parser.add_argument("--wait-infra", type=float, default=15.0, metavar="S",
                         help="how long to wait for an infrastructure before driving alone")
     parser.add_argument("--verbose", action="store_true", help="one line per frame")
@@ -62,9 +67,13 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
                          duplicate=args.duplicate, seed=args.seed)
         corruption = Corruption(query_drop=args.query_drop, pose_noise_m=args.pose_noise_m,
                                 pose_noise_deg=args.pose_noise_deg, seed=args.seed)
-        verifier = Verifier(args.trust) if args.trust else None
+        verifier = Verifier.from_arguments(args.trust) if args.trust else None
     except ValueError as e:
         parser.error(str(e))
+    if args.units is not None and args.units < 0:
+        parser.error("--units must be >= 0")
+    if not args.vehicle_id or any(c in args.vehicle_id for c in "/*$?#"):
+        parser.error("--vehicle-id must be one key chunk (no / * $ ? #)")
     if args.max_age_ms <= 0:
         parser.error("--max-age-ms must be > 0")
     if args.rate is not None and args.rate <= 0:
@@ -72,7 +81,8 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
     return VehicleConfig(scene=args.scene, report=args.report, fusion=args.fusion, link=link, corruption=corruption,
                          flow=not args.no_flow, dump=args.dump, video=args.video, record=args.record,
                          replay=args.replay, verifier=verifier, max_age_ms=args.max_age_ms, clock=args.clock,
-                         rate=args.rate, seed=args.seed, vehicle_id=args.vehicle_id, wait_infra_s=args.wait_infra,
+                         rate=args.rate, seed=args.seed, vehicle_id=args.vehicle_id,
+                         units=args.units, wait_infra_s=args.wait_infra,
                          verbose=args.verbose, zenoh=args, rotation_aware=not args.no_rotation_aware,
                          perception=args.perception)
 
@@ -81,7 +91,7 @@ def main(argv: list[str] | None = None) -> NoReturn:
     config = parse(argv)
     use_node_threads()
     node_main("vehicle-node", lambda: 130 if VehicleNode(config).run()["interrupted"] else 0,
-              (SceneError, DatasetError, RecordingError, WeightsError, PerceptionError))
+              (SceneError, DatasetError, RecordingError, WeightsError, PerceptionError, TransportError))
 
 
 if __name__ == "__main__":

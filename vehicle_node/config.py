@@ -29,6 +29,7 @@ class VehicleConfig:
     rate: float | None = None
     seed: int = 0
     vehicle_id: str = "ego"
+    units: int | None = None           # lockstep: units to wait for; None: the data set's for this vehicle
     wait_infra_s: float = 15.0
     verbose: bool = False
     zenoh: object = None

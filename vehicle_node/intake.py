@@ -6,6 +6,7 @@ in realtime at the scene time it arrived at; the link model's delay comes on top
 """
 from __future__ import annotations
 
+import time
 from collections import Counter
 from dataclasses import dataclass, field
 
@@ -36,6 +37,17 @@ class Held:
 
 
 @dataclass
+class SenderLedger:
+    """What one roadside unit's frames came to on the wire."""
+
+    received: int = 0
+    bytes_received: int = 0
+    rejected: Counter = field(default_factory=Counter)
+    watermark_us: int = -1      # the newest capture its ticks announce
+    arrivals: list = field(default_factory=list)   # (seq, wall µs it arrived, wall µs it was decoded) of each frame
+
+
+@dataclass
 class WireLedger:
     arrived: int = 0
     received: int = 0
@@ -47,17 +59,28 @@ class WireLedger:
     seen: dict = field(default_factory=dict)        # sender -> set of hybrid seqs that arrived
     published: dict = field(default_factory=dict)   # sender -> set of seqs its ticks say were published
     ticks: int = 0                                  # ticks taken in, from any sender
-    watermark_us: int = -1
+    by_sender: dict = field(default_factory=dict)   # sender -> SenderLedger
     final: set = field(default_factory=set)
     held_overflowed: int = 0
     message_bytes: list = field(default_factory=list)   # size of every received frame
     channels_rejected: dict = field(default_factory=dict)  # channel -> reason -> count; the frame's other channels used
 
+    def sender(self, sender: str) -> SenderLedger:
+        return self.by_sender.setdefault(sender, SenderLedger())
+
     def reject(self, reason: str, key: str) -> None:
-        """Count a refused message; the first of each reason is said, so an operator sees it at once."""
+        """Count a refused message, also under the unit its key names; the first of each reason is
+        said, so an operator sees it at once."""
         if not self.rejected[reason]:
             CONSOLE.say(f"refusing a message on {key}: {reason} (further ones are only counted)")
         self.rejected[reason] += 1
+        self.sender(rsu_of(key)).rejected[reason] += 1
+
+    def clock_reached(self, t_us: int, units: int) -> bool:
+        """Lockstep: at least ``units`` units have announced their captures, and every one that has
+        announced any has announced them up to ``t_us`` (or its last)."""
+        clocks = {s: ledger.watermark_us for s, ledger in self.by_sender.items() if ledger.watermark_us >= 0}
+        return len(clocks) >= units and all(t >= t_us or s in self.final for s, t in clocks.items())
 
     def lost(self) -> int:
         """Frames the infrastructure says it published that never arrived: sequence gaps."""
@@ -95,8 +118,9 @@ class Intake:
         sender_in_key = rsu_of(item.key)
         try:
             if self.config.verifier is not None:  # before parsing anything a stranger sent
-                self.config.verifier.verify(item.payload, item.attachment)
+                self.config.verifier.verify(item.payload, item.attachment, sender_in_key)
             decoded = decode_channels(item.payload)
+            decoded_us = time.time_ns() // 1000
         except WireError as e:
             self.wire.reject(e.reason.value, item.key)
             return
@@ -119,7 +143,8 @@ class Intake:
             return
         if isinstance(message, Tick):
             self.wire.ticks += 1
-            self.wire.watermark_us = max(self.wire.watermark_us, message.t_i)
+            ledger = self.wire.sender(message.sender)
+            ledger.watermark_us = max(ledger.watermark_us, message.t_i)
             if message.published:
                 self.wire.published.setdefault(message.sender, set()).add(message.seq)
             if message.final:
@@ -154,6 +179,9 @@ class Intake:
             self.wire.reject("duplicate_seq", item.key)
         self.wire.received += 1
         self.wire.bytes_received += len(item.payload)
+        self.wire.sender(message.sender).received += 1
+        self.wire.sender(message.sender).arrivals.append((message.seq, item.wall_us, decoded_us))
+        self.wire.sender(message.sender).bytes_received += len(item.payload)
         self.wire.message_bytes.append(len(item.payload))
         for name, size in sizes.items():
             self.wire.bytes_by_channel[name] += size
@@ -165,19 +193,22 @@ class Intake:
             self.held.pop(0)
             self.wire.held_overflowed += 1
 
-    def newest_usable(self, t_v: int) -> Held | None:
-        """The newest frame that has arrived by ``t_v`` and is not too old; older ones are let go."""
+    def newest_usable(self, t_v: int) -> list[Held]:
+        """Each unit's newest frame that has arrived by ``t_v`` and is not too old, in the units'
+        order (their ids); older ones are let go. Each unit is synchronised to ``t_v`` on its own."""
         oldest = t_v - self.config.max_age_ms * 1000
         usable = sorted((h for h in self.held if h.arrival_us <= t_v and oldest <= h.frame.t_i <= t_v),
                         key=lambda h: h.frame.t_i)
+        newest: dict[str, Held] = {}
         for h in usable:  # also the lanes of frames a newer one supersedes
             if not h.lanes_taken:
                 self.lanes.take_in(h.frame)
                 h.lanes_taken = True
-        newest = usable[-1] if usable else None
-        if newest is not None:
-            self.held = [h for h in self.held if h is newest or h.arrival_us > t_v]
-        return newest
+            newest[h.frame.sender] = h
+        if newest:
+            kept = set(map(id, newest.values()))
+            self.held = [h for h in self.held if id(h) in kept or h.arrival_us > t_v]
+        return [newest[s] for s in sorted(newest)]
 
     def forget(self) -> None:
         """Let go of everything held: what a vanished infrastructure sent is not used."""

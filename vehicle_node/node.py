@@ -33,7 +33,7 @@ from . import CONSOLE
 from .config import VehicleConfig
 from .inbox import Inbox
 from .intake import Intake
-from .pipeline import STAGES, VehiclePipeline
+from .pipeline import STAGES, UnitView, VehiclePipeline
 from .recording import Playback, Recorder
 from .report import RunTally, build_report, summary_rows
 
@@ -104,11 +104,13 @@ class VehicleNode:
 
     def _replay(self, scene: str, spec: ReplaySpec | None, infra: LivelinessWatch) -> dict:
         config = self.config
-        resolved = resolve_scene(scene)
-        if spec is not None and spec.sequence != resolved.sequence:
-            raise SystemExit(f"vehicle-node: the infrastructure replays sequence {spec.sequence}, "
-                             f"not {resolved.sequence}")
+        resolved = resolve_scene(scene).for_vehicle(config.vehicle_id)
         dataset = resolved.open()
+        units = dataset.units(resolved.sequence)
+        if spec is not None and spec.sequence not in units:
+            raise SystemExit(f"vehicle-node: the infrastructure replays sequence {spec.sequence}, which is not "
+                             f"one this vehicle's sequence {resolved.sequence} is paired with ({units})")
+        self.units = len(units) if config.units is None else config.units
         frames = dataset.sequence_frames(VEHICLE_SIDE, resolved.sequence)
         hd_map = dataset.hd_map(resolved.sequence) if dataset.map_path_or_none(resolved.sequence) else None
         if hd_map is None:
@@ -185,31 +187,34 @@ class VehicleNode:
         """Perceive, fuse, plan and score one vehicle frame."""
         config, intake, t_v = self.config, self.intake, frame.pointcloud_timestamp
         started = time.perf_counter()
-        held = intake.newest_usable(t_v) if config.fusion != Fusion.NONE else None
+        held = intake.newest_usable(t_v) if config.fusion != Fusion.NONE else []
+        # the offset corrects the vehicle's own localisation: the same in each unit's pairing record
         pair = run.dataset.pair_or_none(frame.frame_id)
-        calib = run.dataset.calibration(frame)
-        T_inf_veh = None
-        if held is not None:
-            T_inf_veh = PoseChain(run.dataset.variant, calib.links["lidar_to_novatel"], calib.links["novatel_to_world"],
-                                  held.frame.T_inf_world, pair.system_error_offset if pair else (0.0, 0.0)).T_inf_veh
+        links = run.dataset.calibration(frame).links
+        units = [UnitView(intake.lanes.with_held_lanes(h.frame),
+                          PoseChain(run.dataset.variant, links["lidar_to_novatel"], links["novatel_to_world"],
+                                    h.frame.T_inf_world, pair.system_error_offset if pair else (0.0, 0.0)).T_inf_veh)
+                 for h in held]
         sensor = SensorFrame.of(run.dataset, frame)
-        infra = intake.lanes.with_held_lanes(held.frame) if held else None
-        result = run.pipeline.step(sensor, run.track.command(k), infra, T_inf_veh)
+        result = run.pipeline.step(sensor, run.track.command(k), units)
         run.frame_ms.append((time.perf_counter() - started) * 1e3)
         run.fusion_ms.append(run.frame_ms[-1] - result.stage_ms["perception"])
         for stage in STAGES:
             run.stage_ms[stage].append(result.stage_ms.get(stage, 0.0))
-        latency = None if held is None else (t_v - held.frame.t_i) / 1e3
-        if latency is not None:
+        latency = None if not held else (t_v - max(h.frame.t_i for h in held)) / 1e3   # the freshest unit's
+        if held:
             run.with_infra += 1
-            run.latencies.append(latency)
-            run.infra_lanes.append(0 if infra.lanes is None else infra.lanes.rows)
+        for unit in units:
+            run.latencies.append((t_v - unit.frame.t_i) / 1e3)
+            run.latency_by_sender.setdefault(unit.sender, []).append(run.latencies[-1])
+            run.infra_lanes.append(0 if unit.frame.lanes is None else unit.frame.lanes.rows)
         run.processed += 1
         run.cells_seen_free += result.infra_cells_seen_free
         record = run.metrics.add(k, t_v, result)
         if run.dump is not None and record is not None:
             run.dump.write(json.dumps({**record, "scene_s": (t_v - run.t0) / 1e6,  # the clock of link.outages
-                                       "infra_seq": held.frame.seq if held else None}) + "\n")
+                                       "infra_seq": held[0].frame.seq if held else None,
+                                       "infra_seqs": {h.frame.sender: h.frame.seq for h in held}}) + "\n")
         if run.video is not None:
             truth = run.metrics.truth.at(k)
             elapsed = (t_v - run.frames[0].pointcloud_timestamp) / 1e6
@@ -219,8 +224,9 @@ class VehicleNode:
                                     result.plan, truth.expert if truth else None,
                                     intake.wire.bytes_received / elapsed if elapsed > 0 else 0.0, latency))
         if config.verbose:
-            CONSOLE.say(f"t_v {t_v}: {len(result.detections)} objects, infra "
-                        f"{'seq %d, %.0f ms old' % (held.frame.seq, latency) if held else 'none'}")
+            used = "; ".join(f"seq {h.frame.seq}, {(t_v - h.frame.t_i) / 1e3:.0f} ms old from {h.frame.sender}"
+                             for h in held)
+            CONSOLE.say(f"t_v {t_v}: {len(result.detections)} objects, infra {used or 'none'}")
 
     def _wait_for_clock(self, t_v: int, expect_infra: bool, infra: LivelinessWatch) -> None:
         """Lockstep: until the infrastructure has published everything captured up to ``t_v``."""
@@ -233,7 +239,8 @@ class VehicleNode:
             self.intake.absorb(t_v)
             # a tick can overtake the (much larger) frame it announces: wait for that frame too
             complete = wire.lost() == 0 or time.monotonic() > stalled - STALL_S + FRAME_GRACE_S
-            if (wire.watermark_us >= t_v and complete) or wire.final or infra.vanished():
+            if (wire.clock_reached(t_v, self.units) and complete) or infra.vanished() \
+                    or len(wire.final) >= max(self.units, 1):
                 return
             self.inbox.wait(0.05)
         self.ticks_at_stall = wire.ticks

@@ -11,11 +11,20 @@ names, then planning; timed per stage.
     early   the infrastructure's feature map warped into the vehicle grid, fused cell by cell
             with the vehicle's own, and decoded into detections
     none    the vehicle's own perception only
+
+Several roadside units are fused sequentially, in the order of their ids: each unit's frame,
+synchronised to ``t_v`` on its own (its flow over its own latency, its own pose chain, the ego
+removed from it), is fused into the scene the units before it left, as if that scene were the
+vehicle's own perception. Sequential rather than joint because the fusion modules are pairwise
+(the fusion MLP was trained on one vehicle and one unit), and because fusing each unit into what
+is already fused matches two units' views of one object to each other, so an object seen by both
+is one object; the order is fixed so that a run decides the same whatever order frames arrived in.
 """
 from __future__ import annotations
 
 import functools
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
@@ -37,6 +46,19 @@ from scenarios.maps import HDMap
 from .plausibility import down_weight_seen_free
 
 STAGES = ("perception", "sync", "match", "fuse", "occupancy", "plan")  # match: univ2x's, the others' is in fuse
+
+
+@dataclass(frozen=True)
+class UnitView:
+    """One roadside unit's frame as a vehicle frame uses it, with the unit's pose chain to the
+    vehicle at ``t_v``."""
+
+    frame: HybridFrame
+    T_inf_veh: np.ndarray
+
+    @property
+    def sender(self) -> str:
+        return self.frame.sender
 
 
 @dataclass(frozen=True)
@@ -103,20 +125,18 @@ class VehiclePipeline:
     def planner(self) -> LearnedPlanner:  # loaded when first planned with: training fuses without one
         return LearnedPlanner.load(self.hd_map, VEHICLE_GRID)
 
-    def step(self, sensor: SensorFrame, command: str, infra: HybridFrame | None,
-             T_inf_veh: np.ndarray | None) -> FrameResult:
+    def step(self, sensor: SensorFrame, command: str, units: Sequence[UnitView] = ()) -> FrameResult:
         clock = _Stopwatch()
-        scene = self.fuse(sensor, infra, T_inf_veh, clock)
+        scene = self.fuse(sensor, units, clock)
         self.history = (self.history + [(sensor.t_us, sensor.T_sensor_world)])[-HISTORY_FRAMES:]
         plan = self.planner.plan(np.stack([T for _, T in self.history]), np.array([t for t, _ in self.history]),
                                  command, scene.occupancy, scene.detections, scene.lanes)
         clock.lap("plan")
         return FrameResult(**{f.name: getattr(scene, f.name) for f in fields(scene)}, plan=plan, stage_ms=clock.ms)
 
-    def fuse(self, sensor: SensorFrame, infra: HybridFrame | None, T_inf_veh: np.ndarray | None,
-             clock: _Stopwatch | None = None) -> FusedScene:
-        """Own perception, then the fusion of the mode (frames in time order: tracking and the
-        id handover carry over)."""
+    def fuse(self, sensor: SensorFrame, units: Sequence[UnitView] = (), clock: _Stopwatch | None = None) -> FusedScene:
+        """Own perception, then the fusion of the mode with every unit's frame, sequentially in
+        the units' order (frames in time order: tracking and the id handover carry over)."""
         clock = clock or _Stopwatch()
         own = self.perception.perceive(sensor)
         lanes = self.mapper.perceive(sensor.T_sensor_world) if self.mapper else \
@@ -124,9 +144,9 @@ class VehiclePipeline:
         occupancy, _ = self.occupancy.occupancy_maps(own, VEHICLE_GRID)
         clock.lap("perception")
         alone = _Fused(own, None, lanes, occupancy)
-        if infra is not None and self.fusion != Fusion.NONE:
-            dt_s = (sensor.t_us - infra.t_i) / 1e6 if self.flow else 0.0
-            fused = self._FUSERS[self.fusion](self, sensor, alone, infra, T_inf_veh, dt_s, clock)
+        units = sorted(units, key=lambda unit: unit.sender)
+        if units and self.fusion != Fusion.NONE:
+            fused = self._FUSERS[self.fusion](self, sensor, alone, units, clock)
         elif self.fusion == Fusion.UNIV2X:  # no infrastructure frame: the ids the handover showed still stay
             fused = replace(alone, detections=self._own_only(own), from_infra=np.zeros(len(own), bool))
         else:
@@ -139,39 +159,48 @@ class VehiclePipeline:
         return FusedScene(own, detections.subset(keep), from_infra[keep], fused.lanes, fused.occupancy,
                           fused.seen_free_cells)
 
-    def _fuse_univ2x(self, sensor: SensorFrame, alone: _Fused, infra: HybridFrame, T_inf_veh: np.ndarray,
-                     dt_s: float, clock: _Stopwatch) -> _Fused:
-        detections, from_infra = self._univ2x_agents(alone.detections, infra, dt_s, T_inf_veh, clock)
-        lanes = alone.lanes if infra.lanes is None else fuse_lanes(alone.lanes, self._infra_lanes(infra, T_inf_veh))
+    def _dt_s(self, sensor: SensorFrame, unit: UnitView) -> float:
+        """How far a unit's frame is synchronised forward: its own latency (0 without the flow)."""
+        return (sensor.t_us - unit.frame.t_i) / 1e6 if self.flow else 0.0
+
+    def _fuse_univ2x(self, sensor: SensorFrame, alone: _Fused, units: list[UnitView], clock: _Stopwatch) -> _Fused:
+        detections, from_infra = self._univ2x_agents(sensor, alone.detections, units, clock)
+        lanes = alone.lanes
+        for unit in units:
+            if unit.frame.lanes is not None:
+                lanes = fuse_lanes(lanes, self._infra_lanes(unit.frame, unit.T_inf_veh))
         clock.lap("fuse")
         occupancy, seen_free_cells = alone.occupancy, 0
-        if infra.occupancy is not None:
-            warped = warp_to_vehicle(infra.occupancy.at(dt_s), T_inf_veh, INFRA_GRID, VEHICLE_GRID)
-            warped, seen_free_cells = down_weight_seen_free(clear_ego_cells(warped, VEHICLE_GRID),
-                                                            self.perception.obstacles(sensor), VEHICLE_GRID)
-            occupancy = fuse_occupancy(occupancy, warped)
+        for unit in units:
+            if unit.frame.occupancy is not None:
+                warped = warp_to_vehicle(unit.frame.occupancy.at(self._dt_s(sensor, unit)), unit.T_inf_veh,
+                                         INFRA_GRID, VEHICLE_GRID)
+                warped, seen_free = down_weight_seen_free(clear_ego_cells(warped, VEHICLE_GRID),
+                                                          self.perception.obstacles(sensor), VEHICLE_GRID)
+                occupancy, seen_free_cells = fuse_occupancy(occupancy, warped), seen_free_cells + seen_free
         clock.lap("occupancy")
         return _Fused(detections, from_infra, lanes, occupancy, seen_free_cells)
 
-    def _fuse_late(self, sensor: SensorFrame, alone: _Fused, infra: HybridFrame, T_inf_veh: np.ndarray,
-                   dt_s: float, clock: _Stopwatch) -> _Fused:
-        detections = fuse_agents(alone.detections, self._late_agents(infra, T_inf_veh), Fusion.LATE)
+    def _fuse_late(self, sensor: SensorFrame, alone: _Fused, units: list[UnitView], clock: _Stopwatch) -> _Fused:
+        detections = alone.detections
+        for unit in units:
+            detections = fuse_agents(detections, self._late_agents(unit.frame, unit.T_inf_veh), Fusion.LATE)
         clock.lap("fuse")
         occupancy, _ = self.occupancy.occupancy_maps(detections, VEHICLE_GRID)
         clock.lap("occupancy")
         return replace(alone, detections=detections, occupancy=occupancy)
 
-    def _fuse_early(self, sensor: SensorFrame, alone: _Fused, infra: HybridFrame, T_inf_veh: np.ndarray,
-                    dt_s: float, clock: _Stopwatch) -> _Fused:
+    def _fuse_early(self, sensor: SensorFrame, alone: _Fused, units: list[UnitView], clock: _Stopwatch) -> _Fused:
         own = alone.detections
-        mine = bev_features.render(own, VEHICLE_GRID)
+        fused_map = bev_features.render(own, VEHICLE_GRID)
         clock.lap("perception")
-        fused_map = mine
-        if infra.features is not None:
-            warped = warp_to_vehicle(infra.features.features, T_inf_veh, INFRA_GRID, VEHICLE_GRID, nearest=True)
-            theirs = bev_features.to_frame(warped, T_inf_veh)
-            theirs[..., bev_features.HEAT] = clear_ego_cells(theirs[..., bev_features.HEAT], VEHICLE_GRID)
-            fused_map = bev_features.fuse(mine, theirs)
+        for unit in units:
+            if unit.frame.features is not None:
+                warped = warp_to_vehicle(unit.frame.features.features, unit.T_inf_veh, INFRA_GRID, VEHICLE_GRID,
+                                         nearest=True)
+                theirs = bev_features.to_frame(warped, unit.T_inf_veh)
+                theirs[..., bev_features.HEAT] = clear_ego_cells(theirs[..., bev_features.HEAT], VEHICLE_GRID)
+                fused_map = bev_features.fuse(fused_map, theirs)
         clock.lap("sync")
         decoded = bev_features.decode(fused_map, VEHICLE_GRID)
         # keep the vehicle's own track ids where a decoded object is one it tracks
@@ -199,37 +228,53 @@ class VehiclePipeline:
                             b.classes.astype(np.int64), b.track_ids.astype(np.int64))
         return remove_ego(spatial_sync(agents, T_inf_veh))
 
-    def _univ2x_agents(self, own: Detections, infra: HybridFrame, dt_s: float, T_inf_veh: np.ndarray,
+    def _univ2x_agents(self, sensor: SensorFrame, own: Detections, units: list[UnitView],
                        clock: _Stopwatch) -> tuple[Detections, np.ndarray]:
-        """The infrastructure's agent queries synchronised to the vehicle at ``t_v`` and fused with
-        its own; with which of the fused the vehicle had no match for."""
-        own_q, own_ref = self.queries.encode_agents(own)
+        """Every unit's agent queries, each synchronised to the vehicle at ``t_v`` on its own, fused
+        one unit after the other into the vehicle's own; with which of the fused the vehicle had no
+        match for. Each row carries the track it holds of every source (the vehicle, each unit;
+        -1 for none), from which the handover gives it its id."""
+        current, from_infra = own, np.zeros(len(own), bool)
+        tracks = {None: own.track_ids.astype(np.int64)}   # source (None: the vehicle) -> each row's track
+        for unit in units:
+            current, from_infra, tracks = self._univ2x_unit(sensor, current, from_infra, tracks, unit, clock)
+        vehicle_ids = tracks.pop(None)
+        return Detections(current.boxes, current.velocities, current.scores, current.classes,
+                          self.handover.ids(vehicle_ids, tracks)), from_infra
+
+    def _univ2x_unit(self, sensor: SensorFrame, current: Detections, from_infra: np.ndarray, tracks: dict,
+                     unit: UnitView, clock: _Stopwatch) -> tuple[Detections, np.ndarray, dict]:
+        """One unit's agent queries synchronised to ``t_v`` and fused into ``current``."""
+        own_q, own_ref = self.queries.encode_agents(current)
         clock.lap("perception")  # a learned detector's head puts out its queries itself
-        if infra.agents is None or infra.agents.rows == 0:
-            return self._own_only(own), np.zeros(len(own), bool)
-        q, ref = infra.agents.values("queries"), infra.agents.ref_points
-        flow = infra.agents.values("flow")
-        if infra.agents.flow_coefficients is not None:
-            flow = self.queries.flow_basis.flow(infra.agents.values("flow_coefficients"))
+        agents = unit.frame.agents
+        if agents is None or agents.rows == 0:
+            return current, from_infra, {**tracks, unit.sender: np.full(len(current), -1, np.int64)}
+        dt_s = self._dt_s(sensor, unit)
+        q, ref = agents.values("queries"), agents.ref_points
+        flow = agents.values("flow")
+        if agents.flow_coefficients is not None:
+            flow = self.queries.flow_basis.flow(agents.values("flow_coefficients"))
         if dt_s:  # a frame sent without its flow (a tight budget) still has its reference points moved
             if flow is not None:
                 q = q + np.float32(dt_s) * flow
             ref = self.queries.moved_ref_points(ref, q, dt_s)
         if self.rotation_aware:
-            q = self.queries.rotate_agents(q, T_inf_veh[:3, :3])
-        ref = transform_points(T_inf_veh, ref.astype(np.float64)).astype(np.float32)
-        away = ~in_ego_region(ref[:, :2])  # the infrastructure's view of the ego itself
+            q = self.queries.rotate_agents(q, unit.T_inf_veh[:3, :3])
+        ref = transform_points(unit.T_inf_veh, ref.astype(np.float64)).astype(np.float32)
+        away = ~in_ego_region(ref[:, :2])  # the unit's view of the ego itself
         clock.lap("sync")
-        out = self.queries.fuse_agent_queries(own_q, own_ref, own.track_ids, q[away], ref[away],
-                                              infra.agents.track_ids[away], matched=lambda: clock.lap("match"))
-        vehicle_ids = np.where(out.from_infra, -1, out.track_ids)
-        # what only the vehicle saw stays as it perceived it, not as its query decodes
+        # the rows of ``current`` go in under their row numbers, so that each fused row says which it was
+        out = self.queries.fuse_agent_queries(own_q, own_ref, np.arange(len(current)), q[away], ref[away],
+                                              agents.track_ids[away], matched=lambda: clock.lap("match"))
+        row = np.where(out.from_infra, -1, out.track_ids)
+        # what this unit did not see stays as it was, not as its query decodes
         alone = (out.infra_ids < 0) & ~out.from_infra
-        row_of = {t: r for r, t in enumerate(own.track_ids.tolist())}
-        rows = np.array([row_of[t] for t in vehicle_ids[alone].tolist()], np.int64)
-        fused = out.detections.with_rows(alone, own.subset(rows))
-        return Detections(fused.boxes, fused.velocities, fused.scores, fused.classes,
-                          self.handover.ids(vehicle_ids, out.infra_ids)), out.from_infra
+        fused = out.detections.with_rows(alone, current.subset(row[alone]))
+        before = np.maximum(row, 0)
+        tracks = {source: np.where(row >= 0, ids[before], -1) for source, ids in tracks.items()}
+        tracks[unit.sender] = out.infra_ids.astype(np.int64)
+        return fused, np.where(row >= 0, from_infra[before], True), tracks
 
     def _own_only(self, own: Detections) -> Detections:
         """The vehicle's own detections under the ids the handover has shown them with."""

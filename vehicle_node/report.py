@@ -27,7 +27,8 @@ class RunTally:
     processed: int = 0
     with_infra: int = 0
     interrupted: bool = False
-    latencies: list = field(default_factory=list)
+    latencies: list = field(default_factory=list)     # t_v - t_i of every unit's frame a vehicle frame used
+    latency_by_sender: dict = field(default_factory=dict)   # the same per unit
     frame_ms: list = field(default_factory=list)
     fusion_ms: list = field(default_factory=list)   # the frame less the vehicle's own perception
     stage_ms: dict = field(default_factory=lambda: {s: [] for s in STAGES})
@@ -66,7 +67,18 @@ def build_report(config: VehicleConfig, scene: str, sequence: str | None, run: R
             "bytes_per_message": {**percentiles(w.message_bytes, 50), "max": max(w.message_bytes, default=None)},
             "channels_rejected": {c: dict(r) for c, r in w.channels_rejected.items()},
             "inbox_overflowed": intake.inbox.overflowed, "held_overflowed": w.held_overflowed,
+            "by_sender": {sender: {"messages_received": ledger.received, "bytes_received": ledger.bytes_received,
+                                   "bps": ledger.bytes_received / seconds if seconds else 0.0,
+                                   "messages_lost": len(w.published.get(sender, set()) - w.seen.get(sender, set())),
+                                   "messages_rejected": dict(ledger.rejected),
+                                   "frames_used": len(run.latency_by_sender.get(sender, [])),
+                                   "latency_ms": percentiles(run.latency_by_sender.get(sender, []))}
+                          for sender, ledger in sorted(w.by_sender.items())},
         },
+        # wall clock, µs, per unit: when each frame arrived (zenoh's callback) and was decoded; apart from
+        # the wire's figures, which a lockstep run decides whatever the machine's speed
+        "arrivals": {sender: [{"seq": q, "arrived_wall_us": a, "decoded_wall_us": d} for q, a, d in ledger.arrivals]
+                     for sender, ledger in sorted(w.by_sender.items())},
         "plausibility": {**{k: intake.checks.counts[k] for k in PLAUSIBILITY_COUNTS},
                          "occupancy_cells_seen_free": run.cells_seen_free},
         "link": {"authenticated": config.verifier is not None, "latency_ms": config.link.latency_ms,

@@ -1,0 +1,189 @@
+"""Several roadside units and vehicles over a Zenoh router, every node its client: two units and
+two vehicles of the corridor scene, each unit signing with its own key.
+
+The same lockstep run twice: on this host's loopback with the units started first, and with
+every process in its own network namespace (joined to the router's by veth pairs) with the
+vehicles started first. The reports agree: a run decides the same whatever the start order and
+the hosts. One vehicle trusts both units' keys, each bound to its unit; the other trusts only
+rsu-0's and refuses rsu-1's frames, counted under their reason and their unit."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from evaluation import netns
+from evaluation.fleet import run_fleet
+from models.fusion import INFRA_TRACK_OFFSET, TrackHandover
+from protocol.auth import UNKNOWN_KEY, WRONG_UNIT, AuthError, Signer, Verifier, generate_keypair
+
+SCENE = "corridor@4s"
+UNITS, VEHICLES = ("rsu-0", "rsu-1"), ("veh-0", "veh-2")
+
+
+@pytest.fixture(scope="module")
+def keys(tmp_path_factory):
+    root = tmp_path_factory.mktemp("keys")
+    return {unit: generate_keypair(root / unit) for unit in UNITS}   # unit -> (private, public)
+
+
+def _fleet(keys, out, **kwargs):
+    return run_fleet(SCENE, out, UNITS, VEHICLES,
+                     node_args={"rsu-0": ["--key", str(keys["rsu-0"][0])], "rsu-1": ["--key", str(keys["rsu-1"][0])],
+                                "veh-0": [f"--trust=rsu-0={keys['rsu-0'][1]}", f"--trust=rsu-1={keys['rsu-1'][1]}"],
+                                # trusts only rsu-0, so it waits for one unit's clock
+                                "veh-2": [f"--trust=rsu-0={keys['rsu-0'][1]}", "--units", "1"]}, **kwargs)
+
+
+@pytest.fixture(scope="module")
+def loopback(keys, tmp_path_factory):
+    return _fleet(keys, tmp_path_factory.mktemp("loopback"), tag="loopback")
+
+
+@pytest.fixture(scope="module")
+def namespaces(keys, tmp_path_factory):
+    why = netns.available()
+    if why is not None:
+        pytest.skip(f"network namespaces: {why}")
+    with netns.Namespaces([*UNITS, *VEHICLES]) as hosts:
+        return _fleet(keys, tmp_path_factory.mktemp("netns"), hosts=hosts, order=[*VEHICLES[::-1], *UNITS[::-1]],
+                      tag="netns")
+
+
+def _decided(report: dict) -> dict:
+    """What a lockstep run decides, without what it timed."""
+    wire = report["wire"]
+    return {"frames": report["frames"], "metrics": report["metrics"], "latency_ms": report["latency_ms"],
+            "plausibility": report["plausibility"],
+            "arrived": {unit: sorted(a["seq"] for a in frames) for unit, frames in report["arrivals"].items()},
+            "wire": {k: wire[k] for k in ("messages_received", "messages_lost", "messages_rejected", "bytes_received",
+                                          "by_sender")}}
+
+
+def test_a_vehicle_fuses_every_unit_and_accounts_per_unit(loopback):
+    report = loopback.vehicles["veh-0"]
+    by = report["wire"]["by_sender"]
+    assert sorted(by) == list(UNITS)
+    for unit in UNITS:
+        sent = loopback.infra[unit]
+        assert sent["signed"] and sent["messages_sent"] > 0
+        assert by[unit]["messages_received"] == sent["messages_sent"] and by[unit]["messages_lost"] == 0
+        assert by[unit]["bytes_received"] == sent["bytes_sent"] and by[unit]["frames_used"] > 0
+        assert by[unit]["latency_ms"]["p50"] > 0 and by[unit]["messages_rejected"] == {}
+    assert sum(s["bytes_received"] for s in by.values()) == report["wire"]["bytes_received"]
+    assert report["wire"]["bps"] == pytest.approx(sum(s["bps"] for s in by.values()))
+    assert loopback.infra["rsu-0"]["sequence"] != loopback.infra["rsu-1"]["sequence"]
+    assert report["frames"]["with_infra"] >= report["frames"]["vehicle"] - 2
+
+
+def test_a_vehicle_trusting_one_unit_refuses_the_other(loopback):
+    by = loopback.vehicles["veh-2"]["wire"]["by_sender"]
+    assert by["rsu-1"]["messages_received"] == 0 and by["rsu-1"]["frames_used"] == 0
+    assert by["rsu-1"]["messages_rejected"][UNKNOWN_KEY] > loopback.infra["rsu-1"]["messages_sent"]  # ticks too
+    assert by["rsu-0"]["messages_received"] == loopback.infra["rsu-0"]["messages_sent"]
+    assert loopback.vehicles["veh-2"]["wire"]["messages_rejected"] == {UNKNOWN_KEY: by["rsu-1"]["messages_rejected"][
+        UNKNOWN_KEY]}
+
+
+def test_the_same_run_in_network_namespaces_started_the_other_way_round(loopback, namespaces):
+    """Every process in its own namespace, the vehicles first: every report as on loopback."""
+    for vehicle in VEHICLES:
+        assert _decided(namespaces.vehicles[vehicle]) == _decided(loopback.vehicles[vehicle])
+    for unit in UNITS:
+        assert [{**m, "wall_us": None} for m in namespaces.infra[unit]["sent"]] == \
+            [{**m, "wall_us": None} for m in loopback.infra[unit]["sent"]]
+    assert namespaces.router_cpu_s > 0
+
+
+def test_a_unit_key_signs_for_its_unit_only(keys):
+    verifier = Verifier.from_arguments([f"rsu-0={keys['rsu-0'][1]}", str(keys["rsu-1"][1])])
+    payload = b"frame"
+    rsu0, rsu1 = Signer(keys["rsu-0"][0]), Signer(keys["rsu-1"][0])
+    verifier.verify(payload, rsu0.attachment(payload), "rsu-0")
+    verifier.verify(payload, rsu1.attachment(payload), "rsu-0")   # an unbound key signs for any unit
+    with pytest.raises(AuthError) as refused:
+        verifier.verify(payload, rsu0.attachment(payload), "rsu-1")
+    assert refused.value.reason == WRONG_UNIT
+    with pytest.raises(AuthError) as refused:
+        Verifier.from_arguments([str(keys["rsu-0"][1])]).verify(payload, rsu1.attachment(payload), "rsu-1")
+    assert refused.value.reason == UNKNOWN_KEY
+
+
+def test_track_ids_stay_with_an_object_handed_from_unit_to_unit():
+    """A car seen by rsu-0 alone, then by both (one fused row), then by rsu-1 alone keeps its id;
+    a car rsu-1 saw first keeps its own."""
+    handover = TrackHandover()
+    none = np.array([-1])
+    first = handover.ids(none, {"rsu-0": np.array([7]), "rsu-1": none})[0]
+    assert first == 7 + INFRA_TRACK_OFFSET
+    assert handover.ids(none, {"rsu-0": np.array([7]), "rsu-1": np.array([30])})[0] == first
+    assert handover.ids(none, {"rsu-0": none, "rsu-1": np.array([30])})[0] == first
+    assert handover.ids(np.array([4]), {"rsu-0": none, "rsu-1": np.array([30])})[0] == first   # then the vehicle
+    other = handover.ids(np.array([-1, -1]), {"rsu-0": np.array([-1, -1]), "rsu-1": np.array([30, 31])})
+    assert other[0] == first and other[1] not in (first,)
+
+
+def test_each_unit_is_synchronised_on_its_own():
+    """The intake holds each unit's newest usable frame apart, and the lockstep clock waits for
+    as many units as asked, each up to ``t_v`` (or its last tick)."""
+    from protocol.codec import encode
+    from protocol.messages import HybridFrame, Tick
+    from protocol.process import Timeline
+    from protocol.transport import hybrid_key, tick_key
+    from vehicle_node.config import VehicleConfig
+    from vehicle_node.inbox import Arrival
+    from vehicle_node.intake import Intake
+
+    t0 = 1_000_000_000
+    intake = Intake(VehicleConfig(scene="s"), Timeline("lockstep", t0_us=t0, epoch_wall_us=0))
+
+    def arrive(key: str, message) -> None:
+        intake.take_in(Arrival(key, encode(message).payload, None, 0), t0 + 1_000_000)
+
+    for unit, times in (("rsu-1", (100_000, 600_000)), ("rsu-0", (300_000,))):
+        for seq, t in enumerate(times):
+            arrive(hybrid_key("s", unit), HybridFrame(unit, seq, t0 + t, np.eye(4)))
+    arrive(tick_key("s", "rsu-0"), Tick("rsu-0", 0, t0 + 300_000, True, False))
+    assert not intake.wire.clock_reached(t0 + 300_000, 2)   # rsu-1 has not ticked yet
+    arrive(tick_key("s", "rsu-1"), Tick("rsu-1", 0, t0 + 100_000, True, False))
+    assert not intake.wire.clock_reached(t0 + 300_000, 2) and intake.wire.clock_reached(t0 + 100_000, 2)
+    arrive(tick_key("s", "rsu-1"), Tick("rsu-1", 1, t0 + 600_000, True, True))
+    assert intake.wire.clock_reached(t0 + 300_000, 2)
+    assert [(h.frame.sender, h.frame.seq) for h in intake.newest_usable(t0 + 400_000)] == [("rsu-0", 0), ("rsu-1", 0)]
+    assert [(h.frame.sender, h.frame.seq) for h in intake.newest_usable(t0 + 700_000)] == [("rsu-0", 0), ("rsu-1", 1)]
+
+
+def test_two_linked_routers_carry_a_unit_s_frames_to_a_vehicle_on_the_other():
+    """A longer road: router B links to router A; a publisher on A reaches a subscriber on B."""
+    import queue
+    import signal
+    import sys
+
+    from evaluation.pair import NodeProcess, free_port
+    from protocol.transport import hybrid_key, open_session, zenoh_config
+
+    a, b = (f"tcp/127.0.0.1:{free_port()}" for _ in range(2))
+    routers = [NodeProcess([sys.executable, "-m", "protocol.router", "--listen", a])]
+    try:
+        routers[0].wait_for(r"routing as", 30)
+        routers.append(NodeProcess([sys.executable, "-m", "protocol.router", "--listen", b, "--connect", a]))
+        routers[1].wait_for(r"routing as .*linked to", 30)
+        got = queue.Queue()
+        key = hybrid_key("road", "rsu-0")
+        with open_session(zenoh_config("client", [], [b])) as vehicle, \
+                open_session(zenoh_config("client", [], [a])) as unit:
+            subscriber = vehicle.declare_subscriber(key, lambda sample: got.put(sample.payload.to_bytes()))  # noqa: F841
+            publisher = unit.declare_publisher(key)
+            for _ in range(100):   # until the subscription has reached the publisher's router, 10 s at most
+                if publisher.matching_status.matching:
+                    break
+                time.sleep(0.1)
+            publisher.put(b"frame")
+            assert got.get(timeout=10) == b"frame"
+        for router in routers:
+            router.send_signal(signal.SIGTERM)
+            assert router.wait(30) == 130 and "cpu" in router.output
+    finally:
+        for router in routers:
+            router.stop()
