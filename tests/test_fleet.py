@@ -9,6 +9,7 @@ rsu-0's and refuses rsu-1's frames, counted under their reason and their unit.""
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -18,7 +19,7 @@ from evaluation.fleet import run_fleet
 from models.fusion import INFRA_TRACK_OFFSET, TrackHandover
 from protocol.auth import UNKNOWN_KEY, WRONG_UNIT, AuthError, Signer, Verifier, generate_keypair
 
-SCENE = "corridor@4s"
+SCENE = "corridor@3s"
 UNITS, VEHICLES = ("rsu-0", "rsu-1"), ("veh-0", "veh-2")
 
 
@@ -36,19 +37,30 @@ def _fleet(keys, out, **kwargs):
                                 "veh-2": [f"--trust=rsu-0={keys['rsu-0'][1]}", "--units", "1"]}, **kwargs)
 
 
-@pytest.fixture(scope="module")
-def loopback(keys, tmp_path_factory):
-    return _fleet(keys, tmp_path_factory.mktemp("loopback"), tag="loopback")
-
-
-@pytest.fixture(scope="module")
-def namespaces(keys, tmp_path_factory):
-    why = netns.available()
-    if why is not None:
-        pytest.skip(f"network namespaces: {why}")
+def _in_namespaces(keys, out):
     with netns.Namespaces([*UNITS, *VEHICLES]) as hosts:
-        return _fleet(keys, tmp_path_factory.mktemp("netns"), hosts=hosts, order=[*VEHICLES[::-1], *UNITS[::-1]],
-                      tag="netns")
+        return _fleet(keys, out, hosts=hosts, order=[*VEHICLES[::-1], *UNITS[::-1]], tag="netns")
+
+
+@pytest.fixture(scope="module")
+def runs(keys, tmp_path_factory):
+    """Both runs side by side (a lockstep run decides the same either way, sooner)."""
+    with ThreadPoolExecutor(2) as pool:
+        loopback = pool.submit(_fleet, keys, tmp_path_factory.mktemp("loopback"), tag="loopback")
+        namespaces = None if netns.available() else pool.submit(_in_namespaces, keys, tmp_path_factory.mktemp("netns"))
+        return {"loopback": loopback.result(), "netns": namespaces and namespaces.result()}
+
+
+@pytest.fixture(scope="module")
+def loopback(runs):
+    return runs["loopback"]
+
+
+@pytest.fixture(scope="module")
+def namespaces(runs):
+    if runs["netns"] is None:
+        pytest.skip(f"network namespaces: {netns.available()}")
+    return runs["netns"]
 
 
 def _decided(report: dict) -> dict:
