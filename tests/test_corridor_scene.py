@@ -81,7 +81,7 @@ def test_each_side_sees_the_other_connected_vehicles_and_units_number_their_own_
                 assert int(o.track_id) // 10000 == 2 + u
     # the cooperative labels of a vehicle frame are where the agents truly are, in that vehicle's frame
     frame = dataset.sequence_frames(VEHICLE, vehicles[2])[30]
-    T_veh_world = truth.ego_lidar_pose(0.0 + 3.0, scene.connected[2])
+    T_veh_world = truth.ego_lidar_pose(3.0, scene.connected[2])   # frame 30 at 10 Hz, give or take its jitter
     coop = json.loads((dataset.root / dataset.pair(frame.frame_id).label_path).read_text())
     assert coop and all(o["veh_frame_id"] == frame.frame_id for o in coop)
     boxes, _, _ = truth.at(3.0)

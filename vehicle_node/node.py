@@ -65,6 +65,7 @@ class VehicleNode:
         self.inbox = Inbox()
         self.intake: Intake | None = None   # once the replay's timeline is known
         self.ticks_at_stall: int | None = None   # lockstep: the infrastructure's clock stalled; wait again on a tick
+        self.units = 1           # lockstep: how many units' clocks each frame waits for, once the scene is known
         self.recorder = None
         self.playback = Playback(config.replay) if config.replay else None
 

@@ -9,13 +9,13 @@ sequence (``writer.write_scene``).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 
 import numpy as np
 
 from ..geometry import yaw_transform
-from ..maps import HDMap
+from ..maps import HDMap, Lane
 from .layout import IntersectionLayout
 from .polyline import Polyline
 from .scenes import EGO_SIZE, INFRA_SENSOR, Scene, SceneSpec, _Placer, random_traffic, scene_rng
@@ -64,21 +64,17 @@ class CorridorLayout:
     @cached_property
     def hd_map(self) -> HDMap:
         """Both intersections' maps in one, element ids prefixed by the intersection's name."""
-        def prefixed(name: str, elements: dict, rename) -> dict:
-            return {f"{name}_{k}": rename(name, e) for k, e in elements.items()}
-
-        def lane(name, e):
-            return type(e)(f"{name}_{e.id}", e.lane_type, e.left_boundary, e.right_boundary, e.centerline,
-                           e.turn_direction, e.is_intersection, tuple(f"{name}_{p}" for p in e.predecessors),
-                           tuple(f"{name}_{p}" for p in e.successors))
-
-        def area(name, e):
-            return type(e)(f"{name}_{e.id}", e.polygon)
+        def lane(name: str, lane: Lane) -> Lane:
+            return replace(lane, id=f"{name}_{lane.id}", predecessors=tuple(f"{name}_{p}" for p in lane.predecessors),
+                           successors=tuple(f"{name}_{p}" for p in lane.successors))
 
         maps = {name: self.at(name).hd_map for name in ("A", "B")}
-        return HDMap({k: v for n, m in maps.items() for k, v in prefixed(n, m.lanes, lane).items()},
-                     {k: v for n, m in maps.items() for k, v in prefixed(n, m.crosswalks, area).items()},
-                     {k: v for n, m in maps.items() for k, v in prefixed(n, m.junctions, area).items()})
+
+        def areas(layer: str) -> dict:
+            return {f"{n}_{k}": replace(e, id=f"{n}_{e.id}")
+                    for n, m in maps.items() for k, e in getattr(m, layer).items()}
+        return HDMap({f"{n}_{k}": lane(n, e) for n, m in maps.items() for k, e in m.lanes.items()},
+                     areas("crosswalks"), areas("junctions"))
 
 
 CORRIDOR_SCENES = {
