@@ -14,7 +14,8 @@ subscribers of the same frames. Per configuration:
                      it; in lockstep the units run up to 2 s of scene ahead, so there it measures the
                      pacing, not the link
     publish ms       the unit's cost per publish slot: signing, the tick, its puts (one publication,
-                     whatever the number of vehicles: the router fans out)
+                     whatever the number of vehicles: the router fans out), wall time and the CPU
+                     time of its thread (wall time grows with whatever else the CPUs run)
     router CPU %     the router's CPU time over the run's wall time, % of one core
 
 Targets: the unit's publish cost flat in the number of vehicles; decoded p95 at 8 vehicles at
@@ -62,6 +63,8 @@ def measure(scene: str, units: int, vehicles: int, clock: str, out: Path) -> dic
                     arrived.append((a["arrived_wall_us"] - put) / 1e3)
                     decoded.append((a["decoded_wall_us"] - put) / 1e3)
     publish = [report["compute_ms"]["publish"] for report in fleet.infra.values()]
+    publish_cpu = [report["compute_ms"]["publish_cpu"] for report in fleet.infra.values()]
+    reports = list(fleet.vehicles.values())
     return {"units": units, "vehicles": vehicles, "clock": clock, "wall_s": wall_s,
             "vehicle_bps": float(np.mean([r["wire"]["bps"] for r in fleet.vehicles.values()])),
             "messages_lost": sum(r["wire"]["messages_lost"] for r in fleet.vehicles.values()),
@@ -70,6 +73,11 @@ def measure(scene: str, units: int, vehicles: int, clock: str, out: Path) -> dic
             "arrived_ms": _percentiles(arrived), "decoded_ms": _percentiles(decoded),
             "publish_ms": {"p50": float(np.mean([p["p50"] for p in publish])),
                            "p95": float(np.mean([p["p95"] for p in publish]))},
+            "publish_cpu_ms": {"p50": float(np.mean([p["p50"] for p in publish_cpu])),
+                               "p95": float(np.mean([p["p95"] for p in publish_cpu]))},
+            "rejected": {reason: sum(r["wire"]["messages_rejected"].get(reason, 0) for r in reports)
+                         for reason in {k for r in reports for k in r["wire"]["messages_rejected"]}},
+            "vehicle_frame_ms": float(np.mean([r["compute_ms"]["vehicle_frame"]["p50"] for r in reports])),
             "router_cpu_s": fleet.router_cpu_s, "router_cpu_percent": 100 * fleet.router_cpu_s / wall_s}
 
 
@@ -91,12 +99,12 @@ def main() -> None:
                 print(f"{clock} {units} unit(s) x {vehicles} vehicle(s): {rows[-1]['wall_s']:.0f} s", flush=True)
     print(f"\n{args.scene}, one router, every node its client, loopback ({machine_line(description)})\n")
     print(markdown_table(["clock", "units x vehicles", "vehicle kB/s", "arrived ms", "decoded ms", "publish ms",
-                          "router CPU %", "frames with a unit", "lost"],
+                          "publish CPU ms", "router CPU %", "vehicle frame ms", "frames with a unit", "lost"],
                          [[r["clock"], f"{r['units']} x {r['vehicles']}", f"{r['vehicle_bps'] / 1e3:.0f}",
                            _cell(r["arrived_ms"]), _cell(r["decoded_ms"]), _cell(r["publish_ms"]),
-                           f"{r['router_cpu_percent']:.1f}", f"{r['frames_with_infra']} of {r['frames']}",
-                           str(r["messages_lost"])] for r in rows]))
-    print("\nms as p50 / p95 (publish: the units' mean of each)")
+                           _cell(r["publish_cpu_ms"]), f"{r['router_cpu_percent']:.1f}", f"{r['vehicle_frame_ms']:.0f}",
+                           f"{r['frames_with_infra']} of {r['frames']}", str(r["messages_lost"])] for r in rows]))
+    print("\nms as p50 / p95 (publish: the units' mean of each; vehicle frame: p50, the vehicles' mean)")
     write_results(args.json, {"bench": "scale", "scene": args.scene, "quick": args.quick, "machine": description,
                               "configurations": rows})
 

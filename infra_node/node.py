@@ -70,7 +70,8 @@ class SentLedger:
     query_precision: dict = field(default_factory=dict)
     lanes_refreshed: int = 0   # lanes re-sent that the vehicles held (LaneSchedule), with room to spare
     sent: list = field(default_factory=list)   # (seq, t_i, bytes, wall µs as put) of every published frame
-    publish_ms: list = field(default_factory=list)    # a slot's puts: its frame (if any) and its tick
+    publish_ms: list = field(default_factory=list)    # a slot's puts: its frame (if any) and its tick, wall time
+    publish_cpu_ms: list = field(default_factory=list)  # the same, CPU time of the replay's thread
     perceive_ms: list = field(default_factory=list)   # every capture's perception heads
     frame_ms: list = field(default_factory=list)      # a published capture's: perception, building, budget, encode
 
@@ -219,7 +220,7 @@ def run(config: InfraConfig) -> dict:
             lane_schedule.sent(selection.frame)
             ledger.frame_ms.append((time.perf_counter() - started) * 1e3)
             published = selection.encoded is not None
-            putting = time.perf_counter()
+            putting, putting_cpu = time.perf_counter(), time.thread_time()
             if published:
                 if budget:
                     budget.spend(selection.encoded.total)
@@ -237,6 +238,7 @@ def run(config: InfraConfig) -> dict:
             ledger.lanes_refreshed += selection.lanes_refreshed
             put(tick_pub, encode(Tick(config.rsu_id, seq, frame.pointcloud_timestamp, published, False)).payload)
             ledger.publish_ms.append((time.perf_counter() - putting) * 1e3)
+            ledger.publish_cpu_ms.append((time.thread_time() - putting_cpu) * 1e3)
             ledger.ticks += 1
             if config.verbose:
                 size = selection.encoded.total if published else 0
@@ -273,7 +275,7 @@ def _report(config: InfraConfig, sequence: str | None, ledger: SentLedger, t0: i
         "query_precision": ledger.query_precision,
         "compute_ms": {"perceive": percentiles(ledger.perceive_ms), "infra_frame": percentiles(ledger.frame_ms),
                        # signing, encoding the tick and the puts, once per slot whatever the number of vehicles
-                       "publish": percentiles(ledger.publish_ms)},
+                       "publish": percentiles(ledger.publish_ms), "publish_cpu": percentiles(ledger.publish_cpu_ms)},
         "sent": [{"seq": s, "t_i": t, "bytes": b, "wall_us": w} for s, t, b, w in ledger.sent],
     }
 

@@ -134,7 +134,10 @@ class Intake:
                 CONSOLE.say(f"refusing the {name} channel of a frame on {item.key}: {error} "
                             "(the other channels are used)")
             by_reason[error.reason.value] += 1
-        horizon = now_us + MAX_FUTURE_US + (LOCKSTEP_LEAD_US if self.timeline.lockstep else 0)
+        # ahead of the vehicle's clock: in lockstep its frame's time, in realtime the scene time it has
+        # arrived at (a vehicle behind its timeline still takes what was captured since its frame)
+        clock_us = now_us if self.timeline.lockstep else max(now_us, self.timeline.scene_us(item.wall_us))
+        horizon = clock_us + MAX_FUTURE_US + (LOCKSTEP_LEAD_US if self.timeline.lockstep else 0)
         if message.t_i > horizon:
             self.wire.reject("from_future", item.key)
             return
