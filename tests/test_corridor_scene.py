@@ -14,7 +14,7 @@ from scenarios.resolve import SceneError, resolve_scene
 from scenarios.synthetic.corridor import build_corridor
 from scenarios.synthetic.writer import GroundTruth, track_id
 
-SCENE = "corridor@6s"
+SCENE = "corridor@3s"   # the scene tests/test_fleet.py runs: one generation for both
 
 
 @pytest.fixture(scope="session")
@@ -31,7 +31,7 @@ def test_units_and_vehicles_are_sequences_paired_per_unit(corridor):
     for sequence in vehicles:
         assert dataset.units(sequence) == units
         frames = dataset.sequence_frames(VEHICLE, sequence)
-        assert len(frames) in (60, 61)  # 6 s at 10 Hz, the last capture jittered either side of 6 s
+        assert len(frames) in (30, 31)  # 3 s at 10 Hz, the last capture jittered either side of 3 s
         for frame in frames:
             pairs = dataset.pairs_of(frame.frame_id)
             assert [p.infrastructure_sequence for p in pairs] == units
@@ -55,7 +55,7 @@ def test_node_ids_name_sequences(corridor):
 
 
 def test_a_root_with_one_unit_takes_any_unit_id():
-    straight = resolve_scene("straight@2s")
+    straight = resolve_scene("occluded-crossing@6s")   # the scene most tests run on, generated once
     assert straight.open().units(straight.sequence) == [straight.sequence]
     assert straight.unit_sequence("rsu-0") == straight.unit_sequence("north") == straight.sequence
     assert straight.for_vehicle("veh-0").sequence == straight.sequence
@@ -65,26 +65,26 @@ def test_each_side_sees_the_other_connected_vehicles_and_units_number_their_own_
     """A connected vehicle is an agent to everyone else: in the other vehicles' labels where
     they see it, never in its own; each unit's track ids lie in its own range."""
     dataset = corridor.open()
-    scene = build_corridor("corridor", 0, 6.0)
+    scene = build_corridor("corridor", 0, 3.0)
     truth = GroundTruth(scene)
     vehicles = sorted(dataset.sequences)
     seen_connected = set()
     for v, sequence in enumerate(vehicles):
-        for frame in dataset.sequence_frames(VEHICLE, sequence)[::10]:
+        for frame in dataset.sequence_frames(VEHICLE, sequence)[::5]:
             ids = {o.track_id for o in dataset.labels(frame).objects}
             assert track_id("veh", v) not in ids
             seen_connected |= {(v, w) for w in range(4) if track_id("veh", w) in ids}
     assert len(seen_connected) >= 4
     for u, unit in enumerate(dataset.units(corridor.sequence)):
-        for frame in dataset.sequence_frames(INFRASTRUCTURE, unit)[::20]:
+        for frame in dataset.sequence_frames(INFRASTRUCTURE, unit)[::10]:
             for o in dataset.labels(frame).objects:
                 assert int(o.track_id) // 10000 == 2 + u
     # the cooperative labels of a vehicle frame are where the agents truly are, in that vehicle's frame
-    frame = dataset.sequence_frames(VEHICLE, vehicles[2])[30]
-    T_veh_world = truth.ego_lidar_pose(3.0, scene.connected[2])   # frame 30 at 10 Hz, give or take its jitter
+    frame = dataset.sequence_frames(VEHICLE, vehicles[2])[20]
+    T_veh_world = truth.ego_lidar_pose(2.0, scene.connected[2])   # frame 20 at 10 Hz, give or take its jitter
     coop = json.loads((dataset.root / dataset.pair(frame.frame_id).label_path).read_text())
     assert coop and all(o["veh_frame_id"] == frame.frame_id for o in coop)
-    boxes, _, _ = truth.at(3.0)
+    boxes, _, _ = truth.at(2.0)
     for o in coop[:5]:
         agent = int(o["track_id"])
         xy = transform_points(invert(T_veh_world), np.c_[boxes[agent:agent + 1, :2], [[0.0]]])[0, :2]
