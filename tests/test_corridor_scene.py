@@ -55,10 +55,10 @@ def test_node_ids_name_sequences(corridor):
 
 
 def test_a_root_with_one_unit_takes_any_unit_id():
-    straight = resolve_scene("occluded-crossing@6s")   # the scene most tests run on, generated once
-    assert straight.open().units(straight.sequence) == [straight.sequence]
-    assert straight.unit_sequence("rsu-0") == straight.unit_sequence("north") == straight.sequence
-    assert straight.for_vehicle("veh-0").sequence == straight.sequence
+    one_unit = resolve_scene("occluded-crossing@6s")   # the scene most tests run on, generated once
+    assert one_unit.open().units(one_unit.sequence) == [one_unit.sequence]
+    assert one_unit.unit_sequence("rsu-0") == one_unit.unit_sequence("north") == one_unit.sequence
+    assert one_unit.for_vehicle("veh-0").sequence == one_unit.sequence
 
 
 def test_each_side_sees_the_other_connected_vehicles_and_units_number_their_own_tracks(corridor):
