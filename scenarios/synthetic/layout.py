@@ -45,6 +45,10 @@ class IntersectionLayout:
     def lateral(self, k: int) -> float:
         return self.lane_width * (k + 0.5)
 
+    @property
+    def junctions(self) -> tuple["IntersectionLayout", ...]:
+        return (self,)
+
     def to_world(self, xy: np.ndarray) -> np.ndarray:
         return transform_points(self.T_local_world, np.asarray(xy, dtype=np.float64))
 

@@ -34,10 +34,15 @@ class Structures:
     boxes: np.ndarray
     reflectivity: np.ndarray
 
+    @staticmethod
+    def joined(parts: list["Structures"]) -> "Structures":
+        return Structures(np.concatenate([p.boxes for p in parts]), np.concatenate([p.reflectivity for p in parts]))
 
-def structures(layout: IntersectionLayout) -> Structures:
-    """A building on each corner, set back behind the sidewalks (the north-west one behind the
-    roadside unit's pole), and street-light poles at the corners and along the arms."""
+
+def structures(layout: IntersectionLayout, pole_xy: np.ndarray | None = None) -> Structures:
+    """A building on each corner, set back behind the sidewalks (one behind the roadside unit's
+    pole: the north-west corner's unless ``pole_xy``, a unit's world position, is on another, where
+    the blocks turn round by quarter turns), and street-light poles at the corners and along the arms."""
     h = layout.road_half
     back = h + 5.0   # pedestrians reach road_half + 3 m at the crosswalks
     # local (x_min, x_max, y_min, y_max, height); the north-east one clear of the pole's view down the east arm
@@ -54,11 +59,19 @@ def structures(layout: IntersectionLayout) -> Structures:
     boxes += [(x, y, 3.5, pole, pole, 7.0, 0.0) for x, y in spots]
     refl += [POLE] * len(spots)
     local = np.array(boxes)
+    turn = 0.0 if pole_xy is None else _quarter_turns_to(layout, pole_xy) * np.pi / 2
+    c, s = np.cos(turn), np.sin(turn)
     world = local.copy()
-    world[:, :2] = layout.to_world(local[:, :2])
+    world[:, :2] = layout.to_world(local[:, :2] @ np.array([[c, s], [-s, c]]))
     world[:, 2] += layout.origin[2]
-    world[:, 6] += layout.rotation
+    world[:, 6] += layout.rotation + turn
     return Structures(world, np.array(refl))
+
+
+def _quarter_turns_to(layout: IntersectionLayout, pole_xy: np.ndarray) -> int:
+    """The quarter turns about the junction that take its north-west corner to the pole's."""
+    x, y = transform_points(np.linalg.inv(layout.T_local_world), np.asarray(pole_xy, float).reshape(1, 2))[0]
+    return {(-1, 1): 0, (-1, -1): 1, (1, -1): 2, (1, 1): 3}[(1 if x >= 0 else -1, 1 if y >= 0 else -1)]
 
 
 def parked_cars(rng: np.random.Generator, layout: IntersectionLayout, per_arm: tuple[int, int]) -> list[AgentSpec]:
@@ -84,15 +97,24 @@ def parked_cars(rng: np.random.Generator, layout: IntersectionLayout, per_arm: t
 
 class GroundPaint:
     """The ground's reflectivity: asphalt on the road, paler sidewalks, and paint (lane lines,
-    dashed dividers, zebra crosswalks) brighter than both."""
+    dashed dividers, zebra crosswalks) brighter than both; of several junctions, each point's
+    nearest one's."""
 
-    def __init__(self, layout: IntersectionLayout):
-        self.layout = layout
-        self.T_world_local = np.linalg.inv(layout.T_local_world)
+    def __init__(self, junctions: tuple[IntersectionLayout, ...]):
+        self.junctions = junctions
 
     def reflectivity(self, xy_world: np.ndarray) -> np.ndarray:
-        lay = self.layout
-        local = transform_points(self.T_world_local, np.asarray(xy_world, dtype=np.float64))
+        xy = np.asarray(xy_world, dtype=np.float64)
+        locals_ = [transform_points(np.linalg.inv(j.T_local_world), xy) for j in self.junctions]
+        nearest = np.argmin([np.abs(local).max(axis=1) for local in locals_], axis=0)
+        out = np.zeros(len(xy))
+        for k, (junction, local) in enumerate(zip(self.junctions, locals_)):
+            mine = nearest == k
+            out[mine] = self._of(junction, local[mine])
+        return out
+
+    @staticmethod
+    def _of(lay: IntersectionLayout, local: np.ndarray) -> np.ndarray:
         ax, ay = np.abs(local[:, 0]), np.abs(local[:, 1])
         along = np.maximum(ax, ay)                       # out along the nearest arm
         lateral = np.where(ay >= ax, local[:, 0], local[:, 1])  # across it
