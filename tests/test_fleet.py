@@ -8,7 +8,10 @@ the hosts. One vehicle trusts both units' keys, each bound to its unit; the othe
 rsu-0's and refuses rsu-1's frames, counted under their reason and their unit."""
 from __future__ import annotations
 
-import time
+import queue
+import signal
+import sys
+import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -16,8 +19,10 @@ import pytest
 
 from evaluation import netns
 from evaluation.fleet import run_fleet
+from evaluation.pair import NodeProcess, free_port
 from models.fusion import INFRA_TRACK_OFFSET, TrackHandover
 from protocol.auth import UNKNOWN_KEY, WRONG_UNIT, AuthError, Signer, Verifier, generate_keypair
+from protocol.transport import hybrid_key, open_session, zenoh_config
 
 SCENE = "corridor@3s"
 UNITS, VEHICLES = ("rsu-0", "rsu-1"), ("veh-0", "veh-2")
@@ -168,13 +173,6 @@ def test_each_unit_is_synchronised_on_its_own():
 
 def test_two_linked_routers_carry_a_unit_s_frames_to_a_vehicle_on_the_other():
     """A longer road: router B links to router A; a publisher on A reaches a subscriber on B."""
-    import queue
-    import signal
-    import sys
-
-    from evaluation.pair import NodeProcess, free_port
-    from protocol.transport import hybrid_key, open_session, zenoh_config
-
     a, b = (f"tcp/127.0.0.1:{free_port()}" for _ in range(2))
     routers = [NodeProcess([sys.executable, "-m", "protocol.router", "--listen", a])]
     try:
@@ -187,10 +185,9 @@ def test_two_linked_routers_carry_a_unit_s_frames_to_a_vehicle_on_the_other():
                 open_session(zenoh_config("client", [], [a])) as unit:
             subscriber = vehicle.declare_subscriber(key, lambda sample: got.put(sample.payload.to_bytes()))  # noqa: F841
             publisher = unit.declare_publisher(key)
-            for _ in range(100):   # until the subscription has reached the publisher's router, 10 s at most
-                if publisher.matching_status.matching:
-                    break
-                time.sleep(0.1)
+            matched = threading.Event()   # the subscription has reached the publisher's router
+            listener = publisher.declare_matching_listener(lambda status: status.matching and matched.set())  # noqa: F841
+            assert publisher.matching_status.matching or matched.wait(10)
             publisher.put(b"frame")
             assert got.get(timeout=10) == b"frame"
         for router in routers:
