@@ -267,6 +267,8 @@ class LearnedPlanner:
                                     detections, lanes)
 
     def network_plan(self, path: ReferencePath, inputs: PlannerInputs) -> np.ndarray:
+        if self.net is None:
+            raise ValueError("this LearnedPlanner has no network: LearnedPlanner.load gives it the shipped one")
         along = plan_along(NUMPY, self.net, **batch([inputs]))[0].astype(np.float64)
         return path.frame_at(along)[0]
 

@@ -102,10 +102,11 @@ class GroundPaint:
 
     def __init__(self, junctions: tuple[IntersectionLayout, ...]):
         self.junctions = junctions
+        self.T_world_locals = [np.linalg.inv(j.T_local_world) for j in junctions]
 
     def reflectivity(self, xy_world: np.ndarray) -> np.ndarray:
         xy = np.asarray(xy_world, dtype=np.float64)
-        locals_ = [transform_points(np.linalg.inv(j.T_local_world), xy) for j in self.junctions]
+        locals_ = [transform_points(T, xy) for T in self.T_world_locals]
         nearest = np.argmin([np.abs(local).max(axis=1) for local in locals_], axis=0)
         out = np.zeros(len(xy))
         for k, (junction, local) in enumerate(zip(self.junctions, locals_)):
