@@ -10,6 +10,8 @@ asks for its labels alone (the same labels; for runs whose perception reads none
 """
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import os
 import re
@@ -88,6 +90,15 @@ def _complete(root: Path) -> bool:
         return False
 
 
+@contextlib.contextmanager
+def _generating(root: Path):
+    """Held while ``root`` is generated: a process (or thread) resolving the same scene meanwhile
+    waits for it and takes its result instead of generating it a second time."""
+    with open(root.parent / f".{root.name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        yield
+
+
 def _cached_scene(name: str, seed: int, first_s: float | None, pointclouds: bool) -> Path:
     part = "" if first_s is None else f"-first{first_s:g}s"
     with_clouds = cache_dir() / f"{name}-seed{seed}{part}-v{GENERATOR_VERSION}"
@@ -97,18 +108,17 @@ def _cached_scene(name: str, seed: int, first_s: float | None, pointclouds: bool
     if _complete(root):
         return root
     root.parent.mkdir(parents=True, exist_ok=True)
-    # generate beside the cache entry and rename, so two processes resolving at once never see half a scene
-    staging = Path(tempfile.mkdtemp(prefix=f".{root.name}-", dir=root.parent))
-    try:
-        generate(name, seed, staging, first_s, pointclouds)
+    with _generating(root):
+        if _complete(root):
+            return root
+        # generated beside the cache entry and renamed: a process killed midway leaves no half scene
+        staging = Path(tempfile.mkdtemp(prefix=f".{root.name}-", dir=root.parent))
         try:
+            generate(name, seed, staging, first_s, pointclouds)
+            shutil.rmtree(root, ignore_errors=True)  # a broken entry
             os.rename(staging, root)
-        except OSError:
-            if not (root / METADATA_FILE).is_file():  # a broken entry, not a concurrent winner
-                shutil.rmtree(root, ignore_errors=True)
-                os.rename(staging, root)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
     return root
 
 

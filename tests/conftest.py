@@ -35,8 +35,11 @@ def scene_cache(tmp_path_factory):
     """Built-in scenes are generated into a cache of the test run's own, never the user's, and
     without their point clouds (the labels are the same; no node here reads points, and writing
     them would add seconds and tens of megabytes a scene); the node processes the tests start
-    inherit both. A test that reads points generates its scene with them."""
-    os.environ["V2X_SCENE_CACHE"] = str(tmp_path_factory.mktemp("scene-cache"))
+    inherit both. A test that reads points generates its scene with them. Under pytest-xdist
+    the workers share one cache, so that each scene is generated once in the run."""
+    run_temp = tmp_path_factory.getbasetemp()
+    shared = run_temp.parent if os.environ.get("PYTEST_XDIST_WORKER") else run_temp
+    os.environ["V2X_SCENE_CACHE"] = str(shared / "scene-cache")
     os.environ[POINTCLOUDS_ENV] = "0"
     yield
     os.environ.pop("V2X_SCENE_CACHE", None)

@@ -127,7 +127,7 @@ def test_saved_heads_load_back(tmp_path):
 
 def test_a_short_training_run_lowers_both_losses():
     torch.set_num_threads(1)
-    trace = scene_trace("straight", 1000)
+    trace = scene_trace("straight", 1000, first_s=8.0)  # the training scene the other groups' tests use
     _, curves = training.train_side([trace], "infra", float("inf"), float("inf"), seed=0,
                                     steps={"p0": 300, "flow": 300})
     assert curves["p0_bce"][-1] < curves["p0_bce"][0]

@@ -191,8 +191,8 @@ def test_refinement_brings_a_plan_back_onto_the_road():
 
 def test_a_short_training_run_lowers_the_loss():
     torch.set_num_threads(1)
-    trace = scene_trace("straight", 1000)  # the training scene the other groups' tests use: generated once
+    trace = scene_trace("straight", 1000, first_s=8.0)  # the training scene the other groups' tests use
     samples = training.samples_of(training.fused_frames(trace), LearnedPlanner(trace.hd_map, VEHICLE_GRID))
-    assert len(samples.inputs) > 50
+    assert len(samples.inputs) >= 30  # the frames of the 8 s with the expert's 5 s ahead of them
     _, curve = training.fit(samples, budget_s=float("inf"), seed=0, steps=300)
     assert curve[-1] < 0.85 * curve[0]

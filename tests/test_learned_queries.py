@@ -219,7 +219,8 @@ def truncated(trace: SceneTrace, frames: int) -> SceneTrace:
 
 
 def test_short_training_run_lowers_every_loss():
-    trace = truncated(scene_trace(*training_scenes(1)[0]), 40)
+    name, seed = training_scenes(1)[0]
+    trace = truncated(scene_trace(name, seed, first_s=8.0), 40)  # the training scene the other groups' tests use
     modules, record = training.train([trace], budget_s=4.0, seed=3)
     assert set(record["curves"]) == set(STAGE_SHARE)
     for stage, curve in record["curves"].items():

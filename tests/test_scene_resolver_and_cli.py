@@ -5,10 +5,12 @@ import json
 import os
 import subprocess
 import sys
+import threading
 
 import numpy as np
 import pytest
 
+from scenarios import resolve
 from scenarios.dataset import Dataset
 from scenarios.resolve import SceneError, resolve_scene
 from scenarios.synthetic.writer import generate
@@ -37,9 +39,27 @@ def test_builtin_scene_is_generated_once_then_reused(cache):
     again = resolve_scene("right-turn:4@2s")
     assert again.root == first.root
     assert (again.root / "cooperative" / "data_info.json").stat().st_mtime_ns == stamp
-    assert not [p for p in cache.iterdir() if p.name.startswith(".")]  # no staging folder left behind
+    assert not [p for p in cache.iterdir() if p.is_dir() and p.name.startswith(".")]  # no staging folder left
     assert resolve_scene("right-turn@2s").root == resolve_scene("right-turn:0@2s").root != first.root  # seed 0
     assert resolve_scene("right-turn:4@1s").root != first.root  # its length is part of the key
+
+
+def test_two_resolving_the_same_new_scene_at_once_generate_it_once(cache, monkeypatch):
+    calls = []
+    monkeypatch.setattr(resolve, "generate", lambda *args: calls.append(args) or generate(*args))
+    start, roots = threading.Barrier(2, timeout=60), []
+
+    def resolving():
+        start.wait()
+        roots.append(resolve_scene("straight:3@1s").root)
+
+    threads = [threading.Thread(target=resolving) for _ in range(2)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(120)
+    assert len(calls) == 1 and len(roots) == 2 and roots[0] == roots[1]
+    assert Dataset(roots[0]).frames["vehicle"]
 
 
 def test_a_scene_s_first_seconds_are_the_whole_scene_s_frames(root, tmp_path):

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import hashlib
 import multiprocessing
+import shutil
+import tempfile
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
@@ -11,6 +13,7 @@ import numpy as np
 import pytest
 
 from scenarios.dataset import INFRASTRUCTURE, SIDE_DIRS, VEHICLE, Dataset
+from scenarios.resolve import resolve_scene
 from scenarios.ego import EgoTrack
 from evaluation.detection import bev_iou
 from scenarios.geometry import VEHICLE_GRID, invert, transform_boxes, wrap_angle
@@ -19,36 +22,42 @@ from scenarios.synthetic.lidar import inside_box
 from scenarios.synthetic.scenes import BUILTIN_SCENES, INFRA_SENSOR, VEHICLE_SENSOR, build_scene
 from scenarios.synthetic.sensors import MIN_POINTS
 from scenarios.synthetic.traffic import PEDESTRIAN
-from scenarios.synthetic.writer import GroundTruth, track_id, write_scene
+from scenarios.synthetic.writer import GroundTruth, capture_times, track_id, write_scene
 
 
 CLOUDS = "occluded-crossing@6s+clouds"  # the hidden pedestrian's frames, with both sides' point clouds
 
 
-def _built_and_written(name: str, root: Path):
-    if name == CLOUDS:
-        scene = build_scene("occluded-crossing", 0, first_s=6.0)
-        return scene, write_scene(scene, root, first_s=6.0, pointclouds=True)
-    scene = build_scene(name, 0)
-    return scene, write_scene(scene, root, pointclouds=False)
+def _built(name: str):
+    """A built-in scene at seed 0, or CLOUDS built and written with its point clouds."""
+    if name != CLOUDS:
+        return build_scene(name, 0)
+    scene, root = build_scene("occluded-crossing", 0, first_s=6.0), Path(tempfile.mkdtemp(prefix="clouds-"))
+    return scene, root, write_scene(scene, root, first_s=6.0, pointclouds=True)
+
+
+WHOLE = "occluded-crossing"  # as the session's scene cache holds it: other modules' runs share it
 
 
 @pytest.fixture(scope="module")
-def written(tmp_path_factory):
-    """Every built-in scene at seed 0, built and written once without point clouds, and
-    occluded-crossing's first 6 s with them, two at a time (each takes seconds):
-    name -> (scene, dataset, capture times)."""
-    roots = {name: tmp_path_factory.mktemp(name.replace("@", "-").replace("+", "-"))
-             for name in [*BUILTIN_SCENES, CLOUDS]}
+def built():
+    """Every built-in scene at seed 0 (name -> scene), CLOUDS (name -> scene, dataset, capture
+    times) and WHOLE resolved (its dataset), two at a time (each takes seconds)."""
     with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
-        runs = {name: pool.submit(_built_and_written, name, root) for name, root in roots.items()}
-        scenes_and_times = {name: run.result() for name, run in runs.items()}
-    return {name: (scene, Dataset(roots[name]), times) for name, (scene, times) in scenes_and_times.items()}
+        resolved = pool.submit(resolve_scene, WHOLE)
+        runs = {name: pool.submit(_built, name) for name in [CLOUDS, *BUILTIN_SCENES]}
+        scenes = {name: run.result() for name, run in runs.items()}
+        whole = resolved.result().open()
+    scene, root, times = scenes[CLOUDS]
+    yield {**scenes, CLOUDS: (scene, Dataset(root), times), f"{WHOLE} dataset": whole}
+    shutil.rmtree(root, ignore_errors=True)
 
 
 @pytest.fixture(scope="module")
-def occluded(written):
-    return written["occluded-crossing"]
+def occluded(built):
+    """WHOLE, without point clouds: scene, dataset, capture times."""
+    scene = built[WHOLE]
+    return scene, built[f"{WHOLE} dataset"], capture_times(scene)
 
 
 def _label_of(labels, tid):
@@ -150,8 +159,8 @@ def test_expert_yields_to_the_hidden_pedestrian(occluded):
 
 
 @pytest.mark.parametrize("name", sorted(BUILTIN_SCENES))
-def test_scene_population_and_no_collisions(written, name):
-    scene = written[name][0]
+def test_scene_population_and_no_collisions(built, name):
+    scene = built[name]
     assert 20 <= len(scene.agents) - 1 <= 80
     types = {a.raw_type for a in scene.agents[1:]}
     assert "Pedestrian" in types and types & {"Cyclist", "Motorcyclist", "Tricyclist"}
@@ -214,9 +223,12 @@ def test_track_ids_are_stable(occluded):
 
 
 @pytest.mark.parametrize("name, turn", [("left-turn", "left"), ("right-turn", "right"), ("straight", None)])
-def test_driving_command_follows_the_route(written, name, turn):
-    _, ds, _ = written[name]
-    track = EgoTrack.of(ds, ds.sequences[0])
+def test_driving_command_follows_the_route(built, name, turn):
+    """The command of each frame of the ego's route (its true poses at its capture times)."""
+    scene = built[name]
+    truth, times = GroundTruth(scene), capture_times(scene)["vehicle"]
+    track = EgoTrack(tuple(times), np.array([round(t * 1e6) for t in times.values()]),
+                     np.stack([truth.ego_lidar_pose(t) for t in times.values()]))
     commands = [track.command(i) for i in range(len(track.frame_ids))]
     assert commands[0] == "straight"
     if turn is None:
@@ -238,8 +250,8 @@ def test_the_ego_drives_on_the_drivable_area(occluded):
 
 
 @pytest.fixture(scope="module")
-def clouds(written):
-    return written[CLOUDS]
+def clouds(built):
+    return built[CLOUDS]
 
 
 def test_the_hidden_pedestrian_has_no_vehicle_points_and_many_infrastructure_points(clouds):
@@ -286,9 +298,9 @@ def test_a_side_labels_what_its_cloud_has_min_points_on(clouds, side):
     assert checked >= 50 and left_out >= 50  # 80 and 91 on the vehicle, 218 and 93 on the infrastructure
 
 
-def test_the_labels_are_the_same_without_the_point_clouds(written, clouds):
+def test_the_labels_are_the_same_without_the_point_clouds(occluded, clouds):
     _, with_points, _ = clouds
-    _, without, _ = written["occluded-crossing"]
+    _, without, _ = occluded
     assert not list(without.root.rglob("*.pcd"))
     compared = 0
     for side in (VEHICLE, INFRASTRUCTURE):

@@ -95,12 +95,12 @@ def side_trace(dataset: Dataset, sequence: str | None, side: str, seed: int, per
                      classes, truth_of)
 
 
-def scene_trace(name: str, seed: int, perception: str = DEFAULT) -> SceneTrace:
-    """A built-in scene at a training seed, generated (or taken from the scene cache) and replayed
-    with the ``perception`` backend. Both nodes seed their perception with the scene seed, so
-    training sees the same noise process."""
+def scene_trace(name: str, seed: int, perception: str = DEFAULT, first_s: float | None = None) -> SceneTrace:
+    """A built-in scene at a training seed (its first ``first_s`` seconds if given), generated (or
+    taken from the scene cache) and replayed with the ``perception`` backend. Both nodes seed their
+    perception with the scene seed, so training sees the same noise process."""
     scene = f"{name}:{seed}"
-    resolved = resolve_scene(scene)
+    resolved = resolve_scene(scene if first_s is None else f"{scene}@{first_s:g}s")
     dataset, sequence = resolved.open(), resolved.sequence
     vehicle, infra = (side_trace(dataset, sequence, side, seed, side_perception(perception, dataset, side, seed, scene))
                       for side in (VEHICLE, INFRASTRUCTURE))

@@ -199,21 +199,9 @@ def write_scene(scene: Scene, root: Path, first_s: float | None = None,
     sequence, numbered on from the seed's; every vehicle frame has one pairing record per unit
     and one cooperative label file (what the vehicle or any unit sees)."""
     root = Path(root)
-    rng = scene_rng(scene.name, scene.seed, "timing")
     world = GroundTruth(scene)
-    duration = scene.spec.duration
     location = f"synthetic-{scene.name}"
-    # every capture is drawn, so that what the stream draws next is the whole scene's: the
-    # vehicles' clocks, the units' clocks, then each vehicle's localisation error
-    veh_caps = [_captures(rng, duration, SEQUENCE_FRAME_STRIDE * v, 0.0, 0.002, 0.0)
-                for v in range(len(scene.connected))]
-    inf_caps = [_captures(rng, duration, INFRA_FIRST_FRAME + SEQUENCE_FRAME_STRIDE * u, float(rng.uniform(0.0, 0.1)),
-                          0.003, clock_offset=float(rng.uniform(-0.015, 0.015))) for u in range(len(scene.units))]
-    if first_s is not None:
-        veh_caps, inf_caps = ([[c for c in caps if c.true_time <= first_s] for caps in side]
-                              for side in (veh_caps, inf_caps))
-    errors = [_pose_error(rng, scene.spec.pose_error) for _ in scene.connected]
-
+    veh_caps, inf_caps, errors = _timing(scene, first_s)
     (root / "maps").mkdir(parents=True, exist_ok=True)
     write_map(root / "maps" / f"{location}.json", scene.layout.hd_map)
     inf_info, veh_info, pairs, units = [], [], [], []
@@ -228,8 +216,34 @@ def write_scene(scene: Scene, root: Path, first_s: float | None = None,
     _write(root / "infrastructure-side" / "data_info.json", inf_info)
     _write(root / "vehicle-side" / "data_info.json", veh_info)
     _write(root / "cooperative" / "data_info.json", pairs)
+    return _capture_times(veh_caps, inf_caps)
+
+
+def _timing(scene: Scene, first_s: float | None):
+    """Each vehicle's and each unit's captures (the first ``first_s`` seconds' if given) and each
+    vehicle's localisation error. Every capture is drawn, so that what the stream draws next is
+    the whole scene's: the vehicles' clocks, the units' clocks, then the localisation errors."""
+    rng, duration = scene_rng(scene.name, scene.seed, "timing"), scene.spec.duration
+    veh_caps = [_captures(rng, duration, SEQUENCE_FRAME_STRIDE * v, 0.0, 0.002, 0.0)
+                for v in range(len(scene.connected))]
+    inf_caps = [_captures(rng, duration, INFRA_FIRST_FRAME + SEQUENCE_FRAME_STRIDE * u, float(rng.uniform(0.0, 0.1)),
+                          0.003, clock_offset=float(rng.uniform(-0.015, 0.015))) for u in range(len(scene.units))]
+    if first_s is not None:
+        veh_caps, inf_caps = ([[c for c in caps if c.true_time <= first_s] for caps in side]
+                              for side in (veh_caps, inf_caps))
+    return veh_caps, inf_caps, [_pose_error(rng, scene.spec.pose_error) for _ in scene.connected]
+
+
+def _capture_times(veh_caps, inf_caps) -> dict[str, dict[str, float]]:
     return {"vehicle": {c.frame_id: c.true_time for caps in veh_caps for c in caps},
             "infrastructure": {c.frame_id: c.true_time for caps in inf_caps for c in caps}}
+
+
+def capture_times(scene: Scene, first_s: float | None = None) -> dict[str, dict[str, float]]:
+    """What ``write_scene`` returns, without writing: each side's frame ids with their true
+    capture times (scene seconds)."""
+    veh_caps, inf_caps, _ = _timing(scene, first_s)
+    return _capture_times(veh_caps, inf_caps)
 
 
 def _sequence_id(scene: Scene, k: int) -> str:
