@@ -16,6 +16,8 @@ from models.perception.results import OBSTACLES_DIR
 from models.tracker import MultiObjectTracker, TrackerConfig
 from scenarios.classes import CLASS_INDEX
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE
+from scenarios.errors import DatasetError
+from scenarios.pcd import write_pcd
 from scenarios.resolve import resolve_scene
 
 SCENE = "occluded-crossing@6s"  # the scene most tests run on (its first seconds): generated once per session
@@ -221,3 +223,17 @@ def test_obstacles_default_to_the_detections_where_no_obstacle_file_exists(writt
     dets = backend.perceive(sensor)
     assert np.array_equal(backend.obstacles(sensor), dets.boxes)
     assert (out / VEHICLE / OBSTACLES_DIR / f"{f.frame_id}.json").is_file()
+
+
+# --- what a backend reads of a frame -------------------------------------------------------------
+def test_a_frame_s_cloud_is_the_one_given_else_its_file(tmp_path):
+    points = np.array([[1.0, 2.0, -1.5, 40.0], [30.5, -7.25, 0.5, 255.0]], np.float32)
+    write_pcd(tmp_path / "000001.pcd", points)
+    frame = SensorFrame(VEHICLE, "000001", np.eye(4), 0, tmp_path / "000001.pcd")
+    np.testing.assert_allclose(frame.cloud(), points, atol=1 / 256)
+    merged = np.vstack([points, points + 1.0])
+    assert dataclasses.replace(frame, points=merged).cloud() is merged
+    with pytest.raises(DatasetError, match="000002.pcd: point cloud file not found"):
+        dataclasses.replace(frame, pointcloud_path=tmp_path / "000002.pcd").cloud()
+    with pytest.raises(DatasetError, match="vehicle frame 000001: no point cloud"):
+        dataclasses.replace(frame, pointcloud_path=None).cloud()

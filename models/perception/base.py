@@ -1,8 +1,9 @@
 """What every perception backend takes and gives.
 
 A backend sees only what a sensor has: ``SensorFrame`` (the frame's point-cloud and image
-paths, the sensor's world pose, which it may use for odometry-aided tracking, and the capture
-time). It never sees labels, the other side's data or future frames; ``emulated`` reads its
+paths, or a cloud already in memory, such as early fusion's merged one; the sensor's world pose,
+which it may use for odometry-aided tracking; and the capture time). It never sees labels,
+the other side's data (but for a cloud merged with it) or future frames; ``emulated`` reads its
 side's labels through a loader of its own.
 
     perceive(frame) -> Detections   tracked 3-D detections in the sensor frame, frames in time
@@ -24,6 +25,8 @@ import numpy as np
 
 from protocol.process import Console
 from scenarios.dataset import Dataset, SideFrame
+from scenarios.errors import DatasetError
+from scenarios.pcd import read_pcd
 
 from ..detections import Detections
 
@@ -40,6 +43,16 @@ class SensorFrame:
     t_us: int
     pointcloud_path: Path | None = None
     image_path: Path | None = None
+    points: np.ndarray | None = None   # (N, 4) x y z intensity in the sensor frame, instead of the file
+
+    def cloud(self) -> np.ndarray:
+        """The frame's points, ``(N, 4)`` float32 ``x y z intensity`` (0-255) in the sensor frame: the
+        cloud given, else the file read (a missing or malformed one is a ``DatasetError`` naming it)."""
+        if self.points is not None:
+            return self.points
+        if self.pointcloud_path is None:
+            raise DatasetError(f"{self.side} frame {self.frame_id}", None, "no point cloud")
+        return read_pcd(self.pointcloud_path)
 
     @classmethod
     def of(cls, dataset: Dataset, frame: SideFrame) -> "SensorFrame":
