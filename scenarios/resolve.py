@@ -131,7 +131,9 @@ def _first_seconds(value: str, text: str) -> float:
         raise SceneError(f"scene {value!r}: {text!r} is not a number of seconds (use NAME@6s)") from None
 
 
-def resolve_scene(value: str) -> ResolvedScene:
+def resolve_scene(value: str, pointclouds: bool | None = None) -> ResolvedScene:
+    """``value`` as a scene; a built-in one generated with its point clouds if ``pointclouds``
+    (default: as ``V2X_SCENE_POINTCLOUDS`` says)."""
     builtin, at, seconds = value.partition("@")
     name, sep, tail = builtin.partition(":")
     if name in SCENE_NAMES:
@@ -143,7 +145,7 @@ def resolve_scene(value: str) -> ResolvedScene:
             raise SceneError(f"scene {value!r}: seed must be >= 0")
         first_s = _first_seconds(value, seconds) if at else None
         try:
-            root = _cached_scene(name, seed, first_s, pointclouds_wanted())
+            root = _cached_scene(name, seed, first_s, pointclouds_wanted() if pointclouds is None else pointclouds)
         except ValueError as e:  # the generator's: seconds outside the scene
             raise SceneError(f"scene {value!r}: {e}") from None
         # several connected vehicles: the first vehicle's sequence (veh-0), whichever captured first

@@ -102,7 +102,8 @@ def test_a_backend_sees_no_labels():
     assert "labels" not in {f.name for f in dataclasses.fields(SensorFrame)}
 
 
-@pytest.mark.parametrize("value, message", [("lidar", "unknown backend 'lidar'"),
+@pytest.mark.parametrize("value, message", [("radar", "unknown backend 'radar'"),
+                                            ("lidar:x", "takes no argument"),
                                             ("results", "needs a directory"),
                                             ("results:/nonexistent-dir", "is not a directory"),
                                             ("results:out/{sensor}", "only {side} and {scene}"),

@@ -41,11 +41,13 @@ def weights_path(group: str, directory: Path | None = None) -> Path:
 
 
 def save(group: str, modules: dict[str, Any], meta: dict, directory: Path | None = None) -> Path:
-    """Write torch ``modules``' ``state_dict``s atomically, so a reader never loads half a file."""
+    """Write torch ``modules``' ``state_dict``s, or a module's arrays as they are (the detector's
+    graph), atomically, so a reader never loads half a file."""
     path = weights_path(group, directory)
     path.parent.mkdir(parents=True, exist_ok=True)
-    arrays = {f"{name}/{key}": value.detach().cpu().numpy()
-              for name, module in modules.items() for key, value in module.state_dict().items()}
+    arrays = {f"{name}/{key}": value if isinstance(value, np.ndarray) else value.detach().cpu().numpy()
+              for name, module in modules.items()
+              for key, value in (module.items() if isinstance(module, dict) else module.state_dict().items())}
     tmp = path.with_suffix(".tmp.npz")
     np.savez(tmp, **arrays, **{_META: np.array(json.dumps(meta)), _FORMAT: np.array(FORMAT)})
     os.replace(tmp, path)
@@ -97,9 +99,11 @@ def read_params(group: str, names: list[str], probes: Callable[[dict[str, Params
 
 
 def use_node_threads() -> None:
-    """The BLAS threads a node process runs its networks with. Each node sets them at start (and
-    so does what times the nodes' path); loading weights never does, so a program that imports
-    the modules keeps its own setting."""
+    """The BLAS and OpenCV threads a node process runs its networks with (OpenCV runs the
+    detector's graph). Each node sets them at start (and so does what times the nodes' path);
+    loading weights never does, so a program that imports the modules keeps its own setting."""
+    import cv2
     from threadpoolctl import threadpool_limits
 
     threadpool_limits(NODE_THREADS, user_api="blas")
+    cv2.setNumThreads(NODE_THREADS)

@@ -11,6 +11,7 @@ from .base import Perception, PerceptionError, PerceptionSource
 BACKENDS = {
     "emulated": "emulated",   # the side's labels through a seeded noise model
     "results": "results",     # an external detector's per-frame files: results:DIR
+    "lidar": "lidar",         # the learned BEV detector on the frame's point cloud, then the tracker
 }
 DEFAULT = "emulated"
 

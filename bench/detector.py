@@ -1,0 +1,83 @@
+"""Benchmark: the ``lidar`` backend's perceive per frame, by stage, on a scene's point clouds.
+
+    python bench/detector.py [--scene occluded-crossing:100] [--frames N] [--quick] [--json PATH]
+
+For each side, every frame of the scene (generated with its clouds, or taken from the cache) in
+order, as a node runs it, on one thread: the cloud read from its PCD file (the data set's cost,
+reported apart), then the stages of ``perceive``: raster, network (OpenCV running the shipped
+graph), decoding and the tracker. p50 / p95 in ms; the target is perceive (raster to tracker)
+at most 15 ms. Prints a markdown table and writes the figures as JSON.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+from common import add_output_arguments, machine, machine_line, markdown_table, percentiles, write_results
+
+from models.learned.weights import use_node_threads
+from models.lidar.heads import decode
+from models.lidar.raster import ground_height, rasterize
+from models.perception import PerceptionSource, SensorFrame, build_perception
+from scenarios.dataset import INFRASTRUCTURE, VEHICLE
+from scenarios.geometry import transform_points
+from scenarios.resolve import resolve_scene
+
+STAGES = ("read", "raster", "network", "decode", "tracker")
+TARGET_MS = 15.0
+QUICK_FRAMES = 5
+
+
+def time_side(scene: str, side: str, frames: int | None) -> dict:
+    resolved = resolve_scene(scene, pointclouds=True)
+    dataset = resolved.open()
+    backend = build_perception("lidar", PerceptionSource(dataset, side, 0, scene))
+    laps: dict[str, list[float]] = {name: [] for name in (*STAGES, "perceive")}
+    points_per_frame, detections = [], []
+    for frame in dataset.sequence_frames(side, resolved.sequence)[:frames]:
+        sensor = SensorFrame.of(dataset, frame)
+        t = [time.perf_counter()]
+        points = sensor.cloud()
+        t.append(time.perf_counter())
+        ground = ground_height(points)
+        raster_map = rasterize(points, backend.raster, ground)
+        t.append(time.perf_counter())
+        heads = backend.detector.heads(backend.detector.features(raster_map))
+        t.append(time.perf_counter())
+        peaks = decode(heads, backend.raster, ground)
+        t.append(time.perf_counter())
+        world_xy = transform_points(sensor.T_sensor_world, peaks.boxes[:, :3])[:, :2]
+        backend.tracker.update(sensor.t_us, world_xy, peaks.classes)
+        t.append(time.perf_counter())
+        for name, a, b in zip(STAGES, t, t[1:]):
+            laps[name].append((b - a) * 1e3)
+        laps["perceive"].append((t[-1] - t[1]) * 1e3)
+        points_per_frame.append(len(points))
+        detections.append(len(peaks))
+    return {"side": side, "frames": len(points_per_frame), "points_median": float(np.median(points_per_frame)),
+            "detections_median": float(np.median(detections)),
+            **{name: percentiles(values) for name, values in laps.items()}}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scene", default="occluded-crossing:100")
+    parser.add_argument("--frames", type=int, default=None, help="frames per side (default: all)")
+    add_output_arguments(parser, "detector")
+    args = parser.parse_args()
+    use_node_threads()
+    description = machine()
+    frames = args.frames or (QUICK_FRAMES if args.quick else None)
+    sides = [time_side(args.scene, side, frames) for side in (VEHICLE, INFRASTRUCTURE)]
+    print(f"lidar backend on {args.scene} ({machine_line(description)})\n")
+    print(markdown_table(["side", "frames", "points", "detections", *STAGES, "perceive", "target met"],
+                         [[s["side"], str(s["frames"]), f"{s['points_median']:.0f}", f"{s['detections_median']:.0f}",
+                           *(f"{s[name]['p50']:.2f} / {s[name]['p95']:.2f}" for name in (*STAGES, "perceive")),
+                           "yes" if s["perceive"]["p50"] <= TARGET_MS else "NO"] for s in sides]))
+    write_results(args.json, {"bench": "detector", "scene": args.scene, "quick": args.quick, "machine": description,
+                              "target_ms": TARGET_MS, "sides": sides})
+
+
+if __name__ == "__main__":
+    main()

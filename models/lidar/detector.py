@@ -1,0 +1,82 @@
+"""The BEV detector network at inference: the trained graphs, run by OpenCV's DNN module.
+
+Training (``training.detector``) defines the network in torch, folds each batch norm into its
+convolution and exports it as two ONNX graphs into the weights file ``detector.npz`` (the bytes
+under ``detector/backbone`` and ``detector/heads``, read without pickles like every weights
+file): the backbone, from the raster to the BEV features (``FEATURES`` channels at the output
+grid), and the heads, from the features to the output maps (``models.lidar.heads``). Apart,
+because the features are what feature fusion sends and what the agent queries are read from.
+The nodes run the graphs with OpenCV, on one thread, and never import torch: the network exists
+once, as trained.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ..learned.weights import WeightsError, read, weights_path
+from .heads import HEADS
+from .raster import CHANNELS, STRIDE, RasterGrid
+
+GROUP = "detector"
+FEATURES = 32
+GRAPHS = ("backbone", "heads")
+
+
+def _net(graph: np.ndarray, name: str) -> cv2.dnn.Net:
+    try:
+        return cv2.dnn.readNetFromONNX(np.ascontiguousarray(graph, np.uint8))
+    except cv2.error as e:
+        raise ValueError(f"no readable {name} graph: {str(e).strip()[:200]}") from None
+
+
+def _run(net: cv2.dnn.Net, x: np.ndarray) -> np.ndarray:
+    net.setInput(np.ascontiguousarray(x[None], np.float32))
+    return net.forward()[0]
+
+
+@dataclass
+class BevDetector:
+    backbone: cv2.dnn.Net
+    head: cv2.dnn.Net
+    meta: dict
+
+    @classmethod
+    def load(cls, raster: RasterGrid) -> "BevDetector":
+        """The shipped (or ``$V2X_WEIGHTS``) detector, checked on an empty raster of ``raster``."""
+        state, meta = read(GROUP, [GROUP])
+        try:
+            return cls.from_graphs(state[GROUP], meta, raster)
+        except ValueError as e:
+            raise WeightsError(weights_path(GROUP), str(e)) from None
+
+    @classmethod
+    def from_graphs(cls, graphs: dict[str, np.ndarray], meta: dict, raster: RasterGrid) -> "BevDetector":
+        """A detector of the ONNX graphs' bytes; a graph missing, unreadable, or not mapping a raster
+        of ``raster`` to the features and the heads' maps is a ``ValueError`` saying which."""
+        missing = [name for name in GRAPHS if name not in graphs]
+        if missing:
+            raise ValueError(f"no {' or '.join(missing)} graph in the detector's weights (has {sorted(graphs)})")
+        detector = cls(_net(graphs["backbone"], "backbone"), _net(graphs["heads"], "heads"), meta)
+        rows, cols = raster.grid.shape
+        out_rows, out_cols = rows // STRIDE, cols // STRIDE
+        expected = {"features": (FEATURES, out_rows, out_cols), "heads": (HEADS, out_rows, out_cols)}
+        try:
+            features = detector.features(np.zeros((len(CHANNELS), rows, cols), np.float32))
+            shapes = {"features": features.shape, "heads": detector.heads(features).shape}
+        except cv2.error as e:
+            raise ValueError(f"the detector graphs do not run on a {rows} x {cols} raster: "
+                             f"{str(e).strip()[:200]}") from None
+        if shapes != expected:
+            raise ValueError(f"the detector gives {shapes}, not {expected}")
+        return detector
+
+    def features(self, raster_map: np.ndarray) -> np.ndarray:
+        """``(FEATURES, R, C)`` BEV features of one ``(len(CHANNELS), rows, cols)`` raster."""
+        return _run(self.backbone, raster_map)
+
+    def heads(self, features: np.ndarray) -> np.ndarray:
+        """``(HEADS, R, C)`` output maps of the features."""
+        return _run(self.head, features)

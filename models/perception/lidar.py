@@ -1,0 +1,66 @@
+"""The ``lidar`` backend: a learned BEV detector on the frame's point cloud, then the tracker.
+
+Per frame: the cloud (``SensorFrame.cloud()``: the frame's PCD file, or a cloud given in memory)
+as a raster over the side's grid (``models.lidar.raster``), the detector's output maps
+(``models.lidar.detector``), their peaks as boxes (``models.lidar.heads``), and the multi-object
+tracker (``models.tracker``) for ids and velocities. ``obstacles`` are the groups of returns
+above the ground in the same raster, detected or not. Nothing here reads a label.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from scenarios.geometry import transform_points
+
+from ..detections import Detections
+from ..lidar.detector import BevDetector
+from ..lidar.heads import decode
+from ..lidar.raster import RASTERS, RasterGrid, ground_height, obstacles, rasterize
+from ..tracker import MultiObjectTracker
+from .base import PerceptionSource, SensorFrame
+
+
+@dataclass
+class LidarPerception:
+    raster: RasterGrid
+    detector: BevDetector
+    tracker: MultiObjectTracker = field(default_factory=MultiObjectTracker)
+    counts: dict = field(default_factory=lambda: {"frames": 0, "points": 0, "detections": 0})
+    reads_points = True
+
+    def __post_init__(self):
+        self._last: tuple[str, np.ndarray, float] | None = None   # frame id, raster, ground
+
+    def perceive(self, frame: SensorFrame) -> Detections:
+        points = frame.cloud()
+        ground = ground_height(points)
+        raster_map = rasterize(points, self.raster, ground)
+        peaks = decode(self.detector.heads(self.detector.features(raster_map)), self.raster, ground)
+        world_xy = transform_points(frame.T_sensor_world, peaks.boxes[:, :3])[:, :2]
+        ids, world_velocity = self.tracker.update(frame.t_us, world_xy, peaks.classes)
+        self._last = (frame.frame_id, raster_map, ground)
+        self.counts["frames"] += 1
+        self.counts["points"] += len(points)
+        self.counts["detections"] += len(peaks)
+        return Detections(peaks.boxes, world_velocity @ frame.T_sensor_world[:2, :2], peaks.scores, peaks.classes,
+                          ids)
+
+    def obstacles(self, frame: SensorFrame) -> np.ndarray:
+        if self._last is None or self._last[0] != frame.frame_id:
+            points = frame.cloud()
+            ground = ground_height(points)
+            self._last = (frame.frame_id, rasterize(points, self.raster, ground), ground)
+        _, raster_map, ground = self._last
+        return obstacles(raster_map, self.raster, ground)
+
+    def summary(self) -> dict:
+        return {"backend": "lidar", "weights": self.detector.meta.get("trained", {}), **self.counts}
+
+
+def build(source: PerceptionSource, arg: str | None) -> LidarPerception:
+    if arg:
+        raise ValueError(f"the lidar backend takes no argument, got {arg!r}")
+    raster = RASTERS[source.side]
+    return LidarPerception(raster, BevDetector.load(raster))

@@ -1,0 +1,175 @@
+"""The ``lidar`` backend: the raster, the heads' decoding, the obstacles, the exported graph, and
+that nothing it gives comes from a label."""
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from evaluation.pair import run_pair
+from models.lidar.detector import BevDetector
+from models.lidar.heads import HEADS, LOG_SIZE, NUM_CLASSES, OFFSET, YAW, Z, decode
+from models.lidar.raster import (CHANNELS, DENSITY_FULL, MAX_HEIGHT_M, RASTERS, ground_height, obstacles,
+                                 rasterize)
+from models.perception import PerceptionSource, SensorFrame, build_perception
+from scenarios.classes import CLASS_INDEX
+from scenarios.dataset import INFRASTRUCTURE, VEHICLE, Dataset
+from scenarios.resolve import resolve_scene
+from training.detector import BevCenterNet, graphs, targets
+
+CLOUDS = "occluded-crossing@2s"   # generated with its point clouds: a few seconds
+VEH = RASTERS[VEHICLE]
+
+
+def _cloud(*groups) -> np.ndarray:
+    return np.vstack([np.asarray(g, np.float32).reshape(-1, 4) for g in groups])
+
+
+def _ground(n: int = 400, z: float = -1.9, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(-25, 25, (n, 2))
+    return np.column_stack([xy, np.full(n, z), np.full(n, 20.0)])
+
+
+# --- the raster ------------------------------------------------------------------------------
+def test_the_ground_is_the_commonest_height_near_the_sensor():
+    pole = [[10.0, 3.0, z, 50.0] for z in np.linspace(-1.5, 3.0, 60)]
+    assert ground_height(_cloud(_ground(z=-6.4), [[p[0], p[1], p[2] - 4.5, p[3]] for p in pole])) == \
+        pytest.approx(-6.4, abs=0.1)
+    assert ground_height(np.zeros((0, 4), np.float32)) == 0.0
+
+
+def test_each_cell_holds_its_points_slices_height_density_and_intensity():
+    ground = -2.0
+    # one cell (0.4 m) at x 10.1, y -4.9: a ground point, two at 0.5 m, one at 1.0 m, one at 3.0 m
+    cell = [[10.1, -4.9, ground + h, i] for h, i in ((0.0, 10.0), (0.5, 40.0), (0.5, 60.0), (1.0, 90.0), (3.0, 50.0))]
+    outside = [[60.0, 0.0, ground + 1.0, 99.0], [10.1, -4.9, ground + MAX_HEIGHT_M + 0.5, 99.0]]
+    raster_map = rasterize(_cloud(cell, outside), VEH, ground)
+    assert raster_map.shape == (len(CHANNELS), 256, 256) and raster_map.dtype == np.float32
+    row, col = int((-4.9 + 51.2) / 0.4), int((10.1 + 51.2) / 0.4)
+    got = dict(zip(CHANNELS, raster_map[:, row, col]))
+    assert got["slice_0"] == pytest.approx(2 / 5) and got["slice_1"] == pytest.approx(1 / 5)
+    assert got["slice_2"] == 0.0 and got["slice_3"] == pytest.approx(1 / 5)
+    assert got["max_height"] == pytest.approx(3.0 / MAX_HEIGHT_M)
+    assert got["density"] == pytest.approx(np.log1p(5) / np.log1p(DENSITY_FULL))
+    assert got["intensity"] == pytest.approx(250.0 / 5 / 255)
+    raster_map[:, row, col] = 0.0
+    assert not raster_map.any()  # nothing else: the points outside the grid or too high are left out
+
+
+def test_obstacles_are_the_groups_of_returns_above_the_ground():
+    ground = -1.9
+    car = [[x, y, ground + z, 30.0] for x in np.arange(20.0, 24.0, 0.2) for y in np.arange(-1.0, 0.8, 0.2)
+           for z in (0.5, 1.4)]
+    post = [[-10.1, 7.3, ground + z, 90.0] for z in (0.5, 2.0, 3.5)]
+    raster_map = rasterize(_cloud(_ground(z=ground), car, post), VEH, ground)
+    boxes = obstacles(raster_map, VEH, ground)
+    assert len(boxes) == 2
+    car_box, post_box = sorted(boxes, key=lambda b: -b[3])
+    np.testing.assert_allclose(car_box[[0, 1]], [21.9, -0.1], atol=0.21)
+    assert 3.6 <= car_box[3] <= 4.4 and 1.6 <= car_box[4] <= 2.4 and car_box[5] == pytest.approx(1.4, abs=1e-5)
+    np.testing.assert_allclose(post_box[[0, 1, 3, 4]], [-10.0, 7.4, 0.4, 0.4], atol=0.21)
+    assert post_box[2] == pytest.approx(ground + 3.5 / 2, abs=1e-5)
+
+
+# --- the heads -------------------------------------------------------------------------------
+def _logit(p: np.ndarray) -> np.ndarray:
+    p = np.clip(p, 1e-6, 1 - 1e-6)
+    return np.log(p / (1 - p))
+
+
+def test_the_training_targets_decode_back_to_their_boxes():
+    ground = -1.9
+    boxes = np.array([[12.3, -7.9, -1.1, 4.5, 1.9, 1.6, 0.4], [-30.2, 20.6, -1.0, 0.6, 0.6, 1.7, -2.5],
+                      [40.0, 40.0, -0.9, 1.8, 0.7, 1.5, 3.0]])
+    classes = np.array([CLASS_INDEX["car"], CLASS_INDEX["pedestrian"], CLASS_INDEX["bicycle"]])
+    heat, regression, mask = targets(boxes, classes, ground, VEH)
+    assert heat.shape == (NUM_CLASSES, 64, 64) and regression.shape == (HEADS - NUM_CLASSES, 64, 64)
+    assert mask.sum() == 3 and (heat.max(axis=(1, 2))[classes] == 1.0).all()
+    peaks = decode(np.concatenate([_logit(heat), regression]), VEH, ground, min_score=0.99)
+    order = np.argsort(peaks.classes)
+    expected = np.argsort(classes)
+    np.testing.assert_allclose(peaks.boxes[order], boxes[expected], atol=1e-5)
+    np.testing.assert_array_equal(peaks.classes[order], classes[expected])
+
+
+def test_peaks_are_local_maxima_above_the_threshold_best_first():
+    heads = np.full((HEADS, 64, 64), -10.0, np.float32)
+    heads[OFFSET] = heads[Z] = heads[LOG_SIZE] = 0.0
+    heads[YAW] = 0.0
+    heads[YAW][1] = 1.0  # cos 1, sin 0: heading 0
+    car = CLASS_INDEX["car"]
+    heads[car, 10, 10], heads[car, 10, 11] = 2.0, 1.0   # a neighbour of a stronger peak is no peak
+    heads[car, 30, 40] = 0.5
+    heads[car, 50, 50] = -3.0                            # below MIN_SCORE
+    peaks = decode(heads, VEH, 0.0)
+    np.testing.assert_array_equal(peaks.cells, [[10, 10], [30, 40]])
+    assert (np.diff(peaks.scores) < 0).all()
+    np.testing.assert_allclose(peaks.boxes[0], [-51.2 + 10.5 * 1.6, -51.2 + 10.5 * 1.6, 0.0, 1, 1, 1, 0.0])
+
+
+# --- the exported graph ----------------------------------------------------------------------
+def test_the_exported_graph_computes_what_the_trained_network_does():
+    torch.manual_seed(0)
+    net = BevCenterNet()
+    net.train()
+    with torch.no_grad():  # batch statistics of their own, so that folding them is tested
+        for _ in range(3):
+            net(torch.rand(2, len(CHANNELS), 256, 256))
+    net.eval()
+    raster_map = torch.rand(1, len(CHANNELS), 256, 256)
+    with torch.no_grad():
+        expected = net(raster_map)[0].numpy()
+    detector = BevDetector.from_graphs(graphs(net), {}, VEH)
+    np.testing.assert_allclose(detector.heads(detector.features(raster_map[0].numpy())), expected, atol=2e-4)
+
+
+# --- the backend on a scene's clouds ---------------------------------------------------------
+@pytest.fixture(scope="module")
+def clouds():
+    return resolve_scene(CLOUDS, pointclouds=True)
+
+
+def _detect(root, sequence, side: str) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    dataset = Dataset(root)
+    perception = build_perception("lidar", PerceptionSource(dataset, side, 0, CLOUDS))
+    out = []
+    for frame in dataset.sequence_frames(side, sequence):
+        dets = perception.perceive(SensorFrame.of(dataset, frame))
+        out.append((dets.boxes, dets.scores, dets.track_ids))
+        assert perception.obstacles(SensorFrame.of(dataset, frame)).shape[1] == 7
+    assert perception.summary()["backend"] == "lidar" and perception.summary()["frames"] == len(out)
+    return out
+
+
+def test_no_detection_comes_from_a_label(clouds, tmp_path):
+    """Every box of every label file moved 5 m, the clouds kept: the detections stay the same."""
+    moved = tmp_path / "moved"
+    shutil.copytree(clouds.root, moved)
+    changed = 0
+    for path in moved.rglob("label/*/*.json"):
+        objects = json.loads(path.read_text())
+        for obj in objects:
+            obj["3d_location"]["x"] = float(obj["3d_location"]["x"]) + 5.0
+            changed += 1
+        path.write_text(json.dumps(objects))
+    assert changed > 100
+    for side in (VEHICLE, INFRASTRUCTURE):
+        before, after = _detect(clouds.root, clouds.sequence, side), _detect(moved, clouds.sequence, side)
+        assert sum(len(b[0]) for b in before) > 0
+        for a, b in zip(before, after):
+            for x, y in zip(a, b):
+                np.testing.assert_array_equal(x, y)
+
+
+def test_both_nodes_run_the_lidar_backend_across_the_wire(clouds, tmp_path):
+    lidar = ["--perception", "lidar"]
+    run = run_pair(CLOUDS, tmp_path, infra_args=lidar, vehicle_args=lidar, tag="lidar")
+    for report in (run.infra, run.vehicle):
+        assert report["perception"]["backend"] == "lidar" and report["perception"]["points"] > 0
+    frames = run.vehicle["frames"]
+    assert frames["vehicle"] == frames["in_sequence"] and frames["with_infra"] > 0
+    assert run.vehicle["metrics"]["detection"]["car_gt"] > 0

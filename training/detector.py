@@ -1,0 +1,302 @@
+"""Training of the BEV detector of the ``lidar`` backend (``python -m training --group detector``).
+
+The network: the raster (``models.lidar.raster``, 7 channels, 256 x 256 at 0.4 m) through a
+strided 3 x 3 convolution to 16 channels at stride 2, then two stages of two 3 x 3 convolutions
+(32 channels at stride 4, 64 at stride 8), the stride-8 features up to stride 4 (a 2 x 2
+transposed convolution) and joined with the stride-4 ones by a 3 x 3 convolution (the BEV
+features, 32 channels at 1.6 m), and 1 x 1 heads
+(``models.lidar.heads``: heat map per class, offset, height, log size, sin and cos of the
+heading). 0.21 GMAC a frame; each convolution with batch norm and ReLU.
+
+Targets, per frame of a side, from that side's own labels (what its sensor has at least 5 returns
+on): a Gaussian peak per object on its class's heat map, at its centre's cell, its radius from
+the box's footprint in output cells (CenterNet's rule: the offset at which a box still overlaps
+its shifted self by ``MIN_OVERLAP``); the regressions at that cell. Loss: CenterNet's focal loss on
+the heat maps, L1 on the regressions at the objects' cells. Augmentation: a mirror across the
+sensor's x axis (y and the heading negated), half the time.
+
+Both sides train one network: the raster's heights are above each frame's ground, so a roof and a
+pole LiDAR look alike but for their viewpoint. Evaluation: car AP (BEV IoU 0.5) on the held-out
+scenes' frames (``training.samples.held_out_split``'s policy), each side's own labels.
+
+The weights file holds the network as two ONNX graphs, the backbone (raster to features) and the
+heads (features to the maps), batch norm folded into the convolutions, which the nodes run with
+OpenCV (``models.lidar.detector``).
+"""
+from __future__ import annotations
+
+import io
+import time
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from evaluation.detection import DetectionSuite
+from models.lidar.detector import FEATURES, GROUP
+from models.lidar.heads import HEADS, NUM_CLASSES, decode
+from models.lidar.raster import CHANNELS, RASTERS, STRIDE, RasterGrid, ground_height, rasterize
+from scenarios.classes import CLASS_INDEX
+from scenarios.dataset import INFRASTRUCTURE, VEHICLE, Dataset
+from scenarios.resolve import resolve_scene
+from training.loop import descend
+from training.samples import held_out_split
+
+WIDTHS = (16, 32, 64)
+FRAME_STRIDE = 2           # frames between samples of one side (neighbouring frames are much alike)
+BATCH = 8
+LEARNING_RATE = 2e-3
+MAX_STEPS = 1500           # about 15 minutes here; the time budget is a safety stop
+MIN_OVERLAP = 0.1
+HEAT_PRIOR = 0.05          # the heat maps' initial probability (CenterNet's bias initialisation)
+CURVE_EVERY = 50
+
+
+def _conv(cin: int, cout: int, stride: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+
+
+class BevBackbone(nn.Module):
+    """The raster to the BEV features at stride 4: what feature fusion sends and queries are read from."""
+
+    def __init__(self, widths: tuple[int, int, int] = WIDTHS):
+        super().__init__()
+        a, b, c = widths
+        self.stage1 = _conv(len(CHANNELS), a, 2)
+        self.stage2 = nn.Sequential(_conv(a, b, 2), _conv(b, b, 1))
+        self.stage3 = nn.Sequential(_conv(b, c, 2), _conv(c, c, 1))
+        self.up = nn.Sequential(nn.ConvTranspose2d(c, b, 2, 2, bias=False), nn.BatchNorm2d(b), nn.ReLU(inplace=True))
+        self.join = _conv(2 * b, FEATURES, 1)
+
+    def forward(self, raster: torch.Tensor) -> torch.Tensor:
+        x2 = self.stage2(self.stage1(raster))
+        return self.join(torch.cat([x2, self.up(self.stage3(x2))], 1))
+
+
+class BevCenterNet(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.backbone = BevBackbone()
+        self.heads = nn.Conv2d(FEATURES, HEADS, 1)
+        with torch.no_grad():
+            self.heads.bias.zero_()
+            self.heads.bias[:NUM_CLASSES] = float(np.log(HEAT_PRIOR / (1 - HEAT_PRIOR)))
+
+    def forward(self, raster: torch.Tensor) -> torch.Tensor:
+        return self.heads(self.backbone(raster))
+
+
+# --- samples ---------------------------------------------------------------------------------
+@dataclass
+class Frames:
+    """One side's sample frames: rasters as uint8 (their channels lie in [0, 1]), the ground of
+    each, and each frame's labelled boxes and classes in its sensor frame."""
+
+    side: str
+    rasters: list[np.ndarray]
+    grounds: list[float]
+    boxes: list[np.ndarray]
+    classes: list[np.ndarray]
+
+    def __len__(self) -> int:
+        return len(self.rasters)
+
+
+def side_frames(dataset: Dataset, sequence: str | None, side: str, stride: int = FRAME_STRIDE) -> Frames:
+    raster = RASTERS[side]
+    out = Frames(side, [], [], [], [])
+    for frame in dataset.sequence_frames(side, sequence)[::stride]:
+        points = dataset.points(frame)
+        ground = ground_height(points)
+        labels = dataset.labels(frame)
+        known = [o for o in labels.objects if o.category in CLASS_INDEX]
+        out.rasters.append(np.round(rasterize(points, raster, ground) * 255).astype(np.uint8))
+        out.grounds.append(ground)
+        out.boxes.append(np.array([o.box for o in known], np.float64).reshape(-1, 7))
+        out.classes.append(np.array([CLASS_INDEX[o.category] for o in known], np.int64))
+    return out
+
+
+@dataclass
+class SceneFrames:
+    """Both sides' sample frames of one training scene (a built-in scene at a training seed)."""
+
+    name: str
+    seed: int
+    sides: list[Frames]
+
+
+def scene_frames(name: str, seed: int, first_s: float | None = None) -> SceneFrames:
+    """A training scene generated with its point clouds (or taken from the scene cache), its first
+    ``first_s`` seconds if given."""
+    value = f"{name}:{seed}" + ("" if first_s is None else f"@{first_s:g}s")
+    resolved = resolve_scene(value, pointclouds=True)
+    dataset = resolved.open()
+    sides = [side_frames(dataset, resolved.sequence, side) for side in (VEHICLE, INFRASTRUCTURE)]
+    return SceneFrames(name, seed, sides)
+
+
+def gaussian_radius(length: np.ndarray, width: np.ndarray, min_overlap: float = MIN_OVERLAP) -> np.ndarray:
+    """CenterNet's heat-map radius (in the units of the sizes): the largest corner shift at which
+    a box still has IoU ``min_overlap`` with itself shifted, the smallest of its three cases."""
+    h, w = length, width
+    b1, c1 = h + w, w * h * (1 - min_overlap) / (1 + min_overlap)
+    r1 = (b1 + np.sqrt(b1 ** 2 - 4 * c1)) / 2
+    b2, c2 = 2 * (h + w), (1 - min_overlap) * w * h
+    r2 = (b2 + np.sqrt(b2 ** 2 - 16 * c2)) / 2
+    a3, b3, c3 = 4 * min_overlap, -2 * min_overlap * (h + w), (min_overlap - 1) * w * h
+    r3 = (b3 + np.sqrt(b3 ** 2 - 4 * a3 * c3)) / 2
+    return np.minimum(np.minimum(r1, r2), r3)
+
+
+def targets(boxes: np.ndarray, classes: np.ndarray, ground: float, raster: RasterGrid):
+    """Heat maps ``(NUM_CLASSES, R, C)``, regression targets ``(HEADS - NUM_CLASSES, R, C)`` and the
+    mask of the objects' cells ``(R, C)`` of one frame, on the output grid."""
+    grid = raster.output
+    rows, cols = grid.shape
+    heat = np.zeros((NUM_CLASSES, rows, cols), np.float32)
+    regression = np.zeros((HEADS - NUM_CLASSES, rows, cols), np.float32)
+    mask = np.zeros((rows, cols), np.float32)
+    u, v = (boxes[:, 0] - grid.x_min) / grid.cell, (boxes[:, 1] - grid.y_min) / grid.cell
+    inside = (u >= 0) & (u < cols) & (v >= 0) & (v < rows)
+    radius = np.maximum(np.floor(gaussian_radius(boxes[:, 3] / grid.cell, boxes[:, 4] / grid.cell)), 0).astype(int)
+    yy, xx = np.mgrid[0:rows, 0:cols]
+    for k in np.flatnonzero(inside):
+        col, row, r = int(u[k]), int(v[k]), radius[k]
+        sigma = (2 * r + 1) / 6
+        lo_r, hi_r, lo_c, hi_c = max(row - r, 0), min(row + r + 1, rows), max(col - r, 0), min(col + r + 1, cols)
+        patch = np.exp(-((yy[lo_r:hi_r, lo_c:hi_c] - row) ** 2 + (xx[lo_r:hi_r, lo_c:hi_c] - col) ** 2)
+                       / (2 * sigma ** 2))
+        c = classes[k]
+        heat[c, lo_r:hi_r, lo_c:hi_c] = np.maximum(heat[c, lo_r:hi_r, lo_c:hi_c], patch)
+        x, y, z, length, width, height, yaw = boxes[k]
+        regression[:, row, col] = (u[k] - col - 0.5, v[k] - row - 0.5, z - ground,
+                                   np.log(length), np.log(width), np.log(height), np.sin(yaw), np.cos(yaw))
+        mask[row, col] = 1.0
+    return heat, regression, mask
+
+
+def mirrored(raster_map: np.ndarray, boxes: np.ndarray, raster: RasterGrid) -> tuple[np.ndarray, np.ndarray]:
+    """The frame mirrored across the sensor's x axis: y and the heading negated. Both sides' grids
+    are symmetric in y, so the raster's rows reverse."""
+    flipped = boxes.copy()
+    flipped[:, 1] = raster.grid.y_min + raster.grid.y_max - flipped[:, 1]
+    flipped[:, 6] = -flipped[:, 6]
+    return raster_map[:, ::-1].copy(), flipped
+
+
+def _batch(frames: list[Frames], picks: list[tuple[int, int]], rng: np.random.Generator):
+    inputs, heats, regressions, masks = [], [], [], []
+    for f, k in picks:
+        side = frames[f]
+        raster = RASTERS[side.side]
+        raster_map, boxes = side.rasters[k].astype(np.float32) / 255.0, side.boxes[k]
+        if rng.random() < 0.5:
+            raster_map, boxes = mirrored(raster_map, boxes, raster)
+        heat, regression, mask = targets(boxes, side.classes[k], side.grounds[k], raster)
+        inputs.append(raster_map)
+        heats.append(heat)
+        regressions.append(regression)
+        masks.append(mask)
+    return tuple(torch.from_numpy(np.stack(a)) for a in (inputs, heats, regressions, masks))
+
+
+def focal_loss(logits: torch.Tensor, heat: torch.Tensor) -> torch.Tensor:
+    """CenterNet's penalty-reduced focal loss (alpha 2, beta 4), per object."""
+    p = torch.sigmoid(logits).clamp(1e-4, 1 - 1e-4)
+    positive = heat.eq(1.0).float()
+    pos = torch.log(p) * (1 - p) ** 2 * positive
+    neg = torch.log(1 - p) * p ** 2 * (1 - heat) ** 4 * (1 - positive)
+    return -(pos.sum() + neg.sum()) / positive.sum().clamp(min=1.0)
+
+
+def loss_of(net: BevCenterNet, batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    inputs, heat, regression, mask = batch
+    out = net(inputs)
+    heat_loss = focal_loss(out[:, :NUM_CLASSES], heat)
+    at = mask[:, None]
+    regression_loss = (torch.abs(out[:, NUM_CLASSES:] - regression) * at).sum() / at.sum().clamp(min=1.0)
+    return heat_loss + regression_loss, heat_loss, regression_loss
+
+
+# --- evaluation and export -------------------------------------------------------------------
+def car_ap(net: BevCenterNet, frames: list[Frames]) -> dict:
+    """Car AP and AP per class (BEV IoU 0.5) of the network's decoded peaks against each frame's
+    own labels, over every frame of ``frames``."""
+    suite = DetectionSuite()
+    net.eval()
+    with torch.no_grad():
+        for side in frames:
+            raster = RASTERS[side.side]
+            for k in range(len(side)):
+                heads = net(torch.from_numpy(side.rasters[k].astype(np.float32)[None] / 255.0))[0].numpy()
+                peaks = decode(heads, raster, side.grounds[k])
+                suite.add_frame(peaks.boxes, peaks.scores, peaks.classes, side.boxes[k], side.classes[k])
+    net.train()
+    summary = suite.summary()
+    return {"car_ap": summary["car_ap"], "ap_by_class": summary["ap_by_class"], "frames": sum(map(len, frames))}
+
+
+def _onnx(module: nn.Module, example: torch.Tensor, name: str) -> np.ndarray:
+    buffer = io.BytesIO()
+    with warnings.catch_warnings():  # torch 2.13 calls its TorchScript exporter legacy; it needs no onnxscript
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.onnx.export(module, example, buffer, input_names=[name], output_names=["out"], dynamo=False,
+                          opset_version=17)
+    return np.frombuffer(buffer.getvalue(), np.uint8)
+
+
+def graphs(net: BevCenterNet) -> dict[str, np.ndarray]:
+    """The network's inference graphs as ONNX, each batch norm folded into the convolution before
+    it: ``backbone`` (raster to features) and ``heads`` (features to the output maps), as uint8
+    arrays for the weights file."""
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    folded = BevCenterNet()
+    folded.load_state_dict(net.state_dict())
+    folded.eval()
+    for block in folded.modules():
+        if isinstance(block, nn.Sequential) and len(block) == 3 and isinstance(block[1], nn.BatchNorm2d):
+            block[0] = fuse_conv_bn_eval(block[0], block[1], transpose=isinstance(block[0], nn.ConvTranspose2d))
+            block[1] = nn.Identity()
+    rows, cols = RASTERS[VEHICLE].grid.shape
+    return {"backbone": _onnx(folded.backbone, torch.zeros(1, len(CHANNELS), rows, cols), "raster"),
+            "heads": _onnx(folded.heads, torch.zeros(1, FEATURES, rows // STRIDE, cols // STRIDE), "features")}
+
+
+# --- the group -------------------------------------------------------------------------------
+def train(scenes: list[SceneFrames], budget_s: float, seed: int,
+          max_steps: int = MAX_STEPS) -> tuple[dict[str, dict[str, np.ndarray]], dict]:
+    """The detector trained on ``scenes`` less the held-out ones within ``budget_s``: its weights
+    file's arrays and its record (curves, held-out car AP, times)."""
+    fitting, held = held_out_split(scenes)
+    training = [side for scene in fitting for side in scene.sides]
+    held_out = [side for scene in held for side in scene.sides]
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    started = time.monotonic()
+    net = BevCenterNet()
+    optimiser = torch.optim.AdamW(net.parameters(), lr=LEARNING_RATE, weight_decay=1e-4)
+    schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, LEARNING_RATE, total_steps=max_steps, pct_start=0.1)
+    everything = [(f, k) for f, side in enumerate(training) for k in range(len(side))]
+    parts: dict[str, list[float]] = {"heat": [], "regression": []}
+
+    def step_loss() -> torch.Tensor:
+        picks = [everything[i] for i in rng.choice(len(everything), BATCH, replace=False)]
+        total, heat, regression = loss_of(net, _batch(training, picks, rng))
+        parts["heat"].append(float(heat.detach()))
+        parts["regression"].append(float(regression.detach()))
+        return total
+
+    curve = descend(step_loss, optimiser, schedule, max_steps, started + budget_s, CURVE_EVERY)
+    trained_s = time.monotonic() - started
+    record = {"loss": curve, "steps": len(parts["heat"]), "batch": BATCH, "train_frames": len(everything),
+              "heat_loss_last": float(np.mean(parts["heat"][-CURVE_EVERY:])),
+              "regression_loss_last": float(np.mean(parts["regression"][-CURVE_EVERY:])),
+              "train_s": round(trained_s, 1)}
+    record["held_out"] = car_ap(net, held_out) if held_out else None
+    record["held_out_scenes"] = [(scene.name, scene.seed) for scene in held]
+    return {GROUP: graphs(net)}, record
+
