@@ -148,20 +148,35 @@ def resolve_scene(value: str) -> ResolvedScene:
             raise SceneError(f"scene {value!r}: {e}") from None
         # several connected vehicles: the first vehicle's sequence (veh-0), whichever captured first
         return ResolvedScene(value, root, min(Dataset(root).sequences))
-    name, sep, tail = value.rpartition(":")
-    if not sep:
-        name, tail = value, ""
-    candidates = [(Path(value), None)] + ([(Path(name), tail)] if sep else [])
-    for root, sequence in candidates:
-        if (root / "cooperative" / "data_info.json").is_file():
-            dataset = Dataset(root)
-            if sequence is None:
-                return ResolvedScene(value, root, dataset.sequences[0] if dataset.sequences else None)
-            if sequence not in dataset.sequences:
-                raise SceneError(f"scene {value!r}: no sequence {sequence!r} in {root} "
-                                 f"(sequences: {', '.join(str(s) for s in dataset.sequences)})")
-            return ResolvedScene(value, root, sequence)
-    raise SceneError(f"scene {value!r} is neither a built-in scene ({', '.join(sorted(SCENE_NAMES))}, "
-                     f"optionally NAME:SEED, and @Ss for its first S seconds) nor a data-set root (a folder with "
-                     f"cooperative/data_info.json, optionally PATH:SEQUENCE)")
+    if _named_root(value) is None:
+        raise SceneError(f"scene {value!r} is neither a built-in scene ({', '.join(sorted(SCENE_NAMES))}, "
+                         f"optionally NAME:SEED, and @Ss for its first S seconds) nor a data-set root (a folder with "
+                         f"cooperative/data_info.json, optionally PATH:SEQUENCE)")
+    root, sequences = resolve_root(value)
+    return ResolvedScene(value, root, sequences[0] if sequences else None)
 
+
+def _named_root(value: str) -> tuple[Path, str | None] | None:
+    """The data-set root ``value`` names and the sequence it names after a colon (None: none named);
+    None where it names no root. A colon belongs to the path where the whole value is a root."""
+    name, sep, tail = value.rpartition(":")
+    candidates = [(Path(value), None)] + ([(Path(name), tail)] if sep else [])
+    return next(((root, sequence) for root, sequence in candidates
+                 if (root / "cooperative" / "data_info.json").is_file()), None)
+
+
+def resolve_root(value: str) -> tuple[Path, list[str | None]]:
+    """A data-set root ``PATH`` or ``PATH:SEQUENCE`` (never a built-in scene) and the sequences the
+    value asks for: the one it names, else every sequence of the root in time order."""
+    named = _named_root(value)
+    if named is None:
+        raise SceneError(f"{value!r} is not a data-set root (a folder with cooperative/data_info.json, "
+                         f"optionally PATH:SEQUENCE)")
+    root, sequence = named
+    sequences = Dataset(root).sequences
+    if sequence is None:
+        return root, sequences
+    if sequence not in sequences:
+        raise SceneError(f"scene {value!r}: no sequence {sequence!r} in {root} "
+                         f"(sequences: {', '.join(str(s) for s in sequences)})")
+    return root, [sequence]

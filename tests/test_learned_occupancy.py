@@ -14,7 +14,7 @@ from models.learned.weights import NODE_THREADS, WeightsError, save, use_node_th
 from scenarios.classes import CLASS_INDEX
 from scenarios.geometry import INFRA_GRID, VEHICLE_GRID, BevGrid
 from training import occupancy as training
-from training.samples import scene_trace
+from training.samples import TraceSource, scene_trace
 
 
 def _cars(xy, velocity, score=0.9) -> Detections:
@@ -127,7 +127,8 @@ def test_saved_heads_load_back(tmp_path):
 
 def test_a_short_training_run_lowers_both_losses():
     torch.set_num_threads(1)
-    trace = scene_trace("straight", 1000, first_s=8.0)  # the training scene the other groups' tests use
+    # the training scene the other groups' tests use
+    trace = scene_trace(TraceSource.builtin("straight", 1000, first_s=8.0))
     _, curves = training.train_side([trace], "infra", float("inf"), float("inf"), seed=0,
                                     steps={"p0": 300, "flow": 300})
     assert curves["p0_bce"][-1] < curves["p0_bce"][0]

@@ -17,7 +17,7 @@ from scenarios.classes import CLASS_INDEX
 from scenarios.geometry import VEHICLE_GRID, make_transform
 from scenarios.maps import HDMap, Lane
 from training import planner as training
-from training.samples import scene_trace
+from training.samples import TraceSource, scene_trace
 
 STEP_US = 100_000
 
@@ -191,7 +191,8 @@ def test_refinement_brings_a_plan_back_onto_the_road():
 
 def test_a_short_training_run_lowers_the_loss():
     torch.set_num_threads(1)
-    trace = scene_trace("straight", 1000, first_s=8.0)  # the training scene the other groups' tests use
+    # the training scene the other groups' tests use
+    trace = scene_trace(TraceSource.builtin("straight", 1000, first_s=8.0))
     samples = training.samples_of(training.fused_frames(trace), LearnedPlanner(trace.hd_map, VEHICLE_GRID))
     assert len(samples.inputs) >= 30  # the frames of the 8 s with the expert's 5 s ahead of them
     _, curve = training.fit(samples, budget_s=float("inf"), seed=0, steps=300)

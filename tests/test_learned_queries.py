@@ -20,7 +20,7 @@ from training.queries.evaluation import evaluate_agent_codec, evaluate_flow, eva
 from training.queries.labels import track_labels
 from training.queries.samples import lane_pool
 from training.queries.schedule import STAGE_SHARE
-from training.samples import SceneTrace, SideTrace, scene_trace, training_scenes
+from training.samples import SceneTrace, SideTrace, TraceSource, scene_trace, training_scenes
 
 EVALUATION_SCENE = ("occluded-crossing", 0)   # an evaluation seed: never trained on
 
@@ -40,7 +40,7 @@ def qm() -> QueryModules:
 
 @pytest.fixture(scope="module")
 def evaluation_trace() -> SceneTrace:
-    return scene_trace(*EVALUATION_SCENE)
+    return scene_trace(TraceSource.builtin(*EVALUATION_SCENE))
 
 
 def rotation_z(theta: float) -> np.ndarray:
@@ -219,8 +219,8 @@ def truncated(trace: SceneTrace, frames: int) -> SceneTrace:
 
 
 def test_short_training_run_lowers_every_loss():
-    name, seed = training_scenes(1)[0]
-    trace = truncated(scene_trace(name, seed, first_s=8.0), 40)  # the training scene the other groups' tests use
+    first = training_scenes(1)[0]  # the training scene the other groups' tests use
+    trace = truncated(scene_trace(TraceSource.builtin(first.name, first.seed, first_s=8.0)), 40)
     modules, record = training.train([trace], budget_s=4.0, seed=3)
     assert set(record["curves"]) == set(STAGE_SHARE)
     for stage, curve in record["curves"].items():

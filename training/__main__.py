@@ -1,15 +1,25 @@
-"""Train the learned UniV2X modules from synthetic scenes the command generates itself.
+"""Train the learned UniV2X modules from synthetic scenes the command generates itself, or from
+data-set roots.
 
     python -m training --all [--per-scene 6] [--seed 0] [--out DIR]
     python -m training --group queries [--group planner ...] [--budget-s S]
+    python -m training --all --data ROOT[:SEQUENCE] [ROOT[:SEQUENCE] ...] [--per-scene N]
 
 Training scenes are the built-in scenes at seeds from ``TRAIN_SEED_BASE`` (1000), never one the
-tests or the sweeps evaluate on. The traces (both sides' perception replayed over each scene)
-are built once and shared. Groups train in order, each within its time budget: the query
-modules first (their encoder is what the others see), then the basis their flow travels in
-under a budget, the occupancy heads and the planner (on the scene the pipeline fuses with the
-groups before it). Each group's weights go to ``DIR/<group>.pt`` (default: the shipped ``models/weights``),
-and ``DIR/training.json`` records every group's curves, held-out figures and times.
+tests or the sweeps evaluate on. With ``--data`` the traces are those roots' sequences instead
+(every sequence of a root named without one), and the built-in scenes only where ``--per-scene``
+asks for them too; a root's sequence is seeded ``TRAIN_SEED_BASE`` + its place in the root. Of
+every scene the highest seed, of every root the last sequence, is held out where there are
+several. The planner and the query modules' lane stages learn from a map: they skip a sequence
+without one (DAIR-V2X-C ships none), and refuse to run where no training sequence has one.
+``DIR/training.json`` records which traces were trained on and which held out.
+
+The traces (both sides' perception replayed over each scene) are built once and shared. Groups
+train in order, each within its time budget: the query modules first (their encoder is what the
+others see), then the basis their flow travels in under a budget, the occupancy heads and the
+planner (on the scene the pipeline fuses with the groups before it). Each group's weights go to
+``DIR/<group>.pt`` (default: the shipped ``models/weights``), and ``DIR/training.json`` records
+every group's curves, held-out figures and times.
 """
 from __future__ import annotations
 
@@ -26,13 +36,19 @@ import torch
 from models.learned import weights
 from models.perception import add_perception_argument
 from training import flow_basis, occupancy, planner, queries
-from training.samples import TRAIN_SEED_BASE, scene_trace, training_scenes
+from scenarios.errors import DatasetError
+from scenarios.resolve import SceneError
+from training.samples import (TRAIN_SEED_BASE, TraceSource, TrainingDataError, held_out_split, root_sources,
+                              scene_trace, training_scenes)
 
 # group -> (trainer, default budget in seconds, whether it runs the learned modules as the nodes
 # do); together well inside 30 minutes on 2 cores
 GROUPS = {queries.GROUP: (queries.train, 540.0, False), flow_basis.GROUP: (flow_basis.train, 60.0, True),
           occupancy.GROUP: (occupancy.train, 300.0, False), planner.GROUP: (planner.train, 480.0, True)}
 TRAINING_THREADS = 2  # at most, for the groups that train from scratch
+DEFAULT_PER_SCENE = 6  # without --data
+# group -> what of it learns from a map: with no training sequence that has one, it cannot train
+NEEDS_MAP = {queries.GROUP: "its lane stages learn the map's lanes", planner.GROUP: "it plans along the map's lanes"}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -41,12 +57,22 @@ def main(argv: list[str] | None = None) -> None:
     chosen = parser.add_mutually_exclusive_group(required=True)
     chosen.add_argument("--all", action="store_true", help="every group, in order")
     chosen.add_argument("--group", action="append", choices=list(GROUPS), help="this group (repeatable)")
-    parser.add_argument("--per-scene", type=int, default=6, help="training seeds per built-in scene")
+    parser.add_argument("--data", nargs="+", action="extend", metavar="ROOT[:SEQUENCE]",
+                        help="train on these data-set roots' sequences (a root alone: every sequence of it)")
+    parser.add_argument("--per-scene", type=int, default=None,
+                        help=f"training seeds per built-in scene (default {DEFAULT_PER_SCENE}, with --data 0: "
+                             "the roots alone)")
     parser.add_argument("--budget-s", type=float, default=None, help="per group (default: each group's own)")
     parser.add_argument("--seed", type=int, default=0)
     add_perception_argument(parser)
     parser.add_argument("--out", type=Path, default=None, help="weights folder (default: the shipped one)")
     args = parser.parse_args(argv)
+    groups = list(GROUPS) if args.all else args.group
+    try:
+        sources = _sources(args.data or [], args.per_scene, groups)
+    except (SceneError, TrainingDataError, DatasetError) as e:
+        print(f"python -m training: {e}", file=sys.stderr)
+        sys.exit(2)
     out = args.out or weights.weights_dir()
     os.environ["V2X_WEIGHTS"] = str(out)  # a later group (the planner's fused scene) runs the earlier ones' weights
     threads = min(TRAINING_THREADS, torch.get_num_threads())
@@ -54,14 +80,21 @@ def main(argv: list[str] | None = None) -> None:
     # is done, would take the cores torch's threads need
     weights.use_node_threads()
     started = time.monotonic()
-    scenes = training_scenes(args.per_scene)
-    traces = [scene_trace(name, seed, args.perception) for name, seed in scenes]
+    try:
+        traces = [scene_trace(source, args.perception) for source in sources]
+    except DatasetError as e:  # a malformed file deep in a root
+        print(f"python -m training: {e}", file=sys.stderr)
+        sys.exit(2)
+    trained, held_out = held_out_split(sources)
+    which = {"trained": [s.record() for s in trained], "held_out": [s.record() for s in held_out]}
+    scenes = [[s.name, s.seed] for s in sources if not s.from_root]
     record = {"command": "python -m training " + " ".join(sys.argv[1:] if argv is None else argv),
               "machine": platform.platform(), "seed": args.seed, "perception": args.perception,
-              "training_scenes": scenes, "train_seed_base": TRAIN_SEED_BASE,
-              "trace_building_s": round(time.monotonic() - started, 1), "groups": {}}
+              "training_scenes": scenes, "data": args.data or [], "traces": which,
+              "train_seed_base": TRAIN_SEED_BASE, "trace_building_s": round(time.monotonic() - started, 1),
+              "groups": {}}
     print(f"built {len(traces)} training traces in {record['trace_building_s']} s", flush=True)
-    for group in GROUPS if args.all else args.group:
+    for group in groups:
         trainer, budget_s, on_node_path = GROUPS[group]
         # the flow basis (from QueryFlowNet's flows) and the planner (on the pipeline's fused
         # scene) run the shipped modules as the nodes do; the same threads on every machine,
@@ -69,7 +102,7 @@ def main(argv: list[str] | None = None) -> None:
         torch.set_num_threads(weights.NODE_THREADS if on_node_path else threads)
         group_started = time.monotonic()
         modules, curves = trainer(traces, args.budget_s or budget_s, args.seed)
-        path = weights.save(group, modules, {"seed": args.seed, "training_scenes": scenes}, out)
+        path = weights.save(group, modules, {"seed": args.seed, "training_scenes": scenes, "traces": which}, out)
         record["groups"][group] = {**curves, "wall_s": round(time.monotonic() - group_started, 1),
                                    "weights_bytes": path.stat().st_size}
         print(f"{group}: {record['groups'][group]['wall_s']} s, wrote {path} "
@@ -81,6 +114,27 @@ def main(argv: list[str] | None = None) -> None:
         record["groups"] = {**previous.get("groups", {}), **record["groups"]}
     summary.write_text(json.dumps(record, indent=1))
     print(f"trained in {record['total_s']} s; record in {summary}")
+
+
+def _sources(data: list[str], per_scene: int | None, groups: list[str]) -> list[TraceSource]:
+    """The training traces' sources: the built-in scenes' training seeds and the roots' sequences
+    (each once), checked for what the chosen groups need before any trace is built."""
+    per_scene = per_scene if per_scene is not None else (0 if data else DEFAULT_PER_SCENE)
+    if per_scene < 0:
+        raise TrainingDataError(f"--per-scene {per_scene}: must be >= 0")
+    sources = {(s.name, s.seed): s for s in training_scenes(per_scene) + [s for v in data for s in root_sources(v)]}
+    if not sources:
+        raise TrainingDataError("nothing to train on: --per-scene 0 and no --data")
+    fitting, _ = held_out_split(list(sources.values()))
+    mapless = [s for s in fitting if not s.has_map]
+    for group in (g for g in groups if g in NEEDS_MAP):
+        if len(mapless) == len(fitting):
+            raise TrainingDataError(f"--group {group}: no training sequence has a map ({NEEDS_MAP[group]}); "
+                                    "add a root with maps/ or built-in scenes (--per-scene N)")
+        if mapless:
+            print(f"training: {group} skips {len(mapless)} of {len(fitting)} training sequences, which have no map "
+                  f"({NEEDS_MAP[group]})", file=sys.stderr, flush=True)
+    return list(sources.values())
 
 
 if __name__ == "__main__":

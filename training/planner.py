@@ -71,7 +71,7 @@ def fused_frames(trace: SceneTrace) -> list[FusedFrame]:
     """Every vehicle frame with an expert future and a map, fused as the pipeline fuses it (univ2x)."""
     if trace.hd_map is None:
         return []
-    scene = f"{trace.name}:{trace.seed}"
+    scene = trace.source.scene
     producer = HybridProducer(trace.dataset, trace.sequence, "rsu-0", trace.seed,
                               side_perception(trace.perception, trace.dataset, INFRASTRUCTURE, trace.seed, scene))
     infra_frames = trace.dataset.sequence_frames(INFRASTRUCTURE, trace.sequence)
@@ -178,7 +178,9 @@ def train(traces: list[SceneTrace], budget_s: float, seed: int) -> tuple[dict[st
     """The planner network within ``budget_s`` (fused scenes, training and held-out evaluation included)."""
     start = time.monotonic()
     traces, held_out = held_out_split(traces)
-    parts = [samples_of(fused_frames(trace), LearnedPlanner(trace.hd_map, VEHICLE_GRID)) for trace in traces]
+    # it plans along the map's lanes: a sequence without a map is no planner sample
+    parts = [samples_of(fused_frames(trace), LearnedPlanner(trace.hd_map, VEHICLE_GRID)) for trace in traces
+             if trace.hd_map is not None]
     samples = Samples([x for p in parts for x in p.inputs], np.concatenate([p.along for p in parts]),
                       np.concatenate([p.across for p in parts]))
     samples_s = time.monotonic() - start
