@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from models.learned import weights
 from models.learned.occupancy import GROUP, LearnedOccupancy
@@ -98,3 +99,14 @@ def test_what_training_cannot_use_is_one_line_and_exit_code_2(roots, tmp_path, c
     shutil.copytree(roots["two"] / "cooperative", broken / "cooperative")   # no side folders
     assert "vehicle-side" in _refused(capsys, "--group", GROUP, "--data", str(broken))
     assert "nothing to train on" in _refused(capsys, "--group", GROUP, "--per-scene", "0")
+
+
+def test_a_group_missing_the_weights_it_runs_says_so(roots, tmp_path, capsys, monkeypatch):
+    """The flow basis runs the query modules of the weights folder: a new folder has none."""
+    monkeypatch.setenv("V2X_WEIGHTS", str(tmp_path))   # the run points it at --out; restored after
+    threads = torch.get_num_threads()
+    try:
+        err = _refused(capsys, "--group", "flow_basis", "--data", f"{roots['two']}:0000", "--out", str(tmp_path))
+    finally:
+        torch.set_num_threads(threads)
+    assert "--group flow_basis runs the earlier groups' weights" in err and "queries.npz" in err

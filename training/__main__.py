@@ -101,7 +101,12 @@ def main(argv: list[str] | None = None) -> None:
         # so that the weights do not depend on it
         torch.set_num_threads(weights.NODE_THREADS if on_node_path else threads)
         group_started = time.monotonic()
-        modules, curves = trainer(traces, args.budget_s or budget_s, args.seed)
+        try:
+            modules, curves = trainer(traces, args.budget_s or budget_s, args.seed)
+        except weights.WeightsError as e:  # an earlier group's weights this run neither has nor trains
+            print(f"python -m training: --group {group} runs the earlier groups' weights from the weights folder: {e}",
+                  file=sys.stderr)
+            sys.exit(2)
         path = weights.save(group, modules, {"seed": args.seed, "training_scenes": scenes, "traces": which}, out)
         record["groups"][group] = {**curves, "wall_s": round(time.monotonic() - group_started, 1),
                                    "weights_bytes": path.stat().st_size}
