@@ -35,9 +35,9 @@ import torch
 
 from models.learned import weights
 from models.perception import add_perception_argument
-from training import flow_basis, occupancy, planner, queries
 from scenarios.errors import DatasetError
 from scenarios.resolve import SceneError
+from training import flow_basis, occupancy, planner, queries
 from training.samples import (TRAIN_SEED_BASE, TraceSource, TrainingDataError, held_out_split, root_sources,
                               scene_trace, training_scenes)
 
@@ -127,6 +127,7 @@ def _sources(data: list[str], per_scene: int | None, groups: list[str]) -> list[
     per_scene = per_scene if per_scene is not None else (0 if data else DEFAULT_PER_SCENE)
     if per_scene < 0:
         raise TrainingDataError(f"--per-scene {per_scene}: must be >= 0")
+    # by identity: a sequence named twice (ROOT and ROOT:SEQUENCE) is one trace
     sources = {(s.name, s.seed): s for s in training_scenes(per_scene) + [s for v in data for s in root_sources(v)]}
     if not sources:
         raise TrainingDataError("nothing to train on: --per-scene 0 and no --data")

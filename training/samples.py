@@ -28,7 +28,8 @@ TRUTH_GATE_M = 2.0   # a detection further than this from every labelled object 
 
 
 class TrainingDataError(ValueError):
-    """A data-set root training cannot replay as it stands."""
+    """What training was given that it cannot train on: a root it cannot replay as it stands, or
+    no trace of what a chosen group needs."""
 
 
 @dataclass(frozen=True)
