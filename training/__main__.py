@@ -18,7 +18,7 @@ The traces (both sides' perception replayed over each scene) are built once and 
 train in order, each within its time budget: the query modules first (their encoder is what the
 others see), then the basis their flow travels in under a budget, the occupancy heads and the
 planner (on the scene the pipeline fuses with the groups before it). Each group's weights go to
-``DIR/<group>.pt`` (default: the shipped ``models/weights``), and ``DIR/training.json`` records
+``DIR/<group>.npz`` (default: the shipped ``models/weights``), and ``DIR/training.json`` records
 every group's curves, held-out figures and times.
 """
 from __future__ import annotations
