@@ -95,6 +95,12 @@ def test_what_training_cannot_use_is_one_line_and_exit_code_2(roots, tmp_path, c
         capsys, "--group", "planner", "--data", str(roots["mapless"]))
     assert "--group queries: no training sequence has a map" in _refused(
         capsys, "--all", "--data", f"{roots['mapless']}:0000")
+    other_unit = tmp_path / "other-unit"   # the second sequence paired with the first one's roadside unit
+    shutil.copytree(roots["two"], other_unit)
+    pairs = json.loads((other_unit / "cooperative" / "data_info.json").read_text())
+    _write(other_unit / "cooperative" / "data_info.json", [{**p, "infrastructure_sequence": "0000"} for p in pairs])
+    assert "sequence '0001': paired with the infrastructure sequence(s) 0000" in _refused(
+        capsys, "--group", GROUP, "--data", str(other_unit))
     broken = tmp_path / "broken"
     shutil.copytree(roots["two"] / "cooperative", broken / "cooperative")   # no side folders
     assert "vehicle-side" in _refused(capsys, "--group", GROUP, "--data", str(broken))
