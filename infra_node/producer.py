@@ -1,7 +1,7 @@
 """What the infrastructure sends for one capture: its perception heads' output as a hybrid frame."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -11,10 +11,10 @@ from models.mapping import MapPerception
 from models.perception import Perception, SensorFrame
 from models.learned.occupancy import LearnedOccupancy
 from models.learned.queries import QUERY_DIM, QueryModules, previous_by_track
-from protocol.messages import (AgentChannel, BoxChannel, FeatureChannel, Fusion, HybridFrame, LaneChannel,
-                               OccupancyChannel)
+from protocol.messages import (POINT_REACH_M, AgentChannel, BoxChannel, FeatureChannel, Fusion, HybridFrame,
+                               LaneChannel, OccupancyChannel, PointChannel)
 from scenarios.dataset import Dataset, SideFrame
-from scenarios.geometry import INFRA_GRID
+from scenarios.geometry import INFRA_GRID, BevGrid
 
 # 8 bits hold a probability to 1/255 and the flow to 1/127 of its peak, far finer than either is
 # known; the map is 2.4 times smaller on the wire than at float32 and decodes twice as fast
@@ -31,13 +31,30 @@ class Capture:
     queries: np.ndarray | None = None
     ref_points: np.ndarray | None = None
     flow: np.ndarray | None = None
+    points: np.ndarray | None = None   # early fusion from a backend that reads points: the cloud it read
+
+
+def crop_to_grid(points: np.ndarray, grid: BevGrid) -> np.ndarray:
+    """The points of an ``(N, 4)`` cloud over ``grid`` (x-y) within the wire's reach in z.
+
+    Early fusion sends the unit's cloud over its BEV grid (``INFRA_GRID``: 100 m ahead of the
+    pole, 50 m to each side), the area every other mode sends its view of: the junction and its
+    arms, where the vehicles whose detectors (about 50 m around them) it helps drive. Returns
+    beyond it (the roadside LiDAR reaches 280 m) are mostly buildings and far road, sent at
+    every frame for little; on occluded-crossing the crop keeps 99.7 % of the points."""
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    inside = (x >= grid.x_min) & (x < grid.x_max) & (y >= grid.y_min) & (y < grid.y_max) & \
+        (np.abs(z) <= POINT_REACH_M)
+    return points[inside]
 
 
 @dataclass
 class HybridProducer:
     """Runs the perception heads on every infrastructure frame (tracking and the query flow need
     them all) and builds the full-precision frame for the ones that are published: the hybrid of
-    univ2x, the decoded boxes of late fusion, or the dense feature map of early fusion."""
+    univ2x, the decoded boxes of late fusion, or for early fusion the raw point cloud (cropped
+    to the unit's grid) when its backend reads points, else the dense map rendered from its
+    detections (a backend that reads labels or files has no cloud to send)."""
 
     dataset: Dataset
     sequence: str | None
@@ -54,13 +71,16 @@ class HybridProducer:
         self.queries = QueryModules.load() if self.fusion == Fusion.UNIV2X else None
         self.occupancy = LearnedOccupancy.load() if self.fusion == Fusion.UNIV2X else None
         self._previous = (np.zeros(0, np.int64), np.zeros((0, QUERY_DIM), np.float32))  # the last frame's ids, queries
+        self.sends_points = self.fusion == Fusion.EARLY and self.perception.reads_points
 
     def perceive(self, frame: SideFrame) -> Capture:
         sensor = SensorFrame.of(self.dataset, frame)
+        if self.sends_points:  # read once, for the backend and for the wire
+            sensor = replace(sensor, points=sensor.cloud())
         dets = self.perception.perceive(sensor)
         dets = dets.subset(np.argsort(-dets.scores, kind="stable"))
         if self.queries is None:
-            return Capture(dets, sensor.T_sensor_world)
+            return Capture(dets, sensor.T_sensor_world, points=sensor.points)
         queries, ref_points = self.queries.encode_agents(dets)
         # QueryFlowNet pairs each query with its track's in the previous frame, 0.1 s before
         flow = self.queries.agent_flow(queries, previous_by_track(dets.track_ids, queries, *self._previous))
@@ -77,6 +97,9 @@ class HybridProducer:
         return HybridFrame(self.rsu_id, seq, t_i, capture.T_inf_world, boxes=boxes, fusion=Fusion.LATE)
 
     def _early_frame(self, seq: int, t_i: int, capture: Capture) -> HybridFrame:
+        if capture.points is not None:
+            points = PointChannel.of_cloud(crop_to_grid(capture.points, INFRA_GRID))
+            return HybridFrame(self.rsu_id, seq, t_i, capture.T_inf_world, points=points, fusion=Fusion.EARLY)
         features = FeatureChannel(bev_features.render(capture.detections, INFRA_GRID, self.feature_channels))
         return HybridFrame(self.rsu_id, seq, t_i, capture.T_inf_world, features=features, fusion=Fusion.EARLY)
 

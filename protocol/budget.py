@@ -6,9 +6,10 @@ decodes almost as well as at float32, a cut one not at all. When not even the co
 whole, at that step: first without the agents' query flow (the vehicle then moves reference
 points along the velocity the queries decode to, without updating the queries); then agents,
 highest score first; then lanes, in the order given; the occupancy map only with every query sent.
-late: boxes, highest score first. early: the feature map whole or not at all (it crosses the wire
-as it is). A channel gets bytes only once every channel above it is sent whole. Sizes are those
-of the exact encoding, found by binary search: O(log n) encodings per channel.
+late: boxes, highest score first. early: the feature map or the point cloud, whole or not at all
+(a detector reads either as a whole). A channel gets bytes only once every channel above it is
+sent whole. Sizes are those of the exact encoding, found by binary search: O(log n) encodings per
+channel.
 
 Map elements are static for a roadside unit, and a vehicle holds what it was sent
 (``vehicle_node.lane_cache``). Under a budget, ``LaneSchedule`` orders a frame's lanes by when
@@ -34,9 +35,10 @@ PRECISION_LADDER = (("float32", "float32"), ("float32", "float16"), ("float32", 
 
 
 ROWS_SENT = ("agents", "lanes", "boxes")   # the channels select sends rows of
+WHOLE = ("features", "points")             # the channels select sends whole or not at all
 # what select cuts: rows of the row channels; 1 where a part goes whole (the agents' query flow,
-# the occupancy map, the early-fusion features)
-CUT = ("agents", "flow", "lanes", "occupancy", "boxes", "features")
+# the occupancy map, the early-fusion map or cloud)
+CUT = ("agents", "flow", "lanes", "occupancy", "boxes", *WHOLE)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -79,23 +81,26 @@ def select(frame: HybridFrame, budget_bytes: int | None, lanes_held: int = 0, re
 
     burst_bytes = budget_bytes if burst_bytes is None else max(burst_bytes, budget_bytes)
     refresh_bytes = burst_bytes if refresh_bytes is None else min(refresh_bytes, burst_bytes)
-    kept = replace(frame, agents=None, lanes=None, occupancy=None, boxes=None, features=None)
+    kept = replace(frame, agents=None, lanes=None, occupancy=None, boxes=None, **dict.fromkeys(WHOLE))
     encoded = encode(kept)
     lanes_due = lanes_total - lanes_held
     if encoded.total > burst_bytes:
         return Selection(frame=None, encoded=None, sent=_by_channel(ROWS_SENT),
                          cut=_by_channel(CUT, agents=agents_total, lanes=lanes_due, occupancy=occupancy is not None,
-                                         boxes=boxes_total, features=frame.features is not None))
+                                         boxes=boxes_total, **{name: getattr(frame, name) is not None
+                                                               for name in WHOLE}))
     boxes_sent = 0
     if frame.boxes is not None:
         by_score = frame.boxes.take(np.argsort(-frame.boxes.scores, kind="stable"))
         boxes_sent, kept, encoded = _fill(kept, encoded, "boxes", by_score, burst_bytes)
-    features_cut = frame.features is not None
-    if features_cut:
-        whole = replace(kept, features=frame.features)
-        whole_encoded = encode(whole)
-        if whole_encoded.total <= burst_bytes:
-            kept, encoded, features_cut = whole, whole_encoded, False
+    whole_cut = {}
+    for name in WHOLE:
+        whole_cut[name] = getattr(frame, name) is not None
+        if whole_cut[name]:
+            whole = replace(kept, **{name: getattr(frame, name)})
+            whole_encoded = encode(whole)
+            if whole_encoded.total <= burst_bytes:
+                kept, encoded, whole_cut[name] = whole, whole_encoded, False
 
     by_score = None if agents is None else agents.take(np.argsort(-agents.scores, kind="stable"))
     sent = _univ2x(kept, encoded, by_score, lanes, lanes_due, occupancy, budget_bytes, burst_bytes, refresh_bytes)
@@ -106,7 +111,7 @@ def select(frame: HybridFrame, budget_bytes: int | None, lanes_held: int = 0, re
                                      flow=agents_sent > 0 and agents.has_flow and not kept.agents.has_flow,
                                      lanes=max(lanes_due - lanes_sent, 0),
                                      occupancy=occupancy is not None and precision is None,
-                                     boxes=boxes_total - boxes_sent, features=features_cut),
+                                     boxes=boxes_total - boxes_sent, **whole_cut),
                      occupancy_precision=precision,
                      query_precision=query_precision if agents_sent or lanes_sent else None,
                      lanes_refreshed=max(lanes_sent - lanes_due, 0))

@@ -15,7 +15,7 @@ import numpy as np
 
 from scenarios.classes import CLASSES
 
-SCHEMA_VERSION = 3  # 2: lanes carry element ids; 3: dense maps travel as zstd frames
+SCHEMA_VERSION = 4  # 2: lanes carry element ids; 3: dense maps travel as zstd frames; 4: the raw point cloud
 PRECISIONS = ("float32", "float16", "uint8")  # occupancy precisions, highest first; each is p0's dtype name
 QUERY_PRECISIONS = ("float32", "float16", "int8")  # query precisions, highest first; int8 with a scale per row
 
@@ -27,6 +27,7 @@ MAX_QUERY_DIM = 1024
 OCCUPANCY_SHAPE = (200, 200)
 MAX_SENDER_LEN = 64
 MAX_FEATURE_CHANNELS = 128
+MAX_POINTS = 1 << 20  # a roadside LiDAR scan is about 83 k returns; 7 bytes a point, 7.3 MB at the limit
 
 LANE_CLASSES = ("lane", "crosswalk")
 _MAX_INT = 2**63 - 1  # seq and t_i fit int64, so that receivers can do time arithmetic in numpy
@@ -144,6 +145,7 @@ _QUERY_DIM = Dim("query dimensions", 1, MAX_QUERY_DIM)
 _AGENTS = Dim("agents", 0, MAX_AGENTS)
 _LANES = Dim("lanes", 0, MAX_LANES)
 _FLOW_BASIS = Dim("flow basis dimensions", 1, MAX_QUERY_DIM)
+_POINTS = Dim("points", 0, MAX_POINTS)
 
 
 def quantise_rows(values: np.ndarray, precision: str) -> tuple[np.ndarray, np.ndarray | None]:
@@ -405,11 +407,62 @@ class FeatureChannel(Channel):
         self._check_arrays()
 
 
+POINT_STEP_M = 0.01  # the coordinates' quantisation step: at most 5 mm off per axis, a quarter of the range noise
+POINT_REACH_M = float(np.iinfo(np.int16).max) * POINT_STEP_M  # what int16 steps reach, each way: 327.67 m
+
+
+@dataclass(frozen=True, eq=False)
+class PointChannel(Channel):
+    """Early fusion: the raw point cloud, in the sender's sensor frame: each point's x, y, z in
+    int16 steps of ``POINT_STEP_M`` and its intensity (0-255) in a byte, 7 bytes a point before
+    compression instead of the 16 of float32. :meth:`of_cloud` quantises, :meth:`cloud` is its
+    inverse. The coordinates travel as three planes (all x, then all y, then all z), which zstd
+    packs to 61 % where rows of x y z pack to 78 % (a roadside scan of occluded-crossing)."""
+
+    NAME: ClassVar[str] = "points"
+    ARRAYS: ClassVar[dict[str, ArraySpec]] = {
+        "xyz": ArraySpec(("<i2",), (3, _POINTS), compressed=True),
+        "intensity": ArraySpec(("|u1",), (_POINTS,), compressed=True),
+    }
+
+    xyz: np.ndarray
+    intensity: np.ndarray
+
+    def __post_init__(self) -> None:
+        self._check_arrays()
+
+    @classmethod
+    def of_cloud(cls, points: np.ndarray) -> PointChannel:
+        """An ``(N, 4)`` cloud ``x y z intensity`` (metres; intensity 0-255, clipped to it) on the
+        wire's grid; a coordinate beyond ``POINT_REACH_M`` or not finite is refused, never wrapped."""
+        check_type("points", points, np.ndarray)
+        if points.ndim != 2 or points.shape[1] != 4:
+            raise WireError(Reason.SHAPE, f"points: shape {points.shape}, expected (N, 4) x y z intensity")
+        if not np.isfinite(points).all():
+            raise WireError(Reason.NON_FINITE, "points: holds NaN or infinity")
+        steps = np.rint(points[:, :3] / POINT_STEP_M)
+        _check_range("points.xyz", steps, -np.iinfo(np.int16).max, np.iinfo(np.int16).max, Reason.LIMIT)
+        return cls(np.ascontiguousarray(steps.T.astype(np.int16)),
+                   np.rint(np.clip(points[:, 3], 0, 255)).astype(np.uint8))
+
+    @property
+    def count(self) -> int:
+        return len(self.intensity)
+
+    def cloud(self) -> np.ndarray:
+        """The ``(N, 4)`` float32 cloud ``x y z intensity`` back from the wire's grid."""
+        out = np.empty((self.count, 4), np.float32)
+        out[:, :3] = self.xyz.T * np.float32(POINT_STEP_M)
+        out[:, 3] = self.intensity
+        return out
+
+
 CHANNEL_TYPES: dict[str, type[Channel]] = {
-    cls.NAME: cls for cls in (AgentChannel, LaneChannel, OccupancyChannel, BoxChannel, FeatureChannel)}
+    cls.NAME: cls for cls in (AgentChannel, LaneChannel, OccupancyChannel, BoxChannel, FeatureChannel, PointChannel)}
 CHANNELS = tuple(CHANNEL_TYPES)  # in priority order within a frame's fusion kind
+# early fusion sends the raw cloud where the sender's perception reads points, else the rendered map
 FUSION_CHANNELS = {Fusion.UNIV2X: ("agents", "lanes", "occupancy"), Fusion.LATE: ("boxes",),
-                   Fusion.EARLY: ("features",)}
+                   Fusion.EARLY: ("features", "points")}
 
 
 @dataclass(frozen=True, eq=False)  # a generated __eq__ here would call frames equal by their header alone
@@ -438,7 +491,7 @@ class Message:
 class HybridFrame(Message):
     """One infrastructure capture, each channel optional. ``fusion`` says which channels it may carry:
     univ2x the sparse agent and lane queries and the dense occupancy map; late the decoded boxes;
-    early the dense feature map."""
+    early the dense feature map or the raw point cloud, one of the two."""
 
     KIND: ClassVar[str] = "hybrid"
     ARRAYS: ClassVar[dict[str, ArraySpec]] = {"T_inf_world": ArraySpec(("<f8",), (4, 4))}
@@ -450,6 +503,7 @@ class HybridFrame(Message):
     boxes: BoxChannel | None = None
     features: FeatureChannel | None = None
     fusion: str = Fusion.UNIV2X
+    points: PointChannel | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -465,6 +519,8 @@ class HybridFrame(Message):
                 check_type(name, channel, cls)
                 if name not in FUSION_CHANNELS[self.fusion]:
                     raise WireError(Reason.KIND, f"{name}: not a channel of a {self.fusion} frame")
+        if self.features is not None and self.points is not None:
+            raise WireError(Reason.KIND, "points: an early frame carries the feature map or the cloud, not both")
 
     def quantised(self, query_precision: str, occupancy_precision: str) -> HybridFrame:
         """The frame with its queries and flow at ``query_precision`` (one of QUERY_PRECISIONS) and

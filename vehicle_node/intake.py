@@ -91,8 +91,9 @@ class Intake:
     """Every message the vehicle takes in, checked, counted on the wire ledger, and held if usable."""
 
     def __init__(self, config: VehicleConfig, timeline: Timeline, inbox: Inbox | None = None,
-                 recorder: Recorder | None = None):
+                 recorder: Recorder | None = None, reads_points: bool = False):
         self.config = config
+        self.reads_points = reads_points   # the vehicle's perception: whether it can fuse a unit's cloud
         self.timeline = timeline
         self.inbox = inbox or Inbox()
         self.recorder = recorder           # stores what the inbox gave, as it gave it
@@ -167,6 +168,12 @@ class Intake:
                 CONSOLE.say(f"{message.sender} sends {message.fusion} frames but this vehicle fuses "
                             f"{self.config.fusion}: not using them")
             self.wire.reject("fusion_mismatch", item.key)
+            return
+        if message.points is not None and not self.reads_points:  # never fused as if it held nothing
+            if not self.wire.rejected["points_unread"]:
+                CONSOLE.say(f"{message.sender} sends point clouds but this vehicle's perception "
+                            f"({self.config.perception}) reads no points: not using them")
+            self.wire.reject("points_unread", item.key)
             return
         delay = self.config.link.delay_us(message.sender, message.seq)
         if delay is None:

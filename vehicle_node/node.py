@@ -121,12 +121,17 @@ class VehicleNode:
                             spec.t0_us if spec else frames[0].pointcloud_timestamp,
                             spec.epoch_wall_us if spec else time.time_ns() // 1000,
                             config.rate or (spec.rate if spec else 1.0))
-        intake = self.intake = Intake(config, timeline, self.inbox, self.recorder)
-        perception = build_perception(config.perception,
-                                      PerceptionSource(dataset, VEHICLE_SIDE, config.seed, scene, say=CONSOLE.say))
+        source = PerceptionSource(dataset, VEHICLE_SIDE, config.seed, scene, say=CONSOLE.say)
+        perception = build_perception(config.perception, source)
+        # early fusion's detector on the merged clouds: an instance of its own, whose tracker sees
+        # each merged frame once (the first one's sees each own-only frame)
+        union = build_perception(config.perception, source) \
+            if config.fusion == Fusion.EARLY and perception.reads_points else None
+        intake = self.intake = Intake(config, timeline, self.inbox, self.recorder,
+                                      reads_points=perception.reads_points)
         run = _Run(dataset=dataset, frames=frames, track=EgoTrack.of(dataset, resolved.sequence),
-                   pipeline=VehiclePipeline(config.fusion, hd_map, config.seed, perception, flow=config.flow,
-                                            rotation_aware=config.rotation_aware),
+                   pipeline=VehiclePipeline(config.fusion, hd_map, config.seed, perception, union_perception=union,
+                                            flow=config.flow, rotation_aware=config.rotation_aware),
                    metrics=RunMetrics(dataset, resolved.sequence), t0=timeline.t0_us,
                    dump=open(config.dump, "w") if config.dump else None,
                    video=BevVideo(config.video) if config.video else None)

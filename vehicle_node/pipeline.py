@@ -8,8 +8,10 @@ names, then planning; timed per stage.
             max-fusion
     late    the infrastructure's boxes as captured, spatial sync, ego removal, Hungarian
             (matched keep the vehicle's box, the rest join with a lowered score)
-    early   the infrastructure's feature map warped into the vehicle grid, fused cell by cell
-            with the vehicle's own, and decoded into detections
+    early   a unit's raw point cloud through T_inf_veh into the vehicle frame, merged with the
+            vehicle's own cloud, and the vehicle's detector (a second instance of its backend)
+            run on the union; a unit's feature map warped into the vehicle grid, fused cell by
+            cell with the map of what the vehicle detected, and decoded into detections
     none    the vehicle's own perception only
 
 Several roadside units are fused sequentially, in the order of their ids: each unit's frame,
@@ -44,6 +46,19 @@ from scenarios.geometry import INFRA_GRID, VEHICLE_GRID, transform_points
 from scenarios.maps import HDMap
 
 from .plausibility import down_weight_seen_free
+
+
+def merge_clouds(own: np.ndarray, units: Sequence[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    """The vehicle's ``(N, 4)`` cloud and each unit's ``(cloud, T_inf_veh)``, moved into the
+    vehicle frame, as one float32 cloud ``x y z intensity``. A unit's cloud goes as it was
+    captured (a point has no flow to move it by), and without its returns off the ego itself,
+    as late fusion leaves out the unit's box of the ego."""
+    parts = [np.asarray(own, np.float32)]
+    for cloud, T_inf_veh in units:
+        moved = np.array(cloud, np.float32)
+        moved[:, :3] = transform_points(T_inf_veh, cloud[:, :3])
+        parts.append(moved[~in_ego_region(moved[:, :2])])
+    return np.concatenate(parts)
 
 STAGES = ("perception", "sync", "match", "fuse", "occupancy", "plan")  # match: univ2x's, the others' is in fuse
 
@@ -109,6 +124,9 @@ class VehiclePipeline:
     hd_map: HDMap | None
     seed: int
     perception: Perception           # the vehicle's own, in its LiDAR frame
+    # early fusion with a backend that reads points: another instance of it, run on the vehicle's
+    # cloud merged with the units' (its tracker sees each merged frame once, the own-only ones never)
+    union_perception: Perception | None = None
     flow: bool = True                # univ2x latency compensation (off: --no-flow)
     rotation_aware: bool = True      # univ2x rotation-aware query transform (off: --no-rotation-aware)
     history: list = field(default_factory=list)   # (t_us, T_veh_world) of past frames
@@ -191,32 +209,47 @@ class VehiclePipeline:
         return replace(alone, detections=detections, occupancy=occupancy)
 
     def _fuse_early(self, sensor: SensorFrame, alone: _Fused, units: list[UnitView], clock: _Stopwatch) -> _Fused:
-        own = alone.detections
-        fused_map = bev_features.render(own, VEHICLE_GRID)
-        clock.lap("perception")
-        for unit in units:
-            if unit.frame.features is not None:
-                warped = warp_to_vehicle(unit.frame.features.features, unit.T_inf_veh, INFRA_GRID, VEHICLE_GRID,
-                                         nearest=True)
-                theirs = bev_features.to_frame(warped, unit.T_inf_veh)
-                theirs[..., bev_features.HEAT] = clear_ego_cells(theirs[..., bev_features.HEAT], VEHICLE_GRID)
-                fused_map = bev_features.fuse(fused_map, theirs)
-        clock.lap("sync")
-        decoded = bev_features.decode(fused_map, VEHICLE_GRID)
-        # keep the vehicle's own track ids where a decoded object is one it tracks
-        ids = np.full(len(decoded), -1, np.int64)
-        for d, o in match(decoded, own):
+        own = detected = alone.detections
+        clouds = [(unit.frame.points.cloud(), unit.T_inf_veh) for unit in units if unit.frame.points is not None]
+        if clouds:
+            if self.union_perception is None:  # the vehicle's intake refuses such frames before they get here
+                raise ValueError("early fusion of point clouds needs a perception backend that reads points")
+            merged = merge_clouds(sensor.cloud(), clouds)
+            clock.lap("sync")
+            detected = self.union_perception.perceive(replace(sensor, points=merged))
+            clock.lap("perception")
+        maps = [unit for unit in units if unit.frame.features is not None]
+        if maps or not clouds:  # (no unit sent either: the vehicle's own map, decoded as with one)
+            detected = self._fuse_maps(detected, maps, clock)
+        # keep the vehicle's own track ids where a detected object is one it tracks
+        ids = np.full(len(detected), -1, np.int64)
+        for d, o in match(detected, own):
             ids[d] = own.track_ids[o]
         fresh = ids < 0
         ids[fresh] = np.arange(self.next_id, self.next_id + fresh.sum())
         self.next_id += int(fresh.sum())
-        detections = Detections(decoded.boxes, decoded.velocities, decoded.scores, decoded.classes, ids)
+        detections = Detections(detected.boxes, detected.velocities, detected.scores, detected.classes, ids)
         clock.lap("fuse")
         occupancy, _ = self.occupancy.occupancy_maps(detections, VEHICLE_GRID)
         clock.lap("occupancy")
         return replace(alone, detections=detections, occupancy=occupancy)
 
     _FUSERS = {Fusion.UNIV2X: _fuse_univ2x, Fusion.LATE: _fuse_late, Fusion.EARLY: _fuse_early}
+
+    @staticmethod
+    def _fuse_maps(detected: Detections, units: list[UnitView], clock: _Stopwatch) -> Detections:
+        """Early fusion of feature maps: the map rendered from what the vehicle detected, each
+        unit's warped into the vehicle grid and fused cell by cell into it, decoded."""
+        fused_map = bev_features.render(detected, VEHICLE_GRID)
+        clock.lap("perception")
+        for unit in units:
+            warped = warp_to_vehicle(unit.frame.features.features, unit.T_inf_veh, INFRA_GRID, VEHICLE_GRID,
+                                     nearest=True)
+            theirs = bev_features.to_frame(warped, unit.T_inf_veh)
+            theirs[..., bev_features.HEAT] = clear_ego_cells(theirs[..., bev_features.HEAT], VEHICLE_GRID)
+            fused_map = bev_features.fuse(fused_map, theirs)
+        clock.lap("sync")
+        return bev_features.decode(fused_map, VEHICLE_GRID)
 
     @staticmethod
     def _late_agents(infra: HybridFrame, T_inf_veh: np.ndarray) -> Detections:

@@ -14,12 +14,17 @@ side's labels through a loader of its own.
                                     for the same frame
     summary() -> dict               what the run's report says of the backend: ``backend`` and
                                     what it counted
+    reads_points: bool              a class attribute: whether its detections come from the
+                                    frame's cloud (``SensorFrame.cloud()``). Early fusion sends
+                                    the raw cloud from a unit whose backend reads points, and a
+                                    vehicle merges a unit's cloud into its own only when its
+                                    backend reads points (else the map rendered from detections)
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Protocol
+from typing import Callable, ClassVar, Protocol
 
 import numpy as np
 
@@ -63,6 +68,8 @@ class SensorFrame:
 
 
 class Perception(Protocol):
+    reads_points: ClassVar[bool]
+
     def perceive(self, frame: SensorFrame) -> Detections: ...
 
     def obstacles(self, frame: SensorFrame) -> np.ndarray: ...

@@ -22,7 +22,7 @@ Noise model (r = range from the sensor, R = the sensor's nominal range):
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, ClassVar
 
 import numpy as np
 
@@ -60,6 +60,7 @@ class _Track:
 
 @dataclass
 class EmulatedPerception:
+    reads_points: ClassVar[bool] = False   # it reads labels
     noise: NoiseModel
     seed: int
     read_labels: Callable[[SensorFrame], LabelSet]   # the side's own labels of a frame

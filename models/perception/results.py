@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Callable, ClassVar
 
 import numpy as np
 
@@ -104,6 +104,7 @@ class FileIds:
 
 @dataclass
 class ResultsPerception:
+    reads_points: ClassVar[bool] = False   # it reads another detector's files
     directory: Path
     say: Callable[[str], None] = print
     tracker: MultiObjectTracker = field(default_factory=MultiObjectTracker)
