@@ -151,12 +151,15 @@ def test_late_fusion_boxes_are_kept_by_score_under_the_budget():
     assert np.all(np.diff(kept) <= 0) and kept.min() >= np.sort(frame.boxes.scores)[-half.sent["boxes"]]
 
 
-def test_the_early_fusion_map_travels_whole_or_not_at_all():
-    frame = make_frame(channels=("features",))
+@pytest.mark.parametrize("channel", ["features", "points"])
+def test_the_early_fusion_map_or_cloud_travels_whole_or_not_at_all(channel):
+    frame = make_frame(channels=(channel,))
     full = select(frame, None)
-    assert select(frame, full.encoded.total).frame.features is not None
+    whole = select(frame, full.encoded.total)
+    assert getattr(whole.frame, channel) is not None and not whole.cut[channel]
     short = select(frame, full.encoded.total - 1)
-    assert short.cut["features"] and short.frame.features is None and short.encoded.channel_bytes["features"] == 0
+    assert short.cut[channel] and getattr(short.frame, channel) is None and short.encoded.channel_bytes[channel] == 0
+    assert select(frame, 0).cut[channel] == 1   # not even the header: counted cut too
 
 
 # --- map elements the receivers hold, and the query flow ------------------------------------------

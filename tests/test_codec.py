@@ -16,7 +16,10 @@ from protocol.messages import (
     CHANNELS,
     FUSION_CHANNELS,
     MAX_PAYLOAD_BYTES,
+    MAX_POINTS,
     OCCUPANCY_SHAPE,
+    POINT_REACH_M,
+    POINT_STEP_M,
     SCHEMA_VERSION,
     AgentChannel,
     BoxChannel,
@@ -25,6 +28,7 @@ from protocol.messages import (
     HybridFrame,
     LaneChannel,
     OccupancyChannel,
+    PointChannel,
     Reason,
     Tick,
     WireError,
@@ -35,7 +39,7 @@ FUZZ = settings(max_examples=200, deadline=None, database=None, derandomize=True
 
 def make_frame(agents: int = 100, lanes: int = 50, query_dim: int = 256,
                query_dtype=np.float32, occupancy: str = "float32", channels=FUSION_CHANNELS["univ2x"], seed: int = 0,
-               feature_channels: int = 8) -> HybridFrame:
+               feature_channels: int = 8, points: int = 1000) -> HybridFrame:
     """A hybrid frame of random content; ``channels`` names those present."""
     rng = np.random.default_rng(seed)
     T_inf_world = np.eye(4)
@@ -62,10 +66,17 @@ def make_frame(agents: int = 100, lanes: int = 50, query_dim: int = 256,
             rng.integers(0, 4, agents).astype(np.uint8)),
         "features": lambda: FeatureChannel(
             rng.standard_normal((*OCCUPANCY_SHAPE, feature_channels)).astype(np.float32)),
+        "points": lambda: PointChannel.of_cloud(random_cloud(rng, points)),
     }
     fusion = next(kind for kind, names in FUSION_CHANNELS.items() if set(channels) <= set(names))
     return HybridFrame("rsu-0", 42, 1626155122940118, T_inf_world,
                        **{name: made[name]() for name in channels}, fusion=fusion)
+
+
+def random_cloud(rng: np.random.Generator, count: int) -> np.ndarray:
+    """``(count, 4)`` float32 points over a roadside unit's grid, intensities 0-255 as the files hold them."""
+    return np.column_stack([rng.uniform(0, 100, count), rng.uniform(-50, 50, count), rng.uniform(-7, 3, count),
+                            rng.integers(0, 256, count)]).astype(np.float32)
 
 
 def assert_same(sent, received) -> None:
@@ -92,7 +103,7 @@ def round_trip(message):
 # --- round trips --------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("channels", [FUSION_CHANNELS["univ2x"], (), ("agents",), ("lanes",), ("occupancy",),
-                                      ("agents", "occupancy"), ("boxes",), ("features",)],
+                                      ("agents", "occupancy"), ("boxes",), ("features",), ("points",)],
                          ids=lambda channels: "+".join(channels) or "none")
 def test_a_hybrid_frame_round_trips(channels):
     frame = make_frame(channels=channels)
@@ -135,6 +146,44 @@ def test_uint8_occupancy_without_flow_has_unit_scale():
     occupancy = OccupancyChannel.quantised(np.full(OCCUPANCY_SHAPE, 0.5, np.float32),
                                            np.zeros(OCCUPANCY_SHAPE, np.float32), "uint8")
     assert occupancy.p1_scale == 1.0 and occupancy.p1.dtype == np.int8 and not occupancy.flow().any()
+
+
+def test_a_point_cloud_round_trips_within_half_a_step():
+    rng = np.random.default_rng(2)
+    cloud = random_cloud(rng, 5000)
+    cloud[0, :3] = (POINT_REACH_M, -POINT_REACH_M, 0.0)   # the reach itself is on the grid
+    cloud[1, 3], cloud[2, 3], cloud[3, 3] = -3.0, 300.0, 17.4   # intensity clipped to 0-255, rounded
+    received = round_trip(HybridFrame("rsu-0", 0, 0, np.eye(4), points=PointChannel.of_cloud(cloud),
+                                      fusion="early")).points.cloud()
+    assert received.dtype == np.float32 and received.shape == cloud.shape
+    float32_rounding = np.abs(cloud[:, :3]).max() * np.finfo(np.float32).eps
+    assert np.abs(received[:, :3] - cloud[:, :3]).max() <= POINT_STEP_M / 2 + float32_rounding
+    np.testing.assert_array_equal(received[4:, 3], cloud[4:, 3])   # whole intensities travel exactly
+    assert received[1:4, 3].tolist() == [0.0, 255.0, 17.0]
+
+
+@pytest.mark.parametrize("cloud, reason", [
+    pytest.param(np.zeros((5, 3), np.float32), Reason.SHAPE, id="xyz-only"),
+    pytest.param(np.full((2, 4), np.nan, np.float32), Reason.NON_FINITE, id="nan"),
+    pytest.param(np.array([[0.0, POINT_REACH_M + 0.01, 0.0, 1.0]], np.float32), Reason.LIMIT, id="beyond-reach"),
+    pytest.param(np.zeros(4, np.float32), Reason.SHAPE, id="one-dimension")])
+def test_a_cloud_the_wire_cannot_hold_is_refused_never_wrapped(cloud, reason):
+    with pytest.raises(WireError) as refused:
+        PointChannel.of_cloud(cloud)
+    assert refused.value.reason is reason and "points" in refused.value.detail
+
+
+def test_an_empty_cloud_round_trips():
+    sent = HybridFrame("rsu-0", 0, 0, np.eye(4), points=PointChannel.of_cloud(np.zeros((0, 4), np.float32)),
+                       fusion="early")
+    assert round_trip(sent).points.cloud().shape == (0, 4)
+
+
+def test_an_early_frame_carries_the_map_or_the_cloud_not_both():
+    both = make_frame(channels=("features",))
+    with pytest.raises(WireError) as refused:
+        replace(both, points=make_frame(channels=("points",), points=3).points)
+    assert refused.value.reason is Reason.KIND and "points" in refused.value.detail
 
 
 def test_a_tick_round_trips():
@@ -425,6 +474,67 @@ def test_channel_independence_has_cases_for_every_univ2x_channel():
     assert {case.values[1].split(".")[0] for case in CHANNEL_CASES} == set(FUSION_CHANNELS["univ2x"])
 
 
+POINT_FRAME = make_frame(channels=("points",), points=40)
+
+
+def crafted_points(change) -> bytes:
+    """The payload of a small early frame carrying 40 points, changed by ``change``."""
+    document = wire_document(POINT_FRAME)
+    return change(document) or wire_payload(document)
+
+
+def zstd_array(dtype: str, shape: list[int], size: int) -> dict:
+    """A wire array whose zstd frame holds ``size`` zero bytes."""
+    return {"dtype": dtype, "shape": shape, "data": zstandard.ZstdCompressor().compress(bytes(size))}
+
+
+def univ2x_with_points(document: dict) -> bytes:
+    """A small univ2x frame's payload, carrying the early frame's cloud (``document`` unused)."""
+    univ2x = wire_document(make_frame(**SMALL_FRAME))
+    return wire_payload({**univ2x, "points": document["points"]})
+
+
+POINT_CASES = [
+    pytest.param(Reason.MISSING_FIELD, "points.intensity", deleting("points", "intensity"), id="no-intensity"),
+    pytest.param(Reason.UNKNOWN_FIELD, "ring", setting("points", "ring", value=1), id="unknown-field"),
+    pytest.param(Reason.DTYPE, "points.xyz", setting("points", "xyz", "dtype", value="<f4"), id="xyz-f4"),
+    pytest.param(Reason.DTYPE, "points.intensity", setting("points", "intensity", "dtype", value="<f4"),
+                 id="intensity-f4"),
+    pytest.param(Reason.SHAPE, "points.xyz", setting("points", "xyz", value=zstd_array("<i2", [40, 3], 240)),
+                 id="xyz-as-rows"),
+    pytest.param(Reason.SHAPE, "points.intensity",
+                 setting("points", "intensity", value=zstd_array("|u1", [41], 41)), id="count-mismatch"),
+    pytest.param(Reason.SHAPE, "points.xyz", setting("points", "xyz", value=zstd_array("<i2", [3, 40], 239)),
+                 id="data-length"),
+    pytest.param(Reason.SHAPE, "points.xyz", setting("points", "xyz", value=zstd_array("<i2", [3, 40], 2**24)),
+                 id="zstd-bomb"),
+    pytest.param(Reason.LIMIT, "points.xyz", setting("points", "xyz", "shape", value=[3, MAX_POINTS + 1]),
+                 id="too-many-points"),
+    pytest.param(Reason.MALFORMED, "points.xyz",
+                 setting("points", "xyz", value=wire_array(POINT_FRAME.points.xyz)), id="xyz-not-zstd"),
+    pytest.param(Reason.MALFORMED, "points", setting("points", value=b"\xc1"), id="channel-not-msgpack"),
+    pytest.param(Reason.KIND, "points", univ2x_with_points, id="points-on-a-univ2x-frame"),
+    pytest.param(Reason.KIND, "points",
+                 setting("features", value=wire_document(make_frame(channels=("features",), feature_channels=1))
+                         ["features"]), id="points-and-features"),
+]
+
+
+@pytest.mark.parametrize("reason, field, change", POINT_CASES)
+def test_a_malformed_point_cloud_is_refused_with_its_reason(reason, field, change):
+    with pytest.raises(WireError) as refused:
+        decode(crafted_points(change))
+    assert refused.value.reason is reason, refused.value
+    assert field in refused.value.detail
+
+
+@pytest.mark.parametrize("reason, field, change", [case for case in POINT_CASES if case.values[0] is not Reason.KIND])
+def test_a_broken_cloud_leaves_the_rest_of_its_frame(reason, field, change):
+    decoded = decode_channels(crafted_points(change))
+    assert set(decoded.refused_channels) == {"points"} and decoded.refused_channels["points"].reason is reason
+    assert decoded.message.points is None and decoded.message.fusion == "early"
+
+
 @pytest.mark.parametrize("reason, change", [
     pytest.param(Reason.LIMIT, setting("agents", "queries", "shape", value=[10**12, 256]), id="10**12-agents"),
     pytest.param(Reason.MALFORMED, payload_of(b"\xdd\xff\xff\xff\xff"), id="array-of-4G"),
@@ -504,6 +614,12 @@ MSGPACK_VALUES = st.recursive(
 @given(st.sampled_from(PATHS), MSGPACK_VALUES)
 def test_any_field_replaced_by_any_value(path, value):
     decode_or_refuse(crafted(setting(*path, value=value)))
+
+
+@FUZZ
+@given(st.sampled_from(list(_paths(wire_document(POINT_FRAME)))), MSGPACK_VALUES)
+def test_any_field_of_a_cloud_replaced_by_any_value(path, value):
+    decode_or_refuse(crafted_points(setting(*path, value=value)))
 
 
 def test_a_channel_outside_the_frames_fusion_kind_is_refused():

@@ -1,0 +1,116 @@
+"""Early fusion of raw point clouds: the unit sends its cloud when its backend reads points, the
+vehicle merges it through the pose chain and runs its second backend instance on the union, and
+a vehicle whose backend reads no points refuses such frames, counted."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+import numpy as np
+import pytest
+
+from infra_node.producer import HybridProducer, crop_to_grid
+from models.detections import Detections
+from models.perception import SensorFrame
+from protocol.codec import encode
+from protocol.messages import POINT_STEP_M, Fusion, HybridFrame, PointChannel
+from protocol.process import Timeline
+from protocol.transport import hybrid_key
+from scenarios.dataset import INFRASTRUCTURE
+from scenarios.geometry import INFRA_GRID, yaw_transform
+from scenarios.pcd import write_pcd
+from vehicle_node.config import VehicleConfig
+from vehicle_node.inbox import Arrival
+from vehicle_node.intake import Intake
+from vehicle_node.pipeline import UnitView, VehiclePipeline, merge_clouds
+
+
+def car(x: float, y: float, track_id: int) -> Detections:
+    return Detections(np.array([[x, y, -0.9, 4.5, 1.8, 1.6, 0.0]]), np.zeros((1, 2)), np.array([0.9]),
+                      np.array([0]), np.array([track_id]))
+
+
+@dataclass
+class CloudReader:
+    """A backend that reads points: it keeps every cloud it is given and answers ``found``."""
+
+    reads_points: ClassVar[bool] = True
+    found: Detections = field(default_factory=Detections.empty)
+    clouds: list = field(default_factory=list)
+
+    def perceive(self, frame: SensorFrame) -> Detections:
+        self.clouds.append(frame.cloud())
+        return self.found
+
+    def obstacles(self, frame: SensorFrame) -> np.ndarray:
+        return np.zeros((0, 7))
+
+    def summary(self) -> dict:
+        return {"backend": "cloud-reader"}
+
+
+# the unit 10 m ahead and 5 m right of the vehicle, turned a quarter left, its sensor 1.5 m higher
+T_INF_VEH = yaw_transform(10.0, -5.0, 1.5, np.pi / 2)
+OWN_CLOUD = np.array([[1.0, 1.0, 1.0, 9.0]], np.float32)
+UNIT_CLOUD = np.array([[2.0, 3.0, 0.5, 40.0],     # -> (10 - 3, -5 + 2, 2.0) = (7, -3, 2)
+                       [5.2, 9.5, -1.5, 80.0]],   # -> (0.5, 0.2, 0): on the ego itself, left out
+                      np.float32)
+
+
+def test_a_units_cloud_merges_through_its_pose_chain_without_its_returns_off_the_ego():
+    merged = merge_clouds(OWN_CLOUD, [(UNIT_CLOUD, T_INF_VEH)])
+    assert merged.dtype == np.float32
+    np.testing.assert_allclose(merged, [[1.0, 1.0, 1.0, 9.0], [7.0, -3.0, 2.0, 40.0]], atol=1e-5)
+
+
+def test_the_vehicle_runs_its_second_backend_on_the_merged_cloud_and_keeps_its_own_ids():
+    own, union = CloudReader(found=car(20.0, 0.0, 7)), CloudReader()
+    union.found = Detections(np.array([[20.3, 0.1, -0.9, 4.5, 1.8, 1.6, 0.0], [7.0, -3.0, -0.9, 4.5, 1.8, 1.6, 0.0]]),
+                             np.zeros((2, 2)), np.array([0.9, 0.8]), np.array([0, 0]), np.array([55, 56]))
+    pipeline = VehiclePipeline(Fusion.EARLY, None, 0, own, union_perception=union)
+    sensor = SensorFrame("vehicle", "000001", np.eye(4), 1_000_000, points=OWN_CLOUD)
+    unit = UnitView(HybridFrame("rsu-0", 3, 900_000, np.eye(4), points=PointChannel.of_cloud(UNIT_CLOUD),
+                                fusion=Fusion.EARLY), T_INF_VEH)
+    scene = pipeline.fuse(sensor, [unit])
+    assert len(own.clouds) == 1 and own.clouds[0] is OWN_CLOUD   # the vehicle's own backend: its own cloud
+    expected = merge_clouds(OWN_CLOUD, [(unit.frame.points.cloud(), T_INF_VEH)])
+    assert len(union.clouds) == 1
+    np.testing.assert_array_equal(union.clouds[0], expected)
+    assert scene.detections.track_ids.tolist() == [7, 2_000_000]   # what it tracks keeps its id
+    assert scene.from_infra.tolist() == [False, True]
+    pipeline.fuse(sensor, [])   # a frame with no unit's cloud never reaches the second backend
+    assert len(own.clouds) == 2 and len(union.clouds) == 1
+
+
+def test_a_unit_whose_backend_reads_points_sends_its_cloud_cropped_to_its_grid(make_root):
+    root = make_root()
+    dataset = root.dataset()
+    frame = dataset.sequence_frames(INFRASTRUCTURE, root.sequence)[0]
+    cloud = np.array([[10.0, 2.0, -6.0, 30.0], [99.99, -50.0, -6.5, 200.0],
+                      [100.0, 0.0, -6.0, 10.0], [-0.1, 0.0, -6.0, 10.0], [40.0, 50.0, -6.0, 10.0]], np.float32)
+    write_pcd(dataset.side_path(frame, frame.pointcloud_path), cloud)
+    perception = CloudReader(found=car(30.0, 0.0, 4))
+    producer = HybridProducer(dataset, root.sequence, "rsu-0", 0, perception, fusion=Fusion.EARLY)
+    capture = producer.perceive(frame)
+    assert len(perception.clouds) == 1   # the file read once, for the backend and for the wire
+    sent = producer.frame(5, frame, capture)
+    assert sent.fusion == Fusion.EARLY and sent.features is None
+    np.testing.assert_allclose(sent.points.cloud(), cloud[:2], atol=POINT_STEP_M / 2 + 1e-5)
+    np.testing.assert_array_equal(crop_to_grid(cloud, INFRA_GRID), cloud[:2])
+    assert encode(sent).channel_bytes["points"] > 0
+
+
+@pytest.mark.parametrize("reads_points", [False, True])
+def test_a_vehicle_that_reads_no_points_refuses_clouds_and_counts_them(reads_points, capsys):
+    intake = Intake(VehicleConfig(scene="s", fusion=Fusion.EARLY), Timeline("lockstep", t0_us=0, epoch_wall_us=0),
+                    reads_points=reads_points)
+    for seq in range(2):
+        frame = HybridFrame("rsu-0", seq, 1_000_000, np.eye(4), points=PointChannel.of_cloud(UNIT_CLOUD),
+                            fusion=Fusion.EARLY)
+        intake.take_in(Arrival(hybrid_key("s", "rsu-0"), encode(frame).payload, None, 0), 1_000_000)
+    if reads_points:
+        assert len(intake.held) == 2 and not intake.wire.rejected and intake.wire.bytes_by_channel["points"] > 0
+    else:
+        assert not intake.held and intake.wire.rejected == {"points_unread": 2}
+        assert capsys.readouterr().err.count("reads no points") == 1   # one console line, the rest counted
+        assert intake.wire.bytes_by_channel["points"] == 0
