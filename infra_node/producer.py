@@ -39,9 +39,9 @@ def crop_to_grid(points: np.ndarray, grid: BevGrid) -> np.ndarray:
 
     Early fusion sends the unit's cloud over its BEV grid (``INFRA_GRID``: 100 m ahead of the
     pole, 50 m to each side), the area every other mode sends its view of: the junction and its
-    arms, where the vehicles whose detectors (about 50 m around them) it helps drive. Returns
-    beyond it (the roadside LiDAR reaches 280 m) are mostly buildings and far road, sent at
-    every frame for little; on occluded-crossing the crop keeps 99.7 % of the points."""
+    arms, where the vehicles it serves drive, their detectors reaching about 50 m around them.
+    Returns beyond it (the roadside LiDAR reaches 280 m) would be sent at every frame for
+    little; on occluded-crossing the crop keeps 99.7 % of the points."""
     x, y, z = points[:, 0], points[:, 1], points[:, 2]
     inside = (x >= grid.x_min) & (x < grid.x_max) & (y >= grid.y_min) & (y < grid.y_max) & \
         (np.abs(z) <= POINT_REACH_M)

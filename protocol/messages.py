@@ -27,7 +27,7 @@ MAX_QUERY_DIM = 1024
 OCCUPANCY_SHAPE = (200, 200)
 MAX_SENDER_LEN = 64
 MAX_FEATURE_CHANNELS = 128
-MAX_POINTS = 1 << 20  # a roadside LiDAR scan is about 83 k returns; 7 bytes a point, 7.3 MB at the limit
+MAX_POINTS = 1 << 20  # a roadside scan of occluded-crossing is about 61 k points; 7 bytes a point, 7.3 MB here
 
 LANE_CLASSES = ("lane", "crosswalk")
 _MAX_INT = 2**63 - 1  # seq and t_i fit int64, so that receivers can do time arithmetic in numpy

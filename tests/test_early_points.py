@@ -100,15 +100,15 @@ def test_a_unit_whose_backend_reads_points_sends_its_cloud_cropped_to_its_grid(m
     assert encode(sent).channel_bytes["points"] > 0
 
 
-@pytest.mark.parametrize("reads_points", [False, True])
-def test_a_vehicle_that_reads_no_points_refuses_clouds_and_counts_them(reads_points, capsys):
-    intake = Intake(VehicleConfig(scene="s", fusion=Fusion.EARLY), Timeline("lockstep", t0_us=0, epoch_wall_us=0),
+@pytest.mark.parametrize("fusion, reads_points", [(Fusion.EARLY, False), (Fusion.EARLY, True), (Fusion.NONE, False)])
+def test_a_vehicle_that_reads_no_points_refuses_clouds_and_counts_them(fusion, reads_points, capsys):
+    intake = Intake(VehicleConfig(scene="s", fusion=fusion), Timeline("lockstep", t0_us=0, epoch_wall_us=0),
                     reads_points=reads_points)
     for seq in range(2):
         frame = HybridFrame("rsu-0", seq, 1_000_000, np.eye(4), points=PointChannel.of_cloud(UNIT_CLOUD),
                             fusion=Fusion.EARLY)
         intake.take_in(Arrival(hybrid_key("s", "rsu-0"), encode(frame).payload, None, 0), 1_000_000)
-    if reads_points:
+    if reads_points or fusion == Fusion.NONE:   # (a vehicle fusing nothing takes frames in and uses none)
         assert len(intake.held) == 2 and not intake.wire.rejected and intake.wire.bytes_by_channel["points"] > 0
     else:
         assert not intake.held and intake.wire.rejected == {"points_unread": 2}

@@ -254,6 +254,7 @@ def test_baselines_are_real_wire_modes(runs):
            (("univ2x", univ2x), ("late", late), ("early", early))}
     assert bps["late"]["boxes"] > 0 and bps["late"]["agents"] == bps["late"]["occupancy"] == 0
     assert bps["early"]["features"] > 0 and bps["early"]["boxes"] == bps["early"]["agents"] == 0
+    assert bps["early"]["points"] == 0   # the emulated backend reads no points: the map, as it renders it
     # what crossed the wire, measured: dense features cost far more than boxes or queries
     assert early.vehicle["wire"]["bps"] > 20 * univ2x.infra["bps"] > 20 * late.vehicle["wire"]["bps"]
     assert (late.vehicle["metrics"]["detection"]["car_recall"]

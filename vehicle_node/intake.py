@@ -169,7 +169,8 @@ class Intake:
                             f"{self.config.fusion}: not using them")
             self.wire.reject("fusion_mismatch", item.key)
             return
-        if message.points is not None and not self.reads_points:  # never fused as if it held nothing
+        # a cloud the vehicle's backend cannot read is never fused as if it held nothing (--fusion none uses none)
+        if self.config.fusion == Fusion.EARLY and message.points is not None and not self.reads_points:
             if not self.wire.rejected["points_unread"]:
                 CONSOLE.say(f"{message.sender} sends point clouds but this vehicle's perception "
                             f"({self.config.perception}) reads no points: not using them")

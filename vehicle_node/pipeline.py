@@ -47,6 +47,8 @@ from scenarios.maps import HDMap
 
 from .plausibility import down_weight_seen_free
 
+STAGES = ("perception", "sync", "match", "fuse", "occupancy", "plan")  # match: univ2x's, the others' is in fuse
+
 
 def merge_clouds(own: np.ndarray, units: Sequence[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
     """The vehicle's ``(N, 4)`` cloud and each unit's ``(cloud, T_inf_veh)``, moved into the
@@ -59,8 +61,6 @@ def merge_clouds(own: np.ndarray, units: Sequence[tuple[np.ndarray, np.ndarray]]
         moved[:, :3] = transform_points(T_inf_veh, cloud[:, :3])
         parts.append(moved[~in_ego_region(moved[:, :2])])
     return np.concatenate(parts)
-
-STAGES = ("perception", "sync", "match", "fuse", "occupancy", "plan")  # match: univ2x's, the others' is in fuse
 
 
 @dataclass(frozen=True)
