@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from evaluation.pair import run_pair
+from evaluation.pair import run_pairs
 from models.lidar.detector import BevDetector
 from models.lidar.heads import HEADS, LOG_SIZE, NUM_CLASSES, OFFSET, YAW, Z, decode
 from models.lidar.raster import (CHANNELS, DENSITY_FULL, MAX_HEIGHT_M, RASTERS, ground_height, obstacles,
@@ -18,7 +18,8 @@ from models.perception import PerceptionSource, SensorFrame, build_perception
 from scenarios.classes import CLASS_INDEX
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE, Dataset
 from scenarios.resolve import resolve_scene
-from training.detector import BevCenterNet, graphs, targets
+from training.detector import BevCenterNet, graphs, scene_frames, targets, train
+from training.samples import TraceSource
 
 CLOUDS = "occluded-crossing@2s"   # generated with its point clouds: a few seconds
 VEH = RASTERS[VEHICLE]
@@ -165,11 +166,33 @@ def test_no_detection_comes_from_a_label(clouds, tmp_path):
                 np.testing.assert_array_equal(x, y)
 
 
-def test_both_nodes_run_the_lidar_backend_across_the_wire(clouds, tmp_path):
-    lidar = ["--perception", "lidar"]
-    run = run_pair(CLOUDS, tmp_path, infra_args=lidar, vehicle_args=lidar, tag="lidar")
-    for report in (run.infra, run.vehicle):
-        assert report["perception"]["backend"] == "lidar" and report["perception"]["points"] > 0
-    frames = run.vehicle["frames"]
-    assert frames["vehicle"] == frames["in_sequence"] and frames["with_infra"] > 0
-    assert run.vehicle["metrics"]["detection"]["car_gt"] > 0
+@pytest.fixture(scope="module")
+def lidar_runs(clouds, tmp_path_factory):
+    """Both nodes on the lidar backend, univ2x and early fusion (the unit's raw cloud on the wire)."""
+    out, lidar = tmp_path_factory.mktemp("lidar-runs"), ["--perception", "lidar"]
+    runs = {mode: {"scene": CLOUDS, "out_dir": out, "tag": mode, "infra_args": [*lidar, "--fusion", mode],
+                   "vehicle_args": [*lidar, "--fusion", mode]} for mode in ("univ2x", "early")}
+    return run_pairs(runs)
+
+
+def test_both_nodes_run_the_lidar_backend_across_the_wire(lidar_runs):
+    for run in lidar_runs.values():
+        for report in (run.infra, run.vehicle):
+            assert report["perception"]["backend"] == "lidar" and report["perception"]["points"] > 0
+        frames = run.vehicle["frames"]
+        assert frames["vehicle"] == frames["in_sequence"] and frames["with_infra"] > 0
+        assert run.vehicle["metrics"]["detection"]["car_gt"] > 0
+    early = lidar_runs["early"].vehicle["wire"]
+    assert {c for c, b in early["bytes_by_channel"].items() if b} == {"points", "header"}
+    assert not early["messages_rejected"]
+
+
+def test_a_short_training_run_lowers_the_loss_and_exports_graphs_that_load(clouds):
+    torch.set_num_threads(1)
+    frames = scene_frames(TraceSource.builtin("occluded-crossing", 0, first_s=2.0))  # the clouds fixture's root
+    arrays, record = train([frames], budget_s=float("inf"), seed=0, max_steps=50, batch=2)
+    assert record["steps"] == 50 and record["held_out"] is None  # one scene: nothing to hold out
+    assert record["loss"][-1] < record["loss"][0]
+    detector = BevDetector.from_graphs(arrays["detector"], {}, VEH)
+    assert detector.heads(detector.features(frames.sides[0].rasters[0].astype(np.float32) / 255)).shape == \
+        (HEADS, 64, 64)

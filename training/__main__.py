@@ -14,10 +14,12 @@ several. The planner and the query modules' lane stages learn from a map: they s
 without one (DAIR-V2X-C ships none), and refuse to run where no training sequence has one.
 ``DIR/training.json`` records which traces were trained on and which held out.
 
-The traces (both sides' perception replayed over each scene) are built once and shared. Groups
-train in order, each within its time budget: the query modules first (their encoder is what the
-others see), then the basis their flow travels in under a budget, the occupancy heads and the
-planner (on the scene the pipeline fuses with the groups before it). Each group's weights go to
+Groups train in order, each within its time budget. The detector of the ``lidar`` backend first,
+on the sources' point clouds and labels (built-in scenes are generated with their clouds for
+it). Then the traces (both sides' perception, with ``--perception``'s backend, replayed over
+each source) are built once and shared by the rest: the query modules (their encoder is what the
+others see), the basis their flow travels in under a budget, the occupancy heads and the planner
+(on the scene the pipeline fuses with the groups before it). Each group's weights go to
 ``DIR/<group>.npz`` (default: the shipped ``models/weights``), and ``DIR/training.json`` records
 every group's curves, held-out figures and times.
 """
@@ -37,13 +39,15 @@ from models.learned import weights
 from models.perception import add_perception_argument
 from scenarios.errors import DatasetError
 from scenarios.resolve import SceneError
-from training import flow_basis, occupancy, planner, queries
+from training import detector, flow_basis, occupancy, planner, queries
 from training.samples import (TRAIN_SEED_BASE, TraceSource, TrainingDataError, held_out_split, root_sources,
                               scene_trace, training_scenes)
 
 # group -> (trainer, default budget in seconds, whether it runs the learned modules as the nodes
-# do); together well inside 30 minutes on 2 cores
-GROUPS = {queries.GROUP: (queries.train, 540.0, False), flow_basis.GROUP: (flow_basis.train, 60.0, True),
+# do). The detector trains first, on the sources' point clouds and labels; the others on the
+# traces, which perceive with the run's backend (``lidar``: the detector just trained).
+GROUPS = {detector.GROUP: (detector.train, 1200.0, False),
+          queries.GROUP: (queries.train, 540.0, False), flow_basis.GROUP: (flow_basis.train, 60.0, True),
           occupancy.GROUP: (occupancy.train, 300.0, False), planner.GROUP: (planner.train, 480.0, True)}
 TRAINING_THREADS = 2  # at most, for the groups that train from scratch
 DEFAULT_PER_SCENE = 6  # without --data
@@ -80,29 +84,29 @@ def main(argv: list[str] | None = None) -> None:
     # is done, would take the cores torch's threads need
     weights.use_node_threads()
     started = time.monotonic()
-    try:
-        traces = [scene_trace(source, args.perception) for source in sources]
-    except DatasetError as e:  # a malformed file deep in a root
-        print(f"python -m training: {e}", file=sys.stderr)
-        sys.exit(2)
     trained, held_out = held_out_split(sources)
     which = {"trained": [s.record() for s in trained], "held_out": [s.record() for s in held_out]}
     scenes = [[s.name, s.seed] for s in sources if not s.from_root]
     record = {"command": "python -m training " + " ".join(sys.argv[1:] if argv is None else argv),
               "machine": platform.platform(), "seed": args.seed, "perception": args.perception,
               "training_scenes": scenes, "data": args.data or [], "traces": which,
-              "train_seed_base": TRAIN_SEED_BASE, "trace_building_s": round(time.monotonic() - started, 1),
-              "groups": {}}
-    print(f"built {len(traces)} training traces in {record['trace_building_s']} s", flush=True)
+              "train_seed_base": TRAIN_SEED_BASE, "groups": {}}
+    inputs = {}   # what the groups train on: the detector its sources' frames, the others the traces
     for group in groups:
         trainer, budget_s, on_node_path = GROUPS[group]
+        try:
+            if group not in inputs:
+                inputs.update(_inputs(group, sources, args.perception, record))
+        except DatasetError as e:  # a malformed file deep in a root
+            print(f"python -m training: {e}", file=sys.stderr)
+            sys.exit(2)
         # the flow basis (from QueryFlowNet's flows) and the planner (on the pipeline's fused
         # scene) run the shipped modules as the nodes do; the same threads on every machine,
         # so that the weights do not depend on it
         torch.set_num_threads(weights.NODE_THREADS if on_node_path else threads)
         group_started = time.monotonic()
         try:
-            modules, curves = trainer(traces, args.budget_s or budget_s, args.seed)
+            modules, curves = trainer(inputs[group], args.budget_s or budget_s, args.seed)
         except weights.WeightsError as e:  # an earlier group's weights this run neither has nor trains
             print(f"python -m training: --group {group} runs the earlier groups' weights from the weights folder: {e}",
                   file=sys.stderr)
@@ -119,6 +123,22 @@ def main(argv: list[str] | None = None) -> None:
         record["groups"] = {**previous.get("groups", {}), **record["groups"]}
     summary.write_text(json.dumps(record, indent=1))
     print(f"trained in {record['total_s']} s; record in {summary}")
+
+
+def _inputs(group: str, sources: list[TraceSource], perception: str, record: dict) -> dict:
+    """What ``group`` trains on, built when first needed: the detector's frames (the clouds and the
+    labels), or the traces every other group shares, which perceive with the weights the groups
+    before them wrote."""
+    started = time.monotonic()
+    if group == detector.GROUP:
+        built, key = {group: [detector.scene_frames(source) for source in sources]}, "detector_frames_s"
+    else:
+        traces = [scene_trace(source, perception) for source in sources]
+        built, key = {g: traces for g in GROUPS if g != detector.GROUP}, "trace_building_s"
+    record[key] = round(time.monotonic() - started, 1)
+    print(f"built the {key.removesuffix('_s').replace('_', ' ')} of {len(sources)} sources in {record[key]} s",
+          flush=True)
+    return built
 
 
 def _sources(data: list[str], per_scene: int | None, groups: list[str]) -> list[TraceSource]:

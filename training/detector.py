@@ -42,16 +42,16 @@ from scenarios.classes import CLASS_INDEX
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE, Dataset
 from scenarios.resolve import resolve_scene
 from training.loop import descend
-from training.samples import held_out_split
+from training.samples import TraceSource, held_out_split
 
 WIDTHS = (16, 32, 64)
 FRAME_STRIDE = 2           # frames between samples of one side (neighbouring frames are much alike)
 BATCH = 8
 LEARNING_RATE = 2e-3
-MAX_STEPS = 1500           # about 15 minutes here; the time budget is a safety stop
+MAX_STEPS = 3000           # about 13 minutes here; the time budget is a safety stop
 MIN_OVERLAP = 0.1
 HEAT_PRIOR = 0.05          # the heat maps' initial probability (CenterNet's bias initialisation)
-CURVE_EVERY = 50
+CURVE_EVERY = 25
 
 
 def _conv(cin: int, cout: int, stride: int) -> nn.Sequential:
@@ -121,21 +121,27 @@ def side_frames(dataset: Dataset, sequence: str | None, side: str, stride: int =
 
 @dataclass
 class SceneFrames:
-    """Both sides' sample frames of one training scene (a built-in scene at a training seed)."""
+    """Both sides' sample frames of one training source (a built-in scene at a training seed, or a
+    data-set root's sequence); ``name`` and ``seed`` are its identity for the held-out policy."""
 
-    name: str
-    seed: int
+    source: TraceSource
     sides: list[Frames]
 
+    @property
+    def name(self) -> str:
+        return self.source.name
 
-def scene_frames(name: str, seed: int, first_s: float | None = None) -> SceneFrames:
-    """A training scene generated with its point clouds (or taken from the scene cache), its first
-    ``first_s`` seconds if given."""
-    value = f"{name}:{seed}" + ("" if first_s is None else f"@{first_s:g}s")
-    resolved = resolve_scene(value, pointclouds=True)
+    @property
+    def seed(self) -> int:
+        return self.source.seed
+
+
+def scene_frames(source: TraceSource) -> SceneFrames:
+    """A source's frames with their point clouds; a built-in scene is generated with them (or taken
+    from the scene cache)."""
+    resolved = resolve_scene(source.value, pointclouds=True)
     dataset = resolved.open()
-    sides = [side_frames(dataset, resolved.sequence, side) for side in (VEHICLE, INFRASTRUCTURE)]
-    return SceneFrames(name, seed, sides)
+    return SceneFrames(source, [side_frames(dataset, resolved.sequence, side) for side in (VEHICLE, INFRASTRUCTURE)])
 
 
 def gaussian_radius(length: np.ndarray, width: np.ndarray, min_overlap: float = MIN_OVERLAP) -> np.ndarray:
@@ -267,8 +273,8 @@ def graphs(net: BevCenterNet) -> dict[str, np.ndarray]:
 
 
 # --- the group -------------------------------------------------------------------------------
-def train(scenes: list[SceneFrames], budget_s: float, seed: int,
-          max_steps: int = MAX_STEPS) -> tuple[dict[str, dict[str, np.ndarray]], dict]:
+def train(scenes: list[SceneFrames], budget_s: float, seed: int, max_steps: int = MAX_STEPS,
+          batch: int = BATCH) -> tuple[dict[str, dict[str, np.ndarray]], dict]:
     """The detector trained on ``scenes`` less the held-out ones within ``budget_s``: its weights
     file's arrays and its record (curves, held-out car AP, times)."""
     fitting, held = held_out_split(scenes)
@@ -284,7 +290,7 @@ def train(scenes: list[SceneFrames], budget_s: float, seed: int,
     parts: dict[str, list[float]] = {"heat": [], "regression": []}
 
     def step_loss() -> torch.Tensor:
-        picks = [everything[i] for i in rng.choice(len(everything), BATCH, replace=False)]
+        picks = [everything[i] for i in rng.choice(len(everything), batch, replace=False)]
         total, heat, regression = loss_of(net, _batch(training, picks, rng))
         parts["heat"].append(float(heat.detach()))
         parts["regression"].append(float(regression.detach()))
@@ -292,11 +298,12 @@ def train(scenes: list[SceneFrames], budget_s: float, seed: int,
 
     curve = descend(step_loss, optimiser, schedule, max_steps, started + budget_s, CURVE_EVERY)
     trained_s = time.monotonic() - started
-    record = {"loss": curve, "steps": len(parts["heat"]), "batch": BATCH, "train_frames": len(everything),
+    record = {"loss": curve, "steps": len(parts["heat"]), "batch": batch, "train_frames": len(everything),
               "heat_loss_last": float(np.mean(parts["heat"][-CURVE_EVERY:])),
               "regression_loss_last": float(np.mean(parts["regression"][-CURVE_EVERY:])),
               "train_s": round(trained_s, 1)}
     record["held_out"] = car_ap(net, held_out) if held_out else None
-    record["held_out_scenes"] = [(scene.name, scene.seed) for scene in held]
+    record["traces"] = {"trained": [scene.source.record() for scene in fitting],
+                        "held_out": [scene.source.record() for scene in held]}
     return {GROUP: graphs(net)}, record
 

@@ -24,6 +24,7 @@ GROUND_REACH_M = 30.0                  # the ground is found among the points th
 GROUND_BIN_M = 0.1
 CHANNELS = ("slice_0", "slice_1", "slice_2", "slice_3", "max_height", "density", "intensity")
 STRIDE = 4                             # the detector's output cells: 1.6 m
+_DENSITY = (np.log1p(np.arange(DENSITY_FULL + 1)) / np.log1p(DENSITY_FULL)).astype(np.float32)  # by point count
 
 
 @dataclass(frozen=True)
@@ -74,15 +75,15 @@ def rasterize(points: np.ndarray, raster: RasterGrid, ground_z: float) -> np.nda
     n, bands = rows * cols, len(SLICES_M)
     # every point's band: 0 at the ground, k + 1 in slice k; counted per cell and band at once
     band = np.searchsorted(np.asarray(SLICES_M, np.float32), height, side="right")
-    per_band = np.bincount(cell * bands + band, minlength=n * bands).reshape(n, bands).T.astype(np.float32)
+    per_band = np.bincount(band * n + cell, minlength=bands * n).reshape(bands, n)
     count = per_band.sum(axis=0)
-    seen = np.maximum(count, 1.0)
+    seen = np.maximum(count, 1).astype(np.float32)
     out = np.empty((len(CHANNELS), n), np.float32)
-    out[:bands - 1] = per_band[1:] / seen
+    np.divide(per_band[1:], seen, out=out[:bands - 1])
     top = np.zeros(n, np.float32)
     np.maximum.at(top, cell, np.maximum(height, 0.0))
     out[4] = top / MAX_HEIGHT_M
-    out[5] = np.minimum(np.log1p(count) / np.float32(np.log1p(DENSITY_FULL)), 1.0)
+    out[5] = _DENSITY[np.minimum(count, DENSITY_FULL)]
     out[6] = np.bincount(cell, weights=intensity, minlength=n).astype(np.float32) / seen / np.float32(255.0)
     return out.reshape(len(CHANNELS), rows, cols)
 

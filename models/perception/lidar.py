@@ -9,6 +9,7 @@ above the ground in the same raster, detected or not. Nothing here reads a label
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
@@ -28,7 +29,7 @@ class LidarPerception:
     detector: BevDetector
     tracker: MultiObjectTracker = field(default_factory=MultiObjectTracker)
     counts: dict = field(default_factory=lambda: {"frames": 0, "points": 0, "detections": 0})
-    reads_points = True
+    reads_points: ClassVar[bool] = True   # its detections come from the frame's cloud
 
     def __post_init__(self):
         self._last: tuple[str, np.ndarray, float] | None = None   # frame id, raster, ground
