@@ -23,6 +23,7 @@ demo: $(STAMP)
 bench: $(STAMP)
 	$(PY) bench/generate.py
 	$(PY) bench/lidar.py
+	$(PY) bench/detector.py
 	$(PY) bench/stages.py
 	$(PY) bench/transport.py
 	$(PY) bench/replay.py

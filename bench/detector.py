@@ -2,6 +2,8 @@
 
     python bench/detector.py [--scene occluded-crossing:100] [--frames N] [--quick] [--json PATH]
 
+``--quick`` times the first frames of ``QUICK_SCENE`` (the scene the lidar tests generate) only.
+
 For each side, every frame of the scene (generated with its clouds, or taken from the cache) in
 order, as a node runs it, on one thread: the cloud read from its PCD file (the data set's cost,
 reported apart), then the stages of ``perceive``: raster, network (OpenCV running the shipped
@@ -27,6 +29,7 @@ from scenarios.resolve import resolve_scene
 STAGES = ("read", "raster", "network", "decode", "tracker")
 TARGET_MS = 15.0
 QUICK_FRAMES = 5
+QUICK_SCENE = "occluded-crossing@2s"
 
 
 def time_side(scene: str, side: str, frames: int | None) -> dict:
@@ -62,20 +65,21 @@ def time_side(scene: str, side: str, frames: int | None) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--scene", default="occluded-crossing:100")
+    parser.add_argument("--scene", default=None, help="default occluded-crossing:100 (--quick: QUICK_SCENE)")
     parser.add_argument("--frames", type=int, default=None, help="frames per side (default: all)")
     add_output_arguments(parser, "detector")
     args = parser.parse_args()
     use_node_threads()
     description = machine()
     frames = args.frames or (QUICK_FRAMES if args.quick else None)
-    sides = [time_side(args.scene, side, frames) for side in (VEHICLE, INFRASTRUCTURE)]
-    print(f"lidar backend on {args.scene} ({machine_line(description)})\n")
+    scene = args.scene or (QUICK_SCENE if args.quick else "occluded-crossing:100")
+    sides = [time_side(scene, side, frames) for side in (VEHICLE, INFRASTRUCTURE)]
+    print(f"lidar backend on {scene} ({machine_line(description)})\n")
     print(markdown_table(["side", "frames", "points", "detections", *STAGES, "perceive", "target met"],
                          [[s["side"], str(s["frames"]), f"{s['points_median']:.0f}", f"{s['detections_median']:.0f}",
                            *(f"{s[name]['p50']:.2f} / {s[name]['p95']:.2f}" for name in (*STAGES, "perceive")),
                            "yes" if s["perceive"]["p50"] <= TARGET_MS else "NO"] for s in sides]))
-    write_results(args.json, {"bench": "detector", "scene": args.scene, "quick": args.quick, "machine": description,
+    write_results(args.json, {"bench": "detector", "scene": scene, "quick": args.quick, "machine": description,
                               "target_ms": TARGET_MS, "sides": sides})
 
 

@@ -443,13 +443,18 @@ def crafted(change) -> bytes:
     return change(document) or wire_payload(document)
 
 
+def refused(payload: bytes, reason: Reason, field: str) -> WireError:
+    """The error decoding ``payload`` raises, checked to give ``reason`` and name ``field``."""
+    with pytest.raises(WireError) as error:
+        decode(payload)
+    assert error.value.reason is reason, error.value
+    assert field in error.value.detail
+    return error.value
+
+
 @pytest.mark.parametrize("reason, field, change", CASES)
 def test_a_crafted_payload_is_refused_with_its_reason_naming_the_field(reason, field, change):
-    with pytest.raises(WireError) as refused:
-        decode(crafted(change))
-    assert refused.value.reason is reason, refused.value
-    assert field in refused.value.detail
-    assert reason.value in str(refused.value)
+    assert reason.value in str(refused(crafted(change), reason, field))
 
 
 CHANNEL_CASES = [case for case in CASES if case.values[1].split(".")[0] in CHANNELS
@@ -522,10 +527,7 @@ POINT_CASES = [
 
 @pytest.mark.parametrize("reason, field, change", POINT_CASES)
 def test_a_malformed_point_cloud_is_refused_with_its_reason(reason, field, change):
-    with pytest.raises(WireError) as refused:
-        decode(crafted_points(change))
-    assert refused.value.reason is reason, refused.value
-    assert field in refused.value.detail
+    refused(crafted_points(change), reason, field)
 
 
 @pytest.mark.parametrize("reason, field, change", [case for case in POINT_CASES if case.values[0] is not Reason.KIND])

@@ -16,7 +16,7 @@ from vehicle_node.pipeline import STAGES
 
 ROOT = Path(__file__).resolve().parents[1]
 RESTART_PHASES = ("imports", "weights", "rejoin", "first_frame", "fused")
-SCRIPTS = ("stages", "transport", "replay", "bytes", "restart")
+SCRIPTS = ("stages", "transport", "replay", "bytes", "detector", "restart")
 MACHINE_KEYS = {"platform", "machine", "processor", "cpu_count", "load_average", "python", "numpy", "torch", "zenoh"}
 
 
@@ -121,3 +121,12 @@ def test_restart_splits_a_restarted_infrastructure_s_way_back_into_its_phases(re
     assert restart["imports_s"] > 0 and restart["weights_s"] > 0
     assert restart["reference_s"] > 0
     assert result["median"]["total_s"] == restart["total_s"] and result["median"]["ratio_to_reference"] > 0
+
+
+def test_detector_times_every_stage_of_the_lidar_backend_on_both_sides(results):
+    result = results["detector"]
+    assert [side["side"] for side in result["sides"]] == ["vehicle", "infrastructure"]
+    for side in result["sides"]:
+        assert side["frames"] == 5 and side["points_median"] > 20_000
+        for stage in ("read", "raster", "network", "decode", "tracker", "perceive"):
+            assert_figure(side[stage])

@@ -15,9 +15,12 @@ its shifted self by ``MIN_OVERLAP``); the regressions at that cell. Loss: Center
 the heat maps, L1 on the regressions at the objects' cells. Augmentation: a mirror across the
 sensor's x axis (y and the heading negated), half the time.
 
-Both sides train one network: the raster's heights are above each frame's ground, so a roof and a
-pole LiDAR look alike but for their viewpoint. Evaluation: car AP (BEV IoU 0.5) on the held-out
-scenes' frames (``training.samples.held_out_split``'s policy), each side's own labels.
+One network serves both sides and early fusion: the raster's heights are above each frame's
+ground, so a roof and a pole LiDAR look alike but for their viewpoint, and it trains on three
+kinds of frames: each side's own (its own labels), and the vehicle's cloud with its paired
+unit's moved in as early fusion merges them (``merged``, the cooperative labels: what either
+sensor has returns on). Evaluation: car AP (BEV IoU 0.5) per kind of frame on the held-out
+sources (``training.samples.held_out_split``'s policy).
 
 The weights file holds the network as two ONNX graphs, the backbone (raster to features) and the
 heads (features to the maps), batch norm folded into the convolutions, which the nodes run with
@@ -28,21 +31,25 @@ from __future__ import annotations
 import io
 import time
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 from torch import nn
 
 from evaluation.detection import DetectionSuite
+from infra_node.producer import crop_to_grid
 from models.lidar.detector import FEATURES, GROUP
 from models.lidar.heads import HEADS, NUM_CLASSES, decode
 from models.lidar.raster import CHANNELS, RASTERS, STRIDE, RasterGrid, ground_height, rasterize
 from scenarios.classes import CLASS_INDEX
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE, Dataset
+from scenarios.geometry import INFRA_GRID
+from scenarios.labels import LabelSet
 from scenarios.resolve import resolve_scene
 from training.loop import descend
-from training.samples import TraceSource, held_out_split
+from vehicle_node.pipeline import merge_clouds
+from training.samples import FromSource, TraceSource, held_out_split
 
 WIDTHS = (16, 32, 64)
 FRAME_STRIDE = 2           # frames between samples of one side (neighbouring frames are much alike)
@@ -89,51 +96,62 @@ class BevCenterNet(nn.Module):
 
 
 # --- samples ---------------------------------------------------------------------------------
+MERGED = "merged"   # early fusion's input: the vehicle's cloud with its paired unit's moved in
+
+
 @dataclass
 class Frames:
-    """One side's sample frames: rasters as uint8 (their channels lie in [0, 1]), the ground of
-    each, and each frame's labelled boxes and classes in its sensor frame."""
+    """Sample frames of one kind (a side's own, or ``MERGED``): rasters as uint8 (their channels
+    lie in [0, 1]) over the grid of ``side``, the ground of each, and each frame's labelled boxes
+    and classes in that side's sensor frame."""
 
+    kind: str
     side: str
-    rasters: list[np.ndarray]
-    grounds: list[float]
-    boxes: list[np.ndarray]
-    classes: list[np.ndarray]
+    rasters: list[np.ndarray] = field(default_factory=list)
+    grounds: list[float] = field(default_factory=list)
+    boxes: list[np.ndarray] = field(default_factory=list)
+    classes: list[np.ndarray] = field(default_factory=list)
 
     def __len__(self) -> int:
         return len(self.rasters)
 
+    def add(self, points: np.ndarray, labels: LabelSet) -> None:
+        ground = ground_height(points)
+        known = [o for o in labels.objects if o.category in CLASS_INDEX]
+        self.rasters.append(np.round(rasterize(points, RASTERS[self.side], ground) * 255).astype(np.uint8))
+        self.grounds.append(ground)
+        self.boxes.append(np.array([o.box for o in known], np.float64).reshape(-1, 7))
+        self.classes.append(np.array([CLASS_INDEX[o.category] for o in known], np.int64))
+
 
 def side_frames(dataset: Dataset, sequence: str | None, side: str, stride: int = FRAME_STRIDE) -> Frames:
-    raster = RASTERS[side]
-    out = Frames(side, [], [], [], [])
+    """A side's own frames, labelled with its own labels (what its sensor has returns on)."""
+    out = Frames(side, side)
     for frame in dataset.sequence_frames(side, sequence)[::stride]:
-        points = dataset.points(frame)
-        ground = ground_height(points)
-        labels = dataset.labels(frame)
-        known = [o for o in labels.objects if o.category in CLASS_INDEX]
-        out.rasters.append(np.round(rasterize(points, raster, ground) * 255).astype(np.uint8))
-        out.grounds.append(ground)
-        out.boxes.append(np.array([o.box for o in known], np.float64).reshape(-1, 7))
-        out.classes.append(np.array([CLASS_INDEX[o.category] for o in known], np.int64))
+        out.add(dataset.points(frame), dataset.labels(frame))
+    return out
+
+
+def merged_frames(dataset: Dataset, sequence: str | None, stride: int = FRAME_STRIDE) -> Frames:
+    """Early fusion's input as the vehicle builds it: each vehicle frame's cloud with its paired
+    unit's (cropped as the unit sends it) moved in through the pair's pose chain, labelled with the
+    cooperative labels (what either sensor has returns on)."""
+    out = Frames(MERGED, VEHICLE)
+    for pair in dataset.sequence_pairs(sequence)[::stride]:
+        theirs = crop_to_grid(dataset.points(dataset.frame(INFRASTRUCTURE, pair.infrastructure_frame)), INFRA_GRID)
+        merged = merge_clouds(dataset.points(dataset.frame(VEHICLE, pair.vehicle_frame)),
+                              [(theirs, dataset.pose_chain(pair).T_inf_veh)])
+        out.add(merged, dataset.cooperative_labels(pair))
     return out
 
 
 @dataclass
-class SceneFrames:
-    """Both sides' sample frames of one training source (a built-in scene at a training seed, or a
-    data-set root's sequence); ``name`` and ``seed`` are its identity for the held-out policy."""
+class SceneFrames(FromSource):
+    """The sample frames of one training source (a built-in scene at a training seed, or a data-set
+    root's sequence): each side's own and the merged ones."""
 
     source: TraceSource
     sides: list[Frames]
-
-    @property
-    def name(self) -> str:
-        return self.source.name
-
-    @property
-    def seed(self) -> int:
-        return self.source.seed
 
 
 def scene_frames(source: TraceSource) -> SceneFrames:
@@ -141,7 +159,9 @@ def scene_frames(source: TraceSource) -> SceneFrames:
     from the scene cache)."""
     resolved = resolve_scene(source.value, pointclouds=True)
     dataset = resolved.open()
-    return SceneFrames(source, [side_frames(dataset, resolved.sequence, side) for side in (VEHICLE, INFRASTRUCTURE)])
+    sequence = resolved.sequence
+    return SceneFrames(source, [side_frames(dataset, sequence, VEHICLE), side_frames(dataset, sequence, INFRASTRUCTURE),
+                                merged_frames(dataset, sequence)])
 
 
 def gaussian_radius(length: np.ndarray, width: np.ndarray, min_overlap: float = MIN_OVERLAP) -> np.ndarray:
@@ -228,21 +248,22 @@ def loss_of(net: BevCenterNet, batch) -> tuple[torch.Tensor, torch.Tensor, torch
 
 
 # --- evaluation and export -------------------------------------------------------------------
-def car_ap(net: BevCenterNet, frames: list[Frames]) -> dict:
+def held_out_ap(net: BevCenterNet, frames: list[Frames]) -> dict:
     """Car AP and AP per class (BEV IoU 0.5) of the network's decoded peaks against each frame's
-    own labels, over every frame of ``frames``."""
-    suite = DetectionSuite()
+    labels, per kind of frame (each side's own, merged) over every frame of ``frames``."""
+    suites: dict[str, DetectionSuite] = {}
     net.eval()
     with torch.no_grad():
-        for side in frames:
-            raster = RASTERS[side.side]
-            for k in range(len(side)):
-                heads = net(torch.from_numpy(side.rasters[k].astype(np.float32)[None] / 255.0))[0].numpy()
-                peaks = decode(heads, raster, side.grounds[k])
-                suite.add_frame(peaks.boxes, peaks.scores, peaks.classes, side.boxes[k], side.classes[k])
+        for part in frames:
+            suite = suites.setdefault(part.kind, DetectionSuite())
+            for k in range(len(part)):
+                heads = net(torch.from_numpy(part.rasters[k].astype(np.float32)[None] / 255.0))[0].numpy()
+                peaks = decode(heads, RASTERS[part.side], part.grounds[k])
+                suite.add_frame(peaks.boxes, peaks.scores, peaks.classes, part.boxes[k], part.classes[k])
     net.train()
-    summary = suite.summary()
-    return {"car_ap": summary["car_ap"], "ap_by_class": summary["ap_by_class"], "frames": sum(map(len, frames))}
+    return {kind: {"car_ap": summary["car_ap"], "ap_by_class": summary["ap_by_class"],
+                   "frames": sum(len(f) for f in frames if f.kind == kind)}
+            for kind, summary in ((kind, suite.summary()) for kind, suite in suites.items())}
 
 
 def _onnx(module: nn.Module, example: torch.Tensor, name: str) -> np.ndarray:
@@ -302,7 +323,7 @@ def train(scenes: list[SceneFrames], budget_s: float, seed: int, max_steps: int 
               "heat_loss_last": float(np.mean(parts["heat"][-CURVE_EVERY:])),
               "regression_loss_last": float(np.mean(parts["regression"][-CURVE_EVERY:])),
               "train_s": round(trained_s, 1)}
-    record["held_out"] = car_ap(net, held_out) if held_out else None
+    record["held_out"] = held_out_ap(net, held_out) if held_out else None
     record["traces"] = {"trained": [scene.source.record() for scene in fitting],
                         "held_out": [scene.source.record() for scene in held]}
     return {GROUP: graphs(net)}, record

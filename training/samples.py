@@ -108,8 +108,21 @@ class PairedFrame:
     command: str
 
 
+class FromSource:
+    """What is built from a ``source`` (a ``TraceSource``) goes by its ``name`` and ``seed`` in the
+    records and the held-out policy."""
+
+    @property
+    def name(self) -> str:
+        return self.source.name
+
+    @property
+    def seed(self) -> int:
+        return self.source.seed
+
+
 @dataclass(frozen=True)
-class SceneTrace:
+class SceneTrace(FromSource):
     source: TraceSource
     perception: str                  # the backend both sides ran, NAME[:ARG]
     dataset: Dataset
@@ -119,14 +132,6 @@ class SceneTrace:
     infra: SideTrace
     pairs: list[PairedFrame]
     truth: SequenceTruth             # cooperative labels, expert future and map rasters per vehicle frame
-
-    @property
-    def name(self) -> str:
-        return self.source.name
-
-    @property
-    def seed(self) -> int:
-        return self.source.seed
 
 
 def assign_truth(dets: Detections, boxes: np.ndarray, classes: np.ndarray, gate_m: float = TRUTH_GATE_M) -> np.ndarray:
