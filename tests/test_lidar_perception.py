@@ -15,6 +15,7 @@ from models.lidar.heads import HEADS, LOG_SIZE, NUM_CLASSES, OFFSET, YAW, Z, dec
 from models.lidar.raster import (CHANNELS, DENSITY_FULL, MAX_HEIGHT_M, RASTERS, ground_height, obstacles,
                                  rasterize)
 from models.perception import PerceptionSource, SensorFrame, build_perception
+from models.perception.lidar import heading_along_motion
 from scenarios.classes import CLASS_INDEX
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE, Dataset
 from scenarios.resolve import resolve_scene
@@ -110,6 +111,16 @@ def test_peaks_are_local_maxima_above_the_threshold_best_first():
     np.testing.assert_array_equal(peaks.cells, [[10, 10], [30, 40]])
     assert (np.diff(peaks.scores) < 0).all()
     np.testing.assert_allclose(peaks.boxes[0], [-51.2 + 10.5 * 1.6, -51.2 + 10.5 * 1.6, 0.0, 1, 1, 1, 0.0])
+
+
+def test_a_heading_against_its_track_s_motion_is_turned_round():
+    boxes = np.array([[0, 0, 0, 4, 2, 1.5, 0.1], [0, 0, 0, 4, 2, 1.5, 3.0], [0, 0, 0, 4, 2, 1.5, 3.0],
+                      [0, 0, 0, 0.6, 0.6, 1.7, -1.5]])
+    velocities = np.array([[5.0, 0.0], [5.0, 0.0], [0.5, 0.0], [0.0, 1.2]])  # the third too slow to say
+    turned, flipped = heading_along_motion(boxes, velocities)
+    assert flipped == 2
+    np.testing.assert_allclose(turned[:, 6], [0.1, 3.0 - np.pi, 3.0, np.pi - 1.5])
+    np.testing.assert_array_equal(turned[:, :6], boxes[:, :6])
 
 
 # --- the exported graph ----------------------------------------------------------------------

@@ -13,7 +13,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from scenarios.geometry import transform_points
+from scenarios.geometry import transform_points, wrap_angle
 
 from ..detections import Detections
 from ..lidar.detector import BevDetector
@@ -28,7 +28,7 @@ class LidarPerception:
     raster: RasterGrid
     detector: BevDetector
     tracker: MultiObjectTracker = field(default_factory=MultiObjectTracker)
-    counts: dict = field(default_factory=lambda: {"frames": 0, "points": 0, "detections": 0})
+    counts: dict = field(default_factory=lambda: {"frames": 0, "points": 0, "detections": 0, "headings_flipped": 0})
     reads_points: ClassVar[bool] = True   # its detections come from the frame's cloud
 
     def __post_init__(self):
@@ -41,12 +41,14 @@ class LidarPerception:
         peaks = decode(self.detector.heads(self.detector.features(raster_map)), self.raster, ground)
         world_xy = transform_points(frame.T_sensor_world, peaks.boxes[:, :3])[:, :2]
         ids, world_velocity = self.tracker.update(frame.t_us, world_xy, peaks.classes)
+        velocities = world_velocity @ frame.T_sensor_world[:2, :2]
+        boxes, flipped = heading_along_motion(peaks.boxes, velocities)
         self._last = (frame.frame_id, raster_map, ground)
         self.counts["frames"] += 1
         self.counts["points"] += len(points)
         self.counts["detections"] += len(peaks)
-        return Detections(peaks.boxes, world_velocity @ frame.T_sensor_world[:2, :2], peaks.scores, peaks.classes,
-                          ids)
+        self.counts["headings_flipped"] += flipped
+        return Detections(boxes, velocities, peaks.scores, peaks.classes, ids)
 
     def obstacles(self, frame: SensorFrame) -> np.ndarray:
         if self._last is None or self._last[0] != frame.frame_id:
@@ -57,7 +59,25 @@ class LidarPerception:
         return obstacles(raster_map, self.raster, ground)
 
     def summary(self) -> dict:
-        return {"backend": "lidar", "weights": self.detector.meta.get("trained", {}), **self.counts}
+        return {"backend": "lidar", **self.counts}
+
+
+MIN_HEADING_SPEED = 1.0   # m/s: a track moving at least this fast goes where its box points
+
+
+def heading_along_motion(boxes: np.ndarray, velocities: np.ndarray,
+                         min_speed: float = MIN_HEADING_SPEED) -> tuple[np.ndarray, int]:
+    """The boxes with each heading turned by 180 degrees where it points against its track's
+    motion (AB3DMOT's orientation correction): a box's outline says its axis, not which way along
+    it the object faces, and the detector's heading flips; how many were turned."""
+    speed = np.hypot(velocities[:, 0], velocities[:, 1])
+    against = np.cos(np.arctan2(velocities[:, 1], velocities[:, 0]) - boxes[:, 6]) < 0
+    flip = (speed >= min_speed) & against
+    if not flip.any():
+        return boxes, 0
+    boxes = boxes.copy()
+    boxes[flip, 6] = wrap_angle(boxes[flip, 6] + np.pi)
+    return boxes, int(flip.sum())
 
 
 def build(source: PerceptionSource, arg: str | None) -> LidarPerception:
