@@ -1,9 +1,10 @@
 """Benchmark: lockstep replay speed, scene seconds per wall second, of both nodes as OS processes.
 
-    python bench/replay.py [--quick] [--runs N] [--json PATH]
+    python bench/replay.py [--quick] [--runs N] [--perception NAME] [--json PATH]
 
 Each run is ``evaluation.pair.run_pair`` on the default scene (lockstep, over Zenoh on
-loopback, univ2x, the seed for both nodes' noise), timed from the outside:
+loopback, univ2x, the seed for both nodes' noise, both nodes on ``--perception``'s backend),
+timed from the outside:
 
     end to end    the report's scene span (``wire.scene_seconds``) over the wall time of the whole
                   ``run_pair`` call: both processes' start, scene loading, connecting, the replay,
@@ -30,6 +31,7 @@ from common import (BENCH_SCENE, BENCH_SEED, QUICK_SCENE, add_output_arguments, 
                     write_results)
 
 from evaluation.pair import run_pair
+from models.perception import add_perception_argument
 from scenarios.resolve import resolve_scene
 
 VEHICLE_FRAME = re.compile(r"^vehicle-node: t_v (\d+):", re.MULTILINE)  # one per processed frame
@@ -71,8 +73,8 @@ class FrameLog:
             self.frames += [(seen, int(t_v)) for t_v in self.pattern.findall(lines)]
 
 
-def timed_run(scene: str, out_dir: Path, tag: str) -> dict:
-    seeded = ["--seed", str(BENCH_SEED)]
+def timed_run(scene: str, out_dir: Path, tag: str, perception: str) -> dict:
+    seeded = ["--seed", str(BENCH_SEED), "--perception", perception]
     with FrameLog(out_dir / f"{tag}.vehicle.log", VEHICLE_FRAME) as log:  # run_pair's log file name for the vehicle
         started = time.monotonic()
         run = run_pair(scene, out_dir, seeded, seeded, timeout_s=RUN_TIMEOUT_S, tag=tag)
@@ -88,12 +90,14 @@ def timed_run(scene: str, out_dir: Path, tag: str) -> dict:
             # wall time per frame in the steady state, beside the compute the vehicle reports for a frame
             # (perception, fusion and planning, without the per-frame scoring of the metrics)
             "steady_ms_per_frame": steady_wall_s / (len(log.frames) - 1) * 1e3,
-            "reported_vehicle_frame_ms": run.vehicle["compute_ms"]["vehicle_frame"]}
+            "reported_vehicle_frame_ms": run.vehicle["compute_ms"]["vehicle_frame"],
+            "reported_infra_frame_ms": run.infra["compute_ms"]["infra_frame"]}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--runs", type=int, default=None, help=f"runs (default {FULL_RUNS}, --quick {QUICK_RUNS})")
+    add_perception_argument(parser)
     add_output_arguments(parser, "replay")
     args = parser.parse_args()
     runs = args.runs or (QUICK_RUNS if args.quick else FULL_RUNS)
@@ -101,20 +105,26 @@ def main() -> None:
     scene = QUICK_SCENE if args.quick else BENCH_SCENE
     resolve_scene(scene)  # generated (or found in the cache) before any run is timed
     with tempfile.TemporaryDirectory() as scratch:
-        results = [timed_run(scene, Path(scratch), f"run{k}") for k in range(runs)]
+        results = [timed_run(scene, Path(scratch), f"run{k}", args.perception) for k in range(runs)]
     median = {key: statistics.median(r[key] for r in results)
               for key in ("scene_s", "wall_s", "end_to_end_speed", "startup_s", "steady_speed", "shutdown_s",
                           "steady_ms_per_frame")}
-    median["reported_vehicle_frame_p50_ms"] = statistics.median(r["reported_vehicle_frame_ms"]["p50"] for r in results)
-    print(f"Lockstep replay of {scene}, both nodes as processes, median of {runs} run(s) "
+    for node in ("vehicle", "infra"):
+        for q in ("p50", "p95"):
+            median[f"reported_{node}_frame_{q}_ms"] = statistics.median(r[f"reported_{node}_frame_ms"][q]
+                                                                        for r in results)
+    print(f"Lockstep replay of {scene}, both nodes as processes on {args.perception}, median of {runs} run(s) "
           f"({machine_line(description)})\n")
     print(markdown_table(["scene s", "wall s", "end to end x", "startup s", "steady state x", "shutdown s",
-                          "steady ms / frame", "reported vehicle frame p50 ms"],
+                          "steady ms / frame", "vehicle frame p50 / p95 ms", "infra frame p50 / p95 ms"],
                          [[f"{median['scene_s']:.1f}", f"{median['wall_s']:.2f}", f"{median['end_to_end_speed']:.1f}",
                            f"{median['startup_s']:.2f}", f"{median['steady_speed']:.1f}", f"{median['shutdown_s']:.2f}",
-                           f"{median['steady_ms_per_frame']:.1f}", f"{median['reported_vehicle_frame_p50_ms']:.1f}"]]))
+                           f"{median['steady_ms_per_frame']:.1f}",
+                           *(f"{median[f'reported_{n}_frame_p50_ms']:.1f} / {median[f'reported_{n}_frame_p95_ms']:.1f}"
+                             for n in ("vehicle", "infra"))]]))
     print(f"\ntarget: >= {TARGET_SPEED:g} x real time")
-    write_results(args.json, {"bench": "replay", "scene": scene, "quick": args.quick, "target_speed": TARGET_SPEED,
+    write_results(args.json, {"bench": "replay", "scene": scene, "perception": args.perception, "quick": args.quick,
+                              "target_speed": TARGET_SPEED,
                               "machine": description, "median": median, "runs": results})
 
 
