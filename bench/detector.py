@@ -7,26 +7,23 @@
 For each side, every frame of the scene (generated with its clouds, or taken from the cache) in
 order, as a node runs it, on one thread: the cloud read from its PCD file (the data set's cost,
 reported apart), then the stages of ``perceive``: raster, network (OpenCV running the shipped
-graph), decoding and the tracker. p50 / p95 in ms; the target is perceive (raster to tracker)
+graphs), decoding and the tracker (with the heading turned along the motion), as the backend
+times them (``LidarPerception.stage_ms``). p50 / p95 in ms; the target is perceive (raster to tracker)
 at most 15 ms. Prints a markdown table and writes the figures as JSON.
 """
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
 from common import add_output_arguments, machine, machine_line, markdown_table, percentiles, write_results
 
 from models.learned.weights import use_node_threads
-from models.lidar.heads import decode
-from models.lidar.raster import ground_height, rasterize
 from models.perception import PerceptionSource, SensorFrame, build_perception
+from models.perception.lidar import STAGES
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE
-from scenarios.geometry import transform_points
 from scenarios.resolve import resolve_scene
 
-STAGES = ("read", "raster", "network", "decode", "tracker")
 TARGET_MS = 15.0
 QUICK_FRAMES = 5
 QUICK_SCENE = "occluded-crossing@2s"
@@ -39,25 +36,12 @@ def time_side(scene: str, side: str, frames: int | None) -> dict:
     laps: dict[str, list[float]] = {name: [] for name in (*STAGES, "perceive")}
     points_per_frame, detections = [], []
     for frame in dataset.sequence_frames(side, resolved.sequence)[:frames]:
-        sensor = SensorFrame.of(dataset, frame)
-        t = [time.perf_counter()]
-        points = sensor.cloud()
-        t.append(time.perf_counter())
-        ground = ground_height(points)
-        raster_map = rasterize(points, backend.raster, ground)
-        t.append(time.perf_counter())
-        heads = backend.detector.heads(backend.detector.features(raster_map))
-        t.append(time.perf_counter())
-        peaks = decode(heads, backend.raster, ground)
-        t.append(time.perf_counter())
-        world_xy = transform_points(sensor.T_sensor_world, peaks.boxes[:, :3])[:, :2]
-        backend.tracker.update(sensor.t_us, world_xy, peaks.classes)
-        t.append(time.perf_counter())
-        for name, a, b in zip(STAGES, t, t[1:]):
-            laps[name].append((b - a) * 1e3)
-        laps["perceive"].append((t[-1] - t[1]) * 1e3)
-        points_per_frame.append(len(points))
-        detections.append(len(peaks))
+        points_before = backend.counts["points"]
+        detections.append(len(backend.perceive(SensorFrame.of(dataset, frame))))
+        points_per_frame.append(backend.counts["points"] - points_before)
+        for name, ms in backend.stage_ms.items():
+            laps[name].append(ms)
+        laps["perceive"].append(sum(ms for name, ms in backend.stage_ms.items() if name != "read"))
     return {"side": side, "frames": len(points_per_frame), "points_median": float(np.median(points_per_frame)),
             "detections_median": float(np.median(detections)),
             **{name: percentiles(values) for name, values in laps.items()}}

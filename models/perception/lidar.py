@@ -8,6 +8,7 @@ above the ground in the same raster, detected or not. Nothing here reads a label
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -23,6 +24,9 @@ from ..tracker import MultiObjectTracker
 from .base import PerceptionSource, SensorFrame
 
 
+STAGES = ("read", "raster", "network", "decode", "tracker")   # of perceive, timed per frame
+
+
 @dataclass
 class LidarPerception:
     raster: RasterGrid
@@ -33,16 +37,25 @@ class LidarPerception:
 
     def __post_init__(self):
         self._last: tuple[str, np.ndarray, float] | None = None   # frame id, raster, ground
+        self.stage_ms: dict[str, float] = {}   # the last frame's, by STAGES (bench/detector.py reads them)
 
     def perceive(self, frame: SensorFrame) -> Detections:
+        laps = [time.perf_counter()]
         points = frame.cloud()
+        laps.append(time.perf_counter())
         ground = ground_height(points)
         raster_map = rasterize(points, self.raster, ground)
-        peaks = decode(self.detector.heads(self.detector.features(raster_map)), self.raster, ground)
+        laps.append(time.perf_counter())
+        heads = self.detector.heads(self.detector.features(raster_map))
+        laps.append(time.perf_counter())
+        peaks = decode(heads, self.raster, ground)
+        laps.append(time.perf_counter())
         world_xy = transform_points(frame.T_sensor_world, peaks.boxes[:, :3])[:, :2]
         ids, world_velocity = self.tracker.update(frame.t_us, world_xy, peaks.classes)
         velocities = world_velocity @ frame.T_sensor_world[:2, :2]
         boxes, flipped = heading_along_motion(peaks.boxes, velocities)
+        laps.append(time.perf_counter())
+        self.stage_ms = {stage: (b - a) * 1e3 for stage, a, b in zip(STAGES, laps, laps[1:])}
         self._last = (frame.frame_id, raster_map, ground)
         self.counts["frames"] += 1
         self.counts["points"] += len(points)
