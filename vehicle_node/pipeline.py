@@ -156,6 +156,8 @@ class VehiclePipeline:
         """Own perception, then the fusion of the mode with every unit's frame, sequentially in
         the units' order (frames in time order: tracking and the id handover carry over)."""
         clock = clock or _Stopwatch()
+        if self.union_perception is not None and sensor.points is None:  # read once, for both detectors
+            sensor = replace(sensor, points=sensor.cloud())
         own = self.perception.perceive(sensor)
         lanes = self.mapper.perceive(sensor.T_sensor_world) if self.mapper else \
             MapElements(np.zeros((0, POLYLINE_POINTS, 2), np.float32), np.zeros(0, np.uint8))
