@@ -135,7 +135,7 @@ def test_the_exported_graph_computes_what_the_trained_network_does():
     raster_map = torch.rand(1, len(CHANNELS), 256, 256)
     with torch.no_grad():
         expected = net(raster_map)[0].numpy()
-    detector = BevDetector.from_graphs(graphs(net), {}, VEH)
+    detector = BevDetector.from_graphs(graphs(net), VEH)
     np.testing.assert_allclose(detector.heads(detector.features(raster_map[0].numpy())), expected, atol=2e-4)
 
 
@@ -204,6 +204,6 @@ def test_a_short_training_run_lowers_the_loss_and_exports_graphs_that_load(cloud
     arrays, record = train([frames], budget_s=float("inf"), seed=0, max_steps=50, batch=2)
     assert record["steps"] == 50 and record["held_out"] is None  # one scene: nothing to hold out
     assert record["loss"][-1] < record["loss"][0]
-    detector = BevDetector.from_graphs(arrays["detector"], {}, VEH)
+    detector = BevDetector.from_graphs(arrays["detector"], VEH)
     assert detector.heads(detector.features(frames.sides[0].rasters[0].astype(np.float32) / 255)).shape == \
         (HEADS, 64, 64)

@@ -41,25 +41,24 @@ def _run(net: cv2.dnn.Net, x: np.ndarray) -> np.ndarray:
 class BevDetector:
     backbone: cv2.dnn.Net
     head: cv2.dnn.Net
-    meta: dict
 
     @classmethod
     def load(cls, raster: RasterGrid) -> "BevDetector":
         """The shipped (or ``$V2X_WEIGHTS``) detector, checked on an empty raster of ``raster``."""
-        state, meta = read(GROUP, [GROUP])
+        state, _ = read(GROUP, [GROUP])
         try:
-            return cls.from_graphs(state[GROUP], meta, raster)
+            return cls.from_graphs(state[GROUP], raster)
         except ValueError as e:
             raise WeightsError(weights_path(GROUP), str(e)) from None
 
     @classmethod
-    def from_graphs(cls, graphs: dict[str, np.ndarray], meta: dict, raster: RasterGrid) -> "BevDetector":
+    def from_graphs(cls, graphs: dict[str, np.ndarray], raster: RasterGrid) -> "BevDetector":
         """A detector of the ONNX graphs' bytes; a graph missing, unreadable, or not mapping a raster
         of ``raster`` to the features and the heads' maps is a ``ValueError`` saying which."""
         missing = [name for name in GRAPHS if name not in graphs]
         if missing:
             raise ValueError(f"no {' or '.join(missing)} graph in the detector's weights (has {sorted(graphs)})")
-        detector = cls(_net(graphs["backbone"], "backbone"), _net(graphs["heads"], "heads"), meta)
+        detector = cls(_net(graphs["backbone"], "backbone"), _net(graphs["heads"], "heads"))
         rows, cols = raster.grid.shape
         out_rows, out_cols = rows // STRIDE, cols // STRIDE
         expected = {"features": (FEATURES, out_rows, out_cols), "heads": (HEADS, out_rows, out_cols)}
