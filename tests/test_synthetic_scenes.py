@@ -8,6 +8,7 @@ import tempfile
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -41,23 +42,25 @@ WHOLE = "occluded-crossing"  # as the session's scene cache holds it: other modu
 
 @pytest.fixture(scope="module")
 def built():
-    """Every built-in scene at seed 0 (name -> scene), CLOUDS (name -> scene, dataset, capture
-    times) and WHOLE resolved (its dataset), two at a time (each takes seconds)."""
+    """Every built-in scene at seed 0 (``scenes``: name -> scene), CLOUDS (``clouds``: scene,
+    dataset, capture times) and WHOLE resolved (``whole``: its dataset), two at a time (each
+    takes seconds)."""
     with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
         resolved = pool.submit(resolve_scene, WHOLE)
         runs = {name: pool.submit(_built, name) for name in [CLOUDS, *BUILTIN_SCENES]}
         scenes = {name: run.result() for name, run in runs.items()}
         whole = resolved.result().open()
     scene, root, times = scenes[CLOUDS]
-    yield {**scenes, CLOUDS: (scene, Dataset(root), times), f"{WHOLE} dataset": whole}
+    del scenes[CLOUDS]
+    yield SimpleNamespace(scenes=scenes, clouds=(scene, Dataset(root), times), whole=whole)
     shutil.rmtree(root, ignore_errors=True)
 
 
 @pytest.fixture(scope="module")
 def occluded(built):
     """WHOLE, without point clouds: scene, dataset, capture times."""
-    scene = built[WHOLE]
-    return scene, built[f"{WHOLE} dataset"], capture_times(scene)
+    scene = built.scenes[WHOLE]
+    return scene, built.whole, capture_times(scene)
 
 
 def _label_of(labels, tid):
@@ -160,7 +163,7 @@ def test_expert_yields_to_the_hidden_pedestrian(occluded):
 
 @pytest.mark.parametrize("name", sorted(BUILTIN_SCENES))
 def test_scene_population_and_no_collisions(built, name):
-    scene = built[name]
+    scene = built.scenes[name]
     assert 20 <= len(scene.agents) - 1 <= 80
     types = {a.raw_type for a in scene.agents[1:]}
     assert "Pedestrian" in types and types & {"Cyclist", "Motorcyclist", "Tricyclist"}
@@ -225,7 +228,7 @@ def test_track_ids_are_stable(occluded):
 @pytest.mark.parametrize("name, turn", [("left-turn", "left"), ("right-turn", "right"), ("straight", None)])
 def test_driving_command_follows_the_route(built, name, turn):
     """The command of each frame of the ego's route (its true poses at its capture times)."""
-    scene = built[name]
+    scene = built.scenes[name]
     truth, times = GroundTruth(scene), capture_times(scene)["vehicle"]
     track = EgoTrack(tuple(times), np.array([round(t * 1e6) for t in times.values()]),
                      np.stack([truth.ego_lidar_pose(t) for t in times.values()]))
@@ -251,7 +254,7 @@ def test_the_ego_drives_on_the_drivable_area(occluded):
 
 @pytest.fixture(scope="module")
 def clouds(built):
-    return built[CLOUDS]
+    return built.clouds
 
 
 def test_the_hidden_pedestrian_has_no_vehicle_points_and_many_infrastructure_points(clouds):
