@@ -18,7 +18,10 @@ class Detections:
 
     boxes (N, 7) (x, y, z, l, w, h, yaw) in the sensor frame; velocities (N, 2) over the
     ground, m/s, in the same frame's axes; scores (N,) in [0, 1]; classes (N,) indices
-    into ``CLASSES``; track_ids (N,) stable per object within one producer.
+    into ``CLASSES``; track_ids (N,) stable per object within one producer. features (N, F)
+    float32, from a backend with a learned detector: what it saw at each detection (the BEV
+    feature at its peak), the agent query's source; None from a backend without one. They
+    describe the object as seen in the sensor frame, so a change of frame drops them.
     """
 
     boxes: np.ndarray
@@ -26,6 +29,7 @@ class Detections:
     scores: np.ndarray
     classes: np.ndarray
     track_ids: np.ndarray
+    features: np.ndarray | None = None
 
     def __post_init__(self):
         n = len(self.boxes)
@@ -33,6 +37,8 @@ class Detections:
         for name, shape in shapes.items():
             if np.shape(getattr(self, name)) != shape:
                 raise ValueError(f"Detections.{name} has shape {np.shape(getattr(self, name))}, expected {shape}")
+        if self.features is not None and (np.ndim(self.features) != 2 or len(self.features) != n):
+            raise ValueError(f"Detections.features has shape {np.shape(self.features)}, expected ({n}, F)")
         if n and (self.classes.min() < 0 or self.classes.max() >= len(CLASSES)):
             raise ValueError("Detections.classes out of range")
 
@@ -44,15 +50,17 @@ class Detections:
         return len(self.boxes)
 
     def subset(self, keep) -> "Detections":
-        return Detections(self.boxes[keep], self.velocities[keep], self.scores[keep], self.classes[keep],
-                          self.track_ids[keep])
+        return Detections(*(getattr(self, f)[keep] for f in _FIELDS),
+                          features=None if self.features is None else self.features[keep])
 
     def with_rows(self, rows, replacement: "Detections") -> "Detections":
-        """These detections with ``rows`` (a mask or indices) replaced by ``replacement``'s, in order."""
-        fields = [getattr(self, f).copy() for f in _FIELDS]
-        for field, new in zip(fields, (getattr(replacement, f) for f in _FIELDS)):
-            field[rows] = new
-        return Detections(*fields)
+        """These detections with ``rows`` (a mask or indices) replaced by ``replacement``'s, in
+        order; features only where both have them."""
+        names = _FIELDS + (("features",) if self.features is not None and replacement.features is not None else ())
+        fields = {f: getattr(self, f).copy() for f in names}
+        for f in names:
+            fields[f][rows] = getattr(replacement, f)
+        return Detections(**fields)
 
     def transformed(self, T: np.ndarray) -> "Detections":
         """The same objects in another frame: boxes through ``T``, velocities rotated by it."""
@@ -63,11 +71,13 @@ class Detections:
         """Positions extrapolated ``dt_s`` seconds along their velocities."""
         boxes = self.boxes.copy()
         boxes[:, :2] += self.velocities * dt_s
-        return Detections(boxes, self.velocities, self.scores, self.classes, self.track_ids)
+        return Detections(boxes, self.velocities, self.scores, self.classes, self.track_ids, self.features)
 
     @staticmethod
     def concatenate(parts: list["Detections"]) -> "Detections":
+        """The parts' rows in order; features only where every part has them."""
         parts = [p for p in parts if len(p)]
         if not parts:
             return Detections.empty()
-        return Detections(*(np.concatenate([getattr(p, f) for p in parts]) for f in _FIELDS))
+        features = None if any(p.features is None for p in parts) else np.concatenate([p.features for p in parts])
+        return Detections(*(np.concatenate([getattr(p, f) for p in parts]) for f in _FIELDS), features=features)

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from evaluation.pair import run_pairs
-from models.lidar.detector import BevDetector
+from models.lidar.detector import FEATURES, BevDetector
 from models.lidar.heads import HEADS, LOG_SIZE, NUM_CLASSES, OFFSET, YAW, Z, decode
 from models.lidar.raster import (CHANNELS, DENSITY_FULL, MAX_HEIGHT_M, RASTERS, ground_height, obstacles,
                                  rasterize)
@@ -145,13 +145,14 @@ def clouds():
     return resolve_scene(CLOUDS, pointclouds=True)
 
 
-def _detect(root, sequence, side: str) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+def _detect(root, sequence, side: str) -> list[tuple[np.ndarray, ...]]:
     dataset = Dataset(root)
     perception = build_perception("lidar", PerceptionSource(dataset, side, 0, CLOUDS))
     out = []
     for frame in dataset.sequence_frames(side, sequence):
         dets = perception.perceive(SensorFrame.of(dataset, frame))
-        out.append((dets.boxes, dets.scores, dets.track_ids))
+        assert dets.features.shape == (len(dets), FEATURES)   # what each one's agent query is made of
+        out.append((dets.boxes, dets.scores, dets.track_ids, dets.features))
         assert perception.obstacles(SensorFrame.of(dataset, frame)).shape[1] == 7
     assert perception.summary()["backend"] == "lidar" and perception.summary()["frames"] == len(out)
     return out

@@ -238,3 +238,19 @@ def test_a_frame_s_cloud_is_the_one_given_else_its_file(tmp_path):
         dataclasses.replace(frame, pointcloud_path=tmp_path / "000002.pcd").cloud()
     with pytest.raises(DatasetError, match="vehicle frame 000001: no point cloud"):
         dataclasses.replace(frame, pointcloud_path=None).cloud()
+
+
+def test_detection_features_follow_their_rows_and_stay_in_their_frame():
+    boxes = np.array([[float(k), 0.0, 0.0, 4.0, 1.8, 1.5, 0.0] for k in range(3)])
+    plain = Detections(boxes, np.zeros((3, 2)), np.full(3, 0.5), np.zeros(3, np.int64), np.arange(3))
+    seen = Detections(boxes, np.zeros((3, 2)), np.full(3, 0.5), np.zeros(3, np.int64), np.arange(3),
+                      np.arange(6, dtype=np.float32).reshape(3, 2))
+    np.testing.assert_array_equal(seen.subset([2, 0]).features, [[4, 5], [0, 1]])
+    assert plain.subset([0]).features is None
+    assert Detections.concatenate([seen, seen]).features.shape == (6, 2)
+    assert Detections.concatenate([seen, plain]).features is None   # not every row has them
+    np.testing.assert_array_equal(seen.with_rows([1], seen.subset([0])).features, [[0, 1], [0, 1], [4, 5]])
+    assert seen.with_rows([1], plain.subset([0])).features is None
+    assert seen.transformed(np.eye(4)).features is None and seen.moved(1.0).features is not None
+    with pytest.raises(ValueError, match="features"):
+        Detections(boxes, np.zeros((3, 2)), np.full(3, 0.5), np.zeros(3, np.int64), np.arange(3), np.zeros((2, 4)))

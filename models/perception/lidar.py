@@ -3,7 +3,8 @@
 Per frame: the cloud (``SensorFrame.cloud()``: the frame's PCD file, or a cloud given in memory)
 as a raster over the side's grid (``models.lidar.raster``), the detector's output maps
 (``models.lidar.detector``), their peaks as boxes (``models.lidar.heads``), and the multi-object
-tracker (``models.tracker``) for ids and velocities. ``obstacles`` are the groups of returns
+tracker (``models.tracker``) for ids and velocities. Each detection carries the BEV feature at
+its peak (``Detections.features``), which its agent query is made of. ``obstacles`` are the groups of returns
 above the ground in the same raster, detected or not. Nothing here reads a label.
 """
 from __future__ import annotations
@@ -46,7 +47,8 @@ class LidarPerception:
         ground = ground_height(points)
         raster_map = rasterize(points, self.raster, ground)
         laps.append(time.perf_counter())
-        heads = self.detector.heads(self.detector.features(raster_map))
+        features = self.detector.features(raster_map)
+        heads = self.detector.heads(features)
         laps.append(time.perf_counter())
         peaks = decode(heads, self.raster, ground)
         laps.append(time.perf_counter())
@@ -61,7 +63,8 @@ class LidarPerception:
         self.counts["points"] += len(points)
         self.counts["detections"] += len(peaks)
         self.counts["headings_flipped"] += flipped
-        return Detections(boxes, velocities, peaks.scores, peaks.classes, ids)
+        return Detections(boxes, velocities, peaks.scores, peaks.classes, ids,
+                          np.ascontiguousarray(features[:, peaks.cells[:, 0], peaks.cells[:, 1]].T, np.float32))
 
     def obstacles(self, frame: SensorFrame) -> np.ndarray:
         if self._last is None or self._last[0] != frame.frame_id:
