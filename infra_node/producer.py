@@ -11,6 +11,7 @@ from models.mapping import MapPerception
 from models.perception import Perception, SensorFrame
 from models.learned.occupancy import LearnedOccupancy
 from models.learned.queries import QUERY_DIM, QueryModules, previous_by_track
+from models.learned.weights import weights_dir
 from protocol.messages import (POINT_REACH_M, AgentChannel, BoxChannel, FeatureChannel, Fusion, HybridFrame,
                                LaneChannel, OccupancyChannel, PointChannel)
 from scenarios.dataset import Dataset, SideFrame
@@ -68,8 +69,9 @@ class HybridProducer:
     def __post_init__(self):
         self.mapper = MapPerception(self.dataset.hd_map(self.sequence), INFRA_GRID, self.seed + 1) \
             if self.dataset.map_path_or_none(self.sequence) else None
-        self.queries = QueryModules.load() if self.fusion == Fusion.UNIV2X else None
-        self.occupancy = LearnedOccupancy.load() if self.fusion == Fusion.UNIV2X else None
+        stack = weights_dir(self.perception.weights_stack)
+        self.queries = QueryModules.load(stack) if self.fusion == Fusion.UNIV2X else None
+        self.occupancy = LearnedOccupancy.load(stack) if self.fusion == Fusion.UNIV2X else None
         self._previous = (np.zeros(0, np.int64), np.zeros((0, QUERY_DIM), np.float32))  # the last frame's ids, queries
         self.sends_points = self.fusion == Fusion.EARLY and self.perception.reads_points
 

@@ -35,6 +35,7 @@ class CloudReader:
     """A backend that reads points: it keeps every cloud it is given and answers ``found``."""
 
     reads_points: ClassVar[bool] = True
+    weights_stack: ClassVar[str] = "emulated"
     found: Detections = field(default_factory=Detections.empty)
     clouds: list = field(default_factory=list)
 

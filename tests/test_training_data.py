@@ -105,6 +105,7 @@ def test_what_training_cannot_use_is_one_line_and_exit_code_2(roots, tmp_path, c
     shutil.copytree(roots["two"] / "cooperative", broken / "cooperative")   # no side folders
     assert "vehicle-side" in _refused(capsys, "--group", GROUP, "--data", str(broken))
     assert "nothing to train on" in _refused(capsys, "--group", GROUP, "--per-scene", "0")
+    assert "belongs to the lidar stack" in _refused(capsys, "--group", "detector", "--perception", "emulated")
 
 
 def test_a_group_missing_the_weights_it_runs_says_so(roots, tmp_path, capsys, monkeypatch):

@@ -1,8 +1,8 @@
 """Train the learned UniV2X modules from synthetic scenes the command generates itself, or from
 data-set roots.
 
-    python -m training --all [--per-scene 6] [--seed 0] [--out DIR]
-    python -m training --group queries [--group planner ...] [--budget-s S]
+    python -m training --all --perception lidar [--per-scene 6] [--seed 0] [--out DIR]
+    python -m training --group queries [--group planner ...] [--budget-s S] [--perception NAME]
     python -m training --all --data ROOT[:SEQUENCE] [ROOT[:SEQUENCE] ...] [--per-scene N]
 
 Training scenes are the built-in scenes at seeds from ``TRAIN_SEED_BASE`` (1000), never one the
@@ -14,13 +14,15 @@ several. The planner and the query modules' lane stages learn from a map: they s
 without one (DAIR-V2X-C ships none), and refuse to run where no training sequence has one.
 ``DIR/training.json`` records which traces were trained on and which held out.
 
-Groups train in order, each within its time budget. The detector of the ``lidar`` backend first,
-on the sources' point clouds and labels (built-in scenes are generated with their clouds for
-it). Then the traces (both sides' perception, with ``--perception``'s backend, replayed over
-each source) are built once and shared by the rest: the query modules (their encoder is what the
-others see), the basis their flow travels in under a budget, the occupancy heads and the planner
-(on the scene the pipeline fuses with the groups before it). Each group's weights go to
-``DIR/<group>.npz`` (default: the shipped ``models/weights``), and ``DIR/training.json`` records
+Groups train in order, each within its time budget, into the weights stack of ``--perception``'s
+backend (``models/weights/<stack>``, see ``models.learned.weights``). The ``lidar`` stack's
+detector first, on the sources' point clouds and labels (built-in scenes are generated with their
+clouds for it); a stack of boxes (``emulated``) has no detector. Then the traces (both sides'
+perception, with ``--perception``'s backend, replayed over each source) are built once and shared
+by the rest: the query modules (their encoder is what the others see), the basis their flow
+travels in under a budget, the occupancy heads and the planner (on the scene the pipeline fuses
+with the groups before it). Each group's weights go to ``DIR/<group>.npz`` (default: the shipped
+stack's folder), and ``DIR/training.json`` records
 every group's curves, held-out figures and times.
 """
 from __future__ import annotations
@@ -36,7 +38,8 @@ from pathlib import Path
 import torch
 
 from models.learned import weights
-from models.perception import add_perception_argument
+from models.lidar.detector import STACK as DETECTOR_STACK
+from models.perception import add_perception_argument, weights_stack
 from scenarios.errors import DatasetError
 from scenarios.resolve import SceneError
 from training import detector, flow_basis, occupancy, planner, queries
@@ -69,15 +72,23 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--budget-s", type=float, default=None, help="per group (default: each group's own)")
     parser.add_argument("--seed", type=int, default=0)
     add_perception_argument(parser)
-    parser.add_argument("--out", type=Path, default=None, help="weights folder (default: the shipped one)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="weights folder (default: the shipped one of --perception's stack)")
     args = parser.parse_args(argv)
-    groups = list(GROUPS) if args.all else args.group
+    stack = weights_stack(args.perception)
+    # the detector is the lidar stack's own; a stack of boxes (emulated) has none
+    groups = [g for g in GROUPS if g != detector.GROUP or stack == DETECTOR_STACK] if args.all else args.group
+    if detector.GROUP in groups and stack != DETECTOR_STACK:
+        print(f"python -m training: --group {detector.GROUP} belongs to the {DETECTOR_STACK} stack "
+              f"(--perception {DETECTOR_STACK}), not the {stack} one of --perception {args.perception}",
+              file=sys.stderr)
+        sys.exit(2)
     try:
         sources = _sources(args.data or [], args.per_scene, groups)
     except (SceneError, TrainingDataError, DatasetError) as e:
         print(f"python -m training: {e}", file=sys.stderr)
         sys.exit(2)
-    out = args.out or weights.weights_dir()
+    out = args.out or weights.weights_dir(stack)
     os.environ["V2X_WEIGHTS"] = str(out)  # a later group (the planner's fused scene) runs the earlier ones' weights
     threads = min(TRAINING_THREADS, torch.get_num_threads())
     # numpy runs the networks between torch's steps: its BLAS threads, spinning once a call

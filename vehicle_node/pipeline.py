@@ -38,6 +38,7 @@ from models.fusion import (MIN_FUSED_SCORE, TrackHandover, clear_ego_cells, fuse
 from models.learned.occupancy import LearnedOccupancy
 from models.learned.planner import LearnedPlanner
 from models.learned.queries import QueryModules
+from models.learned.weights import weights_dir
 from models.mapping import MAPPING_REACH_M, POLYLINE_POINTS, MapElements, MapPerception
 from models.perception import Perception, SensorFrame
 from models.planner import HISTORY_FRAMES
@@ -135,13 +136,14 @@ class VehiclePipeline:
     def __post_init__(self):
         self.mapper = (MapPerception(self.hd_map, VEHICLE_GRID, self.seed + 1, reach_m=MAPPING_REACH_M)
                        if self.hd_map else None)
-        self.occupancy = LearnedOccupancy.load()
-        self.queries = QueryModules.load() if self.fusion == Fusion.UNIV2X else None
+        self.weights = weights_dir(self.perception.weights_stack)
+        self.occupancy = LearnedOccupancy.load(self.weights)
+        self.queries = QueryModules.load(self.weights) if self.fusion == Fusion.UNIV2X else None
         self.handover = TrackHandover()
 
     @functools.cached_property
     def planner(self) -> LearnedPlanner:  # loaded when first planned with: training fuses without one
-        return LearnedPlanner.load(self.hd_map, VEHICLE_GRID)
+        return LearnedPlanner.load(self.hd_map, VEHICLE_GRID, self.weights)
 
     def step(self, sensor: SensorFrame, command: str, units: Sequence[UnitView] = ()) -> FrameResult:
         clock = _Stopwatch()

@@ -1,5 +1,11 @@
-"""The shipped weights of the learned modules: one numpy ``.npz`` file per module group in
-``models/weights/`` (or the folder ``$V2X_WEIGHTS`` names), loaded by default.
+"""The shipped weights of the learned modules: one numpy ``.npz`` file per module group in the
+folder of a perception stack, ``models/weights/<stack>/`` (or the folder ``$V2X_WEIGHTS`` names,
+for every stack), loaded by default.
+
+A stack is what was trained on one kind of perception output: ``lidar`` the BEV detector and the
+modules trained on its detections and features, ``emulated`` the modules trained on boxes alone
+(the emulated and results backends). Each backend names its stack (``weights_stack``), and the
+nodes load their modules from it.
 
 A file holds one array per parameter under ``<module>/<state_dict key>`` and the group's meta as
 JSON under ``__meta__``, with the format number beside it. It is read with
@@ -23,6 +29,8 @@ from .nets import Params
 FORMAT = 2
 NODE_THREADS = 1  # a node's inference batches are small, and the two nodes may share a machine
 SHIPPED_DIR = Path(__file__).resolve().parent.parent / "weights"
+STACKS = ("emulated", "lidar")
+DEFAULT_STACK = "emulated"   # the default backend's
 _META, _FORMAT = "__meta__", "__format__"
 
 
@@ -32,8 +40,10 @@ class WeightsError(RuntimeError):
         self.path = path
 
 
-def weights_dir() -> Path:
-    return Path(os.environ.get("V2X_WEIGHTS") or SHIPPED_DIR)
+def weights_dir(stack: str = DEFAULT_STACK) -> Path:
+    if stack not in STACKS:
+        raise ValueError(f"no weights stack {stack!r} (stacks: {', '.join(STACKS)})")
+    return Path(os.environ.get("V2X_WEIGHTS") or SHIPPED_DIR / stack)
 
 
 def weights_path(group: str, directory: Path | None = None) -> Path:

@@ -1,9 +1,9 @@
 """The BEV detector network at inference: the trained graphs, run by OpenCV's DNN module.
 
 Training (``training.detector``) defines the network in torch, folds each batch norm into its
-convolution and exports it as two ONNX graphs into the weights file ``detector.npz`` (the bytes
-under ``detector/backbone`` and ``detector/heads``, read without pickles like every weights
-file): the backbone, from the raster to the BEV features (``FEATURES`` channels at the output
+convolution and exports it as two ONNX graphs into the weights file ``detector.npz`` of the
+``lidar`` stack (the bytes under ``detector/backbone`` and ``detector/heads``, read without
+pickles like every weights file): the backbone, from the raster to the BEV features (``FEATURES`` channels at the output
 grid), and the heads, from the features to the output maps (``models.lidar.heads``). Apart,
 because the features are what feature fusion sends and what the agent queries are read from.
 The nodes run the graphs with OpenCV, on one thread, and never import torch: the network exists
@@ -16,11 +16,12 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ..learned.weights import WeightsError, read, weights_path
+from ..learned.weights import WeightsError, read, weights_dir, weights_path
 from .heads import HEADS
 from .raster import CHANNELS, STRIDE, RasterGrid
 
 GROUP = "detector"
+STACK = "lidar"   # the weights folder it is shipped in
 FEATURES = 32
 GRAPHS = ("backbone", "heads")
 
@@ -45,11 +46,12 @@ class BevDetector:
     @classmethod
     def load(cls, raster: RasterGrid) -> "BevDetector":
         """The shipped (or ``$V2X_WEIGHTS``) detector, checked on an empty raster of ``raster``."""
-        state, _ = read(GROUP, [GROUP])
+        directory = weights_dir(STACK)
+        state, _ = read(GROUP, [GROUP], directory)
         try:
             return cls.from_graphs(state[GROUP], raster)
         except ValueError as e:
-            raise WeightsError(weights_path(GROUP), str(e)) from None
+            raise WeightsError(weights_path(GROUP, directory), str(e)) from None
 
     @classmethod
     def from_graphs(cls, graphs: dict[str, np.ndarray], raster: RasterGrid) -> "BevDetector":

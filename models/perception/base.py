@@ -19,6 +19,9 @@ side's labels through a loader of its own.
                                     the raw cloud from a unit whose backend reads points, and a
                                     vehicle merges a unit's cloud into its own only when its
                                     backend reads points (else the map rendered from detections)
+    weights_stack: str              a class attribute: the weights folder (``models.learned.weights``)
+                                    of the modules trained on what it gives, which the nodes load;
+                                    also its module's ``WEIGHTS_STACK``, for ``registry.weights_stack``
 """
 from __future__ import annotations
 
@@ -69,6 +72,7 @@ class SensorFrame:
 
 class Perception(Protocol):
     reads_points: ClassVar[bool]
+    weights_stack: ClassVar[str]
 
     def perceive(self, frame: SensorFrame) -> Detections: ...
 

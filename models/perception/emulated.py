@@ -35,6 +35,8 @@ from ..detections import Detections
 from ..tracker import MultiObjectTracker
 from .base import PerceptionSource, SensorFrame
 
+WEIGHTS_STACK = "emulated"   # the modules downstream were trained on boxes
+
 
 @dataclass(frozen=True)
 class NoiseModel:
@@ -61,6 +63,7 @@ class _Track:
 @dataclass
 class EmulatedPerception:
     reads_points: ClassVar[bool] = False   # it reads labels
+    weights_stack: ClassVar[str] = WEIGHTS_STACK
     noise: NoiseModel
     seed: int
     read_labels: Callable[[SensorFrame], LabelSet]   # the side's own labels of a frame

@@ -18,13 +18,13 @@ import numpy as np
 from scenarios.geometry import transform_points, wrap_angle
 
 from ..detections import Detections
-from ..lidar.detector import BevDetector
+from ..lidar.detector import STACK, BevDetector
 from ..lidar.heads import decode
 from ..lidar.raster import RASTERS, RasterGrid, ground_height, obstacles, rasterize
 from ..tracker import MultiObjectTracker
 from .base import PerceptionSource, SensorFrame
 
-
+WEIGHTS_STACK = STACK   # the detector, and the modules trained on its detections and features
 STAGES = ("read", "raster", "network", "decode", "tracker")   # of perceive, timed per frame
 
 
@@ -35,6 +35,7 @@ class LidarPerception:
     tracker: MultiObjectTracker = field(default_factory=MultiObjectTracker)
     counts: dict = field(default_factory=lambda: {"frames": 0, "points": 0, "detections": 0, "headings_flipped": 0})
     reads_points: ClassVar[bool] = True   # its detections come from the frame's cloud
+    weights_stack: ClassVar[str] = WEIGHTS_STACK
 
     def __post_init__(self):
         self._last: tuple[str, np.ndarray, float] | None = None   # frame id, raster, ground

@@ -33,6 +33,12 @@ def build_perception(value: str, source: PerceptionSource) -> Perception:
         raise PerceptionError(f"--perception {value!r}: {e}") from None
 
 
+def weights_stack(value: str) -> str:
+    """The weights stack of the backend ``value`` names (its module imported, nothing built)."""
+    name, _ = split(value)
+    return importlib.import_module(f"{__package__}.{BACKENDS[name]}").WEIGHTS_STACK
+
+
 def add_perception_argument(parser: argparse.ArgumentParser, flag: str = "--perception") -> None:
     """``--perception NAME[:ARG]`` (or ``flag``), checked against the registry as it is parsed."""
     def checked(value: str) -> str:

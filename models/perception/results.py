@@ -37,6 +37,8 @@ from .base import PerceptionError, PerceptionSource, SensorFrame
 OBSTACLES_DIR = "obstacles"
 NAMED_PROBLEMS = 5   # malformed files said on the console by name; further ones are only counted
 
+WEIGHTS_STACK = "emulated"   # boxes without features, as the emulated backend gives
+
 
 @dataclass(frozen=True)
 class ResultsFrame:
@@ -105,6 +107,7 @@ class FileIds:
 @dataclass
 class ResultsPerception:
     reads_points: ClassVar[bool] = False   # it reads another detector's files
+    weights_stack: ClassVar[str] = WEIGHTS_STACK
     directory: Path
     say: Callable[[str], None] = print
     tracker: MultiObjectTracker = field(default_factory=MultiObjectTracker)
