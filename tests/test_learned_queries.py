@@ -10,6 +10,7 @@ import torch
 
 from models.detections import Detections
 from models.fusion import INFRA_TRACK_OFFSET, MIN_FUSED_SCORE
+from models.lidar.detector import FEATURES
 from models.learned.queries import FLOW_BASIS_DIM, QUERY_DIM, QueryModules, previous_by_track
 from models.learned.trainable import query_modules
 from models.learned.weights import WeightsError, weights_dir
@@ -218,15 +219,26 @@ def truncated(trace: SceneTrace, frames: int) -> SceneTrace:
     return replace(trace, vehicle=side(trace.vehicle), infra=side(trace.infra), pairs=pairs)
 
 
-def test_short_training_run_lowers_every_loss():
-    first = training_scenes(1)[0]  # the training scene the other groups' tests use
-    trace = truncated(scene_trace(TraceSource.builtin(first.name, first.seed, first_s=8.0)), 40)
+@pytest.mark.parametrize("perception", ["emulated", "lidar"])
+def test_short_training_run_lowers_every_loss(perception):
+    """Of boxes (emulated) and of the detector's features (lidar), whose encoder reads them."""
+    # the training scene the other groups' tests use; for lidar the scene with clouds the lidar tests use
+    first = training_scenes(1)[0]
+    source = TraceSource.builtin(first.name, first.seed, first_s=8.0) if perception == "emulated" else \
+        TraceSource.builtin("occluded-crossing", 0, first_s=2.0)
+    trace = truncated(scene_trace(source, perception), 40)
     modules, record = training.train([trace], budget_s=4.0, seed=3)
     assert set(record["curves"]) == set(STAGE_SHARE)
     for stage, curve in record["curves"].items():
         assert curve["loss"][-1] < curve["loss"][0], stage
-    out = query_modules(modules).encode_agents(trace.infra.detections[5])[0]
+    qm = query_modules(modules)
+    assert qm.feature_dim == (FEATURES if perception == "lidar" else None)
+    out = qm.encode_agents(trace.infra.detections[5])[0]
     assert np.isfinite(out).all()
+    if perception == "lidar":   # the same boxes without the features they were trained on
+        without = replace(trace.infra.detections[5], features=None)
+        with pytest.raises(WeightsError, match="features"):
+            qm.encode_agents(without)
 
 
 def test_detections_with_rows_replaces_exactly_those_rows_in_order():

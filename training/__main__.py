@@ -39,7 +39,7 @@ import torch
 
 from models.learned import weights
 from models.lidar.detector import STACK as DETECTOR_STACK
-from models.perception import add_perception_argument, weights_stack
+from models.perception import add_perception_argument, backend_class
 from scenarios.errors import DatasetError
 from scenarios.resolve import SceneError
 from training import detector, flow_basis, occupancy, planner, queries
@@ -75,7 +75,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, default=None,
                         help="weights folder (default: the shipped one of --perception's stack)")
     args = parser.parse_args(argv)
-    stack = weights_stack(args.perception)
+    stack = backend_class(args.perception).weights_stack
     # the detector is the lidar stack's own; a stack of boxes (emulated) has none
     groups = [g for g in GROUPS if g != detector.GROUP or stack == DETECTOR_STACK] if args.all else args.group
     if detector.GROUP in groups and stack != DETECTOR_STACK:

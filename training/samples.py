@@ -16,7 +16,7 @@ from scipy.optimize import linear_sum_assignment
 
 from evaluation.ground_truth import SequenceTruth
 from models.detections import Detections
-from models.perception import DEFAULT, Perception, PerceptionSource, SensorFrame, build_perception
+from models.perception import DEFAULT, Perception, PerceptionSource, SensorFrame, backend_class, build_perception
 from scenarios.classes import CLASS_INDEX
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE, Dataset
 from scenarios.maps import HDMap
@@ -172,7 +172,8 @@ def scene_trace(source: TraceSource, perception: str = DEFAULT) -> SceneTrace:
     """A built-in scene at a training seed (generated, or taken from the scene cache) or a sequence
     of a data-set root, replayed with the ``perception`` backend. Both sides' perception is seeded
     as the nodes seed theirs, with the source's seed and scene string."""
-    resolved = resolve_scene(source.value)
+    # a backend that reads points needs the scene's clouds, whatever the cache's default
+    resolved = resolve_scene(source.value, pointclouds=backend_class(perception).reads_points or None)
     dataset, sequence = resolved.open(), resolved.sequence
     vehicle, infra = (side_trace(dataset, sequence, side, source.seed,
                                  side_perception(perception, dataset, side, source.seed, source.scene))

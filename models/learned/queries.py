@@ -2,13 +2,19 @@
 rotation-aware query transform, QueryFlowNet and agent fusion. They run on numpy; torch
 only trains them (``models.learned.trainable``).
 
-An agent query (256-d) holds, in its sensor's frame, what UniV2X keeps inside the feature:
-size, heading, velocity, score, class, a position uncertainty (the range from the sensor, since
-the emulated perception's noise grows with it) and a small centre offset from the reference
-point; the reference point (x, y, z) travels beside it. A lane query holds a 20-point polyline
-about its reference point (the centroid, (x, y)) and its class. Orientation lives only inside
-the query, so a change of frame needs the rotation-aware transform, an MLP on
-``[query, R.flatten()]``; the reference points go through the full transform elsewhere.
+An agent query (256-d) is made of what its perception saw, in its sensor's frame; the reference
+point (x, y, z, the box centre) travels beside it. Of a learned detector (the ``lidar`` stack)
+it is the detector's own BEV feature at the detection's peak with the tracker's velocity
+(``feature_inputs``), as query-based detectors take object queries from heat-map peaks. Of a
+backend that gives boxes alone (the ``emulated`` stack) it holds what UniV2X keeps inside the
+feature: size, heading, velocity, score, class and a position uncertainty (the range from the
+sensor, since the emulated perception's noise grows with it; ``agent_attributes``). Either way
+it decodes to the box (size, heading, velocity, score, class) and a small centre offset from the
+reference point, which fused queries use. The agent encoder's input width says which it reads.
+A lane query holds a 20-point polyline about its reference point (the centroid, (x, y)) and its
+class. Orientation lives only inside the query, so a change of frame needs the rotation-aware
+transform, an MLP on ``[query, R.flatten()]``; the reference points go through the full
+transform elsewhere.
 
 Every encoder ends in a LayerNorm without affine terms, so every query lies on the same
 unit-variance shell: noise, flows and residual updates have one scale for all queries.
@@ -52,6 +58,10 @@ SIZE, HEADING, VELOCITY, SCORE, OFFSET, RANGE = (slice(0, 3), slice(3, 5), slice
 AGENT_ATTRIBUTES = 12
 AGENT_IN = AGENT_OUT = AGENT_ATTRIBUTES + NUM_CLASSES
 CLASS = slice(AGENT_ATTRIBUTES, AGENT_ATTRIBUTES + NUM_CLASSES)
+# a detector's agent input: its feature at the peak, then the tracked velocity and a centre offset
+# (zero in the nodes; training offsets centres, so that the decoder reads offsets as fused queries hold them)
+FEATURE_VELOCITY, FEATURE_OFFSET = slice(-5, -3), slice(-3, None)
+FEATURE_EXTRA = 5
 LANE_POINTS = slice(0, 2 * POLYLINE_POINTS)
 LANE_CLASS = slice(2 * POLYLINE_POINTS, 2 * POLYLINE_POINTS + LANE_CLASSES)
 LANE_IN = LANE_OUT = 2 * POLYLINE_POINTS + LANE_CLASSES
@@ -95,9 +105,13 @@ def fuse(ops, p, vehicle, infra, centre_diff):
                                          ops.gelu)
 
 
+def agent_input_width(p: dict[str, Params]) -> int:
+    return int(np.shape(p["agent_encoder"].linear.weight)[1])
+
+
 def _probes(p: dict[str, Params]) -> list[weights.Probe]:
     q, R, diff = np.zeros((1, QUERY_DIM), np.float32), np.eye(3, dtype=np.float32).reshape(1, 9), np.zeros((1, 3))
-    agents, lanes = np.zeros((1, AGENT_IN), np.float32), np.zeros((1, LANE_IN), np.float32)
+    agents, lanes = np.zeros((1, agent_input_width(p)), np.float32), np.zeros((1, LANE_IN), np.float32)
     return [("agent_encoder", lambda: encode(NUMPY, p["agent_encoder"], agents), QUERY_DIM),
             ("agent_decoder", lambda: decode(NUMPY, p["agent_decoder"], q), AGENT_OUT),
             ("agent_rotation", lambda: rotate(NUMPY, p["agent_rotation"], q, R), QUERY_DIM),
@@ -143,6 +157,13 @@ def agent_attributes(dets: Detections) -> np.ndarray:
     a[:, RANGE] = np.hypot(dets.boxes[:, 0], dets.boxes[:, 1])[:, None] / RANGE_SCALE
     a[np.arange(n), CLASS.start + dets.classes] = 1.0
     return a
+
+
+def feature_inputs(dets: Detections) -> np.ndarray:
+    """Encoder input ``(N, F + FEATURE_EXTRA)`` of a detector's detections: each one's feature
+    (``Detections.features``), its tracked velocity, zero offset."""
+    n = len(dets)
+    return np.column_stack([dets.features, dets.velocities / VELOCITY_SCALE, np.zeros((n, 3))]).astype(np.float32)
 
 
 def lane_attributes(polylines: np.ndarray, classes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -222,10 +243,15 @@ class QueryModules:
     modules' parameters by name (``MODULES``): read from a weights file, or numpy views of torch
     modules in training (``trainable.query_modules``)."""
 
-    def __init__(self, params: dict[str, Params], meta: dict | None = None, flow_basis: FlowBasis | None = None):
+    def __init__(self, params: dict[str, Params], meta: dict | None = None, flow_basis: FlowBasis | None = None,
+                 path: Path | None = None):
         self.params = params
         self.meta = meta or {}
         self.flow_basis = flow_basis
+        self.path = path or Path(f"{WEIGHTS_GROUP}.npz")   # what an error names
+        width = agent_input_width(params)
+        # None: the agent queries are made of boxes (AGENT_IN attributes); else of features this wide
+        self.feature_dim = None if width == AGENT_IN else width - FEATURE_EXTRA
 
     @classmethod
     def load(cls, directory: Path | None = None, with_flow_basis: bool = True) -> "QueryModules":
@@ -235,11 +261,21 @@ class QueryModules:
         basis = None
         if with_flow_basis:
             basis = FlowBasis.of(weights.read_params(FLOW_BASIS_GROUP, ["basis"], _basis_probes, directory)[0]["basis"])
-        return cls(params, meta, basis)
+        return cls(params, meta, basis, weights.weights_path(WEIGHTS_GROUP, directory))
 
     def encode_agents(self, dets: Detections) -> tuple[np.ndarray, np.ndarray]:
-        """Queries ``(N, 256)`` float32 and reference points ``(N, 3)`` float32 (the box centres)."""
-        queries = encode(NUMPY, self.params["agent_encoder"], _rows(agent_attributes(dets), AGENT_IN))
+        """Queries ``(N, 256)`` float32 and reference points ``(N, 3)`` float32 (the box centres);
+        a ``WeightsError`` where the modules read features the detections lack (or not as wide)."""
+        if self.feature_dim is None:
+            inputs = _rows(agent_attributes(dets), AGENT_IN)
+        elif dets.features is None or dets.features.shape[1] != self.feature_dim:
+            got = "none" if dets.features is None else f"{dets.features.shape[1]} channels"
+            raise weights.WeightsError(self.path, f"the agent encoder reads a detector's {self.feature_dim}-channel "
+                                       f"features, and the detections have {got}: the weights of another "
+                                       "perception stack")
+        else:
+            inputs = _rows(feature_inputs(dets), self.feature_dim + FEATURE_EXTRA)
+        queries = encode(NUMPY, self.params["agent_encoder"], inputs)
         return queries, np.asarray(dets.boxes[:, :3], np.float32).reshape(-1, 3)
 
     def decode_agents(self, queries: np.ndarray, ref_points: np.ndarray, track_ids: np.ndarray) -> Detections:

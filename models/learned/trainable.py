@@ -118,9 +118,11 @@ class FlowBasis(nn.Module):
         self.register_buffer("components", torch.zeros(dim, queries.QUERY_DIM))
 
 
-def build_query_modules() -> dict[str, nn.Module]:
-    """Freshly initialised query modules under the names their weights are stored by."""
-    modules = {"agent_encoder": QueryEncoder(queries.AGENT_IN), "agent_decoder": QueryDecoder(queries.AGENT_OUT),
+def build_query_modules(feature_dim: int | None = None) -> dict[str, nn.Module]:
+    """Freshly initialised query modules under the names their weights are stored by; the agent
+    encoder reads a detector's features ``feature_dim`` wide, or boxes where it is None."""
+    agent_in = queries.AGENT_IN if feature_dim is None else feature_dim + queries.FEATURE_EXTRA
+    modules = {"agent_encoder": QueryEncoder(agent_in), "agent_decoder": QueryDecoder(queries.AGENT_OUT),
                "agent_rotation": RotationAware(), "query_flow": QueryFlowNet(), "agent_fusion": AgentFusionNet(),
                "lane_encoder": QueryEncoder(queries.LANE_IN), "lane_decoder": QueryDecoder(queries.LANE_OUT),
                "lane_rotation": RotationAware()}

@@ -20,8 +20,10 @@ side's labels through a loader of its own.
                                     vehicle merges a unit's cloud into its own only when its
                                     backend reads points (else the map rendered from detections)
     weights_stack: str              a class attribute: the weights folder (``models.learned.weights``)
-                                    of the modules trained on what it gives, which the nodes load;
-                                    also its module's ``WEIGHTS_STACK``, for ``registry.weights_stack``
+                                    of the modules trained on what it gives, which the nodes load
+
+A backend's module names its class ``BACKEND``, so that these are read before one is built
+(``registry.backend_class``).
 """
 from __future__ import annotations
 

@@ -35,8 +35,6 @@ from ..detections import Detections
 from ..tracker import MultiObjectTracker
 from .base import PerceptionSource, SensorFrame
 
-WEIGHTS_STACK = "emulated"   # the modules downstream were trained on boxes
-
 
 @dataclass(frozen=True)
 class NoiseModel:
@@ -63,7 +61,7 @@ class _Track:
 @dataclass
 class EmulatedPerception:
     reads_points: ClassVar[bool] = False   # it reads labels
-    weights_stack: ClassVar[str] = WEIGHTS_STACK
+    weights_stack: ClassVar[str] = "emulated"   # the modules downstream were trained on boxes
     noise: NoiseModel
     seed: int
     read_labels: Callable[[SensorFrame], LabelSet]   # the side's own labels of a frame
@@ -169,6 +167,9 @@ class EmulatedPerception:
         return Detections(boxes, np.zeros((n, 2)), rng.uniform(0.05, 0.45, n),
                           np.full(n, CLASS_INDEX["car"], dtype=np.int64),
                           np.array([self._new_id() for _ in range(n)], dtype=np.int64))
+
+
+BACKEND = EmulatedPerception   # what build gives: the registry reads its class attributes
 
 
 def build(source: PerceptionSource, arg: str | None) -> EmulatedPerception:

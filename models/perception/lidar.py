@@ -24,7 +24,6 @@ from ..lidar.raster import RASTERS, RasterGrid, ground_height, obstacles, raster
 from ..tracker import MultiObjectTracker
 from .base import PerceptionSource, SensorFrame
 
-WEIGHTS_STACK = STACK   # the detector, and the modules trained on its detections and features
 STAGES = ("read", "raster", "network", "decode", "tracker")   # of perceive, timed per frame
 
 
@@ -35,7 +34,7 @@ class LidarPerception:
     tracker: MultiObjectTracker = field(default_factory=MultiObjectTracker)
     counts: dict = field(default_factory=lambda: {"frames": 0, "points": 0, "detections": 0, "headings_flipped": 0})
     reads_points: ClassVar[bool] = True   # its detections come from the frame's cloud
-    weights_stack: ClassVar[str] = WEIGHTS_STACK
+    weights_stack: ClassVar[str] = STACK   # the detector, and the modules trained on its detections and features
 
     def __post_init__(self):
         self._last: tuple[str, np.ndarray, float] | None = None   # frame id, raster, ground
@@ -95,6 +94,9 @@ def heading_along_motion(boxes: np.ndarray, velocities: np.ndarray,
     boxes = boxes.copy()
     boxes[flip, 6] = wrap_angle(boxes[flip, 6] + np.pi)
     return boxes, int(flip.sum())
+
+
+BACKEND = LidarPerception   # what build gives: the registry reads its class attributes
 
 
 def build(source: PerceptionSource, arg: str | None) -> LidarPerception:

@@ -33,10 +33,11 @@ def build_perception(value: str, source: PerceptionSource) -> Perception:
         raise PerceptionError(f"--perception {value!r}: {e}") from None
 
 
-def weights_stack(value: str) -> str:
-    """The weights stack of the backend ``value`` names (its module imported, nothing built)."""
+def backend_class(value: str) -> type[Perception]:
+    """The class of the backend ``value`` names, for its class attributes (``reads_points``,
+    ``weights_stack``) before one is built: its module's ``BACKEND``."""
     name, _ = split(value)
-    return importlib.import_module(f"{__package__}.{BACKENDS[name]}").WEIGHTS_STACK
+    return importlib.import_module(f"{__package__}.{BACKENDS[name]}").BACKEND
 
 
 def add_perception_argument(parser: argparse.ArgumentParser, flag: str = "--perception") -> None:

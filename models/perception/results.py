@@ -37,8 +37,6 @@ from .base import PerceptionError, PerceptionSource, SensorFrame
 OBSTACLES_DIR = "obstacles"
 NAMED_PROBLEMS = 5   # malformed files said on the console by name; further ones are only counted
 
-WEIGHTS_STACK = "emulated"   # boxes without features, as the emulated backend gives
-
 
 @dataclass(frozen=True)
 class ResultsFrame:
@@ -107,7 +105,7 @@ class FileIds:
 @dataclass
 class ResultsPerception:
     reads_points: ClassVar[bool] = False   # it reads another detector's files
-    weights_stack: ClassVar[str] = WEIGHTS_STACK
+    weights_stack: ClassVar[str] = "emulated"   # boxes without features, as the emulated backend gives
     directory: Path
     say: Callable[[str], None] = print
     tracker: MultiObjectTracker = field(default_factory=MultiObjectTracker)
@@ -171,6 +169,9 @@ class ResultsPerception:
         if self.counts[count] <= NAMED_PROBLEMS:
             more = " (further ones are only counted)" if self.counts[count] == NAMED_PROBLEMS else ""
             self.say(f"ignoring a malformed file: {error}{more}")
+
+
+BACKEND = ResultsPerception   # what build gives: the registry reads its class attributes
 
 
 def build(source: PerceptionSource, arg: str | None) -> ResultsPerception:

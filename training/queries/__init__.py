@@ -1,14 +1,18 @@
 """Training of the learned query modules (``models.learned.queries``) from scene traces.
 
 Stages, each on the frozen modules of the ones before it:
-    agent codec     encoder + decoder on both sides' detections, headings and velocities turned
-                    by a random yaw, sizes jittered, random centre offsets, noise on the queries
-    agent rotation  rotate(encode(d), R) towards encode(R d), and its decoding towards R d
+    agent codec     encoder + decoder on both sides' detections, noise on the queries and random
+                    centre offsets; boxes' headings and velocities also turned by a random yaw
+                    and their sizes jittered (a detector's features cannot be: its queries are
+                    of the features at the peaks with the tracked velocity)
+    agent rotation  the decoding of rotate(encode(d), R) towards R d; for boxes also the query
+                    towards encode(R d)
     query flow      self-supervised on the infrastructure's tracks:
                     Q(t) + dt flow(Q(t), Q(t - 0.1 s)) towards Q(t + dt), dt from 0.1 s to 1 s
     agent fusion    matched (vehicle, synchronised infrastructure) queries of one labelled object
                     towards the vehicle's own label of it at t_v (its box; score 1), with the
-                    true velocity from the static infrastructure's labels
+                    true velocity from the static infrastructure's labels, each pair turned by a
+                    random yaw
     lane codec, lane rotation   the same for polylines of the training maps seen from random poses
 
 The step count of each stage follows from the budget at a fixed rate, so a run is
@@ -33,7 +37,7 @@ from training.samples import SceneTrace, held_out_split
 
 from .evaluation import evaluate_agent_codec, evaluate_flow, evaluate_fusion, evaluate_lanes
 from .labels import track_labels
-from .samples import agent_pool, flow_samples, fusion_samples, lane_pool
+from .samples import agent_pool, feature_dim, flow_samples, fusion_samples, lane_pool
 from .schedule import EVALUATION_SHARE, Schedule
 from .stages import (train_agent_codec, train_agent_fusion, train_agent_rotation, train_lane_codec, train_lane_rotation,
                      train_query_flow)
@@ -50,21 +54,23 @@ def train(traces: list[SceneTrace], budget_s: float, seed: int) -> tuple[dict[st
     schedule = Schedule(budget_s, started + (1.0 - EVALUATION_SHARE) * budget_s)
     training, held_out = held_out_split(traces)
     evaluation = held_out or training
-    modules = build_query_modules()
+    features = feature_dim(training)
+    modules = build_query_modules(features)
     qm = query_modules(modules)
     curves: dict = {}
     record: dict = {"seed": seed, "budget_s": budget_s, "training_traces": [[t.name, t.seed] for t in training],
                     "held_out_traces": [[t.name, t.seed] for t in held_out], "curves": curves}
     labels = [track_labels(t) for t in training]
-    pool = agent_pool(training)
+    pool = agent_pool(training, features is not None)
     record["agent_detections"] = len(pool)
+    record["agent_queries_of"] = "boxes" if features is None else f"the detector's {features}-channel features"
     train_agent_codec(modules, pool, gen, schedule, curves)
     train_agent_rotation(modules, pool, gen, schedule, curves)
     flow = flow_samples(qm, training)
     record["flow_samples"] = len(flow.current)
     train_query_flow(modules, flow, gen, schedule, curves)
     fusion, record["fusion_pairs"] = fusion_samples(qm, training, labels)
-    train_agent_fusion(modules, fusion, gen, schedule, curves)
+    train_agent_fusion(modules, fusion, pool.of_features, gen, schedule, curves)
     lanes = lane_pool(training, seed)
     record["lane_polylines"] = len(lanes)
     if len(lanes):

@@ -7,8 +7,10 @@ import math
 
 import torch
 
-from models.learned.queries import HEADING, LANE_POINTS, OFFSET, OFFSET_SCALE, SIZE, VELOCITY
+from models.learned.queries import FEATURE_OFFSET, HEADING, LANE_POINTS, OFFSET, OFFSET_SCALE, SIZE, VELOCITY
 from models.mapping import POLYLINE_POINTS
+
+from .schedule import BATCH
 
 QUERY_NOISE = 0.05                # std of the noise the decoder learns to ignore (queries have unit variance)
 ROTATION_INPUT_NOISE = 0.02       # compensated queries are near, not on, the encoder's manifold
@@ -46,9 +48,28 @@ def augmented_agents(a: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
     fused queries carry)."""
     out = rotated_agents(a, random_rotations(len(a), gen))
     out[:, SIZE] += 0.1 * torch.randn(len(a), 3, generator=gen)
-    with_offset = (torch.rand(len(a), 1, generator=gen) < 0.5).float()
-    out[:, OFFSET] = with_offset * torch.randn(len(a), 3, generator=gen) * OFFSET_STD_M / OFFSET_SCALE
+    out[:, OFFSET] = random_offsets(len(a), gen)
     return out
+
+
+def random_offsets(n: int, gen: torch.Generator) -> torch.Tensor:
+    """(n, 3) centre offsets in the attributes' scale: half of the rows offset, half not."""
+    with_offset = (torch.rand(n, 1, generator=gen) < 0.5).float()
+    return with_offset * torch.randn(n, 3, generator=gen) * OFFSET_STD_M / OFFSET_SCALE
+
+
+def augmented_pool(pool, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """A batch of an ``AgentPool``: the encoder's input and the decoder's target. Boxes as
+    ``augmented_agents``; a detector's features cannot be turned or resized, so its rows only get
+    the random centre offset, on both sides."""
+    rows = torch.randint(len(pool), (BATCH,), generator=gen)
+    if not pool.of_features:
+        a = augmented_agents(pool.attributes[rows], gen)
+        return a, a
+    inputs, targets = pool.inputs[rows].clone(), pool.attributes[rows].clone()
+    offsets = random_offsets(BATCH, gen)
+    inputs[:, FEATURE_OFFSET], targets[:, OFFSET] = offsets, offsets
+    return inputs, targets
 
 
 def rotated_lanes(a: torch.Tensor, R: torch.Tensor) -> torch.Tensor:

@@ -13,8 +13,8 @@ from models.detections import Detections
 from models.fusion import spatial_sync, temporal_sync
 from models.learned.nets import NUMPY
 from models.learned.queries import (AGENT_IN, CLASS, LANE_IN, OFFSET, OFFSET_SCALE, QUERY_DIM, SCORE, QueryModules,
-                                    agent_attributes, decode, fused_ref_points, lane_attributes, match_gated,
-                                    previous_by_track)
+                                    agent_attributes, decode, feature_inputs, fused_ref_points, lane_attributes,
+                                    match_gated, previous_by_track)
 from models.mapping import MAPPING_REACH_M, MapPerception
 from scenarios.geometry import INFRA_GRID, VEHICLE_GRID, transform_points
 from training.samples import SceneTrace
@@ -28,9 +28,35 @@ LANE_POSES_PER_TRACE = 40
 LANE_POSE_SHIFT_M = 20.0
 
 
-def agent_pool(traces: list[SceneTrace]) -> torch.Tensor:
+@dataclass(frozen=True)
+class AgentPool:
+    """Both sides' detections as the agent codec trains on them: what the encoder reads and the
+    attributes the decoder gives back. Of boxes both are the attributes (``inputs`` is
+    ``attributes``); of a detector the inputs are its features at the peaks (``feature_inputs``)."""
+
+    inputs: torch.Tensor
+    attributes: torch.Tensor
+
+    @property
+    def of_features(self) -> bool:
+        return self.inputs is not self.attributes
+
+    def __len__(self) -> int:
+        return len(self.attributes)
+
+
+def feature_dim(traces: list[SceneTrace]) -> int | None:
+    """The width of the features every detection of the traces carries; None where one has none
+    (a backend of boxes): what the agent encoder is built to read."""
+    widths = {None if d.features is None else d.features.shape[1]
+              for t in traces for side in (t.vehicle, t.infra) for d in side.detections if len(d)}
+    return widths.pop() if len(widths) == 1 else None
+
+
+def agent_pool(traces: list[SceneTrace], features: bool) -> AgentPool:
     dets = Detections.concatenate([d for t in traces for side in (t.vehicle, t.infra) for d in side.detections])
-    return torch.from_numpy(agent_attributes(dets))
+    attributes = torch.from_numpy(agent_attributes(dets))
+    return AgentPool(torch.from_numpy(feature_inputs(dets)) if features else attributes, attributes)
 
 
 @dataclass(frozen=True)

@@ -7,38 +7,45 @@ from torch import nn
 
 from models.learned.queries import SIZE
 
-from .augmentation import (FUSION_SIZE_STD, ROTATION_INPUT_NOISE, augmented_agents, noisy_queries, random_rotations,
+from .augmentation import (FUSION_SIZE_STD, ROTATION_INPUT_NOISE, augmented_pool, noisy_queries, random_rotations,
                            rotated_agents, rotated_lanes)
 from .losses import FUSION_LOSS_WEIGHTS, LATENT_WEIGHT, agent_loss, lane_loss
-from .samples import FlowSamples, FusionSamples
+from .samples import AgentPool, FlowSamples, FusionSamples
 from .schedule import BATCH, Schedule, batch_of, fit, frozen
 
 
-def train_agent_codec(m: dict[str, nn.Module], pool: torch.Tensor, gen: torch.Generator, schedule: Schedule,
+def train_agent_codec(m: dict[str, nn.Module], pool: AgentPool, gen: torch.Generator, schedule: Schedule,
                       curves: dict) -> None:
     encoder, decoder = m["agent_encoder"], m["agent_decoder"]
 
     def step() -> torch.Tensor:
-        a = augmented_agents(batch_of(pool, gen), gen)
-        return agent_loss(decoder(noisy_queries(encoder(a), gen)), a)
+        inputs, target = augmented_pool(pool, gen)
+        return agent_loss(decoder(noisy_queries(encoder(inputs), gen)), target)
 
     fit("agent_codec", [encoder, decoder], step, schedule, curves)
     frozen(encoder, decoder)
 
 
-def train_agent_rotation(m: dict[str, nn.Module], pool: torch.Tensor, gen: torch.Generator, schedule: Schedule,
+def train_agent_rotation(m: dict[str, nn.Module], pool: AgentPool, gen: torch.Generator, schedule: Schedule,
                          curves: dict) -> None:
+    """Towards the rotated attributes' decoding, and for boxes also towards their encoding (a
+    detector's features of the turned object were never seen: there the decoding alone)."""
     encoder, decoder, rotation = m["agent_encoder"], m["agent_decoder"], m["agent_rotation"]
 
     def step() -> torch.Tensor:
-        a = augmented_agents(batch_of(pool, gen), gen)
+        inputs, a = augmented_pool(pool, gen)
         R = random_rotations(len(a), gen)
         target = rotated_agents(a, R)
         with torch.no_grad():
-            q, q_target = encoder(a), encoder(target)
+            q = encoder(inputs)
         q = q + ROTATION_INPUT_NOISE * torch.randn(q.shape, generator=gen)
         rotated = rotation(q, R.reshape(-1, 9))
-        return LATENT_WEIGHT * F.mse_loss(rotated, q_target) + agent_loss(decoder(rotated), target)
+        loss = agent_loss(decoder(rotated), target)
+        if not pool.of_features:
+            with torch.no_grad():
+                q_target = encoder(target)
+            loss = LATENT_WEIGHT * F.mse_loss(rotated, q_target) + loss
+        return loss
 
     fit("agent_rotation", [rotation], step, schedule, curves)
     frozen(rotation)
@@ -58,19 +65,20 @@ def train_query_flow(m: dict[str, nn.Module], samples: FlowSamples, gen: torch.G
     frozen(flow)
 
 
-def train_agent_fusion(m: dict[str, nn.Module], samples: FusionSamples, gen: torch.Generator, schedule: Schedule,
-                       curves: dict) -> None:
-    """Each pair turned by a random yaw and scaled by a random size factor, both sides and the
-    target alike: the training objects are few (a few hundred), and a net that could tell them
-    apart would learn their sizes and the scenes' lane directions instead of how to fuse. A query
-    is changed by what its encoder changes for the changed attributes, which keeps whatever the
-    synchronisation left in it beside them."""
-    fusion, encoder, decoder = m["agent_fusion"], m["agent_encoder"], m["agent_decoder"]
+def train_agent_fusion(m: dict[str, nn.Module], samples: FusionSamples, of_features: bool, gen: torch.Generator,
+                       schedule: Schedule, curves: dict) -> None:
+    """Each pair turned by a random yaw, both sides and the target alike: the training objects are
+    few (a few hundred), and a net that could tell them apart would learn the scenes' lane
+    directions instead of how to fuse. Queries of boxes are also scaled by a random size factor,
+    and changed by what their encoder changes for the changed attributes, which keeps whatever the
+    synchronisation left in them beside them; a detector's queries, whose features cannot be
+    turned, are turned by the rotation-aware transform just trained."""
+    fusion, encoder, decoder, rotation = m["agent_fusion"], m["agent_encoder"], m["agent_decoder"], m["agent_rotation"]
 
     def step() -> torch.Tensor:
         i = torch.randint(len(samples.vehicle), (BATCH,), generator=gen)
         R = random_rotations(BATCH, gen)
-        log_scale = FUSION_SIZE_STD * torch.randn(BATCH, 1, generator=gen)
+        log_scale = torch.zeros(BATCH, 1) if of_features else FUSION_SIZE_STD * torch.randn(BATCH, 1, generator=gen)
 
         def augmented(a: torch.Tensor) -> torch.Tensor:
             out = rotated_agents(a, R)
@@ -78,8 +86,9 @@ def train_agent_fusion(m: dict[str, nn.Module], samples: FusionSamples, gen: tor
             return out
 
         with torch.no_grad():
-            queries = [q[i] + encoder(augmented(a[i])) - encoder(a[i]) for q, a in
-                       ((samples.vehicle, samples.vehicle_attributes), (samples.infra, samples.infra_attributes))]
+            pairs = ((samples.vehicle, samples.vehicle_attributes), (samples.infra, samples.infra_attributes))
+            queries = [rotation(q[i], R.reshape(-1, 9)) if of_features
+                       else q[i] + encoder(augmented(a[i])) - encoder(a[i]) for q, a in pairs]
         fused = fusion(*queries, torch.einsum("nij,nj->ni", R, samples.centre_diff[i]))
         return agent_loss(decoder(fused), augmented(samples.target[i]), samples.velocity_known[i], FUSION_LOSS_WEIGHTS)
 
