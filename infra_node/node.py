@@ -159,7 +159,8 @@ def run(config: InfraConfig) -> dict:
         budget = None if config.budget_bps is None else \
             ByteBudget(int(config.budget_bps / config.hz), config.budget_burst)
         spec = ReplaySpec(config.scene, sequence, config.rsu_id, config.clock, config.rate, config.hz, t0,
-                          None, dataset.calibration(frames[0]).T_sensor_world.tolist())
+                          None, dataset.calibration(frames[0]).T_sensor_world.tolist(),
+                          producer.queries.fingerprint if producer.queries else None)
         ledger = SentLedger()
         lane_schedule = LaneSchedule()
         signer = config.signer

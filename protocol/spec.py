@@ -1,9 +1,10 @@
 """The replay spec the infrastructure's queryable answers with: which scene, the timeline the
-two sides share, and the infrastructure's calibration. JSON, validated on arrival."""
+two sides share, the infrastructure's calibration, and which query modules its queries are made
+with. JSON, validated on arrival."""
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import MISSING, asdict, dataclass
 
 import numpy as np
 
@@ -24,10 +25,15 @@ class ReplaySpec:
     t0_us: int                     # scene time zero: the first capture of either side
     epoch_wall_us: int | None      # wall time (µs since the epoch) of t0; None until the replay starts
     T_inf_world: list[list[float]]
+    # univ2x: the fingerprint of the query modules (``QueryModules.fingerprint``) the agent and lane
+    # queries are encoded with; a vehicle decodes them only with the same ones. None: no queries sent
+    query_modules: str | None = None
 
     def __post_init__(self):
         if self.clock not in CLOCKS:
             raise WireError(Reason.FIELD_TYPE, f"spec.clock: {self.clock!r} not one of {CLOCKS}")
+        if self.query_modules is not None and not isinstance(self.query_modules, str):
+            raise WireError(Reason.FIELD_TYPE, "spec.query_modules: expected a string or null")
         if not (self.rate > 0 and self.hz > 0):
             raise WireError(Reason.FIELD_TYPE, "spec.rate and spec.hz must be > 0")
         T = np.asarray(self.T_inf_world, dtype=float)
@@ -46,7 +52,8 @@ class ReplaySpec:
         if not isinstance(fields, dict):
             raise WireError(Reason.MALFORMED, "spec: not a JSON object")
         expected = set(cls.__dataclass_fields__)
-        if missing := expected - set(fields):
+        required = {name for name, f in cls.__dataclass_fields__.items() if f.default is MISSING}
+        if missing := required - set(fields):
             raise WireError(Reason.MISSING_FIELD, f"spec: missing {sorted(missing)}")
         if extra := set(fields) - expected:
             raise WireError(Reason.UNKNOWN_FIELD, f"spec: unknown {sorted(extra)}")

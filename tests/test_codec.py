@@ -1,6 +1,7 @@
 """The codec: round trips, exact byte accounting, and every way a payload can be refused."""
 from __future__ import annotations
 
+import json
 import tracemalloc
 from dataclasses import fields, replace
 
@@ -12,6 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from protocol.codec import decode, decode_channels, encode
+from protocol.spec import ReplaySpec
 from protocol.messages import (
     CHANNELS,
     FUSION_CHANNELS,
@@ -649,3 +651,16 @@ def test_the_flow_travels_whole_or_as_its_basis_coefficients_never_both():
         replace(compact, flow=rng.standard_normal((5, 16)).astype(np.float32))
     assert both.value.reason is Reason.UNKNOWN_FIELD and "flow_coefficients" in str(both.value)
     assert not compact.without_flow().has_flow
+
+
+def test_the_replay_spec_round_trips_and_names_what_is_wrong():
+    spec = ReplaySpec("s", None, "rsu-0", "lockstep", 1.0, 10.0, 5, None, np.eye(4).tolist(), "cac47e41d0885ec0")
+    assert ReplaySpec.from_json(spec.to_json()) == spec
+    older = {k: v for k, v in json.loads(spec.to_json()).items() if k != "query_modules"}   # before the field
+    assert ReplaySpec.from_json(json.dumps(older).encode()).query_modules is None
+    for bad, reason in (({**older, "query_modules": 7}, Reason.FIELD_TYPE),
+                        ({**older, "extra": 1}, Reason.UNKNOWN_FIELD),
+                        ({k: v for k, v in older.items() if k != "hz"}, Reason.MISSING_FIELD)):
+        with pytest.raises(WireError) as refused:
+            ReplaySpec.from_json(json.dumps(bad).encode())
+        assert refused.value.reason == reason

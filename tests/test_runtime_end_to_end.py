@@ -7,7 +7,9 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import re
+import shutil
 import signal
 import sys
 import time
@@ -15,6 +17,10 @@ import time
 import pytest
 
 from evaluation.pair import NodeProcess, free_port, run_pairs
+from models.learned.queries import MODULES
+from models.learned.weights import read as read_weights
+from models.learned.weights import save as save_weights
+from models.learned.weights import weights_dir
 from scenarios.resolve import resolve_scene
 
 SCENE = "occluded-crossing@6s"   # the scene's first seconds: what these runs check needs no more
@@ -267,3 +273,23 @@ def test_a_vehicle_fusing_otherwise_says_so_and_counts_it(runs):
     assert wire["messages_rejected"] == {"fusion_mismatch": run.infra["messages_sent"]}
     assert run.vehicle["frames"]["with_infra"] == 0
     assert "sends late frames but this vehicle fuses univ2x" in run.vehicle_log
+
+
+def test_a_vehicle_refuses_queries_made_with_other_query_modules(tmp_path):
+    """The infrastructure's spec names its query modules; a vehicle with others stops at start."""
+    other = tmp_path / "weights"
+    shutil.copytree(weights_dir(), other)
+    state, meta = read_weights("queries", list(MODULES))
+    save_weights("queries", state, {**meta, "retrained": True}, other)   # the same arrays, another file
+    resolve_scene(SCENE)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    infra = NodeProcess([sys.executable, "-m", "infra_node.cli", "--scene", SCENE, "--listen", endpoint],
+                        env={**os.environ, "V2X_WEIGHTS": str(other)})
+    vehicle = NodeProcess([sys.executable, "-m", "vehicle_node.cli", "--scene", SCENE, "--connect", endpoint,
+                           "--wait-infra", str(LINE_TIMEOUT_S), "--report", str(tmp_path / "vehicle.json")])
+    try:
+        vehicle.wait_for("encodes its queries with the modules [0-9a-f]{16}, this vehicle decodes with", LINE_TIMEOUT_S)
+        assert vehicle.wait(LINE_TIMEOUT_S) != 0 and not (tmp_path / "vehicle.json").exists()
+    finally:
+        for node in (infra, vehicle):
+            node.stop()

@@ -127,11 +127,18 @@ class VehicleNode:
         # each merged frame once (the first one's sees each own-only frame)
         union = build_perception(config.perception, source) \
             if config.fusion == Fusion.EARLY and perception.reads_points else None
+        pipeline = VehiclePipeline(config.fusion, hd_map, config.seed, perception, union_perception=union,
+                                   flow=config.flow, rotation_aware=config.rotation_aware)
+        if spec is not None and spec.query_modules and pipeline.queries and \
+                spec.query_modules != pipeline.queries.fingerprint:
+            raise SystemExit(f"vehicle-node: the infrastructure encodes its queries with the modules "
+                             f"{spec.query_modules}, this vehicle decodes with {pipeline.queries.fingerprint} "
+                             f"({pipeline.queries.path}): run both on one perception stack's weights "
+                             "(--perception, $V2X_WEIGHTS)")
         intake = self.intake = Intake(config, timeline, self.inbox, self.recorder,
                                       reads_points=perception.reads_points)
         run = _Run(dataset=dataset, frames=frames, track=EgoTrack.of(dataset, resolved.sequence),
-                   pipeline=VehiclePipeline(config.fusion, hd_map, config.seed, perception, union_perception=union,
-                                            flow=config.flow, rotation_aware=config.rotation_aware),
+                   pipeline=pipeline,
                    metrics=RunMetrics(dataset, resolved.sequence), t0=timeline.t0_us,
                    dump=open(config.dump, "w") if config.dump else None,
                    video=BevVideo(config.video) if config.video else None)

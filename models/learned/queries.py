@@ -21,6 +21,8 @@ unit-variance shell: noise, flows and residual updates have one scale for all qu
 """
 from __future__ import annotations
 
+import functools
+import hashlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -252,6 +254,12 @@ class QueryModules:
         width = agent_input_width(params)
         # None: the agent queries are made of boxes (AGENT_IN attributes); else of features this wide
         self.feature_dim = None if width == AGENT_IN else width - FEATURE_EXTRA
+
+    @functools.cached_property
+    def fingerprint(self) -> str:
+        """Which modules these are, the SHA-256 of their file (16 hex digits): two nodes exchange
+        queries only where theirs are the same (``protocol.spec.ReplaySpec.query_modules``)."""
+        return hashlib.sha256(self.path.read_bytes()).hexdigest()[:16] if self.path.is_file() else "unsaved"
 
     @classmethod
     def load(cls, directory: Path | None = None, with_flow_basis: bool = True) -> "QueryModules":
