@@ -36,7 +36,8 @@ def parse(argv: list[str] | None = None) -> InfraConfig:
     parser.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
     parser.add_argument("--seed", type=int, default=0, help="seed of the perception noise")
     parser.add_argument("--fusion", type=Fusion, choices=FUSION_KINDS, default=Fusion.UNIV2X,
-                        help="what to send: univ2x hybrid frames, late decoded boxes, early dense feature maps")
+                        help="what to send: univ2x hybrid frames, late decoded boxes, early the raw point cloud or "
+                             "dense feature maps, feature the detector backbone's BEV features (--perception lidar)")
     parser.add_argument("--feature-channels", type=int, default=64, metavar="C",
                         help=f"channels of the early-fusion map ({USED_CHANNELS} to {MAX_FEATURE_CHANNELS})")
     add_perception_argument(parser)

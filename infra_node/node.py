@@ -20,7 +20,7 @@ from tqdm import tqdm
 
 from models.learned.weights import use_node_threads
 from models.perception import DEFAULT as DEFAULT_PERCEPTION
-from models.perception import PerceptionSource, build_perception
+from models.perception import PerceptionSource, build_perception, require_bev_features
 from protocol.budget import BURST_SLOTS, CUT, ByteBudget, LaneSchedule, select
 from protocol.codec import encode
 from protocol.messages import CHANNELS, Fusion, Tick, WireError
@@ -47,7 +47,7 @@ class InfraConfig:
     budget_bps: float | None = None
     clock: str = "realtime"
     seed: int = 0
-    fusion: Fusion = Fusion.UNIV2X  # what it sends: univ2x hybrid frames, late boxes, early feature maps
+    fusion: Fusion = Fusion.UNIV2X  # what it sends: univ2x hybrids, late boxes, early clouds or maps, BEV features
     feature_channels: int = 64
     signer: Signer | None = None   # signs every frame and tick
     vehicles: int = 1              # how many vehicles to wait for before the replay starts
@@ -122,6 +122,8 @@ def _running_timeline(session, config: InfraConfig) -> ReplaySpec | None:
 
 
 def run(config: InfraConfig) -> dict:
+    if config.fusion == Fusion.FEATURE:  # before anything is opened or loaded
+        require_bev_features(config.perception, "--fusion feature (it sends the detector backbone's features)")
     # the session first: a vehicle connects (after a restart, reconnects) while the models and
     # the perception weights load
     with open_session(config.zenoh) as session:

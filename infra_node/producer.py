@@ -11,8 +11,8 @@ from models.mapping import MapPerception
 from models.perception import Perception, SensorFrame
 from models.learned.occupancy import LearnedOccupancy
 from models.learned.queries import QUERY_DIM, QueryModules, previous_by_track
-from protocol.messages import (POINT_REACH_M, AgentChannel, BoxChannel, FeatureChannel, Fusion, HybridFrame,
-                               LaneChannel, OccupancyChannel, PointChannel)
+from protocol.messages import (POINT_REACH_M, AgentChannel, BevFeatureChannel, BoxChannel, FeatureChannel, Fusion,
+                               HybridFrame, LaneChannel, OccupancyChannel, PointChannel)
 from scenarios.dataset import Dataset, SideFrame
 from scenarios.geometry import INFRA_GRID, BevGrid
 
@@ -32,6 +32,7 @@ class Capture:
     ref_points: np.ndarray | None = None
     flow: np.ndarray | None = None
     points: np.ndarray | None = None   # early fusion from a backend that reads points: the cloud it read
+    bev_features: np.ndarray | None = None   # feature fusion: the backbone's features of the frame
 
 
 def crop_to_grid(points: np.ndarray, grid: BevGrid) -> np.ndarray:
@@ -54,7 +55,8 @@ class HybridProducer:
     them all) and builds the full-precision frame for the ones that are published: the hybrid of
     univ2x, the decoded boxes of late fusion, or for early fusion the raw point cloud (cropped
     to the unit's grid) when its backend reads points, else the dense map rendered from its
-    detections (a backend that reads labels or files has no cloud to send)."""
+    detections (a backend that reads labels or files has no cloud to send), or for feature fusion
+    its detector backbone's BEV features (a backend with a BEV detector, ``BevStages``)."""
 
     dataset: Dataset
     sequence: str | None
@@ -79,6 +81,8 @@ class HybridProducer:
             sensor = replace(sensor, points=sensor.cloud())
         dets = self.perception.perceive(sensor)
         dets = dets.subset(np.argsort(-dets.scores, kind="stable"))
+        if self.fusion == Fusion.FEATURE:  # the backbone ran once, for the detections above
+            return Capture(dets, sensor.T_sensor_world, bev_features=self.perception.features(sensor).features)
         if self.queries is None:
             return Capture(dets, sensor.T_sensor_world, points=sensor.points)
         queries, ref_points = self.queries.encode_agents(dets)
@@ -103,6 +107,10 @@ class HybridProducer:
         features = FeatureChannel(bev_features.render(capture.detections, INFRA_GRID, self.feature_channels))
         return HybridFrame(self.rsu_id, seq, t_i, capture.T_inf_world, features=features, fusion=Fusion.EARLY)
 
+    def _feature_frame(self, seq: int, t_i: int, capture: Capture) -> HybridFrame:
+        return HybridFrame(self.rsu_id, seq, t_i, capture.T_inf_world,
+                           bev_features=BevFeatureChannel.of_features(capture.bev_features), fusion=Fusion.FEATURE)
+
     def _univ2x_frame(self, seq: int, t_i: int, capture: Capture) -> HybridFrame:
         dets, T_inf_world = capture.detections, capture.T_inf_world
         flow = {"flow_coefficients": self.queries.flow_basis.coefficients(capture.flow)} if self.compact_flow else \
@@ -120,4 +128,5 @@ class HybridProducer:
         occupancy = OccupancyChannel.quantised(p0, p1, OCCUPANCY_PRECISION)
         return HybridFrame(self.rsu_id, seq, t_i, T_inf_world, agents, lanes, occupancy, fusion=Fusion.UNIV2X)
 
-    _BUILDERS = {Fusion.UNIV2X: _univ2x_frame, Fusion.LATE: _late_frame, Fusion.EARLY: _early_frame}
+    _BUILDERS = {Fusion.UNIV2X: _univ2x_frame, Fusion.LATE: _late_frame, Fusion.EARLY: _early_frame,
+                 Fusion.FEATURE: _feature_frame}

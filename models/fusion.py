@@ -1,5 +1,5 @@
 """Cross-view fusion on the vehicle: temporal and spatial sync, ego removal, Hungarian agent
-fusion, lane fusion and occupancy max-fusion.
+fusion, lane fusion, occupancy max-fusion and BEV feature max-fusion.
 
 Everything here works in metres and seconds on decoded detections; the learned UniV2X
 modules (rotation-aware transform, query flow, fusion MLPs) replace the interim rules behind
@@ -192,3 +192,23 @@ def warp_to_vehicle(p_inf: np.ndarray, T_inf_veh: np.ndarray, inf_grid: BevGrid,
 
 def fuse_occupancy(own: np.ndarray, infra_in_vehicle_grid: np.ndarray) -> np.ndarray:
     return np.maximum(own, infra_in_vehicle_grid)
+
+
+def warp_features_to_vehicle(features: np.ndarray, T_inf_veh: np.ndarray, inf_grid: BevGrid,
+                             veh_grid: BevGrid) -> np.ndarray:
+    """A unit's ``(C, rows, cols)`` BEV feature map resampled into the vehicle's grid through
+    ``T_inf_veh`` (x, y and yaw), bilinear, 0 outside the unit's grid and on the ego's cells (the
+    unit's view of the ego itself, as late fusion leaves out its box of the ego). The values stay
+    as the unit's backbone computed them, in its axes: what encodes a direction (a heading)
+    is not turned with the map."""
+    warped = warp_to_vehicle(np.moveaxis(features, 0, -1), T_inf_veh, inf_grid, veh_grid)
+    warped = warped.reshape(*veh_grid.shape, len(features))   # OpenCV drops a single channel's axis
+    return np.ascontiguousarray(np.moveaxis(clear_ego_cells(warped, veh_grid), -1, 0))
+
+
+def fuse_features(own: np.ndarray, theirs: np.ndarray) -> np.ndarray:
+    """F-Cooper's maxout: per cell and channel the stronger of two BEV feature maps. The features
+    follow a ReLU, so 0 (what the warp puts where the unit saw nothing) leaves the vehicle's own,
+    and an object seen by both keeps its strongest response rather than an average of a view
+    that saw it and one that did not; the same detector's heads read the result."""
+    return np.maximum(own, theirs)

@@ -7,9 +7,9 @@ whole, at that step: first without the agents' query flow (the vehicle then move
 points along the velocity the queries decode to, without updating the queries); then agents,
 highest score first; then lanes, in the order given; the occupancy map only with every query sent.
 late: boxes, highest score first. early: the feature map or the point cloud, whole or not at all
-(a detector reads either as a whole). A channel gets bytes only once every channel above it is
-sent whole. Sizes are those of the exact encoding, found by binary search: O(log n) encodings per
-channel.
+(a detector reads either as a whole); feature: the BEV feature map, the same way. A channel gets
+bytes only once every channel above it is sent whole. Sizes are those of the exact encoding,
+found by binary search: O(log n) encodings per channel.
 
 Map elements are static for a roadside unit, and a vehicle holds what it was sent
 (``vehicle_node.lane_cache``). Under a budget, ``LaneSchedule`` orders a frame's lanes by when
@@ -35,9 +35,9 @@ PRECISION_LADDER = (("float32", "float32"), ("float32", "float16"), ("float32", 
 
 
 ROWS_SENT = ("agents", "lanes", "boxes")   # the channels select sends rows of
-WHOLE = ("features", "points")             # the channels select sends whole or not at all
+WHOLE = ("features", "points", "bev_features")   # the channels select sends whole or not at all
 # what select cuts: rows of the row channels; 1 where a part goes whole (the agents' query flow,
-# the occupancy map, the early-fusion map or cloud)
+# the occupancy map, the early-fusion map or cloud, the BEV feature map)
 CUT = ("agents", "flow", "lanes", "occupancy", "boxes", *WHOLE)
 
 

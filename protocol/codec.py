@@ -47,7 +47,7 @@ _WIRE_KEYS = {"T_inf_world": "pose"}  # the fields whose key on the wire is not 
 _FIELDS = {cls: {_WIRE_KEYS.get(f.name, f.name): f.name for f in fields(cls)}
            for cls in (*_KINDS.values(), *CHANNEL_TYPES.values())}
 # No msgpack header can make the unpacker preallocate beyond these. The schema's largest map has
-# 13 entries (a hybrid frame) and its longest string is the sender, of up to 4 UTF-8 bytes per character.
+# 14 entries (a hybrid frame) and its longest string is the sender, of up to 4 UTF-8 bytes per character.
 _UNPACK_LIMITS = dict(max_str_len=4 * MAX_SENDER_LEN, max_array_len=16, max_map_len=16,
                       max_bin_len=MAX_PAYLOAD_BYTES, max_ext_len=0)
 

@@ -15,7 +15,8 @@ import numpy as np
 
 from scenarios.classes import CLASSES
 
-SCHEMA_VERSION = 4  # 2: lanes carry element ids; 3: dense maps travel as zstd frames; 4: the raw point cloud
+SCHEMA_VERSION = 5  # 2: lanes carry element ids; 3: dense maps travel as zstd frames; 4: the raw point cloud;
+# 5: the detector backbone's BEV features
 PRECISIONS = ("float32", "float16", "uint8")  # occupancy precisions, highest first; each is p0's dtype name
 QUERY_PRECISIONS = ("float32", "float16", "int8")  # query precisions, highest first; int8 with a scale per row
 
@@ -28,6 +29,9 @@ OCCUPANCY_SHAPE = (200, 200)
 MAX_SENDER_LEN = 64
 MAX_FEATURE_CHANNELS = 128
 MAX_POINTS = 1 << 20  # a roadside scan of occluded-crossing is about 61 k points; 7 bytes a point, 7.3 MB here
+# rows or columns of a BEV feature map (the lidar backend's is 64 x 64): what it may inflate to, 128 channels of
+# 256 x 256 float16, is 16 MiB, within the payload's limit
+MAX_BEV_CELLS = 256
 
 LANE_CLASSES = ("lane", "crosswalk")
 _MAX_INT = 2**63 - 1  # seq and t_i fit int64, so that receivers can do time arithmetic in numpy
@@ -43,9 +47,10 @@ class Fusion(enum.StrEnum):
     LATE = "late"
     EARLY = "early"
     UNIV2X = "univ2x"
+    FEATURE = "feature"
 
 
-FUSION_KINDS = (Fusion.UNIV2X, Fusion.LATE, Fusion.EARLY)  # what an infrastructure frame can carry
+FUSION_KINDS = (Fusion.UNIV2X, Fusion.LATE, Fusion.EARLY, Fusion.FEATURE)  # what an infrastructure frame can carry
 
 
 class Reason(str, enum.Enum):
@@ -457,12 +462,45 @@ class PointChannel(Channel):
         return out
 
 
+_FLOAT16_MAX = float(np.finfo(np.float16).max)
+
+
+@dataclass(frozen=True, eq=False)
+class BevFeatureChannel(Channel):
+    """Feature fusion (F-Cooper's, the paper's BEV feature baseline): the sender's detector
+    backbone output of the frame, ``(C, rows, cols)`` over its side's output grid, as float16
+    (about 3e-4 of the peak off) in a zstd frame: after the backbone's last ReLU nearly half of
+    the values are exactly 0, and a roadside map of occluded-crossing packs to 42 %.
+    :meth:`of_features` casts, :meth:`values` is its inverse."""
+
+    NAME: ClassVar[str] = "bev_features"
+    ARRAYS: ClassVar[dict[str, ArraySpec]] = {
+        "features": ArraySpec(("<f2",), (Dim("feature channels", 1, MAX_FEATURE_CHANNELS), Dim("feature rows", 1,
+                                         MAX_BEV_CELLS), Dim("feature columns", 1, MAX_BEV_CELLS)), compressed=True),
+    }
+
+    features: np.ndarray
+
+    def __post_init__(self) -> None:
+        self._check_arrays()
+
+    @classmethod
+    def of_features(cls, features: np.ndarray) -> BevFeatureChannel:
+        """A ``(C, rows, cols)`` float map at float16, clipped to its range (beyond it would be
+        infinite); a map that is not finite is refused."""
+        check_type("bev_features", features, np.ndarray)
+        if not np.isfinite(features).all():
+            raise WireError(Reason.NON_FINITE, "bev_features: holds NaN or infinity")
+        return cls(np.clip(features, -_FLOAT16_MAX, _FLOAT16_MAX).astype(np.float16))
+
+
 CHANNEL_TYPES: dict[str, type[Channel]] = {
-    cls.NAME: cls for cls in (AgentChannel, LaneChannel, OccupancyChannel, BoxChannel, FeatureChannel, PointChannel)}
+    cls.NAME: cls for cls in (AgentChannel, LaneChannel, OccupancyChannel, BoxChannel, FeatureChannel, PointChannel,
+                              BevFeatureChannel)}
 CHANNELS = tuple(CHANNEL_TYPES)  # in priority order within a frame's fusion kind
 # early fusion sends the raw cloud where the sender's perception reads points, else the rendered map
 FUSION_CHANNELS = {Fusion.UNIV2X: ("agents", "lanes", "occupancy"), Fusion.LATE: ("boxes",),
-                   Fusion.EARLY: ("features", "points")}
+                   Fusion.EARLY: ("features", "points"), Fusion.FEATURE: ("bev_features",)}
 
 
 @dataclass(frozen=True, eq=False)  # a generated __eq__ here would call frames equal by their header alone
@@ -491,7 +529,8 @@ class Message:
 class HybridFrame(Message):
     """One infrastructure capture, each channel optional. ``fusion`` says which channels it may carry:
     univ2x the sparse agent and lane queries and the dense occupancy map; late the decoded boxes;
-    early the dense feature map or the raw point cloud, one of the two."""
+    early the dense feature map or the raw point cloud, one of the two; feature the detector
+    backbone's BEV features."""
 
     KIND: ClassVar[str] = "hybrid"
     ARRAYS: ClassVar[dict[str, ArraySpec]] = {"T_inf_world": ArraySpec(("<f8",), (4, 4))}
@@ -504,6 +543,7 @@ class HybridFrame(Message):
     features: FeatureChannel | None = None
     fusion: str = Fusion.UNIV2X
     points: PointChannel | None = None
+    bev_features: BevFeatureChannel | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()

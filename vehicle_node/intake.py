@@ -91,9 +91,11 @@ class Intake:
     """Every message the vehicle takes in, checked, counted on the wire ledger, and held if usable."""
 
     def __init__(self, config: VehicleConfig, timeline: Timeline, inbox: Inbox | None = None,
-                 recorder: Recorder | None = None, reads_points: bool = False):
+                 recorder: Recorder | None = None, reads_points: bool = False,
+                 feature_shape: tuple[int, int, int] | None = None):
         self.config = config
         self.reads_points = reads_points   # the vehicle's perception: whether it can fuse a unit's cloud
+        self.feature_shape = feature_shape   # feature fusion: the unit's BEV feature map its detector reads
         self.timeline = timeline
         self.inbox = inbox or Inbox()
         self.recorder = recorder           # stores what the inbox gave, as it gave it
@@ -175,6 +177,14 @@ class Intake:
                 CONSOLE.say(f"{message.sender} sends point clouds but this vehicle's perception "
                             f"({self.config.perception}) reads no points: not using them")
             self.wire.reject("points_unread", item.key)
+            return
+        # a map of other channels or cells than the detector's heads read would be fused as if it were one
+        bev = message.bev_features
+        if self.config.fusion == Fusion.FEATURE and bev is not None and bev.features.shape != self.feature_shape:
+            if not self.wire.rejected["bev_features_shape"]:
+                CONSOLE.say(f"{message.sender} sends BEV features of shape {bev.features.shape}, but this vehicle's "
+                            f"detector reads a unit's as {self.feature_shape}: not using them")
+            self.wire.reject("bev_features_shape", item.key)
             return
         delay = self.config.link.delay_us(message.sender, message.seq)
         if delay is None:

@@ -18,13 +18,14 @@ from tqdm import tqdm
 
 from evaluation.render import BevVideo, FrameView
 from evaluation.run_metrics import RunMetrics
-from models.perception import PerceptionSource, SensorFrame, build_perception
+from models.perception import PerceptionSource, SensorFrame, build_perception, require_bev_features
 from protocol.messages import Fusion, WireError
 from protocol.process import Timeline, write_json
 from protocol.spec import ReplaySpec
 from protocol.transport import (INFRA, VEHICLE, LivelinessWatch, alive_key, hybrid_key, open_session, progress_key,
                                 spec_key, tick_key, timeline_key)
 from scenarios.calib import PoseChain
+from scenarios.dataset import INFRASTRUCTURE as INFRA_SIDE
 from scenarios.dataset import VEHICLE as VEHICLE_SIDE
 from scenarios.ego import EgoTrack
 from scenarios.resolve import resolve_scene
@@ -61,6 +62,8 @@ def _fetch_spec(session, scene: str | None, wait_s: float, need_epoch: bool) -> 
 class VehicleNode:
     def __init__(self, config: VehicleConfig):
         Fusion(config.fusion)  # a ValueError naming the value where it is none of the modes
+        if config.fusion == Fusion.FEATURE:  # before anything is opened or loaded
+            require_bev_features(config.perception, "--fusion feature (it fuses the detector backbone's features)")
         self.config = config
         self.inbox = Inbox()
         self.intake: Intake | None = None   # once the replay's timeline is known
@@ -123,12 +126,15 @@ class VehicleNode:
                             config.rate or (spec.rate if spec else 1.0))
         source = PerceptionSource(dataset, VEHICLE_SIDE, config.seed, scene, say=CONSOLE.say)
         perception = build_perception(config.perception, source)
-        # early fusion's detector on the merged clouds: an instance of its own, whose tracker sees
-        # each merged frame once (the first one's sees each own-only frame)
+        # early fusion's detector on the merged clouds, feature fusion's on the fused features: an
+        # instance of its own, whose tracker sees each fused frame once (the first one's each own-only frame)
+        fuses_features = config.fusion == Fusion.FEATURE
         union = build_perception(config.perception, source) \
-            if config.fusion == Fusion.EARLY and perception.reads_points else None
+            if (config.fusion == Fusion.EARLY and perception.reads_points) or fuses_features else None
+        feature_shape = (perception.feature_channels, *perception.feature_grid(INFRA_SIDE).shape) \
+            if fuses_features else None
         intake = self.intake = Intake(config, timeline, self.inbox, self.recorder,
-                                      reads_points=perception.reads_points)
+                                      reads_points=perception.reads_points, feature_shape=feature_shape)
         run = _Run(dataset=dataset, frames=frames, track=EgoTrack.of(dataset, resolved.sequence),
                    pipeline=VehiclePipeline(config.fusion, hd_map, config.seed, perception, union_perception=union,
                                             flow=config.flow, rotation_aware=config.rotation_aware),

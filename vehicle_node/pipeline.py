@@ -12,6 +12,10 @@ names, then planning; timed per stage.
             vehicle's own cloud, and the vehicle's detector (a second instance of its backend)
             run on the union; a unit's feature map warped into the vehicle grid, fused cell by
             cell with the map of what the vehicle detected, and decoded into detections
+    feature a unit's detector backbone features (F-Cooper's, the paper's BEV feature baseline)
+            warped into the vehicle's grid through T_inf_veh as captured (no latency
+            compensation), max-fused with the vehicle's own backbone features, decoded by the same
+            heads on the vehicle's ground (a second instance of its backend, for its tracker)
     none    the vehicle's own perception only
 
 Several roadside units are fused sequentially, in the order of their ids: each unit's frame,
@@ -33,8 +37,9 @@ import numpy as np
 
 from models import bev_features
 from models.detections import Detections
-from models.fusion import (MIN_FUSED_SCORE, TrackHandover, clear_ego_cells, fuse_agents, fuse_lanes, fuse_occupancy,
-                           in_ego_region, match, remove_ego, spatial_sync, warp_to_vehicle)
+from models.fusion import (MIN_FUSED_SCORE, TrackHandover, clear_ego_cells, fuse_agents, fuse_features, fuse_lanes,
+                           fuse_occupancy, in_ego_region, match, remove_ego, spatial_sync, warp_features_to_vehicle,
+                           warp_to_vehicle)
 from models.learned.occupancy import LearnedOccupancy
 from models.learned.planner import LearnedPlanner
 from models.learned.queries import QueryModules
@@ -42,6 +47,7 @@ from models.mapping import MAPPING_REACH_M, POLYLINE_POINTS, MapElements, MapPer
 from models.perception import Perception, SensorFrame
 from models.planner import HISTORY_FRAMES
 from protocol.messages import Fusion, HybridFrame
+from scenarios.dataset import INFRASTRUCTURE, VEHICLE
 from scenarios.geometry import INFRA_GRID, VEHICLE_GRID, transform_points
 from scenarios.maps import HDMap
 
@@ -125,7 +131,8 @@ class VehiclePipeline:
     seed: int
     perception: Perception           # the vehicle's own, in its LiDAR frame
     # early fusion with a backend that reads points: another instance of it, run on the vehicle's
-    # cloud merged with the units' (its tracker sees each merged frame once, the own-only ones never)
+    # cloud merged with the units' (its tracker sees each merged frame once, the own-only ones never);
+    # feature fusion: another instance of the BEV detector, whose heads and tracker read the fused features
     union_perception: Perception | None = None
     flow: bool = True                # univ2x latency compensation (off: --no-flow)
     rotation_aware: bool = True      # univ2x rotation-aware query transform (off: --no-rotation-aware)
@@ -223,20 +230,44 @@ class VehiclePipeline:
         maps = [unit for unit in units if unit.frame.features is not None]
         if maps or not clouds:  # (no unit sent either: the vehicle's own map, decoded as with one)
             detected = self._fuse_maps(detected, maps, clock)
-        # keep the vehicle's own track ids where a detected object is one it tracks
+        detections = self._with_own_ids(detected, own)
+        clock.lap("fuse")
+        occupancy, _ = self.occupancy.occupancy_maps(detections, VEHICLE_GRID)
+        clock.lap("occupancy")
+        return replace(alone, detections=detections, occupancy=occupancy)
+
+    def _fuse_feature(self, sensor: SensorFrame, alone: _Fused, units: list[UnitView], clock: _Stopwatch) -> _Fused:
+        sent = [unit for unit in units if unit.frame.bev_features is not None]
+        if not sent:
+            return alone
+        own = self.perception.features(sensor)   # already run, for the vehicle's own detections
+        unit_grid, own_grid = (self.perception.feature_grid(side) for side in (INFRASTRUCTURE, VEHICLE))
+        warped = [warp_features_to_vehicle(unit.frame.bev_features.values("features"), unit.T_inf_veh, unit_grid,
+                                           own_grid) for unit in sent]
+        clock.lap("sync")
+        fused = functools.reduce(fuse_features, warped, own.features)
+        clock.lap("fuse")
+        detected = self.union_perception.detect(sensor, replace(own, features=fused))
+        clock.lap("perception")
+        detections = self._with_own_ids(detected, alone.detections)
+        clock.lap("fuse")
+        occupancy, _ = self.occupancy.occupancy_maps(detections, VEHICLE_GRID)
+        clock.lap("occupancy")
+        return replace(alone, detections=detections, occupancy=occupancy)
+
+    def _with_own_ids(self, detected: Detections, own: Detections) -> Detections:
+        """``detected`` under the vehicle's own track ids where an object is one it tracks itself
+        (matched to its own detections), and ids of their own (from ``next_id``) for the rest."""
         ids = np.full(len(detected), -1, np.int64)
         for d, o in match(detected, own):
             ids[d] = own.track_ids[o]
         fresh = ids < 0
         ids[fresh] = np.arange(self.next_id, self.next_id + fresh.sum())
         self.next_id += int(fresh.sum())
-        detections = Detections(detected.boxes, detected.velocities, detected.scores, detected.classes, ids)
-        clock.lap("fuse")
-        occupancy, _ = self.occupancy.occupancy_maps(detections, VEHICLE_GRID)
-        clock.lap("occupancy")
-        return replace(alone, detections=detections, occupancy=occupancy)
+        return replace(detected, track_ids=ids)
 
-    _FUSERS = {Fusion.UNIV2X: _fuse_univ2x, Fusion.LATE: _fuse_late, Fusion.EARLY: _fuse_early}
+    _FUSERS = {Fusion.UNIV2X: _fuse_univ2x, Fusion.LATE: _fuse_late, Fusion.EARLY: _fuse_early,
+               Fusion.FEATURE: _fuse_feature}
 
     @staticmethod
     def _fuse_maps(detected: Detections, units: list[UnitView], clock: _Stopwatch) -> Detections:

@@ -1,7 +1,9 @@
 """Perception as a plug-in: the backends (``registry.BACKENDS``), what they take
 (``SensorFrame``) and give (``Detections``), and how a run names one (``--perception NAME[:ARG]``)."""
-from .base import Perception, PerceptionError, PerceptionSource, SensorFrame
-from .registry import BACKENDS, DEFAULT, add_perception_argument, build_perception, split
+from .base import BevFeatures, BevStages, Perception, PerceptionError, PerceptionSource, SensorFrame
+from .registry import (BACKENDS, BEV_FEATURE_BACKENDS, DEFAULT, add_perception_argument, build_perception,
+                       require_bev_features, split)
 
-__all__ = ["BACKENDS", "DEFAULT", "Perception", "PerceptionError", "PerceptionSource", "SensorFrame",
-           "add_perception_argument", "build_perception", "split"]
+__all__ = ["BACKENDS", "BEV_FEATURE_BACKENDS", "DEFAULT", "BevFeatures", "BevStages", "Perception", "PerceptionError",
+           "PerceptionSource", "SensorFrame", "add_perception_argument", "build_perception", "require_bev_features",
+           "split"]

@@ -19,18 +19,23 @@ side's labels through a loader of its own.
                                     the raw cloud from a unit whose backend reads points, and a
                                     vehicle merges a unit's cloud into its own only when its
                                     backend reads points (else the map rendered from detections)
+
+A backend with a learned BEV detector also exposes its two stages (``BevStages``), which feature
+fusion runs apart: the backbone's features of a frame, and tracked detections of given features
+(the frame's own, or those fused with a unit's); ``perceive`` is the one after the other.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, ClassVar, Protocol
+from typing import Callable, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
 from protocol.process import Console
 from scenarios.dataset import Dataset, SideFrame
 from scenarios.errors import DatasetError
+from scenarios.geometry import BevGrid
 from scenarios.pcd import read_pcd
 
 from ..detections import Detections
@@ -75,6 +80,37 @@ class Perception(Protocol):
     def obstacles(self, frame: SensorFrame) -> np.ndarray: ...
 
     def summary(self) -> dict: ...
+
+
+@dataclass(frozen=True)
+class BevFeatures:
+    """What a detector's backbone made of one frame: ``(C, rows, cols)`` float32 features over
+    its side's output grid, and the frame's ground height in the sensor frame (the heights the
+    heads decode are above it)."""
+
+    features: np.ndarray
+    ground_z: float
+
+
+@runtime_checkable
+class BevStages(Perception, Protocol):
+    """A backend whose detections are decoded from a BEV feature map, its stages apart:
+    ``perceive(frame)`` is ``detect(frame, features(frame))``."""
+
+    feature_channels: ClassVar[int]   # C of every side's features
+
+    def features(self, frame: SensorFrame) -> BevFeatures:
+        """The backbone's features of the frame (computed once per frame)."""
+        ...
+
+    def detect(self, frame: SensorFrame, features: BevFeatures) -> Detections:
+        """Tracked detections of ``features``, over this backend's side's grid, for ``frame``
+        (frames in time order, as perceive)."""
+        ...
+
+    def feature_grid(self, side: str) -> BevGrid:
+        """The grid the features of a frame of ``side`` lie over (each cell's value at its centre)."""
+        ...
 
 
 @dataclass(frozen=True)

@@ -5,27 +5,39 @@ as a raster over the side's grid (``models.lidar.raster``), the detector's outpu
 (``models.lidar.detector``), their peaks as boxes (``models.lidar.heads``), and the multi-object
 tracker (``models.tracker``) for ids and velocities. Each detection carries the BEV feature at
 its peak (``Detections.features``), which its agent query is made of. ``obstacles`` are the groups of returns
-above the ground in the same raster, detected or not. Nothing here reads a label.
+above the ground in the same raster, detected or not. The stages apart (``BevStages``):
+``features`` (read, raster, backbone) and ``detect`` (heads, decode, tracker), which feature
+fusion runs on the fused map. Nothing here reads a label.
 """
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import ClassVar
 
 import numpy as np
 
-from scenarios.geometry import transform_points, wrap_angle
+from scenarios.geometry import BevGrid, transform_points, wrap_angle
 
 from ..detections import Detections
-from ..lidar.detector import BevDetector
+from ..lidar.detector import FEATURES, BevDetector
 from ..lidar.heads import decode
 from ..lidar.raster import RASTERS, RasterGrid, ground_height, obstacles, rasterize
 from ..tracker import MultiObjectTracker
-from .base import PerceptionSource, SensorFrame
+from .base import BevFeatures, PerceptionSource, SensorFrame
 
 
 STAGES = ("read", "raster", "network", "decode", "tracker")   # of perceive, timed per frame
+
+
+@dataclass(frozen=True)
+class _Seen:
+    """The last frame this backend rasterised, and its features once the backbone ran on it."""
+
+    frame_id: str
+    raster_map: np.ndarray
+    ground_z: float
+    features: BevFeatures | None = None
 
 
 @dataclass
@@ -35,44 +47,67 @@ class LidarPerception:
     tracker: MultiObjectTracker = field(default_factory=MultiObjectTracker)
     counts: dict = field(default_factory=lambda: {"frames": 0, "points": 0, "detections": 0, "headings_flipped": 0})
     reads_points: ClassVar[bool] = True   # its detections come from the frame's cloud
+    feature_channels: ClassVar[int] = FEATURES
 
     def __post_init__(self):
-        self._last: tuple[str, np.ndarray, float] | None = None   # frame id, raster, ground
+        self._last: _Seen | None = None
         self.stage_ms: dict[str, float] = {}   # the last frame's, by STAGES (bench/detector.py reads them)
 
     def perceive(self, frame: SensorFrame) -> Detections:
+        return self.detect(frame, self.features(frame))
+
+    def features(self, frame: SensorFrame) -> BevFeatures:
+        """The backbone's ``(FEATURES, R, C)`` features of the frame over ``raster.output``, run once
+        per frame (perceive, feature fusion and obstacles of one frame share it)."""
+        seen = self._seen(frame)
+        if seen.features is None:
+            started = time.perf_counter()
+            seen = self._last = replace(seen, features=BevFeatures(self.detector.features(seen.raster_map),
+                                                                   seen.ground_z))
+            self.stage_ms["network"] = (time.perf_counter() - started) * 1e3
+        return seen.features
+
+    def detect(self, frame: SensorFrame, features: BevFeatures) -> Detections:
+        """The heads on ``features`` (the frame's own, or feature fusion's fused map over the same
+        grid), their peaks as boxes on ``features.ground_z``, tracked; each detection with the
+        feature at its peak."""
         laps = [time.perf_counter()]
-        points = frame.cloud()
+        heads = self.detector.heads(features.features)
         laps.append(time.perf_counter())
-        ground = ground_height(points)
-        raster_map = rasterize(points, self.raster, ground)
-        laps.append(time.perf_counter())
-        features = self.detector.features(raster_map)
-        heads = self.detector.heads(features)
-        laps.append(time.perf_counter())
-        peaks = decode(heads, self.raster, ground)
+        peaks = decode(heads, self.raster, features.ground_z)
         laps.append(time.perf_counter())
         world_xy = transform_points(frame.T_sensor_world, peaks.boxes[:, :3])[:, :2]
         ids, world_velocity = self.tracker.update(frame.t_us, world_xy, peaks.classes)
         velocities = world_velocity @ frame.T_sensor_world[:2, :2]
         boxes, flipped = heading_along_motion(peaks.boxes, velocities)
         laps.append(time.perf_counter())
-        self.stage_ms = {stage: (b - a) * 1e3 for stage, a, b in zip(STAGES, laps, laps[1:])}
-        self._last = (frame.frame_id, raster_map, ground)
+        self.stage_ms["network"] = self.stage_ms.get("network", 0.0) + (laps[1] - laps[0]) * 1e3
+        self.stage_ms.update(decode=(laps[2] - laps[1]) * 1e3, tracker=(laps[3] - laps[2]) * 1e3)
         self.counts["frames"] += 1
-        self.counts["points"] += len(points)
         self.counts["detections"] += len(peaks)
         self.counts["headings_flipped"] += flipped
-        return Detections(boxes, velocities, peaks.scores, peaks.classes, ids,
-                          np.ascontiguousarray(features[:, peaks.cells[:, 0], peaks.cells[:, 1]].T, np.float32))
+        at_peaks = np.ascontiguousarray(features.features[:, peaks.cells[:, 0], peaks.cells[:, 1]].T, np.float32)
+        return Detections(boxes, velocities, peaks.scores, peaks.classes, ids, at_peaks)
 
     def obstacles(self, frame: SensorFrame) -> np.ndarray:
-        if self._last is None or self._last[0] != frame.frame_id:
+        seen = self._seen(frame)
+        return obstacles(seen.raster_map, self.raster, seen.ground_z)
+
+    def feature_grid(self, side: str) -> BevGrid:
+        return RASTERS[side].output
+
+    def _seen(self, frame: SensorFrame) -> _Seen:
+        """The frame's raster and ground, made once: its cloud read, its stages timed from here."""
+        if self._last is None or self._last.frame_id != frame.frame_id:
+            laps = [time.perf_counter()]
             points = frame.cloud()
+            laps.append(time.perf_counter())
             ground = ground_height(points)
-            self._last = (frame.frame_id, rasterize(points, self.raster, ground), ground)
-        _, raster_map, ground = self._last
-        return obstacles(raster_map, self.raster, ground)
+            self._last = _Seen(frame.frame_id, rasterize(points, self.raster, ground), ground)
+            laps.append(time.perf_counter())
+            self.stage_ms = {stage: (b - a) * 1e3 for stage, a, b in zip(STAGES, laps, laps[1:])}
+            self.counts["points"] += len(points)
+        return self._last
 
     def summary(self) -> dict:
         return {"backend": "lidar", **self.counts}

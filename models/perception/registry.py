@@ -14,6 +14,9 @@ BACKENDS = {
     "lidar": "lidar",         # the learned BEV detector on the frame's point cloud, then the tracker
 }
 DEFAULT = "emulated"
+# the backends whose detections are decoded from a BEV feature map, their stages apart (base.BevStages):
+# what feature fusion sends and fuses
+BEV_FEATURE_BACKENDS = ("lidar",)
 
 
 def split(value: str) -> tuple[str, str | None]:
@@ -22,6 +25,15 @@ def split(value: str) -> tuple[str, str | None]:
     if name not in BACKENDS:
         raise PerceptionError(f"--perception {value!r}: unknown backend {name!r} (backends: {', '.join(BACKENDS)})")
     return name, arg if sep else None
+
+
+def require_bev_features(value: str, why: str) -> None:
+    """A ``PerceptionError`` saying ``why`` they are needed unless the ``--perception`` value names
+    one of BEV_FEATURE_BACKENDS; checked before anything is built."""
+    name, _ = split(value)
+    if name not in BEV_FEATURE_BACKENDS:
+        raise PerceptionError(f"{why} needs a perception backend with a BEV detector "
+                              f"({', '.join(BEV_FEATURE_BACKENDS)}), and --perception {value!r} has none")
 
 
 def build_perception(value: str, source: PerceptionSource) -> Perception:
