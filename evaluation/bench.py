@@ -5,7 +5,7 @@ Zenoh on loopback (lockstep), over scenes and seeds; writes results.json, result
               [--scenes NAME ...] [--seeds N ...] [--jobs N] --out DIR
 
 Suites:
-    fusion      none / late / early / univ2x
+    fusion      none / late / early / univ2x, and feature where the backend has a BEV detector
     bandwidth   none, univ2x at budgets of 2e4, 5e4 and 1e5 B/s, and unbudgeted; with the share
                 of unbudgeted univ2x's cooperative gain over none each budget keeps (GAIN_FIGURES)
     latency     univ2x at 0, 100, 200, 300, 500 ms, with and without flow compensation
@@ -32,7 +32,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from models.perception import DEFAULT as DEFAULT_PERCEPTION  # noqa: E402
-from models.perception import add_perception_argument  # noqa: E402
+from models.perception import add_perception_argument, has_bev_features  # noqa: E402
 from scenarios.resolve import resolve_scene  # noqa: E402
 from scenarios.synthetic.scenes import BUILTIN_SCENES, DEFAULT_SCENE  # noqa: E402
 
@@ -81,11 +81,12 @@ def _nonzero(flag: str, value: float) -> tuple[str, ...]:
     return (flag, f"{value:g}") if value else ()
 
 
-def _suite(name: str) -> tuple[str, list[Point]]:
-    """The x-axis label and the points of a suite."""
+def _suite(name: str, perception: str = DEFAULT_PERCEPTION) -> tuple[str, list[Point]]:
+    """The x-axis label and the points of a suite whose nodes perceive with ``perception``."""
     if name == "fusion":
+        modes = ("late", "early", *(("feature",) if has_bev_features(perception) else ()))
         return "fusion", [replace(_NONE, series="fusion"),
-                          *(Point(m, None, "fusion", ("--fusion", m), ("--fusion", m)) for m in ("late", "early")),
+                          *(Point(m, None, "fusion", ("--fusion", m), ("--fusion", m)) for m in modes),
                           Point("univ2x", None, "fusion")]  # the nodes' own default
     if name == "bandwidth":
         return "BPS", [_NONE,
@@ -161,7 +162,7 @@ def _quick(name: str, points: list[Point]) -> list[Point]:
 def run_suite(name: str, scenes: list[str], seeds: list[int], out: Path, quick: bool = False,
               done: dict | None = None, jobs: int = 1, perception: str = DEFAULT_PERCEPTION) -> dict:
     """One suite's runs (those in ``done`` taken from it, see ``run_points``), table and plots."""
-    axis, points = _suite(name)
+    axis, points = _suite(name, perception)
     points = _quick(name, points) if quick else points
     seconds = QUICK_SECONDS if quick else None
     out.mkdir(parents=True, exist_ok=True)

@@ -2,8 +2,8 @@
 (``SensorFrame``) and give (``Detections``), and how a run names one (``--perception NAME[:ARG]``)."""
 from .base import BevFeatures, BevStages, Perception, PerceptionError, PerceptionSource, SensorFrame
 from .registry import (BACKENDS, BEV_FEATURE_BACKENDS, DEFAULT, add_perception_argument, build_perception,
-                       require_bev_features, split)
+                       has_bev_features, require_bev_features, split)
 
 __all__ = ["BACKENDS", "BEV_FEATURE_BACKENDS", "DEFAULT", "BevFeatures", "BevStages", "Perception", "PerceptionError",
-           "PerceptionSource", "SensorFrame", "add_perception_argument", "build_perception", "require_bev_features",
-           "split"]
+           "PerceptionSource", "SensorFrame", "add_perception_argument", "build_perception", "has_bev_features",
+           "require_bev_features", "split"]

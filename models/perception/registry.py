@@ -27,11 +27,14 @@ def split(value: str) -> tuple[str, str | None]:
     return name, arg if sep else None
 
 
+def has_bev_features(value: str) -> bool:
+    """Whether the ``--perception`` value names one of BEV_FEATURE_BACKENDS (nothing is built)."""
+    return split(value)[0] in BEV_FEATURE_BACKENDS
+
+
 def require_bev_features(value: str, why: str) -> None:
-    """A ``PerceptionError`` saying ``why`` they are needed unless the ``--perception`` value names
-    one of BEV_FEATURE_BACKENDS; checked before anything is built."""
-    name, _ = split(value)
-    if name not in BEV_FEATURE_BACKENDS:
+    """A ``PerceptionError`` saying ``why`` they are needed unless ``has_bev_features(value)``."""
+    if not has_bev_features(value):
         raise PerceptionError(f"{why} needs a perception backend with a BEV detector "
                               f"({', '.join(BEV_FEATURE_BACKENDS)}), and --perception {value!r} has none")
 
