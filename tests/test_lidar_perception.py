@@ -14,7 +14,7 @@ from models.lidar.detector import FEATURES, BevDetector
 from models.lidar.heads import HEADS, LOG_SIZE, NUM_CLASSES, OFFSET, YAW, Z, decode
 from models.lidar.raster import (CHANNELS, DENSITY_FULL, MAX_HEIGHT_M, RASTERS, ground_height, obstacles,
                                  rasterize)
-from models.perception import PerceptionSource, SensorFrame, build_perception
+from models.perception import BevStages, PerceptionSource, SensorFrame, build_perception
 from models.perception.lidar import heading_along_motion
 from scenarios.classes import CLASS_INDEX
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE, Dataset
@@ -178,12 +178,29 @@ def test_no_detection_comes_from_a_label(clouds, tmp_path):
                 np.testing.assert_array_equal(x, y)
 
 
+def test_perceive_is_the_backbone_s_features_then_detections_of_them(clouds):
+    """The stages apart give what perceive gives, the backbone run once per frame."""
+    dataset = Dataset(clouds.root)
+    whole, staged = (build_perception("lidar", PerceptionSource(dataset, VEHICLE, 0, CLOUDS)) for _ in range(2))
+    assert isinstance(staged, BevStages) and staged.feature_grid(INFRASTRUCTURE) == RASTERS[INFRASTRUCTURE].output
+    for frame in dataset.sequence_frames(VEHICLE, clouds.sequence)[:3]:
+        sensor = SensorFrame.of(dataset, frame)
+        expected = whole.perceive(sensor)
+        features = staged.features(sensor)
+        assert features.features.shape == (FEATURES, 64, 64) and staged.features(sensor) is features
+        got = staged.detect(sensor, features)
+        for name in ("boxes", "scores", "classes", "track_ids", "velocities", "features"):
+            np.testing.assert_array_equal(getattr(got, name), getattr(expected, name), err_msg=name)
+    assert staged.summary() == whole.summary()
+
+
 @pytest.fixture(scope="module")
 def lidar_runs(clouds, tmp_path_factory):
-    """Both nodes on the lidar backend, univ2x and early fusion (the unit's raw cloud on the wire)."""
+    """Both nodes on the lidar backend, univ2x, early fusion (the unit's raw cloud on the wire) and
+    feature fusion (its backbone's BEV features)."""
     out, lidar = tmp_path_factory.mktemp("lidar-runs"), ["--perception", "lidar"]
     runs = {mode: {"scene": CLOUDS, "out_dir": out, "tag": mode, "infra_args": [*lidar, "--fusion", mode],
-                   "vehicle_args": [*lidar, "--fusion", mode]} for mode in ("univ2x", "early")}
+                   "vehicle_args": [*lidar, "--fusion", mode]} for mode in ("univ2x", "early", "feature")}
     return run_pairs(runs)
 
 
@@ -197,6 +214,17 @@ def test_both_nodes_run_the_lidar_backend_across_the_wire(lidar_runs):
     early = lidar_runs["early"].vehicle["wire"]
     assert {c for c, b in early["bytes_by_channel"].items() if b} == {"points", "header"}
     assert not early["messages_rejected"]
+
+
+def test_feature_fusion_sends_the_backbone_s_features_and_the_vehicle_fuses_them(lidar_runs):
+    run = lidar_runs["feature"]
+    assert run.infra["fusion"] == run.vehicle["fusion"] == "feature"
+    wire = run.vehicle["wire"]
+    assert {c for c, b in wire["bytes_by_channel"].items() if b} == {"bev_features", "header"}
+    assert wire["bytes_by_channel"] == run.infra["bytes_by_channel"] and wire["bps_by_channel"]["bev_features"] > 0
+    assert wire["messages_received"] == run.infra["messages_sent"] and not wire["messages_rejected"]
+    assert not wire["channels_rejected"]
+    assert run.vehicle["frames"]["with_infra"] >= run.vehicle["frames"]["vehicle"] - 2   # all but the first ones
 
 
 def test_a_short_training_run_lowers_the_loss_and_exports_graphs_that_load(clouds):

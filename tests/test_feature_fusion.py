@@ -1,0 +1,239 @@
+"""Feature fusion: the backbone's BEV features on the wire (round trip, refusals, the budget), the
+warp of a unit's map into the vehicle's grid as a known answer, the max-fusion the same heads
+read, and both nodes refusing the mode without a BEV detector. Both nodes on the lidar backend
+over Zenoh are in test_lidar_perception.py (they share its scene with clouds)."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+import msgpack
+import numpy as np
+import pytest
+import zstandard
+
+from infra_node.node import InfraConfig, run
+from models.detections import Detections
+from models.fusion import fuse_features, warp_features_to_vehicle
+from models.perception import BevFeatures, BevStages, PerceptionError, SensorFrame, has_bev_features
+from protocol.budget import select
+from protocol.codec import decode, decode_channels, encode
+from protocol.messages import MAX_FEATURE_CHANNELS, BevFeatureChannel, Fusion, HybridFrame, Reason, WireError
+from protocol.process import Timeline
+from protocol.transport import hybrid_key
+from scenarios.dataset import INFRASTRUCTURE, VEHICLE
+from scenarios.geometry import BevGrid, yaw_transform
+from vehicle_node.config import VehicleConfig
+from vehicle_node.inbox import Arrival
+from vehicle_node.intake import Intake
+from vehicle_node.node import VehicleNode
+from vehicle_node.pipeline import UnitView, VehiclePipeline
+
+# the lidar backend's output grids (models.lidar.raster.RASTERS[side].output), written out here
+UNIT_GRID = BevGrid(0.0, 102.4, -51.2, 51.2, 1.6)
+OWN_GRID = BevGrid(-51.2, 51.2, -51.2, 51.2, 1.6)
+SHAPE = (32, 64, 64)
+
+
+def relu_features(seed: int = 0, shape=SHAPE) -> np.ndarray:
+    """Backbone-like features: after a ReLU, about half exactly 0."""
+    return np.maximum(np.random.default_rng(seed).standard_normal(shape), 0).astype(np.float32)
+
+
+def feature_frame(features: np.ndarray, seq: int = 0) -> HybridFrame:
+    return HybridFrame("rsu-0", seq, 1_000_000, np.eye(4), bev_features=BevFeatureChannel.of_features(features),
+                       fusion=Fusion.FEATURE)
+
+
+# --- the channel ------------------------------------------------------------------------------
+def test_the_feature_map_round_trips_as_float16_in_a_zstd_frame():
+    features = relu_features()
+    encoded = encode(feature_frame(features))
+    received, channel_bytes = decode(encoded.payload)
+    assert received.fusion == Fusion.FEATURE and channel_bytes == encoded.channel_bytes
+    np.testing.assert_array_equal(received.bev_features.features, features.astype(np.float16))
+    np.testing.assert_allclose(received.bev_features.values("features"), features, rtol=1e-3)
+    assert received.bev_features.values("features").dtype == np.float32
+    # the zeros pack: well under the 2 bytes a value of raw float16
+    assert channel_bytes["bev_features"] < 0.75 * features.size * 2
+
+
+def test_a_map_beyond_float16_is_clipped_and_one_not_finite_refused():
+    features = relu_features()
+    features[0, 0, 0] = 1e6
+    assert BevFeatureChannel.of_features(features).features[0, 0, 0] == np.finfo(np.float16).max
+    features[0, 0, 0] = np.nan
+    with pytest.raises(WireError) as error:
+        BevFeatureChannel.of_features(features)
+    assert error.value.reason is Reason.NON_FINITE
+
+
+def _wire_array(array: np.ndarray, data: bytes | None = None) -> dict:
+    return {"dtype": array.dtype.str, "shape": list(array.shape),
+            "data": zstandard.ZstdCompressor().compress(array.tobytes()) if data is None else data}
+
+
+SMALL = relu_features(shape=(4, 8, 8)).astype(np.float16)
+MALFORMED = [
+    pytest.param(Reason.DTYPE, _wire_array(SMALL.astype(np.float32)), id="float32"),
+    pytest.param(Reason.SHAPE, _wire_array(SMALL[0]), id="two-dimensions"),
+    pytest.param(Reason.LIMIT, _wire_array(np.zeros((MAX_FEATURE_CHANNELS + 1, 2, 2), np.float16)), id="channels"),
+    pytest.param(Reason.MALFORMED, _wire_array(SMALL, SMALL.tobytes()), id="not-zstd"),
+    pytest.param(Reason.SHAPE, _wire_array(SMALL, zstandard.ZstdCompressor().compress(bytes(2**24))), id="zstd-bomb"),
+    pytest.param(Reason.NON_FINITE, _wire_array(np.full((4, 8, 8), np.inf, np.float16)), id="infinite"),
+]
+
+
+def _with_features(array: dict) -> bytes:
+    """A feature frame's payload whose map is ``array`` (a wire array, whatever it holds)."""
+    document = msgpack.unpackb(encode(feature_frame(relu_features(shape=(4, 8, 8)))).payload)
+    document["bev_features"] = msgpack.packb({"features": array})
+    return msgpack.packb(document)
+
+
+@pytest.mark.parametrize("reason, array", MALFORMED)
+def test_a_malformed_map_is_refused_by_reason_and_costs_only_its_channel(reason, array, capsys):
+    payload = _with_features(array)
+    with pytest.raises(WireError) as error:
+        decode(payload)
+    assert error.value.reason is reason and "bev_features.features" in error.value.detail
+    decoded = decode_channels(payload)
+    assert decoded.refused_channels["bev_features"].reason is reason
+    assert decoded.message.bev_features is None and decoded.message.fusion == Fusion.FEATURE
+    # the vehicle: counted, the frame held without its map, nothing fused from it
+    intake = _intake()
+    intake.take_in(Arrival(hybrid_key("s", "rsu-0"), payload, None, 0), 1_000_000)
+    assert intake.wire.channels_rejected == {"bev_features": {reason.value: 1}}
+    assert len(intake.held) == 1 and intake.held[0].frame.bev_features is None
+    own = StagedBackend()
+    pipeline = VehiclePipeline(Fusion.FEATURE, None, 0, own, union_perception=StagedBackend())
+    scene = pipeline.fuse(_sensor(), [UnitView(intake.held[0].frame, np.eye(4))])
+    assert len(scene.detections) == 1 and not scene.from_infra.any()   # the vehicle's own only
+    assert "refusing the bev_features channel" in capsys.readouterr().err
+
+
+def _intake() -> Intake:
+    return Intake(VehicleConfig(scene="s", fusion=Fusion.FEATURE), Timeline("lockstep", t0_us=0, epoch_wall_us=0),
+                  feature_shape=SHAPE)
+
+
+def test_a_map_of_another_shape_than_the_vehicle_s_detector_reads_is_refused_counted(capsys):
+    intake = _intake()
+    for seq, shape in enumerate([(16, 64, 64), (32, 32, 32), (16, 64, 64), SHAPE]):
+        payload = encode(feature_frame(relu_features(seq, shape), seq)).payload
+        intake.take_in(Arrival(hybrid_key("s", "rsu-0"), payload, None, 0), 1_000_000)
+    assert intake.wire.rejected == {"bev_features_shape": 3}
+    assert [h.frame.bev_features.features.shape for h in intake.held] == [SHAPE]
+    assert capsys.readouterr().err.count("sends BEV features of shape") == 1   # once, the rest counted
+    assert intake.wire.bytes_by_channel["bev_features"] == intake.held[0].channel_bytes["bev_features"] > 0
+
+
+def test_the_budget_sends_the_map_whole_or_not_at_all():
+    frame = feature_frame(relu_features())
+    size = encode(frame).total
+    whole = select(frame, budget_bytes=size)
+    assert whole.frame.bev_features is frame.bev_features and whole.cut["bev_features"] == 0
+    cut = select(frame, budget_bytes=size - 1)
+    assert cut.frame.bev_features is None and cut.cut["bev_features"] == 1
+    assert cut.encoded.channel_bytes["bev_features"] == 0 and cut.encoded.total < 1000   # the header alone
+
+
+# --- the warp and the fusion ------------------------------------------------------------------
+def test_a_units_feature_lands_at_its_cell_in_the_vehicle_grid():
+    """Unit cell (row 40, col 5) is at x 8.8, y 13.6 m in the unit's frame. Turned a quarter left
+    and moved by (-16, -32) m: x -13.6 - 16 = -29.6, y 8.8 - 32 = -23.2, the centre of vehicle
+    cell (row 17, col 13), and every channel goes with it."""
+    features = np.zeros(SHAPE, np.float32)
+    features[:, 40, 5] = np.arange(1, 33)
+    T_inf_veh = yaw_transform(-16.0, -32.0, 1.5, np.pi / 2)
+    warped = warp_features_to_vehicle(features, T_inf_veh, UNIT_GRID, OWN_GRID)
+    assert warped.shape == SHAPE and warped.dtype == np.float32
+    np.testing.assert_allclose(warped[:, 17, 13], np.arange(1, 33), atol=1e-4)
+    warped[:, 17, 13] = 0.0
+    np.testing.assert_allclose(warped, 0.0, atol=1e-4)   # bilinear at a cell centre: nothing spills
+
+
+def test_a_warp_at_any_yaw_moves_a_blob_through_the_pose_chain():
+    features = np.zeros((1, 64, 64), np.float32)
+    features[0, 30:33, 20:23] = 1.0   # centred on unit cell (31, 21): x 34.4, y -0.8
+    yaw = np.deg2rad(37.0)
+    T_inf_veh = yaw_transform(-20.0, 5.0, 0.0, yaw)
+    warped = warp_features_to_vehicle(features, T_inf_veh, UNIT_GRID, OWN_GRID)[0]
+    expected = T_inf_veh[:2, :2] @ [34.4, -0.8] + T_inf_veh[:2, 3]
+    centres = OWN_GRID.cell_centres()   # (rows, cols, 2) metres
+    centroid = (centres * warped[..., None]).sum(axis=(0, 1)) / warped.sum()
+    np.testing.assert_allclose(centroid, expected, atol=0.2)
+    assert warped.sum() == pytest.approx(9.0, rel=0.05)   # an area-preserving move
+
+
+def test_the_units_cells_on_the_ego_and_outside_its_grid_are_zero():
+    features = np.ones((2, 64, 64), np.float32)
+    warped = warp_features_to_vehicle(features, yaw_transform(0.0, 0.0, 0.0, 0.0), UNIT_GRID, OWN_GRID)
+    assert (warped[:, :, :32] == 0).all()          # x < 0: behind the pole, outside its grid
+    assert (warped[:, 31:33, 32:34] == 0).all()    # the ego's cells: x 0.8 and 2.4, y -0.8 and 0.8
+    warped[:, 31:33, 32:34] = 1.0
+    np.testing.assert_allclose(warped[:, :, 32:], 1.0, atol=1e-5)
+
+
+@dataclass
+class StagedBackend:
+    """A backend with BEV stages: features of its own, and one car wherever its heat is."""
+
+    reads_points: ClassVar[bool] = True
+    feature_channels: ClassVar[int] = SHAPE[0]
+    own: np.ndarray = field(default_factory=lambda: relu_features(1))
+    seen: list = field(default_factory=list)
+
+    def perceive(self, frame: SensorFrame) -> Detections:
+        return self.detect(frame, self.features(frame))
+
+    def features(self, frame: SensorFrame) -> BevFeatures:
+        return BevFeatures(self.own, -1.9)
+
+    def detect(self, frame: SensorFrame, features: BevFeatures) -> Detections:
+        self.seen.append(features)
+        x = 20.0 if features.features is self.own else -30.0
+        return Detections(np.array([[x, 0.0, -0.9, 4.5, 1.8, 1.6, 0.0]]), np.zeros((1, 2)), np.array([0.9]),
+                          np.array([0]), np.array([7]), features.features[:, 32, 32][None])
+
+    def obstacles(self, frame: SensorFrame) -> np.ndarray:
+        return np.zeros((0, 7))
+
+    def feature_grid(self, side: str) -> BevGrid:
+        return {INFRASTRUCTURE: UNIT_GRID, VEHICLE: OWN_GRID}[side]
+
+    def summary(self) -> dict:
+        return {"backend": "staged"}
+
+
+def _sensor() -> SensorFrame:
+    return SensorFrame(VEHICLE, "000001", np.eye(4), 1_000_000, points=np.zeros((0, 4), np.float32))
+
+
+def test_the_vehicle_decodes_the_max_of_its_features_and_the_units_warped():
+    own, union = StagedBackend(), StagedBackend()
+    assert isinstance(own, BevStages)
+    T_inf_veh = yaw_transform(-16.0, -32.0, 1.5, np.pi / 2)
+    frames = [feature_frame(relu_features(seed), seq) for seq, seed in enumerate((2, 3))]
+    pipeline = VehiclePipeline(Fusion.FEATURE, None, 0, own, union_perception=union)
+    scene = pipeline.fuse(_sensor(), [UnitView(frame, T_inf_veh) for frame in frames])
+    assert len(own.seen) == 1 and len(union.seen) == 1   # the own detector once, the second on the fused map
+    expected = own.own
+    for frame in frames:
+        expected = fuse_features(expected, warp_features_to_vehicle(frame.bev_features.values("features"), T_inf_veh,
+                                                                    UNIT_GRID, OWN_GRID))
+    np.testing.assert_array_equal(union.seen[0].features, expected)
+    assert union.seen[0].ground_z == -1.9            # the vehicle's ground
+    assert (expected >= own.own).all() and (expected > own.own).any()
+    # a fused object the vehicle does not track gets an id of its own; the features at its peak stay
+    assert scene.detections.track_ids.tolist() == [2_000_000] and scene.from_infra.tolist() == [True]
+    np.testing.assert_array_equal(scene.detections.features, expected[:, 32, 32][None])
+
+
+# --- refused at start without a BEV detector --------------------------------------------------
+def test_both_nodes_refuse_feature_fusion_without_a_bev_detector():
+    assert has_bev_features("lidar") and not has_bev_features("emulated")
+    with pytest.raises(PerceptionError, match="--fusion feature .* needs a perception backend with a BEV detector"):
+        run(InfraConfig(scene="occluded-crossing", fusion=Fusion.FEATURE, perception="emulated"))
+    with pytest.raises(PerceptionError, match="'results:out' has none"):
+        VehicleNode(VehicleConfig(scene="occluded-crossing", fusion=Fusion.FEATURE, perception="results:out"))
