@@ -14,14 +14,28 @@ BACKENDS = {
     "lidar": "lidar",         # the learned BEV detector on the frame's point cloud, then the tracker
 }
 DEFAULT = "emulated"
-
-
+# the backends whose detections are decoded from a BEV feature map, their stages apart (base.BevStages):
+# what feature fusion sends and fuses
 def split(value: str) -> tuple[str, str | None]:
     """``NAME[:ARG]`` checked against the registry (the argument is checked when built)."""
     name, sep, arg = value.partition(":")
     if name not in BACKENDS:
         raise PerceptionError(f"--perception {value!r}: unknown backend {name!r} (backends: {', '.join(BACKENDS)})")
     return name, arg if sep else None
+
+
+def has_bev_features(value: str) -> bool:
+    """Whether the ``--perception`` value names a backend with a BEV detector's stages
+    (``base.BevStages``: its class has ``feature_channels``); nothing is built."""
+    return isinstance(getattr(backend_class(value), "feature_channels", None), int)
+
+
+def require_bev_features(value: str, why: str) -> None:
+    """A ``PerceptionError`` saying ``why`` they are needed unless ``has_bev_features(value)``."""
+    if not has_bev_features(value):
+        with_them = [name for name in BACKENDS if has_bev_features(name)]
+        raise PerceptionError(f"{why} needs a perception backend with a BEV detector "
+                              f"({', '.join(with_them)}), and --perception {value!r} has none")
 
 
 def build_perception(value: str, source: PerceptionSource) -> Perception:
