@@ -180,6 +180,7 @@ class StagedBackend:
     """A backend with BEV stages: features of its own, and one car wherever its heat is."""
 
     reads_points: ClassVar[bool] = True
+    weights_stack: ClassVar[str] = "emulated"
     feature_channels: ClassVar[int] = SHAPE[0]
     own: np.ndarray = field(default_factory=lambda: relu_features(1))
     seen: list = field(default_factory=list)
