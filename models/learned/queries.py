@@ -4,8 +4,8 @@ only trains them (``models.learned.trainable``).
 
 An agent query (256-d) is made of what its perception saw, in its sensor's frame; the reference
 point (x, y, z, the box centre) travels beside it. Of a learned detector (the ``lidar`` stack)
-it is the detector's own BEV feature at the detection's peak with the tracker's velocity
-(``feature_inputs``), as query-based detectors take object queries from heat-map peaks. Of a
+it is the detector's own BEV feature at the detection's peak with the tracker's velocity and
+the peak's score and class (``feature_inputs``), as query-based detectors take object queries from heat-map peaks. Of a
 backend that gives boxes alone (the ``emulated`` stack) it holds what UniV2X keeps inside the
 feature: size, heading, velocity, score, class and a position uncertainty (the range from the
 sensor, since the emulated perception's noise grows with it; ``agent_attributes``). Either way
@@ -60,10 +60,12 @@ SIZE, HEADING, VELOCITY, SCORE, OFFSET, RANGE = (slice(0, 3), slice(3, 5), slice
 AGENT_ATTRIBUTES = 12
 AGENT_IN = AGENT_OUT = AGENT_ATTRIBUTES + NUM_CLASSES
 CLASS = slice(AGENT_ATTRIBUTES, AGENT_ATTRIBUTES + NUM_CLASSES)
-# a detector's agent input: its feature at the peak, then the tracked velocity and a centre offset
-# (zero in the nodes; training offsets centres, so that the decoder reads offsets as fused queries hold them)
-FEATURE_VELOCITY, FEATURE_OFFSET = slice(-5, -3), slice(-3, None)
-FEATURE_EXTRA = 5
+# a detector's agent input: its feature at the peak, then the tracked velocity, the peak's score and
+# class (which of the class heat maps it peaked in: peaks of two classes share a cell and its feature)
+# and a centre offset (zero in the nodes; training offsets centres, so that the decoder reads offsets
+# as fused queries hold them)
+FEATURE_EXTRA = 2 + 1 + NUM_CLASSES + 3
+FEATURE_OFFSET = slice(-3, None)
 LANE_POINTS = slice(0, 2 * POLYLINE_POINTS)
 LANE_CLASS = slice(2 * POLYLINE_POINTS, 2 * POLYLINE_POINTS + LANE_CLASSES)
 LANE_IN = LANE_OUT = 2 * POLYLINE_POINTS + LANE_CLASSES
@@ -163,9 +165,12 @@ def agent_attributes(dets: Detections) -> np.ndarray:
 
 def feature_inputs(dets: Detections) -> np.ndarray:
     """Encoder input ``(N, F + FEATURE_EXTRA)`` of a detector's detections: each one's feature
-    (``Detections.features``), its tracked velocity, zero offset."""
+    (``Detections.features``), its tracked velocity, score and class, zero offset."""
     n = len(dets)
-    return np.column_stack([dets.features, dets.velocities / VELOCITY_SCALE, np.zeros((n, 3))]).astype(np.float32)
+    classes = np.zeros((n, NUM_CLASSES))
+    classes[np.arange(n), dets.classes] = 1.0
+    return np.column_stack([dets.features, dets.velocities / VELOCITY_SCALE, dets.scores, classes,
+                            np.zeros((n, 3))]).astype(np.float32)
 
 
 def lane_attributes(polylines: np.ndarray, classes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
