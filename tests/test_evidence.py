@@ -41,7 +41,7 @@ def test_the_checks_hold_only_where_the_figures_say_so():
     worse = runs(**{"univ2x": {"car AP": 0.8}, "univ2x, 500 ms": {"car AP": 0.76},
                     "univ2x, 500 ms, no flow": {"car AP": 0.7}})
     assert not next(c for c in summarise(worse)["checks"] if c["claim"].startswith("500 ms"))["holds"]
-    assert "| univ2x |" in markdown(summary, ["straight"], [100])
+    assert "| univ2x |" in markdown(summary, ["straight"], [100], "emulated")
 
 
 def test_the_readme_section_is_replaced_between_its_markers(tmp_path):
