@@ -32,6 +32,7 @@ import io
 import time
 import warnings
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 import torch
@@ -42,9 +43,12 @@ from infra_node.producer import crop_to_grid
 from models.lidar.detector import FEATURES, GROUP
 from models.lidar.heads import HEADS, NUM_CLASSES, decode
 from models.lidar.raster import CHANNELS, RASTERS, STRIDE, RasterGrid, ground_height, rasterize
+from models.perception import SensorFrame
+from models.perception.lidar import track_along_motion
+from models.tracker import MultiObjectTracker
 from scenarios.classes import CLASS_INDEX
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE, Dataset
-from scenarios.geometry import INFRA_GRID
+from scenarios.geometry import INFRA_GRID, wrap_angle
 from scenarios.labels import LabelSet
 from scenarios.resolve import resolve_scene
 from training.loop import descend
@@ -101,9 +105,10 @@ MERGED = "merged"   # early fusion's input: the vehicle's cloud with its paired 
 
 @dataclass
 class Frames:
-    """Sample frames of one kind (a side's own, or ``MERGED``): rasters as uint8 (their channels
-    lie in [0, 1]) over the grid of ``side``, the ground of each, and each frame's labelled boxes
-    and classes in that side's sensor frame."""
+    """Sample frames of one kind (a side's own, or ``MERGED``) of one sequence, in time order:
+    rasters as uint8 (their channels lie in [0, 1]) over the grid of ``side``, the ground of each,
+    each frame's labelled boxes and classes in that side's sensor frame, and the sensor's world pose
+    and capture time (what the tracker of the held-out evaluation needs)."""
 
     kind: str
     side: str
@@ -111,15 +116,19 @@ class Frames:
     grounds: list[float] = field(default_factory=list)
     boxes: list[np.ndarray] = field(default_factory=list)
     classes: list[np.ndarray] = field(default_factory=list)
+    poses: list[np.ndarray] = field(default_factory=list)   # T_sensor_world
+    t_us: list[int] = field(default_factory=list)
 
     def __len__(self) -> int:
         return len(self.rasters)
 
-    def add(self, points: np.ndarray, labels: LabelSet) -> None:
+    def add(self, points: np.ndarray, labels: LabelSet, sensor: SensorFrame) -> None:
         ground = ground_height(points)
         known = [o for o in labels.objects if o.category in CLASS_INDEX]
         self.rasters.append(np.round(rasterize(points, RASTERS[self.side], ground) * 255).astype(np.uint8))
         self.grounds.append(ground)
+        self.poses.append(sensor.T_sensor_world)
+        self.t_us.append(sensor.t_us)
         self.boxes.append(np.array([o.box for o in known], np.float64).reshape(-1, 7))
         self.classes.append(np.array([CLASS_INDEX[o.category] for o in known], np.int64))
 
@@ -128,7 +137,7 @@ def side_frames(dataset: Dataset, sequence: str | None, side: str, stride: int =
     """A side's own frames, labelled with its own labels (what its sensor has returns on)."""
     out = Frames(side, side)
     for frame in dataset.sequence_frames(side, sequence)[::stride]:
-        out.add(dataset.points(frame), dataset.labels(frame))
+        out.add(dataset.points(frame), dataset.labels(frame), SensorFrame.of(dataset, frame))
     return out
 
 
@@ -139,9 +148,9 @@ def merged_frames(dataset: Dataset, sequence: str | None, stride: int = FRAME_ST
     out = Frames(MERGED, VEHICLE)
     for pair in dataset.sequence_pairs(sequence)[::stride]:
         theirs = crop_to_grid(dataset.points(dataset.frame(INFRASTRUCTURE, pair.infrastructure_frame)), INFRA_GRID)
-        merged = merge_clouds(dataset.points(dataset.frame(VEHICLE, pair.vehicle_frame)),
-                              [(theirs, dataset.pose_chain(pair).T_inf_veh)])
-        out.add(merged, dataset.cooperative_labels(pair))
+        ours = dataset.frame(VEHICLE, pair.vehicle_frame)
+        merged = merge_clouds(dataset.points(ours), [(theirs, dataset.pose_chain(pair).T_inf_veh)])
+        out.add(merged, dataset.cooperative_labels(pair), SensorFrame.of(dataset, ours))
     return out
 
 
@@ -248,21 +257,64 @@ def loss_of(net: BevCenterNet, batch) -> tuple[torch.Tensor, torch.Tensor, torch
 
 
 # --- evaluation and export -------------------------------------------------------------------
-def held_out_ap(net: BevCenterNet, frames: list[Frames]) -> dict:
-    """Car AP and AP per class (BEV IoU 0.5) of the network's decoded peaks against each frame's
-    labels, per kind of frame (each side's own, merged) over every frame of ``frames``."""
-    suites: dict[str, DetectionSuite] = {}
+CAR = CLASS_INDEX["car"]
+HEADING_GATE_M = 1.0              # a detected car this close to a labelled one is scored on its heading
+HEADING_WITHIN_DEG, HEADING_FLIPPED_DEG = 15.0, 165.0
+
+
+def car_heading_errors(boxes: np.ndarray, classes: np.ndarray, truth_boxes: np.ndarray,
+                       truth_classes: np.ndarray) -> np.ndarray:
+    """The heading error (degrees, 0 to 180) of each detected car whose centre lies within
+    ``HEADING_GATE_M`` of a labelled car's, against the nearest one."""
+    cars, truth = boxes[classes == CAR], truth_boxes[truth_classes == CAR]
+    if not len(cars) or not len(truth):
+        return np.zeros(0)
+    distance = np.hypot(*(cars[:, None, :2] - truth[None, :, :2]).transpose(2, 0, 1))
+    nearest = distance.argmin(axis=1)
+    matched = distance[np.arange(len(cars)), nearest] <= HEADING_GATE_M
+    return np.degrees(np.abs(wrap_angle(cars[matched, 6] - truth[nearest[matched], 6])))
+
+
+def heading_shares(errors_deg: np.ndarray) -> dict:
+    """How many cars were scored, and the shares of them within ``HEADING_WITHIN_DEG`` of their
+    label, flipped (over ``HEADING_FLIPPED_DEG``) and in between."""
+    n = len(errors_deg)
+    within, flipped = int((errors_deg <= HEADING_WITHIN_DEG).sum()), int((errors_deg > HEADING_FLIPPED_DEG).sum())
+    shares = {"within_15": within, "flipped_over_165": flipped, "in_between": n - within - flipped}
+    return {"cars": n, **{name: round(count / max(n, 1), 3) for name, count in shares.items()}}
+
+
+def net_heads(net: BevCenterNet) -> Callable[[np.ndarray], np.ndarray]:
+    """The network in evaluation mode as a function of one raster to its ``(HEADS, R, C)`` maps."""
     net.eval()
-    with torch.no_grad():
-        for part in frames:
-            suite = suites.setdefault(part.kind, DetectionSuite())
-            for k in range(len(part)):
-                heads = net(torch.from_numpy(part.rasters[k].astype(np.float32)[None] / 255.0))[0].numpy()
-                peaks = decode(heads, RASTERS[part.side], part.grounds[k])
-                suite.add_frame(peaks.boxes, peaks.scores, peaks.classes, part.boxes[k], part.classes[k])
-    net.train()
+
+    def heads(raster_map: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return net(torch.from_numpy(raster_map[None]))[0].numpy()
+    return heads
+
+
+def held_out_ap(heads_of: Callable[[np.ndarray], np.ndarray], frames: list[Frames]) -> dict:
+    """Per kind of frame (each side's own, merged) over every frame of ``frames``: car AP and AP per
+    class (BEV IoU 0.5) of the decoded peaks of ``heads_of`` (a raster to its output maps) against
+    each frame's labels, and the heading of the detected cars matched to a labelled one
+    (``car_heading_errors``, ``heading_shares``), raw and turned along its track's motion as the
+    backend does (``track_along_motion``, each part's frames through a tracker of its own)."""
+    suites: dict[str, DetectionSuite] = {}
+    errors: dict[str, dict[str, list[np.ndarray]]] = {}
+    for part in frames:
+        suite = suites.setdefault(part.kind, DetectionSuite())
+        kind_errors = errors.setdefault(part.kind, {"raw": [], "along_motion": []})
+        tracker = MultiObjectTracker()
+        for k in range(len(part)):
+            peaks = decode(heads_of(part.rasters[k].astype(np.float32) / 255.0), RASTERS[part.side], part.grounds[k])
+            suite.add_frame(peaks.boxes, peaks.scores, peaks.classes, part.boxes[k], part.classes[k])
+            turned, *_ = track_along_motion(tracker, peaks.boxes, peaks.classes, part.poses[k], part.t_us[k])
+            for name, boxes in (("raw", peaks.boxes), ("along_motion", turned)):
+                kind_errors[name].append(car_heading_errors(boxes, peaks.classes, part.boxes[k], part.classes[k]))
     return {kind: {"car_ap": summary["car_ap"], "ap_by_class": summary["ap_by_class"],
-                   "frames": sum(len(f) for f in frames if f.kind == kind)}
+                   "frames": sum(len(f) for f in frames if f.kind == kind),
+                   "car_heading": {name: heading_shares(np.concatenate(e)) for name, e in errors[kind].items()}}
             for kind, summary in ((kind, suite.summary()) for kind, suite in suites.items())}
 
 
@@ -323,7 +375,7 @@ def train(scenes: list[SceneFrames], budget_s: float, seed: int, max_steps: int 
               "heat_loss_last": float(np.mean(parts["heat"][-CURVE_EVERY:])),
               "regression_loss_last": float(np.mean(parts["regression"][-CURVE_EVERY:])),
               "train_s": round(trained_s, 1)}
-    record["held_out"] = held_out_ap(net, held_out) if held_out else None
+    record["held_out"] = held_out_ap(net_heads(net), held_out) if held_out else None
     record["traces"] = {"trained": [scene.source.record() for scene in fitting],
                         "held_out": [scene.source.record() for scene in held]}
     return {GROUP: graphs(net)}, record

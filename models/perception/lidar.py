@@ -52,10 +52,8 @@ class LidarPerception:
         laps.append(time.perf_counter())
         peaks = decode(heads, self.raster, ground)
         laps.append(time.perf_counter())
-        world_xy = transform_points(frame.T_sensor_world, peaks.boxes[:, :3])[:, :2]
-        ids, world_velocity = self.tracker.update(frame.t_us, world_xy, peaks.classes)
-        velocities = world_velocity @ frame.T_sensor_world[:2, :2]
-        boxes, flipped = heading_along_motion(peaks.boxes, velocities)
+        boxes, velocities, ids, flipped = track_along_motion(self.tracker, peaks.boxes, peaks.classes,
+                                                             frame.T_sensor_world, frame.t_us)
         laps.append(time.perf_counter())
         self.stage_ms = {stage: (b - a) * 1e3 for stage, a, b in zip(STAGES, laps, laps[1:])}
         self._last = (frame.frame_id, raster_map, ground)
@@ -94,6 +92,19 @@ def heading_along_motion(boxes: np.ndarray, velocities: np.ndarray,
     boxes = boxes.copy()
     boxes[flip, 6] = wrap_angle(boxes[flip, 6] + np.pi)
     return boxes, int(flip.sum())
+
+
+def track_along_motion(tracker: MultiObjectTracker, boxes: np.ndarray, classes: np.ndarray,
+                       T_sensor_world: np.ndarray, t_us: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """One frame's decoded boxes (sensor frame) through ``tracker`` (world frame, frames in time
+    order): the boxes with their headings turned along their tracks' motion
+    (``heading_along_motion``), their sensor-frame velocities, track ids, and how many were turned.
+    The held-out evaluation of the detector (``training.detector``) scores the same."""
+    world_xy = transform_points(T_sensor_world, boxes[:, :3])[:, :2]
+    ids, world_velocity = tracker.update(t_us, world_xy, classes)
+    velocities = world_velocity @ T_sensor_world[:2, :2]
+    turned, flipped = heading_along_motion(boxes, velocities)
+    return turned, velocities, ids, flipped
 
 
 def build(source: PerceptionSource, arg: str | None) -> LidarPerception:
