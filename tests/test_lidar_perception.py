@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -11,15 +12,18 @@ import torch
 
 from evaluation.pair import run_pairs
 from models.lidar.detector import FEATURES, BevDetector
-from models.lidar.heads import HEADS, LOG_SIZE, NUM_CLASSES, OFFSET, YAW, Z, decode
+from models.lidar.heads import (AXIS, DIRECTION, DIRECTION_CENTRE, HEADS, LOG_SIZE, NUM_CLASSES, OFFSET, Z, decode,
+                                decode_heading, encode_heading)
 from models.lidar.raster import (CHANNELS, DENSITY_FULL, MAX_HEIGHT_M, RASTERS, ground_height, obstacles,
                                  rasterize)
 from models.perception import PerceptionSource, SensorFrame, build_perception
 from models.perception.lidar import heading_along_motion
 from scenarios.classes import CLASS_INDEX
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE, Dataset
+from scenarios.geometry import wrap_angle
 from scenarios.resolve import resolve_scene
-from training.detector import BevCenterNet, graphs, scene_frames, targets, train
+from training.detector import (BevCenterNet, car_heading_errors, graphs, heading_shares, held_out_ap, mirrored,
+                               scene_frames, targets, train)
 from training.samples import TraceSource
 
 CLOUDS = "occluded-crossing@2s"   # generated with its point clouds: a few seconds
@@ -83,34 +87,98 @@ def _logit(p: np.ndarray) -> np.ndarray:
     return np.log(p / (1 - p))
 
 
-def test_the_training_targets_decode_back_to_their_boxes():
-    ground = -1.9
-    boxes = np.array([[12.3, -7.9, -1.1, 4.5, 1.9, 1.6, 0.4], [-30.2, 20.6, -1.0, 0.6, 0.6, 1.7, -2.5],
-                      [40.0, 40.0, -0.9, 1.8, 0.7, 1.5, 3.0]])
-    classes = np.array([CLASS_INDEX["car"], CLASS_INDEX["pedestrian"], CLASS_INDEX["bicycle"]])
+def test_a_heading_is_its_axis_and_which_way_along_it_the_object_faces():
+    yaw = np.linspace(-np.pi, np.pi, 721)[:-1]
+    s, c, direction = encode_heading(yaw)
+    np.testing.assert_allclose([s, c], [np.sin(2 * yaw), np.cos(2 * yaw)])
+    # "along" is the half circle centred on DIRECTION_CENTRE (its edges, where rounding decides, aside);
+    # a heading and its reverse differ only there
+    off_centre = np.abs(wrap_angle(yaw - DIRECTION_CENTRE))
+    inside = np.abs(off_centre - np.pi / 2) > 1e-6
+    np.testing.assert_array_equal((direction > 0)[inside], (off_centre < np.pi / 2)[inside])
+    np.testing.assert_array_equal(encode_heading(wrap_angle(yaw + np.pi))[:2].round(9), np.stack([s, c]).round(9))
+    np.testing.assert_allclose(wrap_angle(decode_heading(s, c, direction) - yaw), 0.0, atol=1e-9)
+    # the network's axis outputs need not be of length 1
+    np.testing.assert_allclose(decode_heading(3 * s, 3 * c, 5 * direction), wrap_angle(yaw), atol=1e-9)
+
+
+# headings in all four quadrants, facing along their axis and against it
+_BOXES = np.array([[12.3, -7.9, -1.1, 4.5, 1.9, 1.6, 0.4], [-30.2, 20.6, -1.0, 0.6, 0.6, 1.7, -2.5],
+                   [40.0, 40.0, -0.9, 1.8, 0.7, 1.5, 3.0], [-5.0, -40.0, -1.0, 4.2, 1.8, 1.5, 1.2],
+                   [25.0, 10.0, -1.0, 4.8, 2.0, 1.7, 2.0], [-44.0, 5.0, -1.0, 4.0, 1.7, 1.4, -0.7],
+                   [5.0, 30.0, -1.0, 4.4, 1.8, 1.5, -1.9], [-20.0, -20.0, -1.0, 4.4, 1.8, 1.5, -3.1]])
+_CLASSES = np.array([CLASS_INDEX[c] for c in ("car", "pedestrian", "bicycle", "car", "car", "car", "car", "car")])
+
+
+def _decoded_targets(boxes: np.ndarray, classes: np.ndarray, ground: float, raster_map=None):
     heat, regression, mask = targets(boxes, classes, ground, VEH)
     assert heat.shape == (NUM_CLASSES, 64, 64) and regression.shape == (HEADS - NUM_CLASSES, 64, 64)
-    assert mask.sum() == 3 and (heat.max(axis=(1, 2))[classes] == 1.0).all()
+    assert mask.sum() == len(boxes) and (heat.max(axis=(1, 2))[classes] == 1.0).all()
+    direction = regression[DIRECTION.start - NUM_CLASSES][mask > 0]
+    assert set(direction) == {-1.0, 1.0}   # both ways along an axis are among the cases
     peaks = decode(np.concatenate([_logit(heat), regression]), VEH, ground, min_score=0.99)
-    order = np.argsort(peaks.classes)
-    expected = np.argsort(classes)
-    np.testing.assert_allclose(peaks.boxes[order], boxes[expected], atol=1e-5)
-    np.testing.assert_array_equal(peaks.classes[order], classes[expected])
+    assert len(peaks) == len(boxes)
+    order = np.lexsort((peaks.boxes[:, 1], peaks.boxes[:, 0]))
+    return peaks.boxes[order], peaks.classes[order]
+
+
+def test_the_training_targets_decode_back_to_their_boxes():
+    ground = -1.9
+    boxes, classes = _decoded_targets(_BOXES, _CLASSES, ground)
+    expected = np.lexsort((_BOXES[:, 1], _BOXES[:, 0]))
+    np.testing.assert_allclose(boxes[:, :6], _BOXES[expected, :6], atol=1e-5)
+    np.testing.assert_allclose(wrap_angle(boxes[:, 6] - _BOXES[expected, 6]), 0.0, atol=1e-5)
+    np.testing.assert_array_equal(classes, _CLASSES[expected])
+
+
+def test_a_mirrored_frame_s_targets_decode_to_the_mirrored_boxes():
+    raster_map = np.random.default_rng(0).random((len(CHANNELS), 256, 256), dtype=np.float32)
+    flipped_map, flipped = mirrored(raster_map, _BOXES, VEH)
+    np.testing.assert_array_equal(flipped_map[:, ::-1], raster_map)
+    boxes, _ = _decoded_targets(flipped, _CLASSES, -1.9)
+    expected = flipped[np.lexsort((flipped[:, 1], flipped[:, 0]))]
+    np.testing.assert_allclose(boxes[:, [0, 1, 3, 4]], expected[:, [0, 1, 3, 4]], atol=1e-5)
+    np.testing.assert_allclose(wrap_angle(boxes[:, 6] - expected[:, 6]), 0.0, atol=1e-5)
+    np.testing.assert_allclose(np.sort(expected[:, 6]), np.sort(-_BOXES[:, 6]))
 
 
 def test_peaks_are_local_maxima_above_the_threshold_best_first():
     heads = np.full((HEADS, 64, 64), -10.0, np.float32)
     heads[OFFSET] = heads[Z] = heads[LOG_SIZE] = 0.0
-    heads[YAW] = 0.0
-    heads[YAW][1] = 1.0  # cos 1, sin 0: heading 0
+    heads[AXIS] = 0.0
+    heads[AXIS][1] = 1.0       # sin 0, cos 1 of twice the heading: the x axis
+    heads[DIRECTION] = 2.0     # along it: heading 0
     car = CLASS_INDEX["car"]
     heads[car, 10, 10], heads[car, 10, 11] = 2.0, 1.0   # a neighbour of a stronger peak is no peak
     heads[car, 30, 40] = 0.5
+    heads[AXIS.start:DIRECTION.stop, 30, 40] = (1.0, 0.0, -0.5)   # the 45 degree axis, the other way: -135
+    heads[car, 20, 5] = 0.2
+    # an axis of 0.5 atan2(-0.3, -0.6) = -76.7 degrees: along it, of its two ways, is the one in the
+    # half circle around DIRECTION_CENTRE, 180 - 76.7 degrees
+    heads[AXIS.start:DIRECTION.stop, 20, 5] = (-0.3, -0.6, 0.1)
     heads[car, 50, 50] = -3.0                            # below MIN_SCORE
     peaks = decode(heads, VEH, 0.0)
-    np.testing.assert_array_equal(peaks.cells, [[10, 10], [30, 40]])
+    np.testing.assert_array_equal(peaks.cells, [[10, 10], [30, 40], [20, 5]])
     assert (np.diff(peaks.scores) < 0).all()
     np.testing.assert_allclose(peaks.boxes[0], [-51.2 + 10.5 * 1.6, -51.2 + 10.5 * 1.6, 0.0, 1, 1, 1, 0.0])
+    np.testing.assert_allclose(np.degrees(peaks.boxes[1:, 6]),
+                               [-135.0, 180.0 + np.degrees(0.5 * np.arctan2(-0.3, -0.6))])
+
+
+def test_heading_shares_count_the_detected_cars_near_a_labelled_one():
+    car, pedestrian = CLASS_INDEX["car"], CLASS_INDEX["pedestrian"]
+    truth = np.array([[0, 0, 0, 4, 2, 1.5, 3.0], [10, 0, 0, 4, 2, 1.5, 0.0], [20, 0, 0, 0.6, 0.6, 1.7, 0.0]])
+    truth_classes = np.array([car, car, pedestrian])
+    found = np.array([[0.5, 0.5, 0, 4, 2, 1.5, -3.0],     # 16.6 degrees (across the wrap), within 1 m
+                      [10.3, 0, 0, 4, 2, 1.5, 0.2],      # 11.5 degrees
+                      [9.9, 0, 0, 4, 2, 1.5, 3.0],       # 171.9 degrees: flipped
+                      [11.5, 0, 0, 4, 2, 1.5, 0.0],      # 1.5 m from the nearest label: not scored
+                      [20, 0, 0, 4, 2, 1.5, 0.0]])       # a car by a labelled pedestrian: not scored
+    errors = car_heading_errors(found, np.full(5, car), truth, truth_classes)
+    np.testing.assert_allclose(errors, np.degrees([2 * np.pi - 6.0, 0.2, 3.0]))
+    assert heading_shares(errors) == {"cars": 3, "within_15": 0.333, "flipped_over_165": 0.333, "in_between": 0.333}
+    assert heading_shares(np.zeros(0))["cars"] == 0
+    assert len(car_heading_errors(found, np.full(5, pedestrian), truth, truth_classes)) == 0
 
 
 def test_a_heading_against_its_track_s_motion_is_turned_round():
@@ -204,7 +272,16 @@ def test_a_short_training_run_lowers_the_loss_and_exports_graphs_that_load(cloud
     frames = scene_frames(TraceSource.builtin("occluded-crossing", 0, first_s=2.0))  # the clouds fixture's root
     arrays, record = train([frames], budget_s=float("inf"), seed=0, max_steps=50, batch=2)
     assert record["steps"] == 50 and record["held_out"] is None  # one scene: nothing to hold out
-    assert record["loss"][-1] < record["loss"][0]
+    assert record["loss"][-1] < record["loss"][0] and record["direction_loss_last"] > 0
     detector = BevDetector.from_graphs(arrays["detector"], VEH)
     assert detector.heads(detector.features(frames.sides[0].rasters[0].astype(np.float32) / 255)).shape == \
         (HEADS, 64, 64)
+    # the held-out evaluation of the exported graphs, as the nodes run them, on the first frames of each kind
+    short = [replace(side, **{name: getattr(side, name)[:4] for name in ("rasters", "grounds", "boxes", "classes",
+                                                                        "poses", "t_us")}) for side in frames.sides]
+    scores = held_out_ap(lambda raster_map: detector.heads(detector.features(raster_map)), short)
+    assert set(scores) == {VEHICLE, INFRASTRUCTURE, "merged"}
+    for kind in scores.values():
+        assert kind["frames"] == 4 and set(kind["car_heading"]) == {"raw", "along_motion"}
+        for shares in kind["car_heading"].values():
+            assert shares["cars"] == 0 or sum(v for k, v in shares.items() if k != "cars") == pytest.approx(1, abs=2e-3)

@@ -5,15 +5,17 @@ strided 3 x 3 convolution to 16 channels at stride 2, then two stages of two 3 x
 (32 channels at stride 4, 64 at stride 8), the stride-8 features up to stride 4 (a 2 x 2
 transposed convolution) and joined with the stride-4 ones by a 3 x 3 convolution (the BEV
 features, 32 channels at 1.6 m), and 1 x 1 heads
-(``models.lidar.heads``: heat map per class, offset, height, log size, sin and cos of the
-heading). 0.21 GMAC a frame; each convolution with batch norm and ReLU.
+(``models.lidar.heads``: heat map per class, offset, height, log size, the axis as sin and cos of
+twice the heading, the direction logit). 0.21 GMAC a frame; each convolution with batch norm and ReLU.
 
 Targets, per frame of a side, from that side's own labels (what its sensor has at least 5 returns
 on): a Gaussian peak per object on its class's heat map, at its centre's cell, its radius from
 the box's footprint in output cells (CenterNet's rule: the offset at which a box still overlaps
-its shifted self by ``MIN_OVERLAP``); the regressions at that cell. Loss: CenterNet's focal loss on
-the heat maps, L1 on the regressions at the objects' cells. Augmentation: a mirror across the
-sensor's x axis (y and the heading negated), half the time.
+its shifted self by ``MIN_OVERLAP``); the regressions and the direction at that cell
+(``models.lidar.heads.encode_heading``). Loss: CenterNet's focal loss on the heat maps, L1 on the
+regressions and binary cross-entropy on the direction logit at the objects' cells. Augmentation: a
+mirror across the sensor's x axis (y and the heading negated; the targets are made of the mirrored
+boxes), half the time.
 
 One network serves both sides and early fusion: the raster's heights are above each frame's
 ground, so a roof and a pole LiDAR look alike but for their viewpoint, and it trains on three
@@ -41,7 +43,7 @@ from torch import nn
 from evaluation.detection import DetectionSuite
 from infra_node.producer import crop_to_grid
 from models.lidar.detector import FEATURES, GROUP
-from models.lidar.heads import HEADS, NUM_CLASSES, decode
+from models.lidar.heads import DIRECTION, HEADS, NUM_CLASSES, decode, encode_heading
 from models.lidar.raster import CHANNELS, RASTERS, STRIDE, RasterGrid, ground_height, rasterize
 from models.perception import SensorFrame
 from models.perception.lidar import track_along_motion
@@ -187,8 +189,9 @@ def gaussian_radius(length: np.ndarray, width: np.ndarray, min_overlap: float = 
 
 
 def targets(boxes: np.ndarray, classes: np.ndarray, ground: float, raster: RasterGrid):
-    """Heat maps ``(NUM_CLASSES, R, C)``, regression targets ``(HEADS - NUM_CLASSES, R, C)`` and the
-    mask of the objects' cells ``(R, C)`` of one frame, on the output grid."""
+    """Heat maps ``(NUM_CLASSES, R, C)``, the targets of the other heads ``(HEADS - NUM_CLASSES, R, C)``
+    (in their order; the direction as +1 or -1) and the mask of the objects' cells ``(R, C)`` of one
+    frame, on the output grid."""
     grid = raster.output
     rows, cols = grid.shape
     heat = np.zeros((NUM_CLASSES, rows, cols), np.float32)
@@ -208,14 +211,15 @@ def targets(boxes: np.ndarray, classes: np.ndarray, ground: float, raster: Raste
         heat[c, lo_r:hi_r, lo_c:hi_c] = np.maximum(heat[c, lo_r:hi_r, lo_c:hi_c], patch)
         x, y, z, length, width, height, yaw = boxes[k]
         regression[:, row, col] = (u[k] - col - 0.5, v[k] - row - 0.5, z - ground,
-                                   np.log(length), np.log(width), np.log(height), np.sin(yaw), np.cos(yaw))
+                                   np.log(length), np.log(width), np.log(height), *encode_heading(yaw))
         mask[row, col] = 1.0
     return heat, regression, mask
 
 
 def mirrored(raster_map: np.ndarray, boxes: np.ndarray, raster: RasterGrid) -> tuple[np.ndarray, np.ndarray]:
-    """The frame mirrored across the sensor's x axis: y and the heading negated. Both sides' grids
-    are symmetric in y, so the raster's rows reverse."""
+    """The frame mirrored across the sensor's x axis: y and the heading negated (its targets, axis and
+    direction, are those of the mirrored heading). Both sides' grids are symmetric in y, so the
+    raster's rows reverse."""
     flipped = boxes.copy()
     flipped[:, 1] = raster.grid.y_min + raster.grid.y_max - flipped[:, 1]
     flipped[:, 6] = -flipped[:, 6]
@@ -247,13 +251,22 @@ def focal_loss(logits: torch.Tensor, heat: torch.Tensor) -> torch.Tensor:
     return -(pos.sum() + neg.sum()) / positive.sum().clamp(min=1.0)
 
 
-def loss_of(net: BevCenterNet, batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    inputs, heat, regression, mask = batch
+REGRESSED = slice(NUM_CLASSES, DIRECTION.start)   # the heads learnt by L1: offset, height, log size, axis
+
+
+def loss_of(net: BevCenterNet, batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The loss of a batch and its parts: heat maps, regressions (per object), direction (per object)."""
+    inputs, heat, wanted, mask = batch
     out = net(inputs)
     heat_loss = focal_loss(out[:, :NUM_CLASSES], heat)
-    at = mask[:, None]
-    regression_loss = (torch.abs(out[:, NUM_CLASSES:] - regression) * at).sum() / at.sum().clamp(min=1.0)
-    return heat_loss + regression_loss, heat_loss, regression_loss
+    objects = mask.sum().clamp(min=1.0)
+    # ``wanted`` holds the targets of the heads after the heat maps, in their order
+    regression_loss = (torch.abs(out[:, REGRESSED] - wanted[:, :REGRESSED.stop - NUM_CLASSES])
+                       * mask[:, None]).sum() / objects
+    faces_along = (wanted[:, DIRECTION.start - NUM_CLASSES] > 0).float()
+    direction_loss = (nn.functional.binary_cross_entropy_with_logits(out[:, DIRECTION.start], faces_along,
+                                                                     reduction="none") * mask).sum() / objects
+    return heat_loss + regression_loss + direction_loss, heat_loss, regression_loss, direction_loss
 
 
 # --- evaluation and export -------------------------------------------------------------------
@@ -360,20 +373,19 @@ def train(scenes: list[SceneFrames], budget_s: float, seed: int, max_steps: int 
     optimiser = torch.optim.AdamW(net.parameters(), lr=LEARNING_RATE, weight_decay=1e-4)
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, LEARNING_RATE, total_steps=max_steps, pct_start=0.1)
     everything = [(f, k) for f, side in enumerate(training) for k in range(len(side))]
-    parts: dict[str, list[float]] = {"heat": [], "regression": []}
+    parts: dict[str, list[float]] = {"heat": [], "regression": [], "direction": []}
 
     def step_loss() -> torch.Tensor:
         picks = [everything[i] for i in rng.choice(len(everything), batch, replace=False)]
-        total, heat, regression = loss_of(net, _batch(training, picks, rng))
-        parts["heat"].append(float(heat.detach()))
-        parts["regression"].append(float(regression.detach()))
+        total, *losses = loss_of(net, _batch(training, picks, rng))
+        for name, loss in zip(parts, losses):
+            parts[name].append(float(loss.detach()))
         return total
 
     curve = descend(step_loss, optimiser, schedule, max_steps, started + budget_s, CURVE_EVERY)
     trained_s = time.monotonic() - started
     record = {"loss": curve, "steps": len(parts["heat"]), "batch": batch, "train_frames": len(everything),
-              "heat_loss_last": float(np.mean(parts["heat"][-CURVE_EVERY:])),
-              "regression_loss_last": float(np.mean(parts["regression"][-CURVE_EVERY:])),
+              **{f"{name}_loss_last": float(np.mean(values[-CURVE_EVERY:])) for name, values in parts.items()},
               "train_s": round(trained_s, 1)}
     record["held_out"] = held_out_ap(net_heads(net), held_out) if held_out else None
     record["traces"] = {"trained": [scene.source.record() for scene in fitting],
