@@ -5,15 +5,17 @@ strided 3 x 3 convolution to 16 channels at stride 2, then two stages of two 3 x
 (32 channels at stride 4, 64 at stride 8), the stride-8 features up to stride 4 (a 2 x 2
 transposed convolution) and joined with the stride-4 ones by a 3 x 3 convolution (the BEV
 features, 32 channels at 1.6 m), and 1 x 1 heads
-(``models.lidar.heads``: heat map per class, offset, height, log size, sin and cos of the
-heading). 0.21 GMAC a frame; each convolution with batch norm and ReLU.
+(``models.lidar.heads``: heat map per class, offset, height, log size, the axis as sin and cos of
+twice the heading, the direction logit). 0.21 GMAC a frame; each convolution with batch norm and ReLU.
 
 Targets, per frame of a side, from that side's own labels (what its sensor has at least 5 returns
 on): a Gaussian peak per object on its class's heat map, at its centre's cell, its radius from
 the box's footprint in output cells (CenterNet's rule: the offset at which a box still overlaps
-its shifted self by ``MIN_OVERLAP``); the regressions at that cell. Loss: CenterNet's focal loss on
-the heat maps, L1 on the regressions at the objects' cells. Augmentation: a mirror across the
-sensor's x axis (y and the heading negated), half the time.
+its shifted self by ``MIN_OVERLAP``); the regressions and the direction at that cell
+(``models.lidar.heads.encode_heading``). Loss: CenterNet's focal loss on the heat maps, L1 on the
+regressions and binary cross-entropy on the direction logit at the objects' cells. Augmentation: a
+mirror across the sensor's x axis (y and the heading negated; the targets are made of the mirrored
+boxes), half the time.
 
 One network serves both sides and early fusion: the raster's heights are above each frame's
 ground, so a roof and a pole LiDAR look alike but for their viewpoint, and it trains on three
@@ -32,6 +34,7 @@ import io
 import time
 import warnings
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 import torch
@@ -40,11 +43,14 @@ from torch import nn
 from evaluation.detection import DetectionSuite
 from infra_node.producer import crop_to_grid
 from models.lidar.detector import FEATURES, GROUP
-from models.lidar.heads import HEADS, NUM_CLASSES, decode
+from models.lidar.heads import DIRECTION, HEADS, NUM_CLASSES, decode, encode_heading
 from models.lidar.raster import CHANNELS, RASTERS, STRIDE, RasterGrid, ground_height, rasterize
+from models.perception import SensorFrame
+from models.perception.lidar import track_along_motion
+from models.tracker import MultiObjectTracker
 from scenarios.classes import CLASS_INDEX
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE, Dataset
-from scenarios.geometry import INFRA_GRID
+from scenarios.geometry import INFRA_GRID, wrap_angle
 from scenarios.labels import LabelSet
 from scenarios.resolve import resolve_scene
 from training.loop import descend
@@ -101,9 +107,10 @@ MERGED = "merged"   # early fusion's input: the vehicle's cloud with its paired 
 
 @dataclass
 class Frames:
-    """Sample frames of one kind (a side's own, or ``MERGED``): rasters as uint8 (their channels
-    lie in [0, 1]) over the grid of ``side``, the ground of each, and each frame's labelled boxes
-    and classes in that side's sensor frame."""
+    """Sample frames of one kind (a side's own, or ``MERGED``) of one sequence, in time order:
+    rasters as uint8 (their channels lie in [0, 1]) over the grid of ``side``, the ground of each,
+    each frame's labelled boxes and classes in that side's sensor frame, and the sensor's world pose
+    and capture time (what the tracker of the held-out evaluation needs)."""
 
     kind: str
     side: str
@@ -111,15 +118,19 @@ class Frames:
     grounds: list[float] = field(default_factory=list)
     boxes: list[np.ndarray] = field(default_factory=list)
     classes: list[np.ndarray] = field(default_factory=list)
+    poses: list[np.ndarray] = field(default_factory=list)   # T_sensor_world
+    t_us: list[int] = field(default_factory=list)
 
     def __len__(self) -> int:
         return len(self.rasters)
 
-    def add(self, points: np.ndarray, labels: LabelSet) -> None:
+    def add(self, points: np.ndarray, labels: LabelSet, sensor: SensorFrame) -> None:
         ground = ground_height(points)
         known = [o for o in labels.objects if o.category in CLASS_INDEX]
         self.rasters.append(np.round(rasterize(points, RASTERS[self.side], ground) * 255).astype(np.uint8))
         self.grounds.append(ground)
+        self.poses.append(sensor.T_sensor_world)
+        self.t_us.append(sensor.t_us)
         self.boxes.append(np.array([o.box for o in known], np.float64).reshape(-1, 7))
         self.classes.append(np.array([CLASS_INDEX[o.category] for o in known], np.int64))
 
@@ -128,7 +139,7 @@ def side_frames(dataset: Dataset, sequence: str | None, side: str, stride: int =
     """A side's own frames, labelled with its own labels (what its sensor has returns on)."""
     out = Frames(side, side)
     for frame in dataset.sequence_frames(side, sequence)[::stride]:
-        out.add(dataset.points(frame), dataset.labels(frame))
+        out.add(dataset.points(frame), dataset.labels(frame), SensorFrame.of(dataset, frame))
     return out
 
 
@@ -139,9 +150,9 @@ def merged_frames(dataset: Dataset, sequence: str | None, stride: int = FRAME_ST
     out = Frames(MERGED, VEHICLE)
     for pair in dataset.sequence_pairs(sequence)[::stride]:
         theirs = crop_to_grid(dataset.points(dataset.frame(INFRASTRUCTURE, pair.infrastructure_frame)), INFRA_GRID)
-        merged = merge_clouds(dataset.points(dataset.frame(VEHICLE, pair.vehicle_frame)),
-                              [(theirs, dataset.pose_chain(pair).T_inf_veh)])
-        out.add(merged, dataset.cooperative_labels(pair))
+        ours = dataset.frame(VEHICLE, pair.vehicle_frame)
+        merged = merge_clouds(dataset.points(ours), [(theirs, dataset.pose_chain(pair).T_inf_veh)])
+        out.add(merged, dataset.cooperative_labels(pair), SensorFrame.of(dataset, ours))
     return out
 
 
@@ -178,8 +189,9 @@ def gaussian_radius(length: np.ndarray, width: np.ndarray, min_overlap: float = 
 
 
 def targets(boxes: np.ndarray, classes: np.ndarray, ground: float, raster: RasterGrid):
-    """Heat maps ``(NUM_CLASSES, R, C)``, regression targets ``(HEADS - NUM_CLASSES, R, C)`` and the
-    mask of the objects' cells ``(R, C)`` of one frame, on the output grid."""
+    """Heat maps ``(NUM_CLASSES, R, C)``, the targets of the other heads ``(HEADS - NUM_CLASSES, R, C)``
+    (in their order; the direction as +1 or -1) and the mask of the objects' cells ``(R, C)`` of one
+    frame, on the output grid."""
     grid = raster.output
     rows, cols = grid.shape
     heat = np.zeros((NUM_CLASSES, rows, cols), np.float32)
@@ -199,14 +211,15 @@ def targets(boxes: np.ndarray, classes: np.ndarray, ground: float, raster: Raste
         heat[c, lo_r:hi_r, lo_c:hi_c] = np.maximum(heat[c, lo_r:hi_r, lo_c:hi_c], patch)
         x, y, z, length, width, height, yaw = boxes[k]
         regression[:, row, col] = (u[k] - col - 0.5, v[k] - row - 0.5, z - ground,
-                                   np.log(length), np.log(width), np.log(height), np.sin(yaw), np.cos(yaw))
+                                   np.log(length), np.log(width), np.log(height), *encode_heading(yaw))
         mask[row, col] = 1.0
     return heat, regression, mask
 
 
 def mirrored(raster_map: np.ndarray, boxes: np.ndarray, raster: RasterGrid) -> tuple[np.ndarray, np.ndarray]:
-    """The frame mirrored across the sensor's x axis: y and the heading negated. Both sides' grids
-    are symmetric in y, so the raster's rows reverse."""
+    """The frame mirrored across the sensor's x axis: y and the heading negated (its targets, axis and
+    direction, are those of the mirrored heading). Both sides' grids are symmetric in y, so the
+    raster's rows reverse."""
     flipped = boxes.copy()
     flipped[:, 1] = raster.grid.y_min + raster.grid.y_max - flipped[:, 1]
     flipped[:, 6] = -flipped[:, 6]
@@ -238,31 +251,83 @@ def focal_loss(logits: torch.Tensor, heat: torch.Tensor) -> torch.Tensor:
     return -(pos.sum() + neg.sum()) / positive.sum().clamp(min=1.0)
 
 
-def loss_of(net: BevCenterNet, batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    inputs, heat, regression, mask = batch
+REGRESSED = slice(NUM_CLASSES, DIRECTION.start)   # the heads learnt by L1: offset, height, log size, axis
+
+
+def loss_of(net: BevCenterNet, batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The loss of a batch and its parts: heat maps, regressions (per object), direction (per object)."""
+    inputs, heat, wanted, mask = batch
     out = net(inputs)
     heat_loss = focal_loss(out[:, :NUM_CLASSES], heat)
-    at = mask[:, None]
-    regression_loss = (torch.abs(out[:, NUM_CLASSES:] - regression) * at).sum() / at.sum().clamp(min=1.0)
-    return heat_loss + regression_loss, heat_loss, regression_loss
+    objects = mask.sum().clamp(min=1.0)
+    # ``wanted`` holds the targets of the heads after the heat maps, in their order
+    regression_loss = (torch.abs(out[:, REGRESSED] - wanted[:, :REGRESSED.stop - NUM_CLASSES])
+                       * mask[:, None]).sum() / objects
+    faces_along = (wanted[:, DIRECTION.start - NUM_CLASSES] > 0).float()
+    direction_loss = (nn.functional.binary_cross_entropy_with_logits(out[:, DIRECTION.start], faces_along,
+                                                                     reduction="none") * mask).sum() / objects
+    return heat_loss + regression_loss + direction_loss, heat_loss, regression_loss, direction_loss
 
 
 # --- evaluation and export -------------------------------------------------------------------
-def held_out_ap(net: BevCenterNet, frames: list[Frames]) -> dict:
-    """Car AP and AP per class (BEV IoU 0.5) of the network's decoded peaks against each frame's
-    labels, per kind of frame (each side's own, merged) over every frame of ``frames``."""
-    suites: dict[str, DetectionSuite] = {}
+CAR = CLASS_INDEX["car"]
+HEADING_GATE_M = 1.0              # a detected car this close to a labelled one is scored on its heading
+HEADING_WITHIN_DEG, HEADING_FLIPPED_DEG = 15.0, 165.0
+
+
+def car_heading_errors(boxes: np.ndarray, classes: np.ndarray, truth_boxes: np.ndarray,
+                       truth_classes: np.ndarray) -> np.ndarray:
+    """The heading error (degrees, 0 to 180) of each detected car whose centre lies within
+    ``HEADING_GATE_M`` of a labelled car's, against the nearest one."""
+    cars, truth = boxes[classes == CAR], truth_boxes[truth_classes == CAR]
+    if not len(cars) or not len(truth):
+        return np.zeros(0)
+    distance = np.hypot(*(cars[:, None, :2] - truth[None, :, :2]).transpose(2, 0, 1))
+    nearest = distance.argmin(axis=1)
+    matched = distance[np.arange(len(cars)), nearest] <= HEADING_GATE_M
+    return np.degrees(np.abs(wrap_angle(cars[matched, 6] - truth[nearest[matched], 6])))
+
+
+def heading_shares(errors_deg: np.ndarray) -> dict:
+    """How many cars were scored, and the shares of them within ``HEADING_WITHIN_DEG`` of their
+    label, flipped (over ``HEADING_FLIPPED_DEG``) and in between."""
+    n = len(errors_deg)
+    within, flipped = int((errors_deg <= HEADING_WITHIN_DEG).sum()), int((errors_deg > HEADING_FLIPPED_DEG).sum())
+    shares = {"within_15": within, "flipped_over_165": flipped, "in_between": n - within - flipped}
+    return {"cars": n, **{name: round(count / max(n, 1), 3) for name, count in shares.items()}}
+
+
+def net_heads(net: BevCenterNet) -> Callable[[np.ndarray], np.ndarray]:
+    """The network in evaluation mode as a function of one raster to its ``(HEADS, R, C)`` maps."""
     net.eval()
-    with torch.no_grad():
-        for part in frames:
-            suite = suites.setdefault(part.kind, DetectionSuite())
-            for k in range(len(part)):
-                heads = net(torch.from_numpy(part.rasters[k].astype(np.float32)[None] / 255.0))[0].numpy()
-                peaks = decode(heads, RASTERS[part.side], part.grounds[k])
-                suite.add_frame(peaks.boxes, peaks.scores, peaks.classes, part.boxes[k], part.classes[k])
-    net.train()
+
+    def heads(raster_map: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return net(torch.from_numpy(raster_map[None]))[0].numpy()
+    return heads
+
+
+def held_out_ap(heads_of: Callable[[np.ndarray], np.ndarray], frames: list[Frames]) -> dict:
+    """Per kind of frame (each side's own, merged) over every frame of ``frames``: car AP and AP per
+    class (BEV IoU 0.5) of the decoded peaks of ``heads_of`` (a raster to its output maps) against
+    each frame's labels, and the heading of the detected cars matched to a labelled one
+    (``car_heading_errors``, ``heading_shares``), raw and turned along its track's motion as the
+    backend does (``track_along_motion``, each part's frames through a tracker of its own)."""
+    suites: dict[str, DetectionSuite] = {}
+    errors: dict[str, dict[str, list[np.ndarray]]] = {}
+    for part in frames:
+        suite = suites.setdefault(part.kind, DetectionSuite())
+        kind_errors = errors.setdefault(part.kind, {"raw": [], "along_motion": []})
+        tracker = MultiObjectTracker()
+        for k in range(len(part)):
+            peaks = decode(heads_of(part.rasters[k].astype(np.float32) / 255.0), RASTERS[part.side], part.grounds[k])
+            suite.add_frame(peaks.boxes, peaks.scores, peaks.classes, part.boxes[k], part.classes[k])
+            turned, *_ = track_along_motion(tracker, peaks.boxes, peaks.classes, part.poses[k], part.t_us[k])
+            for name, boxes in (("raw", peaks.boxes), ("along_motion", turned)):
+                kind_errors[name].append(car_heading_errors(boxes, peaks.classes, part.boxes[k], part.classes[k]))
     return {kind: {"car_ap": summary["car_ap"], "ap_by_class": summary["ap_by_class"],
-                   "frames": sum(len(f) for f in frames if f.kind == kind)}
+                   "frames": sum(len(f) for f in frames if f.kind == kind),
+                   "car_heading": {name: heading_shares(np.concatenate(e)) for name, e in errors[kind].items()}}
             for kind, summary in ((kind, suite.summary()) for kind, suite in suites.items())}
 
 
@@ -308,22 +373,21 @@ def train(scenes: list[SceneFrames], budget_s: float, seed: int, max_steps: int 
     optimiser = torch.optim.AdamW(net.parameters(), lr=LEARNING_RATE, weight_decay=1e-4)
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, LEARNING_RATE, total_steps=max_steps, pct_start=0.1)
     everything = [(f, k) for f, side in enumerate(training) for k in range(len(side))]
-    parts: dict[str, list[float]] = {"heat": [], "regression": []}
+    parts: dict[str, list[float]] = {"heat": [], "regression": [], "direction": []}
 
     def step_loss() -> torch.Tensor:
         picks = [everything[i] for i in rng.choice(len(everything), batch, replace=False)]
-        total, heat, regression = loss_of(net, _batch(training, picks, rng))
-        parts["heat"].append(float(heat.detach()))
-        parts["regression"].append(float(regression.detach()))
+        total, *losses = loss_of(net, _batch(training, picks, rng))
+        for name, loss in zip(parts, losses):
+            parts[name].append(float(loss.detach()))
         return total
 
     curve = descend(step_loss, optimiser, schedule, max_steps, started + budget_s, CURVE_EVERY)
     trained_s = time.monotonic() - started
     record = {"loss": curve, "steps": len(parts["heat"]), "batch": batch, "train_frames": len(everything),
-              "heat_loss_last": float(np.mean(parts["heat"][-CURVE_EVERY:])),
-              "regression_loss_last": float(np.mean(parts["regression"][-CURVE_EVERY:])),
+              **{f"{name}_loss_last": float(np.mean(values[-CURVE_EVERY:])) for name, values in parts.items()},
               "train_s": round(trained_s, 1)}
-    record["held_out"] = held_out_ap(net, held_out) if held_out else None
+    record["held_out"] = held_out_ap(net_heads(net), held_out) if held_out else None
     record["traces"] = {"trained": [scene.source.record() for scene in fitting],
                         "held_out": [scene.source.record() for scene in held]}
     return {GROUP: graphs(net)}, record
