@@ -13,6 +13,8 @@ import signal
 import sys
 import threading
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 import pytest
@@ -20,9 +22,14 @@ import pytest
 from evaluation import netns
 from evaluation.fleet import run_fleet
 from evaluation.pair import NodeProcess, free_port
+from models.detections import Detections
 from models.fusion import INFRA_TRACK_OFFSET, TrackHandover
+from models.learned.queries import QueryModules
+from models.perception import SensorFrame
+from protocol.messages import AgentChannel, Fusion, HybridFrame
 from protocol.auth import UNKNOWN_KEY, WRONG_UNIT, AuthError, Signer, Verifier, generate_keypair
 from protocol.transport import hybrid_key, open_session, zenoh_config
+from vehicle_node.pipeline import UnitView, VehiclePipeline
 
 SCENE = "corridor@3s"
 UNITS, VEHICLES = ("rsu-0", "rsu-1"), ("veh-0", "veh-2")
@@ -196,3 +203,42 @@ def test_two_linked_routers_carry_a_unit_s_frames_to_a_vehicle_on_the_other():
     finally:
         for router in routers:
             router.stop()
+
+
+@dataclass
+class Blind:
+    """A vehicle backend that sees nothing: every object it fuses comes from the units."""
+
+    reads_points: ClassVar[bool] = False
+    weights_stack: ClassVar[str] = "emulated"
+
+    def perceive(self, frame: SensorFrame) -> Detections:
+        return Detections.empty()
+
+    def obstacles(self, frame: SensorFrame) -> np.ndarray:
+        return np.zeros((0, 7))
+
+    def summary(self) -> dict:
+        return {"backend": "blind"}
+
+
+def test_a_vehicle_that_sees_nothing_fuses_each_unit_s_queries_into_the_last_ones():
+    """With no own detection, the first unit's queries become the vehicle's rows and the second
+    unit's car fuses into them (one row, not two); rows each unit alone saw are kept."""
+    qm = QueryModules.load()
+    car = Detections(np.array([[12.0, 2.0, -1.0, 4.5, 1.9, 1.6, 0.3]]), np.array([[4.0, 1.0]]), np.array([0.9]),
+                     np.array([0]), np.array([5]))
+    other = Detections(np.array([[30.0, -6.0, -1.0, 4.4, 1.8, 1.5, 1.2]]), np.zeros((1, 2)), np.array([0.8]),
+                       np.array([0]), np.array([9]))
+
+    def unit(sender: str, dets: Detections) -> UnitView:
+        queries, refs = qm.encode_agents(dets)
+        agents = AgentChannel(queries, refs, dets.track_ids.astype(np.int32), dets.scores.astype(np.float32),
+                              dets.classes.astype(np.uint8))
+        return UnitView(HybridFrame(sender, 0, 1_000_000, np.eye(4), agents, fusion=Fusion.UNIV2X), np.eye(4))
+
+    pipeline = VehiclePipeline(Fusion.UNIV2X, None, 0, Blind())
+    scene = pipeline.fuse(SensorFrame("vehicle", "000001", np.eye(4), 1_000_000),
+                          [unit("rsu-0", car), unit("rsu-1", Detections.concatenate([car, other]))])
+    assert len(scene.detections) == 2 and scene.from_infra.all()
+    np.testing.assert_allclose(np.sort(scene.detections.boxes[:, 0]), [12.0, 30.0], atol=0.5)

@@ -102,6 +102,9 @@ def main(argv: list[str] | None = None) -> None:
               "machine": platform.platform(), "seed": args.seed, "perception": args.perception,
               "training_scenes": scenes, "data": args.data or [], "traces": which,
               "train_seed_base": TRAIN_SEED_BASE, "groups": {}}
+    summary = out / "training.json"
+    # a partial run keeps the other groups' record
+    earlier = json.loads(summary.read_text()).get("groups", {}) if summary.is_file() and not args.all else {}
     inputs = {}   # what the groups train on: the detector its sources' frames, the others the traces
     for group in groups:
         trainer, budget_s, on_node_path = GROUPS[group]
@@ -127,13 +130,13 @@ def main(argv: list[str] | None = None) -> None:
                                    "weights_bytes": path.stat().st_size}
         print(f"{group}: {record['groups'][group]['wall_s']} s, wrote {path} "
               f"({path.stat().st_size / 1e6:.2f} MB)", flush=True)
-    record["total_s"] = round(time.monotonic() - started, 1)
-    summary = out / "training.json"
-    if summary.is_file() and not args.all:  # a partial run keeps the other groups' record
-        previous = json.loads(summary.read_text())
-        record["groups"] = {**previous.get("groups", {}), **record["groups"]}
-    summary.write_text(json.dumps(record, indent=1))
+        _write_record(summary, record, earlier, started)   # after every group: a later one failing loses none
     print(f"trained in {record['total_s']} s; record in {summary}")
+
+
+def _write_record(summary: Path, record: dict, earlier: dict, started: float) -> None:
+    record["total_s"] = round(time.monotonic() - started, 1)
+    summary.write_text(json.dumps({**record, "groups": {**earlier, **record["groups"]}}, indent=1))
 
 
 def _inputs(group: str, sources: list[TraceSource], perception: str, record: dict) -> dict:

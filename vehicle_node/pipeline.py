@@ -125,6 +125,19 @@ class _Stopwatch:
         self._last = now
 
 
+@dataclass(frozen=True)
+class _AgentsSoFar:
+    """univ2x's agents while the units are fused in one after another: the rows so far, their
+    queries and reference points (the next unit fuses into these), which of them only a unit
+    saw, and each row's track of every source (None: the vehicle)."""
+
+    detections: Detections
+    queries: np.ndarray
+    refs: np.ndarray
+    from_infra: np.ndarray
+    tracks: dict
+
+
 @dataclass
 class VehiclePipeline:
     fusion: Fusion
@@ -299,25 +312,25 @@ class VehiclePipeline:
     def _univ2x_agents(self, sensor: SensorFrame, own: Detections, units: list[UnitView],
                        clock: _Stopwatch) -> tuple[Detections, np.ndarray]:
         """Every unit's agent queries, each synchronised to the vehicle at ``t_v`` on its own, fused
-        one unit after the other into the vehicle's own; with which of the fused the vehicle had no
-        match for. Each row carries the track it holds of every source (the vehicle, each unit;
-        -1 for none), from which the handover gives it its id."""
-        current, from_infra = own, np.zeros(len(own), bool)
-        tracks = {None: own.track_ids.astype(np.int64)}   # source (None: the vehicle) -> each row's track
-        for unit in units:
-            current, from_infra, tracks = self._univ2x_unit(sensor, current, from_infra, tracks, unit, clock)
-        vehicle_ids = tracks.pop(None)
-        return Detections(current.boxes, current.velocities, current.scores, current.classes,
-                          self.handover.ids(vehicle_ids, tracks)), from_infra
-
-    def _univ2x_unit(self, sensor: SensorFrame, current: Detections, from_infra: np.ndarray, tracks: dict,
-                     unit: UnitView, clock: _Stopwatch) -> tuple[Detections, np.ndarray, dict]:
-        """One unit's agent queries synchronised to ``t_v`` and fused into ``current``."""
-        own_q, own_ref = self.queries.encode_agents(current)
+        one unit after the other into the vehicle's own queries; with which of the fused the vehicle
+        had no match for. Each row carries the track it holds of every source (the vehicle, each
+        unit; -1 for none), from which the handover gives it its id."""
+        queries, refs = self.queries.encode_agents(own)
         clock.lap("perception")  # a learned detector's head puts out its queries itself
+        fused = _AgentsSoFar(own, queries, refs, np.zeros(len(own), bool), {None: own.track_ids.astype(np.int64)})
+        for unit in units:
+            fused = self._univ2x_unit(sensor, fused, unit, clock)
+        vehicle_ids = fused.tracks.pop(None)
+        current = fused.detections
+        return Detections(current.boxes, current.velocities, current.scores, current.classes,
+                          self.handover.ids(vehicle_ids, fused.tracks)), fused.from_infra
+
+    def _univ2x_unit(self, sensor: SensorFrame, current: _AgentsSoFar, unit: UnitView,
+                     clock: _Stopwatch) -> _AgentsSoFar:
+        """One unit's agent queries synchronised to ``t_v`` and fused into ``current``'s."""
         agents = unit.frame.agents
         if agents is None or agents.rows == 0:
-            return current, from_infra, {**tracks, unit.sender: np.full(len(current), -1, np.int64)}
+            return replace(current, tracks={**current.tracks, unit.sender: np.full(len(current.queries), -1, np.int64)})
         dt_s = self._dt_s(sensor, unit)
         q, ref = agents.values("queries"), agents.ref_points
         flow = agents.values("flow")
@@ -333,16 +346,19 @@ class VehiclePipeline:
         away = ~in_ego_region(ref[:, :2])  # the unit's view of the ego itself
         clock.lap("sync")
         # the rows of ``current`` go in under their row numbers, so that each fused row says which it was
-        out = self.queries.fuse_agent_queries(own_q, own_ref, np.arange(len(current)), q[away], ref[away],
-                                              agents.track_ids[away], matched=lambda: clock.lap("match"))
+        out = self.queries.fuse_agent_queries(current.queries, current.refs, np.arange(len(current.queries)), q[away],
+                                              ref[away], agents.track_ids[away], matched=lambda: clock.lap("match"))
         row = np.where(out.from_infra, -1, out.track_ids)
         # what this unit did not see stays as it was, not as its query decodes
         alone = (out.infra_ids < 0) & ~out.from_infra
-        fused = out.detections.with_rows(alone, current.subset(row[alone]))
-        before = np.maximum(row, 0)
-        tracks = {source: np.where(row >= 0, ids[before], -1) for source, ids in tracks.items()}
+        detections = out.detections.with_rows(alone, current.detections.subset(row[alone]))
+
+        def of_row(values: np.ndarray, fill) -> np.ndarray:   # each fused row's value in ``current``, or fill
+            return np.append(values, fill)[np.where(row >= 0, row, len(values))]
+
+        tracks = {source: of_row(ids, -1) for source, ids in current.tracks.items()}
         tracks[unit.sender] = out.infra_ids.astype(np.int64)
-        return fused, np.where(row >= 0, from_infra[before], True), tracks
+        return _AgentsSoFar(detections, out.queries, out.ref_points, of_row(current.from_infra, True), tracks)
 
     def _own_only(self, own: Detections) -> Detections:
         """The vehicle's own detections under the ids the handover has shown them with."""
