@@ -4,17 +4,17 @@ only trains them (``models.learned.trainable``).
 
 An agent query (256-d) is made of what its perception saw, in its sensor's frame; the reference
 point (x, y, z, the box centre) travels beside it. Of a learned detector (the ``lidar`` stack)
-it is the detector's own BEV feature at the detection's peak with the tracker's velocity and
-the peak's score and class (``feature_inputs``), as query-based detectors take object queries from heat-map peaks. Of a
-backend that gives boxes alone (the ``emulated`` stack) it holds what UniV2X keeps inside the
-feature: size, heading, velocity, score, class and a position uncertainty (the range from the
-sensor, since the emulated perception's noise grows with it; ``agent_attributes``). Either way
-it decodes to the box (size, heading, velocity, score, class) and a small centre offset from the
-reference point, which fused queries use. The agent encoder's input width says which it reads.
-A lane query holds a 20-point polyline about its reference point (the centroid, (x, y)) and its
-class. Orientation lives only inside the query, so a change of frame needs the rotation-aware
-transform, an MLP on ``[query, R.flatten()]``; the reference points go through the full
-transform elsewhere.
+it is the detector's own BEV feature at the detection's peak with the tracker's velocity and the
+peak's score and class (``feature_inputs``), as query-based detectors take object queries from
+heat-map peaks. Of a backend that gives boxes alone (the ``emulated`` stack) it holds what
+UniV2X keeps inside the feature: size, heading, velocity, score, class and a position
+uncertainty (the range from the sensor, since the emulated perception's noise grows with it;
+``agent_attributes``). Either way it decodes to the box (size, heading, velocity, score, class)
+and a small centre offset from the reference point, which fused queries use. The agent encoder's
+input width says which it reads. A lane query holds a 20-point polyline about its reference
+point (the centroid, (x, y)) and its class. Orientation lives only inside the query, so a change
+of frame needs the rotation-aware transform, an MLP on ``[query, R.flatten()]``; the reference
+points go through the full transform elsewhere.
 
 Every encoder ends in a LayerNorm without affine terms, so every query lies on the same
 unit-variance shell: noise, flows and residual updates have one scale for all queries.
