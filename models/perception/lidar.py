@@ -6,9 +6,8 @@ as a raster over the side's grid (``models.lidar.raster``), the detector's outpu
 tracker (``models.tracker``) for ids and velocities. Each detection carries the BEV feature at
 its peak (``Detections.features``), which its agent query is made of. ``obstacles`` are the
 groups of returns above the ground in the same raster, detected or not. The stages apart
-(``BevStages``):
-``features`` (read, raster, backbone) and ``detect`` (heads, decode, tracker), which feature
-fusion runs on the fused map. Nothing here reads a label.
+(``BevStages``): ``features`` (read, raster, backbone) and ``detect`` (heads, decode, tracker),
+which feature fusion runs on the fused map. Nothing here reads a label.
 """
 from __future__ import annotations
 
