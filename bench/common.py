@@ -22,7 +22,7 @@ from scenarios.classes import class_of
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE, Dataset, SideFrame
 from scenarios.ego import EgoTrack
 from scenarios.geometry import INFRA_GRID, VEHICLE_GRID, BevGrid, transform_boxes
-from models.perception import DEFAULT, Perception, PerceptionSource, build_perception
+from models.perception import Perception, PerceptionSource, build_perception
 from scenarios.labels import LabelSet, ObjectLabel
 from scenarios.resolve import resolve_scene
 from scenarios.synthetic.scenes import (BICYCLE_TYPES, CONE_SIZE, DEFAULT_SCENE, INFRA_SENSOR, PEDESTRIAN_SIZE,
@@ -135,7 +135,7 @@ class BenchScene:
 
     def perception(self, side: str, seed: int) -> Perception:
         """The emulated backend over the staged labels, as a node builds it."""
-        return build_perception(DEFAULT, PerceptionSource(self.dataset, side, seed, BENCH_SCENE))
+        return build_perception("emulated", PerceptionSource(self.dataset, side, seed, BENCH_SCENE))
 
     @classmethod
     def open(cls, scene: str = BENCH_SCENE) -> BenchScene:

@@ -32,7 +32,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from models.perception import DEFAULT as DEFAULT_PERCEPTION  # noqa: E402
-from models.perception import add_perception_argument, has_bev_features  # noqa: E402
+from models.perception import add_perception_argument, has_bev_features, resolve_backend  # noqa: E402
+from scenarios.dataset import VEHICLE  # noqa: E402
 from scenarios.resolve import resolve_scene  # noqa: E402
 from scenarios.synthetic.scenes import BUILTIN_SCENES, DEFAULT_SCENE  # noqa: E402
 
@@ -81,8 +82,21 @@ def _nonzero(flag: str, value: float) -> tuple[str, ...]:
     return (flag, f"{value:g}") if value else ()
 
 
-def _suite(name: str, perception: str = DEFAULT_PERCEPTION) -> tuple[str, list[Point]]:
-    """The x-axis label and the points of a suite whose nodes perceive with ``perception``."""
+def scene_value(scene: str, seed: int, seconds: float | None = None) -> str:
+    """The ``--scene`` value of a built-in scene at a seed, its first ``seconds`` if given."""
+    return f"{scene}:{seed}" + ("" if seconds is None else f"@{seconds:g}s")
+
+
+def suite_backend(perception: str, scene: str) -> str:
+    """The backend every run's nodes are given: ``perception``, ``auto`` resolved on ``scene`` (the
+    suite's first; its scenes are built-in ones, each generated with both sides' clouds or none,
+    as the scene cache is asked to: lidar, or emulated under ``V2X_SCENE_POINTCLOUDS=0``)."""
+    return resolve_backend(perception, resolve_scene(scene).open(), VEHICLE, say=print)
+
+
+def _suite(name: str, perception: str) -> tuple[str, list[Point]]:
+    """The x-axis label and the points of a suite whose nodes perceive with ``perception`` (a backend,
+    not ``auto``: whether it has a BEV detector decides the fusion suite's points)."""
     if name == "fusion":
         modes = ("late", "early", *(("feature",) if has_bev_features(perception) else ()))
         return "fusion", [replace(_NONE, series="fusion"),
@@ -135,8 +149,7 @@ def run_points(points: list[Point], scenes: list[str], seeds: list[int], desc: s
     label. ``done`` holds the runs already made, by scene, seed and the point's arguments, and takes
     the new ones."""
     done = {} if done is None else done
-    values = {(scene, seed): f"{scene}:{seed}" + ("" if seconds is None else f"@{seconds:g}s")
-              for scene in scenes for seed in seeds}
+    values = {(scene, seed): scene_value(scene, seed, seconds) for scene in scenes for seed in seeds}
     keyed = [(p, (values[sc, se], p.infra_args, p.vehicle_args), se) for p in points for sc in scenes for se in seeds]
     with tempfile.TemporaryDirectory() as scratch:
         for value in values.values():
@@ -162,9 +175,10 @@ def _quick(name: str, points: list[Point]) -> list[Point]:
 def run_suite(name: str, scenes: list[str], seeds: list[int], out: Path, quick: bool = False,
               done: dict | None = None, jobs: int = 1, perception: str = DEFAULT_PERCEPTION) -> dict:
     """One suite's runs (those in ``done`` taken from it, see ``run_points``), table and plots."""
+    seconds = QUICK_SECONDS if quick else None
+    perception = suite_backend(perception, scene_value(scenes[0], seeds[0], seconds))
     axis, points = _suite(name, perception)
     points = _quick(name, points) if quick else points
-    seconds = QUICK_SECONDS if quick else None
     out.mkdir(parents=True, exist_ok=True)
     reports = {label: [run.vehicle for run in runs]
                for label, runs in run_points(points, scenes, seeds, name, seconds, done, jobs, perception).items()}
@@ -274,10 +288,12 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--jobs must be >= 1")
     scenes = args.scenes or ([DEFAULT_SCENE] if args.quick else sorted(BUILTIN_SCENES))
     seeds = args.seeds or ([100] if args.quick else [100, 101, 102])
+    # said once; each suite's runs are then given the backend it resolved to
+    perception = suite_backend(args.perception, scene_value(scenes[0], seeds[0], QUICK_SECONDS if args.quick else None))
     done: dict = {}
     for suite in args.suite:
         out = args.out / suite if len(args.suite) > 1 else args.out
-        results = run_suite(suite, scenes, seeds, out, args.quick, done, args.jobs, args.perception)
+        results = run_suite(suite, scenes, seeds, out, args.quick, done, args.jobs, perception)
         print((out / "results.md").read_text())
         print(f"results, table and plots in {out} ({len(results['points'])} points)")
     return 0

@@ -21,7 +21,7 @@ from pathlib import Path
 from models.perception import add_perception_argument
 from scenarios.synthetic.scenes import BUILTIN_SCENES
 
-from .bench import FIGURES, Point, figure_of, run_points
+from .bench import FIGURES, Point, figure_of, run_points, scene_value, suite_backend
 
 TEST_SEEDS = (100, 101, 102)
 START, END = "<!-- evidence:start -->", "<!-- evidence:end -->"
@@ -118,12 +118,12 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.jobs < 1:
         parser.error("--jobs must be >= 1")
-    summary = summarise(run_points(POINTS, args.scenes, args.seeds, "evidence", jobs=args.jobs,
-                                   perception=args.perception))
-    text = markdown(summary, args.scenes, args.seeds, args.perception)
+    perception = suite_backend(args.perception, scene_value(args.scenes[0], args.seeds[0]))
+    summary = summarise(run_points(POINTS, args.scenes, args.seeds, "evidence", jobs=args.jobs, perception=perception))
+    text = markdown(summary, args.scenes, args.seeds, perception)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "evidence.json").write_text(json.dumps({"scenes": args.scenes, "seeds": args.seeds,
-                                                        "perception": args.perception, **summary}, indent=1))
+                                                        "perception": perception, **summary}, indent=1))
     (args.out / "evidence.md").write_text(text)
     if args.readme is not None:
         replace_section(args.readme, text)

@@ -20,7 +20,7 @@ from tqdm import tqdm
 
 from models.learned.weights import use_node_threads
 from models.perception import DEFAULT as DEFAULT_PERCEPTION
-from models.perception import PerceptionSource, build_perception, require_bev_features
+from models.perception import PerceptionSource, build_perception, require_bev_features, resolve_backend
 from protocol.budget import BURST_SLOTS, CUT, ByteBudget, LaneSchedule, select
 from protocol.codec import encode
 from protocol.messages import CHANNELS, Fusion, Tick, WireError
@@ -121,9 +121,12 @@ def _running_timeline(session, config: InfraConfig) -> ReplaySpec | None:
     return None
 
 
+FEATURES_NEEDED = "--fusion feature (it sends the detector backbone's features)"
+
+
 def run(config: InfraConfig) -> dict:
-    if config.fusion == Fusion.FEATURE:  # before anything is opened or loaded
-        require_bev_features(config.perception, "--fusion feature (it sends the detector backbone's features)")
+    if config.fusion == Fusion.FEATURE:  # before anything is opened or loaded (auto: once the data set is open)
+        require_bev_features(config.perception, FEATURES_NEEDED)
     # the session first: a vehicle connects (after a restart, reconnects) while the models and
     # the perception weights load
     with open_session(config.zenoh) as session:
@@ -141,11 +144,14 @@ def run(config: InfraConfig) -> dict:
         frames = dataset.sequence_frames(INFRASTRUCTURE, sequence)
         if not frames:
             raise SystemExit(f"infra-node: sequence {sequence!r} has no infrastructure frames")
+        backend = resolve_backend(config.perception, dataset, INFRASTRUCTURE, CONSOLE.say)
+        if config.fusion == Fusion.FEATURE:
+            require_bev_features(backend, FEATURES_NEEDED)
         CONSOLE.say(f"loading the perception weights for scene {config.scene}")
         from .producer import HybridProducer  # the models: imported once the session is open, see above
 
         use_node_threads()
-        perception = build_perception(config.perception,
+        perception = build_perception(backend,
                                       PerceptionSource(dataset, INFRASTRUCTURE, config.seed, config.scene,
                                                        say=CONSOLE.say))
         # under a budget the query flow travels in the shipped basis: 32 coefficients, not 256 numbers

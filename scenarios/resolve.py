@@ -6,7 +6,8 @@
 
 A built-in scene is generated with both sides' point clouds, unless ``V2X_SCENE_POINTCLOUDS=0``
 asks for its labels alone (the same labels; for runs whose perception reads none, such as the
-``emulated`` backend's): a cached root with clouds serves both, one without only the latter.
+``emulated`` backend's, which is what the default ``auto`` perception then runs): a cached root
+with clouds serves both, one without only the latter.
 """
 from __future__ import annotations
 

@@ -1,9 +1,12 @@
 """Feature fusion: the backbone's BEV features on the wire (round trip, refusals, the budget), the
 warp of a unit's map into the vehicle's grid as a known answer, the max-fusion the same heads
-read, and both nodes refusing the mode without a BEV detector. Both nodes on the lidar backend
+read, and both nodes refusing the mode without a BEV detector (at once where the backend is
+named, once the data set is open where auto resolves to one without). Both nodes on the lidar backend
 over Zenoh are in test_lidar_perception.py (they share its scene with clouds)."""
 from __future__ import annotations
 
+import subprocess
+import sys
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -12,6 +15,7 @@ import numpy as np
 import pytest
 import zstandard
 
+from evaluation.pair import free_port
 from infra_node.node import InfraConfig, run
 from models.detections import Detections
 from models.fusion import fuse_features, warp_features_to_vehicle
@@ -238,3 +242,18 @@ def test_both_nodes_refuse_feature_fusion_without_a_bev_detector():
         run(InfraConfig(scene="occluded-crossing", fusion=Fusion.FEATURE, perception="emulated"))
     with pytest.raises(PerceptionError, match="'results:out' has none"):
         VehicleNode(VehicleConfig(scene="occluded-crossing", fusion=Fusion.FEATURE, perception="results:out"))
+
+
+def test_both_nodes_refuse_feature_fusion_where_auto_resolves_to_a_backend_without_a_bev_detector():
+    """The test run's scenes have no clouds (conftest): auto is emulated on both sides."""
+    scene, endpoint = "occluded-crossing@6s", f"tcp/127.0.0.1:{free_port()}"
+    commands = [[sys.executable, "-m", "infra_node.cli", "--scene", scene, "--fusion", "feature", "--listen", endpoint],
+                [sys.executable, "-m", "vehicle_node.cli", "--scene", scene, "--fusion", "feature", "--wait-infra", "0",
+                 "--connect", endpoint]]
+    nodes = [subprocess.Popen(c, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for c in commands]
+    for node, side in zip(nodes, (INFRASTRUCTURE, VEHICLE)):
+        out, _ = node.communicate(timeout=60)
+        assert node.returncode == 2, out
+        assert f"--perception auto: emulated for the {side} side (its frames have no point clouds)" in out
+        assert "needs a perception backend with a BEV detector (lidar), and --perception 'emulated' has none" in out
+        assert "Traceback" not in out

@@ -265,10 +265,12 @@ def test_perceive_is_the_backbone_s_features_then_detections_of_them(clouds):
 @pytest.fixture(scope="module")
 def lidar_runs(clouds, tmp_path_factory):
     """Both nodes on the lidar backend, univ2x, early fusion (the unit's raw cloud on the wire) and
-    feature fusion (its backbone's BEV features)."""
-    out, lidar = tmp_path_factory.mktemp("lidar-runs"), ["--perception", "lidar"]
-    runs = {mode: {"scene": CLOUDS, "out_dir": out, "tag": mode, "infra_args": [*lidar, "--fusion", mode],
-                   "vehicle_args": [*lidar, "--fusion", mode]} for mode in ("univ2x", "early", "feature")}
+    feature fusion (its backbone's BEV features): early fusion names it, the other two take the
+    default (auto), which on this scene's clouds is lidar."""
+    out = tmp_path_factory.mktemp("lidar-runs")
+    named = {"early": ["--perception", "lidar"], "univ2x": [], "feature": []}
+    runs = {mode: {"scene": CLOUDS, "out_dir": out, "tag": mode, "infra_args": [*args, "--fusion", mode],
+                   "vehicle_args": [*args, "--fusion", mode]} for mode, args in named.items()}
     return run_pairs(runs)
 
 
@@ -282,6 +284,13 @@ def test_both_nodes_run_the_lidar_backend_across_the_wire(lidar_runs):
     early = lidar_runs["early"].vehicle["wire"]
     assert {c for c, b in early["bytes_by_channel"].items() if b} == {"points", "header"}
     assert not early["messages_rejected"]
+
+
+def test_by_default_both_nodes_run_lidar_on_a_scene_with_clouds_and_say_why_once(lidar_runs):
+    for mode, auto in (("univ2x", True), ("feature", True), ("early", False)):
+        for side, log in ((INFRASTRUCTURE, lidar_runs[mode].infra_log), (VEHICLE, lidar_runs[mode].vehicle_log)):
+            said = f"--perception auto: lidar for the {side} side (its frames have point clouds)"
+            assert log.count(said) == (1 if auto else 0), (mode, side, log[-2000:])
 
 
 def test_feature_fusion_sends_the_backbone_s_features_and_the_vehicle_fuses_them(lidar_runs):

@@ -11,7 +11,8 @@ from evaluation.tracking import TrackingAccumulator
 from models.detections import Detections
 from models.perceive import main as perceive_main
 from models.perceive import perceive_scene, records
-from models.perception import PerceptionError, PerceptionSource, SensorFrame, build_perception
+from models.perception import (DEFAULT, PerceptionError, PerceptionSource, SensorFrame, backend_class,
+                               build_perception, concrete, resolve_backend)
 from models.perception.results import OBSTACLES_DIR
 from models.tracker import MultiObjectTracker, TrackerConfig
 from scenarios.classes import CLASS_INDEX
@@ -107,10 +108,29 @@ def test_a_backend_sees_no_labels():
                                             ("results", "needs a directory"),
                                             ("results:/nonexistent-dir", "is not a directory"),
                                             ("results:out/{sensor}", "only {side} and {scene}"),
-                                            ("emulated:x", "takes no argument")])
+                                            ("emulated:x", "takes no argument"),
+                                            ("auto:lidar", "auto takes no argument")])
 def test_a_bad_backend_is_named(dataset, value, message):
     with pytest.raises(PerceptionError, match=message.replace("{", r"\{").replace("}", r"\}")):
         build_perception(value, _source(dataset))
+
+
+def test_auto_is_lidar_where_the_side_s_frames_have_their_clouds_else_emulated_and_says_so(make_root):
+    root = make_root()
+    write_pcd(root.path / "vehicle-side" / "velodyne" / f"{root.veh_id}.pcd", np.zeros((1, 4), np.float32))
+    dataset, said = root.dataset(), []
+    assert DEFAULT == "auto"
+    assert resolve_backend("auto", dataset, VEHICLE, said.append) == "lidar"
+    assert resolve_backend("auto", dataset, INFRASTRUCTURE, said.append) == "emulated"   # no cloud on that side
+    assert said == ["--perception auto: lidar for the vehicle side (its frames have point clouds)",
+                    "--perception auto: emulated for the infrastructure side (its frames have no point clouds)"]
+    assert resolve_backend("results:out", dataset, VEHICLE, said.append) == "results:out" and len(said) == 2
+    assert [concrete("auto", True), concrete("auto", False), concrete("emulated", True)] == ["lidar", "emulated",
+                                                                                         "emulated"]
+    built = build_perception("auto", _source(dataset, INFRASTRUCTURE, said.append))   # resolved as it is built
+    assert built.summary()["backend"] == "emulated" and said[2:] == said[1:2]
+    with pytest.raises(PerceptionError, match="resolve it"):   # no class of its own to read attributes of
+        backend_class("auto")
 
 
 def test_the_nodes_refuse_an_unknown_backend_at_once(capsys):

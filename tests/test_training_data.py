@@ -61,7 +61,8 @@ def roots(tmp_path_factory) -> dict[str, Path]:
 def trained(roots, tmp_path_factory) -> tuple[subprocess.CompletedProcess, Path]:
     out = tmp_path_factory.mktemp("weights")
     run = subprocess.run([sys.executable, "-m", "training", "--group", GROUP, "--data", str(roots["two"]),
-                          "--budget-s", "3", "--out", str(out)], capture_output=True, text=True, timeout=180,
+                          "--perception", "emulated", "--budget-s", "3", "--out", str(out)],
+                         capture_output=True, text=True, timeout=180,
                          env={**os.environ, "V2X_SCENE_POINTCLOUDS": "0"})
     return run, out
 
@@ -113,7 +114,8 @@ def test_a_group_missing_the_weights_it_runs_says_so(roots, tmp_path, capsys, mo
     monkeypatch.setenv("V2X_WEIGHTS", str(tmp_path))   # the run points it at --out; restored after
     threads = torch.get_num_threads()
     try:
-        err = _refused(capsys, "--group", "flow_basis", "--data", f"{roots['two']}:0000", "--out", str(tmp_path))
+        err = _refused(capsys, "--group", "flow_basis", "--data", f"{roots['two']}:0000", "--perception", "emulated",
+                       "--out", str(tmp_path))
     finally:
         torch.set_num_threads(threads)
     assert "--group flow_basis runs the earlier groups' weights" in err and "queries.npz" in err

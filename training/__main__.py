@@ -15,7 +15,8 @@ without one (DAIR-V2X-C ships none), and refuse to run where no training sequenc
 ``DIR/training.json`` records which traces were trained on and which held out.
 
 Groups train in order, each within its time budget, into the weights stack of ``--perception``'s
-backend (``models/weights/<stack>``, see ``models.learned.weights``). The ``lidar`` stack's
+backend (``models/weights/<stack>``, see ``models.learned.weights``; default ``lidar``, and ``auto``
+is ``lidar`` here: the built-in scenes are generated with their clouds). The ``lidar`` stack's
 detector first, on the sources' point clouds and labels (built-in scenes are generated with their
 clouds for it); a stack of boxes (``emulated``) has no detector. Then the traces (both sides'
 perception, with ``--perception``'s backend, replayed over each source) are built once and shared
@@ -39,7 +40,7 @@ import torch
 
 from models.learned import weights
 from models.lidar.detector import STACK as DETECTOR_STACK
-from models.perception import add_perception_argument, backend_class
+from models.perception import add_perception_argument, backend_class, concrete
 from scenarios.errors import DatasetError
 from scenarios.resolve import SceneError
 from training import detector, flow_basis, occupancy, planner, queries
@@ -54,6 +55,7 @@ GROUPS = {detector.GROUP: (detector.train, 1200.0, False),
           occupancy.GROUP: (occupancy.train, 300.0, False), planner.GROUP: (planner.train, 480.0, True)}
 TRAINING_THREADS = 2  # at most, for the groups that train from scratch
 DEFAULT_PER_SCENE = 6  # without --data
+DEFAULT_PERCEPTION = "lidar"   # the stack the nodes run by default (auto) on the built-in scenes, which have clouds
 # group -> what of it learns from a map: with no training sequence that has one, it cannot train
 NEEDS_MAP = {queries.GROUP: "its lane stages learn the map's lanes", planner.GROUP: "it plans along the map's lanes"}
 
@@ -71,10 +73,12 @@ def main(argv: list[str] | None = None) -> None:
                              "the roots alone)")
     parser.add_argument("--budget-s", type=float, default=None, help="per group (default: each group's own)")
     parser.add_argument("--seed", type=int, default=0)
-    add_perception_argument(parser)
+    add_perception_argument(parser, default=DEFAULT_PERCEPTION)
     parser.add_argument("--out", type=Path, default=None,
                         help="weights folder (default: the shipped one of --perception's stack)")
     args = parser.parse_args(argv)
+    # one stack for every source: auto as on the built-in scenes, which training generates with their clouds
+    args.perception = concrete(args.perception, has_points=True)
     stack = backend_class(args.perception).weights_stack
     # the detector is the lidar stack's own; a stack of boxes (emulated) has none
     groups = [g for g in GROUPS if g != detector.GROUP or stack == DETECTOR_STACK] if args.all else args.group

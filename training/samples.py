@@ -16,7 +16,7 @@ from scipy.optimize import linear_sum_assignment
 
 from evaluation.ground_truth import SequenceTruth
 from models.detections import Detections
-from models.perception import DEFAULT, Perception, PerceptionSource, SensorFrame, backend_class, build_perception
+from models.perception import DEFAULT, Perception, PerceptionSource, SensorFrame, build_perception, needs_points
 from scenarios.classes import CLASS_INDEX
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE, Dataset
 from scenarios.maps import HDMap
@@ -124,7 +124,7 @@ class FromSource:
 @dataclass(frozen=True)
 class SceneTrace(FromSource):
     source: TraceSource
-    perception: str                  # the backend both sides ran, NAME[:ARG]
+    perception: str                  # the backend both sides ran, NAME[:ARG] (auto: each side's as it resolves)
     dataset: Dataset
     sequence: str | None
     hd_map: HDMap | None
@@ -172,8 +172,9 @@ def scene_trace(source: TraceSource, perception: str = DEFAULT) -> SceneTrace:
     """A built-in scene at a training seed (generated, or taken from the scene cache) or a sequence
     of a data-set root, replayed with the ``perception`` backend. Both sides' perception is seeded
     as the nodes seed theirs, with the source's seed and scene string."""
-    # a backend that reads points needs the scene's clouds, whatever the cache's default
-    resolved = resolve_scene(source.value, pointclouds=backend_class(perception).reads_points or None)
+    # a backend that reads points needs the scene's clouds, whatever the cache's default (auto takes
+    # what the cache gives, and each side resolves it on that)
+    resolved = resolve_scene(source.value, pointclouds=needs_points(perception) or None)
     dataset, sequence = resolved.open(), resolved.sequence
     vehicle, infra = (side_trace(dataset, sequence, side, source.seed,
                                  side_perception(perception, dataset, side, source.seed, source.scene))

@@ -18,7 +18,7 @@ from tqdm import tqdm
 
 from evaluation.render import BevVideo, FrameView
 from evaluation.run_metrics import RunMetrics
-from models.perception import PerceptionSource, SensorFrame, build_perception, require_bev_features
+from models.perception import PerceptionSource, SensorFrame, build_perception, require_bev_features, resolve_backend
 from protocol.messages import Fusion, WireError
 from protocol.process import Timeline, write_json
 from protocol.spec import ReplaySpec
@@ -40,6 +40,7 @@ from .report import RunTally, build_report, summary_rows
 
 STALL_S = 10.0          # lockstep: longest wait for the infrastructure's clock before going on alone
 FRAME_GRACE_S = 2.0     # lockstep: how long an announced frame may lag its tick before it counts as lost
+FEATURES_NEEDED = "--fusion feature (it fuses the detector backbone's features)"
 
 
 def _fetch_spec(session, scene: str | None, wait_s: float, need_epoch: bool) -> ReplaySpec | None:
@@ -62,8 +63,8 @@ def _fetch_spec(session, scene: str | None, wait_s: float, need_epoch: bool) -> 
 class VehicleNode:
     def __init__(self, config: VehicleConfig):
         Fusion(config.fusion)  # a ValueError naming the value where it is none of the modes
-        if config.fusion == Fusion.FEATURE:  # before anything is opened or loaded
-            require_bev_features(config.perception, "--fusion feature (it fuses the detector backbone's features)")
+        if config.fusion == Fusion.FEATURE:  # before anything is opened or loaded (auto: once the data set is open)
+            require_bev_features(config.perception, FEATURES_NEEDED)
         self.config = config
         self.inbox = Inbox()
         self.intake: Intake | None = None   # once the replay's timeline is known
@@ -124,12 +125,15 @@ class VehicleNode:
                             spec.t0_us if spec else frames[0].pointcloud_timestamp,
                             spec.epoch_wall_us if spec else time.time_ns() // 1000,
                             config.rate or (spec.rate if spec else 1.0))
+        backend = resolve_backend(config.perception, dataset, VEHICLE_SIDE, CONSOLE.say)
+        fuses_features = config.fusion == Fusion.FEATURE
+        if fuses_features:
+            require_bev_features(backend, FEATURES_NEEDED)
         source = PerceptionSource(dataset, VEHICLE_SIDE, config.seed, scene, say=CONSOLE.say)
-        perception = build_perception(config.perception, source)
+        perception = build_perception(backend, source)
         # early fusion's detector on the merged clouds, feature fusion's on the fused features: an
         # instance of its own, whose tracker sees each fused frame once (the first one's each own-only frame)
-        fuses_features = config.fusion == Fusion.FEATURE
-        union = build_perception(config.perception, source) \
+        union = build_perception(backend, source) \
             if (config.fusion == Fusion.EARLY and perception.reads_points) or fuses_features else None
         feature_shape = (perception.feature_channels, *perception.feature_grid(INFRA_SIDE).shape) \
             if fuses_features else None

@@ -30,7 +30,7 @@ FORMAT = 2
 NODE_THREADS = 1  # a node's inference batches are small, and the two nodes may share a machine
 SHIPPED_DIR = Path(__file__).resolve().parent.parent / "weights"
 STACKS = ("emulated", "lidar")
-DEFAULT_STACK = "emulated"   # the default backend's
+DEFAULT_STACK = "emulated"   # where a caller names none (the stack of the emulated and results backends)
 _META, _FORMAT = "__meta__", "__format__"
 
 

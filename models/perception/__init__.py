@@ -1,9 +1,10 @@
 """Perception as a plug-in: the backends (``registry.BACKENDS``), what they take
-(``SensorFrame``) and give (``Detections``), and how a run names one (``--perception NAME[:ARG]``)."""
+(``SensorFrame``) and give (``Detections``), and how a run names one (``--perception NAME[:ARG]``;
+by default ``auto``: ``lidar`` where the frames have their point clouds, else ``emulated``)."""
 from .base import BevFeatures, BevStages, Perception, PerceptionError, PerceptionSource, SensorFrame
-from .registry import (BACKENDS, DEFAULT, add_perception_argument, backend_class, build_perception, has_bev_features,
-                       require_bev_features, split)
+from .registry import (AUTO, BACKENDS, DEFAULT, add_perception_argument, backend_class, build_perception, concrete,
+                       has_bev_features, needs_points, require_bev_features, resolve_backend, split)
 
-__all__ = ["BACKENDS", "DEFAULT", "BevFeatures", "BevStages", "Perception", "PerceptionError",
+__all__ = ["AUTO", "BACKENDS", "DEFAULT", "BevFeatures", "BevStages", "Perception", "PerceptionError",
            "PerceptionSource", "SensorFrame", "add_perception_argument", "backend_class", "build_perception",
-           "has_bev_features", "require_bev_features", "split"]
+           "concrete", "has_bev_features", "needs_points", "require_bev_features", "resolve_backend", "split"]

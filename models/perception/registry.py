@@ -1,10 +1,17 @@
 """The perception backends by name: a new backend is one module of this package with a
 ``build(source, arg)`` and one line here. A backend's module is imported only when it is built,
-so that naming one on a command line costs nothing (a learned backend's framework included)."""
+so that naming one on a command line costs nothing (a learned backend's framework included).
+
+``auto``, the default, is no backend of its own: ``lidar`` where the side's frames have their
+point clouds, else ``emulated`` (``concrete``, the one place of that rule). A run resolves it once
+its data set is open (``resolve_backend``), before it reads a backend's class attributes."""
 from __future__ import annotations
 
 import argparse
 import importlib
+from typing import Callable
+
+from scenarios.dataset import Dataset
 
 from .base import Perception, PerceptionError, PerceptionSource
 
@@ -13,15 +20,57 @@ BACKENDS = {
     "results": "results",     # an external detector's per-frame files: results:DIR
     "lidar": "lidar",         # the learned BEV detector on the frame's point cloud, then the tracker
 }
-DEFAULT = "emulated"
-# the backends whose detections are decoded from a BEV feature map, their stages apart (base.BevStages):
-# what feature fusion sends and fuses
+AUTO = "auto"   # WITH_POINTS where the side's frames have their point clouds, else WITHOUT_POINTS
+WITH_POINTS, WITHOUT_POINTS = "lidar", "emulated"
+DEFAULT = AUTO
+
+
 def split(value: str) -> tuple[str, str | None]:
     """``NAME[:ARG]`` checked against the registry (the argument is checked when built)."""
     name, sep, arg = value.partition(":")
-    if name not in BACKENDS:
-        raise PerceptionError(f"--perception {value!r}: unknown backend {name!r} (backends: {', '.join(BACKENDS)})")
+    if name == AUTO and sep:
+        raise PerceptionError(f"--perception {value!r}: {AUTO} takes no argument")
+    if name not in BACKENDS and name != AUTO:
+        raise PerceptionError(f"--perception {value!r}: unknown backend {name!r} "
+                              f"(backends: {AUTO}, {', '.join(BACKENDS)})")
     return name, arg if sep else None
+
+
+def concrete(value: str, has_points: bool) -> str:
+    """The backend ``value`` runs as on frames with their point clouds (``has_points``) or without:
+    ``auto`` is WITH_POINTS or WITHOUT_POINTS, a named backend itself."""
+    split(value)
+    if value != AUTO:
+        return value
+    return WITH_POINTS if has_points else WITHOUT_POINTS
+
+
+def resolve_backend(value: str, dataset: Dataset, side: str, say: Callable[[str], None] | None = None) -> str:
+    """``concrete`` for ``side`` of ``dataset``, by its first frame's cloud (a data set ships the
+    clouds of all its frames or of none); ``say`` is told which ``auto`` became, and why."""
+    first = next(iter(dataset.frames[side].values()), None)
+    has_points = first is not None and dataset.has_points(first)
+    chosen = concrete(value, has_points)
+    if value == AUTO and say is not None:
+        say(f"--perception {AUTO}: {chosen} for the {side} side "
+            f"(its frames {'have' if has_points else 'have no'} point clouds)")
+    return chosen
+
+
+def backend_class(value: str) -> type[Perception]:
+    """The class of the backend ``value`` names, for its class attributes (``reads_points``,
+    ``weights_stack``) before one is built: its module's ``BACKEND``."""
+    name, _ = split(value)
+    if name == AUTO:
+        raise PerceptionError(f"--perception {AUTO} is {WITH_POINTS} or {WITHOUT_POINTS} by the data set's point "
+                              "clouds: resolve it (resolve_backend) before reading a backend's attributes")
+    return importlib.import_module(f"{__package__}.{BACKENDS[name]}").BACKEND
+
+
+def needs_points(value: str) -> bool:
+    """Whether ``value`` reads its frames' point clouds whatever the data set has: a backend that
+    reads points (``auto`` takes what is there)."""
+    return split(value)[0] != AUTO and backend_class(value).reads_points
 
 
 def has_bev_features(value: str) -> bool:
@@ -31,14 +80,17 @@ def has_bev_features(value: str) -> bool:
 
 
 def require_bev_features(value: str, why: str) -> None:
-    """A ``PerceptionError`` saying ``why`` they are needed unless ``has_bev_features(value)``."""
-    if not has_bev_features(value):
+    """A ``PerceptionError`` saying ``why`` they are needed unless ``has_bev_features(value)``;
+    ``auto`` passes until it is resolved (the nodes check what it became once their data set is open)."""
+    if split(value)[0] != AUTO and not has_bev_features(value):
         with_them = [name for name in BACKENDS if has_bev_features(name)]
         raise PerceptionError(f"{why} needs a perception backend with a BEV detector "
                               f"({', '.join(with_them)}), and --perception {value!r} has none")
 
 
 def build_perception(value: str, source: PerceptionSource) -> Perception:
+    """The backend ``value`` names (``auto`` resolved for the source's side, said to its ``say``)."""
+    value = resolve_backend(value, source.dataset, source.side, source.say)
     name, arg = split(value)
     build = importlib.import_module(f"{__package__}.{BACKENDS[name]}").build
     try:
@@ -47,14 +99,8 @@ def build_perception(value: str, source: PerceptionSource) -> Perception:
         raise PerceptionError(f"--perception {value!r}: {e}") from None
 
 
-def backend_class(value: str) -> type[Perception]:
-    """The class of the backend ``value`` names, for its class attributes (``reads_points``,
-    ``weights_stack``) before one is built: its module's ``BACKEND``."""
-    name, _ = split(value)
-    return importlib.import_module(f"{__package__}.{BACKENDS[name]}").BACKEND
-
-
-def add_perception_argument(parser: argparse.ArgumentParser, flag: str = "--perception") -> None:
+def add_perception_argument(parser: argparse.ArgumentParser, flag: str = "--perception",
+                            default: str = DEFAULT) -> None:
     """``--perception NAME[:ARG]`` (or ``flag``), checked against the registry as it is parsed."""
     def checked(value: str) -> str:
         try:
@@ -62,6 +108,7 @@ def add_perception_argument(parser: argparse.ArgumentParser, flag: str = "--perc
         except PerceptionError as e:
             raise argparse.ArgumentTypeError(str(e)) from None
         return value
-    parser.add_argument(flag, dest="perception", type=checked, default=DEFAULT, metavar="NAME[:ARG]",
-                        help=f"perception backend: {', '.join(BACKENDS)} (results:DIR reads an external "
+    parser.add_argument(flag, dest="perception", type=checked, default=default, metavar="NAME[:ARG]",
+                        help=f"perception backend: {AUTO}, {', '.join(BACKENDS)} ({AUTO}: {WITH_POINTS} where the "
+                             f"frames have their point clouds, else {WITHOUT_POINTS}; results:DIR reads an external "
                              "detector's per-frame files, DIR may name {side} and {scene}; default: %(default)s)")
