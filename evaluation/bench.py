@@ -81,13 +81,19 @@ def _nonzero(flag: str, value: float) -> tuple[str, ...]:
     return (flag, f"{value:g}") if value else ()
 
 
+def fusion_points(perception: str = DEFAULT_PERCEPTION) -> list[Point]:
+    """The fusion suite's points, named as their ``--fusion`` value: none, late, early, feature
+    where the backend has a BEV detector, and univ2x."""
+    modes = ("late", "early", *(("feature",) if has_bev_features(perception) else ()))
+    return [replace(_NONE, series="fusion"),
+            *(Point(m, None, "fusion", ("--fusion", m), ("--fusion", m)) for m in modes),
+            Point("univ2x", None, "fusion")]  # the nodes' own default
+
+
 def _suite(name: str, perception: str = DEFAULT_PERCEPTION) -> tuple[str, list[Point]]:
     """The x-axis label and the points of a suite whose nodes perceive with ``perception``."""
     if name == "fusion":
-        modes = ("late", "early", *(("feature",) if has_bev_features(perception) else ()))
-        return "fusion", [replace(_NONE, series="fusion"),
-                          *(Point(m, None, "fusion", ("--fusion", m), ("--fusion", m)) for m in modes),
-                          Point("univ2x", None, "fusion")]  # the nodes' own default
+        return "fusion", fusion_points(perception)
     if name == "bandwidth":
         return "BPS", [_NONE,
                        *(Point(f"{bps} B/s", bps, "univ2x", ("--budget-bps", str(bps))) for bps in BANDWIDTH_BUDGETS),
@@ -128,16 +134,18 @@ def _mean_spread(values: list) -> tuple[float | None, float | None]:
 
 
 def run_points(points: list[Point], scenes: list[str], seeds: list[int], desc: str, seconds: float | None = None,
-               done: dict | None = None, jobs: int = 1,
-               perception: str = DEFAULT_PERCEPTION) -> dict[str, list[PairRun]]:
+               done: dict | None = None, jobs: int = 1, perception: str = DEFAULT_PERCEPTION,
+               frames_of: frozenset[tuple[str, str]] = frozenset()) -> dict[str, list[PairRun]]:
     """Both nodes for every point on every scene (its first ``seconds`` if given) and seed, ``jobs``
     runs at a time, each side perceiving with the ``perception`` backend: the runs of each point, by
-    label. ``done`` holds the runs already made, by scene, seed and the point's arguments, and takes
-    the new ones."""
+    label. The runs of each (point label, scene) in ``frames_of`` hold the vehicle's per-frame
+    records (``PairRun.frames``). ``done`` holds the runs already made, by scene, seed, the point's
+    arguments and whether they hold their frames, and takes the new ones."""
     done = {} if done is None else done
     values = {(scene, seed): f"{scene}:{seed}" + ("" if seconds is None else f"@{seconds:g}s")
               for scene in scenes for seed in seeds}
-    keyed = [(p, (values[sc, se], p.infra_args, p.vehicle_args), se) for p in points for sc in scenes for se in seeds]
+    keyed = [(p, (values[sc, se], p.infra_args, p.vehicle_args, (p.label, sc) in frames_of), se)
+             for p in points for sc in scenes for se in seeds]
     with tempfile.TemporaryDirectory() as scratch:
         for value in values.values():
             resolve_scene(value)  # generate each scene once, before both nodes ask for it
@@ -146,7 +154,8 @@ def run_points(points: list[Point], scenes: list[str], seeds: list[int], desc: s
             if key not in done and key not in todo:
                 seeded = ("--seed", str(seed), "--perception", perception)
                 todo[key] = {"scene": key[0], "out_dir": Path(scratch), "infra_args": [*point.infra_args, *seeded],
-                             "vehicle_args": [*point.vehicle_args, *seeded], "tag": f"run{len(todo)}"}
+                             "vehicle_args": [*point.vehicle_args, *seeded], "tag": f"run{len(todo)}",
+                             "frames": key[3]}
         done.update(run_pairs(todo, jobs, desc))
     runs: dict[str, list[PairRun]] = {p.label: [] for p in points}
     for point, key, _ in keyed:

@@ -2,11 +2,15 @@
 processes over Zenoh (lockstep) on test seeds of every built-in scene, and the paper's claims
 checked on them.
 
-    python -m evaluation.evidence [--seeds 100 101 102] [--scenes ...] [--jobs N] [--perception NAME]
-                                  [--out DIR] [--readme docs/results.md]
+    python -m evaluation.evidence [--seeds 100 101 102] [--scenes ...] [--points LABEL ...] [--jobs N]
+                                  [--perception NAME] [--out DIR] [--readme docs/results.md]
 
-Points: ``none``, ``univ2x``, ``univ2x --no-rotation-aware``, ``univ2x`` at 500 ms latency with
-and without ``--no-flow``. Writes ``DIR/evidence.json`` and ``DIR/evidence.md`` and, with
+Points: the fusion suite's (``none``, ``late``, ``early``, ``feature`` where the backend has a BEV
+detector, ``univ2x``: ``v2x-bench --suite fusion``), ``univ2x --no-rotation-aware``, and ``univ2x``
+at 500 ms latency with and without ``--no-flow``; ``--points`` runs some of them only (a check
+whose points were not run says n/a). On ``occluded-crossing`` the vehicle's per-frame records of
+``none`` and ``univ2x`` are kept for the per-object check of the hidden pedestrian
+(``evaluation.hidden``). Writes ``DIR/evidence.json`` and ``DIR/evidence.md`` and, with
 ``--readme PATH``, replaces the text between the evidence markers in PATH (``docs/results.md`` holds
 them) with the markdown.
 """
@@ -18,22 +22,53 @@ import platform
 import statistics
 from pathlib import Path
 
+from models.perception import DEFAULT as DEFAULT_PERCEPTION
 from models.perception import add_perception_argument
-from scenarios.synthetic.scenes import BUILTIN_SCENES
+from scenarios.resolve import resolve_scene
+from scenarios.synthetic.scenes import BUILTIN_SCENES, HIDDEN_PEDESTRIAN, VEHICLE_SENSOR
+from scenarios.synthetic.writer import track_id
 
-from .bench import FIGURES, Point, figure_of, run_points
+from .bench import FIGURES, Point, figure_of, fusion_points, run_points
+from .hidden import GATE_M, detected, hidden_frames
 
 TEST_SEEDS = (100, 101, 102)
 START, END = "<!-- evidence:start -->", "<!-- evidence:end -->"
 LATENCY_MS = 500
-POINTS = [Point("none", None, "", ("--budget-bps", "0"), ("--fusion", "none")),
-          Point("univ2x", None, ""),
-          Point("univ2x, no rotation-aware", None, "", (), ("--no-rotation-aware",)),
-          Point(f"univ2x, {LATENCY_MS} ms", None, "", (), ("--latency-ms", str(LATENCY_MS))),
-          Point(f"univ2x, {LATENCY_MS} ms, no flow", None, "", (), ("--latency-ms", str(LATENCY_MS), "--no-flow"))]
+ABLATIONS = [Point("univ2x, no rotation-aware", None, "", (), ("--no-rotation-aware",)),
+             Point(f"univ2x, {LATENCY_MS} ms", None, "", (), ("--latency-ms", str(LATENCY_MS))),
+             Point(f"univ2x, {LATENCY_MS} ms, no flow", None, "", (), ("--latency-ms", str(LATENCY_MS), "--no-flow"))]
+# figures beside FIGURES: the agent queries' bytes alone (the paper's 6.96e4 BPS is of them)
+EXTRA_FIGURES = {"agents BPS": ("wire", "bps_by_channel", "agents")}
 # the paper's direction for univ2x against none: +1 higher is better, -1 lower is better
 DIRECTIONS = {"car AP": 1, "AMOTA": 1, "occ IoU near": 1, "occ IoU far": 1, "IoU lane": 1,
               "collision avg %": -1, "L2 avg m": -1}
+# univ2x against feature fusion (issue 15): within this much of its car AP, at no more than this share of its bytes
+FEATURE_AP_MARGIN = 0.03
+FEATURE_BPS_SHARE = 1 / 50
+# the hidden pedestrian of occluded-crossing: the scene the check runs on, and what it asks. With
+# fusion, half of the frames its own cloud has no point on it: the unit sees it in most of them, and
+# its queries reach the vehicle up to a frame late and are matched by a learned model, so not every
+# frame; without, at most a tenth: the vehicle's cloud held it for a moment before the bus hid it,
+# and its tracker may carry that track into the first hidden frames, but nothing it perceives there
+# can find it
+HIDDEN_SCENE = "occluded-crossing"
+HIDDEN_FUSED_AT_LEAST = 0.5
+HIDDEN_ALONE_AT_MOST = 0.1
+FRAMES_OF = ("none", "univ2x")   # the points whose per-frame records the per-object check reads
+# the paper's table rows (its Tables 1 and 2, DAIR-V2X, camera-only models; mAP over its four
+# classes): our point -> (its method, BPS, mAP, AMOTA, collision avg %). Its "Early Fusion" fuses
+# the unit's BEV feature, our ``feature``; its planning table has no early fusion row but a BEV
+# Feature Fusion (0.83 %) and a Vanilla one (2.12 %), both at 8.19e7 BPS. Our ``early`` sends the
+# raw cloud: the upper bound, with no row of the paper's.
+PAPER = {"none": ("No Fusion", 0.0, 0.165, 0.163, 0.89),
+         "late": ("Late Fusion", 6.60e2, 0.196, 0.263, None),
+         "feature": ("Early Fusion (BEV feature)", 8.19e7, 0.243, 0.209, 0.83),
+         "univ2x": ("UniV2X", 8.09e5, 0.295, 0.239, 0.34)}
+
+
+def points(perception: str = DEFAULT_PERCEPTION) -> list[Point]:
+    """Every point of the evidence, with a backend perceiving as ``perception``."""
+    return [*fusion_points(perception), *ABLATIONS]
 
 
 def _mean(values) -> float | None:
@@ -41,31 +76,89 @@ def _mean(values) -> float | None:
     return statistics.fmean(values) if values else None
 
 
-def summarise(runs: dict) -> dict:
-    """Mean figures per point (over scenes and seeds), compute percentiles, and the checks."""
-    means = {label: {f: _mean(figure_of(r.vehicle, path) for r in point_runs) for f, path in FIGURES.items()}
+def _at_least(a, b) -> bool | None:
+    return None if a is None or b is None else a >= b
+
+
+def summarise(runs: dict, hidden: dict | None = None) -> dict:
+    """Mean figures per point (over scenes and seeds), compute percentiles, and the checks; a
+    check whose points were not run (or figures not measured) holds None. ``hidden`` is
+    ``hidden_pedestrian``'s count, None where its scene was not run."""
+    figures = {**FIGURES, **EXTRA_FIGURES}
+    means = {label: {f: _mean(figure_of(r.vehicle, path) for r in point_runs) for f, path in figures.items()}
              for label, point_runs in runs.items()}
-    none, univ2x = means["none"], means["univ2x"]
+    nothing = dict.fromkeys(figures)
+    none, univ2x, late, feature = (means.get(label, nothing) for label in ("none", "univ2x", "late", "feature"))
     checks = [{"claim": f"{figure}: univ2x {'above' if sign > 0 else 'below'} none", "none": none[figure],
                "univ2x": univ2x[figure],
                "holds": None if none[figure] is None or univ2x[figure] is None
                else (univ2x[figure] - none[figure]) * sign > 0} for figure, sign in DIRECTIONS.items()]
-    plain = means["univ2x, no rotation-aware"]
+    checks += [{"claim": "univ2x car AP >= late's", "univ2x": univ2x["car AP"], "late": late["car AP"],
+                "holds": _at_least(univ2x["car AP"], late["car AP"])},
+               {"claim": f"univ2x car AP >= feature's - {FEATURE_AP_MARGIN:g}", "univ2x": univ2x["car AP"],
+                "feature": feature["car AP"],
+                "holds": _at_least(univ2x["car AP"], None if feature["car AP"] is None
+                                   else feature["car AP"] - FEATURE_AP_MARGIN)},
+               {"claim": f"univ2x BPS <= feature BPS / {1 / FEATURE_BPS_SHARE:g}", "univ2x": univ2x["BPS"],
+                "feature": feature["BPS"],
+                "holds": _at_least(None if feature["BPS"] is None else feature["BPS"] * FEATURE_BPS_SHARE,
+                                   univ2x["BPS"])}]
+    plain = means.get("univ2x, no rotation-aware", nothing)
     checks.append({"claim": "rotation-aware: lower heading error of infrastructure-only cars, higher car AP",
                    "with": [univ2x["infra heading err deg"], univ2x["car AP"]],
                    "without": [plain["infra heading err deg"], plain["car AP"]],
-                   "holds": univ2x["infra heading err deg"] < plain["infra heading err deg"]
+                   "holds": None if None in (univ2x["infra heading err deg"], plain["infra heading err deg"],
+                                             univ2x["car AP"], plain["car AP"])
+                   else univ2x["infra heading err deg"] < plain["infra heading err deg"]
                    and univ2x["car AP"] > plain["car AP"]})
-    drop_flow = univ2x["car AP"] - means[f"univ2x, {LATENCY_MS} ms"]["car AP"]
-    drop_plain = univ2x["car AP"] - means[f"univ2x, {LATENCY_MS} ms, no flow"]["car AP"]
+    late_flow = means.get(f"univ2x, {LATENCY_MS} ms", nothing)["car AP"]
+    late_plain = means.get(f"univ2x, {LATENCY_MS} ms, no flow", nothing)["car AP"]
+    drop_flow = None if None in (univ2x["car AP"], late_flow) else univ2x["car AP"] - late_flow
+    drop_plain = None if None in (univ2x["car AP"], late_plain) else univ2x["car AP"] - late_plain
     checks.append({"claim": f"{LATENCY_MS} ms: car AP drops with flow by at most a third of its drop without",
                    "drop_with_flow": drop_flow, "drop_without_flow": drop_plain,
-                   "holds": drop_flow <= drop_plain / 3})
-    compute = {"vehicle_frame_p95_ms": _mean(r.vehicle["compute_ms"]["vehicle_frame"]["p95"] for r in runs["univ2x"]),
+                   "holds": None if None in (drop_flow, drop_plain) else drop_flow <= drop_plain / 3})
+    checks.append(hidden_check(hidden))
+    compute = {"vehicle_frame_p95_ms": _mean(r.vehicle["compute_ms"]["vehicle_frame"]["p95"]
+                                             for r in runs.get("univ2x", ())),
                "fusion_and_planning_p95_ms": _mean(r.vehicle["compute_ms"]["fusion_and_planning"]["p95"]
-                                                   for r in runs["univ2x"]),
-               "infra_frame_p95_ms": _mean(r.infra["compute_ms"]["infra_frame"]["p95"] for r in runs["univ2x"])}
-    return {"means": means, "checks": checks, "compute": compute}
+                                                   for r in runs.get("univ2x", ())),
+               "infra_frame_p95_ms": _mean(r.infra["compute_ms"]["infra_frame"]["p95"] for r in runs.get("univ2x", ()))}
+    return {"means": means, "checks": checks, "compute": compute, "hidden_pedestrian": hidden}
+
+
+def hidden_pedestrian(runs: dict, seeds: list[int]) -> dict | None:
+    """On HIDDEN_SCENE at each seed, the frames in which the vehicle's cloud has no point on the
+    hidden pedestrian (``evaluation.hidden``, within the vehicle's annotated pedestrian range) and
+    in how many of them each of FRAMES_OF's runs holds a pedestrian within GATE_M of it; None
+    unless both points ran on the scene with their per-frame records."""
+    of_scene = {label: [r for r in runs.get(label, ()) if r.frames is not None] for label in FRAMES_OF}
+    if any(len(found) != len(seeds) for found in of_scene.values()):
+        return None
+    tid, within = track_id("coop", HIDDEN_PEDESTRIAN), VEHICLE_SENSOR.range_of("pedestrian")
+    out = {"track_id": tid, "within_m": within, "gate_m": GATE_M, "hidden_frames": 0,
+           **{label: 0 for label in FRAMES_OF}, "by_seed": {}}
+    for k, seed in enumerate(seeds):
+        scene = resolve_scene(f"{HIDDEN_SCENE}:{seed}")
+        hidden = hidden_frames(scene.open(), scene.sequence, tid, within)
+        found = {label: sum(detected(hidden, of_scene[label][k].frames, "pedestrian")) for label in FRAMES_OF}
+        out["by_seed"][seed] = {"hidden_frames": len(hidden), **found}
+        out["hidden_frames"] += len(hidden)
+        for label in FRAMES_OF:
+            out[label] += found[label]
+    return out
+
+
+def hidden_check(hidden: dict | None) -> dict:
+    """The per-object claim on ``hidden_pedestrian``'s count."""
+    claim = (f"hidden pedestrian ({HIDDEN_SCENE}): detected in >= {HIDDEN_FUSED_AT_LEAST:.0%} of its hidden frames "
+             f"with univ2x, <= {HIDDEN_ALONE_AT_MOST:.0%} with none")
+    if hidden is None or not hidden["hidden_frames"]:
+        return {"claim": claim, "hidden_frames": None if hidden is None else 0, "holds": None}
+    share = {label: hidden[label] / hidden["hidden_frames"] for label in FRAMES_OF}
+    return {"claim": claim, "hidden_frames": hidden["hidden_frames"], "detected_univ2x": hidden["univ2x"],
+            "detected_none": hidden["none"],
+            "holds": share["univ2x"] >= HIDDEN_FUSED_AT_LEAST and share["none"] <= HIDDEN_ALONE_AT_MOST}
 
 
 def _number(value) -> str:
@@ -74,21 +167,55 @@ def _number(value) -> str:
     return f"{value:.3g}" if abs(value) < 1e4 else f"{value:.2e}"
 
 
+def _ratio(a, b) -> float | None:
+    return None if a is None or not b else a / b
+
+
+def _holds(value: bool | None) -> str:
+    return "n/a" if value is None else "yes" if value else "NO"
+
+
 def markdown(summary: dict, scenes: list[str], seeds: list[int], perception: str) -> str:
     shown = ["car AP", "AMOTA", "infra heading err deg", "occ IoU near", "occ IoU far", "IoU lane",
-             "L2 avg m", "collision avg %", "BPS"]
+             "L2 avg m", "collision avg %", "BPS", "agents BPS"]
+    means = summary["means"]
     lines = [f"Generated by `python -m evaluation.evidence` on {platform.machine()}, {platform.system()}: "
              f"scenes {', '.join(scenes)}, seeds {', '.join(map(str, seeds))} (never trained on), both nodes "
              f"as processes over Zenoh in lockstep, perceiving with the `{perception}` backend; means over scenes "
              "and seeds.", "",
              "| point | " + " | ".join(shown) + " |", "|---" * (len(shown) + 1) + "|"]
-    for label, figures in summary["means"].items():
+    for label, figures in means.items():
         lines.append(f"| {label} | " + " | ".join(_number(figures[f]) for f in shown) + " |")
+    none, univ2x, feature = (means.get(label, {}) for label in ("none", "univ2x", "feature"))
+    lines += ["", f"Ego-only (`none`) car AP: {_number(none.get('car AP'))} (no floor is asked of it). "
+              f"Feature fusion's BPS over univ2x's: {_number(_ratio(feature.get('BPS'), univ2x.get('BPS')))}; "
+              f"univ2x's agents channel alone: {_number(univ2x.get('agents BPS'))} BPS. Early fusion sends the raw "
+              "cloud: the upper bound, beside the others."]
     lines += ["", "| claim | figures | holds |", "|---|---|---|"]
     for check in summary["checks"]:
         figures = ", ".join(f"{k} {_number(v) if not isinstance(v, list) else ' / '.join(map(_number, v))}"
                             for k, v in check.items() if k not in ("claim", "holds"))
-        lines.append(f"| {check['claim']} | {figures} | {'yes' if check['holds'] else 'NO'} |")
+        lines.append(f"| {check['claim']} | {figures} | {_holds(check['holds'])} |")
+    hidden = summary.get("hidden_pedestrian")
+    if hidden is not None:
+        by_seed = "; ".join(f"seed {seed}: {c['hidden_frames']} hidden, " + ", ".join(f"{label} {c[label]}"
+                                                                                     for label in FRAMES_OF)
+                            for seed, c in hidden["by_seed"].items())
+        lines += ["", f"The hidden pedestrian is `occluded-crossing`'s cooperative track {hidden['track_id']}; its "
+                  f"hidden frames are those within {hidden['within_m']:g} m of the vehicle in which no point of the "
+                  f"vehicle's cloud lies inside its box, and a frame counts as detected where the vehicle's output "
+                  f"has a pedestrian within {hidden['gate_m']:g} m of it (BEV centres). {by_seed}."]
+    lines += ["", "Beside the paper's (its Tables 1 and 2: DAIR-V2X, camera-only models, mAP over four classes; "
+              "ours: car AP on the synthetic scenes):", "",
+              "| point | BPS | car AP | AMOTA | collision avg % | paper's method | BPS | mAP | AMOTA | collision "
+              "avg % |",
+              "|---" * 10 + "|"]
+    for label, figures in means.items():
+        if label in PAPER or label == "early":
+            method, *paper = PAPER.get(label, ("(none: the upper bound)", None, None, None, None))
+            lines.append(f"| {label} | " + " | ".join(_number(figures[f]) for f in ("BPS", "car AP", "AMOTA",
+                                                                                      "collision avg %"))
+                         + f" | {method} | " + " | ".join(_number(v) for v in paper) + " |")
     c = summary["compute"]
     lines += ["", f"Compute on this machine, from the reports' `compute_ms` (the scenes' own agent counts): "
               f"vehicle fusion and planning p95 {_number(c['fusion_and_planning_p95_ms'])} ms (target 25; the whole "
@@ -110,6 +237,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scenes", nargs="+", choices=sorted(BUILTIN_SCENES), default=sorted(BUILTIN_SCENES))
     parser.add_argument("--seeds", nargs="+", type=int, default=list(TEST_SEEDS))
+    parser.add_argument("--points", nargs="+", metavar="LABEL", help="run these points only (their labels, as "
+                        "the table names them; default all): the checks of the others say n/a")
     parser.add_argument("--out", type=Path, default=Path("docs"))
     parser.add_argument("--readme", type=Path, default=None)
     parser.add_argument("--jobs", type=int, default=1, metavar="N", help="pairs of nodes run at once (lockstep: "
@@ -118,8 +247,16 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.jobs < 1:
         parser.error("--jobs must be >= 1")
-    summary = summarise(run_points(POINTS, args.scenes, args.seeds, "evidence", jobs=args.jobs,
-                                   perception=args.perception))
+    every = points(args.perception)
+    unknown = sorted(set(args.points or ()) - {p.label for p in every})
+    if unknown:
+        parser.error(f"--points: no point {', '.join(map(repr, unknown))} with --perception {args.perception}; "
+                     f"the points: {', '.join(repr(p.label) for p in every)}")
+    chosen = [p for p in every if args.points is None or p.label in args.points]
+    frames_of = frozenset((label, HIDDEN_SCENE) for label in FRAMES_OF) if HIDDEN_SCENE in args.scenes else frozenset()
+    runs = run_points(chosen, args.scenes, args.seeds, "evidence", jobs=args.jobs, perception=args.perception,
+                      frames_of=frames_of)
+    summary = summarise(runs, hidden_pedestrian(runs, args.seeds))
     text = markdown(summary, args.scenes, args.seeds, args.perception)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "evidence.json").write_text(json.dumps({"scenes": args.scenes, "seeds": args.seeds,

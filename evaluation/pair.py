@@ -134,6 +134,7 @@ class PairRun:
     vehicle: dict
     infra_log: str
     vehicle_log: str
+    frames: list[dict] | None = None   # the vehicle's per-frame records (its --dump), where asked for
 
 
 # what a vehicle-node says once its session is open and it looks for an infrastructure
@@ -142,24 +143,27 @@ VEHICLE_LOOKING = r"asking the infrastructure|waiting up to .* for an infrastruc
 
 def run_pair(scene: str, out_dir: Path, infra_args: list[str] = (), vehicle_args: list[str] = (),
              timeout_s: float = 120.0, tag: str = "run", vehicle_first: bool = False,
-             vehicle_told_scene: bool = True) -> PairRun:
+             vehicle_told_scene: bool = True, frames: bool = False) -> PairRun:
     """Both nodes, lockstep unless the arguments say otherwise; raises if either fails.
     ``vehicle_first`` starts the infrastructure only once the vehicle looks for one; without
     ``vehicle_told_scene`` the vehicle asks the infrastructure what to replay. The vehicle waits
     for the infrastructure as long as the run may take, so that a node slow to start on a busy
     machine never leaves it driving alone. Each node's output goes to ``<tag>.<node>.log`` in
-    ``out_dir`` as it comes."""
+    ``out_dir`` as it comes; with ``frames`` the vehicle's per-frame records (``--dump``) to
+    ``<tag>.vehicle.frames.jsonl``, and the run holds them."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     infra_report, vehicle_report = out_dir / f"{tag}.infra.json", out_dir / f"{tag}.vehicle.json"
+    dump = out_dir / f"{tag}.vehicle.frames.jsonl"
     common = ["--clock", "lockstep"]
     commands = {
         "infra": [sys.executable, "-m", "infra_node.cli", "--scene", scene, "--listen", endpoint,
                   "--report", str(infra_report), "--verbose", *common, *infra_args],
         "vehicle": [sys.executable, "-m", "vehicle_node.cli", *(["--scene", scene] if vehicle_told_scene else []),
                     "--connect", endpoint, "--wait-infra", f"{timeout_s:g}",
-                    "--report", str(vehicle_report), "--verbose", *common, *vehicle_args]}
+                    "--report", str(vehicle_report), "--verbose", *common, *(["--dump", str(dump)] if frames else []),
+                    *vehicle_args]}
     nodes: dict[str, NodeProcess] = {}
     deadline = time.monotonic() + timeout_s
     try:
@@ -182,7 +186,8 @@ def run_pair(scene: str, out_dir: Path, infra_args: list[str] = (), vehicle_args
         raise RuntimeError(f"{tag}: exit codes {codes}\n--- vehicle ---\n{logs['vehicle'][-3000:]}\n"
                            f"--- infra ---\n{logs['infra'][-3000:]}")
     return PairRun(json.loads(infra_report.read_text()), json.loads(vehicle_report.read_text()),
-                   logs["infra"], logs["vehicle"])
+                   logs["infra"], logs["vehicle"],
+                   [json.loads(line) for line in dump.read_text().splitlines()] if frames else None)
 
 
 def run_pairs(runs: dict, jobs: int = 2, progress: str | None = None) -> dict:

@@ -81,6 +81,16 @@ def box_corners_3d(boxes: np.ndarray) -> np.ndarray:
     return np.concatenate([bottom, top], axis=1)
 
 
+def inside_box(box, points: np.ndarray) -> np.ndarray:
+    """Which of ``points`` ``(M, >=3)`` lie inside ``box`` (x y z l w h yaw), faces included."""
+    x, y, z, length, width, height, yaw = np.asarray(box, dtype=np.float64)
+    points = np.asarray(points, dtype=np.float64)
+    c, s = np.cos(yaw), np.sin(yaw)
+    dx, dy = points[:, 0] - x, points[:, 1] - y
+    return ((np.abs(dx * c + dy * s) <= length / 2) & (np.abs(-dx * s + dy * c) <= width / 2)
+            & (np.abs(points[:, 2] - z) <= height / 2))
+
+
 @dataclass(frozen=True)
 class BevGrid:
     """A bird's-eye-view raster of a frame: index ``[row=y, col=x]``, row 0 at ``y_min``."""

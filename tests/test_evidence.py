@@ -1,11 +1,18 @@
-"""The evidence command's checks, on reports whose answers are known."""
+"""The evidence command's checks, and the hidden object's frames and detections, on answers that are known."""
 from __future__ import annotations
 
+from types import SimpleNamespace
+
+import numpy as np
 import pytest
 
 from evaluation.bench import FIGURES
-from evaluation.evidence import END, POINTS, START, markdown, replace_section, summarise
+from evaluation.evidence import (END, FEATURE_AP_MARGIN, START, hidden_check, markdown, points, replace_section,
+                                 summarise)
+from evaluation.hidden import GATE_M, HiddenFrame, detected, hidden_frames
 from evaluation.pair import PairRun
+
+POINTS = points("lidar")   # with a BEV detector: the feature point too
 
 
 def report(values: dict) -> dict:
@@ -16,6 +23,7 @@ def report(values: dict) -> dict:
         for key in path[:-1]:
             node = node.setdefault(key, {})
         node[path[-1]] = values.get(figure, 0.0)
+    out["wire"]["bps_by_channel"] = {"agents": values.get("agents BPS", 0.0)}
     return out
 
 
@@ -24,13 +32,17 @@ def runs(**by_label) -> dict:
             for p in POINTS}
 
 
+def holds(summary: dict) -> dict:
+    return {c["claim"]: c["holds"] for c in summary["checks"]}
+
+
 def test_the_checks_hold_only_where_the_figures_say_so():
     good = runs(**{"none": {"car AP": 0.7, "AMOTA": 0.7, "collision avg %": 2.0},
                    "univ2x": {"car AP": 0.8, "AMOTA": 0.75, "collision avg %": 1.0, "infra heading err deg": 2.0},
                    "univ2x, no rotation-aware": {"car AP": 0.3, "infra heading err deg": 120.0},
                    "univ2x, 500 ms": {"car AP": 0.78},
                    "univ2x, 500 ms, no flow": {"car AP": 0.70}})
-    checks = {c["claim"]: c["holds"] for c in summarise(good)["checks"]}
+    checks = holds(summarise(good))
     assert checks["car AP: univ2x above none"] and checks["collision avg %: univ2x below none"]
     assert not checks["occ IoU far: univ2x above none"]  # equal is not higher
     assert all(v for k, v in checks.items() if k.startswith(("rotation", "500 ms")))
@@ -42,6 +54,77 @@ def test_the_checks_hold_only_where_the_figures_say_so():
                     "univ2x, 500 ms, no flow": {"car AP": 0.7}})
     assert not next(c for c in summarise(worse)["checks"] if c["claim"].startswith("500 ms"))["holds"]
     assert "| univ2x |" in markdown(summary, ["straight"], [100], "emulated")
+
+
+@pytest.mark.parametrize("late_ap, feature_ap, univ2x_bps, feature_bps, expected", [
+    (0.75, 0.82, 1e5, 5e6, (True, True, True)),     # within the margin, at exactly a fiftieth of the bytes
+    (0.81, 0.80, 1e5, 6e6, (False, True, True)),   # below late's
+    (0.70, 0.84, 1e5, 4e6, (True, False, False)),  # 0.04 below feature's, at a fortieth of its bytes
+])
+def test_univ2x_against_late_and_feature_fusion(late_ap, feature_ap, univ2x_bps, feature_bps, expected):
+    summary = summarise(runs(**{"univ2x": {"car AP": 0.8, "BPS": univ2x_bps, "agents BPS": 4e4},
+                                "late": {"car AP": late_ap}, "feature": {"car AP": feature_ap, "BPS": feature_bps}}))
+    checks = holds(summary)
+    assert (checks["univ2x car AP >= late's"], checks[f"univ2x car AP >= feature's - {FEATURE_AP_MARGIN:g}"],
+            checks["univ2x BPS <= feature BPS / 50"]) == expected
+    text = markdown(summary, ["straight"], [100], "lidar")
+    assert "univ2x's agents channel alone: 4.00e+04 BPS" in text
+    assert f"over univ2x's: {feature_bps / univ2x_bps:.3g}" in text
+    assert "| feature | " in text and "Early Fusion (BEV feature)" in text
+
+
+def test_checks_of_points_not_run_say_n_a():
+    only = {label: r for label, r in runs(**{"none": {"car AP": 0.7}, "univ2x": {"car AP": 0.8}}).items()
+            if label in ("none", "univ2x")}
+    summary = summarise(only)
+    checks = holds(summary)
+    assert checks["car AP: univ2x above none"] is True
+    assert checks["univ2x car AP >= late's"] is None and checks["univ2x BPS <= feature BPS / 50"] is None
+    assert all(v is None for k, v in checks.items() if k.startswith(("rotation", "500 ms", "hidden")))
+    assert "| n/a |" in markdown(summary, ["straight"], [100], "lidar")
+
+
+def test_the_hidden_pedestrian_claim():
+    def count(hidden_frames, univ2x, none):
+        return {"hidden_frames": hidden_frames, "univ2x": univ2x, "none": none}
+    assert hidden_check(count(20, 10, 2))["holds"]          # half with fusion, a tenth without
+    assert not hidden_check(count(20, 9, 0))["holds"]      # under half with fusion
+    assert not hidden_check(count(20, 20, 3))["holds"]     # over a tenth without
+    assert hidden_check(count(0, 0, 0))["holds"] is None and hidden_check(None)["holds"] is None
+
+
+PED = np.array([10.0, 2.0, -0.8, 0.6, 0.6, 1.7, 0.0])
+
+
+def _dataset(clouds: dict[str, np.ndarray], boxes: dict[str, np.ndarray]):
+    """A data set stand-in: vehicle frames 'a', 'b', ... at times 0, 100, ...; the track 000002's
+    cooperative label ``boxes[frame]`` where given, and each frame's cloud."""
+    frames = [SimpleNamespace(frame_id=f, pointcloud_timestamp=100 * k) for k, f in enumerate(clouds)]
+    labels = {f: SimpleNamespace(objects=[SimpleNamespace(track_id="000002", box=list(b))]) for f, b in boxes.items()}
+    return SimpleNamespace(sequence_frames=lambda side, sequence: frames, pair_or_none=lambda f: f,
+                           cooperative_labels=lambda pair: labels.get(pair, SimpleNamespace(objects=[])),
+                           has_points=lambda frame: True, points=lambda frame: clouds[frame.frame_id])
+
+
+def test_hidden_frames_are_those_whose_cloud_has_no_point_in_the_box():
+    empty, on_it = np.zeros((1, 4)), np.array([[10.1, 2.1, -0.5, 9.0], [30.0, 0.0, 0.0, 1.0]])
+    far = PED.copy()
+    far[0] = 60.0
+    ds = _dataset({"a": empty, "b": on_it, "c": empty, "d": empty, "e": empty},
+                  {"a": PED, "b": PED, "c": PED, "e": far})   # d: not labelled; e: beyond 50 m
+    hidden = hidden_frames(ds, None, "000002", within_m=50.0)
+    assert [h.t_v for h in hidden] == [0, 200]
+    np.testing.assert_array_equal(hidden[0].box, PED)
+
+
+def test_a_hidden_frame_counts_as_detected_with_a_pedestrian_within_the_gate():
+    hidden = [HiddenFrame(0, PED), HiddenFrame(100, PED), HiddenFrame(200, PED), HiddenFrame(300, PED)]
+    near = [PED[0] + GATE_M * 0.6, PED[1] + GATE_M * 0.6]   # 0.85 of the gate away
+    records = [{"t_v": 0, "detections": [{"class": "pedestrian", "box": [*near, 0, 0.6, 0.6, 1.7, 0]}]},
+               {"t_v": 100, "detections": [{"class": "car", "box": [*PED[:2], 0, 4, 2, 1.5, 0]}]},   # not a pedestrian
+               {"t_v": 200, "detections": [{"class": "pedestrian",
+                                             "box": [PED[0] + 1.1 * GATE_M, PED[1], 0, 1, 1, 1, 0]}]}]
+    assert detected(hidden, records, "pedestrian") == [True, False, False, False]   # 300: no record
 
 
 def test_the_readme_section_is_replaced_between_its_markers(tmp_path):

@@ -17,10 +17,9 @@ from scenarios.dataset import INFRASTRUCTURE, SIDE_DIRS, VEHICLE, Dataset
 from scenarios.resolve import resolve_scene
 from scenarios.ego import EgoTrack
 from evaluation.detection import bev_iou
-from scenarios.geometry import VEHICLE_GRID, invert, transform_boxes, wrap_angle
+from scenarios.geometry import VEHICLE_GRID, inside_box, invert, transform_boxes, wrap_angle
 from scenarios.summary import summarize
-from scenarios.synthetic.lidar import inside_box
-from scenarios.synthetic.scenes import BUILTIN_SCENES, INFRA_SENSOR, VEHICLE_SENSOR, build_scene
+from scenarios.synthetic.scenes import BUILTIN_SCENES, HIDDEN_PEDESTRIAN, INFRA_SENSOR, VEHICLE_SENSOR, build_scene
 from scenarios.synthetic.sensors import MIN_POINTS
 from scenarios.synthetic.traffic import PEDESTRIAN
 from scenarios.synthetic.writer import GroundTruth, capture_times, track_id, write_scene
@@ -143,13 +142,13 @@ def test_occluded_crossing_has_agents_only_the_infrastructure_sees(occluded):
     summary = summarize(ds)
     assert summary["infra_only_share"][ds.sequences[0]] > 0.05
     # the scripted pedestrian, hidden behind the bus, close ahead of the ego and seen by the infrastructure only
-    hidden_close = 0
+    hidden_close, tid = 0, track_id("coop", HIDDEN_PEDESTRIAN)
     for pair in ds.pairs:
         for o in ds.cooperative_labels(pair).objects:
-            if o.track_id == track_id("coop", 2) and o.from_side == "inf" and 0 < o.box[0] < 40 and abs(o.box[1]) < 8:
+            if o.track_id == tid and o.from_side == "inf" and 0 < o.box[0] < 40 and abs(o.box[1]) < 8:
                 hidden_close += 1
     assert hidden_close >= 10  # at least a second of frames
-    assert scene.agents[2].kind == PEDESTRIAN and scene.agents[1].raw_type == "Bus"
+    assert scene.agents[HIDDEN_PEDESTRIAN].kind == PEDESTRIAN and scene.agents[1].raw_type == "Bus"
 
 
 def test_expert_yields_to_the_hidden_pedestrian(occluded):
@@ -261,7 +260,7 @@ def test_the_hidden_pedestrian_has_no_vehicle_points_and_many_infrastructure_poi
     scene, ds, _ = clouds
     hidden = 0
     for pair in ds.pairs:
-        ped = [o for o in ds.cooperative_labels(pair).objects if o.track_id == track_id("coop", 2)]
+        ped = [o for o in ds.cooperative_labels(pair).objects if o.track_id == track_id("coop", HIDDEN_PEDESTRIAN)]
         # hidden from the vehicle within its pedestrians' annotated range: behind the bus, not too far
         if not ped or ped[0].from_side != "inf" or np.hypot(*ped[0].box[:2]) > VEHICLE_SENSOR.range_of("pedestrian"):
             continue
@@ -269,7 +268,7 @@ def test_the_hidden_pedestrian_has_no_vehicle_points_and_many_infrastructure_poi
         veh_points = ds.points(ds.frame(VEHICLE, pair.vehicle_frame))
         assert inside_box(ped[0].box, veh_points).sum() == 0, pair.vehicle_frame
         inf_frame = ds.frame(INFRASTRUCTURE, pair.infrastructure_frame)
-        seen = _label_of(ds.labels(inf_frame), track_id("inf", 2))
+        seen = _label_of(ds.labels(inf_frame), track_id("inf", HIDDEN_PEDESTRIAN))
         assert inside_box(seen, ds.points(inf_frame)).sum() >= 20, pair.infrastructure_frame
     assert hidden >= 20  # two seconds of frames
     assert scene.agents[1].raw_type == "Bus"

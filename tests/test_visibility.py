@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from scenarios.geometry import invert, transform_boxes, yaw_transform
-from scenarios.synthetic.lidar import AGENT_MARGIN, COORDINATE_STEP, PANDAR40, ROADSIDE300, cast, inside_box
+from scenarios.geometry import inside_box, invert, transform_boxes, yaw_transform
+from scenarios.synthetic.lidar import AGENT_MARGIN, COORDINATE_STEP, PANDAR40, ROADSIDE300, cast
 from scenarios.synthetic.sensors import MIN_POINTS, SensorSpec, visibility
 
 ROOF_HEIGHT, POLE_HEIGHT = 1.95, 6.5

@@ -21,6 +21,8 @@ from typing import Callable
 
 import numpy as np
 
+from ..geometry import inside_box
+
 # how far inside its labelled box an agent's surface is: more than every model's range_clip plus
 # the storage rounding, so that a noisy return off an agent stays inside its box
 AGENT_MARGIN = 0.06
@@ -329,16 +331,6 @@ def cast(model: LidarModel, height: float, boxes: np.ndarray, reflectivity: np.n
     for i in counted:
         truncated[i] = any(w.truncated for w in windows[i])
     return Scan(points, in_box, silhouette, first_hit, truncated)
-
-
-def inside_box(box, points: np.ndarray) -> np.ndarray:
-    """Which of ``points`` ``(M, >=3)`` lie inside ``box`` (x y z l w h yaw), faces included."""
-    x, y, z, length, width, height, yaw = np.asarray(box, dtype=np.float64)
-    points = np.asarray(points, dtype=np.float64)
-    c, s = np.cos(yaw), np.sin(yaw)
-    dx, dy = points[:, 0] - x, points[:, 1] - y
-    return ((np.abs(dx * c + dy * s) <= length / 2) & (np.abs(-dx * s + dy * c) <= width / 2)
-            & (np.abs(points[:, 2] - z) <= height / 2))
 
 
 # The vehicle's roof LiDAR, Pandar40P-like: 40 beams from -25 to +15 degrees, a third of a degree

@@ -47,9 +47,10 @@ class SceneSpec:
     cyclists: tuple[int, int] = (2, 6)
     cones: tuple[int, int] = (0, 4)
     occluded_crossing: bool = False
-    # cars parked along each arm's kerb (labelled, static): none until the learned modules, trained
-    # on scenes without them, are retrained (QueryFlowNet moves them: 0.65 -> 0.80 m at 0.5 s)
-    parked_per_arm: tuple[int, int] = (0, 0)
+    # cars parked along each arm's kerb (labelled, static), (lowest, highest) per arm: a few per arm,
+    # so that the learned modules train on static cars too (QueryFlowNet, trained on scenes without
+    # them, moved them: 0.65 -> 0.80 m at 0.5 s)
+    parked_per_arm: tuple[int, int] = (1, 3)
     pose_error: float = 0.5             # amplitude of the ego localisation error, metres
 
 
@@ -61,6 +62,8 @@ BUILTIN_SCENES = {
                                    occluded_crossing=True),
 }
 DEFAULT_SCENE = "occluded-crossing"
+# the agent index of occluded-crossing's hidden pedestrian: after the ego and the bus (_occluded_crossing)
+HIDDEN_PEDESTRIAN = 2
 
 
 # the ego's sensor rig: novatel (IMU) above the box centre, LiDAR on the roof

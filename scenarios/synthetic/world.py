@@ -4,7 +4,7 @@ parked along the kerbs, and the ground with its paint.
 All of it is part of the scene (a function of the layout, and of (name, seed) for the parked cars),
 so the labels' visibility and the point clouds come from the same world. Buildings and poles are
 structures, never labelled; parked cars are agents like any other (static, labelled when seen;
-the built-in scenes have none yet, ``SceneSpec.parked_per_arm``).
+how many per arm: ``SceneSpec.parked_per_arm``).
 Reflectivities are in (0, 1]; the sensor model turns them into 0-255 intensities.
 """
 from __future__ import annotations

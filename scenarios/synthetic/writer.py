@@ -383,7 +383,8 @@ def _write_vehicle(scene: Scene, root: Path, world: GroundTruth, v: int, veh_cap
     return veh_info, pairs
 
 
-GENERATOR_VERSION = 2  # 2: labels from LiDAR ray casts, point clouds, structures and parked cars
+# 2: labels from LiDAR ray casts, point clouds, structures and parked cars; 3: parked cars in the built-in scenes
+GENERATOR_VERSION = 3
 SCENE_NAMES = (*BUILTIN_SCENES, *CORRIDOR_SCENES)  # every scene ``generate`` builds
 METADATA_FILE = "synthetic.json"  # beside the data set's own folders; the reader ignores it
 
