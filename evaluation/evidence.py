@@ -139,7 +139,7 @@ def hidden_pedestrian(runs: dict, seeds: list[int]) -> dict | None:
     out = {"track_id": tid, "within_m": within, "gate_m": GATE_M, "hidden_frames": 0,
            **{label: 0 for label in FRAMES_OF}, "by_seed": {}}
     for k, seed in enumerate(seeds):
-        scene = resolve_scene(f"{HIDDEN_SCENE}:{seed}")
+        scene = resolve_scene(f"{HIDDEN_SCENE}:{seed}", pointclouds=True)   # what hides it is the vehicle's cloud
         hidden = hidden_frames(scene.open(), scene.sequence, tid, within)
         found = {label: sum(detected(hidden, of_scene[label][k].frames, "pedestrian")) for label in FRAMES_OF}
         out["by_seed"][seed] = {"hidden_frames": len(hidden), **found}
