@@ -23,7 +23,10 @@ from scenarios.labels import LabelSet, ObjectLabel
 from scenarios.resolve import resolve_scene
 from scenarios.synthetic.dair_layout import rewrite_as_dair_v2x_c
 
-SCENE = "occluded-crossing"   # the built-in scene, its V2X-Seq-SPD root; the same scene rewritten is the DAIR-V2X-C one
+# the built-in scene (its V2X-Seq-SPD root; the same root rewritten is the DAIR-V2X-C one), its first 12 s: in
+# them the tracker continues a track wherever the label ids do (later a parked car hidden for longer than the
+# tracker keeps a track comes back under a new id, and the two layouts' noise draws part)
+SCENE = "occluded-crossing@12s"
 COOPERATIVE_KEYS = {"infrastructure_image_path", "infrastructure_pointcloud_path", "vehicle_image_path",
                     "vehicle_pointcloud_path", "cooperative_label_path", "system_error_offset"}
 
@@ -132,8 +135,8 @@ def test_where_the_tracker_agrees_with_the_label_ids_the_noise_is_the_same_draw_
         perception = build_perception("emulated", PerceptionSource(dataset, VEHICLE, 0, SCENE))
         perceived[variant] = [perception.perceive(SensorFrame.of(dataset, f))
                               for f in dataset.sequence_frames(VEHICLE, dataset.sequences[0])]
-        counts = perception.summary()
-        assert counts["ids_from_tracker" if variant == DAIR_V2X_C else "ids_from_labels"] > 1000
+        counts = perception.summary()   # hundreds of objects' ids over the 120 frames, each way
+        assert counts["ids_from_tracker" if variant == DAIR_V2X_C else "ids_from_labels"] > 500
         assert counts["ids_from_labels" if variant == DAIR_V2X_C else "ids_from_tracker"] == 0
     for ours, theirs in zip(perceived[SPD], perceived[DAIR_V2X_C]):
         np.testing.assert_array_equal(theirs.boxes, ours.boxes)
@@ -181,7 +184,7 @@ def test_both_nodes_replay_a_dair_v2x_c_root_in_lockstep(runs, roots):
     assert runs["univ2x"].infra_log.count("the data set has no map: no lane channel is sent") == 1
     assert runs["univ2x"].vehicle_log.count("the data set has no map") == 1
     for report in (vehicle, infra):
-        assert report["perception"]["ids_from_labels"] == 0 and report["perception"]["ids_from_tracker"] > 1000
+        assert report["perception"]["ids_from_labels"] == 0 and report["perception"]["ids_from_tracker"] > 500
 
 
 def test_on_a_dair_v2x_c_root_univ2x_is_above_none_on_car_ap_and_recall(runs):
@@ -208,5 +211,5 @@ def test_with_fusion_none_both_layouts_give_the_same_car_ap(runs):
     """The pose chain, labels and (the tracker agreeing with the label ids) the noise are the same;
     only the layout differs."""
     spd, dair = (runs[f"none-{v}"]["metrics"]["detection"] for v in (SPD, DAIR_V2X_C))
-    assert dair["car_gt"] == spd["car_gt"] > 500
+    assert dair["car_gt"] == spd["car_gt"] > 250   # of the 120 frames
     assert (dair["car_ap"], dair["car_recall"]) == (spd["car_ap"], spd["car_recall"])
