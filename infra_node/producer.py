@@ -25,7 +25,8 @@ OCCUPANCY_PRECISION = "uint8"
 @dataclass(frozen=True)
 class Capture:
     """One perceived infrastructure frame: its detections by descending score, the sensor pose,
-    and for univ2x their queries, reference points and query flow (per second)."""
+    and for univ2x their queries, reference points and query flow (per second), and P0 where the
+    occupancy heads take it from the detector's occupancy head."""
 
     detections: Detections
     T_inf_world: np.ndarray
@@ -34,6 +35,7 @@ class Capture:
     flow: np.ndarray | None = None
     points: np.ndarray | None = None   # early fusion from a backend that reads points: the cloud it read
     bev_features: np.ndarray | None = None   # feature fusion: the backbone's features of the frame
+    p0: np.ndarray | None = None             # over INFRA_GRID
 
 
 def crop_to_grid(points: np.ndarray, grid: BevGrid) -> np.ndarray:
@@ -73,7 +75,7 @@ class HybridProducer:
             if self.dataset.map_path_or_none(self.sequence) else None
         stack = weights_dir(self.perception.weights_stack)
         self.queries = QueryModules.load(stack) if self.fusion == Fusion.UNIV2X else None
-        self.occupancy = LearnedOccupancy.load(stack) if self.fusion == Fusion.UNIV2X else None
+        self.occupancy = LearnedOccupancy.load(stack, self.perception) if self.fusion == Fusion.UNIV2X else None
         self._previous = (np.zeros(0, np.int64), np.zeros((0, QUERY_DIM), np.float32))  # the last frame's ids, queries
         self.sends_points = self.fusion == Fusion.EARLY and self.perception.reads_points
 
@@ -91,7 +93,9 @@ class HybridProducer:
         # QueryFlowNet pairs each query with its track's in the previous frame, 0.1 s before
         flow = self.queries.agent_flow(queries, previous_by_track(dets.track_ids, queries, *self._previous))
         self._previous = (dets.track_ids, queries)
-        return Capture(dets, sensor.T_sensor_world, queries, ref_points, flow)
+        p0 = self.perception.occupancy(self.perception.features(sensor), INFRA_GRID) if self.occupancy.takes_p0 \
+            else None
+        return Capture(dets, sensor.T_sensor_world, queries, ref_points, flow, p0=p0)
 
     def frame(self, seq: int, frame: SideFrame, capture: Capture) -> HybridFrame:
         return self._BUILDERS[self.fusion](self, seq, frame.pointcloud_timestamp, capture)
@@ -126,7 +130,7 @@ class HybridProducer:
             if len(elements):
                 lanes = LaneChannel(*self.queries.encode_lanes(elements.polylines, elements.classes), elements.classes,
                                     elements.ids)
-        p0, p1 = self.occupancy.occupancy_maps(dets, INFRA_GRID)
+        p0, p1 = self.occupancy.occupancy_maps(dets, INFRA_GRID, capture.p0)
         occupancy = OccupancyChannel.quantised(p0, p1, OCCUPANCY_PRECISION)
         return HybridFrame(self.rsu_id, seq, t_i, T_inf_world, agents, lanes, occupancy, fusion=Fusion.UNIV2X)
 

@@ -171,10 +171,10 @@ def fuse_lanes(vehicle: MapElements, infra: MapElements, gate_m: float = 1.5) ->
                        np.concatenate([vehicle.classes, infra.classes[keep]]))
 
 
-def warp_to_vehicle(p_inf: np.ndarray, T_inf_veh: np.ndarray, inf_grid: BevGrid, veh_grid: BevGrid,
-                    nearest: bool = False) -> np.ndarray:
-    """An infrastructure-grid map (H, W) or (H, W, C) resampled into the vehicle grid (0 outside);
-    bilinear, or ``nearest`` where cells hold attributes that must not be blended."""
+def vehicle_to_unit_pixels(T_inf_veh: np.ndarray, inf_grid: BevGrid, veh_grid: BevGrid) -> np.ndarray:
+    """The 2 x 3 affine map from a vehicle-grid pixel (col, row; centres at integers) to where it
+    lies in the infrastructure grid's pixels, through ``T_inf_veh`` (x, y and yaw): how every
+    infrastructure map is resampled into the vehicle's grid (and how training does the same)."""
     T_veh_inf = invert(T_inf_veh)
     # vehicle pixel (col, row) -> vehicle metres -> infrastructure metres -> infrastructure pixel
     to_metres = np.array([[veh_grid.cell, 0.0, veh_grid.x_min + veh_grid.cell / 2],
@@ -183,10 +183,17 @@ def warp_to_vehicle(p_inf: np.ndarray, T_inf_veh: np.ndarray, inf_grid: BevGrid,
                       [T_veh_inf[1, 0], T_veh_inf[1, 1], T_veh_inf[1, 3]], [0.0, 0.0, 1.0]])
     to_pixels = np.array([[1 / inf_grid.cell, 0.0, -inf_grid.x_min / inf_grid.cell - 0.5],
                           [0.0, 1 / inf_grid.cell, -inf_grid.y_min / inf_grid.cell - 0.5], [0.0, 0.0, 1.0]])
-    M = (to_pixels @ rigid @ to_metres)[:2]
+    return (to_pixels @ rigid @ to_metres)[:2]
+
+
+def warp_to_vehicle(p_inf: np.ndarray, T_inf_veh: np.ndarray, inf_grid: BevGrid, veh_grid: BevGrid,
+                    nearest: bool = False) -> np.ndarray:
+    """An infrastructure-grid map (H, W) or (H, W, C) resampled into the vehicle grid (0 outside);
+    bilinear, or ``nearest`` where cells hold attributes that must not be blended."""
     rows, cols = veh_grid.shape
     interpolation = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
-    return cv2.warpAffine(p_inf.astype(np.float32), M, (cols, rows), flags=interpolation | cv2.WARP_INVERSE_MAP,
+    return cv2.warpAffine(p_inf.astype(np.float32), vehicle_to_unit_pixels(T_inf_veh, inf_grid, veh_grid),
+                          (cols, rows), flags=interpolation | cv2.WARP_INVERSE_MAP,
                           borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
 
 

@@ -203,6 +203,9 @@ class StagedBackend:
     def feature_grid(self, side: str) -> BevGrid:
         return {INFRASTRUCTURE: UNIT_GRID, VEHICLE: OWN_GRID}[side]
 
+    def occupancy(self, features: BevFeatures, grid: BevGrid) -> np.ndarray:
+        return np.zeros(grid.shape, np.float32)   # its stack's occupancy heads make P0 themselves
+
     def summary(self) -> dict:
         return {"backend": "staged"}
 

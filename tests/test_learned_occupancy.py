@@ -125,6 +125,39 @@ def test_saved_heads_load_back(tmp_path):
         np.testing.assert_array_equal(a, b)
 
 
+def _flow_only() -> LearnedOccupancy:
+    return LearnedOccupancy({side: params_of(OccupancyHead(makes_p0=False)) for side in HEADS})
+
+
+def test_heads_without_a_p0_net_take_the_detector_s_p0_and_add_the_flow_near_detections():
+    model = _flow_only()
+    assert model.takes_p0 and not _untrained()[1].takes_p0
+    dets = _cars([[20.0, 0.0]], [5.0, 0.0])
+    given = np.zeros(VEHICLE_GRID.shape, np.float32)
+    given[10:20, 30:50] = 0.7   # somewhere no detection is: the detector's P0 is kept as it is
+    p0, p1 = model.occupancy_maps(dets, VEHICLE_GRID, given)
+    np.testing.assert_array_equal(p0, given)
+    reached = np.zeros(VEHICLE_GRID.shape[0] * VEHICLE_GRID.shape[1], bool)
+    features = cell_features(dets, VEHICLE_GRID)
+    reached[features.cells] = reached[features.between] = True
+    assert p1.reshape(-1)[reached].any() and not p1.reshape(-1)[~reached].any()
+
+
+def test_p0_is_given_exactly_where_the_heads_take_it():
+    dets, given = _cars([[20.0, 0.0]], [5.0, 0.0]), np.zeros(VEHICLE_GRID.shape, np.float32)
+    with pytest.raises(ValueError, match="take P0"):
+        _flow_only().occupancy_maps(dets, VEHICLE_GRID)
+    with pytest.raises(ValueError, match="make P0 themselves"):
+        _untrained()[1].occupancy_maps(dets, VEHICLE_GRID, given)
+
+
+def test_flow_only_heads_are_refused_for_a_backend_without_an_occupancy_head(tmp_path):
+    save(GROUP, {side: OccupancyHead(makes_p0=False) for side in HEADS}, {"note": "test"}, tmp_path)
+    assert LearnedOccupancy.load(tmp_path).takes_p0
+    with pytest.raises(WeightsError, match="occupancy head, which the object backend has not"):
+        LearnedOccupancy.load(tmp_path, object())
+
+
 def test_a_short_training_run_lowers_both_losses():
     torch.set_num_threads(1)
     # the training scene the other groups' tests use
@@ -132,6 +165,17 @@ def test_a_short_training_run_lowers_both_losses():
     _, curves = training.train_side([trace], "infra", float("inf"), float("inf"), seed=0,
                                     steps={"p0": 300, "flow": 300})
     assert curves["p0_bce"][-1] < curves["p0_bce"][0]
+    assert curves["flow_loss"][-1] < curves["flow_loss"][0]
+
+
+def test_a_lidar_trace_holds_its_detector_s_p0_and_trains_the_flow_alone():
+    torch.set_num_threads(1)
+    trace = scene_trace(TraceSource.builtin("occluded-crossing", 0, first_s=2.0), "lidar")  # with its clouds
+    assert trace.vehicle.p0 is not None and len(trace.vehicle.p0) == len(trace.vehicle.t_us)
+    assert trace.vehicle.p0[0].shape == VEHICLE_GRID.shape and trace.infra.p0[0].shape == INFRA_GRID.shape
+    head, curves = training.train_side([trace], "vehicle", float("inf"), float("inf"), seed=0,
+                                       steps={"p0": 300, "flow": 200})
+    assert not hasattr(head, "p0_net") and curves["p0_bce"] is None
     assert curves["flow_loss"][-1] < curves["flow_loss"][0]
 
 

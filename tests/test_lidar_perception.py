@@ -22,8 +22,10 @@ from scenarios.classes import CLASS_INDEX
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE, Dataset
 from scenarios.geometry import wrap_angle
 from scenarios.resolve import resolve_scene
-from training.detector import (BevCenterNet, car_heading_errors, graphs, heading_shares, held_out_ap, mirrored,
-                               scene_frames, targets, train)
+from models.fusion import clear_ego_cells, warp_features_to_vehicle
+from models.lidar.occupancy import OCCUPANCY_LOGITS
+from training.detector import (FUSED, MERGED, BevCenterNet, car_heading_errors, graph_outputs, graphs, heading_shares,
+                               held_out_ap, mirrored, scene_frames, targets, train, unit_theta)
 from training.samples import TraceSource
 
 CLOUDS = "occluded-crossing@2s"   # generated with its point clouds: a few seconds
@@ -202,9 +204,11 @@ def test_the_exported_graph_computes_what_the_trained_network_does():
     net.eval()
     raster_map = torch.rand(1, len(CHANNELS), 256, 256)
     with torch.no_grad():
-        expected = net(raster_map)[0].numpy()
+        heads, occupancy = (out[0].numpy() for out in net(raster_map))
     detector = BevDetector.from_graphs(graphs(net), VEH)
-    np.testing.assert_allclose(detector.heads(detector.features(raster_map[0].numpy())), expected, atol=2e-4)
+    features = detector.features(raster_map[0].numpy())
+    np.testing.assert_allclose(detector.heads(features), heads, atol=2e-4)
+    np.testing.assert_allclose(detector.occupancy(features), occupancy, atol=2e-4)
 
 
 # --- the backend on a scene's clouds ---------------------------------------------------------
@@ -298,18 +302,45 @@ def test_feature_fusion_sends_the_backbone_s_features_and_the_vehicle_fuses_them
 def test_a_short_training_run_lowers_the_loss_and_exports_graphs_that_load(clouds):
     torch.set_num_threads(1)
     frames = scene_frames(TraceSource.builtin("occluded-crossing", 0, first_s=2.0))  # the clouds fixture's root
+    assert [side.kind for side in frames.sides] == [VEHICLE, INFRASTRUCTURE, MERGED, FUSED]
+    fused = frames.sides[-1]
+    assert len(fused.unit_rasters) == len(fused.T_inf_veh) == len(fused) > 0
     arrays, record = train([frames], budget_s=float("inf"), seed=0, max_steps=50, batch=2)
     assert record["steps"] == 50 and record["held_out"] is None  # one scene: nothing to hold out
     assert record["loss"][-1] < record["loss"][0] and record["direction_loss_last"] > 0
+    assert record["occupancy_loss_last"] > 0
     detector = BevDetector.from_graphs(arrays["detector"], VEH)
-    assert detector.heads(detector.features(frames.sides[0].rasters[0].astype(np.float32) / 255)).shape == \
-        (HEADS, 64, 64)
+    features = detector.features(frames.sides[0].rasters[0].astype(np.float32) / 255)
+    assert detector.heads(features).shape == (HEADS, 64, 64)
+    assert detector.occupancy(features).shape == (OCCUPANCY_LOGITS, 64, 64)
     # the held-out evaluation of the exported graphs, as the nodes run them, on the first frames of each kind
-    short = [replace(side, **{name: getattr(side, name)[:4] for name in ("rasters", "grounds", "boxes", "classes",
-                                                                        "poses", "t_us")}) for side in frames.sides]
-    scores = held_out_ap(lambda raster_map: detector.heads(detector.features(raster_map)), short)
-    assert set(scores) == {VEHICLE, INFRASTRUCTURE, "merged"}
+    lists = ("rasters", "grounds", "boxes", "classes", "poses", "t_us", "unit_rasters", "T_inf_veh")
+    short = [replace(side, **{name: getattr(side, name)[:4] for name in lists}) for side in frames.sides]
+    scores = held_out_ap(graph_outputs(detector), short)
+    assert set(scores) == {VEHICLE, INFRASTRUCTURE, MERGED, FUSED}
     for kind in scores.values():
         assert kind["frames"] == 4 and set(kind["car_heading"]) == {"raw", "along_motion"}
+        assert set(kind["occupancy_p0"]) == {"iou_near", "iou_far"}
         for shares in kind["car_heading"].values():
             assert shares["cars"] == 0 or sum(v for k, v in shares.items() if k != "cars") == pytest.approx(1, abs=2e-3)
+
+
+def test_training_warps_a_unit_s_features_as_the_vehicle_does():
+    """The torch warp feature fusion trains through (``unit_theta``, ``grid_sample``) against the
+    one the vehicle runs (``models.fusion``, OpenCV), on a map of random features and a chain that
+    turns and moves the unit's grid."""
+    rng = np.random.default_rng(3)
+    unit = rng.uniform(0, 1, (FEATURES, 64, 64)).astype(np.float32)
+    yaw = np.radians(37.0)
+    T_inf_veh = np.eye(4)
+    T_inf_veh[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+    T_inf_veh[:3, 3] = (-31.0, 12.5, -4.0)
+    unit_grid, own_grid = RASTERS[INFRASTRUCTURE].output, VEH.output
+    expected = warp_features_to_vehicle(unit, T_inf_veh, unit_grid, own_grid)
+    theta = torch.from_numpy(unit_theta(T_inf_veh)[None].astype(np.float32))
+    sampling = torch.nn.functional.affine_grid(theta, [1, FEATURES, 64, 64], align_corners=False)
+    got = torch.nn.functional.grid_sample(torch.from_numpy(unit[None]), sampling, align_corners=False)[0].numpy()
+    got = clear_ego_cells(np.moveaxis(got, 0, -1), own_grid)
+    assert (expected > 0).mean() > 0.2   # much of the unit's grid lies in the vehicle's
+    # OpenCV interpolates with weights of 1/32
+    np.testing.assert_allclose(np.moveaxis(got, -1, 0), expected, atol=0.04)

@@ -125,6 +125,9 @@ def main(argv: list[str] | None = None) -> None:
             print(f"python -m training: --group {group} runs the earlier groups' weights from the weights folder: {e}",
                   file=sys.stderr)
             sys.exit(2)
+        except TrainingDataError as e:
+            print(f"python -m training: --group {group}: {e}", file=sys.stderr)
+            sys.exit(2)
         path = weights.save(group, modules, {"seed": args.seed, "training_scenes": scenes, "traces": which}, out)
         record["groups"][group] = {**curves, "wall_s": round(time.monotonic() - group_started, 1),
                                    "weights_bytes": path.stat().st_size}

@@ -4,10 +4,12 @@ Two stages per side, each head in its own grid:
 
 1. P0, supervised: binary cross-entropy of the head's P0 against the ground-truth occupancy of
    that side's own labelled boxes in the same frame (``evaluation.occupancy.occupancy_of_boxes``),
-   on the cells the detections reach.
+   on the cells the detections reach. A stack whose detector has an occupancy head (``lidar``)
+   has no such stage: its P0 is the detector's (``models.lidar.occupancy``, trained with the
+   detector), which the traces hold, and its heads are the flow nets alone.
 2. P1 (OccFlowNet), self-supervised, labels-free: for a frame k and a later frame k' of the same
    side (2, 5, 7, 10, 12, 15, 17 and 20 frames later, i.e. Δ = t_k' - t_k from about 0.2 to 2 s),
-   the target is the stage-1 head's own P0 computed from the detections of frame k', carried into
+   the target is P0 of frame k' (the stage-1 head's own, or the detector's), carried into
    frame k's grid through the side's own sensor poses (bilinear). What is judged downstream is
    whether P0(k) + Δ P1(k) reaches 0.5 (clipping to [0, 1] never changes that), so the loss reads
    the margin m = P0 + Δ P1 - 0.5 through sigmoid(10 m): one minus the soft IoU of the batch
@@ -65,6 +67,7 @@ class SideSamples:
     xy: np.ndarray            # (N, 2)
     frame: np.ndarray         # (N,) index into ``frames``
     frames: list[tuple[int, int]]  # (trace, frame k)
+    p0: np.ndarray | None     # (N,) the detector's P0 there, where the traces have it
 
 
 def _side_samples(traces: list[SceneTrace], side: str, rng: np.random.Generator) -> SideSamples:
@@ -80,13 +83,16 @@ def _side_samples(traces: list[SceneTrace], side: str, rng: np.random.Generator)
             pick = rng.choice(len(features.cells), min(CELLS_PER_FRAME, len(features.cells)), replace=False)
             cells = features.cells[pick]
             truth = occupancy_of_boxes(trace_side.truth_boxes[k], grid).reshape(-1)[cells]
+            p0 = trace_side.p0[k].reshape(-1)[cells] if trace_side.p0 is not None else np.full(len(cells), np.nan)
             parts.append((features.values[pick], truth.astype(np.float32), centres[cells].astype(np.float32),
-                          np.full(len(cells), len(frames))))
+                          np.full(len(cells), len(frames)), p0.astype(np.float32)))
             frames.append((t, k))
     if not parts:
         raise ValueError(f"no {side} detections in the training traces")
-    features, occupied, xy, frame = (np.concatenate(column) for column in zip(*parts))
-    return SideSamples(features, occupied, xy, frame, frames)
+    features, occupied, xy, frame, p0 = (np.concatenate(column) for column in zip(*parts))
+    if np.isnan(p0).any() and not np.isnan(p0).all():
+        raise ValueError(f"{side} traces with and without the detector's P0: train on one perception backend")
+    return SideSamples(features, occupied, xy, frame, frames, None if np.isnan(p0).all() else p0)
 
 
 def _bilinear(image: np.ndarray, grid: BevGrid, xy: np.ndarray) -> np.ndarray:
@@ -104,10 +110,11 @@ def _bilinear(image: np.ndarray, grid: BevGrid, xy: np.ndarray) -> np.ndarray:
 
 
 def _flow_targets(head: OccupancyHead, traces: list[SceneTrace], side: str, samples: SideSamples):
-    """Per training cell and later step: the head's own P0 there at t_k', Δ in seconds, and
-    whether frame k' exists. Labels-free: only the side's detections and sensor poses."""
+    """Per training cell and later step: P0 there at t_k' (the detector's where the traces hold it,
+    else the head's own), Δ in seconds, and whether frame k' exists. Labels-free: only the side's
+    perception and sensor poses."""
     grid = SIDE_GRIDS[side]
-    model = LearnedOccupancy({side: params_of(head)})
+    model = LearnedOccupancy({side: params_of(head)}) if samples.p0 is None else None
     n = len(samples.occupied)
     target, dt, valid = (np.zeros((n, len(FLOW_STEPS)), np.float32) for _ in range(3))
     by_trace: dict[int, list[int]] = {}
@@ -124,7 +131,8 @@ def _flow_targets(head: OccupancyHead, traces: list[SceneTrace], side: str, samp
                 if later >= len(trace_side.t_us):
                     continue
                 if later not in teacher:
-                    teacher[later] = model.occupancy_maps(trace_side.detections[later], grid)[0]
+                    teacher[later] = trace_side.p0[later].astype(np.float32) if model is None else \
+                        model.occupancy_maps(trace_side.detections[later], grid)[0]
                 to_later = invert(trace_side.T_sensor_world[later]) @ trace_side.T_sensor_world[k]
                 moved = transform_points(to_later, samples.xy[rows].astype(np.float64))
                 target[rows, j] = _bilinear(teacher[later], grid, moved)
@@ -145,16 +153,21 @@ def train_side(traces: list[SceneTrace], side: str, deadline_p0: float, deadline
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
     samples = _side_samples(traces, side, rng)
-    head = OccupancyHead()
+    head = OccupancyHead(makes_p0=samples.p0 is None)
     x = torch.from_numpy(samples.features)
     occupied = torch.from_numpy(samples.occupied)
-    bce = nn.BCEWithLogitsLoss()
-    p0_curve = _train_stage(lambda idx: bce(head.p0_logit(x[idx]), occupied[idx]), head.p0_net.parameters(),
-                            len(occupied), steps["p0"], deadline_p0, rng)
+    p0_curve = None
+    if samples.p0 is None:
+        bce = nn.BCEWithLogitsLoss()
+        p0_curve = _train_stage(lambda idx: bce(head.p0_logit(x[idx]), occupied[idx]), head.p0_net.parameters(),
+                                len(occupied), steps["p0"], deadline_p0, rng)
     head.eval()
     target, dt, valid = (torch.from_numpy(a) for a in _flow_targets(head, traces, side, samples))
-    with torch.no_grad():
-        p0 = torch.sigmoid(head.p0_logit(x))
+    if samples.p0 is None:
+        with torch.no_grad():
+            p0 = torch.sigmoid(head.p0_logit(x))
+    else:
+        p0 = torch.from_numpy(samples.p0)
 
     def flow_loss(idx: np.ndarray) -> torch.Tensor:
         margin = p0[idx, None] + dt[idx] * head.flow(x[idx], p0[idx])[:, None] - 0.5
@@ -172,11 +185,13 @@ def train_side(traces: list[SceneTrace], side: str, deadline_p0: float, deadline
                   "flow_loss": flow_curve, "curve_every_steps": CURVE_EVERY}
 
 
-MapsFn = Callable[[Detections, BevGrid], tuple[np.ndarray, np.ndarray]]
+MapsFn = Callable[[Detections, BevGrid, np.ndarray | None], tuple[np.ndarray, np.ndarray]]
 
 
 def evaluate(maps: MapsFn, traces: list[SceneTrace], side: str, times_s=EVAL_TIMES_S) -> dict:
-    """IoU near / far of clip(P0 + t P1) against the side's labels at t, in the frame at capture."""
+    """IoU near / far of clip(P0 + t P1) against the side's labels at t, in the frame at capture;
+    ``maps`` is given each frame's detections, the grid and the detector's P0 (where the traces
+    hold it)."""
     grid = SIDE_GRIDS[side]
     accumulators = {t: OccupancyAccumulator(grid) for t in times_s}
     for trace in traces:
@@ -185,7 +200,8 @@ def evaluate(maps: MapsFn, traces: list[SceneTrace], side: str, times_s=EVAL_TIM
         for k in range(0, len(times), EVAL_STRIDE):
             if times[k] + max(times_s) > times[-1] + 0.05:
                 break
-            p0, p1 = maps(trace_side.detections[k], grid)
+            given = trace_side.p0[k].astype(np.float32) if trace_side.p0 is not None else None
+            p0, p1 = maps(trace_side.detections[k], grid, given)
             for t, accumulator in accumulators.items():
                 j = int(np.argmin(np.abs(times - times[k] - t)))
                 boxes = transform_boxes(invert(trace_side.T_sensor_world[k]) @ trace_side.T_sensor_world[j],
@@ -199,7 +215,8 @@ def evaluate(maps: MapsFn, traces: list[SceneTrace], side: str, times_s=EVAL_TIM
 
 def evaluate_against_analytic(model: LearnedOccupancy, traces: list[SceneTrace]) -> dict:
     return {side: {"learned": evaluate(model.occupancy_maps, traces, side),
-                   "analytic": evaluate(occupancy_from_detections, traces, side)} for side in SIDE_GRIDS}
+                   "analytic": evaluate(lambda dets, grid, _: occupancy_from_detections(dets, grid), traces, side)}
+            for side in SIDE_GRIDS}
 
 
 def train(traces: list[SceneTrace], budget_s: float, seed: int) -> tuple[dict[str, nn.Module], dict]:

@@ -16,9 +16,11 @@ from scipy.optimize import linear_sum_assignment
 
 from evaluation.ground_truth import SequenceTruth
 from models.detections import Detections
-from models.perception import DEFAULT, Perception, PerceptionSource, SensorFrame, backend_class, build_perception
+from models.perception import (DEFAULT, BevStages, Perception, PerceptionSource, SensorFrame, backend_class,
+                               build_perception)
 from scenarios.classes import CLASS_INDEX
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE, Dataset
+from scenarios.geometry import INFRA_GRID, VEHICLE_GRID
 from scenarios.maps import HDMap
 from scenarios.resolve import resolve_root, resolve_scene
 from scenarios.synthetic.scenes import BUILTIN_SCENES
@@ -96,6 +98,7 @@ class SideTrace:
     truth_boxes: list[np.ndarray]    # (M, 7) that side's own labels
     truth_classes: list[np.ndarray]  # (M,)
     truth_of: list[np.ndarray]       # (N,) per detection: index into that frame's labels, -1 false positive
+    p0: list[np.ndarray] | None = None   # float16 over the side's occupancy grid: its detector's occupancy head's
 
 
 @dataclass(frozen=True)
@@ -147,9 +150,14 @@ def assign_truth(dets: Detections, boxes: np.ndarray, classes: np.ndarray, gate_
     return out
 
 
+OCCUPANCY_GRIDS = {VEHICLE: VEHICLE_GRID, INFRASTRUCTURE: INFRA_GRID}   # the sides' occupancy maps'
+
+
 def side_trace(dataset: Dataset, sequence: str | None, side: str, seed: int, perception: Perception) -> SideTrace:
-    """Run that side's perception over every frame, as its node does."""
-    t_us, poses, dets, boxes, classes, truth_of = [], [], [], [], [], []
+    """Run that side's perception over every frame, as its node does (with the P0 of its detector's
+    occupancy head, where it has one)."""
+    t_us, poses, dets, boxes, classes, truth_of, p0 = [], [], [], [], [], [], []
+    has_p0 = isinstance(perception, BevStages)
     for frame in dataset.sequence_frames(side, sequence):
         labels = dataset.labels(frame)  # the truth each module learns from, never the backend's input
         sensor = SensorFrame.of(dataset, frame)
@@ -164,8 +172,10 @@ def side_trace(dataset: Dataset, sequence: str | None, side: str, seed: int, per
         boxes.append(b)
         classes.append(c)
         truth_of.append(assign_truth(d, b, c))
+        if has_p0:
+            p0.append(perception.occupancy(perception.features(sensor), OCCUPANCY_GRIDS[side]).astype(np.float16))
     return SideTrace(np.array(t_us, np.int64), np.stack(poses) if poses else np.zeros((0, 4, 4)), dets, boxes,
-                     classes, truth_of)
+                     classes, truth_of, p0 if has_p0 else None)
 
 
 def scene_trace(source: TraceSource, perception: str = DEFAULT) -> SceneTrace:

@@ -45,7 +45,7 @@ from models.learned.planner import LearnedPlanner
 from models.learned.queries import QueryModules
 from models.learned.weights import weights_dir
 from models.mapping import MAPPING_REACH_M, POLYLINE_POINTS, MapElements, MapPerception
-from models.perception import Perception, SensorFrame
+from models.perception import BevFeatures, Perception, SensorFrame
 from models.planner import HISTORY_FRAMES
 from protocol.messages import Fusion, HybridFrame
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE
@@ -157,7 +157,7 @@ class VehiclePipeline:
         self.mapper = (MapPerception(self.hd_map, VEHICLE_GRID, self.seed + 1, reach_m=MAPPING_REACH_M)
                        if self.hd_map else None)
         self.weights = weights_dir(self.perception.weights_stack)
-        self.occupancy = LearnedOccupancy.load(self.weights)
+        self.occupancy = LearnedOccupancy.load(self.weights, self.perception)
         self.queries = QueryModules.load(self.weights) if self.fusion == Fusion.UNIV2X else None
         self.handover = TrackHandover()
 
@@ -183,7 +183,7 @@ class VehiclePipeline:
         own = self.perception.perceive(sensor)
         lanes = self.mapper.perceive(sensor.T_sensor_world) if self.mapper else \
             MapElements(np.zeros((0, POLYLINE_POINTS, 2), np.float32), np.zeros(0, np.uint8))
-        occupancy, _ = self.occupancy.occupancy_maps(own, VEHICLE_GRID)
+        occupancy = self._occupancy(own, self.perception, sensor)
         clock.lap("perception")
         alone = _Fused(own, None, lanes, occupancy)
         units = sorted(units, key=lambda unit: unit.sender)
@@ -228,26 +228,28 @@ class VehiclePipeline:
         for unit in units:
             detections = fuse_agents(detections, self._late_agents(unit.frame, unit.T_inf_veh), Fusion.LATE)
         clock.lap("fuse")
-        occupancy, _ = self.occupancy.occupancy_maps(detections, VEHICLE_GRID)
+        occupancy = self._occupancy(detections, self.perception, sensor)   # boxes alone crossed the wire
         clock.lap("occupancy")
         return replace(alone, detections=detections, occupancy=occupancy)
 
     def _fuse_early(self, sensor: SensorFrame, alone: _Fused, units: list[UnitView], clock: _Stopwatch) -> _Fused:
         own = detected = alone.detections
         clouds = [(unit.frame.points.cloud(), unit.T_inf_veh) for unit in units if unit.frame.points is not None]
+        perceived = (self.perception, sensor)   # what the occupancy's P0 is read from
         if clouds:
             if self.union_perception is None:  # the vehicle's intake refuses such frames before they get here
                 raise ValueError("early fusion of point clouds needs a perception backend that reads points")
             merged = merge_clouds(sensor.cloud(), clouds)
             clock.lap("sync")
-            detected = self.union_perception.perceive(replace(sensor, points=merged))
+            perceived = (self.union_perception, replace(sensor, points=merged))
+            detected = self.union_perception.perceive(perceived[1])
             clock.lap("perception")
         maps = [unit for unit in units if unit.frame.features is not None]
         if maps or not clouds:  # (no unit sent either: the vehicle's own map, decoded as with one)
             detected = self._fuse_maps(detected, maps, clock)
         detections = self._with_own_ids(detected, own)
         clock.lap("fuse")
-        occupancy, _ = self.occupancy.occupancy_maps(detections, VEHICLE_GRID)
+        occupancy = self._occupancy(detections, *perceived)
         clock.lap("occupancy")
         return replace(alone, detections=detections, occupancy=occupancy)
 
@@ -260,15 +262,24 @@ class VehiclePipeline:
         warped = [warp_features_to_vehicle(unit.frame.bev_features.values("features"), unit.T_inf_veh, unit_grid,
                                            own_grid) for unit in sent]
         clock.lap("sync")
-        fused = functools.reduce(fuse_features, warped, own.features)
+        fused = replace(own, features=functools.reduce(fuse_features, warped, own.features))
         clock.lap("fuse")
-        detected = self.union_perception.detect(sensor, replace(own, features=fused))
+        detected = self.union_perception.detect(sensor, fused)
         clock.lap("perception")
         detections = self._with_own_ids(detected, alone.detections)
         clock.lap("fuse")
-        occupancy, _ = self.occupancy.occupancy_maps(detections, VEHICLE_GRID)
+        occupancy = self._occupancy(detections, self.union_perception, sensor, fused)
         clock.lap("occupancy")
         return replace(alone, detections=detections, occupancy=occupancy)
+
+    def _occupancy(self, detections: Detections, perception: Perception, sensor: SensorFrame,
+                   features: BevFeatures | None = None) -> np.ndarray:
+        """The vehicle's P0 of ``detections``. Where the occupancy heads take P0 (``takes_p0``), it is
+        the detector's occupancy head's of ``features`` (by default ``perception``'s own of ``sensor``)."""
+        p0 = None
+        if self.occupancy.takes_p0:
+            p0 = perception.occupancy(features or perception.features(sensor), VEHICLE_GRID)
+        return self.occupancy.occupancy_maps(detections, VEHICLE_GRID, p0)[0]
 
     def _with_own_ids(self, detected: Detections, own: Detections) -> Detections:
         """``detected`` under the vehicle's own track ids where an object is one it tracks itself

@@ -1,14 +1,16 @@
 """The learned occupancy head: a side's probability map P0 and its flow P1 (per second), so that
 P(t) = clip(P0 + t P1, 0, 1) over the next 2 s travels as two maps instead of T.
 
-Input is the side's tracked detections. Every cell near a detection, or on the path its box
+Input is the side's tracked detections (and, for a stack whose detector has an occupancy head,
+its P0: ``LearnedOccupancy.takes_p0``). Every cell near a detection, or on the path its box
 sweeps over the horizon at its tracked velocity, gets a feature vector describing two boxes:
 the highest-scored box whose (widened) footprint covers the cell now, and the highest-scored box
 whose widened sweep covers it. A box is described by the cell's signed distance to its footprint
 moved to each of ``FEATURE_TIMES_S``, its score, speed and class. Two small per-cell MLPs turn
-that into P0 (a perception head, supervised by the side's labels) and P1 (the OccFlowNet,
-self-supervised on the side's later P0). Cells no detection reaches stay exactly 0 in both maps:
-nothing is known there, and the maps stay sparse for the wire's compression.
+that into P0 (a perception head, supervised by the side's labels; absent where the detector has
+its own) and P1 (the OccFlowNet, self-supervised on the side's later P0). Cells no detection
+reaches stay exactly 0 in P1, and in P0 where it is made here: nothing is known there, and the
+maps stay sparse for the wire's compression (a detector's P0 is floored for the same reason).
 
 Why per cell rather than a convolution over the grid: what a cell needs to know (how far it lies
 from a box now and after the box moved for up to 2 s, i.e. up to 30 m) would take a receptive
@@ -151,7 +153,7 @@ _BETWEEN_KERNEL = np.outer([0.5, 1.0, 0.5], [0.5, 1.0, 0.5]).astype(np.float32)
 
 
 def _interpolated(maps: np.ndarray, features: CellFeatures, grid: BevGrid) -> np.ndarray:
-    """(2, B) values at ``features.between``: the mean of the 1 m samples around each, weighted
+    """(len(maps), B) values at ``features.between``: the mean of the 1 m samples around each, weighted
     bilinearly, over those that were computed."""
     sampled = np.zeros(maps.shape[1], np.float32)
     sampled[features.cells[features.coarse]] = 1.0
@@ -185,7 +187,16 @@ def occupancy(ops, p, x):
 
 def _probes(heads: dict[str, Params]) -> list[weights.Probe]:
     x = np.zeros((1, CELL_FEATURES), np.float32)
-    return [(side, lambda p=p: np.stack(occupancy(NUMPY, p, x), axis=1), 2) for side, p in heads.items()]
+
+    def forward(p: Params) -> np.ndarray:
+        if _takes_p0(p):
+            return flow(NUMPY, p, x, np.zeros(1, np.float32))[:, None]
+        return np.stack(occupancy(NUMPY, p, x), axis=1)
+    return [(side, lambda p=p: forward(p), 1 if _takes_p0(p) else 2) for side, p in heads.items()]
+
+
+def _takes_p0(head: Params) -> bool:
+    return not hasattr(head, "p0_net")
 
 
 def side_of(grid: BevGrid) -> str:
@@ -196,23 +207,53 @@ def side_of(grid: BevGrid) -> str:
 
 
 class LearnedOccupancy:
-    """The heads of both sides; ``occupancy_maps`` picks the one of the grid it is given."""
+    """The heads of both sides; ``occupancy_maps`` picks the one of the grid it is given. A stack
+    whose detector has an occupancy head of its own (``lidar``: P0 from the BEV features,
+    ``models.lidar.occupancy``) ships the flow nets alone, and ``takes_p0``: its maps are given P0."""
 
     def __init__(self, heads: dict[str, Params]):
         self.heads = heads
+        kinds = {_takes_p0(head) for head in heads.values()}
+        if len(kinds) != 1:
+            raise ValueError("occupancy heads of both kinds: each side's must have a P0 net, or none")
+        self.takes_p0 = kinds.pop()
 
     @classmethod
-    def load(cls, directory: Path | None = None) -> "LearnedOccupancy":
-        return cls(weights.read_params(GROUP, list(HEADS), _probes, directory)[0])
+    def load(cls, directory: Path | None = None, backend: object | None = None) -> "LearnedOccupancy":
+        """The shipped (or ``directory``'s) heads; with ``backend``, the perception whose detections
+        they will read, heads that take P0 are refused unless it has an occupancy head."""
+        path = weights.weights_path(GROUP, directory)
+        params, _ = weights.read_params(GROUP, list(HEADS), _probes, directory)
+        try:
+            model = cls(params)
+        except ValueError as e:
+            raise weights.WeightsError(path, str(e)) from None
+        if backend is not None and model.takes_p0 and not hasattr(backend, "occupancy"):
+            raise weights.WeightsError(path, f"these occupancy heads take P0 from a detector's occupancy head, which "
+                                             f"the {type(backend).__name__} backend has not")
+        return model
 
-    def maps_from_features(self, features: CellFeatures, grid: BevGrid) -> tuple[np.ndarray, np.ndarray]:
+    def maps_from_features(self, features: CellFeatures, grid: BevGrid,
+                           p0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        if self.takes_p0 != (p0 is not None):
+            raise ValueError("these occupancy heads take P0 from the detector's occupancy head" if self.takes_p0
+                             else "these occupancy heads make P0 themselves: give none")
         maps = np.zeros((2, grid.shape[0] * grid.shape[1]), np.float32)
+        if p0 is not None:
+            maps[0] = p0.reshape(-1)
         if len(features.cells):
-            p0, p1 = occupancy(NUMPY, self.heads[side_of(grid)], features.values)
-            maps[:, features.cells] = np.stack([p0, p1])
-            maps[:, features.between] = _interpolated(maps, features, grid)
+            head = self.heads[side_of(grid)]
+            if p0 is None:
+                maps[:, features.cells] = np.stack(occupancy(NUMPY, head, features.values))
+            else:
+                maps[1, features.cells] = flow(NUMPY, head, features.values, maps[0, features.cells])
+            made = slice(0, 2) if p0 is None else slice(1, 2)   # a given P0 is known at every cell
+            maps[made, features.between] = _interpolated(maps[made], features, grid)
         return maps[0].reshape(grid.shape), maps[1].reshape(grid.shape)
 
-    def occupancy_maps(self, dets: Detections, grid: BevGrid) -> tuple[np.ndarray, np.ndarray]:
-        """P0 (probability) and P1 (per second), float32 (H, W), in the side's grid."""
-        return self.maps_from_features(cell_features(dets, grid), grid)
+    def occupancy_maps(self, dets: Detections, grid: BevGrid,
+                       p0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """P0 (probability) and P1 (per second), float32 (H, W), in the side's grid. P0 is ``p0``
+        where these heads take it (``takes_p0``), else made from the detections; P1 is 0 where no
+        detection reaches."""
+        return self.maps_from_features(cell_features(dets, grid), grid, p0)

@@ -131,10 +131,14 @@ def build_query_modules(feature_dim: int | None = None) -> dict[str, nn.Module]:
 
 
 class OccupancyHead(nn.Module):
-    def __init__(self):
+    """A side's occupancy nets: P0's, unless the stack's detector gives P0 (``makes_p0`` false), and
+    the flow's."""
+
+    def __init__(self, makes_p0: bool = True):
         super().__init__()
         width = occupancy.HIDDEN
-        self.p0_net = _mlp(occupancy.CELL_FEATURES, width, width, 1, activation=nn.ReLU)
+        if makes_p0:
+            self.p0_net = _mlp(occupancy.CELL_FEATURES, width, width, 1, activation=nn.ReLU)
         self.flow_net = _mlp(occupancy.CELL_FEATURES + 1, width, width, 1, activation=nn.ReLU)
 
     def p0_logit(self, x: torch.Tensor) -> torch.Tensor:

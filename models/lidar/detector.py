@@ -1,11 +1,12 @@
 """The BEV detector network at inference: the trained graphs, run by OpenCV's DNN module.
 
 Training (``training.detector``) defines the network in torch, folds each batch norm into its
-convolution and exports it as two ONNX graphs into the weights file ``detector.npz`` of the
-``lidar`` stack (the bytes under ``detector/backbone`` and ``detector/heads``, read without
-pickles like every weights file): the backbone, from the raster to the BEV features (``FEATURES`` channels at the output
-grid), and the heads, from the features to the output maps (``models.lidar.heads``). Apart,
-because the features are what feature fusion sends and what the agent queries are read from.
+convolution and exports it as three ONNX graphs into the weights file ``detector.npz`` of the
+``lidar`` stack (the bytes under ``detector/<graph>``, read without pickles like every weights
+file): the backbone, from the raster to the BEV features (``FEATURES`` channels at the output
+grid), the heads, from the features to the output maps (``models.lidar.heads``), and the
+occupancy head, from the features to P0's logits (``models.lidar.occupancy``). Apart, because
+the features are what feature fusion sends and what the agent queries are read from.
 The nodes run the graphs with OpenCV, on one thread, and never import torch: the network exists
 once, as trained.
 """
@@ -18,12 +19,13 @@ import numpy as np
 
 from ..learned.weights import WeightsError, read, weights_dir, weights_path
 from .heads import HEADS
+from .occupancy import OCCUPANCY_LOGITS
 from .raster import CHANNELS, STRIDE, RasterGrid
 
 GROUP = "detector"
 STACK = "lidar"   # the weights folder it is shipped in
 FEATURES = 32
-GRAPHS = ("backbone", "heads")
+GRAPHS = ("backbone", "heads", "occupancy")
 
 
 def _net(graph: np.ndarray, name: str) -> cv2.dnn.Net:
@@ -42,6 +44,7 @@ def _run(net: cv2.dnn.Net, x: np.ndarray) -> np.ndarray:
 class BevDetector:
     backbone: cv2.dnn.Net
     head: cv2.dnn.Net
+    occupancy_head: cv2.dnn.Net
 
     @classmethod
     def load(cls, raster: RasterGrid) -> "BevDetector":
@@ -60,13 +63,15 @@ class BevDetector:
         missing = [name for name in GRAPHS if name not in graphs]
         if missing:
             raise ValueError(f"no {' or '.join(missing)} graph in the detector's weights (has {sorted(graphs)})")
-        detector = cls(_net(graphs["backbone"], "backbone"), _net(graphs["heads"], "heads"))
+        detector = cls(*(_net(graphs[name], name) for name in GRAPHS))
         rows, cols = raster.grid.shape
         out_rows, out_cols = rows // STRIDE, cols // STRIDE
-        expected = {"features": (FEATURES, out_rows, out_cols), "heads": (HEADS, out_rows, out_cols)}
+        expected = {"features": (FEATURES, out_rows, out_cols), "heads": (HEADS, out_rows, out_cols),
+                    "occupancy": (OCCUPANCY_LOGITS, out_rows, out_cols)}
         try:
             features = detector.features(np.zeros((len(CHANNELS), rows, cols), np.float32))
-            shapes = {"features": features.shape, "heads": detector.heads(features).shape}
+            shapes = {"features": features.shape, "heads": detector.heads(features).shape,
+                      "occupancy": detector.occupancy(features).shape}
         except cv2.error as e:
             raise ValueError(f"the detector graphs do not run on a {rows} x {cols} raster: "
                              f"{str(e).strip()[:200]}") from None
@@ -81,3 +86,7 @@ class BevDetector:
     def heads(self, features: np.ndarray) -> np.ndarray:
         """``(HEADS, R, C)`` output maps of the features."""
         return _run(self.head, features)
+
+    def occupancy(self, features: np.ndarray) -> np.ndarray:
+        """``(OCCUPANCY_LOGITS, R, C)`` occupancy logits of the features (``models.lidar.occupancy``)."""
+        return _run(self.occupancy_head, features)

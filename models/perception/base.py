@@ -27,7 +27,8 @@ A backend's module names its class ``BACKEND``, so that these are read before on
 
 A backend with a learned BEV detector also exposes its two stages (``BevStages``), which feature
 fusion runs apart: the backbone's features of a frame, and tracked detections of given features
-(the frame's own, or those fused with a unit's); ``perceive`` is the one after the other.
+(the frame's own, or those fused with a unit's), and P0 of given features (its occupancy head);
+``perceive`` is features then detect.
 """
 from __future__ import annotations
 
@@ -116,6 +117,11 @@ class BevStages(Perception, Protocol):
 
     def feature_grid(self, side: str) -> BevGrid:
         """The grid the features of a frame of ``side`` lie over (each cell's value at its centre)."""
+        ...
+
+    def occupancy(self, features: BevFeatures, grid: BevGrid) -> np.ndarray:
+        """P0, the occupancy probability now, of ``features`` (this backend's side's grid) over
+        ``grid`` (the side's occupancy grid, same frame)."""
         ...
 
 

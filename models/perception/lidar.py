@@ -7,7 +7,8 @@ tracker (``models.tracker``) for ids and velocities. Each detection carries the 
 its peak (``Detections.features``), which its agent query is made of. ``obstacles`` are the
 groups of returns above the ground in the same raster, detected or not. The stages apart
 (``BevStages``): ``features`` (read, raster, backbone) and ``detect`` (heads, decode, tracker),
-which feature fusion runs on the fused map. Nothing here reads a label.
+which feature fusion runs on the fused map; ``occupancy`` is P0 of the features, from the
+detector's occupancy head. Nothing here reads a label.
 """
 from __future__ import annotations
 
@@ -22,6 +23,7 @@ from scenarios.geometry import BevGrid, transform_points, wrap_angle
 from ..detections import Detections
 from ..lidar.detector import FEATURES, STACK, BevDetector
 from ..lidar.heads import decode
+from ..lidar.occupancy import p0_map
 from ..lidar.raster import RASTERS, RasterGrid, ground_height, obstacles, rasterize
 from ..tracker import MultiObjectTracker
 from .base import BevFeatures, PerceptionSource, SensorFrame
@@ -86,6 +88,11 @@ class LidarPerception:
         self.counts["headings_flipped"] += flipped
         at_peaks = np.ascontiguousarray(features.features[:, peaks.cells[:, 0], peaks.cells[:, 1]].T, np.float32)
         return Detections(boxes, velocities, peaks.scores, peaks.classes, ids, at_peaks)
+
+    def occupancy(self, features: BevFeatures, grid: BevGrid) -> np.ndarray:
+        """P0 of ``features`` (the frame's own, or a fused map over the same grid) over ``grid``, the
+        side's occupancy grid in the same frame (``models.lidar.occupancy``)."""
+        return p0_map(self.detector.occupancy(features.features), self.raster, grid)
 
     def obstacles(self, frame: SensorFrame) -> np.ndarray:
         seen = self._seen(frame)

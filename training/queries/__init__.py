@@ -33,7 +33,7 @@ from torch import nn
 
 from models.learned.queries import WEIGHTS_GROUP
 from models.learned.trainable import build_query_modules, query_modules
-from training.samples import SceneTrace, held_out_split
+from training.samples import SceneTrace, TrainingDataError, held_out_split
 
 from .evaluation import evaluate_agent_codec, evaluate_flow, evaluate_fusion, evaluate_lanes
 from .labels import track_labels
@@ -62,6 +62,9 @@ def train(traces: list[SceneTrace], budget_s: float, seed: int) -> tuple[dict[st
                     "held_out_traces": [[t.name, t.seed] for t in held_out], "curves": curves}
     labels = [track_labels(t) for t in training]
     pool = agent_pool(training, features is not None)
+    if len(pool) == 0:
+        raise TrainingDataError("no detection in the training traces to train the agent queries on (was the "
+                                "perception's detector trained?)")
     record["agent_detections"] = len(pool)
     record["agent_queries_of"] = "boxes" if features is None else f"the detector's {features}-channel features"
     train_agent_codec(modules, pool, gen, schedule, curves)
