@@ -32,7 +32,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from models.perception import DEFAULT as DEFAULT_PERCEPTION  # noqa: E402
-from models.perception import add_perception_argument, has_bev_features  # noqa: E402
+from models.perception import add_perception_argument, can_cache, has_bev_features  # noqa: E402
 from scenarios.resolve import resolve_scene  # noqa: E402
 from scenarios.synthetic.scenes import BUILTIN_SCENES, DEFAULT_SCENE  # noqa: E402
 
@@ -129,22 +129,24 @@ def _mean_spread(values: list) -> tuple[float | None, float | None]:
 
 def run_points(points: list[Point], scenes: list[str], seeds: list[int], desc: str, seconds: float | None = None,
                done: dict | None = None, jobs: int = 1,
-               perception: str = DEFAULT_PERCEPTION) -> dict[str, list[PairRun]]:
+               perception: str = DEFAULT_PERCEPTION, perception_cache: bool = True) -> dict[str, list[PairRun]]:
     """Both nodes for every point on every scene (its first ``seconds`` if given) and seed, ``jobs``
     runs at a time, each side perceiving with the ``perception`` backend: the runs of each point, by
     label. ``done`` holds the runs already made, by scene, seed and the point's arguments, and takes
-    the new ones."""
+    the new ones. ``perception_cache``: both nodes' perception through the perception cache, where
+    the backend can be cached (every point of a scene and seed perceives the same frames)."""
     done = {} if done is None else done
     values = {(scene, seed): f"{scene}:{seed}" + ("" if seconds is None else f"@{seconds:g}s")
               for scene in scenes for seed in seeds}
     keyed = [(p, (values[sc, se], p.infra_args, p.vehicle_args), se) for p in points for sc in scenes for se in seeds]
+    cache = ("--perception-cache",) if perception_cache and can_cache(perception) else ()
     with tempfile.TemporaryDirectory() as scratch:
         for value in values.values():
             resolve_scene(value)  # generate each scene once, before both nodes ask for it
         todo = {}
         for point, key, seed in keyed:
             if key not in done and key not in todo:
-                seeded = ("--seed", str(seed), "--perception", perception)
+                seeded = ("--seed", str(seed), "--perception", perception, *cache)
                 todo[key] = {"scene": key[0], "out_dir": Path(scratch), "infra_args": [*point.infra_args, *seeded],
                              "vehicle_args": [*point.vehicle_args, *seeded], "tag": f"run{len(todo)}"}
         done.update(run_pairs(todo, jobs, desc))
@@ -160,14 +162,16 @@ def _quick(name: str, points: list[Point]) -> list[Point]:
 
 
 def run_suite(name: str, scenes: list[str], seeds: list[int], out: Path, quick: bool = False,
-              done: dict | None = None, jobs: int = 1, perception: str = DEFAULT_PERCEPTION) -> dict:
+              done: dict | None = None, jobs: int = 1, perception: str = DEFAULT_PERCEPTION,
+              perception_cache: bool = True) -> dict:
     """One suite's runs (those in ``done`` taken from it, see ``run_points``), table and plots."""
     axis, points = _suite(name, perception)
     points = _quick(name, points) if quick else points
     seconds = QUICK_SECONDS if quick else None
     out.mkdir(parents=True, exist_ok=True)
     reports = {label: [run.vehicle for run in runs]
-               for label, runs in run_points(points, scenes, seeds, name, seconds, done, jobs, perception).items()}
+               for label, runs in run_points(points, scenes, seeds, name, seconds, done, jobs, perception,
+                                                      perception_cache).items()}
     rows = []
     for p in points:
         figures = {f: _mean_spread([figure_of(r, path) for r in reports[p.label]]) for f, path in FIGURES.items()}
@@ -269,6 +273,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="pair runs at a time (lockstep: the same results, sooner, on a machine with the cores)")
     parser.add_argument("--out", type=Path, required=True)
     add_perception_argument(parser)
+    parser.add_argument("--no-perception-cache", action="store_true",
+                        help="every run perceives every frame (by default the points of a scene and seed share the "
+                             "nodes' perception through the perception cache, where the backend can be cached)")
     args = parser.parse_args(argv)
     if args.jobs < 1:
         parser.error("--jobs must be >= 1")
@@ -277,7 +284,8 @@ def main(argv: list[str] | None = None) -> int:
     done: dict = {}
     for suite in args.suite:
         out = args.out / suite if len(args.suite) > 1 else args.out
-        results = run_suite(suite, scenes, seeds, out, args.quick, done, args.jobs, args.perception)
+        results = run_suite(suite, scenes, seeds, out, args.quick, done, args.jobs, args.perception,
+                            not args.no_perception_cache)
         print((out / "results.md").read_text())
         print(f"results, table and plots in {out} ({len(results['points'])} points)")
     return 0

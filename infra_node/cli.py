@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import NoReturn
 
 from models.bev_features import USED_CHANNELS
-from models.perception import PerceptionError, add_perception_argument
+from models.perception import PerceptionError, add_perception_argument, add_perception_cache_argument
 from protocol.auth import Signer
 from protocol.budget import BURST_SLOTS
 from protocol.messages import FUSION_KINDS, MAX_FEATURE_CHANNELS, Fusion
@@ -41,6 +41,7 @@ def parse(argv: list[str] | None = None) -> InfraConfig:
     parser.add_argument("--feature-channels", type=int, default=64, metavar="C",
                         help=f"channels of the early-fusion map ({USED_CHANNELS} to {MAX_FEATURE_CHANNELS})")
     add_perception_argument(parser)
+    add_perception_cache_argument(parser)
     parser.add_argument("--vehicles", type=int, default=1, metavar="N",
                         help="how many vehicles to wait for before the replay starts (lockstep with several: "
                              "every one from the first frame on; default: %(default)s)")
@@ -64,7 +65,8 @@ def parse(argv: list[str] | None = None) -> InfraConfig:
     return InfraConfig(scene=args.scene, rsu_id=args.rsu_id, hz=args.hz, rate=args.rate, budget_bps=args.budget_bps,
                        clock=args.clock, seed=args.seed, fusion=args.fusion, feature_channels=args.feature_channels,
                        signer=signer, vehicles=args.vehicles, report=args.report, verbose=args.verbose, zenoh=args,
-                       budget_burst=args.budget_burst, perception=args.perception)
+                       budget_burst=args.budget_burst, perception=args.perception,
+                       perception_cache=args.perception_cache)
 
 
 def main(argv: list[str] | None = None) -> NoReturn:

@@ -20,7 +20,7 @@ from tqdm import tqdm
 
 from models.learned.weights import use_node_threads
 from models.perception import DEFAULT as DEFAULT_PERCEPTION
-from models.perception import PerceptionSource, build_perception, require_bev_features
+from models.perception import PerceptionSource, build_perception, require_bev_features, uses_perception_cache
 from protocol.budget import BURST_SLOTS, CUT, ByteBudget, LaneSchedule, select
 from protocol.codec import encode
 from protocol.messages import CHANNELS, Fusion, Tick, WireError
@@ -56,6 +56,7 @@ class InfraConfig:
     zenoh: object = None   # the argparse namespace of the zenoh flags
     budget_burst: float = BURST_SLOTS   # the budget's token bucket, in publish slots' worth of bytes
     perception: str = DEFAULT_PERCEPTION   # the backend, NAME[:ARG] (models.perception)
+    perception_cache: bool = False         # through the perception cache (models.perception.cache)
 
 
 @dataclass
@@ -147,7 +148,8 @@ def run(config: InfraConfig) -> dict:
         use_node_threads()
         perception = build_perception(config.perception,
                                       PerceptionSource(dataset, INFRASTRUCTURE, config.seed, config.scene,
-                                                       say=CONSOLE.say))
+                                                       say=CONSOLE.say),
+                                      cached=uses_perception_cache(config.perception_cache, config.fusion, CONSOLE.say))
         # under a budget the query flow travels in the shipped basis: 32 coefficients, not 256 numbers
         producer = HybridProducer(dataset, resolved.sequence, config.rsu_id, config.seed, perception,
                                   fusion=config.fusion, feature_channels=config.feature_channels,

@@ -36,6 +36,9 @@ class TrackerConfig:
             raise ValueError(f"TrackerConfig needs positive values and max_gate_m >= gate_m, got {self}")
 
 
+_TRACK_ARRAYS = ("states", "covariances", "classes", "ids", "last_us", "updates", "keyed")   # one row per track
+
+
 @dataclass
 class MultiObjectTracker:
     config: TrackerConfig = field(default_factory=TrackerConfig)
@@ -51,6 +54,19 @@ class MultiObjectTracker:
         self.keyed = np.zeros(0, bool)           # its id came from the detector
         self.t_us: int | None = None
         self.next_id = self.first_id
+
+    def state(self) -> dict[str, np.ndarray]:
+        """What it carries from one frame to the next, as arrays (copies)."""
+        return {**{name: getattr(self, name).copy() for name in _TRACK_ARRAYS},
+                "t_us": np.array([] if self.t_us is None else [self.t_us], np.int64),
+                "next_id": np.array(self.next_id, np.int64)}
+
+    def restore(self, state: dict[str, np.ndarray]) -> None:
+        """Back to a ``state()``."""
+        for name in _TRACK_ARRAYS:
+            setattr(self, name, np.array(state[name]))
+        self.t_us = int(state["t_us"][0]) if len(state["t_us"]) else None
+        self.next_id = int(state["next_id"])
 
     def update(self, t_us: int, world_xy: np.ndarray, classes: np.ndarray,
                detector_ids: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -98,7 +114,7 @@ class MultiObjectTracker:
     def _end_stale(self, t_us: int) -> None:
         alive = (t_us - self.last_us) <= self.config.max_age_s * 1e6
         if not alive.all():
-            for name in ("states", "covariances", "classes", "ids", "last_us", "updates", "keyed"):
+            for name in _TRACK_ARRAYS:
                 setattr(self, name, getattr(self, name)[alive])
 
     def _associate(self, world_xy: np.ndarray, classes: np.ndarray,

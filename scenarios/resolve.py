@@ -68,11 +68,16 @@ def _numbered(node_id: str, prefix: str) -> int | None:
     return int(match.group(1)) if match else None
 
 
+def cache_home() -> Path:
+    """Where the project's caches lie (scenes, and ``models.perception.cache``'s): ``v2x-runtime``
+    under ``$XDG_CACHE_HOME``, else under ``~/.cache``."""
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "v2x-runtime"
+
+
 def cache_dir() -> Path:
     if "V2X_SCENE_CACHE" in os.environ:
         return Path(os.environ["V2X_SCENE_CACHE"])
-    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
-    return base / "v2x-runtime" / "scenes"
+    return cache_home() / "scenes"
 
 
 POINTCLOUDS_ENV = "V2X_SCENE_POINTCLOUDS"

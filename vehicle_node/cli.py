@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import NoReturn
 
-from models.perception import PerceptionError, add_perception_argument
+from models.perception import PerceptionError, add_perception_argument, add_perception_cache_argument
 from protocol.auth import Verifier
 from protocol.messages import Fusion
 from protocol.process import node_main
@@ -28,6 +28,7 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
     parser.add_argument("--report", type=Path, help="write the run's report as JSON")
     parser.add_argument("--fusion", type=Fusion, choices=list(Fusion), default=Fusion.UNIV2X)
     add_perception_argument(parser)
+    add_perception_cache_argument(parser)
     parser.add_argument("--latency-ms", type=float, default=0.0, help="emulated link latency")
     parser.add_argument("--jitter-ms", type=float, default=0.0, help="uniform jitter around the latency")
     parser.add_argument("--drop", type=float, default=0.0, help="share of frames lost")
@@ -84,7 +85,7 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
                          rate=args.rate, seed=args.seed, vehicle_id=args.vehicle_id,
                          units=args.units, wait_infra_s=args.wait_infra,
                          verbose=args.verbose, zenoh=args, rotation_aware=not args.no_rotation_aware,
-                         perception=args.perception)
+                         perception=args.perception, perception_cache=args.perception_cache)
 
 
 def main(argv: list[str] | None = None) -> NoReturn:

@@ -35,3 +35,4 @@ class VehicleConfig:
     zenoh: object = None
     rotation_aware: bool = True        # univ2x: the rotation-aware query transform (the ablation turns it off)
     perception: str = DEFAULT_PERCEPTION   # the backend, NAME[:ARG] (models.perception)
+    perception_cache: bool = False         # its own perception through the cache (models.perception.cache)

@@ -18,7 +18,8 @@ from tqdm import tqdm
 
 from evaluation.render import BevVideo, FrameView
 from evaluation.run_metrics import RunMetrics
-from models.perception import PerceptionSource, SensorFrame, build_perception, require_bev_features
+from models.perception import (PerceptionSource, SensorFrame, build_perception, require_bev_features,
+                               uses_perception_cache)
 from protocol.messages import Fusion, WireError
 from protocol.process import Timeline, write_json
 from protocol.spec import ReplaySpec
@@ -125,7 +126,8 @@ class VehicleNode:
                             spec.epoch_wall_us if spec else time.time_ns() // 1000,
                             config.rate or (spec.rate if spec else 1.0))
         source = PerceptionSource(dataset, VEHICLE_SIDE, config.seed, scene, say=CONSOLE.say)
-        perception = build_perception(config.perception, source)
+        perception = build_perception(config.perception, source,
+                                      cached=uses_perception_cache(config.perception_cache, config.fusion, CONSOLE.say))
         # early fusion's detector on the merged clouds, feature fusion's on the fused features: an
         # instance of its own, whose tracker sees each fused frame once (the first one's each own-only frame)
         fuses_features = config.fusion == Fusion.FEATURE

@@ -11,6 +11,7 @@ once, as trained.
 """
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 
 import cv2
@@ -42,6 +43,7 @@ def _run(net: cv2.dnn.Net, x: np.ndarray) -> np.ndarray:
 class BevDetector:
     backbone: cv2.dnn.Net
     head: cv2.dnn.Net
+    fingerprint: str = ""   # of its graphs' bytes: which network it is (the perception cache's key)
 
     @classmethod
     def load(cls, raster: RasterGrid) -> "BevDetector":
@@ -60,7 +62,10 @@ class BevDetector:
         missing = [name for name in GRAPHS if name not in graphs]
         if missing:
             raise ValueError(f"no {' or '.join(missing)} graph in the detector's weights (has {sorted(graphs)})")
-        detector = cls(_net(graphs["backbone"], "backbone"), _net(graphs["heads"], "heads"))
+        digest = hashlib.sha256()
+        for name in GRAPHS:
+            digest.update(np.ascontiguousarray(graphs[name], np.uint8).tobytes())
+        detector = cls(_net(graphs["backbone"], "backbone"), _net(graphs["heads"], "heads"), digest.hexdigest()[:16])
         rows, cols = raster.grid.shape
         out_rows, out_cols = rows // STRIDE, cols // STRIDE
         expected = {"features": (FEATURES, out_rows, out_cols), "heads": (HEADS, out_rows, out_cols)}

@@ -110,6 +110,18 @@ class LidarPerception:
     def summary(self) -> dict:
         return {"backend": "lidar", **self.counts}
 
+    # what the perception cache (models.perception.cache) keys and resumes it by
+    def fingerprint(self) -> str:
+        return self.detector.fingerprint
+
+    def state(self) -> dict[str, np.ndarray]:
+        return {**{f"tracker/{k}": v for k, v in self.tracker.state().items()},
+                **{f"counts/{k}": np.array(v) for k, v in self.counts.items()}}
+
+    def restore(self, state: dict[str, np.ndarray]) -> None:
+        self.tracker.restore({k.partition("/")[2]: v for k, v in state.items() if k.startswith("tracker/")})
+        self.counts = {k.partition("/")[2]: int(v) for k, v in state.items() if k.startswith("counts/")}
+
 
 MIN_HEADING_SPEED = 1.0   # m/s: a track moving at least this fast goes where its box points
 

@@ -5,8 +5,12 @@ from __future__ import annotations
 
 import argparse
 import importlib
+from collections.abc import Callable
+
+from protocol.messages import Fusion
 
 from .base import Perception, PerceptionError, PerceptionSource
+from .cache import CACHE_ENV, CachedPerception, cacheable
 
 BACKENDS = {
     "emulated": "emulated",   # the side's labels through a seeded noise model
@@ -30,6 +34,11 @@ def has_bev_features(value: str) -> bool:
     return isinstance(getattr(backend_class(value), "feature_channels", None), int)
 
 
+def can_cache(value: str) -> bool:
+    """Whether the backend ``value`` names goes behind the perception cache (``cache.cacheable``)."""
+    return cacheable(backend_class(value))
+
+
 def require_bev_features(value: str, why: str) -> None:
     """A ``PerceptionError`` saying ``why`` they are needed unless ``has_bev_features(value)``."""
     if not has_bev_features(value):
@@ -38,13 +47,21 @@ def require_bev_features(value: str, why: str) -> None:
                               f"({', '.join(with_them)}), and --perception {value!r} has none")
 
 
-def build_perception(value: str, source: PerceptionSource) -> Perception:
+def build_perception(value: str, source: PerceptionSource, cached: bool = False) -> Perception:
+    """The backend ``value`` names; ``cached``: behind the perception cache (``cache.CachedPerception``)
+    where the backend can be cached (else as it is, which ``source.say`` tells)."""
     name, arg = split(value)
     build = importlib.import_module(f"{__package__}.{BACKENDS[name]}").build
     try:
-        return build(source, arg)
+        backend = build(source, arg)
     except ValueError as e:
         raise PerceptionError(f"--perception {value!r}: {e}") from None
+    if not cached:
+        return backend
+    if not cacheable(type(backend)):
+        source.say(f"the {name} backend is not cached (--perception-cache): it perceives every frame")
+        return backend
+    return CachedPerception(backend)
 
 
 def backend_class(value: str) -> type[Perception]:
@@ -65,3 +82,21 @@ def add_perception_argument(parser: argparse.ArgumentParser, flag: str = "--perc
     parser.add_argument(flag, dest="perception", type=checked, default=DEFAULT, metavar="NAME[:ARG]",
                         help=f"perception backend: {', '.join(BACKENDS)} (results:DIR reads an external "
                              "detector's per-frame files, DIR may name {side} and {scene}; default: %(default)s)")
+
+
+def uses_perception_cache(asked: bool, fusion: Fusion, say: Callable[[str], None]) -> bool:
+    """Whether a node's own perception goes through the cache: where ``--perception-cache`` asks,
+    but under feature fusion, which needs the backbone's features of every frame (``say`` tells so)."""
+    if asked and fusion == Fusion.FEATURE:
+        say("--perception-cache is not used under --fusion feature: it needs the backbone's features of every frame")
+        return False
+    return asked
+
+
+def add_perception_cache_argument(parser: argparse.ArgumentParser) -> None:
+    """``--perception-cache``: a node's own perception through the perception cache."""
+    parser.add_argument("--perception-cache", action="store_true",
+                        help="take each frame's perception from the perception cache where an earlier run perceived "
+                             f"the same frames, store it where not (${CACHE_ENV}, else perception/ beside the scene "
+                             "cache); the report's compute times then leave out what was taken. For sweeps over one "
+                             "scene; not under --fusion feature")
