@@ -65,10 +65,10 @@ def test_a_broken_entry_is_a_miss_and_another_cloud_another_chain():
     assert isinstance(first, CachedPerception)
     for frame in frames:
         first.perceive(frame)
-    entries = sorted(first.root.rglob("*.npz"))
+    entries = sorted(path for path in first.root.rglob("*") if path.is_file())
     assert len(entries) == 2
     for entry in entries:
-        entry.write_bytes(b"not an npz")
+        entry.write_bytes(entry.read_bytes()[:100])   # cut short
     again = build_perception("lidar", PerceptionSource(dataset, VEHICLE, 0, CLOUDS), cached=True)
     for frame in frames:
         again.perceive(frame)

@@ -11,16 +11,17 @@ same order from its first frame. An entry holds the frame's detections, its obst
 backend's state after it (``state()``: the tracker's and the counts), so that a run whose frames
 part from the cached ones goes on with the backend as if it had perceived every frame itself.
 
-Entries are ``.npz`` files (read without pickles) under ``cache_dir()``, written atomically:
-runs side by side that write one entry write the same bytes. A broken entry is a miss.
+Entries are files of raw arrays under a JSON header (read without pickles, ``_pack``) under
+``cache_dir()``, written atomically: runs side by side that write one entry write the same bytes.
+A broken entry is a miss.
 """
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import sys
 import types
-import zipfile
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Protocol
@@ -33,6 +34,7 @@ from ..detections import Detections
 from .base import Perception, SensorFrame
 
 FORMAT = 1                    # of the entries; a new one starts a new chain
+MAGIC = b"v2x perception cache 1\n"
 CACHE_ENV = "V2X_PERCEPTION_CACHE"
 PROJECT_PACKAGES = ("models", "scenarios", "protocol")   # whose source a backend's output depends on
 LIBRARIES = ("numpy", "opencv-python-headless", "opencv-python", "scipy")
@@ -94,8 +96,8 @@ def _library_versions() -> list[str]:
 def backend_key(backend: CacheableBackend) -> str:
     """The chain's start: what the backend is (class, weights, code, libraries)."""
     cls = type(backend)
-    digest = hashlib.blake2b(f"perception cache {FORMAT}\n{cls.__module__}.{cls.__qualname__}\n"
-                             f"{backend.fingerprint()}\n".encode(), digest_size=16)
+    digest = hashlib.sha256(f"perception cache {FORMAT}\n{cls.__module__}.{cls.__qualname__}\n"
+                            f"{backend.fingerprint()}\n".encode())
     for module in _project_modules(sys.modules[cls.__module__]):
         source = getattr(module, "__file__", None)
         digest.update(module.__name__.encode() + (Path(source).read_bytes() if source else b""))
@@ -105,7 +107,7 @@ def backend_key(backend: CacheableBackend) -> str:
 
 def frame_key(previous: str, frame: SensorFrame) -> str:
     """The chain's next link: ``previous`` and what the backend reads of ``frame``."""
-    digest = hashlib.blake2b(previous.encode(), digest_size=16)
+    digest = hashlib.sha256(previous.encode())
     digest.update(f"{frame.side} {frame.t_us}".encode())
     digest.update(np.ascontiguousarray(frame.T_sensor_world, np.float64).tobytes())
     if frame.points is not None:
@@ -118,19 +120,40 @@ def frame_key(previous: str, frame: SensorFrame) -> str:
     return digest.hexdigest()
 
 
+def _pack(arrays: dict[str, np.ndarray]) -> bytes:
+    """``MAGIC``, the header's length (8 bytes), a JSON header (name: dtype, shape, offset), the arrays' bytes:
+    one read and no zip to take apart (an ``.npz`` of the same arrays reads ten times slower)."""
+    header, offset = {}, 0
+    for name, array in arrays.items():
+        header[name] = (array.dtype.str, array.shape, offset)
+        offset += array.nbytes
+    text = json.dumps(header).encode()
+    return b"".join([MAGIC, len(text).to_bytes(8, "little"), text,
+                     *(np.ascontiguousarray(a).tobytes() for a in arrays.values())])
+
+
 def _read(path: Path) -> dict[str, np.ndarray] | None:
+    """An entry's arrays (writable), or None for none yet or a broken one."""
     try:
-        with np.load(path, allow_pickle=False) as blob:
-            return {name: blob[name] for name in blob.files}
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):   # none yet, or a broken one
+        data = bytearray(path.read_bytes())
+        if not data.startswith(MAGIC):
+            return None
+        size = int.from_bytes(data[len(MAGIC):len(MAGIC) + 8], "little")
+        start = len(MAGIC) + 8 + size
+        header = json.loads(data[len(MAGIC) + 8:start])
+        arrays = {}
+        for name, (dtype, shape, offset) in header.items():
+            dtype = np.dtype(dtype)
+            arrays[name] = np.frombuffer(data, dtype, int(np.prod(shape)), start + offset).reshape(shape)
+        return arrays
+    except (OSError, ValueError, TypeError, KeyError):   # ValueError: json's too, and a short buffer's
         return None
 
 
 def _write(path: Path, arrays: dict[str, np.ndarray]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     staging = path.with_name(f".{path.name}.{os.getpid()}")
-    with open(staging, "wb") as f:
-        np.savez(f, **arrays)
+    staging.write_bytes(_pack(arrays))
     os.replace(staging, path)
 
 
@@ -150,7 +173,7 @@ class CachedPerception:
         self.hits = self.misses = 0
 
     def _path(self, key: str) -> Path:
-        return self.root / key[:2] / f"{key}.npz"
+        return self.root / key[:2] / key
 
     def perceive(self, frame: SensorFrame) -> Detections:
         self._key = frame_key(self._key, frame)
