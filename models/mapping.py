@@ -45,6 +45,7 @@ class MapPerception:
     rng: np.random.Generator = field(init=False, repr=False)
     _points: np.ndarray = field(init=False, repr=False)   # (S, 80, 2) every element densely, world frame
     _classes: list = field(init=False, repr=False)
+    _last: tuple | None = field(init=False, repr=False, default=None)   # (pose bytes, _pieces of it)
 
     def __post_init__(self):
         self.rng = np.random.default_rng(self.seed)
@@ -58,6 +59,18 @@ class MapPerception:
         self._classes = [cls for _, cls in sources]
 
     def perceive(self, T_sensor_world: np.ndarray) -> MapElements:
+        pieces, classes, seen = self._pieces(T_sensor_world)
+        # one draw for all the elements gives what one draw per element, in their order, gives
+        noisy = pieces + self.rng.normal(0.0, self.noise_m, pieces.shape)
+        return MapElements(noisy.astype(np.float32), classes, seen)   # an element is its place in the map
+
+    def _pieces(self, T_sensor_world: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The elements in reach as ``(M, POLYLINE_POINTS, 2)`` polylines in the sensor frame before
+        the noise, their classes and places in the map; kept for the last pose, which a fixed
+        sensor (a roadside unit's) has at every frame."""
+        pose = np.asarray(T_sensor_world, np.float64).tobytes()
+        if self._last is not None and self._last[0] == pose:
+            return self._last[1]
         local = transform_points(invert(T_sensor_world), self._points.reshape(-1, 2)).reshape(self._points.shape)
         g = self.grid
         inside = (local[..., 0] >= g.x_min) & (local[..., 0] <= g.x_max) & (local[..., 1] >= g.y_min) & \
@@ -67,8 +80,8 @@ class MapPerception:
         for i in seen:
             first, last = np.flatnonzero(inside[i])[[0, -1]]
             cls = self._classes[i]
-            piece = resample(local[i, first:last + 1]) if cls == LANE else resample(local[i])  # a crosswalk whole
-            lines.append(piece + self.rng.normal(0.0, self.noise_m, piece.shape))
+            lines.append(resample(local[i, first:last + 1]) if cls == LANE else resample(local[i]))  # a crosswalk whole
             classes.append(cls)
-        return MapElements(np.array(lines, np.float32).reshape(-1, POLYLINE_POINTS, 2), np.array(classes, np.uint8),
-                           seen.astype(np.int32))  # an element is its place in the map
+        pieces = (np.array(lines).reshape(-1, POLYLINE_POINTS, 2), np.array(classes, np.uint8), seen.astype(np.int32))
+        self._last = (pose, pieces)
+        return pieces
