@@ -1,6 +1,6 @@
 """Benchmark: lockstep replay speed, scene seconds per wall second, of both nodes as OS processes.
 
-    python bench/replay.py [--quick] [--runs N] [--perception NAME] [--json PATH]
+    python bench/replay.py [--quick] [--runs N] [--perception NAME] [--perception-cache] [--json PATH]
 
 Each run is ``evaluation.pair.run_pair`` on the default scene (lockstep, over Zenoh on
 loopback, univ2x, the seed for both nodes' noise, both nodes on ``--perception``'s backend),
@@ -11,6 +11,10 @@ timed from the outside:
                   the reports and the exits (``run_pair`` also waits 0.5 s after starting each node)
     steady state  scene time over wall time between the vehicle's first and last processed frame
 
+``--perception-cache`` times both nodes with their perception taken from a warm perception cache
+(``models.perception.cache``): one untimed run first fills a cache of the benchmark's own, so every
+timed run takes every frame's perception from it (what a sweep's points after its first do).
+
 The reports hold no wall times, so the steady state is read from the vehicle's log as it is
 written: run_pair starts the nodes with ``--verbose``, and the vehicle says ``t_v <µs>:`` once
 per processed frame; a thread here notes when each such line appears (polled every 5 ms, so
@@ -19,6 +23,7 @@ both ends are known to 5 ms). Prints a markdown table (medians over the runs) an
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import statistics
 import tempfile
@@ -32,6 +37,7 @@ from common import (BENCH_SCENE, BENCH_SEED, QUICK_SCENE, add_output_arguments, 
 
 from evaluation.pair import run_pair
 from models.perception import add_perception_argument
+from models.perception.cache import CACHE_ENV
 from scenarios.resolve import resolve_scene
 
 VEHICLE_FRAME = re.compile(r"^vehicle-node: t_v (\d+):", re.MULTILINE)  # one per processed frame
@@ -73,8 +79,8 @@ class FrameLog:
             self.frames += [(seen, int(t_v)) for t_v in self.pattern.findall(lines)]
 
 
-def timed_run(scene: str, out_dir: Path, tag: str, perception: str) -> dict:
-    seeded = ["--seed", str(BENCH_SEED), "--perception", perception]
+def timed_run(scene: str, out_dir: Path, tag: str, perception: str, cached: bool = False) -> dict:
+    seeded = ["--seed", str(BENCH_SEED), "--perception", perception, *(["--perception-cache"] if cached else [])]
     with FrameLog(out_dir / f"{tag}.vehicle.log", VEHICLE_FRAME) as log:  # run_pair's log file name for the vehicle
         started = time.monotonic()
         run = run_pair(scene, out_dir, seeded, seeded, timeout_s=RUN_TIMEOUT_S, tag=tag)
@@ -98,6 +104,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--runs", type=int, default=None, help=f"runs (default {FULL_RUNS}, --quick {QUICK_RUNS})")
     add_perception_argument(parser)
+    parser.add_argument("--perception-cache", action="store_true",
+                        help="both nodes' perception from a warm perception cache (filled by an untimed run first)")
     add_output_arguments(parser, "replay")
     args = parser.parse_args()
     runs = args.runs or (QUICK_RUNS if args.quick else FULL_RUNS)
@@ -105,7 +113,11 @@ def main() -> None:
     scene = QUICK_SCENE if args.quick else BENCH_SCENE
     resolve_scene(scene)  # generated (or found in the cache) before any run is timed
     with tempfile.TemporaryDirectory() as scratch:
-        results = [timed_run(scene, Path(scratch), f"run{k}", args.perception) for k in range(runs)]
+        if args.perception_cache:   # filled by a run of its own, so that every timed run finds it warm
+            os.environ[CACHE_ENV] = str(Path(scratch) / "perception-cache")
+            timed_run(scene, Path(scratch), "fill", args.perception, cached=True)
+        results = [timed_run(scene, Path(scratch), f"run{k}", args.perception, args.perception_cache)
+                   for k in range(runs)]
     median = {key: statistics.median(r[key] for r in results)
               for key in ("scene_s", "wall_s", "end_to_end_speed", "startup_s", "steady_speed", "shutdown_s",
                           "steady_ms_per_frame")}
@@ -113,7 +125,8 @@ def main() -> None:
         for q in ("p50", "p95"):
             median[f"reported_{node}_frame_{q}_ms"] = statistics.median(r[f"reported_{node}_frame_ms"][q]
                                                                         for r in results)
-    print(f"Lockstep replay of {scene}, both nodes as processes on {args.perception}, median of {runs} run(s) "
+    cache = ", perception from a warm cache" if args.perception_cache else ""
+    print(f"Lockstep replay of {scene}, both nodes as processes on {args.perception}{cache}, median of {runs} run(s) "
           f"({machine_line(description)})\n")
     print(markdown_table(["scene s", "wall s", "end to end x", "startup s", "steady state x", "shutdown s",
                           "steady ms / frame", "vehicle frame p50 / p95 ms", "infra frame p50 / p95 ms"],
@@ -123,7 +136,8 @@ def main() -> None:
                            *(f"{median[f'reported_{n}_frame_p50_ms']:.1f} / {median[f'reported_{n}_frame_p95_ms']:.1f}"
                              for n in ("vehicle", "infra"))]]))
     print(f"\ntarget: >= {TARGET_SPEED:g} x real time")
-    write_results(args.json, {"bench": "replay", "scene": scene, "perception": args.perception, "quick": args.quick,
+    write_results(args.json, {"bench": "replay", "scene": scene, "perception": args.perception,
+                              "perception_cache": "warm" if args.perception_cache else "off", "quick": args.quick,
                               "target_speed": TARGET_SPEED,
                               "machine": description, "median": median, "runs": results})
 
