@@ -25,6 +25,10 @@ side's labels through a loader of its own.
 A backend's module names its class ``BACKEND``, so that these are read before one is built
 (``registry.backend_class``).
 
+A backend that also says what its output depends on beside the frames (``fingerprint()``) and
+gives and takes what it carries from frame to frame (``state()``, ``restore(state)``) can run
+behind the perception cache (``cache.CachedPerception``, ``--perception-cache``).
+
 A backend with a learned BEV detector also exposes its two stages (``BevStages``), which feature
 fusion runs apart: the backbone's features of a frame, and tracked detections of given features
 (the frame's own, or those fused with a unit's); ``perceive`` is the one after the other.
