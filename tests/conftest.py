@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from models.learned.weights import use_node_threads
+from models.perception.cache import CACHE_ENV
 from scenarios.calib import DAIR_V2X_C, SPD
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE, Dataset
 from scenarios.resolve import POINTCLOUDS_ENV
@@ -40,9 +41,11 @@ def scene_cache(tmp_path_factory):
     run_temp = tmp_path_factory.getbasetemp()
     shared = run_temp.parent if os.environ.get("PYTEST_XDIST_WORKER") else run_temp
     os.environ["V2X_SCENE_CACHE"] = str(shared / "scene-cache")
+    os.environ[CACHE_ENV] = str(shared / "perception-cache")   # what sweeps' nodes cache, never in the user's
     os.environ[POINTCLOUDS_ENV] = "0"
     yield
     os.environ.pop("V2X_SCENE_CACHE", None)
+    os.environ.pop(CACHE_ENV, None)
     os.environ.pop(POINTCLOUDS_ENV, None)
 
 
