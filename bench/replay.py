@@ -97,7 +97,10 @@ def timed_run(scene: str, out_dir: Path, tag: str, perception: str, cached: bool
             # (perception, fusion and planning, without the per-frame scoring of the metrics)
             "steady_ms_per_frame": steady_wall_s / (len(log.frames) - 1) * 1e3,
             "reported_vehicle_frame_ms": run.vehicle["compute_ms"]["vehicle_frame"],
-            "reported_infra_frame_ms": run.infra["compute_ms"]["infra_frame"]}
+            "reported_infra_frame_ms": run.infra["compute_ms"]["infra_frame"],
+            # frames each node took from the perception cache and perceived (None: not cached)
+            "perception_cache": {node: report["perception"].get("cache")
+                                 for node, report in (("vehicle", run.vehicle), ("infra", run.infra))}}
 
 
 def main() -> None:
