@@ -15,7 +15,10 @@ Suites:
 ``--quick`` runs one scene and one seed, its first QUICK_SECONDS only, and of a sweep along an
 axis its ends only (QUICK_AXIS; the bandwidth suite at 2e4 and 1e5 B/s). A scene
 seed also seeds both nodes' noise. Several suites at once write to OUT/<suite> each, and a run
-two of them share (the same point, scene and seed: plain univ2x, or none) is run once.
+two of them share (the same point, scene and seed: plain univ2x, or none) is run once. Both
+nodes of every run take their perception through the perception cache where the backend can be
+cached (``models.perception.cache``; ``--no-perception-cache`` not): the points of a scene and
+seed perceive the same frames.
 """
 from __future__ import annotations
 

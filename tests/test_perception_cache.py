@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from evaluation.pair import run_pair
-from models.perception import PerceptionSource, SensorFrame, build_perception
+from models.perception import PerceptionSource, SensorFrame, build_perception, can_cache, uses_perception_cache
 from models.perception.cache import CACHE_ENV, CachedPerception
+from protocol.messages import Fusion
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE
 from scenarios.resolve import resolve_scene
 
@@ -76,6 +77,14 @@ def test_a_broken_entry_is_a_miss_and_another_cloud_another_chain():
     other = build_perception("lidar", PerceptionSource(dataset, VEHICLE, 0, CLOUDS), cached=True)
     other.perceive(replace(frames[0], points=frames[0].cloud()[::2]))
     assert other.summary()["cache"] == {"hits": 0, "misses": 1}
+
+
+def test_the_lidar_backend_is_cached_and_feature_fusion_goes_without():
+    said = []
+    assert can_cache("lidar") and not can_cache("emulated") and not can_cache("results:out")
+    assert uses_perception_cache(True, Fusion.UNIV2X, said.append) and not said
+    assert not uses_perception_cache(True, Fusion.FEATURE, said.append) and "--fusion feature" in said[0]
+    assert not uses_perception_cache(False, Fusion.UNIV2X, said.append)
 
 
 def _figures(run) -> tuple[dict, dict, dict]:
