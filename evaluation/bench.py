@@ -35,7 +35,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from models.perception import DEFAULT as DEFAULT_PERCEPTION  # noqa: E402
-from models.perception import add_perception_argument, can_cache, has_bev_features  # noqa: E402
+from models.perception import add_perception_argument, can_cache, has_bev_features, resolve_backend  # noqa: E402
+from scenarios.dataset import VEHICLE  # noqa: E402
 from scenarios.resolve import resolve_scene  # noqa: E402
 from scenarios.synthetic.scenes import BUILTIN_SCENES, DEFAULT_SCENE  # noqa: E402
 
@@ -84,13 +85,32 @@ def _nonzero(flag: str, value: float) -> tuple[str, ...]:
     return (flag, f"{value:g}") if value else ()
 
 
-def _suite(name: str, perception: str = DEFAULT_PERCEPTION) -> tuple[str, list[Point]]:
-    """The x-axis label and the points of a suite whose nodes perceive with ``perception``."""
+def scene_value(scene: str, seed: int, seconds: float | None = None) -> str:
+    """The ``--scene`` value of a built-in scene at a seed, its first ``seconds`` if given."""
+    return f"{scene}:{seed}" + ("" if seconds is None else f"@{seconds:g}s")
+
+
+def suite_backend(perception: str, scene: str) -> str:
+    """The backend every run's nodes are given: ``perception``, ``auto`` resolved on ``scene`` (the
+    suite's first; its scenes are built-in ones, each generated with both sides' clouds or none,
+    as the scene cache is asked to: lidar, or emulated under ``V2X_SCENE_POINTCLOUDS=0``)."""
+    return resolve_backend(perception, resolve_scene(scene).open(), VEHICLE, say=print)
+
+
+def fusion_points(perception: str) -> list[Point]:
+    """The fusion suite's points, named as their ``--fusion`` value: none, late, early, feature
+    where the backend has a BEV detector, and univ2x."""
+    modes = ("late", "early", *(("feature",) if has_bev_features(perception) else ()))
+    return [replace(_NONE, series="fusion"),
+            *(Point(m, None, "fusion", ("--fusion", m), ("--fusion", m)) for m in modes),
+            Point("univ2x", None, "fusion")]  # the nodes' own default
+
+
+def _suite(name: str, perception: str) -> tuple[str, list[Point]]:
+    """The x-axis label and the points of a suite whose nodes perceive with ``perception`` (a backend,
+    not ``auto``: whether it has a BEV detector decides the fusion suite's points)."""
     if name == "fusion":
-        modes = ("late", "early", *(("feature",) if has_bev_features(perception) else ()))
-        return "fusion", [replace(_NONE, series="fusion"),
-                          *(Point(m, None, "fusion", ("--fusion", m), ("--fusion", m)) for m in modes),
-                          Point("univ2x", None, "fusion")]  # the nodes' own default
+        return "fusion", fusion_points(perception)
     if name == "bandwidth":
         return "BPS", [_NONE,
                        *(Point(f"{bps} B/s", bps, "univ2x", ("--budget-bps", str(bps))) for bps in BANDWIDTH_BUDGETS),
@@ -131,17 +151,20 @@ def _mean_spread(values: list) -> tuple[float | None, float | None]:
 
 
 def run_points(points: list[Point], scenes: list[str], seeds: list[int], desc: str, seconds: float | None = None,
-               done: dict | None = None, jobs: int = 1,
-               perception: str = DEFAULT_PERCEPTION, perception_cache: bool = True) -> dict[str, list[PairRun]]:
+               done: dict | None = None, jobs: int = 1, perception: str = DEFAULT_PERCEPTION,
+               frames_of: frozenset[tuple[str, str]] = frozenset(),
+               perception_cache: bool = True) -> dict[str, list[PairRun]]:
     """Both nodes for every point on every scene (its first ``seconds`` if given) and seed, ``jobs``
     runs at a time, each side perceiving with the ``perception`` backend: the runs of each point, by
-    label. ``done`` holds the runs already made, by scene, seed and the point's arguments, and takes
-    the new ones. ``perception_cache``: both nodes' perception through the perception cache, where
-    the backend can be cached (every point of a scene and seed perceives the same frames)."""
+    label. The runs of each (point label, scene) in ``frames_of`` hold the vehicle's per-frame
+    records (``PairRun.frames``). ``done`` holds the runs already made, by scene, seed, the point's
+    arguments and whether they hold their frames, and takes the new ones. ``perception_cache``: both
+    nodes' perception through the perception cache, where the backend can be cached (every point of
+    a scene and seed perceives the same frames)."""
     done = {} if done is None else done
-    values = {(scene, seed): f"{scene}:{seed}" + ("" if seconds is None else f"@{seconds:g}s")
-              for scene in scenes for seed in seeds}
-    keyed = [(p, (values[sc, se], p.infra_args, p.vehicle_args), se) for p in points for sc in scenes for se in seeds]
+    values = {(scene, seed): scene_value(scene, seed, seconds) for scene in scenes for seed in seeds}
+    keyed = [(p, (values[sc, se], p.infra_args, p.vehicle_args, (p.label, sc) in frames_of), se)
+             for p in points for sc in scenes for se in seeds]
     cache = ("--perception-cache",) if perception_cache and can_cache(perception) else ()
     with tempfile.TemporaryDirectory() as scratch:
         for value in values.values():
@@ -151,7 +174,8 @@ def run_points(points: list[Point], scenes: list[str], seeds: list[int], desc: s
             if key not in done and key not in todo:
                 seeded = ("--seed", str(seed), "--perception", perception, *cache)
                 todo[key] = {"scene": key[0], "out_dir": Path(scratch), "infra_args": [*point.infra_args, *seeded],
-                             "vehicle_args": [*point.vehicle_args, *seeded], "tag": f"run{len(todo)}"}
+                             "vehicle_args": [*point.vehicle_args, *seeded], "tag": f"run{len(todo)}",
+                             "frames": key[3]}
         done.update(run_pairs(todo, jobs, desc))
     runs: dict[str, list[PairRun]] = {p.label: [] for p in points}
     for point, key, _ in keyed:
@@ -168,13 +192,14 @@ def run_suite(name: str, scenes: list[str], seeds: list[int], out: Path, quick: 
               done: dict | None = None, jobs: int = 1, perception: str = DEFAULT_PERCEPTION,
               perception_cache: bool = True) -> dict:
     """One suite's runs (those in ``done`` taken from it, see ``run_points``), table and plots."""
+    seconds = QUICK_SECONDS if quick else None
+    perception = suite_backend(perception, scene_value(scenes[0], seeds[0], seconds))
     axis, points = _suite(name, perception)
     points = _quick(name, points) if quick else points
-    seconds = QUICK_SECONDS if quick else None
     out.mkdir(parents=True, exist_ok=True)
     reports = {label: [run.vehicle for run in runs]
                for label, runs in run_points(points, scenes, seeds, name, seconds, done, jobs, perception,
-                                                      perception_cache).items()}
+                                             perception_cache=perception_cache).items()}
     rows = []
     for p in points:
         figures = {f: _mean_spread([figure_of(r, path) for r in reports[p.label]]) for f, path in FIGURES.items()}
@@ -284,10 +309,12 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--jobs must be >= 1")
     scenes = args.scenes or ([DEFAULT_SCENE] if args.quick else sorted(BUILTIN_SCENES))
     seeds = args.seeds or ([100] if args.quick else [100, 101, 102])
+    # said once; each suite's runs are then given the backend it resolved to
+    perception = suite_backend(args.perception, scene_value(scenes[0], seeds[0], QUICK_SECONDS if args.quick else None))
     done: dict = {}
     for suite in args.suite:
         out = args.out / suite if len(args.suite) > 1 else args.out
-        results = run_suite(suite, scenes, seeds, out, args.quick, done, args.jobs, args.perception,
+        results = run_suite(suite, scenes, seeds, out, args.quick, done, args.jobs, perception,
                             not args.no_perception_cache)
         print((out / "results.md").read_text())
         print(f"results, table and plots in {out} ({len(results['points'])} points)")

@@ -19,13 +19,14 @@ import numpy as np
 
 from .calib import DAIR_V2X_C, SPD, PoseChain, read_intrinsics, read_offset, read_transform
 from .errors import DatasetError
-from .geometry import invert
+from .geometry import INFRA_GRID, VEHICLE_GRID, invert
 from .jsonfields import get, integer, load_json, timestamp_us
 from .labels import LabelSet, read_labels
 from .maps import HDMap, read_map
 from .pcd import read_pcd
 
 VEHICLE, INFRASTRUCTURE = "vehicle", "infrastructure"
+BEV_GRIDS = {VEHICLE: VEHICLE_GRID, INFRASTRUCTURE: INFRA_GRID}   # each side's BEV maps (occupancy) lie over
 SIDE_DIRS = {VEHICLE: "vehicle-side", INFRASTRUCTURE: "infrastructure-side"}
 # calibration files per side, in chain order: name -> data_info key
 CALIB_KEYS = {

@@ -1,9 +1,13 @@
 """Feature fusion: the backbone's BEV features on the wire (round trip, refusals, the budget), the
 warp of a unit's map into the vehicle's grid as a known answer, the max-fusion the same heads
-read, and both nodes refusing the mode without a BEV detector. Both nodes on the lidar backend
+read, and both nodes refusing the mode without a BEV detector (at once where the backend is
+named, once the data set is open where auto resolves to one without). Both nodes on the lidar backend
 over Zenoh are in test_lidar_perception.py (they share its scene with clouds)."""
 from __future__ import annotations
 
+import shutil
+import subprocess
+import sys
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -12,6 +16,7 @@ import numpy as np
 import pytest
 import zstandard
 
+from evaluation.pair import free_port
 from infra_node.node import InfraConfig, run
 from models.detections import Detections
 from models.fusion import fuse_features, warp_features_to_vehicle
@@ -21,7 +26,8 @@ from protocol.codec import decode, decode_channels, encode
 from protocol.messages import MAX_FEATURE_CHANNELS, BevFeatureChannel, Fusion, HybridFrame, Reason, WireError
 from protocol.process import Timeline
 from protocol.transport import hybrid_key
-from scenarios.dataset import INFRASTRUCTURE, VEHICLE
+from scenarios.dataset import BEV_GRIDS, INFRASTRUCTURE, VEHICLE
+from scenarios.resolve import resolve_scene
 from scenarios.geometry import BevGrid, yaw_transform
 from vehicle_node.config import VehicleConfig
 from vehicle_node.inbox import Arrival
@@ -203,6 +209,12 @@ class StagedBackend:
     def feature_grid(self, side: str) -> BevGrid:
         return {INFRASTRUCTURE: UNIT_GRID, VEHICLE: OWN_GRID}[side]
 
+    def occupancy(self, features: BevFeatures, grid: BevGrid) -> np.ndarray:
+        return np.zeros(grid.shape, np.float32)   # its stack's occupancy heads make P0 themselves
+
+    def p0(self, frame: SensorFrame) -> np.ndarray:
+        return self.occupancy(self.features(frame), BEV_GRIDS[frame.side])
+
     def summary(self) -> dict:
         return {"backend": "staged"}
 
@@ -238,3 +250,20 @@ def test_both_nodes_refuse_feature_fusion_without_a_bev_detector():
         run(InfraConfig(scene="occluded-crossing", fusion=Fusion.FEATURE, perception="emulated"))
     with pytest.raises(PerceptionError, match="'results:out' has none"):
         VehicleNode(VehicleConfig(scene="occluded-crossing", fusion=Fusion.FEATURE, perception="results:out"))
+
+
+def test_both_nodes_refuse_feature_fusion_where_auto_resolves_to_a_backend_without_a_bev_detector(tmp_path):
+    """A root without its clouds (copied without them: another test may have generated the scene
+    with them): auto is emulated on both sides."""
+    scene, endpoint = str(tmp_path / "root"), f"tcp/127.0.0.1:{free_port()}"
+    shutil.copytree(resolve_scene("occluded-crossing@6s").root, scene, ignore=shutil.ignore_patterns("*.pcd"))
+    commands = [[sys.executable, "-m", "infra_node.cli", "--scene", scene, "--fusion", "feature", "--listen", endpoint],
+                [sys.executable, "-m", "vehicle_node.cli", "--scene", scene, "--fusion", "feature", "--wait-infra", "0",
+                 "--connect", endpoint]]
+    nodes = [subprocess.Popen(c, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for c in commands]
+    for node, side in zip(nodes, (INFRASTRUCTURE, VEHICLE)):
+        out, _ = node.communicate(timeout=60)
+        assert node.returncode == 2, out
+        assert f"--perception auto: emulated for the {side} side (its frames have no point clouds)" in out
+        assert "needs a perception backend with a BEV detector (lidar), and --perception 'emulated' has none" in out
+        assert "Traceback" not in out

@@ -30,22 +30,23 @@ def _perceive(side: str, cached: bool, frames: int | None = None):
     dataset = resolved.open()
     backend = build_perception("lidar", PerceptionSource(dataset, side, 0, CLOUDS), cached=cached)
     sensors = [SensorFrame.of(dataset, f) for f in dataset.sequence_frames(side, resolved.sequence)][:frames]
-    return [(backend.perceive(s), backend.obstacles(s)) for s in sensors], backend.summary()
+    return [(backend.perceive(s), backend.obstacles(s), backend.p0(s)) for s in sensors], backend.summary()
 
 
 def _assert_same(expected, got):
     assert len(got) == len(expected)
-    for (dets, obstacles), (cached_dets, cached_obstacles) in zip(expected, got):
+    for (dets, obstacles, p0), (cached_dets, cached_obstacles, cached_p0) in zip(expected, got):
         for name in FIELDS:
             a, b = getattr(dets, name), getattr(cached_dets, name)
             assert a.dtype == b.dtype and np.array_equal(a, b), name
         np.testing.assert_array_equal(obstacles, cached_obstacles)
+        assert p0.dtype == cached_p0.dtype and np.array_equal(p0, cached_p0)
 
 
 @pytest.mark.parametrize("side", [VEHICLE, INFRASTRUCTURE])
 def test_a_cached_run_perceives_what_an_uncached_one_does_from_a_part_or_all_of_it_cached(side):
     expected, summary = _perceive(side, cached=False)
-    assert sum(len(d) for d, _ in expected) > 0
+    assert sum(len(d) for d, _, _ in expected) > 0
     part, _ = _perceive(side, cached=True, frames=8)    # the first frames cached
     resumed, resumed_summary = _perceive(side, cached=True)   # those taken, the rest perceived from their state
     warm, warm_summary = _perceive(side, cached=True)

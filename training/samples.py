@@ -16,7 +16,8 @@ from scipy.optimize import linear_sum_assignment
 
 from evaluation.ground_truth import SequenceTruth
 from models.detections import Detections
-from models.perception import DEFAULT, Perception, PerceptionSource, SensorFrame, backend_class, build_perception
+from models.perception import (DEFAULT, BevStages, Perception, PerceptionSource, SensorFrame, build_perception,
+                               needs_points)
 from scenarios.classes import CLASS_INDEX
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE, Dataset
 from scenarios.maps import HDMap
@@ -96,6 +97,7 @@ class SideTrace:
     truth_boxes: list[np.ndarray]    # (M, 7) that side's own labels
     truth_classes: list[np.ndarray]  # (M,)
     truth_of: list[np.ndarray]       # (N,) per detection: index into that frame's labels, -1 false positive
+    p0: list[np.ndarray] | None = None   # float16 over the side's occupancy grid: its detector's occupancy head's
 
 
 @dataclass(frozen=True)
@@ -124,7 +126,7 @@ class FromSource:
 @dataclass(frozen=True)
 class SceneTrace(FromSource):
     source: TraceSource
-    perception: str                  # the backend both sides ran, NAME[:ARG]
+    perception: str                  # the backend both sides ran, NAME[:ARG] (auto: each side's as it resolves)
     dataset: Dataset
     sequence: str | None
     hd_map: HDMap | None
@@ -148,8 +150,10 @@ def assign_truth(dets: Detections, boxes: np.ndarray, classes: np.ndarray, gate_
 
 
 def side_trace(dataset: Dataset, sequence: str | None, side: str, seed: int, perception: Perception) -> SideTrace:
-    """Run that side's perception over every frame, as its node does."""
-    t_us, poses, dets, boxes, classes, truth_of = [], [], [], [], [], []
+    """Run that side's perception over every frame, as its node does (with the P0 of its detector's
+    occupancy head, where it has one)."""
+    t_us, poses, dets, boxes, classes, truth_of, p0 = [], [], [], [], [], [], []
+    has_p0 = isinstance(perception, BevStages)
     for frame in dataset.sequence_frames(side, sequence):
         labels = dataset.labels(frame)  # the truth each module learns from, never the backend's input
         sensor = SensorFrame.of(dataset, frame)
@@ -164,16 +168,19 @@ def side_trace(dataset: Dataset, sequence: str | None, side: str, seed: int, per
         boxes.append(b)
         classes.append(c)
         truth_of.append(assign_truth(d, b, c))
+        if has_p0:
+            p0.append(perception.p0(sensor).astype(np.float16))
     return SideTrace(np.array(t_us, np.int64), np.stack(poses) if poses else np.zeros((0, 4, 4)), dets, boxes,
-                     classes, truth_of)
+                     classes, truth_of, p0 if has_p0 else None)
 
 
 def scene_trace(source: TraceSource, perception: str = DEFAULT) -> SceneTrace:
     """A built-in scene at a training seed (generated, or taken from the scene cache) or a sequence
     of a data-set root, replayed with the ``perception`` backend. Both sides' perception is seeded
     as the nodes seed theirs, with the source's seed and scene string."""
-    # a backend that reads points needs the scene's clouds, whatever the cache's default
-    resolved = resolve_scene(source.value, pointclouds=backend_class(perception).reads_points or None)
+    # a backend that reads points needs the scene's clouds, whatever the cache's default (auto takes
+    # what the cache gives, and each side resolves it on that)
+    resolved = resolve_scene(source.value, pointclouds=needs_points(perception) or None)
     dataset, sequence = resolved.open(), resolved.sequence
     vehicle, infra = (side_trace(dataset, sequence, side, source.seed,
                                  side_perception(perception, dataset, side, source.seed, source.scene))

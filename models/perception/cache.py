@@ -7,8 +7,9 @@ threads), the frame (its cloud's bytes, capture time, pose and side) and, throug
 every frame before it in the run. So the key of frame k is a chain,
 ``key_k = H(key_{k-1}, frame k)`` from ``key_{-1} = H(the backend)``: it names the whole sequence
 up to frame k, and a run hits exactly where it perceives what an earlier run perceived, in the
-same order from its first frame. An entry holds the frame's detections, its obstacles, and the
-backend's state after it (``state()``: the tracker's and the counts), so that a run whose frames
+same order from its first frame. An entry holds the frame's detections, its obstacles, P0 of its
+features where the backend has an occupancy head (``p0``; the cells above 0 and their values),
+and the backend's state after it (``state()``: the tracker's and the counts), so that a run whose frames
 part from the cached ones goes on with the backend as if it had perceived every frame itself.
 
 Entries are files of raw arrays under a JSON header (read without pickles, ``_pack``) under
@@ -28,12 +29,13 @@ from typing import Protocol
 
 import numpy as np
 
+from scenarios.dataset import BEV_GRIDS
 from scenarios.resolve import cache_home
 
 from ..detections import Detections
 from .base import Perception, SensorFrame
 
-FORMAT = 1                    # of the entries; a new one starts a new chain
+FORMAT = 2                    # of the entries (2: with P0); a new one starts a new chain
 MAGIC = b"v2x perception cache 1\n"
 CACHE_ENV = "V2X_PERCEPTION_CACHE"
 PROJECT_PACKAGES = ("models", "scenarios", "protocol")   # whose source a backend's output depends on
@@ -170,6 +172,7 @@ class CachedPerception:
         self._key = backend_key(backend)
         self._unseen_state: dict[str, np.ndarray] | None = None   # after the last hit: the backend has not got it
         self._obstacles: tuple[str, np.ndarray] | None = None     # the last frame's (frame_id, boxes)
+        self._p0: tuple[str, np.ndarray | None, np.ndarray | None] = ("", None, None)   # (frame_id, cells, values)
         self.hits = self.misses = 0
 
     def _path(self, key: str) -> Path:
@@ -182,6 +185,7 @@ class CachedPerception:
             self.hits += 1
             self._unseen_state = {k.partition("/")[2]: v for k, v in entry.items() if k.startswith("state/")}
             self._obstacles = (frame.frame_id, entry["obstacles"])
+            self._p0 = (frame.frame_id, entry.get("p0/cells"), entry.get("p0/values"))
             return Detections(*(entry[f"detections/{name}"] for name in _DETECTIONS[:-1]),
                               features=entry.get("detections/features"))
         self.misses += 1
@@ -191,9 +195,25 @@ class CachedPerception:
         self._obstacles = (frame.frame_id, obstacles)
         arrays = {f"detections/{name}": getattr(detections, name) for name in _DETECTIONS
                   if getattr(detections, name) is not None}
+        if hasattr(self.backend, "p0"):   # sparse: the cells the map holds above 0
+            p0 = self.backend.p0(frame).reshape(-1)
+            cells = np.flatnonzero(p0).astype(np.int32)
+            arrays.update({"p0/cells": cells, "p0/values": p0[cells]})
+            self._p0 = (frame.frame_id, cells, p0[cells])
         _write(self._path(self._key), {**arrays, "obstacles": obstacles,
                                        **{f"state/{k}": v for k, v in self.backend.state().items()}})
         return detections
+
+    def p0(self, frame: SensorFrame) -> np.ndarray:
+        """The backend's ``p0`` of the frame perceived last (``frame``)."""
+        frame_id, cells, values = self._p0
+        if frame_id != frame.frame_id or cells is None:
+            raise ValueError(f"no P0 cached for frame {frame.frame_id} (the last perceived: {frame_id}, or a backend "
+                             "without an occupancy head)")
+        grid = BEV_GRIDS[frame.side]
+        p0 = np.zeros(grid.shape[0] * grid.shape[1], np.float32)
+        p0[cells] = values
+        return p0.reshape(grid.shape)
 
     def obstacles(self, frame: SensorFrame) -> np.ndarray:
         if self._obstacles is not None and self._obstacles[0] == frame.frame_id:
