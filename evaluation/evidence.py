@@ -218,8 +218,10 @@ def markdown(summary: dict, scenes: list[str], seeds: list[int], perception: str
     c = summary["compute"]
     lines += ["", f"Compute on this machine, from the reports' `compute_ms` (the scenes' own agent counts): "
               f"vehicle fusion and planning p95 {_number(c['fusion_and_planning_p95_ms'])} ms (target 25; the whole "
-              f"frame with the vehicle's own perception p95 {_number(c['vehicle_frame_p95_ms'])} ms), "
-              f"infrastructure frame p95 {_number(c['infra_frame_p95_ms'])} ms (target 15); "
+              f"frame with the vehicle's own perception p95 {_number(c['vehicle_frame_p95_ms'])} ms, target 45 with "
+              f"the lidar backend), infrastructure frame p95 {_number(c['infra_frame_p95_ms'])} ms (target 25 with "
+              "the lidar backend, 15 with the emulated one); the runs take each side's perception of frames an "
+              "earlier point perceived from the perception cache, which these times then leave out; "
               f"`bench/stages.py` times 100 + 100 agents."]
     return "\n".join(lines) + "\n"
 
