@@ -35,7 +35,7 @@ class Capture:
     flow: np.ndarray | None = None
     points: np.ndarray | None = None   # early fusion from a backend that reads points: the cloud it read
     bev_features: np.ndarray | None = None   # feature fusion: the backbone's features of the frame
-    p0: np.ndarray | None = None             # over INFRA_GRID
+    p0: np.ndarray | None = None             # over INFRA_GRID, the unit's BEV grid
 
 
 def crop_to_grid(points: np.ndarray, grid: BevGrid) -> np.ndarray:
@@ -93,8 +93,7 @@ class HybridProducer:
         # QueryFlowNet pairs each query with its track's in the previous frame, 0.1 s before
         flow = self.queries.agent_flow(queries, previous_by_track(dets.track_ids, queries, *self._previous))
         self._previous = (dets.track_ids, queries)
-        p0 = self.perception.occupancy(self.perception.features(sensor), INFRA_GRID) if self.occupancy.takes_p0 \
-            else None
+        p0 = self.perception.p0(sensor) if self.occupancy.takes_p0 else None
         return Capture(dets, sensor.T_sensor_world, queries, ref_points, flow, p0=p0)
 
     def frame(self, seq: int, frame: SideFrame, capture: Capture) -> HybridFrame:

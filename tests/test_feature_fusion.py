@@ -5,6 +5,7 @@ named, once the data set is open where auto resolves to one without). Both nodes
 over Zenoh are in test_lidar_perception.py (they share its scene with clouds)."""
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 from dataclasses import dataclass, field
@@ -25,7 +26,8 @@ from protocol.codec import decode, decode_channels, encode
 from protocol.messages import MAX_FEATURE_CHANNELS, BevFeatureChannel, Fusion, HybridFrame, Reason, WireError
 from protocol.process import Timeline
 from protocol.transport import hybrid_key
-from scenarios.dataset import INFRASTRUCTURE, VEHICLE
+from scenarios.dataset import BEV_GRIDS, INFRASTRUCTURE, VEHICLE
+from scenarios.resolve import resolve_scene
 from scenarios.geometry import BevGrid, yaw_transform
 from vehicle_node.config import VehicleConfig
 from vehicle_node.inbox import Arrival
@@ -210,6 +212,9 @@ class StagedBackend:
     def occupancy(self, features: BevFeatures, grid: BevGrid) -> np.ndarray:
         return np.zeros(grid.shape, np.float32)   # its stack's occupancy heads make P0 themselves
 
+    def p0(self, frame: SensorFrame) -> np.ndarray:
+        return self.occupancy(self.features(frame), BEV_GRIDS[frame.side])
+
     def summary(self) -> dict:
         return {"backend": "staged"}
 
@@ -247,9 +252,11 @@ def test_both_nodes_refuse_feature_fusion_without_a_bev_detector():
         VehicleNode(VehicleConfig(scene="occluded-crossing", fusion=Fusion.FEATURE, perception="results:out"))
 
 
-def test_both_nodes_refuse_feature_fusion_where_auto_resolves_to_a_backend_without_a_bev_detector():
-    """The test run's scenes have no clouds (conftest): auto is emulated on both sides."""
-    scene, endpoint = "occluded-crossing@6s", f"tcp/127.0.0.1:{free_port()}"
+def test_both_nodes_refuse_feature_fusion_where_auto_resolves_to_a_backend_without_a_bev_detector(tmp_path):
+    """A root without its clouds (copied without them: another test may have generated the scene
+    with them): auto is emulated on both sides."""
+    scene, endpoint = str(tmp_path / "root"), f"tcp/127.0.0.1:{free_port()}"
+    shutil.copytree(resolve_scene("occluded-crossing@6s").root, scene, ignore=shutil.ignore_patterns("*.pcd"))
     commands = [[sys.executable, "-m", "infra_node.cli", "--scene", scene, "--fusion", "feature", "--listen", endpoint],
                 [sys.executable, "-m", "vehicle_node.cli", "--scene", scene, "--fusion", "feature", "--wait-infra", "0",
                  "--connect", endpoint]]

@@ -61,13 +61,13 @@ from models.perception import SensorFrame
 from models.perception.lidar import track_along_motion
 from models.tracker import MultiObjectTracker
 from scenarios.classes import CLASS_INDEX
-from scenarios.dataset import INFRASTRUCTURE, VEHICLE, Dataset
+from scenarios.dataset import BEV_GRIDS, INFRASTRUCTURE, VEHICLE, Dataset
 from scenarios.geometry import INFRA_GRID, wrap_angle
 from scenarios.labels import LabelSet
 from scenarios.resolve import resolve_scene
 from training.loop import descend
 from vehicle_node.pipeline import merge_clouds
-from training.samples import OCCUPANCY_GRIDS, FromSource, TraceSource, held_out_split
+from training.samples import FromSource, TraceSource, held_out_split
 
 WIDTHS = (16, 32, 64)
 FRAME_STRIDE = 2           # frames between samples of one side (neighbouring frames are much alike)
@@ -448,7 +448,7 @@ def held_out_ap(outputs_of: OutputsFn, frames: list[Frames]) -> dict:
     for part in frames:
         suite = suites.setdefault(part.kind, DetectionSuite())
         kind_errors = errors.setdefault(part.kind, {"raw": [], "along_motion": []})
-        grid = OCCUPANCY_GRIDS[part.side]
+        grid = BEV_GRIDS[part.side]
         accumulator = occupancy.setdefault(part.kind, OccupancyAccumulator(grid))
         tracker = MultiObjectTracker()
         for k in range(len(part)):

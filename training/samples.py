@@ -20,7 +20,6 @@ from models.perception import (DEFAULT, BevStages, Perception, PerceptionSource,
                                needs_points)
 from scenarios.classes import CLASS_INDEX
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE, Dataset
-from scenarios.geometry import INFRA_GRID, VEHICLE_GRID
 from scenarios.maps import HDMap
 from scenarios.resolve import resolve_root, resolve_scene
 from scenarios.synthetic.scenes import BUILTIN_SCENES
@@ -150,9 +149,6 @@ def assign_truth(dets: Detections, boxes: np.ndarray, classes: np.ndarray, gate_
     return out
 
 
-OCCUPANCY_GRIDS = {VEHICLE: VEHICLE_GRID, INFRASTRUCTURE: INFRA_GRID}   # the sides' occupancy maps'
-
-
 def side_trace(dataset: Dataset, sequence: str | None, side: str, seed: int, perception: Perception) -> SideTrace:
     """Run that side's perception over every frame, as its node does (with the P0 of its detector's
     occupancy head, where it has one)."""
@@ -173,7 +169,7 @@ def side_trace(dataset: Dataset, sequence: str | None, side: str, seed: int, per
         classes.append(c)
         truth_of.append(assign_truth(d, b, c))
         if has_p0:
-            p0.append(perception.occupancy(perception.features(sensor), OCCUPANCY_GRIDS[side]).astype(np.float16))
+            p0.append(perception.p0(sensor).astype(np.float16))
     return SideTrace(np.array(t_us, np.int64), np.stack(poses) if poses else np.zeros((0, 4, 4)), dets, boxes,
                      classes, truth_of, p0 if has_p0 else None)
 

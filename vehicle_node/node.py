@@ -18,7 +18,8 @@ from tqdm import tqdm
 
 from evaluation.render import BevVideo, FrameView
 from evaluation.run_metrics import RunMetrics
-from models.perception import PerceptionSource, SensorFrame, build_perception, require_bev_features, resolve_backend
+from models.perception import (PerceptionSource, SensorFrame, build_perception, require_bev_features,
+                               resolve_backend, uses_perception_cache)
 from protocol.messages import Fusion, WireError
 from protocol.process import Timeline, write_json
 from protocol.spec import ReplaySpec
@@ -130,7 +131,8 @@ class VehicleNode:
         if fuses_features:
             require_bev_features(backend, FEATURES_NEEDED)
         source = PerceptionSource(dataset, VEHICLE_SIDE, config.seed, scene, say=CONSOLE.say)
-        perception = build_perception(backend, source)
+        perception = build_perception(backend, source,
+                                      cached=uses_perception_cache(config.perception_cache, config.fusion, CONSOLE.say))
         # early fusion's detector on the merged clouds, feature fusion's on the fused features: an
         # instance of its own, whose tracker sees each fused frame once (the first one's each own-only frame)
         union = build_perception(backend, source) \

@@ -275,10 +275,11 @@ class VehiclePipeline:
     def _occupancy(self, detections: Detections, perception: Perception, sensor: SensorFrame,
                    features: BevFeatures | None = None) -> np.ndarray:
         """The vehicle's P0 of ``detections``. Where the occupancy heads take P0 (``takes_p0``), it is
-        the detector's occupancy head's of ``features`` (by default ``perception``'s own of ``sensor``)."""
+        the detector's occupancy head's of ``features``, by default of ``perception``'s own of
+        ``sensor`` (``p0``: the perception cache keeps it)."""
         p0 = None
         if self.occupancy.takes_p0:
-            p0 = perception.occupancy(features or perception.features(sensor), VEHICLE_GRID)
+            p0 = perception.p0(sensor) if features is None else perception.occupancy(features, VEHICLE_GRID)
         return self.occupancy.occupancy_maps(detections, VEHICLE_GRID, p0)[0]
 
     def _with_own_ids(self, detected: Detections, own: Detections) -> Detections:

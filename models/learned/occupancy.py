@@ -228,7 +228,7 @@ class LearnedOccupancy:
             model = cls(params)
         except ValueError as e:
             raise weights.WeightsError(path, str(e)) from None
-        if backend is not None and model.takes_p0 and not hasattr(backend, "occupancy"):
+        if backend is not None and model.takes_p0 and not hasattr(backend, "p0"):
             raise weights.WeightsError(path, f"these occupancy heads take P0 from a detector's occupancy head, which "
                                              f"the {type(backend).__name__} backend has not")
         return model

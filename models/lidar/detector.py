@@ -12,6 +12,7 @@ once, as trained.
 """
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 
 import cv2
@@ -45,6 +46,7 @@ class BevDetector:
     backbone: cv2.dnn.Net
     head: cv2.dnn.Net
     occupancy_head: cv2.dnn.Net
+    fingerprint: str = ""   # of its graphs' bytes: which network it is (the perception cache's key)
 
     @classmethod
     def load(cls, raster: RasterGrid) -> "BevDetector":
@@ -63,7 +65,10 @@ class BevDetector:
         missing = [name for name in GRAPHS if name not in graphs]
         if missing:
             raise ValueError(f"no {' or '.join(missing)} graph in the detector's weights (has {sorted(graphs)})")
-        detector = cls(*(_net(graphs[name], name) for name in GRAPHS))
+        digest = hashlib.sha256()
+        for name in GRAPHS:
+            digest.update(np.ascontiguousarray(graphs[name], np.uint8).tobytes())
+        detector = cls(*(_net(graphs[name], name) for name in GRAPHS), digest.hexdigest()[:16])
         rows, cols = raster.grid.shape
         out_rows, out_cols = rows // STRIDE, cols // STRIDE
         expected = {"features": (FEATURES, out_rows, out_cols), "heads": (HEADS, out_rows, out_cols),

@@ -2,9 +2,11 @@
 (``SensorFrame``) and give (``Detections``), and how a run names one (``--perception NAME[:ARG]``;
 by default ``auto``: ``lidar`` where the frames have their point clouds, else ``emulated``)."""
 from .base import BevFeatures, BevStages, Perception, PerceptionError, PerceptionSource, SensorFrame
-from .registry import (AUTO, BACKENDS, DEFAULT, add_perception_argument, backend_class, build_perception, concrete,
-                       has_bev_features, needs_points, require_bev_features, resolve_backend, split)
+from .registry import (AUTO, BACKENDS, DEFAULT, add_perception_argument, add_perception_cache_argument,
+                       backend_class, build_perception, can_cache, concrete, has_bev_features, needs_points,
+                       require_bev_features, resolve_backend, split, uses_perception_cache)
 
 __all__ = ["AUTO", "BACKENDS", "DEFAULT", "BevFeatures", "BevStages", "Perception", "PerceptionError",
-           "PerceptionSource", "SensorFrame", "add_perception_argument", "backend_class", "build_perception",
-           "concrete", "has_bev_features", "needs_points", "require_bev_features", "resolve_backend", "split"]
+           "PerceptionSource", "SensorFrame", "add_perception_argument", "add_perception_cache_argument",
+           "backend_class", "build_perception", "can_cache", "concrete", "has_bev_features", "needs_points",
+           "require_bev_features", "resolve_backend", "split", "uses_perception_cache"]

@@ -25,6 +25,10 @@ side's labels through a loader of its own.
 A backend's module names its class ``BACKEND``, so that these are read before one is built
 (``registry.backend_class``).
 
+A backend that also says what its output depends on beside the frames (``fingerprint()``) and
+gives and takes what it carries from frame to frame (``state()``, ``restore(state)``) can run
+behind the perception cache (``cache.CachedPerception``, ``--perception-cache``).
+
 A backend with a learned BEV detector also exposes its two stages (``BevStages``), which feature
 fusion runs apart: the backbone's features of a frame, and tracked detections of given features
 (the frame's own, or those fused with a unit's), and P0 of given features (its occupancy head);
@@ -122,6 +126,11 @@ class BevStages(Perception, Protocol):
     def occupancy(self, features: BevFeatures, grid: BevGrid) -> np.ndarray:
         """P0, the occupancy probability now, of ``features`` (this backend's side's grid) over
         ``grid`` (the side's occupancy grid, same frame)."""
+        ...
+
+    def p0(self, frame: SensorFrame) -> np.ndarray:
+        """P0 of the frame's own features over its side's BEV grid (``scenarios.dataset.BEV_GRIDS``),
+        after ``perceive`` of the same frame."""
         ...
 
 

@@ -18,6 +18,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from scenarios.dataset import BEV_GRIDS
 from scenarios.geometry import BevGrid, transform_points, wrap_angle
 
 from ..detections import Detections
@@ -94,6 +95,9 @@ class LidarPerception:
         side's occupancy grid in the same frame (``models.lidar.occupancy``)."""
         return p0_map(self.detector.occupancy(features.features), self.raster, grid)
 
+    def p0(self, frame: SensorFrame) -> np.ndarray:
+        return self.occupancy(self.features(frame), BEV_GRIDS[frame.side])
+
     def obstacles(self, frame: SensorFrame) -> np.ndarray:
         seen = self._seen(frame)
         return obstacles(seen.raster_map, self.raster, seen.ground_z)
@@ -116,6 +120,18 @@ class LidarPerception:
 
     def summary(self) -> dict:
         return {"backend": "lidar", **self.counts}
+
+    # what the perception cache (models.perception.cache) keys and resumes it by
+    def fingerprint(self) -> str:
+        return self.detector.fingerprint
+
+    def state(self) -> dict[str, np.ndarray]:
+        return {**{f"tracker/{k}": v for k, v in self.tracker.state().items()},
+                **{f"counts/{k}": np.array(v) for k, v in self.counts.items()}}
+
+    def restore(self, state: dict[str, np.ndarray]) -> None:
+        self.tracker.restore({k.partition("/")[2]: v for k, v in state.items() if k.startswith("tracker/")})
+        self.counts = {k.partition("/")[2]: int(v) for k, v in state.items() if k.startswith("counts/")}
 
 
 MIN_HEADING_SPEED = 1.0   # m/s: a track moving at least this fast goes where its box points

@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import argparse
 import importlib
-from typing import Callable
+from collections.abc import Callable
 
+from protocol.messages import Fusion
 from scenarios.dataset import Dataset
 
 from .base import Perception, PerceptionError, PerceptionSource
+from .cache import CACHE_ENV, CachedPerception, cacheable
 
 BACKENDS = {
     "emulated": "emulated",   # the side's labels through a seeded noise model
@@ -79,6 +81,11 @@ def has_bev_features(value: str) -> bool:
     return isinstance(getattr(backend_class(value), "feature_channels", None), int)
 
 
+def can_cache(value: str) -> bool:
+    """Whether the backend ``value`` names goes behind the perception cache (``cache.cacheable``)."""
+    return cacheable(backend_class(value))
+
+
 def require_bev_features(value: str, why: str) -> None:
     """A ``PerceptionError`` saying ``why`` they are needed unless ``has_bev_features(value)``;
     ``auto`` passes until it is resolved (the nodes check what it became once their data set is open)."""
@@ -88,15 +95,23 @@ def require_bev_features(value: str, why: str) -> None:
                               f"({', '.join(with_them)}), and --perception {value!r} has none")
 
 
-def build_perception(value: str, source: PerceptionSource) -> Perception:
-    """The backend ``value`` names (``auto`` resolved for the source's side, said to its ``say``)."""
+def build_perception(value: str, source: PerceptionSource, cached: bool = False) -> Perception:
+    """The backend ``value`` names (``auto`` resolved for the source's side, said to its ``say``);
+    ``cached``: behind the perception cache (``cache.CachedPerception``) where the backend can be
+    cached (else as it is, which ``source.say`` tells)."""
     value = resolve_backend(value, source.dataset, source.side, source.say)
     name, arg = split(value)
     build = importlib.import_module(f"{__package__}.{BACKENDS[name]}").build
     try:
-        return build(source, arg)
+        backend = build(source, arg)
     except ValueError as e:
         raise PerceptionError(f"--perception {value!r}: {e}") from None
+    if not cached:
+        return backend
+    if not cacheable(type(backend)):
+        source.say(f"the {name} backend is not cached (--perception-cache): it perceives every frame")
+        return backend
+    return CachedPerception(backend)
 
 
 def add_perception_argument(parser: argparse.ArgumentParser, flag: str = "--perception",
@@ -112,3 +127,21 @@ def add_perception_argument(parser: argparse.ArgumentParser, flag: str = "--perc
                         help=f"perception backend: {AUTO}, {', '.join(BACKENDS)} ({AUTO}: {WITH_POINTS} where the "
                              f"frames have their point clouds, else {WITHOUT_POINTS}; results:DIR reads an external "
                              "detector's per-frame files, DIR may name {side} and {scene}; default: %(default)s)")
+
+
+def uses_perception_cache(asked: bool, fusion: Fusion, say: Callable[[str], None]) -> bool:
+    """Whether a node's own perception goes through the cache: where ``--perception-cache`` asks,
+    but under feature fusion, which needs the backbone's features of every frame (``say`` tells so)."""
+    if asked and fusion == Fusion.FEATURE:
+        say("--perception-cache is not used under --fusion feature: it needs the backbone's features of every frame")
+        return False
+    return asked
+
+
+def add_perception_cache_argument(parser: argparse.ArgumentParser) -> None:
+    """``--perception-cache``: a node's own perception through the perception cache."""
+    parser.add_argument("--perception-cache", action="store_true",
+                        help="take each frame's perception from the perception cache where an earlier run perceived "
+                             f"the same frames, store it where not (${CACHE_ENV}, else perception/ beside the scene "
+                             "cache); the report's compute times then leave out what was taken. For sweeps over one "
+                             "scene; not under --fusion feature")
