@@ -15,7 +15,9 @@ from scenarios.dataset import INFRASTRUCTURE, VEHICLE
 from scenarios.resolve import resolve_scene
 
 CLOUDS = "occluded-crossing@2s"   # tests/test_lidar_perception.py's: generated once with its clouds
-PAIR_SCENE = "occluded-crossing@6s"
+# the two-node runs: the clouds scene too, so that no other test's scene gets its clouds (a test run's
+# scenes have none, and ``auto`` then runs emulated on them)
+PAIR_SCENE = CLOUDS
 FIELDS = ("boxes", "velocities", "scores", "classes", "track_ids", "features")
 
 

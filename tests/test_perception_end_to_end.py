@@ -19,7 +19,8 @@ def runs(tmp_path_factory):
         perceive_scene(SCENE, side, "emulated", 0, out / "tracked" / side)
         perceive_scene(SCENE, side, "emulated", 0, out / "bare" / side, tracks=False)
     both = lambda tag: ["--perception", f"results:{out / tag}/{{side}}"]  # noqa: E731
-    return {"emulated": run_pair(SCENE, out, tag="emulated"),
+    emulated = ["--perception", "emulated"]   # what the files were written with, whatever auto would pick
+    return {"emulated": run_pair(SCENE, out, infra_args=emulated, vehicle_args=emulated, tag="emulated"),
             "tracked": run_pair(SCENE, out, infra_args=both("tracked"), vehicle_args=both("tracked"), tag="tracked"),
             "bare": run_pair(SCENE, out, infra_args=both("bare"), vehicle_args=both("bare"), tag="bare")}
 
