@@ -143,6 +143,17 @@ def test_heads_without_a_p0_net_take_the_detector_s_p0_and_add_the_flow_near_det
     assert p1.reshape(-1)[reached].any() and not p1.reshape(-1)[~reached].any()
 
 
+@pytest.mark.parametrize("grid", [VEHICLE_GRID, INFRA_GRID])
+def test_p0_alone_is_the_maps_p0_to_the_bit(grid):
+    dets = _crowd(60, grid, seed=2)   # moving boxes: cells their sweeps reach are interpolated
+    given = np.random.default_rng(1).uniform(0, 1, grid.shape).astype(np.float32)
+    for model, p0 in ((_untrained()[1], None), (_flow_only(), given)):
+        now = model.occupancy_now(dets, grid, p0)
+        np.testing.assert_array_equal(now, model.occupancy_maps(dets, grid, p0)[0])
+        assert now.dtype == np.float32 and now.any()
+    assert model.occupancy_now(dets, grid, given) is not given
+
+
 def test_p0_is_given_exactly_where_the_heads_take_it():
     dets, given = _cars([[20.0, 0.0]], [5.0, 0.0]), np.zeros(VEHICLE_GRID.shape, np.float32)
     with pytest.raises(ValueError, match="take P0"):

@@ -280,7 +280,7 @@ class VehiclePipeline:
         p0 = None
         if self.occupancy.takes_p0:
             p0 = perception.p0(sensor) if features is None else perception.occupancy(features, VEHICLE_GRID)
-        return self.occupancy.occupancy_maps(detections, VEHICLE_GRID, p0)[0]
+        return self.occupancy.occupancy_now(detections, VEHICLE_GRID, p0)
 
     def _with_own_ids(self, detected: Detections, own: Detections) -> Detections:
         """``detected`` under the vehicle's own track ids where an object is one it tracks itself

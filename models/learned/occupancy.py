@@ -233,11 +233,14 @@ class LearnedOccupancy:
                                              f"the {type(backend).__name__} backend has not")
         return model
 
-    def maps_from_features(self, features: CellFeatures, grid: BevGrid,
-                           p0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def _check_p0(self, p0: np.ndarray | None) -> None:
         if self.takes_p0 != (p0 is not None):
             raise ValueError("these occupancy heads take P0 from the detector's occupancy head" if self.takes_p0
                              else "these occupancy heads make P0 themselves: give none")
+
+    def maps_from_features(self, features: CellFeatures, grid: BevGrid,
+                           p0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        self._check_p0(p0)
         maps = np.zeros((2, grid.shape[0] * grid.shape[1]), np.float32)
         if p0 is not None:
             maps[0] = p0.reshape(-1)
@@ -257,3 +260,16 @@ class LearnedOccupancy:
         where these heads take it (``takes_p0``), else made from the detections; P1 is 0 where no
         detection reaches."""
         return self.maps_from_features(cell_features(dets, grid), grid, p0)
+
+    def occupancy_now(self, dets: Detections, grid: BevGrid, p0: np.ndarray | None = None) -> np.ndarray:
+        """P0 alone, as ``occupancy_maps`` gives it, without the flow (what the vehicle keeps of its own
+        maps): a copy of ``p0`` where these heads take it, else made at the detections' cells."""
+        self._check_p0(p0)
+        if p0 is not None:
+            return p0.astype(np.float32).reshape(grid.shape)   # astype copies: the caller's stays its own
+        features = cell_features(dets, grid)
+        out = np.zeros((1, grid.shape[0] * grid.shape[1]), np.float32)
+        if len(features.cells):
+            out[0, features.cells] = NUMPY.sigmoid(p0_logit(NUMPY, self.heads[side_of(grid)], features.values))
+            out[:, features.between] = _interpolated(out, features, grid)
+        return out[0].reshape(grid.shape)

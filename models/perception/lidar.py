@@ -34,12 +34,14 @@ STAGES = ("read", "raster", "network", "decode", "tracker")   # of perceive, tim
 
 @dataclass(frozen=True)
 class _Seen:
-    """The last frame this backend rasterised, and its features once the backbone ran on it."""
+    """The last frame this backend rasterised, its features once the backbone ran on it, and their
+    P0 once asked for."""
 
     frame_id: str
     raster_map: np.ndarray
     ground_z: float
     features: BevFeatures | None = None
+    p0: np.ndarray | None = None
 
 
 @dataclass
@@ -96,7 +98,11 @@ class LidarPerception:
         return p0_map(self.detector.occupancy(features.features), self.raster, grid)
 
     def p0(self, frame: SensorFrame) -> np.ndarray:
-        return self.occupancy(self.features(frame), BEV_GRIDS[frame.side])
+        """Made once per frame: the vehicle's own occupancy and late fusion's share it."""
+        features = self.features(frame)
+        if self._last.p0 is None:
+            self._last = replace(self._last, p0=self.occupancy(features, BEV_GRIDS[frame.side]))
+        return self._last.p0
 
     def obstacles(self, frame: SensorFrame) -> np.ndarray:
         seen = self._seen(frame)
