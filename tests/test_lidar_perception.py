@@ -25,7 +25,8 @@ from scenarios.resolve import resolve_scene
 from models.fusion import clear_ego_cells, warp_features_to_vehicle
 from models.lidar.occupancy import OCCUPANCY_LOGITS
 from training.detector import (FUSED, MERGED, BevCenterNet, car_heading_errors, graph_outputs, graphs, heading_shares,
-                               held_out_ap, mirrored, scene_frames, targets, train, unit_theta)
+                               SEEN_RETURNS, fused_features, held_out_ap, mirrored, scene_frames, seen, taught_cells,
+                               targets, train, unit_theta)
 from training.samples import TraceSource
 
 CLOUDS = "occluded-crossing@2s"   # generated with its point clouds: a few seconds
@@ -313,7 +314,11 @@ def test_a_short_training_run_lowers_the_loss_and_exports_graphs_that_load(cloud
     frames = scene_frames(TraceSource.builtin("occluded-crossing", 0, first_s=2.0))  # the clouds fixture's root
     assert [side.kind for side in frames.sides] == [VEHICLE, INFRASTRUCTURE, MERGED, FUSED]
     fused = frames.sides[-1]
-    assert len(fused.unit_rasters) == len(fused.T_inf_veh) == len(fused) > 0
+    assert len(fused.unit_rasters) == len(fused.T_inf_veh) == len(fused.seen_by) == len(fused) > 0
+    seen_by = np.concatenate(fused.seen_by)
+    assert [len(s) for s in fused.seen_by] == [len(b) for b in fused.boxes]
+    # the cooperative labels hold what either cloud has returns on: the unit sees most of the scene
+    assert seen_by.any(axis=1).mean() > 0.95 and seen_by[:, 1].mean() > seen_by[:, 0].mean()
     arrays, record = train([frames], budget_s=float("inf"), seed=0, max_steps=50, batch=2)
     assert record["steps"] == 50 and record["held_out"] is None  # one scene: nothing to hold out
     assert record["loss"][-1] < record["loss"][0] and record["direction_loss_last"] > 0
@@ -323,7 +328,7 @@ def test_a_short_training_run_lowers_the_loss_and_exports_graphs_that_load(cloud
     assert detector.heads(features).shape == (HEADS, 64, 64)
     assert detector.occupancy(features).shape == (OCCUPANCY_LOGITS, 64, 64)
     # the held-out evaluation of the exported graphs, as the nodes run them, on the first frames of each kind
-    lists = ("rasters", "grounds", "boxes", "classes", "poses", "t_us", "unit_rasters", "T_inf_veh")
+    lists = ("rasters", "grounds", "boxes", "classes", "poses", "t_us", "unit_rasters", "T_inf_veh", "seen_by")
     short = [replace(side, **{name: getattr(side, name)[:4] for name in lists}) for side in frames.sides]
     scores = held_out_ap(graph_outputs(detector), short)
     assert set(scores) == {VEHICLE, INFRASTRUCTURE, MERGED, FUSED}
@@ -353,3 +358,39 @@ def test_training_warps_a_unit_s_features_as_the_vehicle_does():
     assert (expected > 0).mean() > 0.2   # much of the unit's grid lies in the vehicle's
     # OpenCV interpolates with weights of 1/32
     np.testing.assert_allclose(np.moveaxis(got, -1, 0), expected, atol=0.04)
+
+
+def test_a_sensor_saw_an_object_with_enough_returns_in_its_box():
+    box = np.array([[10.0, 0.0, 1.0, 4.0, 2.0, 1.5, 0.0]])
+    inside = np.array([[10.0 + 0.3 * k, 0.2, 1.0] for k in range(SEEN_RETURNS)])
+    far = np.array([[30.0, 5.0, 1.0]] * 20)
+    assert seen(box, np.vstack([inside, far])).tolist() == [True]
+    assert seen(box, np.vstack([inside[1:], far])).tolist() == [False]
+    assert seen(box, inside + [0.0, 0.0, 3.0]).tolist() == [False]   # above the box
+    assert seen(np.zeros((0, 7)), far).shape == (0,)
+
+
+def test_fused_training_teaches_a_side_s_features_nothing_of_objects_its_sensor_missed():
+    """The gradient of the fused map's loss reaches the vehicle's features everywhere but on and
+    next to the object only the unit saw; the unit's still reach it there."""
+    grid = VEH.output
+    unseen = np.array([[20.0, -8.0, 1.0, 4.5, 1.9, 1.6, 0.3]])
+    taught = taught_cells(unseen, VEH)
+    col, row = int((20.0 - grid.x_min) // grid.cell), int((-8.0 - grid.y_min) // grid.cell)
+    assert taught[row, col] == 0 and taught[row, col + 3] == 0 and taught[row, col + 4] == 1
+    assert taught.mean() > 0.97 and taught_cells(np.zeros((0, 7)), VEH).min() == 1
+    assert taught_cells(np.array([[-500.0, 0, 0, 4, 2, 1.5, 0]]), VEH).min() == 1   # off the grid
+
+    class Identity:
+        backbone = staticmethod(lambda x: x)
+
+    own = torch.ones(1, 2, *grid.shape, requires_grad=True)
+    unit = torch.ones(1, 2, *RASTERS[INFRASTRUCTURE].output.shape, requires_grad=True)
+    theta = torch.from_numpy(unit_theta(np.eye(4))[None].astype(np.float32))
+    keep = torch.from_numpy(np.stack([taught, np.ones_like(taught)])[None])
+    # the unit's features the larger, then the vehicle's: the maximum passes the gradient to each in turn
+    net = Identity()
+    both = fused_features(net, own, unit * 2, theta, keep) + fused_features(net, own * 2, unit, theta, keep)
+    both.sum().backward()
+    assert own.grad[0, :, row, col].abs().max() == 0 and own.grad[0, :, row, col + 4].abs().min() > 0
+    assert unit.grad.abs().sum() > 0

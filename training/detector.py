@@ -47,6 +47,7 @@ from typing import Callable
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 from torch import nn
 
 from evaluation.detection import DetectionSuite
@@ -62,7 +63,7 @@ from models.perception.lidar import track_along_motion
 from models.tracker import MultiObjectTracker
 from scenarios.classes import CLASS_INDEX
 from scenarios.dataset import BEV_GRIDS, INFRASTRUCTURE, VEHICLE, Dataset
-from scenarios.geometry import INFRA_GRID, wrap_angle
+from scenarios.geometry import INFRA_GRID, inside_box, transform_points, wrap_angle
 from scenarios.labels import LabelSet
 from scenarios.resolve import resolve_scene
 from training.loop import descend
@@ -78,6 +79,8 @@ MIN_OVERLAP = 0.1
 HEAT_PRIOR = 0.05          # the heat maps' initial probability (CenterNet's bias initialisation)
 OCCUPIED_PRIOR = 0.02      # and the occupancy's: the share of a frame's cells under a labelled footprint
 FUSED_SHARE = 0.25         # of the training steps, those on feature fusion's fused maps
+SEEN_RETURNS = 5           # a sensor saw an object with this many returns in its box (the labels' rule)
+SEEN_MARGIN_M = 0.5        # added to the box's length and width: the unit's cloud is of an earlier time
 CURVE_EVERY = 25
 
 
@@ -133,7 +136,8 @@ class Frames:
     order: rasters as uint8 (their channels lie in [0, 1]) over the grid of ``side``, the ground of
     each, each frame's labelled boxes and classes in that side's sensor frame, and the sensor's
     world pose and capture time (what the tracker of the held-out evaluation needs). ``FUSED``
-    frames also hold the paired unit's raster (over its own grid) and ``T_inf_veh``."""
+    frames also hold the paired unit's raster (over its own grid), ``T_inf_veh`` and which sensor
+    saw each labelled object (``seen_by``)."""
 
     kind: str
     side: str
@@ -145,6 +149,7 @@ class Frames:
     t_us: list[int] = field(default_factory=list)
     unit_rasters: list[np.ndarray] = field(default_factory=list)
     T_inf_veh: list[np.ndarray] = field(default_factory=list)
+    seen_by: list[np.ndarray] = field(default_factory=list)   # (N, 2) bool: the vehicle's cloud, the unit's
 
     def __len__(self) -> int:
         return len(self.rasters)
@@ -159,10 +164,26 @@ class Frames:
         self.boxes.append(np.array([o.box for o in known], np.float64).reshape(-1, 7))
         self.classes.append(np.array([CLASS_INDEX[o.category] for o in known], np.int64))
 
-    def add_unit(self, points: np.ndarray, T_inf_veh: np.ndarray) -> None:
-        """The unit's cloud of the frame added last, as its backbone sees it."""
+    def add_unit(self, points: np.ndarray, T_inf_veh: np.ndarray, own_points: np.ndarray) -> None:
+        """The unit's cloud of the frame added last (whose own cloud was ``own_points``), as its
+        backbone sees it."""
         self.unit_rasters.append(_raster(points, INFRASTRUCTURE, ground_height(points)))
         self.T_inf_veh.append(T_inf_veh)
+        boxes = self.boxes[-1]
+        self.seen_by.append(np.stack([seen(boxes, own_points), seen(boxes, transform_points(T_inf_veh, points[:, :3]))],
+                                     axis=1).reshape(-1, 2))
+
+
+def seen(boxes: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Which of ``boxes`` (their length and width grown by ``SEEN_MARGIN_M``) hold at least
+    ``SEEN_RETURNS`` of ``points`` (the same frame)."""
+    if not len(boxes):
+        return np.zeros(0, bool)
+    tree = cKDTree(points[:, :2])
+    grown = boxes + np.array([0, 0, 0, SEEN_MARGIN_M, SEEN_MARGIN_M, 0, 0])
+    near = tree.query_ball_point(grown[:, :2], np.hypot(grown[:, 3], grown[:, 4]) / 2)
+    return np.array([len(idx) >= SEEN_RETURNS and int(inside_box(box, points[idx]).sum()) >= SEEN_RETURNS
+                     for box, idx in zip(grown, near)], bool)
 
 
 def _raster(points: np.ndarray, side: str, ground: float) -> np.ndarray:
@@ -192,7 +213,7 @@ def cooperative_frames(dataset: Dataset, sequence: str | None, kind: str, stride
             points = merge_clouds(points, [(crop_to_grid(theirs, INFRA_GRID), T_inf_veh)])
         out.add(points, dataset.cooperative_labels(pair), SensorFrame.of(dataset, ours))
         if kind == FUSED:
-            out.add_unit(theirs, T_inf_veh)
+            out.add_unit(theirs, T_inf_veh, points)
     return out
 
 
@@ -268,8 +289,9 @@ def mirrored(raster_map: np.ndarray, boxes: np.ndarray, raster: RasterGrid) -> t
 
 @dataclass
 class Batch:
-    """Network inputs and targets of a batch: rasters, and for ``FUSED`` frames the units' rasters and
-    the affine maps that warp their features into the vehicle's (``unit_theta``); the heads' targets
+    """Network inputs and targets of a batch: rasters, and for ``FUSED`` frames the units' rasters,
+    the affine maps that warp their features into the vehicle's (``unit_theta``) and where each
+    side's features may learn from the fused map's loss (``taught_cells``); the heads' targets
     (``targets``) and the occupied cells of the raster grid."""
 
     inputs: torch.Tensor
@@ -279,6 +301,7 @@ class Batch:
     occupied: torch.Tensor
     unit_inputs: torch.Tensor | None = None
     unit_theta: torch.Tensor | None = None
+    taught: torch.Tensor | None = None     # (B, 2, R, C): the vehicle's features, the unit's
 
 
 MIRROR = np.diag([1.0, -1.0, 1.0, 1.0])   # across a sensor's x axis
@@ -288,7 +311,7 @@ def _batch(frames: list[Frames], picks: list[tuple[int, int]], rng: np.random.Ge
     """The batch of frames ``picks`` (index into ``frames``, frame), each mirrored half the time
     by ``rng`` (never without one)."""
     columns: dict[str, list[np.ndarray]] = {name: [] for name in ("inputs", "heat", "wanted", "mask", "occupied",
-                                                                  "unit_inputs", "unit_theta")}
+                                                                  "unit_inputs", "unit_theta", "taught")}
     for f, k in picks:
         side = frames[f]
         raster = RASTERS[side.side]
@@ -309,8 +332,26 @@ def _batch(frames: list[Frames], picks: list[tuple[int, int]], rng: np.random.Ge
                 unit_map, T_inf_veh = unit_map[:, ::-1].copy(), MIRROR @ T_inf_veh @ MIRROR
             columns["unit_inputs"].append(unit_map)
             columns["unit_theta"].append(unit_theta(T_inf_veh))
+            columns["taught"].append(np.stack([taught_cells(boxes[~seen_by], raster)
+                                               for seen_by in side.seen_by[k].T]))
     return Batch(**{name: torch.from_numpy(np.stack(values).astype(np.float32)) if values else None
                     for name, values in columns.items()})
+
+
+def taught_cells(unseen: np.ndarray, raster: RasterGrid) -> np.ndarray:
+    """1 on the output grid's cells, but 0 on and next to the boxes ``unseen`` (by one side's
+    sensor): the cells from which the heads (1 x 1) and the occupancy head (3 x 3) read an object
+    that side's features could not show, so those features are not taught it."""
+    grid = raster.output
+    keep = np.ones(grid.shape, np.float32)
+    rows, cols = grid.shape
+    for x, y, _, length, width, *_ in unseen:
+        col, row = int((x - grid.x_min) // grid.cell), int((y - grid.y_min) // grid.cell)
+        reach = int(np.ceil(np.hypot(length, width) / 2 / grid.cell)) + 1
+        r0, r1 = np.clip([row - reach, row + reach + 1], 0, rows)
+        c0, c1 = np.clip([col - reach, col + reach + 1], 0, cols)
+        keep[r0:r1, c0:c1] = 0.0
+    return keep
 
 
 def unit_theta(T_inf_veh: np.ndarray) -> np.ndarray:
@@ -334,20 +375,29 @@ def _off_ego() -> torch.Tensor:
 
 
 def fused_features(net: BevCenterNet, inputs: torch.Tensor, unit_inputs: torch.Tensor,
-                   theta: torch.Tensor) -> torch.Tensor:
+                   theta: torch.Tensor, taught: torch.Tensor | None = None) -> torch.Tensor:
     """Feature fusion as the vehicle runs it (``models.fusion``): each unit's features warped into
-    the vehicle's grid (bilinear, 0 outside and on the ego's cells), max-fused with the vehicle's own."""
+    the vehicle's grid (bilinear, 0 outside and on the ego's cells), max-fused with the vehicle's own.
+    With ``taught``, each side's features get the gradient only on its cells there: otherwise the
+    shared backbone learns to show, in the vehicle's own frames, objects only the unit saw."""
     own, theirs = net.backbone(inputs), net.backbone(unit_inputs)
     sampling = nn.functional.affine_grid(theta, list(own.shape), align_corners=False)
     warped = nn.functional.grid_sample(theirs, sampling, mode="bilinear", padding_mode="zeros", align_corners=False)
+    if taught is not None:
+        own, warped = (_taught_only(x, taught[:, i:i + 1]) for i, x in enumerate((own, warped)))
     return torch.maximum(own, warped * _off_ego())
+
+
+def _taught_only(x: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
+    """``x``, with its gradient kept where ``keep`` is 1 and stopped where it is 0."""
+    return x * keep + x.detach() * (1 - keep)
 
 
 def outputs(net: BevCenterNet, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
     """The heads' maps and the occupancy logits of a batch (all of one kind: fused or not)."""
     if batch.unit_inputs is None:
         return net(batch.inputs)
-    return net.decode(fused_features(net, batch.inputs, batch.unit_inputs, batch.unit_theta))
+    return net.decode(fused_features(net, batch.inputs, batch.unit_inputs, batch.unit_theta, batch.taught))
 
 
 def focal_loss(logits: torch.Tensor, heat: torch.Tensor) -> torch.Tensor:
