@@ -287,10 +287,11 @@ def _plot(results: dict, out: Path) -> None:
         plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> int:
+def parse(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="v2x-bench", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--suite", choices=SUITES, nargs="+", required=True,
+    # extend: --suite a b and --suite a --suite b both run a and b (store would keep b alone, silently)
+    parser.add_argument("--suite", choices=SUITES, nargs="+", action="extend", required=True,
                         help="one or more; with several, each writes to OUT/<suite>, and a run they share is run once")
     parser.add_argument("--quick", action="store_true",
                         help=f"one scene ({DEFAULT_SCENE}), its first {QUICK_SECONDS:g} s, one seed, and the ends "
@@ -307,6 +308,12 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.jobs < 1:
         parser.error("--jobs must be >= 1")
+    args.suite = list(dict.fromkeys(args.suite))
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse(argv)
     scenes = args.scenes or ([DEFAULT_SCENE] if args.quick else sorted(BUILTIN_SCENES))
     seeds = args.seeds or ([100] if args.quick else [100, 101, 102])
     # said once; each suite's runs are then given the backend it resolved to

@@ -7,7 +7,8 @@ import sys
 
 import pytest
 
-from evaluation.bench import BANDWIDTH_BUDGETS, FIGURES, GAIN_FIGURES, QUICK_AXIS, QUICK_SECONDS, SUITES, gain_kept
+from evaluation.bench import (BANDWIDTH_BUDGETS, FIGURES, GAIN_FIGURES, QUICK_AXIS, QUICK_SECONDS, SUITES, gain_kept,
+                              parse)
 
 
 @pytest.fixture(scope="module")
@@ -84,3 +85,9 @@ def test_without_the_rotation_aware_transform_infrastructure_headings_are_wrong(
 def test_at_500_ms_flow_compensation_keeps_more_of_the_car_ap(suites):
     _, results = suites["latency"]
     assert _point(results, "500 ms")["mean"]["car AP"] > _point(results, "500 ms no flow")["mean"]["car AP"]
+
+
+def test_suites_named_in_one_flag_or_in_several_all_run_once_each():
+    for argv in (["--suite", "bandwidth", "latency"], ["--suite", "bandwidth", "--suite", "latency"],
+                 ["--suite", "bandwidth", "latency", "--suite", "bandwidth"]):
+        assert parse([*argv, "--out", "x"]).suite == ["bandwidth", "latency"]
