@@ -28,7 +28,8 @@ has returns on): ``merged``, the clouds merged as early fusion merges them, and 
 feature fusion's map, the unit's backbone features warped into the vehicle's grid
 (``grid_sample`` through the pair's pose chain, as ``models.fusion.warp_features_to_vehicle``
 does) and max-fused with the vehicle's (``FUSED_SHARE`` of the steps, a half batch each, both
-backbones trained through the warp). Evaluation, of the exported graphs as the nodes run them:
+backbones trained through the warp, each side's features only on the objects its own cloud has
+returns on: ``seen``, ``taught_cells``). Evaluation, of the exported graphs as the nodes run them:
 car AP (BEV IoU 0.5), headings and P0's occupancy IoU per kind of frame on the held-out sources
 (``training.samples.held_out_split``'s policy).
 
