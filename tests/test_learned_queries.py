@@ -3,6 +3,7 @@ training run, the rotation known answer and round-trip accuracy on an evaluation
 from __future__ import annotations
 
 from dataclasses import replace
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -11,15 +12,16 @@ import torch
 from models.detections import Detections
 from models.fusion import INFRA_TRACK_OFFSET, MIN_FUSED_SCORE
 from models.lidar.detector import FEATURES
-from models.learned.queries import FLOW_BASIS_DIM, QUERY_DIM, QueryModules, previous_by_track
+from models.learned.queries import AGENT_IN, FLOW_BASIS_DIM, QUERY_DIM, SCORE, QueryModules, previous_by_track
 from models.learned.trainable import query_modules
 from models.learned.weights import WeightsError, weights_dir
 from models.mapping import POLYLINE_POINTS, MapElements
 from scenarios.geometry import wrap_angle
 from training import queries as training
-from training.queries.evaluation import evaluate_agent_codec, evaluate_flow, evaluate_lanes
-from training.queries.labels import track_labels
-from training.queries.samples import lane_pool
+from training.queries.evaluation import evaluate_agent_codec, evaluate_flow, evaluate_fusion, evaluate_lanes
+from training.queries.labels import TrackLabels, track_labels
+from training.queries.losses import agent_loss
+from training.queries.samples import lane_pool, pair_label
 from training.queries.schedule import STAGE_SHARE
 from training.samples import SceneTrace, SideTrace, TraceSource, scene_trace, training_scenes
 
@@ -210,6 +212,20 @@ def test_flow_compensation_beats_no_compensation(qm, evaluation_trace):
     assert learned < 0.5 * figures["no_sync"]["centre_m"]["mean"]
 
 
+def test_fusion_is_confident_in_pairs_of_an_object_and_not_in_pairs_of_none():
+    """The matched pairs of an evaluation scene, by what they see (``pair_label``), with the lidar
+    stack. Measured with the shipped weights: fused score 0.5 or more for 0.83 of the 3584 pairs
+    of one object (most of the rest a cyclist both sides score low) and 0.28 of the 1924 pairs of
+    two detections of no labelled object (median 0.24; the vehicle's own score is the floor). The
+    fusion trained on pairs of one object alone scored 0.5 or more for all of both, about 1."""
+    qm = QueryModules.load(weights_dir("lidar"))
+    trace = scene_trace(TraceSource.builtin(*EVALUATION_SCENE), "lidar")
+    pairs = evaluate_fusion(qm, [trace], [track_labels(trace)])["matched_pairs"]
+    assert pairs["same_object"]["pairs"] > 1000 and pairs["neither"]["pairs"] > 500
+    assert pairs["same_object"]["confident"] > 0.7
+    assert pairs["neither"]["confident"] < 0.4
+
+
 def truncated(trace: SceneTrace, frames: int) -> SceneTrace:
     """The first ``frames`` frames of both sides (the pairs within them)."""
     def side(s: SideTrace) -> SideTrace:
@@ -253,3 +269,45 @@ def test_detections_with_rows_replaces_exactly_those_rows_in_order():
         np.testing.assert_array_equal(out.boxes[[1, 3]], other.boxes)
         np.testing.assert_array_equal(out.boxes[[0, 2]], base.boxes[[0, 2]])
         assert base.track_ids.tolist() == [0, 1, 2, 3]  # the original is left as it was
+
+
+def test_pair_label_known_answers():
+    """Which object a matched pair's fused row should be, for each kind of pair; the vehicle's
+    label wins where its detection is of one (the fused row keeps its track)."""
+    def side(truth_of: list[int], boxes: np.ndarray) -> SimpleNamespace:
+        return SimpleNamespace(truth_of=[np.array(truth_of)] * 2, truth_boxes=[boxes] * 2)
+    vehicle_boxes = np.arange(14, dtype=float).reshape(2, 7)          # labels "a", "b"
+    infra_boxes = 100 + np.arange(21, dtype=float).reshape(3, 7)      # labels "A", "B", "C"
+    # vehicle detections: 0 -> a, 1 -> b, 2 none; infrastructure: 0 -> A, 1 -> B, 2 none, 3 -> C
+    trace = SimpleNamespace(vehicle=side([0, 1, -1], vehicle_boxes), infra=side([0, 1, -1, 2], infra_boxes))
+    links = {"a": "A", "b": "B"}
+    labels = TrackLabels([["a", "b"]] * 2, [["A", "B", "C"], ["A", "B"]], links, {v: k for k, v in links.items()})
+    T = np.eye(4)
+    T[0, 3] = 10.0
+    frame = SimpleNamespace(k=1, j=0, T_inf_veh=T)
+
+    def label(v: int, i: int) -> tuple:
+        out = pair_label(trace, labels, frame, 1, v, i)
+        return out.kind, None if out.box is None else out.box[0], out.infra_track
+    assert label(0, 0) == ("same_object", 0.0, "A")
+    assert label(0, 1) == ("two_objects", 0.0, "A")      # the vehicle's object, and its own track's velocity
+    assert label(1, 2) == ("vehicle_true", 7.0, "B")
+    assert label(2, 1) == ("infra_true", 7.0, "B")       # the vehicle's label of the infrastructure's object
+    assert label(2, 2) == ("neither", None, None)
+    assert label(2, 3) == ("gone", None, None)           # "C" is not in the labels of infrastructure frame 1
+    labels.infra[1].append("C")
+    assert label(2, 3) == ("infra_true", 124.0, "C")     # its label at j_now (infra_boxes[2, 0] = 114) moved by T
+
+
+def test_agent_loss_holds_an_unlabelled_row_to_its_score_alone():
+    gen = torch.Generator().manual_seed(0)
+    raw, target = torch.randn(4, AGENT_IN, generator=gen), torch.rand(4, AGENT_IN, generator=gen)
+    labelled = torch.tensor([1.0, 1.0, 0.0, 1.0])
+    other = target.clone()
+    other[2] = torch.rand(AGENT_IN, generator=gen)
+    other[2, SCORE] = target[2, SCORE]
+    assert agent_loss(raw, target, labelled=labelled) == pytest.approx(agent_loss(raw, other, labelled=labelled).item())
+    other[2, SCORE] = 1.0 - target[2, SCORE]
+    assert agent_loss(raw, target, labelled=labelled) != pytest.approx(agent_loss(raw, other, labelled=labelled).item())
+    assert agent_loss(raw, target, labelled=torch.ones(4)).item() == pytest.approx(agent_loss(raw, target).item())
+    assert agent_loss(raw, target).item() != pytest.approx(agent_loss(raw, other).item())

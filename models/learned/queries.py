@@ -24,7 +24,7 @@ from __future__ import annotations
 import functools
 import hashlib
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import NamedTuple
 
@@ -330,7 +330,8 @@ class QueryModules:
         rotation, reference points through ``T_inf_veh``, ego removed) fused with the vehicle's.
 
         Matched pairs (``match_gated`` on both sides' decoded queries) become one query at the
-        score-weighted mean reference point, keeping the vehicle's track id; unmatched
+        score-weighted mean reference point, keeping the vehicle's track id and at least its
+        score; unmatched
         infrastructure queries are appended with ``INFRA_TRACK_OFFSET`` added to their ids; then
         every row whose decoded score is below ``MIN_FUSED_SCORE`` is dropped. ``matched`` is
         called once the pairs are known (the pipeline times matching and fusion apart by it)."""
@@ -345,7 +346,11 @@ class QueryModules:
         if len(rows):
             queries[rows] = self.fuse_pairs(vehicle_q[rows], infra_q[cols], di.boxes[cols, :3] - dv.boxes[rows, :3])
             refs[rows] = fused_ref_points(dv.boxes[rows, :3], dv.scores[rows], di.boxes[cols, :3], di.scores[cols])
-            decoded = dv.with_rows(rows, self._decoded(queries[rows], refs[rows]))
+            fused = self._decoded(queries[rows], refs[rows])
+            # a match never makes the vehicle less sure of what it saw itself: the MLP learnt its
+            # scores from the training's pairs, and a class they hold no true pair of (the unit's
+            # labels have no traffic cones) it would drop, having seen only that class's false ones
+            decoded = dv.with_rows(rows, replace(fused, scores=np.maximum(fused.scores, dv.scores[rows])))
         extra = np.setdiff1d(np.arange(len(infra_q)), cols)
         queries = np.concatenate([queries, infra_q[extra]])
         refs = np.concatenate([refs, infra_ref[extra]])

@@ -9,10 +9,11 @@ Stages, each on the frozen modules of the ones before it:
                     towards encode(R d)
     query flow      self-supervised on the infrastructure's tracks:
                     Q(t) + dt flow(Q(t), Q(t - 0.1 s)) towards Q(t + dt), dt from 0.1 s to 1 s
-    agent fusion    matched (vehicle, synchronised infrastructure) queries of one labelled object
-                    towards the vehicle's own label of it at t_v (its box; score 1), with the
-                    true velocity from the static infrastructure's labels, each pair turned by a
-                    random yaw
+    agent fusion    every pair of (vehicle, synchronised infrastructure) queries the gated match
+                    makes, towards the label at t_v of the object it sees (the vehicle's own
+                    label where it has one; score 1), with the true velocity from the static
+                    infrastructure's labels, or towards score 0 where neither detection is of a
+                    labelled object; each pair turned by a random yaw
     lane codec, lane rotation   the same for polylines of the training maps seen from random poses
 
 The step count of each stage follows from the budget at a fixed rate, so a run is

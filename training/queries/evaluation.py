@@ -14,9 +14,10 @@ from scenarios.geometry import transform_boxes, wrap_angle
 from training.samples import SceneTrace
 
 from .labels import TrackLabels, infra_label_velocity, same_object
-from .samples import infra_queries, synced_frames, truth_velocity
+from .samples import PAIR_KINDS, infra_queries, pair_label, synced_frames, truth_velocity
 
 EVAL_FLOW_FRAMES = 5              # 0.5 s
+CONFIDENT_SCORE = 0.5
 
 
 def _stats(errors: list | np.ndarray, digits: int = 3) -> dict:
@@ -123,8 +124,11 @@ def evaluate_fusion(qm: QueryModules, traces: list[SceneTrace], labels: list[Tra
     fusion (learned, interim score-weighted mean) and the vehicle's own, against its label at t_v;
     per infrastructure detection of an object the vehicle did not detect: the synchronised box
     (learned, interim) against the infrastructure's label at t_v through ``T_inf_veh``.
-    Velocities against the infrastructure's labels (central differences)."""
+    Velocities against the infrastructure's labels (central differences). Per kind of matched
+    pair (``pair_label``): the share the learned fusion scores ``CONFIDENT_SCORE`` or more, and
+    the median fused score (0 where the row was dropped)."""
     fused = {"vehicle_only": [], "interim_mean": [], "learned": []}
+    pair_scores = {kind: [] for kind in PAIR_KINDS}
     appended = {"interim": [], "learned": []}
     counts = {"pairs": 0, "learned_matched_same": 0, "learned_not_matched": 0, "learned_dropped": 0}
     for trace, lab in zip(traces, labels):
@@ -140,6 +144,10 @@ def evaluate_fusion(qm: QueryModules, traces: list[SceneTrace], labels: list[Tra
             infra_learned = qm.decode_agents(frame.queries, frame.ref_points, infra.track_ids)
             matches = set(zip(*(r.tolist() for r in match_gated(qm.decode_agents(qv, rv, own.track_ids),
                                                                  infra_learned))))
+            for v, i in matches:
+                r = row_of.get(int(own.track_ids[v]))
+                score = 0.0 if r is None else float(learned.scores[r])
+                pair_scores[pair_label(trace, lab, frame, j_now, v, i).kind].append(score)
             seen_by_vehicle = set()
             for v in range(len(own)):
                 partner = [i for i in range(len(infra)) if same_object(trace, lab, k, v, j, i)]
@@ -165,7 +173,10 @@ def evaluate_fusion(qm: QueryModules, traces: list[SceneTrace], labels: list[Tra
                 velocity = truth_velocity(trace, lab, frame, j_now, i)
                 appended["interim"].append(agent_errors(frame.interim, i, label, velocity))
                 appended["learned"].append(agent_errors(infra_learned, i, label, velocity))
-    return {"counts": counts, "fused_pairs": {k: error_summary(v) for k, v in fused.items()},
+    scored = {kind: {"pairs": len(v), "confident": round(float(np.mean(np.asarray(v) >= CONFIDENT_SCORE)), 4),
+                     "score_p50": round(float(np.median(v)), 3)} if v else {"pairs": 0}
+              for kind, v in pair_scores.items()}
+    return {"counts": counts, "matched_pairs": scored, "fused_pairs": {k: error_summary(v) for k, v in fused.items()},
             "infra_only": {k: error_summary(v) for k, v in appended.items()}}
 
 

@@ -18,6 +18,7 @@ class TrackLabels:
     vehicle: list[list[str]]
     infra: list[list[str]]
     infra_of_vehicle: dict[str, str]
+    vehicle_of_infra: dict[str, str]
 
 
 def track_labels(trace: SceneTrace) -> TrackLabels:
@@ -32,7 +33,8 @@ def track_labels(trace: SceneTrace) -> TrackLabels:
         for o in dataset.cooperative_labels(pair).objects:
             if o.veh_track_id not in (None, "-1") and o.inf_track_id not in (None, "-1"):
                 link[o.veh_track_id] = o.inf_track_id
-    return TrackLabels(ids(VEHICLE, len(trace.vehicle.t_us)), ids(INFRASTRUCTURE, len(trace.infra.t_us)), link)
+    return TrackLabels(ids(VEHICLE, len(trace.vehicle.t_us)), ids(INFRASTRUCTURE, len(trace.infra.t_us)), link,
+                       {inf: veh for veh, inf in link.items()})
 
 
 def infra_label_velocity(trace: SceneTrace, labels: TrackLabels, j: int, track: str) -> np.ndarray | None:

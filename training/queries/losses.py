@@ -16,19 +16,21 @@ LANE_POINT_WEIGHT = 1000.0        # normalised coordinates: 0.1 m is 0.004
 
 
 def agent_loss(raw: torch.Tensor, target: torch.Tensor, velocity_known: torch.Tensor | None = None,
-               weights_: dict[str, float] = AGENT_LOSS_WEIGHTS) -> torch.Tensor:
-    """Decoder output against target attributes (the encoder's input layout)."""
-    velocity = ((raw[:, VELOCITY] - target[:, VELOCITY]) ** 2).mean(1)
+               weights_: dict[str, float] = AGENT_LOSS_WEIGHTS, labelled: torch.Tensor | None = None) -> torch.Tensor:
+    """Decoder output against target attributes (the encoder's input layout), per row; a row not
+    ``labelled`` (a fused pair of no object) is held to its score alone."""
+    def squared(part: slice) -> torch.Tensor:
+        return ((raw[:, part] - target[:, part]) ** 2).mean(1)
+
+    terms = {"size": squared(SIZE), "heading": squared(HEADING), "velocity": squared(VELOCITY),
+             "class": F.cross_entropy(raw[:, CLASS], target[:, CLASS].argmax(1), reduction="none"),
+             "offset": squared(OFFSET), "range": squared(RANGE)}
     if velocity_known is not None:
-        velocity = velocity * velocity_known
-    terms = {"size": F.mse_loss(raw[:, SIZE], target[:, SIZE]),
-             "heading": F.mse_loss(raw[:, HEADING], target[:, HEADING]),
-             "velocity": velocity.mean(),
-             "score": F.binary_cross_entropy_with_logits(raw[:, SCORE], target[:, SCORE]),
-             "class": F.cross_entropy(raw[:, CLASS], target[:, CLASS].argmax(1)),
-             "offset": F.mse_loss(raw[:, OFFSET], target[:, OFFSET]),
-             "range": F.mse_loss(raw[:, RANGE], target[:, RANGE])}
-    return sum(weights_[k] * v for k, v in terms.items())
+        terms["velocity"] = terms["velocity"] * velocity_known
+    if labelled is not None:
+        terms = {k: v * labelled for k, v in terms.items()}
+    terms["score"] = F.binary_cross_entropy_with_logits(raw[:, SCORE], target[:, SCORE], reduction="none")
+    return sum(weights_[k] * v.mean() for k, v in terms.items())
 
 
 def lane_loss(raw: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

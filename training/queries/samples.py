@@ -16,10 +16,10 @@ from models.learned.queries import (AGENT_IN, CLASS, LANE_IN, OFFSET, OFFSET_SCA
                                     agent_attributes, decode, feature_inputs, fused_ref_points, lane_attributes,
                                     match_gated, previous_by_track)
 from models.mapping import MAPPING_REACH_M, MapPerception
-from scenarios.geometry import INFRA_GRID, VEHICLE_GRID, transform_points
+from scenarios.geometry import INFRA_GRID, VEHICLE_GRID, transform_boxes, transform_points
 from training.samples import SceneTrace
 
-from .labels import TrackLabels, infra_label_velocity, same_object
+from .labels import TrackLabels, infra_label_velocity
 
 FLOW_HORIZON_FRAMES = 10          # flow targets 1 to 10 infrastructure frames (0.1 s to ~1 s) later
 LATENCY_FRAMES = (0, 1, 2, 3, 4, 5)   # infrastructure frames older than the pair's, for fusion samples
@@ -134,15 +134,58 @@ def synced_frames(qm: QueryModules, trace: SceneTrace) -> list[SyncedFrame]:
     return frames
 
 
+def track_velocity(trace: SceneTrace, labels: TrackLabels, frame: SyncedFrame, j_now: int,
+                   track: str | None) -> np.ndarray | None:
+    """The true velocity at ``t_v`` (vehicle axes) of infrastructure label track ``track``;
+    ``j_now`` the infrastructure frame paired with the vehicle frame."""
+    v = None if track is None else infra_label_velocity(trace, labels, j_now, track)
+    return None if v is None else frame.T_inf_veh[:2, :2] @ v
+
+
 def truth_velocity(trace: SceneTrace, labels: TrackLabels, frame: SyncedFrame, j_now: int,
                    i: int) -> np.ndarray | None:
     """The true velocity at ``t_v`` (vehicle axes) of the object infrastructure detection ``i`` of
-    ``frame.j`` is; ``j_now`` the infrastructure frame paired with the vehicle frame."""
+    ``frame.j`` is."""
     truth = trace.infra.truth_of[frame.j][i]
-    if truth < 0:
-        return None
-    v = infra_label_velocity(trace, labels, j_now, labels.infra[frame.j][truth])
-    return None if v is None else frame.T_inf_veh[:2, :2] @ v
+    return None if truth < 0 else track_velocity(trace, labels, frame, j_now, labels.infra[frame.j][truth])
+
+
+# what a matched (vehicle, infrastructure) pair of detections sees; truth_of is of the detection's class
+PAIR_KINDS = ("same_object", "two_objects", "vehicle_true", "infra_true", "neither", "gone")
+
+
+@dataclass(frozen=True)
+class PairLabel:
+    kind: str                   # one of PAIR_KINDS
+    box: np.ndarray | None      # (7,) the object's label at t_v, vehicle frame; None: no object to learn
+    infra_track: str | None     # its infrastructure label track, for the true velocity
+
+
+def pair_label(trace: SceneTrace, labels: TrackLabels, frame: SyncedFrame, j_now: int, v: int, i: int) -> PairLabel:
+    """The labelled object the fused row of matched pair (``v``, ``i``) should be: the vehicle's
+    where its detection is of one (whatever the infrastructure's is: the fused row keeps the
+    vehicle's track), else the infrastructure's (the vehicle's label of it, or its own label at
+    ``j_now`` through ``T_inf_veh``). A pair of two detections of no labelled object of their class
+    (``neither``: low peaks of a wrong class on a real object, mostly) should be no row at all.
+    ``gone``: the infrastructure's object has left its labels by ``j_now`` and the vehicle has no
+    label of it, so nothing says where it is."""
+    k, j = frame.k, frame.j
+    tv, ti = trace.vehicle.truth_of[k][v], trace.infra.truth_of[j][i]
+    infra_track = labels.infra[j][ti] if ti >= 0 else None
+    if tv >= 0:
+        track = labels.infra_of_vehicle.get(labels.vehicle[k][tv])
+        kind = "vehicle_true" if ti < 0 else "same_object" if track == infra_track else "two_objects"
+        return PairLabel(kind, trace.vehicle.truth_boxes[k][tv], track)
+    if ti < 0:
+        return PairLabel("neither", None, None)
+    vehicle_track = labels.vehicle_of_infra.get(infra_track)
+    if vehicle_track in labels.vehicle[k]:
+        return PairLabel("infra_true", trace.vehicle.truth_boxes[k][labels.vehicle[k].index(vehicle_track)],
+                         infra_track)
+    if infra_track in labels.infra[j_now]:
+        now = trace.infra.truth_boxes[j_now][labels.infra[j_now].index(infra_track)]
+        return PairLabel("infra_true", transform_boxes(frame.T_inf_veh, now[None])[0], infra_track)
+    return PairLabel("gone", None, None)
 
 
 @dataclass(frozen=True)
@@ -152,7 +195,8 @@ class FusionSamples:
     vehicle_attributes: torch.Tensor   # (K, AGENT_IN) what the vehicle query encodes
     infra_attributes: torch.Tensor     # (K, AGENT_IN) what the synchronised query decodes to
     centre_diff: torch.Tensor    # (K, 3) metres
-    target: torch.Tensor         # (K, AGENT_IN): the label box about the fused reference point, score 1
+    target: torch.Tensor         # (K, AGENT_IN): the label box about the fused reference point, score 1; or score 0
+    labelled: torch.Tensor       # (K,) the pair sees a labelled object (else only its score 0 is learnt)
     velocity_known: torch.Tensor  # (K,)
 
 
@@ -165,8 +209,11 @@ def attributes_of_decoded(raw: torch.Tensor) -> torch.Tensor:
 
 
 def fusion_samples(qm: QueryModules, traces: list[SceneTrace], labels: list[TrackLabels]) -> tuple[FusionSamples, dict]:
-    rows = {"vehicle": [], "infra": [], "diff": [], "target": [], "known": []}
-    counts = {"matched_same_object": 0, "matched_other": 0}
+    """Every pair ``match_gated`` makes, as the vehicle fuses them: towards its object's label at
+    ``t_v`` with score 1, or towards score 0 where it sees none (``pair_label``). Pairs of one
+    object alone would teach that every match is a confident object, whatever its scores."""
+    rows = {"vehicle": [], "infra": [], "diff": [], "target": [], "labelled": [], "known": []}
+    counts = dict.fromkeys(PAIR_KINDS, 0)
     for trace, lab in zip(traces, labels):
         paired_infra = {p.vehicle_index: p.infra_index for p in trace.pairs}
         vehicle_queries = {}
@@ -179,22 +226,26 @@ def fusion_samples(qm: QueryModules, traces: list[SceneTrace], labels: list[Trac
             dv = qm.decode_agents(qv, rv, own.track_ids)
             di = qm.decode_agents(frame.queries, frame.ref_points, trace.infra.detections[frame.j].track_ids)
             for v, i in zip(*match_gated(dv, di)):
-                if not same_object(trace, lab, k, v, frame.j, i):
-                    counts["matched_other"] += 1
+                label = pair_label(trace, lab, frame, paired_infra[k], v, i)
+                counts[label.kind] += 1
+                if label.kind == "gone":
                     continue
-                counts["matched_same_object"] += 1
-                label = trace.vehicle.truth_boxes[k][trace.vehicle.truth_of[k][v]]
-                ref = fused_ref_points(dv.boxes[[v], :3], dv.scores[[v]], di.boxes[[i], :3], di.scores[[i]])[0]
-                velocity = truth_velocity(trace, lab, frame, paired_infra[k], i)
-                known = np.zeros((1, 2)) if velocity is None else velocity[None]
-                target = agent_attributes(Detections(label[None], known, np.ones(1), own.classes[[v]],
-                                                     own.track_ids[[v]]))[0]
-                target[OFFSET] = (label[:3] - ref) / OFFSET_SCALE
+                velocity = track_velocity(trace, lab, frame, paired_infra[k], label.infra_track)
+                if label.box is None:
+                    target = np.zeros(AGENT_IN, np.float32)
+                    target[CLASS.start + own.classes[v]] = 1.0
+                else:
+                    ref = fused_ref_points(dv.boxes[[v], :3], dv.scores[[v]], di.boxes[[i], :3], di.scores[[i]])[0]
+                    known = np.zeros((1, 2)) if velocity is None else velocity[None]
+                    target = agent_attributes(Detections(label.box[None], known, np.ones(1), own.classes[[v]],
+                                                         own.track_ids[[v]]))[0]
+                    target[OFFSET] = (label.box[:3] - ref) / OFFSET_SCALE
                 rows["vehicle"].append(qv[v])
                 rows["infra"].append(frame.queries[i])
                 rows["diff"].append(di.boxes[i, :3] - dv.boxes[v, :3])
                 rows["target"].append(target)
-                rows["known"].append(velocity is not None)
+                rows["labelled"].append(label.box is not None)
+                rows["known"].append(label.box is not None and velocity is not None)
 
     def as_tensor(key: str, shape: tuple[int, ...]) -> torch.Tensor:
         return torch.from_numpy(np.asarray(rows[key], np.float32).reshape(shape))
@@ -205,7 +256,8 @@ def fusion_samples(qm: QueryModules, traces: list[SceneTrace], labels: list[Trac
         return attributes_of_decoded(torch.from_numpy(decode(NUMPY, qm.params["agent_decoder"], queries.numpy())))
 
     samples = FusionSamples(vehicle, infra, decoded(vehicle), decoded(infra), as_tensor("diff", (-1, 3)),
-                            as_tensor("target", (-1, AGENT_IN)), as_tensor("known", (-1,)))
+                            as_tensor("target", (-1, AGENT_IN)), as_tensor("labelled", (-1,)),
+                            as_tensor("known", (-1,)))
     return samples, counts
 
 

@@ -90,7 +90,8 @@ def train_agent_fusion(m: dict[str, nn.Module], samples: FusionSamples, of_featu
             queries = [rotation(q[i], R.reshape(-1, 9)) if of_features
                        else q[i] + encoder(augmented(a[i])) - encoder(a[i]) for q, a in pairs]
         fused = fusion(*queries, torch.einsum("nij,nj->ni", R, samples.centre_diff[i]))
-        return agent_loss(decoder(fused), augmented(samples.target[i]), samples.velocity_known[i], FUSION_LOSS_WEIGHTS)
+        return agent_loss(decoder(fused), augmented(samples.target[i]), samples.velocity_known[i], FUSION_LOSS_WEIGHTS,
+                          samples.labelled[i])
 
     if len(samples.vehicle):
         fit("agent_fusion", [fusion], step, schedule, curves)
