@@ -346,8 +346,8 @@ def taught_cells(unseen: np.ndarray, raster: RasterGrid) -> np.ndarray:
     grid = raster.output
     keep = np.ones(grid.shape, np.float32)
     rows, cols = grid.shape
-    for x, y, _, length, width, *_ in unseen:
-        col, row = int((x - grid.x_min) // grid.cell), int((y - grid.y_min) // grid.cell)
+    centres = np.floor(grid.to_pixels(unseen[:, :2])).astype(np.int64)
+    for (col, row), (length, width) in zip(centres, unseen[:, 3:5]):
         reach = int(np.ceil(np.hypot(length, width) / 2 / grid.cell)) + 1
         r0, r1 = np.clip([row - reach, row + reach + 1], 0, rows)
         c0, c1 = np.clip([col - reach, col + reach + 1], 0, cols)
