@@ -163,7 +163,7 @@ def track_along_motion(tracker: MultiObjectTracker, boxes: np.ndarray, classes: 
     """One frame's decoded boxes (sensor frame) through ``tracker`` (world frame, frames in time
     order): the boxes with their headings turned along their tracks' motion
     (``heading_along_motion``), their sensor-frame velocities, track ids, and how many were turned.
-    The held-out evaluation of the detector (``training.detector``) scores the same."""
+    The held-out evaluation of the detector (``training.detector.evaluation``) scores the same."""
     world_xy = transform_points(T_sensor_world, boxes[:, :3])[:, :2]
     ids, world_velocity = tracker.update(t_us, world_xy, classes)
     velocities = world_velocity @ T_sensor_world[:2, :2]
