@@ -25,10 +25,11 @@ from common import BENCH_SCENE, BENCH_SEED, QUICK_SCENE, RSU_ID, BenchScene, add
 from infra_node.producer import HybridProducer
 from protocol.budget import PRECISION_LADDER
 from protocol.codec import encode
-from protocol.messages import CHANNEL_TYPES, FUSION_CHANNELS, HybridFrame
+from models.fusion_modes import MODES
+from protocol.messages import CHANNEL_TYPES, HybridFrame
 from scenarios.dataset import INFRASTRUCTURE
 
-CHANNELS = FUSION_CHANNELS["univ2x"]
+CHANNELS = MODES["univ2x"].channels
 QUICK_FRAMES = 10
 ARRAYS = "arrays, float32"
 COMPACT_FLOW = "flow in the basis"

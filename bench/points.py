@@ -23,7 +23,6 @@ from infra_node.producer import Capture, HybridProducer
 from models.detections import Detections
 from models.perception import SensorFrame
 from protocol.codec import decode, encode
-from protocol.messages import Fusion
 from scenarios.dataset import INFRASTRUCTURE
 
 DEFAULT_HZ = 2.0   # the infra-node's default publish rate
@@ -35,7 +34,7 @@ def measure(scene_name: str, hz: float, frames: int | None) -> dict:
     dataset = scene.dataset
     captures = dataset.sequence_frames(INFRASTRUCTURE, dataset.units(scene.sequence)[0])
     producer = HybridProducer(dataset, scene.sequence, RSU_ID, BENCH_SEED, scene.perception(INFRASTRUCTURE, BENCH_SEED),
-                              fusion=Fusion.EARLY)
+                              fusion="early")
     published, last_slot = [], None
     for frame in captures:
         slot = int((frame.pointcloud_timestamp - captures[0].pointcloud_timestamp) // (1e6 / hz))
@@ -47,7 +46,7 @@ def measure(scene_name: str, hz: float, frames: int | None) -> dict:
         sensor = SensorFrame.of(dataset, frame)
         cloud = sensor.cloud()
         started = time.perf_counter()
-        built = producer.frame(seq, frame, Capture(Detections.empty(), sensor.T_sensor_world, points=cloud))
+        built = producer.frame(seq, frame, Capture(Detections.empty(), sensor.T_sensor_world, cloud))
         encoded = encode(built)
         encoded_at = time.perf_counter()
         decode(encoded.payload)[0].points.cloud()

@@ -30,7 +30,6 @@ from infra_node.producer import HybridProducer
 from models.learned.weights import use_node_threads
 from models.perception import SensorFrame
 from protocol.codec import decode, encode
-from protocol.messages import Fusion
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE
 from vehicle_node.pipeline import STAGES, UnitView, VehiclePipeline
 
@@ -64,7 +63,7 @@ def time_pairs(scene: BenchScene, frames: int) -> dict:
     A fresh producer and pipeline per point, so that no tracks carry over from another point."""
     producer = HybridProducer(scene.dataset, scene.sequence, RSU_ID, BENCH_SEED,
                               scene.perception(INFRASTRUCTURE, BENCH_SEED))
-    pipeline = VehiclePipeline(Fusion.UNIV2X, scene.dataset.hd_map(scene.sequence), BENCH_SEED,
+    pipeline = VehiclePipeline("univ2x", scene.dataset.hd_map(scene.sequence), BENCH_SEED,
                                scene.perception(VEHICLE, BENCH_SEED))
     samples: dict[tuple[str, str], list[float]] = {}
     counts: dict[str, list[int]] = {"payload_bytes": [], "infra_agents_sent": [], "vehicle_own_detections": []}

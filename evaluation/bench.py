@@ -35,7 +35,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from models.perception import DEFAULT as DEFAULT_PERCEPTION  # noqa: E402
-from models.perception import add_perception_argument, can_cache, has_bev_features, resolve_backend  # noqa: E402
+from models.fusion_modes import MODES  # noqa: E402
+from models.perception import add_perception_argument, can_cache, resolve_backend  # noqa: E402
 from scenarios.dataset import VEHICLE  # noqa: E402
 from scenarios.resolve import resolve_scene  # noqa: E402
 from scenarios.synthetic.scenes import BUILTIN_SCENES, DEFAULT_SCENE  # noqa: E402
@@ -76,7 +77,7 @@ class Point:
     vehicle_args: tuple[str, ...] = ()
 
 
-_NONE = Point("none", None, "none", ("--budget-bps", "0"), ("--fusion", "none"))
+_NONE = Point("none", None, "none", MODES["none"].infra_args, MODES["none"].vehicle_args)
 
 
 def _nonzero(flag: str, value: float) -> tuple[str, ...]:
@@ -98,12 +99,10 @@ def suite_backend(perception: str, scene: str) -> str:
 
 
 def fusion_points(perception: str) -> list[Point]:
-    """The fusion suite's points, named as their ``--fusion`` value: none, late, early, feature
-    where the backend has a BEV detector, and univ2x."""
-    modes = ("late", "early", *(("feature",) if has_bev_features(perception) else ()))
-    return [replace(_NONE, series="fusion"),
-            *(Point(m, None, "fusion", ("--fusion", m), ("--fusion", m)) for m in modes),
-            Point("univ2x", None, "fusion")]  # the nodes' own default
+    """The fusion suite's points, one per fusion mode that runs with the backend ``perception``
+    (``FusionMode.available``), named as its ``--fusion`` value, in the modes' order."""
+    return [Point(name, None, "fusion", mode.infra_args, mode.vehicle_args)
+            for name, mode in MODES.items() if mode.available(perception)]
 
 
 def _suite(name: str, perception: str) -> tuple[str, list[Point]]:

@@ -7,10 +7,12 @@ from pathlib import Path
 from typing import NoReturn
 
 from models.bev_features import USED_CHANNELS
+from models.fusion_modes import DEFAULT as DEFAULT_FUSION
+from models.fusion_modes import MODES, SENDING
 from models.perception import PerceptionError, add_perception_argument, add_perception_cache_argument
 from protocol.auth import Signer
 from protocol.budget import BURST_SLOTS
-from protocol.messages import FUSION_KINDS, MAX_FEATURE_CHANNELS, Fusion
+from protocol.messages import MAX_FEATURE_CHANNELS
 from protocol.process import node_main
 from protocol.transport import INFRA, TransportError, add_zenoh_arguments
 from models.learned.weights import WeightsError
@@ -35,9 +37,9 @@ def parse(argv: list[str] | None = None) -> InfraConfig:
                              "(default: %(default)g)")
     parser.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
     parser.add_argument("--seed", type=int, default=0, help="seed of the perception noise")
-    parser.add_argument("--fusion", type=Fusion, choices=FUSION_KINDS, default=Fusion.UNIV2X,
-                        help="what to send: univ2x hybrid frames, late decoded boxes, early the raw point cloud or "
-                             "dense feature maps, feature the detector backbone's BEV features (--perception lidar)")
+    parser.add_argument("--fusion", choices=SENDING, default=DEFAULT_FUSION,
+                        help="what to send: " + "; ".join(f"{name}, {MODES[name].summary}" for name in SENDING)
+                             + " (default: %(default)s)")
     parser.add_argument("--feature-channels", type=int, default=64, metavar="C",
                         help=f"channels of the early-fusion map ({USED_CHANNELS} to {MAX_FEATURE_CHANNELS})")
     add_perception_argument(parser)

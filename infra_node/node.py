@@ -20,14 +20,15 @@ from tqdm import tqdm
 
 from models.learned.weights import use_node_threads
 from models.perception import DEFAULT as DEFAULT_PERCEPTION
-from models.perception import (PerceptionSource, build_perception, require_bev_features, resolve_backend,
-                               uses_perception_cache)
+from models.fusion_modes import DEFAULT as DEFAULT_FUSION
+from models.fusion_modes import mode
+from models.perception import PerceptionSource, build_perception, resolve_backend
 from protocol.budget import BURST_SLOTS, CUT, ByteBudget, LaneSchedule, select
 from protocol.codec import encode
-from protocol.messages import CHANNELS, Fusion, Tick, WireError
+from protocol.messages import CHANNELS, Tick, WireError
 from protocol.auth import Signer
 from protocol.process import Timeline, percentiles, write_json
-from protocol.spec import LOCKSTEP_LEAD_US, ReplaySpec
+from protocol.spec import LOCKSTEP_LEAD_US, Preparing, ReplaySpec, answer_of
 from protocol.transport import (INFRA, VEHICLE, LivelinessWatch, alive_key, hybrid_key, node_of, open_session,
                                 progress_key, spec_key, tick_key, timeline_key)
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE as VEHICLE_SIDE
@@ -48,7 +49,7 @@ class InfraConfig:
     budget_bps: float | None = None
     clock: str = "realtime"
     seed: int = 0
-    fusion: Fusion = Fusion.UNIV2X  # what it sends: univ2x hybrids, late boxes, early clouds or maps, BEV features
+    fusion: str = DEFAULT_FUSION   # what it sends: the fusion mode (models.fusion_modes) whose sender builds its frames
     feature_channels: int = 64
     signer: Signer | None = None   # signs every frame and tick
     vehicles: int = 1              # how many vehicles to wait for before the replay starts
@@ -114,21 +115,18 @@ def _running_timeline(session, config: InfraConfig) -> ReplaySpec | None:
             if reply.ok is None:
                 continue
             try:
-                spec = ReplaySpec.from_json(reply.ok.payload.to_bytes())
+                spec = answer_of(reply.ok.payload.to_bytes())
             except WireError:
                 continue
-            if spec.epoch_wall_us is not None and spec.clock == "realtime" and not (of_units and
-                                                                                   spec.rsu_id == config.rsu_id):
+            if isinstance(spec, ReplaySpec) and spec.epoch_wall_us is not None and spec.clock == "realtime" \
+                    and not (of_units and spec.rsu_id == config.rsu_id):
                 return spec
     return None
 
 
-FEATURES_NEEDED = "--fusion feature (it sends the detector backbone's features)"
-
-
 def run(config: InfraConfig) -> dict:
-    if config.fusion == Fusion.FEATURE:  # before anything is opened or loaded (auto: once the data set is open)
-        require_bev_features(config.perception, FEATURES_NEEDED)
+    fusion = mode(config.fusion)
+    fusion.require_backend(config.perception)  # before anything is opened or loaded (auto: once the data set is open)
     # the session first: a vehicle connects (after a restart, reconnects) while the models and
     # the perception weights load
     with open_session(config.zenoh) as session:
@@ -140,6 +138,17 @@ def run(config: InfraConfig) -> dict:
         matching = [pub.declare_matching_listener(lambda status: ready.set())  # noqa: F841 - kept while the session runs
                     for pub in (hybrid_pub, tick_pub)]
         progress = VehicleProgress(session, config.scene)
+        # until the replay spec is known, the queryable says what the unit is doing, so that a
+        # vehicle waits for a unit getting ready rather than driving alone
+        state: dict = {"answer": Preparing(config.scene, config.rsu_id, f"resolving scene {config.scene}")}
+        queryable = session.declare_queryable(  # noqa: F841 - kept alive while the session runs
+            spec_key(config.scene, config.rsu_id), lambda query: query.reply(query.key_expr, state["answer"].to_json()))
+
+        def doing(what: str) -> None:
+            state["answer"] = Preparing(config.scene, config.rsu_id, what)
+            CONSOLE.say(what)
+
+        doing(f"getting ready: resolving scene {config.scene} (a built-in one is generated if not cached)")
         resolved = resolve_scene(config.scene)
         dataset = resolved.open()
         sequence = resolved.unit_sequence(config.rsu_id)   # this unit's infrastructure sequence
@@ -147,22 +156,19 @@ def run(config: InfraConfig) -> dict:
         if not frames:
             raise SystemExit(f"infra-node: sequence {sequence!r} has no infrastructure frames")
         backend = resolve_backend(config.perception, dataset, INFRASTRUCTURE, CONSOLE.say)
-        if config.fusion == Fusion.FEATURE:
-            require_bev_features(backend, FEATURES_NEEDED)
-        CONSOLE.say(f"loading the perception weights for scene {config.scene}")
+        fusion.require_backend(backend)
+        doing(f"getting ready: loading the perception weights for scene {config.scene}")
         from .producer import HybridProducer  # the models: imported once the session is open, see above
 
         use_node_threads()
         perception = build_perception(backend,
                                       PerceptionSource(dataset, INFRASTRUCTURE, config.seed, config.scene,
                                                        say=CONSOLE.say),
-                                      cached=uses_perception_cache(config.perception_cache, config.fusion, CONSOLE.say))
+                                      cached=fusion.uses_perception_cache(config.perception_cache, CONSOLE.say))
         # under a budget the query flow travels in the shipped basis: 32 coefficients, not 256 numbers
         producer = HybridProducer(dataset, resolved.sequence, config.rsu_id, config.seed, perception,
                                   fusion=config.fusion, feature_channels=config.feature_channels,
                                   compact_flow=config.budget_bps is not None)
-        if producer.mapper is None and config.fusion == Fusion.UNIV2X:
-            CONSOLE.say("the data set has no map: no lane channel is sent")
         # scene time zero, the same for every unit of the scene: the first capture of any of them or the vehicle
         sides = [dataset.sequence_frames(INFRASTRUCTURE, u) for u in dataset.units(resolved.sequence)]
         sides += [frames, dataset.sequence_frames(VEHICLE_SIDE, resolved.sequence)]
@@ -171,7 +177,7 @@ def run(config: InfraConfig) -> dict:
             ByteBudget(int(config.budget_bps / config.hz), config.budget_burst)
         spec = ReplaySpec(config.scene, sequence, config.rsu_id, config.clock, config.rate, config.hz, t0,
                           None, dataset.calibration(frames[0]).T_sensor_world.tolist(),
-                          producer.queries.fingerprint if producer.queries else None)
+                          producer.sender.query_modules.fingerprint if producer.sender.query_modules else None)
         ledger = SentLedger()
         lane_schedule = LaneSchedule()
         signer = config.signer
@@ -181,9 +187,7 @@ def run(config: InfraConfig) -> dict:
         def put(publisher, payload: bytes) -> None:
             publisher.put(payload, attachment=signer.attachment(payload) if signer else None)
 
-        state = {"spec": spec}
-        queryable = session.declare_queryable(  # noqa: F841 - kept alive while the session runs
-            spec_key(config.scene, config.rsu_id), lambda query: query.reply(query.key_expr, state["spec"].to_json()))
+        state["answer"] = spec
         token = session.liveliness().declare_token(alive_key(config.scene, INFRA, config.rsu_id))  # noqa: F841
         waiting = "a vehicle" if config.vehicles == 1 else f"{config.vehicles} vehicles"
         CONSOLE.say(f"scene {config.scene} sequence {sequence}: {len(frames)} frames, "
@@ -202,7 +206,7 @@ def run(config: InfraConfig) -> dict:
         else:
             timeline = Timeline(config.clock, t0, time.time_ns() // 1000 + int(START_LEAD_S * 1e6), config.rate)
             CONSOLE.say("vehicle present, replay starts")
-        state["spec"] = ReplaySpec(**{**spec.__dict__, "epoch_wall_us": timeline.epoch_wall_us})
+        state["answer"] = ReplaySpec(**{**spec.__dict__, "epoch_wall_us": timeline.epoch_wall_us})
 
         period_us = 1e6 / config.hz
         last_slot = -1
@@ -227,7 +231,7 @@ def run(config: InfraConfig) -> dict:
                 continue
             last_slot = seq = slot
             built, lanes_held = lane_schedule.arrange(producer.frame(seq, frame, capture))
-            selection = select(built, lanes_held=lanes_held,
+            selection = select(built, lanes_held=lanes_held, priority=fusion.channels,
                                **(budget.at_slot(seq) if budget else {"budget_bytes": None}))
             lane_schedule.sent(selection.frame)
             ledger.frame_ms.append((time.perf_counter() - started) * 1e3)

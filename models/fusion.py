@@ -13,7 +13,6 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from protocol.messages import Fusion
 from scenarios.geometry import BevGrid, invert, transform_points
 
 from .detections import Detections
@@ -74,16 +73,17 @@ def match(vehicle: Detections, infra: Detections, gate_m: float = MATCH_GATE_M) 
     return [(int(r), int(c)) for r, c in zip(rows, cols) if cost[r, c] <= gate_m]
 
 
-def fuse_agents(vehicle: Detections, infra: Detections, mode: str) -> Detections:
-    """Matched pairs fused, unmatched infrastructure agents appended, low scores filtered.
+def fuse_agents(vehicle: Detections, infra: Detections, merge_matched: bool,
+                unmatched_score: float = 1.0) -> Detections:
+    """Matched pairs fused, unmatched infrastructure agents appended with their scores times ``unmatched_score``.
 
-    ``univ2x``: a matched pair becomes the score-weighted mean of the two (heading from the
-    more confident one). ``late``: a matched pair keeps the vehicle box, infrastructure-only
-    boxes join with a lowered score.
+    ``merge_matched`` (the interim rule of univ2x's agent fusion): a matched pair becomes the
+    score-weighted mean of the two (heading from the more confident one); else (late fusion) it
+    keeps the vehicle's box.
     """
     pairs = match(vehicle, infra)
     boxes, velocities, scores = vehicle.boxes.copy(), vehicle.velocities.copy(), vehicle.scores.copy()
-    if mode == Fusion.UNIV2X:
+    if merge_matched:
         for v, i in pairs:
             wv, wi = vehicle.scores[v], infra.scores[i]
             w = wi / (wv + wi)
@@ -96,7 +96,7 @@ def fuse_agents(vehicle: Detections, infra: Detections, mode: str) -> Detections
     unmatched = np.setdiff1d(np.arange(len(infra)), [i for _, i in pairs])
     extra = infra.subset(unmatched)
     extra = Detections(extra.boxes, extra.velocities,
-                       extra.scores * (LATE_SCORE_FACTOR if mode == Fusion.LATE else 1.0), extra.classes,
+                       extra.scores * unmatched_score, extra.classes,
                        extra.track_ids + INFRA_TRACK_OFFSET)
     return Detections.concatenate([fused, extra])
 

@@ -6,9 +6,12 @@ decodes almost as well as at float32, a cut one not at all. When not even the co
 whole, at that step: first without the agents' query flow (the vehicle then moves reference
 points along the velocity the queries decode to, without updating the queries); then agents,
 highest score first; then lanes, in the order given; the occupancy map only with every query sent.
-late: boxes, highest score first. early: the feature map or the point cloud, whole or not at all
-(a detector reads either as a whole); feature: the BEV feature map, the same way. A channel gets
-bytes only once every channel above it is sent whole. Sizes are those of the exact encoding,
+Channels say how they are cut (``protocol.messages.Channel``): those with precision steps (the
+univ2x channels above) go as just said, after every other one; of the others, in the order of
+``priority`` (the frame's fusion mode's channels), a row channel's rows go highest score first
+(late fusion's boxes) and a whole channel whole or not at all (early fusion's map or cloud, feature
+fusion's BEV map: a detector reads either as a whole). A channel gets bytes only once every
+channel above it is sent whole. Sizes are those of the exact encoding,
 found by binary search: O(log n) encodings per channel.
 
 Map elements are static for a roadside unit, and a vehicle holds what it was sent
@@ -25,7 +28,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from protocol.codec import Encoded, encode
-from protocol.messages import PRECISIONS, QUERY_PRECISIONS, HybridFrame, OccupancyChannel, RowChannel
+from protocol.messages import (CHANNEL_TYPES, CHANNELS, PRECISIONS, QUERY_PRECISIONS, ROWS, HybridFrame,
+                               OccupancyChannel, RowChannel)
 
 LANE_REFRESH_S = 5.0   # under a budget, an element sent this recently is one the receivers hold
 BURST_SLOTS = 2.0      # a token bucket this many publish slots' worth of bytes deep
@@ -34,11 +38,11 @@ PRECISION_LADDER = (("float32", "float32"), ("float32", "float16"), ("float32", 
                     ("int8", "uint8"))
 
 
-ROWS_SENT = ("agents", "lanes", "boxes")   # the channels select sends rows of
-WHOLE = ("features", "points", "bev_features")   # the channels select sends whole or not at all
-# what select cuts: rows of the row channels; 1 where a part goes whole (the agents' query flow,
-# the occupancy map, the early-fusion map or cloud, the BEV feature map)
-CUT = ("agents", "flow", "lanes", "occupancy", "boxes", *WHOLE)
+ROWS_SENT = tuple(name for name, cls in CHANNEL_TYPES.items() if cls.SENT == ROWS)   # the channels sent by rows
+GRADED = tuple(name for name, cls in CHANNEL_TYPES.items() if cls.PRECISIONS)  # sent along PRECISION_LADDER
+# what select cuts: rows of the row channels; 1 where a part goes whole (a whole channel, the
+# agents' query flow)
+CUT = (*CHANNELS, "flow")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -59,7 +63,7 @@ def _by_channel(names: tuple[str, ...], **counts: int | bool) -> dict[str, int]:
 
 
 def select(frame: HybridFrame, budget_bytes: int | None, lanes_held: int = 0, refresh_bytes: int | None = None,
-           burst_bytes: int | None = None) -> Selection:
+           burst_bytes: int | None = None, priority: tuple[str, ...] = CHANNELS) -> Selection:
     """The most of ``frame`` whose encoding fits ``budget_bytes``, as the module says; None sends it as is.
 
     Under a budget, the agents sent are sorted by descending score, a channel left with no rows
@@ -70,54 +74,58 @@ def select(frame: HybridFrame, budget_bytes: int | None, lanes_held: int = 0, re
     finer precision: saved bytes go to sending more, not finer.
     """
     agents, lanes, occupancy = frame.agents, frame.lanes, frame.occupancy
-    agents_total, lanes_total, boxes_total = _rows(agents), _rows(lanes), _rows(frame.boxes)
+    agents_total, lanes_total = _rows(agents), _rows(lanes)
     if budget_bytes is None:
         precision = None if occupancy is None else occupancy.precision
         queries = agents or lanes
         return Selection(frame=frame, encoded=encode(frame), cut=_by_channel(CUT),
-                         sent=_by_channel(ROWS_SENT, agents=agents_total, lanes=lanes_total, boxes=boxes_total),
+                         sent=_by_channel(ROWS_SENT, **{name: channel.rows for name, channel in frame.channels().items()
+                                                        if channel.SENT == ROWS}),
                          occupancy_precision=precision,
                          query_precision=queries.query_precision if queries is not None else None)
 
     burst_bytes = budget_bytes if burst_bytes is None else max(burst_bytes, budget_bytes)
     refresh_bytes = burst_bytes if refresh_bytes is None else min(refresh_bytes, burst_bytes)
-    kept = replace(frame, agents=None, lanes=None, occupancy=None, boxes=None, **dict.fromkeys(WHOLE))
+    kept = replace(frame, **dict.fromkeys(CHANNELS))
     encoded = encode(kept)
     lanes_due = lanes_total - lanes_held
+    carried = frame.channels()
     if encoded.total > burst_bytes:
+        rows_due = {"agents": agents_total, "lanes": lanes_due}
         return Selection(frame=None, encoded=None, sent=_by_channel(ROWS_SENT),
-                         cut=_by_channel(CUT, agents=agents_total, lanes=lanes_due, occupancy=occupancy is not None,
-                                         boxes=boxes_total, **{name: getattr(frame, name) is not None
-                                                               for name in WHOLE}))
-    boxes_sent = 0
-    if frame.boxes is not None:
-        by_score = frame.boxes.take(np.argsort(-frame.boxes.scores, kind="stable"))
-        boxes_sent, kept, encoded = _fill(kept, encoded, "boxes", by_score, burst_bytes)
-    whole_cut = {}
-    for name in WHOLE:
-        whole_cut[name] = getattr(frame, name) is not None
-        if whole_cut[name]:
-            whole = replace(kept, **{name: getattr(frame, name)})
-            whole_encoded = encode(whole)
-            if whole_encoded.total <= burst_bytes:
-                kept, encoded, whole_cut[name] = whole, whole_encoded, False
+                         cut=_by_channel(CUT, **{name: rows_due.get(name, _rows(channel)) if channel.SENT == ROWS
+                                                 else 1 for name, channel in carried.items()}))
+    # the channels without precision steps, in the order of priority, before the graded ones
+    ungraded_sent, ungraded_cut = {}, {}
+    for name in (name for name in priority if name in carried and name not in GRADED):
+        channel = carried[name]
+        if channel.SENT == ROWS:
+            by_score = channel.take(np.argsort(-channel.scores, kind="stable")) if hasattr(channel, "scores") \
+                else channel
+            ungraded_sent[name], kept, encoded = _fill(kept, encoded, name, by_score, burst_bytes)
+            ungraded_cut[name] = channel.rows - ungraded_sent[name]
+            continue
+        whole = replace(kept, **{name: channel})
+        whole_encoded = encode(whole)
+        ungraded_cut[name] = whole_encoded.total > burst_bytes
+        if not ungraded_cut[name]:
+            kept, encoded = whole, whole_encoded
 
     by_score = None if agents is None else agents.take(np.argsort(-agents.scores, kind="stable"))
-    sent = _univ2x(kept, encoded, by_score, lanes, lanes_due, occupancy, budget_bytes, burst_bytes, refresh_bytes)
+    sent = _graded(kept, encoded, by_score, lanes, lanes_due, occupancy, budget_bytes, burst_bytes, refresh_bytes)
     kept, encoded, agents_sent, lanes_sent, query_precision, precision = sent
     return Selection(frame=kept, encoded=encoded,
-                     sent=_by_channel(ROWS_SENT, agents=agents_sent, lanes=lanes_sent, boxes=boxes_sent),
-                     cut=_by_channel(CUT, agents=agents_total - agents_sent,
+                     sent=_by_channel(ROWS_SENT, **ungraded_sent, agents=agents_sent, lanes=lanes_sent),
+                     cut=_by_channel(CUT, **ungraded_cut, agents=agents_total - agents_sent,
                                      flow=agents_sent > 0 and agents.has_flow and not kept.agents.has_flow,
                                      lanes=max(lanes_due - lanes_sent, 0),
-                                     occupancy=occupancy is not None and precision is None,
-                                     boxes=boxes_total - boxes_sent, **whole_cut),
+                                     occupancy=occupancy is not None and precision is None),
                      occupancy_precision=precision,
                      query_precision=query_precision if agents_sent or lanes_sent else None,
                      lanes_refreshed=max(lanes_sent - lanes_due, 0))
 
 
-def _univ2x(kept: HybridFrame, encoded: Encoded, agents: RowChannel | None, lanes: RowChannel | None, lanes_due: int,
+def _graded(kept: HybridFrame, encoded: Encoded, agents: RowChannel | None, lanes: RowChannel | None, lanes_due: int,
             occupancy: OccupancyChannel | None, budget_bytes: int, burst_bytes: int, refresh_bytes: int) -> tuple:
     """The whole univ2x frame (its first ``lanes_due`` lanes) at the finest precisions that fit
     (within the budget; the coarsest, within the burst), then the other lanes as they fit;

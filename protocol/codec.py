@@ -46,9 +46,14 @@ _WIRE_KEYS = {"T_inf_world": "pose"}  # the fields whose key on the wire is not 
 # For each record type, its wire keys and the field each one fills.
 _FIELDS = {cls: {_WIRE_KEYS.get(f.name, f.name): f.name for f in fields(cls)}
            for cls in (*_KINDS.values(), *CHANNEL_TYPES.values())}
-# No msgpack header can make the unpacker preallocate beyond these. The schema's largest map has
-# 14 entries (a hybrid frame) and its longest string is the sender, of up to 4 UTF-8 bytes per character.
-_UNPACK_LIMITS = dict(max_str_len=4 * MAX_SENDER_LEN, max_array_len=16, max_map_len=16,
+# No msgpack header can make the unpacker preallocate beyond these, made from the schema: its
+# largest map is a record's with the envelope, its only lists are array shapes, and its longest
+# string is the sender, of up to 4 UTF-8 bytes per character. The headroom lets a few stray keys,
+# or a short list where an array belongs (a pose as 16 numbers), be refused by name.
+_HEADROOM = 16
+_UNPACK_LIMITS = dict(max_str_len=4 * MAX_SENDER_LEN,
+                      max_array_len=_HEADROOM + max(len(spec.shape) for cls in _FIELDS for spec in cls.ARRAYS.values()),
+                      max_map_len=_HEADROOM + len(_ENVELOPE) + max(map(len, _FIELDS.values())),
                       max_bin_len=MAX_PAYLOAD_BYTES, max_ext_len=0)
 
 

@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import enum
 import reprlib
-from dataclasses import dataclass, replace
+import re
+from dataclasses import dataclass, field, make_dataclass, replace
 from typing import ClassVar
 
 import numpy as np
@@ -38,19 +39,11 @@ _MAX_INT = 2**63 - 1  # seq and t_i fit int64, so that receivers can do time ari
 _MAX_FLOW = float(np.finfo(np.float32).max) / 2  # headroom for rounding p1_scale to float32
 
 
-class Fusion(enum.StrEnum):
-    """The fusion modes, one vocabulary for the wire, both nodes and the reports: what an
-    infrastructure frame carries, and what the vehicle does with it (``none`` uses nothing from
-    the wire, so no frame is ever a ``none`` frame)."""
-
-    NONE = "none"
-    LATE = "late"
-    EARLY = "early"
-    UNIV2X = "univ2x"
-    FEATURE = "feature"
-
-
-FUSION_KINDS = (Fusion.UNIV2X, Fusion.LATE, Fusion.EARLY, Fusion.FEATURE)  # what an infrastructure frame can carry
+# A frame names the fusion mode it was built for (``models.fusion_modes``, where each mode says
+# which channels its frames carry); the wire only checks the name's form, so that a new mode needs
+# nothing of the wire's. Without a name, a frame is the paper's sparse-dense hybrid.
+DEFAULT_FUSION = "univ2x"
+FUSION_NAME = re.compile(r"[a-z][a-z0-9_-]{0,31}")
 
 
 class Reason(str, enum.Enum):
@@ -181,14 +174,22 @@ _SCORED_OBJECTS = {
 }
 
 
+ROWS, WHOLE = "rows", "whole"   # how a channel is cut: row by row, or whole or not at all
+
+
 class Channel:
-    """What the three channels share: their name on the wire and their array fields.
+    """What every channel shares: its name on the wire, its array fields, and how the budget
+    (``protocol.budget``) and the link corruption (``vehicle_node.link``) cut it: ``SENT`` is
+    ``ROWS`` (a channel of one row per object, a ``RowChannel``) or ``WHOLE``; ``PRECISIONS``
+    are its precision steps, finest first, where the budget may coarsen it (none: sent as built).
 
     Channels and frames compare by identity (``eq=False``): value equality over arrays would raise.
     """
 
     NAME: ClassVar[str]
     ARRAYS: ClassVar[dict[str, ArraySpec]]
+    SENT: ClassVar[str] = WHOLE
+    PRECISIONS: ClassVar[tuple[str, ...]] = ()
 
     def _check_arrays(self) -> None:
         sizes: dict[str, int] = {}
@@ -220,6 +221,8 @@ class Channel:
 class RowChannel(Channel):
     """A channel whose every array field holds one row per object: agent, lane or box."""
 
+    SENT: ClassVar[str] = ROWS
+
     @property
     def rows(self) -> int:
         return len(getattr(self, next(iter(self.ARRAYS))))
@@ -249,6 +252,7 @@ class AgentChannel(RowChannel):
     """Sparse agent queries of the infrastructure's tracked agents, one row per agent."""
 
     NAME: ClassVar[str] = "agents"
+    PRECISIONS: ClassVar[tuple[str, ...]] = QUERY_PRECISIONS
     ARRAYS: ClassVar[dict[str, ArraySpec]] = {
         "queries": ArraySpec(_QUERY_DTYPES, (_AGENTS, _QUERY_DIM), scaled_by="query_scales"),
         "ref_points": ArraySpec(("<f4",), (_AGENTS, 3)),  # metres, infrastructure frame
@@ -293,6 +297,7 @@ class LaneChannel(RowChannel):
     """Sparse lane queries of the map elements the infrastructure sees, one row per element."""
 
     NAME: ClassVar[str] = "lanes"
+    PRECISIONS: ClassVar[tuple[str, ...]] = QUERY_PRECISIONS
     ARRAYS: ClassVar[dict[str, ArraySpec]] = {
         "queries": ArraySpec(_QUERY_DTYPES, (_LANES, _QUERY_DIM), scaled_by="query_scales"),
         "ref_points": ArraySpec(("<f4",), (_LANES, 2)),  # metres, infrastructure frame; the geometry is in the query
@@ -325,6 +330,7 @@ class OccupancyChannel(Channel):
     """
 
     NAME: ClassVar[str] = "occupancy"
+    PRECISIONS: ClassVar[tuple[str, ...]] = PRECISIONS
     ARRAYS: ClassVar[dict[str, ArraySpec]] = {
         "p0": ArraySpec(("<f4", "<f2", "|u1"), OCCUPANCY_SHAPE, compressed=True),
         "p1": ArraySpec(("<f4", "<f2", "|i1"), OCCUPANCY_SHAPE, compressed=True),
@@ -494,13 +500,18 @@ class BevFeatureChannel(Channel):
         return cls(np.clip(features, -_FLOAT16_MAX, _FLOAT16_MAX).astype(np.float16))
 
 
-CHANNEL_TYPES: dict[str, type[Channel]] = {
-    cls.NAME: cls for cls in (AgentChannel, LaneChannel, OccupancyChannel, BoxChannel, FeatureChannel, PointChannel,
-                              BevFeatureChannel)}
-CHANNELS = tuple(CHANNEL_TYPES)  # in priority order within a frame's fusion kind
-# early fusion sends the raw cloud where the sender's perception reads points, else the rendered map
-FUSION_CHANNELS = {Fusion.UNIV2X: ("agents", "lanes", "occupancy"), Fusion.LATE: ("boxes",),
-                   Fusion.EARLY: ("features", "points"), Fusion.FEATURE: ("bev_features",)}
+# The channels, one line each: a hybrid frame has a field for each, and the codec, the budget and
+# the link corruption take each one as its class says. A frame carries those of its fusion mode only.
+CHANNEL_TYPES: dict[str, type[Channel]] = {cls.NAME: cls for cls in (
+    AgentChannel,
+    LaneChannel,
+    OccupancyChannel,
+    BoxChannel,
+    FeatureChannel,
+    PointChannel,
+    BevFeatureChannel,
+)}
+CHANNELS = tuple(CHANNEL_TYPES)
 
 
 @dataclass(frozen=True, eq=False)  # a generated __eq__ here would call frames equal by their header alone
@@ -525,25 +536,11 @@ class Message:
                 raise WireError(Reason.LIMIT, f"{name}: {value} outside [0, {_MAX_INT}]")
 
 
-@dataclass(frozen=True, eq=False)
-class HybridFrame(Message):
-    """One infrastructure capture, each channel optional. ``fusion`` says which channels it may carry:
-    univ2x the sparse agent and lane queries and the dense occupancy map; late the decoded boxes;
-    early the dense feature map or the raw point cloud, one of the two; feature the detector
-    backbone's BEV features."""
+class _HybridFrame(Message):
+    """What the generated :data:`HybridFrame` does beyond its fields."""
 
     KIND: ClassVar[str] = "hybrid"
     ARRAYS: ClassVar[dict[str, ArraySpec]] = {"T_inf_world": ArraySpec(("<f8",), (4, 4))}
-
-    T_inf_world: np.ndarray
-    agents: AgentChannel | None = None
-    lanes: LaneChannel | None = None
-    occupancy: OccupancyChannel | None = None
-    boxes: BoxChannel | None = None
-    features: FeatureChannel | None = None
-    fusion: str = Fusion.UNIV2X
-    points: PointChannel | None = None
-    bev_features: BevFeatureChannel | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -551,18 +548,17 @@ class HybridFrame(Message):
         if not np.array_equal(self.T_inf_world[3], (0.0, 0.0, 0.0, 1.0)):
             raise WireError(Reason.LIMIT, f"T_inf_world: last row {self.T_inf_world[3]}, must be [0, 0, 0, 1]")
         check_type("fusion", self.fusion, str)
-        if self.fusion not in FUSION_KINDS:
-            raise WireError(Reason.KIND, f"fusion: {reprlib.repr(self.fusion)} is not one of {FUSION_KINDS}")
+        if not FUSION_NAME.fullmatch(self.fusion):
+            raise WireError(Reason.KIND, f"fusion: {reprlib.repr(self.fusion)} is not a fusion mode's name")
         for name, cls in CHANNEL_TYPES.items():
-            channel = getattr(self, name)
-            if channel is not None:
-                check_type(name, channel, cls)
-                if name not in FUSION_CHANNELS[self.fusion]:
-                    raise WireError(Reason.KIND, f"{name}: not a channel of a {self.fusion} frame")
-        if self.features is not None and self.points is not None:
-            raise WireError(Reason.KIND, "points: an early frame carries the feature map or the cloud, not both")
+            if getattr(self, name) is not None:
+                check_type(name, getattr(self, name), cls)
 
-    def quantised(self, query_precision: str, occupancy_precision: str) -> HybridFrame:
+    def channels(self) -> dict[str, Channel]:
+        """The channels it carries, by name, in the order of CHANNEL_TYPES."""
+        return {name: channel for name in CHANNEL_TYPES if (channel := getattr(self, name)) is not None}
+
+    def quantised(self, query_precision: str, occupancy_precision: str) -> "HybridFrame":
         """The frame with its queries and flow at ``query_precision`` (one of QUERY_PRECISIONS) and
         its occupancy map at ``occupancy_precision`` (one of PRECISIONS)."""
         rows = {name: channel.quantised(query_precision) for name in ("agents", "lanes")
@@ -570,6 +566,20 @@ class HybridFrame(Message):
         occupancy = None if self.occupancy is None else \
             OccupancyChannel.quantised(self.occupancy.probability(), self.occupancy.flow(), occupancy_precision)
         return replace(self, **rows, occupancy=occupancy)
+
+
+# Its fields are made from CHANNEL_TYPES, so that a new channel is its class and a line there.
+# ``eq=False``: a generated __eq__ would call frames equal by their header alone.
+HybridFrame = make_dataclass(
+    "HybridFrame",
+    [("T_inf_world", np.ndarray),
+     *((name, cls | None, field(default=None)) for name, cls in CHANNEL_TYPES.items()),
+     ("fusion", str, field(default=DEFAULT_FUSION))],
+    bases=(_HybridFrame,), frozen=True, eq=False)
+HybridFrame.__module__ = __name__  # (pickles and reprs name this module)
+HybridFrame.__doc__ = """One infrastructure capture: the header, the pose ``T_inf_world``, one optional
+field per channel of CHANNEL_TYPES (None: not carried) and ``fusion``, the name of the fusion
+mode it was built for (which says what channels it may carry: ``models.fusion_modes``)."""
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,7 @@
-"""The replay spec the infrastructure's queryable answers with: which scene, the timeline the
-two sides share, the infrastructure's calibration, and which query modules its queries are made
-with. JSON, validated on arrival."""
+"""What the infrastructure's queryable answers with: while it gets ready (generates its scene,
+loads its weights), what it is doing (``Preparing``); then the replay spec: which scene, the
+timeline the two sides share, the infrastructure's calibration, and which query modules its
+queries are made with. JSON, validated on arrival (``answer_of``)."""
 from __future__ import annotations
 
 import json
@@ -45,12 +46,10 @@ class ReplaySpec:
 
     @classmethod
     def from_json(cls, payload: bytes) -> "ReplaySpec":
-        try:
-            fields = json.loads(payload)
-        except (ValueError, UnicodeDecodeError) as e:
-            raise WireError(Reason.MALFORMED, f"spec: not JSON ({e})") from None
-        if not isinstance(fields, dict):
-            raise WireError(Reason.MALFORMED, "spec: not a JSON object")
+        return cls.of_fields(_json_object(payload, "spec"))
+
+    @classmethod
+    def of_fields(cls, fields: dict) -> "ReplaySpec":
         expected = set(cls.__dataclass_fields__)
         required = {name for name, f in cls.__dataclass_fields__.items() if f.default is MISSING}
         if missing := required - set(fields):
@@ -61,3 +60,45 @@ class ReplaySpec:
             return cls(**fields)
         except (TypeError, ValueError) as e:
             raise WireError(Reason.FIELD_TYPE, f"spec: {e}") from None
+
+
+MAX_DOING_LEN = 200
+
+
+@dataclass(frozen=True)
+class Preparing:
+    """A unit that is getting ready to replay ``scene``, and what it is doing (for the console)."""
+
+    scene: str
+    rsu_id: str
+    doing: str
+
+    def __post_init__(self):
+        for name in ("scene", "rsu_id", "doing"):
+            if not isinstance(getattr(self, name), str) or not 0 < len(getattr(self, name)) <= MAX_DOING_LEN:
+                raise WireError(Reason.FIELD_TYPE, f"preparing.{name}: expected a string of 1 to {MAX_DOING_LEN} "
+                                                   "characters")
+
+    def to_json(self) -> bytes:
+        return json.dumps({"preparing": asdict(self)}).encode()
+
+
+def answer_of(payload: bytes) -> ReplaySpec | Preparing:
+    """What a spec queryable answered: a ``Preparing`` (``{"preparing": {...}}``) or a ``ReplaySpec``."""
+    fields = _json_object(payload, "spec")
+    if set(fields) != {"preparing"}:
+        return ReplaySpec.of_fields(fields)
+    preparing = fields["preparing"]
+    if not isinstance(preparing, dict) or set(preparing) != set(Preparing.__dataclass_fields__):
+        raise WireError(Reason.FIELD_TYPE, f"preparing: expected an object of {sorted(Preparing.__dataclass_fields__)}")
+    return Preparing(**preparing)
+
+
+def _json_object(payload: bytes, what: str) -> dict:
+    try:
+        fields = json.loads(payload)
+    except (ValueError, UnicodeDecodeError) as e:
+        raise WireError(Reason.MALFORMED, f"{what}: not JSON ({e})") from None
+    if not isinstance(fields, dict):
+        raise WireError(Reason.MALFORMED, f"{what}: not a JSON object")
+    return fields

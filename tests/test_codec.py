@@ -12,11 +12,11 @@ import zstandard
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from models.fusion_modes import MODES
 from protocol.codec import decode, decode_channels, encode
 from protocol.spec import ReplaySpec
 from protocol.messages import (
     CHANNELS,
-    FUSION_CHANNELS,
     MAX_PAYLOAD_BYTES,
     MAX_POINTS,
     OCCUPANCY_SHAPE,
@@ -40,7 +40,7 @@ FUZZ = settings(max_examples=200, deadline=None, database=None, derandomize=True
 
 
 def make_frame(agents: int = 100, lanes: int = 50, query_dim: int = 256,
-               query_dtype=np.float32, occupancy: str = "float32", channels=FUSION_CHANNELS["univ2x"], seed: int = 0,
+               query_dtype=np.float32, occupancy: str = "float32", channels=MODES["univ2x"].channels, seed: int = 0,
                feature_channels: int = 8, points: int = 1000) -> HybridFrame:
     """A hybrid frame of random content; ``channels`` names those present."""
     rng = np.random.default_rng(seed)
@@ -70,7 +70,7 @@ def make_frame(agents: int = 100, lanes: int = 50, query_dim: int = 256,
             rng.standard_normal((*OCCUPANCY_SHAPE, feature_channels)).astype(np.float32)),
         "points": lambda: PointChannel.of_cloud(random_cloud(rng, points)),
     }
-    fusion = next(kind for kind, names in FUSION_CHANNELS.items() if set(channels) <= set(names))
+    fusion = next(name for name, mode in MODES.items() if mode.sends and set(channels) <= set(mode.channels))
     return HybridFrame("rsu-0", 42, 1626155122940118, T_inf_world,
                        **{name: made[name]() for name in channels}, fusion=fusion)
 
@@ -104,7 +104,7 @@ def round_trip(message):
 
 # --- round trips --------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("channels", [FUSION_CHANNELS["univ2x"], (), ("agents",), ("lanes",), ("occupancy",),
+@pytest.mark.parametrize("channels", [MODES["univ2x"].channels, (), ("agents",), ("lanes",), ("occupancy",),
                                       ("agents", "occupancy"), ("boxes",), ("features",), ("points",)],
                          ids=lambda channels: "+".join(channels) or "none")
 def test_a_hybrid_frame_round_trips(channels):
@@ -182,10 +182,10 @@ def test_an_empty_cloud_round_trips():
 
 
 def test_an_early_frame_carries_the_map_or_the_cloud_not_both():
-    both = make_frame(channels=("features",))
-    with pytest.raises(WireError) as refused:
-        replace(both, points=make_frame(channels=("points",), points=3).points)
-    assert refused.value.reason is Reason.KIND and "points" in refused.value.detail
+    # the wire carries such a frame; the early mode (which the intake asks) calls it no early frame
+    both = replace(make_frame(channels=("features",)), points=make_frame(channels=("points",), points=3).points)
+    assert "not both" in MODES["early"].malformed(both)
+    assert MODES["early"].malformed(make_frame(channels=("points",), points=3)) is None
 
 
 def test_a_tick_round_trips():
@@ -472,13 +472,13 @@ def test_a_broken_channel_costs_only_itself(reason, field, change):
     assert decoded.refused_channels[channel].reason is reason
     assert getattr(decoded.message, channel) is None
     sent = make_frame(**SMALL_FRAME)
-    for other in FUSION_CHANNELS["univ2x"]:
+    for other in MODES["univ2x"].channels:
         if other != channel:
             assert_same(getattr(sent, other), getattr(decoded.message, other))
 
 
 def test_channel_independence_has_cases_for_every_univ2x_channel():
-    assert {case.values[1].split(".")[0] for case in CHANNEL_CASES} == set(FUSION_CHANNELS["univ2x"])
+    assert {case.values[1].split(".")[0] for case in CHANNEL_CASES} == set(MODES["univ2x"].channels)
 
 
 POINT_FRAME = make_frame(channels=("points",), points=40)
@@ -493,12 +493,6 @@ def crafted_points(change) -> bytes:
 def zstd_array(dtype: str, shape: list[int], size: int) -> dict:
     """A wire array whose zstd frame holds ``size`` zero bytes."""
     return {"dtype": dtype, "shape": shape, "data": zstandard.ZstdCompressor().compress(bytes(size))}
-
-
-def univ2x_with_points(document: dict) -> bytes:
-    """A small univ2x frame's payload, carrying the early frame's cloud (``document`` unused)."""
-    univ2x = wire_document(make_frame(**SMALL_FRAME))
-    return wire_payload({**univ2x, "points": document["points"]})
 
 
 POINT_CASES = [
@@ -520,10 +514,6 @@ POINT_CASES = [
     pytest.param(Reason.MALFORMED, "points.xyz",
                  setting("points", "xyz", value=wire_array(POINT_FRAME.points.xyz)), id="xyz-not-zstd"),
     pytest.param(Reason.MALFORMED, "points", setting("points", value=b"\xc1"), id="channel-not-msgpack"),
-    pytest.param(Reason.KIND, "points", univ2x_with_points, id="points-on-a-univ2x-frame"),
-    pytest.param(Reason.KIND, "points",
-                 setting("features", value=wire_document(make_frame(channels=("features",), feature_channels=1))
-                         ["features"]), id="points-and-features"),
 ]
 
 
@@ -626,13 +616,11 @@ def test_any_field_of_a_cloud_replaced_by_any_value(path, value):
     decode_or_refuse(crafted_points(setting(*path, value=value)))
 
 
-def test_a_channel_outside_the_frames_fusion_kind_is_refused():
-    boxes = make_frame(channels=("boxes",)).boxes
+@pytest.mark.parametrize("fusion", ["", "Mid", "late fusion", "x" * 33, "ünī"])
+def test_a_fusion_that_is_no_mode_s_name_is_refused(fusion):
+    # (which names are modes, and which channels each carries, is the intake's: tests/test_vehicle_intake.py)
     with pytest.raises(WireError) as error:
-        HybridFrame("rsu-0", 1, 1, np.eye(4), boxes=boxes)  # a univ2x frame carrying late-fusion boxes
-    assert error.value.reason is Reason.KIND and "boxes" in error.value.detail
-    with pytest.raises(WireError) as error:
-        HybridFrame("rsu-0", 1, 1, np.eye(4), fusion="mid")
+        HybridFrame("rsu-0", 1, 1, np.eye(4), fusion=fusion)
     assert error.value.reason is Reason.KIND
 
 

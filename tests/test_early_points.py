@@ -9,11 +9,12 @@ from typing import ClassVar
 import numpy as np
 import pytest
 
-from infra_node.producer import HybridProducer, crop_to_grid
+from infra_node.producer import HybridProducer
+from models.fusion_modes.early import crop_to_grid, merge_clouds
 from models.detections import Detections
 from models.perception import SensorFrame
 from protocol.codec import encode
-from protocol.messages import POINT_STEP_M, Fusion, HybridFrame, PointChannel
+from protocol.messages import OCCUPANCY_SHAPE, POINT_STEP_M, FeatureChannel, HybridFrame, PointChannel
 from protocol.process import Timeline
 from protocol.transport import hybrid_key
 from scenarios.dataset import INFRASTRUCTURE
@@ -22,7 +23,7 @@ from scenarios.pcd import write_pcd
 from vehicle_node.config import VehicleConfig
 from vehicle_node.inbox import Arrival
 from vehicle_node.intake import Intake
-from vehicle_node.pipeline import UnitView, VehiclePipeline, merge_clouds
+from vehicle_node.pipeline import UnitView, VehiclePipeline
 
 
 def car(x: float, y: float, track_id: int) -> Detections:
@@ -68,10 +69,10 @@ def test_the_vehicle_runs_its_second_backend_on_the_merged_cloud_and_keeps_its_o
     own, union = CloudReader(found=car(20.0, 0.0, 7)), CloudReader()
     union.found = Detections(np.array([[20.3, 0.1, -0.9, 4.5, 1.8, 1.6, 0.0], [7.0, -3.0, -0.9, 4.5, 1.8, 1.6, 0.0]]),
                              np.zeros((2, 2)), np.array([0.9, 0.8]), np.array([0, 0]), np.array([55, 56]))
-    pipeline = VehiclePipeline(Fusion.EARLY, None, 0, own, union_perception=union)
+    pipeline = VehiclePipeline("early", None, 0, own, union_perception=union)
     sensor = SensorFrame("vehicle", "000001", np.eye(4), 1_000_000, points=OWN_CLOUD)
     unit = UnitView(HybridFrame("rsu-0", 3, 900_000, np.eye(4), points=PointChannel.of_cloud(UNIT_CLOUD),
-                                fusion=Fusion.EARLY), T_INF_VEH)
+                                fusion="early"), T_INF_VEH)
     scene = pipeline.fuse(sensor, [unit])
     assert len(own.clouds) == 1 and own.clouds[0] is OWN_CLOUD   # the vehicle's own backend: its own cloud
     expected = merge_clouds(OWN_CLOUD, [(unit.frame.points.cloud(), T_INF_VEH)])
@@ -91,27 +92,39 @@ def test_a_unit_whose_backend_reads_points_sends_its_cloud_cropped_to_its_grid(m
                       [100.0, 0.0, -6.0, 10.0], [-0.1, 0.0, -6.0, 10.0], [40.0, 50.0, -6.0, 10.0]], np.float32)
     write_pcd(dataset.side_path(frame, frame.pointcloud_path), cloud)
     perception = CloudReader(found=car(30.0, 0.0, 4))
-    producer = HybridProducer(dataset, root.sequence, "rsu-0", 0, perception, fusion=Fusion.EARLY)
+    producer = HybridProducer(dataset, root.sequence, "rsu-0", 0, perception, fusion="early")
     capture = producer.perceive(frame)
     assert len(perception.clouds) == 1   # the file read once, for the backend and for the wire
     sent = producer.frame(5, frame, capture)
-    assert sent.fusion == Fusion.EARLY and sent.features is None
+    assert sent.fusion == "early" and sent.features is None
     np.testing.assert_allclose(sent.points.cloud(), cloud[:2], atol=POINT_STEP_M / 2 + 1e-5)
     np.testing.assert_array_equal(crop_to_grid(cloud, INFRA_GRID), cloud[:2])
     assert encode(sent).channel_bytes["points"] > 0
 
 
-@pytest.mark.parametrize("fusion, reads_points", [(Fusion.EARLY, False), (Fusion.EARLY, True), (Fusion.NONE, False)])
+@pytest.mark.parametrize("fusion, reads_points", [("early", False), ("early", True), ("none", False)])
 def test_a_vehicle_that_reads_no_points_refuses_clouds_and_counts_them(fusion, reads_points, capsys):
+    # a vehicle whose backend reads points runs a second instance of it on the merged clouds
+    pipeline = VehiclePipeline(fusion, None, 0, CloudReader(), union_perception=CloudReader() if reads_points else None)
     intake = Intake(VehicleConfig(scene="s", fusion=fusion), Timeline("lockstep", t0_us=0, epoch_wall_us=0),
-                    reads_points=reads_points)
+                    fuser=pipeline.fuser)
     for seq in range(2):
         frame = HybridFrame("rsu-0", seq, 1_000_000, np.eye(4), points=PointChannel.of_cloud(UNIT_CLOUD),
-                            fusion=Fusion.EARLY)
+                            fusion="early")
         intake.take_in(Arrival(hybrid_key("s", "rsu-0"), encode(frame).payload, None, 0), 1_000_000)
-    if reads_points or fusion == Fusion.NONE:   # (a vehicle fusing nothing takes frames in and uses none)
+    if reads_points or fusion == "none":   # (a vehicle fusing nothing takes frames in and uses none)
         assert len(intake.held) == 2 and not intake.wire.rejected and intake.wire.bytes_by_channel["points"] > 0
     else:
         assert not intake.held and intake.wire.rejected == {"points_unread": 2}
         assert capsys.readouterr().err.count("reads no points") == 1   # one console line, the rest counted
         assert intake.wire.bytes_by_channel["points"] == 0
+
+
+@pytest.mark.parametrize("fusion, channels", [("univ2x", ("points",)), ("early", ("points", "features"))])
+def test_a_cloud_on_a_frame_that_may_not_carry_it_is_refused_as_no_frame_of_its_mode(fusion, channels):
+    made = {"points": PointChannel.of_cloud(UNIT_CLOUD),
+            "features": FeatureChannel(np.zeros((*OCCUPANCY_SHAPE, 1), np.float32))}
+    frame = HybridFrame("rsu-0", 0, 1_000_000, np.eye(4), fusion=fusion, **{name: made[name] for name in channels})
+    intake = Intake(VehicleConfig(scene="s", fusion=fusion), Timeline("lockstep", t0_us=0, epoch_wall_us=0))
+    intake.take_in(Arrival(hybrid_key("s", "rsu-0"), encode(frame).payload, None, 0), 1_000_000)
+    assert not intake.held and intake.wire.rejected == {"fusion_kind": 1}

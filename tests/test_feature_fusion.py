@@ -23,7 +23,7 @@ from models.fusion import fuse_features, warp_features_to_vehicle
 from models.perception import BevFeatures, BevStages, PerceptionError, SensorFrame, has_bev_features
 from protocol.budget import select
 from protocol.codec import decode, decode_channels, encode
-from protocol.messages import MAX_FEATURE_CHANNELS, BevFeatureChannel, Fusion, HybridFrame, Reason, WireError
+from protocol.messages import MAX_FEATURE_CHANNELS, BevFeatureChannel, HybridFrame, Reason, WireError
 from protocol.process import Timeline
 from protocol.transport import hybrid_key
 from scenarios.dataset import BEV_GRIDS, INFRASTRUCTURE, VEHICLE
@@ -48,7 +48,7 @@ def relu_features(seed: int = 0, shape=SHAPE) -> np.ndarray:
 
 def feature_frame(features: np.ndarray, seq: int = 0) -> HybridFrame:
     return HybridFrame("rsu-0", seq, 1_000_000, np.eye(4), bev_features=BevFeatureChannel.of_features(features),
-                       fusion=Fusion.FEATURE)
+                       fusion="feature")
 
 
 # --- the channel ------------------------------------------------------------------------------
@@ -56,7 +56,7 @@ def test_the_feature_map_round_trips_as_float16_in_a_zstd_frame():
     features = relu_features()
     encoded = encode(feature_frame(features))
     received, channel_bytes = decode(encoded.payload)
-    assert received.fusion == Fusion.FEATURE and channel_bytes == encoded.channel_bytes
+    assert received.fusion == "feature" and channel_bytes == encoded.channel_bytes
     np.testing.assert_array_equal(received.bev_features.features, features.astype(np.float16))
     np.testing.assert_allclose(received.bev_features.values("features"), features, rtol=1e-3)
     assert received.bev_features.values("features").dtype == np.float32
@@ -105,22 +105,23 @@ def test_a_malformed_map_is_refused_by_reason_and_costs_only_its_channel(reason,
     assert error.value.reason is reason and "bev_features.features" in error.value.detail
     decoded = decode_channels(payload)
     assert decoded.refused_channels["bev_features"].reason is reason
-    assert decoded.message.bev_features is None and decoded.message.fusion == Fusion.FEATURE
+    assert decoded.message.bev_features is None and decoded.message.fusion == "feature"
     # the vehicle: counted, the frame held without its map, nothing fused from it
     intake = _intake()
     intake.take_in(Arrival(hybrid_key("s", "rsu-0"), payload, None, 0), 1_000_000)
     assert intake.wire.channels_rejected == {"bev_features": {reason.value: 1}}
     assert len(intake.held) == 1 and intake.held[0].frame.bev_features is None
     own = StagedBackend()
-    pipeline = VehiclePipeline(Fusion.FEATURE, None, 0, own, union_perception=StagedBackend())
+    pipeline = VehiclePipeline("feature", None, 0, own, union_perception=StagedBackend())
     scene = pipeline.fuse(_sensor(), [UnitView(intake.held[0].frame, np.eye(4))])
     assert len(scene.detections) == 1 and not scene.from_infra.any()   # the vehicle's own only
     assert "refusing the bev_features channel" in capsys.readouterr().err
 
 
 def _intake() -> Intake:
-    return Intake(VehicleConfig(scene="s", fusion=Fusion.FEATURE), Timeline("lockstep", t0_us=0, epoch_wall_us=0),
-                  feature_shape=SHAPE)
+    fuser = VehiclePipeline("feature", None, 0, StagedBackend(), union_perception=StagedBackend()).fuser
+    return Intake(VehicleConfig(scene="s", fusion="feature"), Timeline("lockstep", t0_us=0, epoch_wall_us=0),
+                  fuser=fuser)
 
 
 def test_a_map_of_another_shape_than_the_vehicle_s_detector_reads_is_refused_counted(capsys):
@@ -228,7 +229,7 @@ def test_the_vehicle_decodes_the_max_of_its_features_and_the_units_warped():
     assert isinstance(own, BevStages)
     T_inf_veh = yaw_transform(-16.0, -32.0, 1.5, np.pi / 2)
     frames = [feature_frame(relu_features(seed), seq) for seq, seed in enumerate((2, 3))]
-    pipeline = VehiclePipeline(Fusion.FEATURE, None, 0, own, union_perception=union)
+    pipeline = VehiclePipeline("feature", None, 0, own, union_perception=union)
     scene = pipeline.fuse(_sensor(), [UnitView(frame, T_inf_veh) for frame in frames])
     assert len(own.seen) == 1 and len(union.seen) == 1   # the own detector once, the second on the fused map
     expected = own.own
@@ -247,9 +248,9 @@ def test_the_vehicle_decodes_the_max_of_its_features_and_the_units_warped():
 def test_both_nodes_refuse_feature_fusion_without_a_bev_detector():
     assert has_bev_features("lidar") and not has_bev_features("emulated")
     with pytest.raises(PerceptionError, match="--fusion feature .* needs a perception backend with a BEV detector"):
-        run(InfraConfig(scene="occluded-crossing", fusion=Fusion.FEATURE, perception="emulated"))
+        run(InfraConfig(scene="occluded-crossing", fusion="feature", perception="emulated"))
     with pytest.raises(PerceptionError, match="'results:out' has none"):
-        VehicleNode(VehicleConfig(scene="occluded-crossing", fusion=Fusion.FEATURE, perception="results:out"))
+        VehicleNode(VehicleConfig(scene="occluded-crossing", fusion="feature", perception="results:out"))
 
 
 def test_both_nodes_refuse_feature_fusion_where_auto_resolves_to_a_backend_without_a_bev_detector(tmp_path):

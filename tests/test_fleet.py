@@ -26,7 +26,7 @@ from models.detections import Detections
 from models.fusion import INFRA_TRACK_OFFSET, TrackHandover
 from models.learned.queries import QueryModules
 from models.perception import SensorFrame
-from protocol.messages import AgentChannel, Fusion, HybridFrame
+from protocol.messages import AgentChannel, HybridFrame
 from protocol.auth import UNKNOWN_KEY, WRONG_UNIT, AuthError, Signer, Verifier, generate_keypair
 from protocol.transport import hybrid_key, open_session, zenoh_config
 from vehicle_node.pipeline import UnitView, VehiclePipeline
@@ -235,9 +235,9 @@ def test_a_vehicle_that_sees_nothing_fuses_each_unit_s_queries_into_the_last_one
         queries, refs = qm.encode_agents(dets)
         agents = AgentChannel(queries, refs, dets.track_ids.astype(np.int32), dets.scores.astype(np.float32),
                               dets.classes.astype(np.uint8))
-        return UnitView(HybridFrame(sender, 0, 1_000_000, np.eye(4), agents, fusion=Fusion.UNIV2X), np.eye(4))
+        return UnitView(HybridFrame(sender, 0, 1_000_000, np.eye(4), agents, fusion="univ2x"), np.eye(4))
 
-    pipeline = VehiclePipeline(Fusion.UNIV2X, None, 0, Blind())
+    pipeline = VehiclePipeline("univ2x", None, 0, Blind())
     scene = pipeline.fuse(SensorFrame("vehicle", "000001", np.eye(4), 1_000_000),
                           [unit("rsu-0", car), unit("rsu-1", Detections.concatenate([car, other]))])
     assert len(scene.detections) == 2 and scene.from_infra.all()

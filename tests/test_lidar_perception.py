@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
+import sys
 from dataclasses import replace
 
 import numpy as np
@@ -11,6 +13,7 @@ import pytest
 import torch
 
 from evaluation.pair import run_pairs
+from models.fusion_modes import SENDING
 from models.lidar.detector import FEATURES, BevDetector
 from models.lidar.heads import (AXIS, DIRECTION, DIRECTION_CENTRE, HEADS, LOG_SIZE, NUM_CLASSES, OFFSET, Z, decode,
                                 decode_heading, encode_heading)
@@ -268,15 +271,44 @@ def test_perceive_is_the_backbone_s_features_then_detections_of_them(clouds):
 
 
 @pytest.fixture(scope="module")
-def lidar_runs(clouds, tmp_path_factory):
-    """Both nodes on the lidar backend, univ2x, early fusion (the unit's raw cloud on the wire) and
-    feature fusion (its backbone's BEV features): early fusion names it, the other two take the
-    default (auto), which on this scene's clouds is lidar."""
-    out = tmp_path_factory.mktemp("lidar-runs")
-    named = {"early": ["--perception", "lidar"], "univ2x": [], "feature": []}
+def lidar_out(tmp_path_factory):
+    return tmp_path_factory.mktemp("lidar-runs")
+
+
+@pytest.fixture(scope="module")
+def lidar_runs(clouds, lidar_out):
+    """Both nodes on the lidar backend in every mode that sends: univ2x, late, early fusion (the
+    unit's raw cloud on the wire) and feature fusion (its backbone's BEV features): early fusion
+    names the backend, the others take the default (auto), which on this scene's clouds is lidar.
+    The vehicle records what arrived (``<mode>.rec``)."""
+    out = lidar_out
+    named = {mode: ["--perception", "lidar"] if mode == "early" else [] for mode in SENDING}
     runs = {mode: {"scene": CLOUDS, "out_dir": out, "tag": mode, "infra_args": [*args, "--fusion", mode],
-                   "vehicle_args": [*args, "--fusion", mode]} for mode, args in named.items()}
+                   "vehicle_args": [*args, "--fusion", mode, "--record", str(out / f"{mode}.rec")]}
+            for mode, args in named.items()}
     return run_pairs(runs)
+
+
+def _replayed(recording, out, *args) -> dict:
+    """The vehicle's report of an offline replay of ``recording`` with ``args``."""
+    report = out / f"{recording.stem}{''.join(args)}.json"
+    done = subprocess.run([sys.executable, "-m", "vehicle_node.cli", "--replay", str(recording), "--clock", "lockstep",
+                           "--report", str(report), *args], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    return json.loads(report.read_text())
+
+
+def test_with_every_channel_dropped_every_mode_scores_as_no_fusion(lidar_runs, lidar_out, tmp_path):
+    """``--query-drop 1.0`` drops every row of a channel sent by rows and every channel sent whole
+    (a cloud, a feature map): of a unit's frames nothing is left, and each mode's replay of what
+    arrived scores exactly as the vehicle's own perception does (``--fusion none``)."""
+    recording = {mode: lidar_out / f"{mode}.rec" for mode in lidar_runs}
+    alone = _replayed(recording["univ2x"], tmp_path, "--fusion", "none")["metrics"]
+    for mode, path in recording.items():
+        dropped = _replayed(path, tmp_path, "--fusion", mode, "--query-drop", "1.0")
+        assert dropped["frames"]["with_infra"] > 0, mode   # frames arrived, and none had anything left
+        assert dropped["metrics"] == alone, mode
+        assert lidar_runs[mode].vehicle["metrics"] != alone, mode   # what they sent did change the scene
 
 
 def test_both_nodes_run_the_lidar_backend_across_the_wire(lidar_runs):

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from evaluation.pair import run_pair
-from models.perception import PerceptionSource, SensorFrame, build_perception, can_cache, uses_perception_cache
+from models.perception import PerceptionSource, SensorFrame, build_perception, can_cache
 from models.perception.cache import CACHE_ENV, CachedPerception
-from protocol.messages import Fusion
+from models.fusion_modes import MODES
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE
 from scenarios.resolve import resolve_scene
 
@@ -85,9 +85,9 @@ def test_a_broken_entry_is_a_miss_and_another_cloud_another_chain():
 def test_the_lidar_backend_is_cached_and_feature_fusion_goes_without():
     said = []
     assert can_cache("lidar") and not can_cache("emulated") and not can_cache("results:out")
-    assert uses_perception_cache(True, Fusion.UNIV2X, said.append) and not said
-    assert not uses_perception_cache(True, Fusion.FEATURE, said.append) and "--fusion feature" in said[0]
-    assert not uses_perception_cache(False, Fusion.UNIV2X, said.append)
+    assert MODES["univ2x"].uses_perception_cache(True, said.append) and not said
+    assert not MODES["feature"].uses_perception_cache(True, said.append) and "--fusion feature" in said[0]
+    assert not MODES["univ2x"].uses_perception_cache(False, said.append)
 
 
 def _figures(run) -> tuple[dict, dict, dict]:

@@ -12,7 +12,7 @@ import pytest
 from infra_node.producer import HybridProducer
 from models.perception import PerceptionSource, build_perception
 from protocol.codec import WireError, decode_channels, encode
-from protocol.messages import AgentChannel, HybridFrame, OccupancyChannel
+from protocol.messages import AgentChannel, BoxChannel, HybridFrame, OccupancyChannel
 from protocol.process import Timeline
 from protocol.transport import hybrid_key
 from scenarios.dataset import INFRASTRUCTURE
@@ -21,8 +21,8 @@ from scenarios.resolve import resolve_scene
 from vehicle_node.inbox import Arrival, Inbox
 from vehicle_node.config import VehicleConfig
 from vehicle_node.intake import HELD_MAX, MAX_FUTURE_US, Intake
-from vehicle_node.plausibility import (COVERAGE_RANGE_M, FREE_SPACE_RANGE_M, POSE_SETTLE_FRAMES, SEEN_FREE_WEIGHT,
-                                       FrameChecks, down_weight_seen_free, seen_free)
+from models.free_space import FREE_SPACE_RANGE_M, SEEN_FREE_WEIGHT, down_weight_seen_free, seen_free
+from vehicle_node.plausibility import COVERAGE_RANGE_M, POSE_SETTLE_FRAMES, FrameChecks
 
 SCENE = "occluded-crossing"
 POLE = yaw_transform(2661.7, 1718.4, 27.9, -0.8)
@@ -116,6 +116,16 @@ def intake(payloads: list[bytes], now_us: int) -> Intake:
     for payload in payloads:
         node.take_in(Arrival(hybrid_key(SCENE, "rsu-0"), payload, None, 0), now_us)
     return node
+
+
+def test_a_frame_of_no_mode_or_with_another_mode_s_channel_is_refused_and_said_once(real_frames, capsys):
+    sent = real_frames[1]
+    frames = [replace(sent, fusion="mid"), replace(sent, seq=sent.seq + 1, boxes=BoxChannel(
+        np.zeros((1, 7), np.float32), np.zeros(1, np.int32), np.ones(1, np.float32), np.zeros(1, np.uint8)))]
+    node = intake([encode(frame).payload for frame in frames], sent.t_i)
+    assert not node.held and node.wire.rejected == {"fusion_kind": 2} and node.wire.received == 0
+    said = capsys.readouterr().err
+    assert "'mid', which is no mode that sends" in said and "boxes: not a channel of a univ2x frame" not in said
 
 
 def test_a_broken_occupancy_map_never_costs_the_agent_queries(real_frames):

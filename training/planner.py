@@ -29,7 +29,6 @@ from models.mapping import MapElements
 from models.perception import SensorFrame
 from models.plan_refinement import PlanRefiner
 from models.planner import HISTORY_FRAMES, STEPS, BaselinePlanner
-from protocol.messages import Fusion
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE
 from scenarios.geometry import VEHICLE_GRID
 from scenarios.maps import HDMap
@@ -81,7 +80,7 @@ def fused_frames(trace: SceneTrace) -> list[FusedFrame]:
         capture = producer.perceive(frame)
         if j in published:
             sent[j] = producer.frame(len(sent), frame, capture)
-    pipeline = VehiclePipeline(Fusion.UNIV2X, trace.hd_map, trace.seed,
+    pipeline = VehiclePipeline("univ2x", trace.hd_map, trace.seed,
                                side_perception(trace.perception, trace.dataset, VEHICLE, trace.seed, scene))
     vehicle, t_sent = trace.vehicle, np.array(sorted(sent))
     pair_of = {p.vehicle_index: p for p in trace.pairs}

@@ -6,9 +6,10 @@ import argparse
 from pathlib import Path
 from typing import NoReturn
 
+from models.fusion_modes import DEFAULT as DEFAULT_FUSION
+from models.fusion_modes import MODES
 from models.perception import PerceptionError, add_perception_argument, add_perception_cache_argument
 from protocol.auth import Verifier
-from protocol.messages import Fusion
 from protocol.process import node_main
 from protocol.transport import VEHICLE, TransportError, add_zenoh_arguments
 from models.learned.weights import WeightsError, use_node_threads
@@ -26,7 +27,9 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
     parser.add_argument("--scene", help="built-in scene NAME[:SEED] or data-set root PATH[:SEQUENCE] "
                                         "(default: ask the infrastructure)")
     parser.add_argument("--report", type=Path, help="write the run's report as JSON")
-    parser.add_argument("--fusion", type=Fusion, choices=list(Fusion), default=Fusion.UNIV2X)
+    parser.add_argument("--fusion", choices=tuple(MODES), default=DEFAULT_FUSION,
+                        help="what to fuse: " + "; ".join(f"{name}, {m.summary}" for name, m in MODES.items())
+                             + " (default: %(default)s)")
     add_perception_argument(parser)
     add_perception_cache_argument(parser)
     parser.add_argument("--latency-ms", type=float, default=0.0, help="emulated link latency")
@@ -59,7 +62,10 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
                         help="lockstep: how many roadside units to wait for in every frame (default: as many as "
                              "the data set pairs this vehicle with)")
     parser.add_argument("--wait-infra", type=float, default=15.0, metavar="S",
-                        help="how long to wait for an infrastructure before driving alone")
+                        help="how long to wait for an infrastructure to answer before driving alone")
+    parser.add_argument("--wait-ready", type=float, default=600.0, metavar="S",
+                        help="how long at most to wait for an infrastructure that says it is getting ready "
+                             "(generating its scene, loading its weights; default: %(default)g)")
     parser.add_argument("--verbose", action="store_true", help="one line per frame")
     add_zenoh_arguments(parser, VEHICLE)
     args = parser.parse_args(argv)
@@ -83,7 +89,7 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
                          flow=not args.no_flow, dump=args.dump, video=args.video, record=args.record,
                          replay=args.replay, verifier=verifier, max_age_ms=args.max_age_ms, clock=args.clock,
                          rate=args.rate, seed=args.seed, vehicle_id=args.vehicle_id,
-                         units=args.units, wait_infra_s=args.wait_infra,
+                         units=args.units, wait_infra_s=args.wait_infra, wait_ready_s=args.wait_ready,
                          verbose=args.verbose, zenoh=args, rotation_aware=not args.no_rotation_aware,
                          perception=args.perception, perception_cache=args.perception_cache)
 

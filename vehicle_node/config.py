@@ -4,9 +4,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from models.fusion_modes import DEFAULT as DEFAULT_FUSION
 from models.perception import DEFAULT as DEFAULT_PERCEPTION
 from protocol.auth import Verifier
-from protocol.messages import Fusion
 
 from .link import Corruption, LinkModel
 
@@ -15,7 +15,7 @@ from .link import Corruption, LinkModel
 class VehicleConfig:
     scene: str | None = None
     report: Path | None = None
-    fusion: Fusion = Fusion.UNIV2X
+    fusion: str = DEFAULT_FUSION      # the fusion mode (models.fusion_modes)
     link: LinkModel = field(default_factory=LinkModel)
     corruption: Corruption = field(default_factory=Corruption)
     flow: bool = True
@@ -31,6 +31,7 @@ class VehicleConfig:
     vehicle_id: str = "ego"
     units: int | None = None           # lockstep: units to wait for; None: the data set's for this vehicle
     wait_infra_s: float = 15.0
+    wait_ready_s: float = 600.0        # a unit that says it is getting ready is waited for this long at most
     verbose: bool = False
     zenoh: object = None
     rotation_aware: bool = True        # univ2x: the rotation-aware query transform (the ablation turns it off)

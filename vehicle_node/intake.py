@@ -11,8 +11,9 @@ from collections import Counter
 from dataclasses import dataclass, field
 
 from protocol.auth import AuthError
-from protocol.codec import decode_channels
-from protocol.messages import CHANNELS, Fusion, HybridFrame, Tick, WireError
+from models.fusion_modes import MODES, SENDING, Fuser, Refusal, mode
+from protocol.codec import Decoded, decode_channels
+from protocol.messages import CHANNELS, HybridFrame, Tick, WireError
 from protocol.process import Timeline
 from protocol.spec import LOCKSTEP_LEAD_US
 from protocol.transport import rsu_of
@@ -68,11 +69,12 @@ class WireLedger:
     def sender(self, sender: str) -> SenderLedger:
         return self.by_sender.setdefault(sender, SenderLedger())
 
-    def reject(self, reason: str, key: str) -> None:
+    def reject(self, reason: str, key: str, why: str = "") -> None:
         """Count a refused message, also under the unit its key names; the first of each reason is
-        said, so an operator sees it at once."""
+        said (``why``, if given), so an operator sees it at once."""
         if not self.rejected[reason]:
-            CONSOLE.say(f"refusing a message on {key}: {reason} (further ones are only counted)")
+            CONSOLE.say(f"{why} (further ones are only counted)" if why else
+                        f"refusing a message on {key}: {reason} (further ones are only counted)")
         self.rejected[reason] += 1
         self.sender(rsu_of(key)).rejected[reason] += 1
 
@@ -88,14 +90,20 @@ class WireLedger:
 
 
 class Intake:
-    """Every message the vehicle takes in, checked, counted on the wire ledger, and held if usable."""
+    """Every message the vehicle takes in, checked, counted on the wire ledger, and held if usable.
+
+    A frame that decodes goes through ``FRAME_CHECKS`` in order; the first that refuses it names
+    the reason it is counted under. ``fuser`` (the vehicle's fusion mode's) says which frames of
+    its mode this vehicle cannot use (a cloud its backend cannot read, a feature map of another shape).
+    """
+
+    FRAME_CHECKS = ("unseen", "fresh", "of_a_mode", "of_this_mode", "usable")
 
     def __init__(self, config: VehicleConfig, timeline: Timeline, inbox: Inbox | None = None,
-                 recorder: Recorder | None = None, reads_points: bool = False,
-                 feature_shape: tuple[int, int, int] | None = None):
+                 recorder: Recorder | None = None, fuser: Fuser | None = None):
         self.config = config
-        self.reads_points = reads_points   # the vehicle's perception: whether it can fuse a unit's cloud
-        self.feature_shape = feature_shape   # feature fusion: the unit's BEV feature map its detector reads
+        self.mode = mode(config.fusion)
+        self.fuser = fuser
         self.timeline = timeline
         self.inbox = inbox or Inbox()
         self.recorder = recorder           # stores what the inbox gave, as it gave it
@@ -118,25 +126,11 @@ class Intake:
 
         ``now_us`` is the scene time the vehicle is at: in lockstep the infrastructure may be up to
         ``LOCKSTEP_LEAD_US`` ahead of it, in realtime only clock offsets apart."""
-        sender_in_key = rsu_of(item.key)
-        try:
-            if self.config.verifier is not None:  # before parsing anything a stranger sent
-                self.config.verifier.verify(item.payload, item.attachment, sender_in_key)
-            decoded = decode_channels(item.payload)
-            decoded_us = time.time_ns() // 1000
-        except WireError as e:
-            self.wire.reject(e.reason.value, item.key)
+        taken = self._decoded(item)
+        if taken is None:
             return
-        except AuthError as e:
-            self.wire.reject(e.reason, item.key)
-            return
+        decoded, decoded_us = taken
         message, sizes = decoded.message, decoded.channel_bytes
-        for name, error in decoded.refused_channels.items():
-            by_reason = self.wire.channels_rejected.setdefault(name, Counter())
-            if not by_reason:
-                CONSOLE.say(f"refusing the {name} channel of a frame on {item.key}: {error} "
-                            "(the other channels are used)")
-            by_reason[error.reason.value] += 1
         # ahead of the vehicle's clock: in lockstep its frame's time, in realtime the scene time it has
         # arrived at (a vehicle behind its timeline still takes what was captured since its frame)
         clock_us = now_us if self.timeline.lockstep else max(now_us, self.timeline.scene_us(item.wall_us))
@@ -144,48 +138,18 @@ class Intake:
         if message.t_i > horizon:
             self.wire.reject("from_future", item.key)
             return
-        if message.sender != sender_in_key:
+        if message.sender != rsu_of(item.key):
             self.wire.reject("sender_mismatch", item.key)
             return
         if isinstance(message, Tick):
-            self.wire.ticks += 1
-            ledger = self.wire.sender(message.sender)
-            ledger.watermark_us = max(ledger.watermark_us, message.t_i)
-            if message.published:
-                self.wire.published.setdefault(message.sender, set()).add(message.seq)
-            if message.final:
-                self.wire.final.add(message.sender)
+            self._tick(message)
             return
         self.wire.arrived += 1
-        seen = self.wire.seen.setdefault(message.sender, set())
-        if message.seq in seen:
-            self.wire.reject("duplicate_seq", item.key)
-            return
-        seen.add(message.seq)
-        if message.t_i < now_us - self.config.max_age_ms * 1000:
-            self.wire.reject("stale", item.key)
-            return
-        if self.config.fusion != Fusion.NONE and message.fusion != self.config.fusion:
-            if not self.wire.rejected["fusion_mismatch"]:
-                CONSOLE.say(f"{message.sender} sends {message.fusion} frames but this vehicle fuses "
-                            f"{self.config.fusion}: not using them")
-            self.wire.reject("fusion_mismatch", item.key)
-            return
-        # a cloud the vehicle's backend cannot read is never fused as if it held nothing (--fusion none uses none)
-        if self.config.fusion == Fusion.EARLY and message.points is not None and not self.reads_points:
-            if not self.wire.rejected["points_unread"]:
-                CONSOLE.say(f"{message.sender} sends point clouds but this vehicle's perception "
-                            f"({self.config.perception}) reads no points: not using them")
-            self.wire.reject("points_unread", item.key)
-            return
-        # a map of other channels or cells than the detector's heads read would be fused as if it were one
-        bev = message.bev_features
-        if self.config.fusion == Fusion.FEATURE and bev is not None and bev.features.shape != self.feature_shape:
-            if not self.wire.rejected["bev_features_shape"]:
-                CONSOLE.say(f"{message.sender} sends BEV features of shape {bev.features.shape}, but this vehicle's "
-                            f"detector reads a unit's as {self.feature_shape}: not using them")
-            self.wire.reject("bev_features_shape", item.key)
-            return
+        for check in self.FRAME_CHECKS:
+            refusal = getattr(self, f"_{check}")(message, now_us)
+            if refusal is not None:
+                self.wire.reject(refusal.reason, item.key, refusal.message)
+                return
         delay = self.config.link.delay_us(message.sender, message.seq)
         if delay is None:
             self.wire.link_dropped += 1
@@ -198,14 +162,7 @@ class Intake:
         if self.config.link.duplicated(message.sender, message.seq):  # the link delivers a copy: refused
             self.wire.arrived += 1
             self.wire.reject("duplicate_seq", item.key)
-        self.wire.received += 1
-        self.wire.bytes_received += len(item.payload)
-        self.wire.sender(message.sender).received += 1
-        self.wire.sender(message.sender).arrivals.append((message.seq, item.wall_us, decoded_us))
-        self.wire.sender(message.sender).bytes_received += len(item.payload)
-        self.wire.message_bytes.append(len(item.payload))
-        for name, size in sizes.items():
-            self.wire.bytes_by_channel[name] += size
+        self._count(message, item, sizes, decoded_us)
         base = message.t_i if self.timeline.lockstep else self.timeline.scene_us(item.wall_us)
         if self.config.corruption:
             message = self.config.corruption.apply(message)
@@ -213,6 +170,78 @@ class Intake:
         if len(self.held) > HELD_MAX:
             self.held.pop(0)
             self.wire.held_overflowed += 1
+
+    def _decoded(self, item: Arrival) -> tuple[Decoded, int] | None:
+        """The message verified (before parsing anything a stranger sent) and decoded, its refused
+        channels counted, with the wall time (µs) it was decoded at; None (counted) where it is neither."""
+        try:
+            if self.config.verifier is not None:
+                self.config.verifier.verify(item.payload, item.attachment, rsu_of(item.key))
+            decoded = decode_channels(item.payload)
+            decoded_us = time.time_ns() // 1000
+        except WireError as e:
+            self.wire.reject(e.reason.value, item.key)
+            return None
+        except AuthError as e:
+            self.wire.reject(e.reason, item.key)
+            return None
+        for name, error in decoded.refused_channels.items():
+            by_reason = self.wire.channels_rejected.setdefault(name, Counter())
+            if not by_reason:
+                CONSOLE.say(f"refusing the {name} channel of a frame on {item.key}: {error} "
+                            "(the other channels are used)")
+            by_reason[error.reason.value] += 1
+        return decoded, decoded_us
+
+    def _tick(self, tick: Tick) -> None:
+        self.wire.ticks += 1
+        ledger = self.wire.sender(tick.sender)
+        ledger.watermark_us = max(ledger.watermark_us, tick.t_i)
+        if tick.published:
+            self.wire.published.setdefault(tick.sender, set()).add(tick.seq)
+        if tick.final:
+            self.wire.final.add(tick.sender)
+
+    def _unseen(self, frame: HybridFrame, now_us: int) -> Refusal | None:
+        seen = self.wire.seen.setdefault(frame.sender, set())
+        if frame.seq in seen:
+            return Refusal("duplicate_seq", "")
+        seen.add(frame.seq)
+        return None
+
+    def _fresh(self, frame: HybridFrame, now_us: int) -> Refusal | None:
+        return Refusal("stale", "") if frame.t_i < now_us - self.config.max_age_ms * 1000 else None
+
+    def _of_a_mode(self, frame: HybridFrame, now_us: int) -> Refusal | None:
+        """A frame of a mode that sends, carrying only that mode's channels."""
+        if frame.fusion not in SENDING:
+            return Refusal("fusion_kind", f"{frame.sender} sends frames of fusion {frame.fusion!r}, which is no "
+                                          f"mode that sends ({', '.join(SENDING)}): not using them")
+        why = MODES[frame.fusion].malformed(frame)
+        return Refusal("fusion_kind", f"{frame.sender}: {why}: not using such frames") if why else None
+
+    def _of_this_mode(self, frame: HybridFrame, now_us: int) -> Refusal | None:
+        if not self.mode.sends or frame.fusion == self.mode.name:  # (a vehicle fusing nothing takes any in)
+            return None
+        return Refusal("fusion_mismatch", f"{frame.sender} sends {frame.fusion} frames but this vehicle fuses "
+                                          f"{self.mode.name}: not using them")
+
+    def _usable(self, frame: HybridFrame, now_us: int) -> Refusal | None:
+        if self.fuser is None or frame.fusion != self.mode.name:
+            return None
+        return self.fuser.refusal(frame)
+
+    def _count(self, frame: HybridFrame, item: Arrival, sizes: dict, decoded_us: int) -> None:
+        """A frame taken in, on the wire ledger."""
+        self.wire.received += 1
+        self.wire.bytes_received += len(item.payload)
+        sender = self.wire.sender(frame.sender)
+        sender.received += 1
+        sender.arrivals.append((frame.seq, item.wall_us, decoded_us))
+        sender.bytes_received += len(item.payload)
+        self.wire.message_bytes.append(len(item.payload))
+        for name, size in sizes.items():
+            self.wire.bytes_by_channel[name] += size
 
     def newest_usable(self, t_v: int) -> list[Held]:
         """Each unit's newest frame that has arrived by ``t_v`` and is not too old, in the units'

@@ -8,7 +8,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from protocol.messages import HybridFrame
+from protocol.messages import ROWS, HybridFrame
 from scenarios.geometry import yaw_transform
 
 
@@ -54,9 +54,10 @@ class LinkModel:
 class Corruption:
     """What the robustness sweeps do to a frame that arrived, seeded per message.
 
-    ``query_drop``: each agent query, lane query and decoded box is dropped with this
-    probability, and the dense maps (occupancy, early-fusion features) with it too, so that at
-    1.0 nothing of the infrastructure's is left and the result equals ``--fusion none``.
+    ``query_drop``: each row of a channel sent by rows (agent and lane queries, decoded boxes) is
+    dropped with this probability, and each channel sent whole (the occupancy map, early fusion's
+    map or cloud, feature fusion's BEV map) with it too, so that at 1.0 nothing of the
+    infrastructure's is left and every mode's result equals ``--fusion none``.
     ``pose_noise_m`` / ``pose_noise_deg``: Gaussian error on the x, y and yaw of the sender's pose.
     """
 
@@ -75,12 +76,10 @@ class Corruption:
     def apply(self, frame: HybridFrame) -> HybridFrame:
         rng = np.random.default_rng([self.seed, zlib.crc32(frame.sender.encode()), frame.seq, 1])
         changes = {}
-        for name in ("agents", "lanes", "boxes"):
-            channel = getattr(frame, name)
-            if channel is not None:
+        for name, channel in frame.channels().items():
+            if channel.SENT == ROWS:
                 changes[name] = channel.take(rng.random(channel.rows) >= self.query_drop)
-        for name in ("occupancy", "features"):
-            if getattr(frame, name) is not None and rng.random() < self.query_drop:
+            elif rng.random() < self.query_drop:
                 changes[name] = None
         if self.pose_noise_m or self.pose_noise_deg:
             dx, dy = rng.normal(0.0, self.pose_noise_m, 2)

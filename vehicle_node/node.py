@@ -18,15 +18,14 @@ from tqdm import tqdm
 
 from evaluation.render import BevVideo, FrameView
 from evaluation.run_metrics import RunMetrics
-from models.perception import (PerceptionSource, SensorFrame, build_perception, require_bev_features,
-                               resolve_backend, uses_perception_cache)
-from protocol.messages import Fusion, WireError
+from models.fusion_modes import mode
+from models.perception import PerceptionSource, SensorFrame, build_perception, resolve_backend
+from protocol.messages import WireError
 from protocol.process import Timeline, write_json
-from protocol.spec import ReplaySpec
+from protocol.spec import Preparing, ReplaySpec, answer_of
 from protocol.transport import (INFRA, VEHICLE, LivelinessWatch, alive_key, hybrid_key, open_session, progress_key,
                                 spec_key, tick_key, timeline_key)
 from scenarios.calib import PoseChain
-from scenarios.dataset import INFRASTRUCTURE as INFRA_SIDE
 from scenarios.dataset import VEHICLE as VEHICLE_SIDE
 from scenarios.ego import EgoTrack
 from scenarios.resolve import resolve_scene
@@ -41,31 +40,40 @@ from .report import RunTally, build_report, summary_rows
 
 STALL_S = 10.0          # lockstep: longest wait for the infrastructure's clock before going on alone
 FRAME_GRACE_S = 2.0     # lockstep: how long an announced frame may lag its tick before it counts as lost
-FEATURES_NEEDED = "--fusion feature (it fuses the detector backbone's features)"
 
 
-def _fetch_spec(session, scene: str | None, wait_s: float, need_epoch: bool) -> ReplaySpec | None:
-    deadline = time.monotonic() + wait_s
+def _fetch_spec(session, scene: str | None, wait_s: float, ready_s: float,
+                need_epoch: bool) -> ReplaySpec | Preparing | None:
+    """The replay spec a unit of ``scene`` (any scene: None) answers with, with its timeline's
+    epoch where ``need_epoch``; without it, a unit getting ready answers too (it names its scene).
+    None where no unit answers within ``wait_s``; a unit that says it is getting ready (or waits
+    for its vehicles) is waited for, saying so once, as long as it answers and at most ``ready_s``."""
+    started = time.monotonic()
+    deadline = started + wait_s
+    told: set[str] = set()
     while time.monotonic() < deadline:
         for reply in session.get(spec_key(scene), timeout=1.0):
             if reply.ok is None:
                 continue
             try:
-                spec = ReplaySpec.from_json(reply.ok.payload.to_bytes())
+                answer = answer_of(reply.ok.payload.to_bytes())
             except WireError as e:
                 CONSOLE.say(f"ignoring a malformed spec: {e}")
                 continue
-            if spec.epoch_wall_us is not None or not need_epoch:
-                return spec
+            if not need_epoch or (isinstance(answer, ReplaySpec) and answer.epoch_wall_us is not None):
+                return answer
+            if isinstance(answer, Preparing) and answer.rsu_id not in told:
+                told.add(answer.rsu_id)
+                CONSOLE.say(f"{answer.rsu_id} is {answer.doing}; waiting for it (up to {ready_s:g} s)")
+            deadline = max(deadline, min(time.monotonic() + wait_s, started + ready_s))
         time.sleep(0.1)
     return None
 
 
 class VehicleNode:
     def __init__(self, config: VehicleConfig):
-        Fusion(config.fusion)  # a ValueError naming the value where it is none of the modes
-        if config.fusion == Fusion.FEATURE:  # before anything is opened or loaded (auto: once the data set is open)
-            require_bev_features(config.perception, FEATURES_NEEDED)
+        self.mode = mode(config.fusion)  # a ValueError naming the value where it is none of the modes
+        self.mode.require_backend(config.perception)  # before anything is opened or loaded (auto: once it is open)
         self.config = config
         self.inbox = Inbox()
         self.intake: Intake | None = None   # once the replay's timeline is known
@@ -85,7 +93,7 @@ class VehicleNode:
             spec = None
             if config.scene is None:
                 CONSOLE.say("no --scene: asking the infrastructure what to replay")
-                spec = _fetch_spec(session, None, config.wait_infra_s, need_epoch=False)
+                spec = _fetch_spec(session, None, config.wait_infra_s, config.wait_ready_s, need_epoch=False)
                 if spec is None:
                     raise SystemExit("vehicle-node: no infrastructure answered; give --scene to drive alone")
             scene = config.scene or spec.scene
@@ -95,7 +103,7 @@ class VehicleNode:
             token = session.liveliness().declare_token(alive_key(scene, VEHICLE, config.vehicle_id))  # noqa: F841
             self.progress = session.declare_publisher(progress_key(scene, config.vehicle_id))
             CONSOLE.say(f"scene {scene}: waiting up to {config.wait_infra_s:g} s for an infrastructure")
-            spec = _fetch_spec(session, scene, config.wait_infra_s, need_epoch=True)
+            spec = _fetch_spec(session, scene, config.wait_infra_s, config.wait_ready_s, need_epoch=True)
             if spec is None:
                 CONSOLE.say(f"no infrastructure for scene {scene} within {config.wait_infra_s:g} s: driving alone")
             elif spec.scene != scene:
@@ -127,28 +135,22 @@ class VehicleNode:
                             spec.epoch_wall_us if spec else time.time_ns() // 1000,
                             config.rate or (spec.rate if spec else 1.0))
         backend = resolve_backend(config.perception, dataset, VEHICLE_SIDE, CONSOLE.say)
-        fuses_features = config.fusion == Fusion.FEATURE
-        if fuses_features:
-            require_bev_features(backend, FEATURES_NEEDED)
+        self.mode.require_backend(backend)
         source = PerceptionSource(dataset, VEHICLE_SIDE, config.seed, scene, say=CONSOLE.say)
         perception = build_perception(backend, source,
-                                      cached=uses_perception_cache(config.perception_cache, config.fusion, CONSOLE.say))
-        # early fusion's detector on the merged clouds, feature fusion's on the fused features: an
-        # instance of its own, whose tracker sees each fused frame once (the first one's each own-only frame)
-        union = build_perception(backend, source) \
-            if (config.fusion == Fusion.EARLY and perception.reads_points) or fuses_features else None
-        feature_shape = (perception.feature_channels, *perception.feature_grid(INFRA_SIDE).shape) \
-            if fuses_features else None
+                                      cached=self.mode.uses_perception_cache(config.perception_cache, CONSOLE.say))
+        # the mode's detector on the fused input (early's on the merged clouds, feature's on the fused
+        # features): an instance of its own, whose tracker sees each fused frame once
+        union = build_perception(backend, source) if self.mode.union_perception(perception) else None
         pipeline = VehiclePipeline(config.fusion, hd_map, config.seed, perception, union_perception=union,
-                                   flow=config.flow, rotation_aware=config.rotation_aware)
-        if spec is not None and spec.query_modules and pipeline.queries and \
-                spec.query_modules != pipeline.queries.fingerprint:
+                                   flow=config.flow, rotation_aware=config.rotation_aware, perception_name=backend)
+        queries = pipeline.fuser.query_modules
+        if spec is not None and spec.query_modules and queries and spec.query_modules != queries.fingerprint:
             raise SystemExit(f"vehicle-node: the infrastructure encodes its queries with the modules "
-                             f"{spec.query_modules}, this vehicle decodes with {pipeline.queries.fingerprint} "
-                             f"({pipeline.queries.path}): run both on one perception stack's weights "
+                             f"{spec.query_modules}, this vehicle decodes with {queries.fingerprint} "
+                             f"({queries.path}): run both on one perception stack's weights "
                              "(--perception, $V2X_WEIGHTS)")
-        intake = self.intake = Intake(config, timeline, self.inbox, self.recorder,
-                                      reads_points=perception.reads_points, feature_shape=feature_shape)
+        intake = self.intake = Intake(config, timeline, self.inbox, self.recorder, fuser=pipeline.fuser)
         run = _Run(dataset=dataset, frames=frames, track=EgoTrack.of(dataset, resolved.sequence),
                    pipeline=pipeline,
                    metrics=RunMetrics(dataset, resolved.sequence), t0=timeline.t0_us,
@@ -212,7 +214,7 @@ class VehicleNode:
         """Perceive, fuse, plan and score one vehicle frame."""
         config, intake, t_v = self.config, self.intake, frame.pointcloud_timestamp
         started = time.perf_counter()
-        held = intake.newest_usable(t_v) if config.fusion != Fusion.NONE else []
+        held = intake.newest_usable(t_v) if self.mode.sends else []
         # the offset corrects the vehicle's own localisation: the same in each unit's pairing record
         pair = run.dataset.pair_or_none(frame.frame_id)
         links = run.dataset.calibration(frame).links

@@ -4,9 +4,9 @@ by default ``auto``: ``lidar`` where the frames have their point clouds, else ``
 from .base import BevFeatures, BevStages, Perception, PerceptionError, PerceptionSource, SensorFrame
 from .registry import (AUTO, BACKENDS, DEFAULT, add_perception_argument, add_perception_cache_argument,
                        backend_class, build_perception, can_cache, concrete, has_bev_features, needs_points,
-                       require_bev_features, resolve_backend, split, uses_perception_cache)
+                       require_bev_features, resolve_backend, split)
 
 __all__ = ["AUTO", "BACKENDS", "DEFAULT", "BevFeatures", "BevStages", "Perception", "PerceptionError",
            "PerceptionSource", "SensorFrame", "add_perception_argument", "add_perception_cache_argument",
            "backend_class", "build_perception", "can_cache", "concrete", "has_bev_features", "needs_points",
-           "require_bev_features", "resolve_backend", "split", "uses_perception_cache"]
+           "require_bev_features", "resolve_backend", "split"]

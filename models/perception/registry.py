@@ -11,7 +11,6 @@ import argparse
 import importlib
 from collections.abc import Callable
 
-from protocol.messages import Fusion
 from scenarios.dataset import Dataset
 
 from .base import Perception, PerceptionError, PerceptionSource
@@ -127,15 +126,6 @@ def add_perception_argument(parser: argparse.ArgumentParser, flag: str = "--perc
                         help=f"perception backend: {AUTO}, {', '.join(BACKENDS)} ({AUTO}: {WITH_POINTS} where the "
                              f"frames have their point clouds, else {WITHOUT_POINTS}; results:DIR reads an external "
                              "detector's per-frame files, DIR may name {side} and {scene}; default: %(default)s)")
-
-
-def uses_perception_cache(asked: bool, fusion: Fusion, say: Callable[[str], None]) -> bool:
-    """Whether a node's own perception goes through the cache: where ``--perception-cache`` asks,
-    but under feature fusion, which needs the backbone's features of every frame (``say`` tells so)."""
-    if asked and fusion == Fusion.FEATURE:
-        say("--perception-cache is not used under --fusion feature: it needs the backbone's features of every frame")
-        return False
-    return asked
 
 
 def add_perception_cache_argument(parser: argparse.ArgumentParser) -> None:

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from infra_node.producer import crop_to_grid
+from models.fusion_modes.early import crop_to_grid, merge_clouds
 from models.lidar.raster import RASTERS, ground_height, rasterize
 from models.perception import SensorFrame
 from scenarios.classes import CLASS_INDEX
@@ -15,7 +15,6 @@ from scenarios.geometry import INFRA_GRID, transform_points
 from scenarios.labels import LabelSet
 from scenarios.resolve import resolve_scene
 from training.samples import FromSource, TraceSource
-from vehicle_node.pipeline import merge_clouds
 
 from .gradient_mask import seen
 

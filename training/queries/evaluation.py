@@ -9,7 +9,6 @@ from models.detections import Detections
 from models.fusion import fuse_agents
 from models.learned.queries import LANE_CLASS, LANE_POINTS, LANE_SCALE, QueryModules, match_gated
 from models.mapping import POLYLINE_POINTS
-from protocol.messages import Fusion
 from scenarios.geometry import transform_boxes, wrap_angle
 from training.samples import SceneTrace
 
@@ -140,7 +139,7 @@ def evaluate_fusion(qm: QueryModules, traces: list[SceneTrace], labels: list[Tra
             out = qm.fuse_agent_queries(qv, rv, own.track_ids, frame.queries, frame.ref_points, infra.track_ids)
             learned = out.detections
             row_of = {int(t): r for r, t in enumerate(learned.track_ids)}
-            interim = fuse_agents(own, frame.interim, Fusion.UNIV2X)
+            interim = fuse_agents(own, frame.interim, merge_matched=True)
             infra_learned = qm.decode_agents(frame.queries, frame.ref_points, infra.track_ids)
             matches = set(zip(*(r.tolist() for r in match_gated(qm.decode_agents(qv, rv, own.track_ids),
                                                                  infra_learned))))

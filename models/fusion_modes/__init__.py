@@ -1,0 +1,30 @@
+"""The fusion modes as plug-ins: a mode is one module of this package (a ``base.FusionMode``
+with its unit's ``Sender`` and its vehicle's ``Fuser``) and one line here. Its name is what
+``--fusion`` takes and what its frames say they are (``HybridFrame.fusion``)."""
+from __future__ import annotations
+
+from . import early, feature, late, none, univ2x
+from .base import (STAGES, Fused, Fuser, FusionMode, Refusal, Sender, Stopwatch, UnitSide, UnitView, VehicleSide,
+                   occupancy_of)
+
+# in the order the bench's fusion suite and the evidence list them
+MODES: dict[str, FusionMode] = {mode.name: mode for mode in (
+    none.MODE,
+    late.MODE,
+    early.MODE,
+    feature.MODE,
+    univ2x.MODE,
+)}
+DEFAULT = univ2x.MODE.name
+SENDING = tuple(name for name, mode in MODES.items() if mode.sends)   # what a unit's --fusion takes
+
+
+def mode(name: str) -> FusionMode:
+    """The mode ``name`` names; a ValueError listing the modes where it names none."""
+    if name not in MODES:
+        raise ValueError(f"unknown fusion mode {name!r} (modes: {', '.join(MODES)})")
+    return MODES[name]
+
+
+__all__ = ["DEFAULT", "MODES", "SENDING", "STAGES", "Fused", "Fuser", "FusionMode", "Refusal", "Sender", "Stopwatch",
+           "UnitSide", "UnitView", "VehicleSide", "mode", "occupancy_of"]

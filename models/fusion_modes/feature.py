@@ -1,0 +1,82 @@
+"""Feature fusion (F-Cooper's, the paper's BEV feature baseline): the unit sends its detector
+backbone's BEV features of the frame; the vehicle warps them into its grid through ``T_inf_veh``
+as captured (no latency compensation), max-fuses them with its own backbone features and decodes
+them with the same heads on the vehicle's ground (a second instance of its backend, for its
+tracker)."""
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+from dataclasses import replace
+
+import numpy as np
+
+from models.detections import Detections
+from models.fusion import fuse_features, warp_features_to_vehicle
+from models.perception import Perception, SensorFrame
+from protocol.messages import BevFeatureChannel, Channel, HybridFrame
+from scenarios.dataset import INFRASTRUCTURE, VEHICLE
+
+from .base import Fused, Fuser, FusionMode, OwnIds, Refusal, Sender, Stopwatch, UnitView, occupancy_of
+
+
+class BackboneSender(Sender):
+    def keep(self, sensor: SensorFrame, detections: Detections) -> np.ndarray:
+        return self.side.perception.features(sensor).features   # the backbone ran once, for the detections
+
+    def channels(self, detections: Detections, kept: np.ndarray, T_inf_world: np.ndarray) -> dict[str, Channel]:
+        return {"bev_features": BevFeatureChannel.of_features(kept)}
+
+
+class BackboneFuser(Fuser):
+    def __init__(self, side):
+        super().__init__(side)
+        self.ids = OwnIds()
+        perception = side.perception
+        # the unit's map as this vehicle's detector reads it: its channels over the unit's output grid
+        self.unit_shape = (perception.feature_channels, *perception.feature_grid(INFRASTRUCTURE).shape)
+
+    def fuse(self, sensor: SensorFrame, alone: Fused, units: Sequence[UnitView], clock: Stopwatch) -> Fused:
+        sent = [unit for unit in units if unit.frame.bev_features is not None]
+        if not sent:
+            return alone
+        perception, union = self.side.perception, self.side.union_perception
+        own = perception.features(sensor)   # already run, for the vehicle's own detections
+        unit_grid, own_grid = (perception.feature_grid(side) for side in (INFRASTRUCTURE, VEHICLE))
+        warped = [warp_features_to_vehicle(unit.frame.bev_features.values("features"), unit.T_inf_veh, unit_grid,
+                                           own_grid) for unit in sent]
+        clock.lap("sync")
+        fused = replace(own, features=functools.reduce(fuse_features, warped, own.features))
+        clock.lap("fuse")
+        detected = union.detect(sensor, fused)
+        clock.lap("perception")
+        detections = self.ids.assign(detected, alone.detections)
+        clock.lap("fuse")
+        occupancy = occupancy_of(self.side.occupancy, detections, union, sensor, fused)
+        clock.lap("occupancy")
+        return replace(alone, detections=detections, occupancy=occupancy)
+
+    def refusal(self, frame: HybridFrame) -> Refusal | None:
+        # a map of other channels or cells than the detector's heads read would be fused as if it were one
+        bev = frame.bev_features
+        if bev is not None and bev.features.shape != self.unit_shape:
+            return Refusal("bev_features_shape", f"{frame.sender} sends BEV features of shape {bev.features.shape}, "
+                                                 f"but this vehicle's detector reads a unit's as {self.unit_shape}: "
+                                                 "not using them")
+        return None
+
+
+class FeatureFusion(FusionMode):
+    name = "feature"
+    summary = "the detector backbone's BEV features (a backend with a BEV detector)"
+    channels = ("bev_features",)
+    SENDER = BackboneSender
+    FUSER = BackboneFuser
+    needs_bev_features = True
+    caches_perception = False   # the backbone's features of every frame are needed, which the cache does not keep
+
+    def union_perception(self, perception: Perception) -> bool:
+        return True
+
+
+MODE = FeatureFusion()
