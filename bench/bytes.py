@@ -19,9 +19,10 @@ from __future__ import annotations
 import argparse
 import statistics
 
-from common import BENCH_SCENE, BENCH_SEED, QUICK_SCENE, RSU_ID, BenchScene, add_output_arguments, machine, \
-    machine_line, markdown_table, write_results
+from common import (BENCH_SCENE, BENCH_SEED, QUICK_SCENE, RSU_ID, BenchScene, add_output_arguments, machine,
+                    machine_line, write_results)
 
+from evaluation.table import markdown_table
 from infra_node.producer import HybridProducer
 from protocol.budget import PRECISION_LADDER
 from protocol.codec import encode

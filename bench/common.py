@@ -1,5 +1,5 @@
-"""What the benchmarks share: the machine description, percentiles, argparse flags, JSON and
-markdown output, and a real scene whose labels are replaced by N agents placed in the grids.
+"""What the benchmarks share: the machine description, percentiles, argparse flags, JSON output,
+and a real scene whose labels are replaced by N agents placed in the grids.
 
 The scripts run as ``python bench/<name>.py`` (like ``bench/generate.py``), so this module is
 imported as ``common`` from the script's own folder.
@@ -84,12 +84,6 @@ def add_output_arguments(parser: argparse.ArgumentParser, name: str) -> None:
 def percentiles(values_ms) -> dict[str, float]:
     values = np.asarray(values_ms, dtype=float)
     return {"p50": float(np.percentile(values, 50)), "p95": float(np.percentile(values, 95)), "n": int(values.size)}
-
-
-def markdown_table(headers: list[str], rows: list[list[str]]) -> str:
-    lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
-    lines += ["| " + " | ".join(row) + " |" for row in rows]
-    return "\n".join(lines)
 
 
 def write_results(path: Path, results: dict) -> None:

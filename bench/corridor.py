@@ -14,9 +14,10 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-from common import machine, machine_line, markdown_table, write_results
+from common import machine, machine_line, write_results
 
 from evaluation.fleet import run_fleet
+from evaluation.table import markdown_table
 
 VEHICLES = ("veh-0", "veh-1", "veh-2", "veh-3")
 CONDITIONS = {"both units": ("rsu-0", "rsu-1"), "rsu-0 only": ("rsu-0",), "rsu-1 only": ("rsu-1",), "none": ()}

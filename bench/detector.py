@@ -16,8 +16,9 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
-from common import add_output_arguments, machine, machine_line, markdown_table, percentiles, write_results
+from common import add_output_arguments, machine, machine_line, percentiles, write_results
 
+from evaluation.table import markdown_table
 from models.learned.weights import use_node_threads
 from models.perception import PerceptionSource, SensorFrame, build_perception
 from models.perception.lidar import STAGES

@@ -15,6 +15,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+from evaluation.table import markdown_table
 from scenarios.synthetic.scenes import BUILTIN_SCENES, build_scene
 from scenarios.synthetic.writer import write_scene
 
@@ -38,12 +39,13 @@ def main() -> None:
                          "simulate_s": built - start, "write_s": done - built, "total_s": done - start})
     print(f"Generating a {args.duration:.0f} s scene ({platform.processor() or platform.machine()}, "
           f"{args.seeds} seeds each; medians)\n")
-    print("| scene | agents | simulate s | write s | total s |\n|---|---|---|---|---|")
+    rows = []
     for name in BUILTIN_SCENES:
-        rows = [r for r in runs if r["scene"] == name]
-        med = {k: statistics.median(r[k] for r in rows) for k in ("agents", "simulate_s", "write_s", "total_s")}
-        print(f"| {name} | {med['agents']:.0f} | {med['simulate_s']:.2f} | "
-              f"{med['write_s']:.2f} | {med['total_s']:.2f} |")
+        med = {k: statistics.median(r[k] for r in runs if r["scene"] == name)
+               for k in ("agents", "simulate_s", "write_s", "total_s")}
+        rows.append([name, f"{med['agents']:.0f}", f"{med['simulate_s']:.2f}", f"{med['write_s']:.2f}",
+                     f"{med['total_s']:.2f}"])
+    print(markdown_table(["scene", "agents", "simulate s", "write s", "total s"], rows))
     overall = statistics.median(r["total_s"] for r in runs)
     print(f"\nmedian over all {len(runs)} runs: {overall:.2f} s (max {max(r['total_s'] for r in runs):.2f} s)")
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)

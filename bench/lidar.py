@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from evaluation.table import markdown_table
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE, Dataset
 from scenarios.summary import summarize
 from scenarios.synthetic.scenes import BUILTIN_SCENES
@@ -71,19 +72,19 @@ def main() -> None:
     runs = [_scene(name, args.seed) for name in args.scenes]
     print(f"Point clouds of the built-in scenes, 18 s, seed {args.seed} "
           f"({platform.processor() or platform.machine()}; reads per frame: wall median / wall p95 / CPU median)\n")
-    print("| scene | generate s (clouds / labels only) | disk MB (clouds / root) | vehicle points per frame | "
-          "infra points per frame | read ms vehicle | read ms infra | infra-only share |")
-    print("|---|---|---|---|---|---|---|---|")
+    rows = []
     for r in runs:
         v, i = r["sides"][VEHICLE], r["sides"][INFRASTRUCTURE]
-        cells = [r["scene"], f"{r['generate_with_clouds_s']:.1f} / {r['generate_labels_only_s']:.1f}",
-                 f"{r['pcd_mb']:.0f} / {r['root_mb']:.0f}",
-                 f"{v['points_median']:.0f} ({v['points_min']}-{v['points_max']})",
-                 f"{i['points_median']:.0f} ({i['points_min']}-{i['points_max']})",
-                 f"{v['read_ms_median']:.2f} / {v['read_ms_p95']:.2f} / {v['read_cpu_ms_median']:.2f}",
-                 f"{i['read_ms_median']:.2f} / {i['read_ms_p95']:.2f} / {i['read_cpu_ms_median']:.2f}",
-                 f"{r['infra_only_share']:.3f}"]
-        print("| " + " | ".join(cells) + " |")
+        rows.append([r["scene"], f"{r['generate_with_clouds_s']:.1f} / {r['generate_labels_only_s']:.1f}",
+                     f"{r['pcd_mb']:.0f} / {r['root_mb']:.0f}",
+                     f"{v['points_median']:.0f} ({v['points_min']}-{v['points_max']})",
+                     f"{i['points_median']:.0f} ({i['points_min']}-{i['points_max']})",
+                     f"{v['read_ms_median']:.2f} / {v['read_ms_p95']:.2f} / {v['read_cpu_ms_median']:.2f}",
+                     f"{i['read_ms_median']:.2f} / {i['read_ms_p95']:.2f} / {i['read_cpu_ms_median']:.2f}",
+                     f"{r['infra_only_share']:.3f}"])
+    print(markdown_table(["scene", "generate s (clouds / labels only)", "disk MB (clouds / root)",
+                          "vehicle points per frame", "infra points per frame", "read ms vehicle", "read ms infra",
+                          "infra-only share"], rows))
     print(f"\nlabels the same with and without clouds: {all(r['labels_same_without_clouds'] for r in runs)}")
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps({"seed": args.seed, "runs": runs}, indent=2))

@@ -16,9 +16,10 @@ import argparse
 import statistics
 import time
 
-from common import BENCH_SCENE, BENCH_SEED, QUICK_SCENE, RSU_ID, BenchScene, add_output_arguments, machine, \
-    machine_line, markdown_table, write_results
+from common import (BENCH_SCENE, BENCH_SEED, QUICK_SCENE, RSU_ID, BenchScene, add_output_arguments, machine,
+                    machine_line, write_results)
 
+from evaluation.table import markdown_table
 from infra_node.producer import Capture, HybridProducer
 from models.detections import Detections
 from models.perception import SensorFrame

@@ -17,8 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from common import add_output_arguments, machine, machine_line, markdown_table, percentiles, write_results
+from common import add_output_arguments, machine, machine_line, percentiles, write_results
 
+from evaluation.table import markdown_table
 from models.detections import Detections
 from models.learned.queries import QueryModules, previous_by_track
 from models.learned.weights import use_node_threads

@@ -32,10 +32,10 @@ import time
 from pathlib import Path
 from typing import Self
 
-from common import (BENCH_SCENE, BENCH_SEED, QUICK_SCENE, add_output_arguments, machine, machine_line, markdown_table,
-                    write_results)
+from common import BENCH_SCENE, BENCH_SEED, QUICK_SCENE, add_output_arguments, machine, machine_line, write_results
 
 from evaluation.pair import run_pair
+from evaluation.table import markdown_table
 from models.perception import add_perception_argument
 from models.perception.cache import CACHE_ENV
 from scenarios.resolve import resolve_scene

@@ -31,9 +31,10 @@ import statistics
 import subprocess
 import sys
 
-from common import BENCH_SCENE, add_output_arguments, machine, machine_line, markdown_table, write_results
+from common import BENCH_SCENE, add_output_arguments, machine, machine_line, write_results
 
 from evaluation.pair import NodeProcess, NodeTimeout, free_port
+from evaluation.table import markdown_table
 from scenarios.resolve import resolve_scene
 
 RATE = 1.0                 # realtime, as on the road

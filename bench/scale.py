@@ -29,9 +29,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-from common import add_output_arguments, machine, machine_line, markdown_table, write_results
+from common import add_output_arguments, machine, machine_line, write_results
 
 from evaluation.fleet import run_fleet
+from evaluation.table import markdown_table
 
 CONFIGS = ((1, 1), (1, 2), (1, 4), (1, 8), (2, 4))   # (units, vehicles)
 QUICK_CONFIGS = ((1, 1), (1, 2))

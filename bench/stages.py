@@ -24,8 +24,9 @@ import argparse
 import time
 
 from common import (AGENT_COUNTS, BENCH_SCENE, BENCH_SEED, QUICK_SCENE, RSU_ID, BenchScene, add_output_arguments,
-                    machine, machine_line, markdown_table, percentiles, write_results)
+                    machine, machine_line, percentiles, write_results)
 
+from evaluation.table import markdown_table
 from infra_node.producer import HybridProducer
 from models.learned.weights import use_node_threads
 from models.perception import SensorFrame

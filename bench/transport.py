@@ -42,9 +42,10 @@ import numpy as np
 import zenoh
 import zstandard
 from common import (BENCH_SCENE, BENCH_SEED, QUICK_SCENE, RSU_ID, BenchScene, add_output_arguments, machine,
-                    machine_line, markdown_table, percentiles, write_results)
+                    machine_line, percentiles, write_results)
 
 from evaluation.pair import free_port
+from evaluation.table import markdown_table
 from infra_node.producer import HybridProducer
 from protocol.codec import decode, encode
 from protocol.messages import CHANNEL_TYPES, HybridFrame, WireError

@@ -41,6 +41,7 @@ from scenarios.resolve import resolve_scene  # noqa: E402
 from scenarios.synthetic.scenes import BUILTIN_SCENES, DEFAULT_SCENE  # noqa: E402
 
 from .pair import PairRun, run_pairs  # noqa: E402
+from .table import markdown_table  # noqa: E402
 
 BANDWIDTH_BUDGETS = (20_000, 50_000, 100_000)   # B/s; 2e4 is an ETSI CPM stream of about 50 objects at 10 Hz
 QUICK_AXIS = {"latency": (0, 500), "corruption": (0.0, 100.0), "pose-noise": (0.0, 0.6),
@@ -245,18 +246,14 @@ def _markdown(results: dict) -> str:
     part = "" if results["seconds"] is None else f" (their first {results['seconds']:g} s)"
     head = (f"{results['suite']}: scenes {', '.join(results['scenes'])}{part}; "
             f"seeds {results['seeds']}; mean ± spread\n\n")
-    lines = ["| point | " + " | ".join(FIGURES) + " |", "|---" * (len(FIGURES) + 1) + "|"]
-    for row in results["points"]:
-        lines.append(f"| {row['label']} | "
-                     + " | ".join(_cell(row["mean"][f], row["spread"][f]) for f in FIGURES) + " |")
-    table = head + "\n".join(lines) + "\n"
+    table = head + markdown_table(["point", *FIGURES], [[row["label"], *(_cell(row["mean"][f], row["spread"][f])
+                                                                        for f in FIGURES)]
+                                                       for row in results["points"]]) + "\n"
     if "gain_kept" in results:
-        kept = results["gain_kept"]
-        table += ("\nCooperative gain of unbudgeted univ2x over none kept (means over the runs)\n\n| budget | "
-                  + " | ".join(GAIN_FIGURES) + " |\n" + "|---" * (len(GAIN_FIGURES) + 1) + "|\n"
-                  + "".join(f"| {label} | "
-                            + " | ".join("n/a" if v is None else f"{v:.0%}" for v in shares.values()) + " |\n"
-                            for label, shares in kept.items()))
+        table += ("\nCooperative gain of unbudgeted univ2x over none kept (means over the runs)\n\n"
+                  + markdown_table(["budget", *GAIN_FIGURES],
+                                   [[label, *("n/a" if v is None else f"{v:.0%}" for v in shares.values())]
+                                    for label, shares in results["gain_kept"].items()]) + "\n")
     return table
 
 

@@ -12,6 +12,7 @@ from scenarios.resolve import resolve_scene
 from scenarios.synthetic.scenes import DEFAULT_SCENE
 
 from .pair import run_pair
+from .table import markdown_table
 
 
 def _fmt(value, spec: str) -> str:
@@ -40,13 +41,13 @@ def main(argv: list[str] | None = None) -> int:
                      v["wire"]["bps_by_channel"], v["latency_ms"]["p50"], v["metrics"]["detection"],
                      v["compute_ms"]["vehicle_frame"]["p95"], args.out / f"{tag}.vehicle.json"))
     print(f"\nscene {args.scene}, lockstep, both nodes over Zenoh on loopback\n")
-    print("| fusion | budget B/s | BPS | agents / lanes / occupancy B/s | latency p50 ms | car AP | car recall "
-          "| vehicle frame p95 ms |")
-    print("|---|---|---|---|---|---|---|---|")
-    for fusion, budget, bps, by_channel, latency, det, frame_ms, _ in rows:
-        channels = " / ".join(f"{by_channel[c]:.2e}" for c in ("agents", "lanes", "occupancy"))
-        print(f"| {fusion} | {budget} | {bps:.2e} | {channels} | {_fmt(latency, '.0f')} | "
-              f"{_fmt(det['car_ap'], '.3f')} | {_fmt(det['car_recall'], '.3f')} | {_fmt(frame_ms, '.1f')} |")
+    print(markdown_table(["fusion", "budget B/s", "BPS", "agents / lanes / occupancy B/s", "latency p50 ms", "car AP",
+                          "car recall", "vehicle frame p95 ms"],
+                         [[fusion, budget, f"{bps:.2e}",
+                           " / ".join(f"{by_channel[c]:.2e}" for c in ("agents", "lanes", "occupancy")),
+                           _fmt(latency, ".0f"), _fmt(det["car_ap"], ".3f"), _fmt(det["car_recall"], ".3f"),
+                           _fmt(frame_ms, ".1f")]
+                          for fusion, budget, bps, by_channel, latency, det, frame_ms, _ in rows]))
     print("\nreports:")
     for row in rows:
         print(f"  {row[-1]}")
