@@ -13,6 +13,11 @@ whose points were not run says n/a). On ``occluded-crossing`` the vehicle's per-
 (``evaluation.hidden``). Writes ``DIR/evidence.json`` and ``DIR/evidence.md`` and, with
 ``--readme PATH``, replaces the text between the evidence markers in PATH (``docs/results.md`` holds
 them) with the markdown.
+
+    python -m evaluation.evidence --from docs/evidence.json docs/evidence-emulated.json [--readme README.md]
+
+runs nothing: the README's results table from the evidence files (each one's fusion points, then the
+paper's rows), between the results markers in PATH with ``--readme``.
 """
 from __future__ import annotations
 
@@ -22,13 +27,14 @@ import platform
 import statistics
 from pathlib import Path
 
-from models.perception import add_perception_argument
+from models.perception import add_perception_argument, backend_class
 from scenarios.resolve import resolve_scene
 from scenarios.synthetic.scenes import BUILTIN_SCENES, HIDDEN_PEDESTRIAN, VEHICLE_SENSOR
 from scenarios.synthetic.writer import track_id
 
 from .bench import FIGURES, Point, figure_of, fusion_points, run_points, scene_value, suite_backend
 from .hidden import GATE_M, detected, hidden_frames
+from .table import markdown_table
 
 TEST_SEEDS = (100, 101, 102)
 START, END = "<!-- evidence:start -->", "<!-- evidence:end -->"
@@ -54,15 +60,27 @@ HIDDEN_SCENE = "occluded-crossing"
 HIDDEN_FUSED_AT_LEAST = 0.5
 HIDDEN_ALONE_AT_MOST = 0.1
 FRAMES_OF = ("none", "univ2x")   # the points whose per-frame records the per-object check reads
-# the paper's table rows (its Tables 1 and 2, DAIR-V2X, camera-only models; mAP over its four
-# classes): our point -> (its method, BPS, mAP, AMOTA, collision avg %). Its "Early Fusion" fuses
-# the unit's BEV feature, our ``feature``; its planning table has no early fusion row but a BEV
-# Feature Fusion (0.83 %) and a Vanilla one (2.12 %), both at 8.19e7 BPS. Our ``early`` sends the
-# raw cloud: the upper bound, with no row of the paper's.
-PAPER = {"none": ("No Fusion", 0.0, 0.165, 0.163, 0.89),
-         "late": ("Late Fusion", 6.60e2, 0.196, 0.263, None),
-         "feature": ("Early Fusion (BEV feature)", 8.19e7, 0.243, 0.209, 0.83),
-         "univ2x": ("UniV2X", 8.09e5, 0.295, 0.239, 0.34)}
+# the paper's table rows (its Tables 1 and 2, DAIR-V2X, camera-only models): our point -> (its
+# method, its figures under our figures' names, the ones it gives). Its "car AP" is mAP over its
+# four classes; its lane and occupancy IoU, in percent there, are fractions here; UniV2X's BPS is
+# its planning table's, "agents BPS" its agent queries' alone. Its "Early Fusion" fuses the unit's
+# BEV feature, our ``feature``; its planning table has no early fusion row but a BEV Feature Fusion
+# (0.83 %) and a Vanilla one (2.12 %), both at 8.19e7 BPS. Our ``early`` sends the raw cloud (the
+# map rendered from detections where the backend reads no points): the upper bound, with no row of
+# the paper's.
+PAPER = {"none": ("No Fusion", {"BPS": 0.0, "car AP": 0.165, "AMOTA": 0.163, "IoU lane": 0.064,
+                                "occ IoU near": 0.163, "occ IoU far": 0.131, "collision avg %": 0.89}),
+         "late": ("Late Fusion", {"BPS": 6.60e2, "car AP": 0.196, "AMOTA": 0.263}),
+         "feature": ("Early Fusion (BEV feature)", {"BPS": 8.19e7, "car AP": 0.243, "AMOTA": 0.209, "IoU lane": 0.167,
+                                                    "collision avg %": 0.83}),
+         "univ2x": ("UniV2X", {"BPS": 8.09e5, "agents BPS": 6.96e4, "car AP": 0.295, "AMOTA": 0.239,
+                               "IoU lane": 0.178, "occ IoU near": 0.220, "occ IoU far": 0.265,
+                               "collision avg %": 0.34})}
+# the README's results table (``results_table``, between RESULTS_START and RESULTS_END): its
+# columns and how each is written
+RESULTS_START, RESULTS_END = "<!-- results:start -->", "<!-- results:end -->"
+RESULTS_FIGURES = {"car AP": ".3f", "AMOTA": ".3f", "IoU lane": ".3f", "occ IoU near": ".3f", "occ IoU far": ".3f",
+                   "L2 avg m": ".2f", "collision avg %": ".2f", "BPS": "e", "agents BPS": "e"}
 
 
 def points(perception: str) -> list[Point]:
@@ -182,19 +200,19 @@ def markdown(summary: dict, scenes: list[str], seeds: list[int], perception: str
              f"scenes {', '.join(scenes)}, seeds {', '.join(map(str, seeds))} (never trained on), both nodes "
              f"as processes over Zenoh in lockstep, perceiving with the `{perception}` backend; means over scenes "
              "and seeds.", "",
-             "| point | " + " | ".join(shown) + " |", "|---" * (len(shown) + 1) + "|"]
-    for label, figures in means.items():
-        lines.append(f"| {label} | " + " | ".join(_number(figures[f]) for f in shown) + " |")
+             markdown_table(["point", *shown],
+                            [[label, *(_number(figures[f]) for f in shown)] for label, figures in means.items()])]
     none, univ2x, feature = (means.get(label, {}) for label in ("none", "univ2x", "feature"))
     lines += ["", f"Ego-only (`none`) car AP: {_number(none.get('car AP'))} (no floor is asked of it). "
               f"Feature fusion's BPS over univ2x's: {_number(_ratio(feature.get('BPS'), univ2x.get('BPS')))}; "
               f"univ2x's agents channel alone: {_number(univ2x.get('agents BPS'))} BPS. Early fusion sends the raw "
               "cloud: the upper bound, beside the others."]
-    lines += ["", "| claim | figures | holds |", "|---|---|---|"]
+    claims = []
     for check in summary["checks"]:
         figures = ", ".join(f"{k} {_number(v) if not isinstance(v, list) else ' / '.join(map(_number, v))}"
                             for k, v in check.items() if k not in ("claim", "holds"))
-        lines.append(f"| {check['claim']} | {figures} | {_holds(check['holds'])} |")
+        claims.append([check["claim"], figures, _holds(check["holds"])])
+    lines += ["", markdown_table(["claim", "figures", "holds"], claims)]
     hidden = summary.get("hidden_pedestrian")
     if hidden is not None:
         by_seed = "; ".join(f"seed {seed}: {c['hidden_frames']} hidden, " + ", ".join(f"{label} {c[label]}"
@@ -204,17 +222,16 @@ def markdown(summary: dict, scenes: list[str], seeds: list[int], perception: str
                   f"hidden frames are those within {hidden['within_m']:g} m of the vehicle in which no point of the "
                   f"vehicle's cloud lies inside its box, and a frame counts as detected where the vehicle's output "
                   f"has a pedestrian within {hidden['gate_m']:g} m of it (BEV centres). {by_seed}."]
-    lines += ["", "Beside the paper's (its Tables 1 and 2: DAIR-V2X, camera-only models, mAP over four classes; "
-              "ours: car AP on the synthetic scenes):", "",
-              "| point | BPS | car AP | AMOTA | collision avg % | paper's method | BPS | mAP | AMOTA | collision "
-              "avg % |",
-              "|---" * 10 + "|"]
+    beside, paper_rows = ("BPS", "car AP", "AMOTA", "collision avg %"), []
     for label, figures in means.items():
         if label in PAPER or label == "early":
-            method, *paper = PAPER.get(label, ("(none: the upper bound)", None, None, None, None))
-            lines.append(f"| {label} | " + " | ".join(_number(figures[f]) for f in ("BPS", "car AP", "AMOTA",
-                                                                                      "collision avg %"))
-                         + f" | {method} | " + " | ".join(_number(v) for v in paper) + " |")
+            method, paper = PAPER.get(label, ("(none: the upper bound)", {}))
+            paper_rows.append([label, *(_number(figures[f]) for f in beside), method,
+                               *(_number(paper.get(f)) for f in beside)])
+    lines += ["", "Beside the paper's (its Tables 1 and 2: DAIR-V2X, camera-only models, mAP over four classes; "
+              "ours: car AP on the synthetic scenes):", "",
+              markdown_table(["point", *beside, "paper's method", "BPS", "mAP", "AMOTA", "collision avg %"],
+                             paper_rows)]
     c = summary["compute"]
     lines += ["", f"Compute on this machine, from the reports' `compute_ms` (the scenes' own agent counts): "
               f"vehicle fusion and planning p95 {_number(c['fusion_and_planning_p95_ms'])} ms (target 25; the whole "
@@ -226,12 +243,41 @@ def markdown(summary: dict, scenes: list[str], seeds: list[int], perception: str
     return "\n".join(lines) + "\n"
 
 
-def replace_section(readme: Path, text: str) -> None:
+def _results_cell(value, spec: str) -> str:
+    if value is None:
+        return "n/a"
+    if spec != "e":
+        return format(value, spec)
+    if not value:
+        return "0"
+    mantissa, exponent = f"{value:.2e}".split("e")
+    return f"{mantissa}e{int(exponent)}"   # 2.74e3, not 2.74e+03: the README's short form
+
+
+def results_table(evidences: list[dict]) -> str:
+    """The README's results table: each evidence's (``evidence.json``'s contents) fusion suite points,
+    labelled with its backend, then the paper's rows; the figures it does not give are left empty."""
+    rows = []
+    for evidence in evidences:
+        perception, means = evidence["perception"], evidence["means"]
+        what = {"early": " (raw cloud)" if backend_class(perception).reads_points else " (rendered map)",
+                "feature": " (BEV features)"}
+        rows += [[f"{p.label}{what.get(p.label, '')}, {perception}",
+                  *(_results_cell(means[p.label][f], spec) for f, spec in RESULTS_FIGURES.items())]
+                 for p in fusion_points(perception) if p.label in means]
+    rows += [[f"{method}, paper", *("" if f not in paper else _results_cell(paper[f], spec)
+                                    for f, spec in RESULTS_FIGURES.items())] for method, paper in PAPER.values()]
+    return markdown_table(["", *RESULTS_FIGURES], rows) + "\n"
+
+
+def replace_section(readme: Path, text: str, markers: tuple[str, str] = (START, END)) -> None:
+    """Replaces what lies between ``markers`` in ``readme`` with ``text``; the rest is left as it was."""
+    start, end = markers
     content = readme.read_text()
-    if START not in content or END not in content:
-        raise SystemExit(f"{readme}: no {START} ... {END} markers to put the evidence between")
-    head, rest = content.split(START, 1)
-    readme.write_text(f"{head}{START}\n{text}{END}{rest.split(END, 1)[1]}")
+    if start not in content or end not in content:
+        raise SystemExit(f"{readme}: no {start} ... {end} markers to put the text between")
+    head, rest = content.split(start, 1)
+    readme.write_text(f"{head}{start}\n{text}{end}{rest.split(end, 1)[1]}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -241,11 +287,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--points", nargs="+", metavar="LABEL", help="run these points only (their labels, as "
                         "the table names them; default all): the checks of the others say n/a")
     parser.add_argument("--out", type=Path, default=Path("docs"))
-    parser.add_argument("--readme", type=Path, default=None)
+    parser.add_argument("--readme", type=Path, default=None, help="after a run, replace the text between PATH's "
+                        "evidence markers (docs/results.md) with the markdown; with --from, between its results "
+                        "markers (README.md) with the results table")
+    parser.add_argument("--from", dest="evidences", type=Path, nargs="+", metavar="JSON", help="run nothing: "
+                        "the results table of these evidence.json files (README.md's: docs/evidence.json "
+                        "docs/evidence-emulated.json), printed, and with --readme written there")
     parser.add_argument("--jobs", type=int, default=1, metavar="N", help="pairs of nodes run at once (lockstep: "
                         "the same results as one at a time)")
     add_perception_argument(parser)
     args = parser.parse_args(argv)
+    if args.evidences:
+        table = results_table([json.loads(path.read_text()) for path in args.evidences])
+        if args.readme is not None:
+            replace_section(args.readme, table, (RESULTS_START, RESULTS_END))
+        print(table)
+        return 0
     if args.jobs < 1:
         parser.error("--jobs must be >= 1")
     perception = suite_backend(args.perception, scene_value(args.scenes[0], args.seeds[0]))

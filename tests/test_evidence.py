@@ -1,16 +1,18 @@
 """The evidence command's checks, and the hidden object's frames and detections, on answers that are known."""
 from __future__ import annotations
 
+import json
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from evaluation.bench import FIGURES
-from evaluation.evidence import (END, FEATURE_AP_MARGIN, START, hidden_check, markdown, points, replace_section,
-                                 summarise)
+from evaluation.evidence import (END, FEATURE_AP_MARGIN, RESULTS_END, RESULTS_START, START, hidden_check, main,
+                                 markdown, points, replace_section, results_table, summarise)
 from evaluation.hidden import GATE_M, HiddenFrame, detected, hidden_frames
 from evaluation.pair import PairRun
+from evaluation.table import markdown_table
 
 POINTS = points("lidar")   # with a BEV detector: the feature point too
 
@@ -135,3 +137,49 @@ def test_the_readme_section_is_replaced_between_its_markers(tmp_path):
     (tmp_path / "plain.md").write_text("no markers")
     with pytest.raises(SystemExit):
         replace_section(tmp_path / "plain.md", "new\n")
+
+
+def test_a_markdown_table():
+    assert markdown_table(["a", "b"], [["1", "2"], ["", "x"]]) == "| a | b |\n|---|---|\n| 1 | 2 |\n|  | x |"
+
+
+def _evidence(perception: str, labels: tuple[str, ...]) -> dict:
+    """An evidence file's contents with these points, every figure of each 0.5 but the BPS."""
+    figures = {"car AP": 0.5, "AMOTA": 0.5, "IoU lane": 0.5, "occ IoU near": 0.5, "occ IoU far": 0.5,
+               "L2 avg m": 0.5, "collision avg %": 0.5}
+    return {"perception": perception,
+            "means": {label: {**figures, "BPS": 1234.5 * k, "agents BPS": 0.0} for k, label in enumerate(labels)}}
+
+
+PAPER_ROWS = """| No Fusion, paper | 0.165 | 0.163 | 0.064 | 0.163 | 0.131 |  | 0.89 | 0 |  |
+| Late Fusion, paper | 0.196 | 0.263 |  |  |  |  |  | 6.60e2 |  |
+| Early Fusion (BEV feature), paper | 0.243 | 0.209 | 0.167 |  |  |  | 0.83 | 8.19e7 |  |
+| UniV2X, paper | 0.295 | 0.239 | 0.178 | 0.220 | 0.265 |  | 0.34 | 8.09e5 | 6.96e4 |
+"""
+
+
+def test_the_readme_results_table_from_evidence_files():
+    # an ablation is left out, and early says what it sent by the backend
+    lidar = _evidence("lidar", ("none", "early", "univ2x, no rotation-aware"))
+    emulated = _evidence("emulated", ("none", "early"))
+    row = "0.500 | 0.500 | 0.500 | 0.500 | 0.500 | 0.50 | 0.50"
+    assert results_table([lidar, emulated]) == (
+        "|  | car AP | AMOTA | IoU lane | occ IoU near | occ IoU far | L2 avg m | collision avg % | BPS "
+        "| agents BPS |\n"
+        "|---|---|---|---|---|---|---|---|---|---|\n"
+        f"| none, lidar | {row} | 0 | 0 |\n"
+        f"| early (raw cloud), lidar | {row} | 1.23e3 | 0 |\n"
+        f"| none, emulated | {row} | 0 | 0 |\n"
+        f"| early (rendered map), emulated | {row} | 1.23e3 | 0 |\n" + PAPER_ROWS)
+
+
+def test_the_results_table_goes_between_its_markers_only(tmp_path, capsys):
+    evidence = tmp_path / "evidence.json"
+    evidence.write_text(json.dumps(_evidence("emulated", ("none",))))
+    readme = tmp_path / "README.md"
+    rest = f"# x\n{START}\nthe evidence\n{END}\nbetween\n"
+    readme.write_text(f"{rest}{RESULTS_START}\nold\n{RESULTS_END}\nafter\n")
+    assert main(["--from", str(evidence), "--readme", str(readme)]) == 0
+    table = results_table([_evidence("emulated", ("none",))])
+    assert readme.read_text() == f"{rest}{RESULTS_START}\n{table}{RESULTS_END}\nafter\n"
+    assert table in capsys.readouterr().out
