@@ -128,12 +128,6 @@ def _widened(polylines: np.ndarray, half_width: float) -> tuple[np.ndarray, np.n
     return rectangles, polylines[:, 1:-1][kept[:, :-1] & later[:, 1:]]
 
 
-def widened_polyline(points: np.ndarray, half_width: float) -> list[np.ndarray]:
-    """The pieces of :func:`_widened` for one ``(P, 2)`` polyline: its rectangles, then its joins."""
-    rectangles, vertices = _widened(np.asarray(points, dtype=np.float64)[None], half_width)
-    return [*rectangles, *(vertices[:, None] + _join_ring(half_width))]
-
-
 def rasterize_elements(elements: MapElements, grid: BevGrid, lane_width_m: float = 1.0) -> dict[str, np.ndarray]:
     """``{"lane": mask, "crosswalk": mask}`` of ``elements`` (in the grid's frame), bool masks of ``grid.shape``."""
     if lane_width_m <= 0:

@@ -175,11 +175,6 @@ def render(view: FrameView, scale: int = 4) -> np.ndarray:
     return image
 
 
-def save_still(view: FrameView, path: Path, scale: int = 4) -> None:
-    if not cv2.imwrite(str(path), render(view, scale)):
-        raise ValueError(f"cannot write the still {path}")
-
-
 class BevVideo:
     """Rendered frames written to a video: MPEG-4 in ``.mp4`` where this OpenCV build writes it,
     else Motion JPEG in ``.avi``; ``path`` is the file actually written (its suffix may change)."""

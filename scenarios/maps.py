@@ -22,7 +22,6 @@ from .errors import DatasetError
 from .geometry import BevGrid, transform_points
 from .jsonfields import get, load_json, number
 
-LANE_TYPES = ("CITY_DRIVING", "LEFT_TURN_WAITING_ZONE", "EMERGENCY_LANE", "ROUNDABOUT", "BIKING")
 _POINT = re.compile(r"^\s*\(\s*([^,()]+?)\s*,\s*([^,()]+?)\s*(?:,\s*[^,()]+?\s*)?\)\s*$")
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from evaluation.mapping import MappingAccumulator, SummedIou, fill_polygons, rasterize_elements, widened_polyline
+from evaluation.mapping import MappingAccumulator, SummedIou, _join_ring, _widened, fill_polygons, rasterize_elements
 from evaluation.occupancy import OccupancyAccumulator, occupancy_of_boxes
 from models.mapping import CROSSWALK, LANE, MapElements, resample
 from models.occupancy import footprint_map
@@ -79,6 +79,12 @@ def test_a_bent_lane_has_no_gap_at_its_bend_and_stays_within_its_width(lane, wid
     assert mask[(distance <= width / 2) & away_from_ends].all()
     # and none a cell's touching reach (half its diagonal) beyond, nor a 2 % wider join
     assert not mask[distance > 1.02 * width / 2 + 0.5 / np.sqrt(2)].any()
+
+
+def widened_polyline(points, half_width: float) -> list[np.ndarray]:
+    """The convex pieces ``rasterize_elements`` fills for one ``(P, 2)`` lane: its rectangles, then its joins."""
+    rectangles, vertices = _widened(np.asarray(points, dtype=np.float64)[None], half_width)
+    return [*rectangles, *(vertices[:, None] + _join_ring(half_width))]
 
 
 def test_widening_drops_repeated_points_and_a_single_point_has_no_area():

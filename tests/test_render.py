@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from evaluation.render import BACKGROUND, GROUND_TRUTH_GREEN, INFRA_ORANGE, BevVideo, FrameView, render, save_still
+from evaluation.render import BACKGROUND, GROUND_TRUTH_GREEN, INFRA_ORANGE, BevVideo, FrameView, render
 from models.detections import Detections
 from models.mapping import MapElements
 
@@ -97,12 +97,6 @@ def test_video_of_five_frames_reads_back(view, tmp_path):
 def test_video_in_a_missing_folder_raises(tmp_path):
     with pytest.raises(ValueError, match="missing"):
         BevVideo(tmp_path / "missing" / "bev.mp4")
-
-
-def test_still_reads_back(view, tmp_path):
-    path = tmp_path / "still.png"
-    save_still(view, path)
-    assert cv2.imread(str(path)).shape == (800, 800, 3)
 
 
 def test_mismatched_infra_flags_are_refused(view):

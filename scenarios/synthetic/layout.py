@@ -15,7 +15,6 @@ from ..maps import Area, HDMap, Lane
 from .polyline import Polyline, bezier
 
 ARMS = {"S": (0.0, -1.0), "E": (1.0, 0.0), "N": (0.0, 1.0), "W": (-1.0, 0.0)}  # outward unit vectors
-MANEUVERS = ("left", "straight", "right")
 
 
 def _rot90(v: np.ndarray) -> np.ndarray:
