@@ -17,17 +17,18 @@ import numpy as np
 from common import machine, machine_line, markdown_table, write_results
 
 from evaluation.fleet import run_fleet
+from evaluation.reports import VehicleReport
 
 VEHICLES = ("veh-0", "veh-1", "veh-2", "veh-3")
 CONDITIONS = {"both units": ("rsu-0", "rsu-1"), "rsu-0 only": ("rsu-0",), "rsu-1 only": ("rsu-1",), "none": ()}
 FIGURES = ("car_ap", "car_recall", "occupancy_iou_far", "collision_rate", "kB_s")
 
 
-def figures(report: dict) -> dict[str, float | None]:
-    m = report["metrics"]
-    return {"car_ap": m["detection"]["car_ap"], "car_recall": m["detection"]["car_recall"],
-            "occupancy_iou_far": m["occupancy"]["iou_far"], "collision_rate": m["planning"]["collision_rate"]["avg"],
-            "kB_s": report["wire"]["bps"] / 1e3}
+def figures(report: VehicleReport) -> dict[str, float | None]:
+    m = report.metrics
+    return {"car_ap": m.detection["car_ap"], "car_recall": m.detection["car_recall"],
+            "occupancy_iou_far": m.occupancy["iou_far"], "collision_rate": m.planning["collision_rate"]["avg"],
+            "kB_s": report.wire.bps / 1e3}
 
 
 def run(scene: str, seed: int, condition: str, out: Path) -> dict[str, dict]:

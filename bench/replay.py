@@ -85,10 +85,10 @@ def timed_run(scene: str, out_dir: Path, tag: str, perception: str, cached: bool
         started = time.monotonic()
         run = run_pair(scene, out_dir, seeded, seeded, timeout_s=RUN_TIMEOUT_S, tag=tag)
         wall_s = time.monotonic() - started
-    scene_s = run.vehicle["wire"]["scene_seconds"]
+    scene_s = run.vehicle.wire.scene_seconds
     (first_seen, first_tv), (last_seen, last_tv) = log.frames[0], log.frames[-1]
     steady_wall_s = last_seen - first_seen
-    return {"frames": run.vehicle["frames"]["vehicle"], "frames_logged": len(log.frames), "scene_s": scene_s,
+    return {"frames": run.vehicle.frames.vehicle, "frames_logged": len(log.frames), "scene_s": scene_s,
             "wall_s": wall_s, "end_to_end_speed": scene_s / wall_s,
             "startup_s": first_seen - started, "steady_wall_s": steady_wall_s,
             "steady_scene_s": (last_tv - first_tv) / 1e6, "steady_speed": (last_tv - first_tv) / 1e6 / steady_wall_s,
@@ -96,10 +96,10 @@ def timed_run(scene: str, out_dir: Path, tag: str, perception: str, cached: bool
             # wall time per frame in the steady state, beside the compute the vehicle reports for a frame
             # (perception, fusion and planning, without the per-frame scoring of the metrics)
             "steady_ms_per_frame": steady_wall_s / (len(log.frames) - 1) * 1e3,
-            "reported_vehicle_frame_ms": run.vehicle["compute_ms"]["vehicle_frame"],
-            "reported_infra_frame_ms": run.infra["compute_ms"]["infra_frame"],
+            "reported_vehicle_frame_ms": run.vehicle.compute_ms.vehicle_frame.to_dict(),
+            "reported_infra_frame_ms": run.infra.compute_ms.infra_frame.to_dict(),
             # frames each node took from the perception cache and perceived (None: not cached)
-            "perception_cache": {node: report["perception"].get("cache")
+            "perception_cache": {node: report.perception.get("cache")
                                  for node, report in (("vehicle", run.vehicle), ("infra", run.infra))}}
 
 

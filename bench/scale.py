@@ -53,31 +53,31 @@ def measure(scene: str, units: int, vehicles: int, clock: str, out: Path) -> dic
     fleet = run_fleet(scene, out, tuple(f"rsu-{k}" for k in range(units)), vehicle_ids(vehicles), clock=clock,
                       tag=f"{clock}-{units}x{vehicles}")
     wall_s = time.monotonic() - started
-    published = {unit: {m["seq"]: m["wall_us"] for m in report["sent"]} for unit, report in fleet.infra.items()}
+    published = {unit: {m.seq: m.wall_us for m in report.sent} for unit, report in fleet.infra.items()}
     arrived, decoded = [], []
     for report in fleet.vehicles.values():
-        for unit, frames in report["arrivals"].items():
+        for unit, frames in report.arrivals.items():
             for a in frames:
-                put = published[unit].get(a["seq"])
+                put = published[unit].get(a.seq)
                 if put is not None:
-                    arrived.append((a["arrived_wall_us"] - put) / 1e3)
-                    decoded.append((a["decoded_wall_us"] - put) / 1e3)
-    publish = [report["compute_ms"]["publish"] for report in fleet.infra.values()]
-    publish_cpu = [report["compute_ms"]["publish_cpu"] for report in fleet.infra.values()]
+                    arrived.append((a.arrived_wall_us - put) / 1e3)
+                    decoded.append((a.decoded_wall_us - put) / 1e3)
+    publish = [report.compute_ms.publish for report in fleet.infra.values()]
+    publish_cpu = [report.compute_ms.publish_cpu for report in fleet.infra.values()]
     reports = list(fleet.vehicles.values())
     return {"units": units, "vehicles": vehicles, "clock": clock, "wall_s": wall_s,
-            "vehicle_bps": float(np.mean([r["wire"]["bps"] for r in fleet.vehicles.values()])),
-            "messages_lost": sum(r["wire"]["messages_lost"] for r in fleet.vehicles.values()),
-            "frames_with_infra": sum(r["frames"]["with_infra"] for r in fleet.vehicles.values()),
-            "frames": sum(r["frames"]["vehicle"] for r in fleet.vehicles.values()),
+            "vehicle_bps": float(np.mean([r.wire.bps for r in reports])),
+            "messages_lost": sum(r.wire.messages_lost for r in reports),
+            "frames_with_infra": sum(r.frames.with_infra for r in reports),
+            "frames": sum(r.frames.vehicle for r in reports),
             "arrived_ms": _percentiles(arrived), "decoded_ms": _percentiles(decoded),
-            "publish_ms": {"p50": float(np.mean([p["p50"] for p in publish])),
-                           "p95": float(np.mean([p["p95"] for p in publish]))},
-            "publish_cpu_ms": {"p50": float(np.mean([p["p50"] for p in publish_cpu])),
-                               "p95": float(np.mean([p["p95"] for p in publish_cpu]))},
-            "rejected": {reason: sum(r["wire"]["messages_rejected"].get(reason, 0) for r in reports)
-                         for reason in {k for r in reports for k in r["wire"]["messages_rejected"]}},
-            "vehicle_frame_ms": float(np.mean([r["compute_ms"]["vehicle_frame"]["p50"] for r in reports])),
+            "publish_ms": {"p50": float(np.mean([p.p50 for p in publish])),
+                           "p95": float(np.mean([p.p95 for p in publish]))},
+            "publish_cpu_ms": {"p50": float(np.mean([p.p50 for p in publish_cpu])),
+                               "p95": float(np.mean([p.p95 for p in publish_cpu]))},
+            "rejected": {reason: sum(r.wire.messages_rejected.get(reason, 0) for r in reports)
+                         for reason in {k for r in reports for k in r.wire.messages_rejected}},
+            "vehicle_frame_ms": float(np.mean([r.compute_ms.vehicle_frame.p50 for r in reports])),
             "router_cpu_s": fleet.router_cpu_s, "router_cpu_percent": 100 * fleet.router_cpu_s / wall_s}
 
 

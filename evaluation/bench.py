@@ -26,6 +26,7 @@ import argparse
 import json
 import statistics
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -41,6 +42,7 @@ from scenarios.resolve import resolve_scene  # noqa: E402
 from scenarios.synthetic.scenes import BUILTIN_SCENES, DEFAULT_SCENE  # noqa: E402
 
 from .pair import PairRun, run_pairs  # noqa: E402
+from .reports import VehicleReport  # noqa: E402
 
 BANDWIDTH_BUDGETS = (20_000, 50_000, 100_000)   # B/s; 2e4 is an ETSI CPM stream of about 50 objects at 10 Hz
 QUICK_AXIS = {"latency": (0, 500), "corruption": (0.0, 100.0), "pose-noise": (0.0, 0.6),
@@ -48,22 +50,22 @@ QUICK_AXIS = {"latency": (0, 500), "corruption": (0.0, 100.0), "pose-noise": (0.
 QUICK_SECONDS = 6.0   # of the scene, under --quick
 # the figures whose cooperative gain a budget should keep, and which way is better
 GAIN_FIGURES = {"car AP": 1.0, "occ IoU far": 1.0, "collision avg %": -1.0}
-# the figures a table shows: name -> path in the vehicle report
-FIGURES = {
-    "car AP": ("metrics", "detection", "car_ap"),
-    "car recall": ("metrics", "detection", "car_recall"),
-    "infra heading err deg": ("metrics", "detection", "infra_heading_error", "mean_deg"),
-    "AMOTA": ("metrics", "tracking", "amota"),
-    "IoU lane": ("metrics", "mapping", "iou_lane"),
-    "IoU crosswalk": ("metrics", "mapping", "iou_crosswalk"),
-    "occ IoU near": ("metrics", "occupancy", "iou_near"),
-    "occ IoU far": ("metrics", "occupancy", "iou_far"),
-    "L2 avg m": ("metrics", "planning", "l2_m", "avg"),
-    "collision avg %": ("metrics", "planning", "collision_rate", "avg"),
-    "off-road avg %": ("metrics", "planning", "offroad_rate", "avg"),
-    "infra lanes": ("infra_lanes", "p50"),   # map elements of the infrastructure's a frame used
-    "BPS": ("wire", "bps"),
-    "latency p50 ms": ("latency_ms", "p50"),
+# the figures a table shows: name -> its value in a vehicle report (None: not measured)
+FIGURES: dict[str, Callable[[VehicleReport], float | None]] = {
+    "car AP": lambda r: r.metrics.detection["car_ap"],
+    "car recall": lambda r: r.metrics.detection["car_recall"],
+    "infra heading err deg": lambda r: r.metrics.detection["infra_heading_error"]["mean_deg"],
+    "AMOTA": lambda r: r.metrics.tracking["amota"],
+    "IoU lane": lambda r: r.metrics.mapping["iou_lane"],
+    "IoU crosswalk": lambda r: r.metrics.mapping["iou_crosswalk"],
+    "occ IoU near": lambda r: r.metrics.occupancy["iou_near"],
+    "occ IoU far": lambda r: r.metrics.occupancy["iou_far"],
+    "L2 avg m": lambda r: r.metrics.planning["l2_m"]["avg"],
+    "collision avg %": lambda r: r.metrics.planning["collision_rate"]["avg"],
+    "off-road avg %": lambda r: r.metrics.planning["offroad_rate"]["avg"],
+    "infra lanes": lambda r: r.infra_lanes.p50,   # map elements of the infrastructure's a frame used
+    "BPS": lambda r: r.wire.bps,
+    "latency p50 ms": lambda r: r.latency_ms.p50,
 }
 
 
@@ -136,13 +138,6 @@ def _suite(name: str, perception: str) -> tuple[str, list[Point]]:
 SUITES = ("fusion", "bandwidth", "latency", "corruption", "pose-noise", "rotation")
 
 
-def figure_of(report: dict, path: tuple[str, ...]):
-    value = report
-    for key in path:
-        value = value.get(key) if isinstance(value, dict) else None
-    return value
-
-
 def _mean_spread(values: list) -> tuple[float | None, float | None]:
     values = [v for v in values if v is not None]
     if not values:
@@ -202,10 +197,10 @@ def run_suite(name: str, scenes: list[str], seeds: list[int], out: Path, quick: 
                                              perception_cache=perception_cache).items()}
     rows = []
     for p in points:
-        figures = {f: _mean_spread([figure_of(r, path) for r in reports[p.label]]) for f, path in FIGURES.items()}
+        figures = {f: _mean_spread([figure(r) for r in reports[p.label]]) for f, figure in FIGURES.items()}
         rows.append({"label": p.label, "x": p.x, "series": p.series, "runs": len(reports[p.label]),
                      "mean": {f: m for f, (m, _) in figures.items()}, "spread": {f: s for f, (_, s) in figures.items()},
-                     "metrics": [r["metrics"] for r in reports[p.label]]})
+                     "metrics": [r.metrics.to_dict() for r in reports[p.label]]})
     results = {"suite": name, "axis": axis, "perception": perception, "scenes": scenes, "seeds": seeds,
                "seconds": seconds, "points": rows}
     if name == "bandwidth":

@@ -36,9 +36,9 @@ def main(argv: list[str] | None = None) -> int:
         infra_args = [] if budget_bps is None else ["--budget-bps", f"{budget_bps:g}"]
         run = run_pair(args.scene, args.out, infra_args=infra_args, vehicle_args=["--fusion", fusion], tag=tag)
         v = run.vehicle
-        rows.append((fusion, "none" if budget is None else f"{budget:.0e}", v["wire"]["bps"],
-                     v["wire"]["bps_by_channel"], v["latency_ms"]["p50"], v["metrics"]["detection"],
-                     v["compute_ms"]["vehicle_frame"]["p95"], args.out / f"{tag}.vehicle.json"))
+        rows.append((fusion, "none" if budget is None else f"{budget:.0e}", v.wire.bps, v.wire.bps_by_channel,
+                     v.latency_ms.p50, v.metrics.detection, v.compute_ms.vehicle_frame.p95,
+                     args.out / f"{tag}.vehicle.json"))
     print(f"\nscene {args.scene}, lockstep, both nodes over Zenoh on loopback\n")
     print("| fusion | budget B/s | BPS | agents / lanes / occupancy B/s | latency p50 ms | car AP | car recall "
           "| vehicle frame p95 ms |")

@@ -27,7 +27,7 @@ from scenarios.resolve import resolve_scene
 from scenarios.synthetic.scenes import BUILTIN_SCENES, HIDDEN_PEDESTRIAN, VEHICLE_SENSOR
 from scenarios.synthetic.writer import track_id
 
-from .bench import FIGURES, Point, figure_of, fusion_points, run_points, scene_value, suite_backend
+from .bench import FIGURES, Point, fusion_points, run_points, scene_value, suite_backend
 from .hidden import GATE_M, detected, hidden_frames
 
 TEST_SEEDS = (100, 101, 102)
@@ -37,7 +37,7 @@ ABLATIONS = [Point("univ2x, no rotation-aware", None, "", (), ("--no-rotation-aw
              Point(f"univ2x, {LATENCY_MS} ms", None, "", (), ("--latency-ms", str(LATENCY_MS))),
              Point(f"univ2x, {LATENCY_MS} ms, no flow", None, "", (), ("--latency-ms", str(LATENCY_MS), "--no-flow"))]
 # figures beside FIGURES: the agent queries' bytes alone (the paper's 6.96e4 BPS is of them)
-EXTRA_FIGURES = {"agents BPS": ("wire", "bps_by_channel", "agents")}
+EXTRA_FIGURES = {"agents BPS": lambda r: r.wire.bps_by_channel["agents"]}
 # the paper's direction for univ2x against none: +1 higher is better, -1 lower is better
 DIRECTIONS = {"car AP": 1, "AMOTA": 1, "occ IoU near": 1, "occ IoU far": 1, "IoU lane": 1,
               "collision avg %": -1, "L2 avg m": -1}
@@ -84,7 +84,7 @@ def summarise(runs: dict, hidden: dict | None = None) -> dict:
     check whose points were not run (or figures not measured) holds None. ``hidden`` is
     ``hidden_pedestrian``'s count, None where its scene was not run."""
     figures = {**FIGURES, **EXTRA_FIGURES}
-    means = {label: {f: _mean(figure_of(r.vehicle, path) for r in point_runs) for f, path in figures.items()}
+    means = {label: {f: _mean(figure(r.vehicle) for r in point_runs) for f, figure in figures.items()}
              for label, point_runs in runs.items()}
     nothing = dict.fromkeys(figures)
     none, univ2x, late, feature = (means.get(label, nothing) for label in ("none", "univ2x", "late", "feature"))
@@ -118,11 +118,10 @@ def summarise(runs: dict, hidden: dict | None = None) -> dict:
                    "drop_with_flow": drop_flow, "drop_without_flow": drop_plain,
                    "holds": None if None in (drop_flow, drop_plain) else drop_flow <= drop_plain / 3})
     checks.append(hidden_check(hidden))
-    compute = {"vehicle_frame_p95_ms": _mean(r.vehicle["compute_ms"]["vehicle_frame"]["p95"]
-                                             for r in runs.get("univ2x", ())),
-               "fusion_and_planning_p95_ms": _mean(r.vehicle["compute_ms"]["fusion_and_planning"]["p95"]
+    compute = {"vehicle_frame_p95_ms": _mean(r.vehicle.compute_ms.vehicle_frame.p95 for r in runs.get("univ2x", ())),
+               "fusion_and_planning_p95_ms": _mean(r.vehicle.compute_ms.fusion_and_planning.p95
                                                    for r in runs.get("univ2x", ())),
-               "infra_frame_p95_ms": _mean(r.infra["compute_ms"]["infra_frame"]["p95"] for r in runs.get("univ2x", ()))}
+               "infra_frame_p95_ms": _mean(r.infra.compute_ms.infra_frame.p95 for r in runs.get("univ2x", ()))}
     return {"means": means, "checks": checks, "compute": compute, "hidden_pedestrian": hidden}
 
 

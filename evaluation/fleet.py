@@ -8,7 +8,6 @@ Nodes start in the order asked for (a lockstep run decides the same whatever it 
 waits for every vehicle, every vehicle for every unit's clock)."""
 from __future__ import annotations
 
-import json
 import re
 import signal
 import sys
@@ -18,6 +17,7 @@ from pathlib import Path
 from typing import Protocol
 
 from .pair import NodeProcess, free_port
+from .reports import InfraReport, VehicleReport
 
 ROUTER = "router"
 ROUTER_READY = r"v2x-router: routing as"
@@ -52,8 +52,8 @@ class Loopback:
 
 @dataclass(frozen=True)
 class FleetRun:
-    infra: dict[str, dict]       # rsu id -> its report
-    vehicles: dict[str, dict]    # vehicle id -> its report
+    infra: dict[str, InfraReport]        # by rsu id
+    vehicles: dict[str, VehicleReport]   # by vehicle id
     router_cpu_s: float          # the router's own CPU time over the run
     logs: dict[str, str]         # node -> its output
 
@@ -111,5 +111,5 @@ def run_fleet(scene: str, out_dir: Path, units: tuple[str, ...] = ("rsu-0",), ve
         failed = [node for node, code in codes.items() if code != 0] or [ROUTER]
         raise RuntimeError(f"{tag}: exit codes {codes}\n" + "".join(f"--- {node} ---\n{logs[node][-3000:]}\n"
                                                                     for node in failed))
-    return FleetRun({u: json.loads(reports[u].read_text()) for u in units},
-                    {v: json.loads(reports[v].read_text()) for v in vehicles}, float(cpu.group(1)), logs)
+    return FleetRun({u: InfraReport.from_json(reports[u].read_text()) for u in units},
+                    {v: VehicleReport.from_json(reports[v].read_text()) for v in vehicles}, float(cpu.group(1)), logs)

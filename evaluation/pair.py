@@ -21,6 +21,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from .reports import InfraReport, VehicleReport
+
 
 def free_port() -> int:
     with socket.socket() as s:
@@ -130,8 +132,8 @@ class NodeProcess:
 
 @dataclass(frozen=True)
 class PairRun:
-    infra: dict
-    vehicle: dict
+    infra: InfraReport
+    vehicle: VehicleReport
     infra_log: str
     vehicle_log: str
     frames: list[dict] | None = None   # the vehicle's per-frame records (its --dump), where asked for
@@ -185,7 +187,7 @@ def run_pair(scene: str, out_dir: Path, infra_args: list[str] = (), vehicle_args
     if any(codes.values()):
         raise RuntimeError(f"{tag}: exit codes {codes}\n--- vehicle ---\n{logs['vehicle'][-3000:]}\n"
                            f"--- infra ---\n{logs['infra'][-3000:]}")
-    return PairRun(json.loads(infra_report.read_text()), json.loads(vehicle_report.read_text()),
+    return PairRun(InfraReport.from_json(infra_report.read_text()), VehicleReport.from_json(vehicle_report.read_text()),
                    logs["infra"], logs["vehicle"],
                    [json.loads(line) for line in dump.read_text().splitlines()] if frames else None)
 

@@ -26,7 +26,7 @@ from protocol.budget import BURST_SLOTS, CUT, ByteBudget, LaneSchedule, select
 from protocol.codec import encode
 from protocol.messages import CHANNELS, Fusion, Tick, WireError
 from protocol.auth import Signer
-from protocol.process import Timeline, percentiles, write_json
+from protocol.process import Timeline, write_atomically
 from protocol.spec import LOCKSTEP_LEAD_US, ReplaySpec
 from protocol.transport import (INFRA, VEHICLE, LivelinessWatch, alive_key, hybrid_key, node_of, open_session,
                                 progress_key, spec_key, tick_key, timeline_key)
@@ -34,6 +34,7 @@ from scenarios.dataset import INFRASTRUCTURE, VEHICLE as VEHICLE_SIDE
 from scenarios.resolve import resolve_scene
 
 from . import CONSOLE
+from .report import InfraReport, build_report, summary_rows
 
 START_LEAD_S = 0.5     # between starting the clock and the first capture, for the vehicle to catch the spec
 LINGER_S = 10.0        # after the last frame, how long to wait for vehicles to leave
@@ -126,7 +127,7 @@ def _running_timeline(session, config: InfraConfig) -> ReplaySpec | None:
 FEATURES_NEEDED = "--fusion feature (it sends the detector backbone's features)"
 
 
-def run(config: InfraConfig) -> dict:
+def run(config: InfraConfig) -> InfraReport:
     if config.fusion == Fusion.FEATURE:  # before anything is opened or loaded (auto: once the data set is open)
         require_bev_features(config.perception, FEATURES_NEEDED)
     # the session first: a vehicle connects (after a restart, reconnects) while the models and
@@ -265,39 +266,9 @@ def run(config: InfraConfig) -> dict:
         deadline = time.monotonic() + LINGER_S
         while vehicles.any() and time.monotonic() < deadline:
             time.sleep(0.05)
-    report = _report(config, sequence, ledger, t0, dataset.sequence_frames(INFRASTRUCTURE, sequence),
-                     perception.summary())
+    report = build_report(config, sequence, ledger, dataset.sequence_frames(INFRASTRUCTURE, sequence),
+                          perception.summary())
     if config.report is not None:
-        write_json(config.report, report)
-    CONSOLE.summary(_summary_rows(report, config.report))
+        write_atomically(config.report, report.to_json())
+    CONSOLE.summary(summary_rows(report, config.report))
     return report
-
-
-def _report(config: InfraConfig, sequence: str | None, ledger: SentLedger, t0: int, frames, perception: dict) -> dict:
-    seconds = (frames[-1].pointcloud_timestamp - frames[0].pointcloud_timestamp) / 1e6
-    return {
-        "scene": config.scene, "sequence": sequence, "rsu_id": config.rsu_id, "clock": config.clock,
-        "fusion": config.fusion, "perception": perception, "signed": config.signer is not None,
-        "hz": config.hz, "budget_bps": config.budget_bps, "budget_burst": config.budget_burst,
-        "captures": ledger.captures, "messages_sent": ledger.messages, "ticks_sent": ledger.ticks,
-        "bytes_sent": ledger.bytes_total, "bytes_by_channel": ledger.bytes_by_channel,
-        "bps": ledger.bytes_total / seconds if seconds > 0 else 0.0,
-        "budget_cut": dict(ledger.budget_cut), "lanes_refreshed": ledger.lanes_refreshed,
-        "occupancy_precision": ledger.occupancy_precision,
-        "query_precision": ledger.query_precision,
-        "compute_ms": {"perceive": percentiles(ledger.perceive_ms), "infra_frame": percentiles(ledger.frame_ms),
-                       # signing, encoding the tick and the puts, once per slot whatever the number of vehicles
-                       "publish": percentiles(ledger.publish_ms), "publish_cpu": percentiles(ledger.publish_cpu_ms)},
-        "sent": [{"seq": s, "t_i": t, "bytes": b, "wall_us": w} for s, t, b, w in ledger.sent],
-    }
-
-
-def _summary_rows(report: dict, path: Path | None) -> dict[str, str]:
-    """The figures an operator looks for first, from the report."""
-    return {
-        "frames": f"{report['captures']} captured, {report['messages_sent']} sent",
-        "sent": f"{report['bps']:.0f} B/s ({report['bytes_sent']} B: "
-                f"{', '.join(f'{k} {v}' for k, v in report['bytes_by_channel'].items())})",
-        "budget cut": ", ".join(f"{k} {v}" for k, v in report["budget_cut"].items()),
-        "report": str(path) if path is not None else "not written (no --report)",
-    }

@@ -7,7 +7,6 @@ this needs more than numpy and the spec's clocks.
 """
 from __future__ import annotations
 
-import json
 import os
 import signal
 import sys
@@ -99,9 +98,9 @@ def percentiles(values: Sequence[float], *qs: int) -> dict[str, float | None]:
     return {f"p{q}": float(np.percentile(values, q)) if len(values) else None for q in qs or (50, 95)}
 
 
-def write_json(path: Path, document: dict) -> None:
-    """Atomically: a reader (a test, a sweep, an operator) never sees half a report."""
+def write_atomically(path: Path, text: str) -> None:
+    """A report: a reader (a test, a sweep, an operator) never sees half of one."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(document, indent=2))
+    tmp.write_text(text)
     os.replace(tmp, path)

@@ -13,6 +13,7 @@ import pytest
 
 from evaluation.pair import free_port, run_pair
 from evaluation.planning import PlanningAccumulator
+from evaluation.reports import VehicleReport
 from evaluation.run_metrics import NO_MAP, NO_TRACK_IDS
 from models.perception import PerceptionSource, SensorFrame, build_perception
 from models.perception.emulated import EmulatedPerception, NoiseModel
@@ -166,50 +167,50 @@ def runs(roots, tmp_path_factory):
             if process.poll() is None:
                 process.kill()
                 process.wait()
-    return {"univ2x": fused, **{f"none-{v}": _json(out / f"none-{v}.json") for v in alone}}
+    return {"univ2x": fused, **{f"none-{v}": VehicleReport.from_json((out / f"none-{v}.json").read_text())
+                                for v in alone}}
 
 
 def test_both_nodes_replay_a_dair_v2x_c_root_in_lockstep(runs, roots):
     vehicle, infra = runs["univ2x"].vehicle, runs["univ2x"].infra
     frames = len(Dataset(roots[DAIR_V2X_C]).frames[VEHICLE])
-    assert vehicle["clock"] == infra["clock"] == "lockstep" and vehicle["fusion"] == "univ2x"
-    assert vehicle["frames"]["vehicle"] == vehicle["frames"]["in_sequence"] == frames
-    assert vehicle["frames"]["with_infra"] >= frames - 2
-    wire = vehicle["wire"]
-    assert wire["messages_lost"] == 0 and wire["messages_rejected"] == {} and wire["channels_rejected"] == {}
-    assert wire["bytes_received"] == infra["bytes_sent"] > 0
+    assert vehicle.clock == infra.clock == "lockstep" and vehicle.fusion == "univ2x"
+    assert vehicle.frames.vehicle == vehicle.frames.in_sequence == frames
+    assert vehicle.frames.with_infra >= frames - 2
+    wire = vehicle.wire
+    assert wire.messages_lost == 0 and wire.messages_rejected == {} and wire.channels_rejected == {}
+    assert wire.bytes_received == infra.bytes_sent > 0
     # no map, no lane channel; everything else crosses
-    sent = infra["bytes_by_channel"]
+    sent = infra.bytes_by_channel
     assert sent["lanes"] == 0 and sent["agents"] > 0 and sent["occupancy"] > 0
     assert runs["univ2x"].infra_log.count("the data set has no map: no lane channel is sent") == 1
     assert runs["univ2x"].vehicle_log.count("the data set has no map") == 1
     for report in (vehicle, infra):
-        assert report["perception"]["ids_from_labels"] == 0 and report["perception"]["ids_from_tracker"] > 500
+        assert report.perception["ids_from_labels"] == 0 and report.perception["ids_from_tracker"] > 500
 
 
 def test_on_a_dair_v2x_c_root_univ2x_is_above_none_on_car_ap_and_recall(runs):
-    fused, alone = runs["univ2x"].vehicle["metrics"]["detection"], runs[f"none-{DAIR_V2X_C}"]["metrics"]["detection"]
+    fused, alone = runs["univ2x"].vehicle.metrics.detection, runs[f"none-{DAIR_V2X_C}"].metrics.detection
     assert fused["car_ap"] > alone["car_ap"] and fused["car_recall"] > alone["car_recall"]
 
 
 def test_without_track_ids_or_a_map_tracking_mapping_and_off_road_say_why_and_planning_is_scored(runs):
     for report in (runs["univ2x"].vehicle, runs[f"none-{DAIR_V2X_C}"]):
-        metrics = report["metrics"]
-        tracking, planning, mapping = metrics["tracking"], metrics["planning"], metrics["mapping"]
+        tracking, planning, mapping = report.metrics.tracking, report.metrics.planning, report.metrics.mapping
         assert tracking["unavailable"] == NO_TRACK_IDS
         assert all(tracking[k] is None for k in ("amota", "amotp", "mota", "motp", "ids"))
         assert mapping["unavailable"].startswith(NO_MAP) and mapping["iou_lane"] is mapping["iou_crosswalk"] is None
         assert planning["unavailable"].startswith("offroad_rate: ")
         assert set(planning["offroad_rate"].values()) == {None}
         assert 0.0 < planning["l2_m"]["avg"] < 10.0 and planning["collision_rate"]["avg"] is not None
-    spd = runs[f"none-{SPD}"]["metrics"]  # the same scene with track ids and a map scores them all
-    assert "unavailable" not in spd["tracking"] and spd["tracking"]["amota"] > 0.5
-    assert "unavailable" not in spd["planning"] and spd["planning"]["offroad_rate"]["avg"] is not None
+    spd = runs[f"none-{SPD}"].metrics  # the same scene with track ids and a map scores them all
+    assert "unavailable" not in spd.tracking and spd.tracking["amota"] > 0.5
+    assert "unavailable" not in spd.planning and spd.planning["offroad_rate"]["avg"] is not None
 
 
 def test_with_fusion_none_both_layouts_give_the_same_car_ap(runs):
     """The pose chain, labels and (the tracker agreeing with the label ids) the noise are the same;
     only the layout differs."""
-    spd, dair = (runs[f"none-{v}"]["metrics"]["detection"] for v in (SPD, DAIR_V2X_C))
+    spd, dair = (runs[f"none-{v}"].metrics.detection for v in (SPD, DAIR_V2X_C))
     assert dair["car_gt"] == spd["car_gt"] > 250   # of the 120 frames
     assert (dair["car_ap"], dair["car_recall"]) == (spd["car_ap"], spd["car_recall"])

@@ -1,35 +1,55 @@
 """The evidence command's checks, and the hidden object's frames and detections, on answers that are known."""
 from __future__ import annotations
 
+import copy
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from evaluation.bench import FIGURES
-from evaluation.evidence import (END, FEATURE_AP_MARGIN, START, hidden_check, markdown, points, replace_section,
-                                 summarise)
+from evaluation.evidence import (END, EXTRA_FIGURES, FEATURE_AP_MARGIN, START, hidden_check, markdown, points,
+                                 replace_section, summarise)
 from evaluation.hidden import GATE_M, HiddenFrame, detected, hidden_frames
 from evaluation.pair import PairRun
+from evaluation.reports import InfraReport, VehicleReport
+from report_documents import INFRA, VEHICLE, with_change
 
 POINTS = points("lidar")   # with a BEV detector: the feature point too
 
 
-def report(values: dict) -> dict:
-    """A vehicle report holding these FIGURES values (0 for the rest)."""
-    out: dict = {"compute_ms": {"vehicle_frame": {"p95": 12.0}, "fusion_and_planning": {"p95": 7.0}}}
-    for figure, path in FIGURES.items():
-        node = out
-        for key in path[:-1]:
-            node = node.setdefault(key, {})
-        node[path[-1]] = values.get(figure, 0.0)
-    out["wire"]["bps_by_channel"] = {"agents": values.get("agents BPS", 0.0)}
-    return out
+def report(values: dict) -> VehicleReport:
+    """A vehicle report holding these FIGURES (and EXTRA_FIGURES) values, 0 for the rest."""
+    def value(figure: str) -> float:
+        return values.get(figure, 0.0)
+
+    document = copy.deepcopy(VEHICLE)
+    document["metrics"] = {
+        "detection": {"car_ap": value("car AP"), "car_recall": value("car recall"),
+                      "infra_heading_error": {"mean_deg": value("infra heading err deg")}},
+        "tracking": {"amota": value("AMOTA")},
+        "mapping": {"iou_lane": value("IoU lane"), "iou_crosswalk": value("IoU crosswalk")},
+        "occupancy": {"iou_near": value("occ IoU near"), "iou_far": value("occ IoU far")},
+        "planning": {"l2_m": {"avg": value("L2 avg m")}, "collision_rate": {"avg": value("collision avg %")},
+                     "offroad_rate": {"avg": value("off-road avg %")}}}
+    document["infra_lanes"]["p50"] = value("infra lanes")
+    document["wire"]["bps"] = value("BPS")
+    document["wire"]["bps_by_channel"]["agents"] = value("agents BPS")
+    document["latency_ms"]["p50"] = value("latency p50 ms")
+    document["compute_ms"]["vehicle_frame"] = {"p50": 10.0, "p95": 12.0}
+    document["compute_ms"]["fusion_and_planning"] = {"p50": 5.0, "p95": 7.0}
+    return VehicleReport.from_dict(document)
 
 
 def runs(**by_label) -> dict:
-    return {p.label: [PairRun({"compute_ms": {"infra_frame": {"p95": 3.0}}}, report(by_label.get(p.label, {})), "", "")]
-            for p in POINTS}
+    infra = InfraReport.from_dict(with_change(INFRA, ("compute_ms", "infra_frame"), {"p50": 2.0, "p95": 3.0}))
+    return {p.label: [PairRun(infra, report(by_label.get(p.label, {})), "", "")] for p in POINTS}
+
+
+def test_each_figure_is_read_from_its_own_place_in_the_report():
+    figures = {**FIGURES, **EXTRA_FIGURES}
+    values = {figure: float(k) for k, figure in enumerate(figures, 1)}
+    assert {name: figure(report(values)) for name, figure in figures.items()} == values
 
 
 def holds(summary: dict) -> dict:

@@ -13,7 +13,7 @@ import signal
 import sys
 import threading
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import ClassVar
 
 import numpy as np
@@ -22,6 +22,7 @@ import pytest
 from evaluation import netns
 from evaluation.fleet import run_fleet
 from evaluation.pair import NodeProcess, free_port
+from evaluation.reports import VehicleReport
 from models.detections import Detections
 from models.fusion import INFRA_TRACK_OFFSET, TrackHandover
 from models.learned.queries import QueryModules
@@ -75,39 +76,37 @@ def namespaces(runs):
     return runs["netns"]
 
 
-def _decided(report: dict) -> dict:
+def _decided(report: VehicleReport) -> tuple:
     """What a lockstep run decides, without what it timed."""
-    wire = report["wire"]
-    return {"frames": report["frames"], "metrics": report["metrics"], "latency_ms": report["latency_ms"],
-            "plausibility": report["plausibility"],
-            "arrived": {unit: sorted(a["seq"] for a in frames) for unit, frames in report["arrivals"].items()},
-            "wire": {k: wire[k] for k in ("messages_received", "messages_lost", "messages_rejected", "bytes_received",
-                                          "by_sender")}}
+    wire = report.wire
+    return (report.frames, report.metrics, report.latency_ms, report.plausibility,
+            {unit: sorted(a.seq for a in frames) for unit, frames in report.arrivals.items()},
+            (wire.messages_received, wire.messages_lost, wire.messages_rejected, wire.bytes_received, wire.by_sender))
 
 
 def test_a_vehicle_fuses_every_unit_and_accounts_per_unit(loopback):
     report = loopback.vehicles["veh-0"]
-    by = report["wire"]["by_sender"]
+    by = report.wire.by_sender
     assert sorted(by) == list(UNITS)
     for unit in UNITS:
         sent = loopback.infra[unit]
-        assert sent["signed"] and sent["messages_sent"] > 0
-        assert by[unit]["messages_received"] == sent["messages_sent"] and by[unit]["messages_lost"] == 0
-        assert by[unit]["bytes_received"] == sent["bytes_sent"] and by[unit]["frames_used"] > 0
-        assert by[unit]["latency_ms"]["p50"] > 0 and by[unit]["messages_rejected"] == {}
-    assert sum(s["bytes_received"] for s in by.values()) == report["wire"]["bytes_received"]
-    assert report["wire"]["bps"] == pytest.approx(sum(s["bps"] for s in by.values()))
-    assert loopback.infra["rsu-0"]["sequence"] != loopback.infra["rsu-1"]["sequence"]
-    assert report["frames"]["with_infra"] >= report["frames"]["vehicle"] - 2
+        assert sent.signed and sent.messages_sent > 0
+        assert by[unit].messages_received == sent.messages_sent and by[unit].messages_lost == 0
+        assert by[unit].bytes_received == sent.bytes_sent and by[unit].frames_used > 0
+        assert by[unit].latency_ms.p50 > 0 and by[unit].messages_rejected == {}
+    assert sum(s.bytes_received for s in by.values()) == report.wire.bytes_received
+    assert report.wire.bps == pytest.approx(sum(s.bps for s in by.values()))
+    assert loopback.infra["rsu-0"].sequence != loopback.infra["rsu-1"].sequence
+    assert report.frames.with_infra >= report.frames.vehicle - 2
 
 
 def test_a_vehicle_trusting_one_unit_refuses_the_other(loopback):
-    by = loopback.vehicles["veh-2"]["wire"]["by_sender"]
-    assert by["rsu-1"]["messages_received"] == 0 and by["rsu-1"]["frames_used"] == 0
-    assert by["rsu-1"]["messages_rejected"][UNKNOWN_KEY] > loopback.infra["rsu-1"]["messages_sent"]  # ticks too
-    assert by["rsu-0"]["messages_received"] == loopback.infra["rsu-0"]["messages_sent"]
-    assert loopback.vehicles["veh-2"]["wire"]["messages_rejected"] == {UNKNOWN_KEY: by["rsu-1"]["messages_rejected"][
-        UNKNOWN_KEY]}
+    by = loopback.vehicles["veh-2"].wire.by_sender
+    assert by["rsu-1"].messages_received == 0 and by["rsu-1"].frames_used == 0
+    assert by["rsu-1"].messages_rejected[UNKNOWN_KEY] > loopback.infra["rsu-1"].messages_sent  # ticks too
+    assert by["rsu-0"].messages_received == loopback.infra["rsu-0"].messages_sent
+    rejected = by["rsu-1"].messages_rejected[UNKNOWN_KEY]
+    assert loopback.vehicles["veh-2"].wire.messages_rejected == {UNKNOWN_KEY: rejected}
 
 
 def test_the_same_run_in_network_namespaces_started_the_other_way_round(loopback, namespaces):
@@ -115,8 +114,8 @@ def test_the_same_run_in_network_namespaces_started_the_other_way_round(loopback
     for vehicle in VEHICLES:
         assert _decided(namespaces.vehicles[vehicle]) == _decided(loopback.vehicles[vehicle])
     for unit in UNITS:
-        assert [{**m, "wall_us": None} for m in namespaces.infra[unit]["sent"]] == \
-            [{**m, "wall_us": None} for m in loopback.infra[unit]["sent"]]
+        assert [replace(m, wall_us=0) for m in namespaces.infra[unit].sent] == \
+            [replace(m, wall_us=0) for m in loopback.infra[unit].sent]
     assert namespaces.router_cpu_s > 0
 
 

@@ -282,13 +282,13 @@ def lidar_runs(clouds, tmp_path_factory):
 def test_both_nodes_run_the_lidar_backend_across_the_wire(lidar_runs):
     for run in lidar_runs.values():
         for report in (run.infra, run.vehicle):
-            assert report["perception"]["backend"] == "lidar" and report["perception"]["points"] > 0
-        frames = run.vehicle["frames"]
-        assert frames["vehicle"] == frames["in_sequence"] and frames["with_infra"] > 0
-        assert run.vehicle["metrics"]["detection"]["car_gt"] > 0
-    early = lidar_runs["early"].vehicle["wire"]
-    assert {c for c, b in early["bytes_by_channel"].items() if b} == {"points", "header"}
-    assert not early["messages_rejected"]
+            assert report.perception["backend"] == "lidar" and report.perception["points"] > 0
+        frames = run.vehicle.frames
+        assert frames.vehicle == frames.in_sequence and frames.with_infra > 0
+        assert run.vehicle.metrics.detection["car_gt"] > 0
+    early = lidar_runs["early"].vehicle.wire
+    assert {c for c, b in early.bytes_by_channel.items() if b} == {"points", "header"}
+    assert not early.messages_rejected
 
 
 def test_by_default_both_nodes_run_lidar_on_a_scene_with_clouds_and_say_why_once(lidar_runs):
@@ -300,13 +300,13 @@ def test_by_default_both_nodes_run_lidar_on_a_scene_with_clouds_and_say_why_once
 
 def test_feature_fusion_sends_the_backbone_s_features_and_the_vehicle_fuses_them(lidar_runs):
     run = lidar_runs["feature"]
-    assert run.infra["fusion"] == run.vehicle["fusion"] == "feature"
-    wire = run.vehicle["wire"]
-    assert {c for c, b in wire["bytes_by_channel"].items() if b} == {"bev_features", "header"}
-    assert wire["bytes_by_channel"] == run.infra["bytes_by_channel"] and wire["bps_by_channel"]["bev_features"] > 0
-    assert wire["messages_received"] == run.infra["messages_sent"] and not wire["messages_rejected"]
-    assert not wire["channels_rejected"]
-    assert run.vehicle["frames"]["with_infra"] >= run.vehicle["frames"]["vehicle"] - 2   # all but the first ones
+    assert run.infra.fusion == run.vehicle.fusion == "feature"
+    wire = run.vehicle.wire
+    assert {c for c, b in wire.bytes_by_channel.items() if b} == {"bev_features", "header"}
+    assert wire.bytes_by_channel == run.infra.bytes_by_channel and wire.bps_by_channel["bev_features"] > 0
+    assert wire.messages_received == run.infra.messages_sent and not wire.messages_rejected
+    assert not wire.channels_rejected
+    assert run.vehicle.frames.with_infra >= run.vehicle.frames.vehicle - 2   # all but the first ones
 
 
 def test_a_short_training_run_lowers_the_loss_and_exports_graphs_that_load(clouds):

@@ -80,23 +80,23 @@ def runs(keys, tmp_path_factory):
 def test_a_signed_run_is_authenticated_and_loses_nothing(runs):
     signed = runs["signed"]
     v = signed.vehicle
-    assert v["link"]["authenticated"] and signed.infra["signed"]
-    assert v["wire"]["messages_rejected"] == {} and v["wire"]["messages_received"] == signed.infra["messages_sent"]
-    assert v["frames"]["with_infra"] > v["frames"]["vehicle"] * 5 // 6
+    assert v.link.authenticated and signed.infra.signed
+    assert v.wire.messages_rejected == {} and v.wire.messages_received == signed.infra.messages_sent
+    assert v.frames.with_infra > v.frames.vehicle * 5 // 6
 
 
 def test_frames_signed_by_an_untrusted_key_never_enter_fusion(runs):
     run = runs["untrusted"]
     v = run.vehicle
-    assert v["frames"]["with_infra"] == 0
-    assert set(v["wire"]["messages_rejected"]) == {UNKNOWN_KEY}
-    assert v["wire"]["messages_rejected"][UNKNOWN_KEY] == run.infra["messages_sent"] + run.infra["ticks_sent"] + 1
+    assert v.frames.with_infra == 0
+    assert set(v.wire.messages_rejected) == {UNKNOWN_KEY}
+    assert v.wire.messages_rejected[UNKNOWN_KEY] == run.infra.messages_sent + run.infra.ticks_sent + 1
     assert "unknown_key" in run.vehicle_log
 
 
 def test_garbage_on_the_infrastructure_keys_changes_nothing_and_is_counted(runs):
     """A hostile peer publishes garbage on the same keys while an authenticated run goes on."""
     v, clean = runs["garbage"].vehicle, runs["signed"].vehicle
-    assert v["metrics"] == clean["metrics"] and v["frames"] == clean["frames"]
-    rejected = v["wire"]["messages_rejected"]
+    assert v.metrics == clean.metrics and v.frames == clean.frames
+    rejected = v.wire.messages_rejected
     assert rejected.get(UNSIGNED, 0) > 50 and set(rejected) == {UNSIGNED}  # refused before anything is parsed

@@ -92,8 +92,8 @@ def test_the_lidar_backend_is_cached_and_feature_fusion_goes_without():
 
 def _figures(run) -> tuple[dict, dict, dict]:
     """The vehicle's metrics and both nodes' perception counts."""
-    return (run.vehicle["metrics"], *({k: v for k, v in report["perception"].items() if k != "cache"}
-                                      for report in (run.infra, run.vehicle)))
+    return (run.vehicle.metrics, *({k: v for k, v in report.perception.items() if k != "cache"}
+                                   for report in (run.infra, run.vehicle)))
 
 
 def test_a_warm_cache_gives_a_two_node_run_the_figures_of_a_cold_one(tmp_path):
@@ -103,8 +103,8 @@ def test_a_warm_cache_gives_a_two_node_run_the_figures_of_a_cold_one(tmp_path):
     cached = ["--perception", "lidar", "--perception-cache"]
     cold, warm = (run_pair(PAIR_SCENE, tmp_path, cached, cached, tag=tag) for tag in ("cold", "warm"))
     for side in ("infra", "vehicle"):
-        frames = getattr(cold, side)["perception"]["frames"]
-        assert getattr(cold, side)["perception"]["cache"] == {"hits": 0, "misses": frames}
-        assert getattr(warm, side)["perception"]["cache"] == {"hits": frames, "misses": 0}
-    assert cold.vehicle["metrics"]["detection"]["car_gt"] > 0 and cold.vehicle["frames"]["with_infra"] > 0
+        frames = getattr(cold, side).perception["frames"]
+        assert getattr(cold, side).perception["cache"] == {"hits": 0, "misses": frames}
+        assert getattr(warm, side).perception["cache"] == {"hits": frames, "misses": 0}
+    assert cold.vehicle.metrics.detection["car_gt"] > 0 and cold.vehicle.frames.with_infra > 0
     assert _figures(warm) == _figures(cold)

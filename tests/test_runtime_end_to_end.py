@@ -17,6 +17,7 @@ import time
 import pytest
 
 from evaluation.pair import NodeProcess, free_port, run_pairs
+from evaluation.reports import SCHEMA_VERSION, VehicleReport
 from models.learned.queries import MODULES
 from models.learned.weights import read as read_weights
 from models.learned.weights import save as save_weights
@@ -57,53 +58,51 @@ def _frames_in_scene(scene: str) -> int:
 
 
 def test_every_vehicle_frame_is_accounted_for(runs):
-    frames = runs["univ2x"].vehicle["frames"]
+    frames = runs["univ2x"].vehicle.frames
     n = _frames_in_scene(SCENE)
-    assert frames["vehicle"] == n
-    assert frames["with_infra"] + frames["without_infra"] == n
-    assert frames["with_infra"] > n // 2 and runs["none"].vehicle["frames"]["with_infra"] == 0
+    assert frames.vehicle == n
+    assert frames.with_infra + frames.without_infra == n
+    assert frames.with_infra > n // 2 and runs["none"].vehicle.frames.with_infra == 0
 
 
 def test_bytes_received_are_what_was_sent_minus_what_the_link_dropped(runs):
     infra, vehicle = runs["univ2x"].infra, runs["univ2x"].vehicle
-    wire, link = vehicle["wire"], vehicle["link"]
+    wire, link = vehicle.wire, vehicle.link
     # unbudgeted, every publish slot sends a frame; and the link model did drop some
-    assert infra["messages_sent"] == infra["ticks_sent"] > 10 and link["messages_dropped"] > 0
-    assert wire["messages_lost"] == 0 and wire["messages_rejected"] == {} and wire["channels_rejected"] == {}
+    assert infra.messages_sent == infra.ticks_sent > 10 and link.messages_dropped > 0
+    assert wire.messages_lost == 0 and wire.messages_rejected == {} and wire.channels_rejected == {}
     # an honest infrastructure trips none of the plausibility checks that drop things
-    assert {k: v for k, v in vehicle["plausibility"].items() if k != "occupancy_cells_seen_free"} == {
+    assert vehicle.plausibility.counts == {
         "pose_jump": 0, "pose_settled": 0, "agents_outside_coverage": 0, "agents_impossible_speed": 0}
-    assert wire["bytes_received"] == infra["bytes_sent"] - link["bytes_dropped"]
-    assert wire["messages_received"] == infra["messages_sent"] - link["messages_dropped"]
-    assert sum(wire["bytes_by_channel"].values()) == wire["bytes_received"]
-    assert wire["bps"] == pytest.approx(wire["bytes_received"] / wire["scene_seconds"])
-    sizes = [m["bytes"] for m in infra["sent"]]
-    assert min(sizes) <= wire["bytes_per_message"]["p50"] <= wire["bytes_per_message"]["max"] <= max(sizes)
-    lat = vehicle["latency_ms"]
-    assert 70.0 <= lat["p50"] <= lat["p95"] <= lat["max"]  # at least the link's latency minus its jitter
+    assert wire.bytes_received == infra.bytes_sent - link.bytes_dropped
+    assert wire.messages_received == infra.messages_sent - link.messages_dropped
+    assert sum(wire.bytes_by_channel.values()) == wire.bytes_received
+    assert wire.bps == pytest.approx(wire.bytes_received / wire.scene_seconds)
+    sizes = [m.bytes for m in infra.sent]
+    assert min(sizes) <= wire.bytes_per_message.p50 <= wire.bytes_per_message.max <= max(sizes)
+    lat = vehicle.latency_ms
+    assert 70.0 <= lat.p50 <= lat.p95 <= lat.max  # at least the link's latency minus its jitter
 
 
 def test_bursts_and_duplicates_on_the_link_are_counted_and_never_used_twice(runs):
     run = runs["none"]  # counting on the wire does not depend on what the vehicle fuses
-    wire, link, sent = run.vehicle["wire"], run.vehicle["link"], run.infra["messages_sent"]
-    assert link["burst"] == 3 and link["messages_dropped"] > 0 and wire["messages_rejected"]["duplicate_seq"] > 0
-    assert wire["messages_received"] == sent - link["messages_dropped"]
-    assert wire["messages_arrived"] == sent + wire["messages_rejected"]["duplicate_seq"]
-    assert wire["bytes_received"] == run.infra["bytes_sent"] - link["bytes_dropped"]
+    wire, link, sent = run.vehicle.wire, run.vehicle.link, run.infra.messages_sent
+    assert link.burst == 3 and link.messages_dropped > 0 and wire.messages_rejected["duplicate_seq"] > 0
+    assert wire.messages_received == sent - link.messages_dropped
+    assert wire.messages_arrived == sent + wire.messages_rejected["duplicate_seq"]
+    assert wire.bytes_received == run.infra.bytes_sent - link.bytes_dropped
 
 
 def test_fusion_sees_what_the_ego_cannot(runs):
-    fused, alone = runs["univ2x"].vehicle["metrics"]["detection"], runs["none"].vehicle["metrics"]["detection"]
+    fused, alone = runs["univ2x"].vehicle.metrics.detection, runs["none"].vehicle.metrics.detection
     assert fused["car_recall"] > alone["car_recall"]
     assert fused["car_ap"] > alone["car_ap"]
 
 
 def test_lockstep_runs_are_identical_whatever_the_start_order(runs):
     a, b = runs["univ2x"].vehicle, runs["again"].vehicle
-    assert b["scene"] == SCENE and "asking the infrastructure" in runs["again"].vehicle_log
-    for key in ("frames", "metrics", "latency_ms", "link"):
-        assert a[key] == b[key]
-    assert a["wire"] == b["wire"]
+    assert b.scene == SCENE and "asking the infrastructure" in runs["again"].vehicle_log
+    assert (a.frames, a.metrics, a.latency_ms, a.link, a.wire) == (b.frames, b.metrics, b.latency_ms, b.link, b.wire)
 
 
 def _summary(log: str, node: str) -> dict[str, str]:
@@ -119,24 +118,24 @@ def _summary(log: str, node: str) -> dict[str, str]:
 
 def test_both_nodes_end_with_a_summary_of_their_reports(runs):
     run = runs["univ2x"]
-    vehicle, frames, metrics = _summary(run.vehicle_log, "vehicle-node"), run.vehicle["frames"], run.vehicle["metrics"]
-    latency = run.vehicle["latency_ms"]
-    assert vehicle["frames"] == (f"{frames['vehicle']} of {frames['in_sequence']}: {frames['with_infra']} with "
-                                 f"infrastructure, {frames['without_infra']} without")
-    assert vehicle["received"].startswith(f"{run.vehicle['wire']['bps']:.0f} B/s")
-    assert vehicle["latency"] == f"p50 {latency['p50']:.0f} ms, p95 {latency['p95']:.0f} ms"
-    assert vehicle["car AP"] == f"{metrics['detection']['car_ap']:.3f}"
-    assert vehicle["collision rate"].startswith(f"{metrics['planning']['collision_rate']['avg']:.2f} %")
+    vehicle, frames, metrics = _summary(run.vehicle_log, "vehicle-node"), run.vehicle.frames, run.vehicle.metrics
+    latency = run.vehicle.latency_ms
+    assert vehicle["frames"] == (f"{frames.vehicle} of {frames.in_sequence}: {frames.with_infra} with "
+                                 f"infrastructure, {frames.without_infra} without")
+    assert vehicle["received"].startswith(f"{run.vehicle.wire.bps:.0f} B/s")
+    assert vehicle["latency"] == f"p50 {latency.p50:.0f} ms, p95 {latency.p95:.0f} ms"
+    assert vehicle["car AP"] == f"{metrics.detection['car_ap']:.3f}"
+    assert vehicle["collision rate"].startswith(f"{metrics.planning['collision_rate']['avg']:.2f} %")
     assert vehicle["report"].endswith("univ2x.vehicle.json")
     infra = _summary(run.infra_log, "infra-node")
-    assert infra["frames"] == f"{run.infra['captures']} captured, {run.infra['messages_sent']} sent"
+    assert infra["frames"] == f"{run.infra.captures} captured, {run.infra.messages_sent} sent"
     assert infra["report"].endswith("univ2x.infra.json")
 
 
 def test_an_unauthenticated_link_is_said_loudly(runs):
     run = runs["univ2x"]  # neither --key nor --trust
     assert "UNAUTHENTICATED" in run.vehicle_log and "UNSIGNED" in run.infra_log
-    assert run.vehicle["link"]["authenticated"] is False
+    assert run.vehicle.link.authenticated is False
 
 
 def test_a_recorded_run_replays_offline_with_identical_results(runs, tmp_path):
@@ -151,9 +150,9 @@ def test_a_recorded_run_replays_offline_with_identical_results(runs, tmp_path):
     finally:
         replay.stop()
         refused.stop()
-    again = json.loads(replayed.read_text())
-    for key in ("frames", "metrics", "latency_ms", "link", "wire"):
-        assert again[key] == runs["univ2x"].vehicle[key], key
+    again, recorded = VehicleReport.from_json(replayed.read_text()), runs["univ2x"].vehicle
+    for part in ("frames", "metrics", "latency_ms", "link", "wire"):
+        assert getattr(again, part) == getattr(recorded, part), part
 
 
 @contextlib.contextmanager
@@ -201,12 +200,11 @@ def test_the_vehicle_goes_on_when_the_infrastructure_vanishes(tmp_path):
         nodes["vehicle"].wait_for(FUSED, LINE_TIMEOUT_S)  # it fuses the infrastructure's frames
         nodes["infra"].proc.kill()
         assert nodes["vehicle"].wait(LINE_TIMEOUT_S) == 0
-    result = json.loads(report.read_text())
-    [(gone, back)] = result["link"]["outages"]
-    assert 0.0 < gone < result["wire"]["scene_seconds"] and back is None  # it never came back
-    assert result["frames"]["with_infra"] > 0 and result["frames"]["without_infra"] > 0
-    assert result["frames"]["vehicle"] == result["frames"]["in_sequence"]  # it drove the scene to its end
-    assert result["frames"]["vehicle"] == result["frames"]["with_infra"] + result["frames"]["without_infra"]
+    result = VehicleReport.from_json(report.read_text())
+    [(gone, back)] = result.link.outages
+    assert 0.0 < gone < result.wire.scene_seconds and back is None  # it never came back
+    assert result.frames.with_infra > 0 and result.frames.without_infra > 0
+    assert result.frames.vehicle == result.frames.in_sequence  # it drove the scene to its end
     # ego-only from the frame the vehicle noticed, though what it held was not yet too old to use
     records = [json.loads(line) for line in dump.read_text().splitlines()]
     after = [r for r in records if r["scene_s"] >= gone]
@@ -220,10 +218,10 @@ def test_sigterm_still_writes_the_report_atomically(tmp_path):
         nodes["vehicle"].wait_for(FUSED, LINE_TIMEOUT_S)  # into the replay
         nodes["vehicle"].send_signal(signal.SIGTERM)
         assert nodes["vehicle"].wait(30) == 130
-    result = json.loads(report.read_text())
-    assert result["interrupted"] and 0 < result["frames"]["vehicle"] < result["frames"]["in_sequence"]
-    assert (result["not_counted"]["frames_not_processed"]
-            == result["frames"]["in_sequence"] - result["frames"]["vehicle"])
+    assert json.loads(report.read_text())["schema_version"] == SCHEMA_VERSION
+    result = VehicleReport.from_json(report.read_text())
+    assert result.interrupted and 0 < result.frames.vehicle < result.frames.in_sequence
+    assert result.not_counted.frames_not_processed == result.frames.in_sequence - result.frames.vehicle
     assert not list(tmp_path.glob("*.tmp"))
 
 
@@ -239,11 +237,11 @@ def test_a_restarted_infrastructure_rejoins_the_running_timeline(tmp_path):
         vehicle.wait_for(FUSED, LINE_TIMEOUT_S, start=gone)  # its frames fused
         vehicle.send_signal(signal.SIGTERM)  # the rest of the scene would show nothing more
         assert vehicle.wait(30) == 130
-    result = json.loads(report.read_text())
-    [(gone_s, back_s)] = result["link"]["outages"]
+    result = VehicleReport.from_json(report.read_text())
+    [(gone_s, back_s)] = result.link.outages
     assert back_s is not None and 0.0 < gone_s < back_s
     assert float(joined.group(1)) > gone_s  # it joined mid-scene rather than starting over
-    assert "duplicate_seq" not in result["wire"]["messages_rejected"]
+    assert "duplicate_seq" not in result.wire.messages_rejected
     records = [json.loads(line) for line in dump.read_text().splitlines()]
     before = [r["infra_seq"] for r in records if r["scene_s"] < gone_s and r["infra_seq"] is not None]
     since = [r["infra_seq"] for r in records if r["scene_s"] >= back_s and r["infra_seq"] is not None]
@@ -253,25 +251,23 @@ def test_a_restarted_infrastructure_rejoins_the_running_timeline(tmp_path):
 def test_baselines_are_real_wire_modes(runs):
     univ2x, late, early = runs["univ2x"], runs["late"], runs["early"]
     n = _frames_in_scene(SCENE)
-    assert late.infra["fusion"] == "late" and early.infra["fusion"] == "early"
+    assert late.infra.fusion == "late" and early.infra.fusion == "early"
     for run in (late, early):
-        assert run.vehicle["frames"]["with_infra"] > n * 5 // 6 and run.vehicle["wire"]["messages_rejected"] == {}
-    bps = {name: run.vehicle["wire"]["bps_by_channel"] for name, run in
+        assert run.vehicle.frames.with_infra > n * 5 // 6 and run.vehicle.wire.messages_rejected == {}
+    bps = {name: run.vehicle.wire.bps_by_channel for name, run in
            (("univ2x", univ2x), ("late", late), ("early", early))}
     assert bps["late"]["boxes"] > 0 and bps["late"]["agents"] == bps["late"]["occupancy"] == 0
     assert bps["early"]["features"] > 0 and bps["early"]["boxes"] == bps["early"]["agents"] == 0
     assert bps["early"]["points"] == 0   # the emulated backend reads no points: the map, as it renders it
     # what crossed the wire, measured: dense features cost far more than boxes or queries
-    assert early.vehicle["wire"]["bps"] > 20 * univ2x.infra["bps"] > 20 * late.vehicle["wire"]["bps"]
-    assert (late.vehicle["metrics"]["detection"]["car_recall"]
-            > runs["none"].vehicle["metrics"]["detection"]["car_recall"])
+    assert early.vehicle.wire.bps > 20 * univ2x.infra.bps > 20 * late.vehicle.wire.bps
+    assert late.vehicle.metrics.detection["car_recall"] > runs["none"].vehicle.metrics.detection["car_recall"]
 
 
 def test_a_vehicle_fusing_otherwise_says_so_and_counts_it(runs):
     run = runs["otherwise"]
-    wire = run.vehicle["wire"]
-    assert wire["messages_rejected"] == {"fusion_mismatch": run.infra["messages_sent"]}
-    assert run.vehicle["frames"]["with_infra"] == 0
+    assert run.vehicle.wire.messages_rejected == {"fusion_mismatch": run.infra.messages_sent}
+    assert run.vehicle.frames.with_infra == 0
     assert "sends late frames but this vehicle fuses univ2x" in run.vehicle_log
 
 

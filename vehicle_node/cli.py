@@ -91,7 +91,7 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
 def main(argv: list[str] | None = None) -> NoReturn:
     config = parse(argv)
     use_node_threads()
-    node_main("vehicle-node", lambda: 130 if VehicleNode(config).run()["interrupted"] else 0,
+    node_main("vehicle-node", lambda: 130 if VehicleNode(config).run().interrupted else 0,
               (SceneError, DatasetError, RecordingError, WeightsError, PerceptionError, TransportError))
 
 

@@ -17,11 +17,12 @@ import numpy as np
 from tqdm import tqdm
 
 from evaluation.render import BevVideo, FrameView
+from evaluation.reports import VehicleReport
 from evaluation.run_metrics import RunMetrics
 from models.perception import (PerceptionSource, SensorFrame, build_perception, require_bev_features,
                                resolve_backend, uses_perception_cache)
 from protocol.messages import Fusion, WireError
-from protocol.process import Timeline, write_json
+from protocol.process import Timeline, write_atomically
 from protocol.spec import ReplaySpec
 from protocol.transport import (INFRA, VEHICLE, LivelinessWatch, alive_key, hybrid_key, open_session, progress_key,
                                 spec_key, tick_key, timeline_key)
@@ -74,7 +75,7 @@ class VehicleNode:
         self.recorder = None
         self.playback = Playback(config.replay) if config.replay else None
 
-    def run(self) -> dict:
+    def run(self) -> VehicleReport:
         config = self.config
         if self.playback is not None:
             CONSOLE.say(f"replaying {config.replay} offline")
@@ -204,7 +205,7 @@ class VehicleNode:
             self.recorder.close()
         report = build_report(config, scene, resolved.sequence, run, intake)
         if config.report is not None:
-            write_json(config.report, report)
+            write_atomically(config.report, report.to_json())
         CONSOLE.summary(summary_rows(report, config.report))
         return report
 
