@@ -23,6 +23,7 @@ from scenarios.dataset import INFRASTRUCTURE, VEHICLE, Dataset, SideFrame
 from scenarios.ego import EgoTrack
 from scenarios.geometry import INFRA_GRID, VEHICLE_GRID, BevGrid, transform_boxes
 from models.perception import Perception, PerceptionSource, build_perception
+from protocol.process import percentiles
 from scenarios.labels import LabelSet, ObjectLabel
 from scenarios.resolve import resolve_scene
 from scenarios.synthetic.scenes import (BICYCLE_TYPES, CONE_SIZE, DEFAULT_SCENE, INFRA_SENSOR, PEDESTRIAN_SIZE,
@@ -81,9 +82,9 @@ def add_output_arguments(parser: argparse.ArgumentParser, name: str) -> None:
                         help="where to write the figures (default: %(default)s)")
 
 
-def percentiles(values_ms) -> dict[str, float]:
-    values = np.asarray(values_ms, dtype=float)
-    return {"p50": float(np.percentile(values, 50)), "p95": float(np.percentile(values, 95)), "n": int(values.size)}
+def percentiles_with_count(values) -> dict[str, float | int | None]:
+    """The nodes' percentiles (p50, p95; None where there are no values), and ``n``: how many values."""
+    return {**percentiles(values), "n": len(values)}
 
 
 def markdown_table(headers: list[str], rows: list[list[str]]) -> str:

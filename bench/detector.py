@@ -16,7 +16,7 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
-from common import add_output_arguments, machine, machine_line, markdown_table, percentiles, write_results
+from common import add_output_arguments, machine, machine_line, markdown_table, percentiles_with_count, write_results
 
 from models.learned.weights import use_node_threads
 from models.perception import PerceptionSource, SensorFrame, build_perception
@@ -44,7 +44,7 @@ def time_side(scene: str, side: str, frames: int | None) -> dict:
         laps["perceive"].append(sum(ms for name, ms in backend.stage_ms.items() if name != "read"))
     return {"side": side, "frames": len(points_per_frame), "points_median": float(np.median(points_per_frame)),
             "detections_median": float(np.median(detections)),
-            **{name: percentiles(values) for name, values in laps.items()}}
+            **{name: percentiles_with_count(values) for name, values in laps.items()}}
 
 
 def main() -> None:

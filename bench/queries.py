@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common import add_output_arguments, machine, machine_line, markdown_table, percentiles, write_results
+from common import add_output_arguments, machine, machine_line, markdown_table, percentiles_with_count, write_results
 
 from models.detections import Detections
 from models.learned.queries import QueryModules, previous_by_track
@@ -74,7 +74,7 @@ def inference_ms(qm: QueryModules, agents: int = 100, lanes: int = 36, runs: int
             t0 = time.perf_counter()
             work()
             times.append((time.perf_counter() - t0) * 1e3)
-        return percentiles(times)
+        return percentiles_with_count(times)
 
     return {"agents": agents, "lanes": lanes, "runs": runs, "vehicle_ms": timed_ms(vehicle),
             "infrastructure_ms": timed_ms(infrastructure)}

@@ -29,7 +29,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from common import add_output_arguments, machine, machine_line, markdown_table, write_results
+from common import add_output_arguments, machine, machine_line, markdown_table, percentiles_with_count, write_results
 
 from evaluation.fleet import run_fleet
 
@@ -41,11 +41,6 @@ CONNECTED = 4   # the corridor's connected vehicles; more replay the first one's
 
 def vehicle_ids(n: int) -> tuple[str, ...]:
     return tuple(f"veh-{k}" if k < CONNECTED else f"copy-{k}" for k in range(n))
-
-
-def _percentiles(values: list[float]) -> dict:
-    return {"p50": float(np.percentile(values, 50)), "p95": float(np.percentile(values, 95)), "n": len(values)} \
-        if values else {"p50": None, "p95": None, "n": 0}
 
 
 def measure(scene: str, units: int, vehicles: int, clock: str, out: Path) -> dict:
@@ -70,7 +65,7 @@ def measure(scene: str, units: int, vehicles: int, clock: str, out: Path) -> dic
             "messages_lost": sum(r.wire.messages_lost for r in reports),
             "frames_with_infra": sum(r.frames.with_infra for r in reports),
             "frames": sum(r.frames.vehicle for r in reports),
-            "arrived_ms": _percentiles(arrived), "decoded_ms": _percentiles(decoded),
+            "arrived_ms": percentiles_with_count(arrived), "decoded_ms": percentiles_with_count(decoded),
             "publish_ms": {"p50": float(np.mean([p.p50 for p in publish])),
                            "p95": float(np.mean([p.p95 for p in publish]))},
             "publish_cpu_ms": {"p50": float(np.mean([p.p50 for p in publish_cpu])),

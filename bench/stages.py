@@ -24,7 +24,7 @@ import argparse
 import time
 
 from common import (AGENT_COUNTS, BENCH_SCENE, BENCH_SEED, QUICK_SCENE, RSU_ID, BenchScene, add_output_arguments,
-                    machine, machine_line, markdown_table, percentiles, write_results)
+                    machine, machine_line, markdown_table, percentiles_with_count, write_results)
 
 from infra_node.producer import HybridProducer
 from models.learned.weights import use_node_threads
@@ -97,8 +97,8 @@ def time_pairs(scene: BenchScene, frames: int) -> dict:
         counts["vehicle_own_detections"].append(len(result.own))
     point: dict = {"infra": {}, "vehicle": {}, "codec": {}}
     for (side, name), values in samples.items():
-        point[side][name] = percentiles(values)
-    return point | {name: percentiles(values)["p50"] for name, values in counts.items()}
+        point[side][name] = percentiles_with_count(values)
+    return point | {name: percentiles_with_count(values)["p50"] for name, values in counts.items()}
 
 
 def measure(scene_name: str, frames: int | None) -> list[dict]:

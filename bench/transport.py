@@ -42,7 +42,7 @@ import numpy as np
 import zenoh
 import zstandard
 from common import (BENCH_SCENE, BENCH_SEED, QUICK_SCENE, RSU_ID, BenchScene, add_output_arguments, machine,
-                    machine_line, markdown_table, percentiles, write_results)
+                    machine_line, markdown_table, percentiles_with_count, write_results)
 
 from evaluation.pair import free_port
 from infra_node.producer import HybridProducer
@@ -199,8 +199,8 @@ def time_payload(publishers: dict, acks: Acknowledgements, payload: bytes, count
             time.sleep(GAP_S)
     if not all(latencies[v] for v in VARIANTS):
         raise RuntimeError(f"a variant had no acknowledged message (lost: {lost})")
-    figures = {v: percentiles(latencies[v]) | {"lost": lost[v]} for v in VARIANTS}
-    figures["project"] |= {part: percentiles(latencies[part]) for part in PROJECT_PARTS}
+    figures = {v: percentiles_with_count(latencies[v]) | {"lost": lost[v]} for v in VARIANTS}
+    figures["project"] |= {part: percentiles_with_count(latencies[part]) for part in PROJECT_PARTS}
     return {"bytes": len(payload), **figures, "ratio_p50": figures["project"]["p50"] / figures["raw"]["p50"],
             "unchecked_ratio_p50": figures["unchecked"]["p50"] / figures["raw"]["p50"],
             "overhead_p50_ms": figures["project"]["p50"] - figures["raw"]["p50"]}
