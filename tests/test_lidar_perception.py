@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from evaluation.pair import run_pairs
+from evaluation.reports import VehicleReport
 from models.fusion_modes import SENDING
 from models.lidar.detector import FEATURES, BevDetector
 from models.lidar.heads import (AXIS, DIRECTION, DIRECTION_CENTRE, HEADS, LOG_SIZE, NUM_CLASSES, OFFSET, Z, decode,
@@ -289,13 +290,13 @@ def lidar_runs(clouds, lidar_out):
     return run_pairs(runs)
 
 
-def _replayed(recording, out, *args) -> dict:
+def _replayed(recording, out, *args) -> VehicleReport:
     """The vehicle's report of an offline replay of ``recording`` with ``args``."""
     report = out / f"{recording.stem}{''.join(args)}.json"
     done = subprocess.run([sys.executable, "-m", "vehicle_node.cli", "--replay", str(recording), "--clock", "lockstep",
                            "--report", str(report), *args], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
-    return json.loads(report.read_text())
+    return VehicleReport.from_json(report.read_text())
 
 
 def test_with_every_channel_dropped_every_mode_scores_as_no_fusion(lidar_runs, lidar_out, tmp_path):
@@ -303,24 +304,24 @@ def test_with_every_channel_dropped_every_mode_scores_as_no_fusion(lidar_runs, l
     (a cloud, a feature map): of a unit's frames nothing is left, and each mode's replay of what
     arrived scores exactly as the vehicle's own perception does (``--fusion none``)."""
     recording = {mode: lidar_out / f"{mode}.rec" for mode in lidar_runs}
-    alone = _replayed(recording["univ2x"], tmp_path, "--fusion", "none")["metrics"]
+    alone = _replayed(recording["univ2x"], tmp_path, "--fusion", "none").metrics
     for mode, path in recording.items():
         dropped = _replayed(path, tmp_path, "--fusion", mode, "--query-drop", "1.0")
-        assert dropped["frames"]["with_infra"] > 0, mode   # frames arrived, and none had anything left
-        assert dropped["metrics"] == alone, mode
-        assert lidar_runs[mode].vehicle["metrics"] != alone, mode   # what they sent did change the scene
+        assert dropped.frames.with_infra > 0, mode   # frames arrived, and none had anything left
+        assert dropped.metrics == alone, mode
+        assert lidar_runs[mode].vehicle.metrics != alone, mode   # what they sent did change the scene
 
 
 def test_both_nodes_run_the_lidar_backend_across_the_wire(lidar_runs):
     for run in lidar_runs.values():
         for report in (run.infra, run.vehicle):
-            assert report["perception"]["backend"] == "lidar" and report["perception"]["points"] > 0
-        frames = run.vehicle["frames"]
-        assert frames["vehicle"] == frames["in_sequence"] and frames["with_infra"] > 0
-        assert run.vehicle["metrics"]["detection"]["car_gt"] > 0
-    early = lidar_runs["early"].vehicle["wire"]
-    assert {c for c, b in early["bytes_by_channel"].items() if b} == {"points", "header"}
-    assert not early["messages_rejected"]
+            assert report.perception["backend"] == "lidar" and report.perception["points"] > 0
+        frames = run.vehicle.frames
+        assert frames.vehicle == frames.in_sequence and frames.with_infra > 0
+        assert run.vehicle.metrics.detection["car_gt"] > 0
+    early = lidar_runs["early"].vehicle.wire
+    assert {c for c, b in early.bytes_by_channel.items() if b} == {"points", "header"}
+    assert not early.messages_rejected
 
 
 def test_by_default_both_nodes_run_lidar_on_a_scene_with_clouds_and_say_why_once(lidar_runs):
@@ -332,13 +333,13 @@ def test_by_default_both_nodes_run_lidar_on_a_scene_with_clouds_and_say_why_once
 
 def test_feature_fusion_sends_the_backbone_s_features_and_the_vehicle_fuses_them(lidar_runs):
     run = lidar_runs["feature"]
-    assert run.infra["fusion"] == run.vehicle["fusion"] == "feature"
-    wire = run.vehicle["wire"]
-    assert {c for c, b in wire["bytes_by_channel"].items() if b} == {"bev_features", "header"}
-    assert wire["bytes_by_channel"] == run.infra["bytes_by_channel"] and wire["bps_by_channel"]["bev_features"] > 0
-    assert wire["messages_received"] == run.infra["messages_sent"] and not wire["messages_rejected"]
-    assert not wire["channels_rejected"]
-    assert run.vehicle["frames"]["with_infra"] >= run.vehicle["frames"]["vehicle"] - 2   # all but the first ones
+    assert run.infra.fusion == run.vehicle.fusion == "feature"
+    wire = run.vehicle.wire
+    assert {c for c, b in wire.bytes_by_channel.items() if b} == {"bev_features", "header"}
+    assert wire.bytes_by_channel == run.infra.bytes_by_channel and wire.bps_by_channel["bev_features"] > 0
+    assert wire.messages_received == run.infra.messages_sent and not wire.messages_rejected
+    assert not wire.channels_rejected
+    assert run.vehicle.frames.with_infra >= run.vehicle.frames.vehicle - 2   # all but the first ones
 
 
 def test_a_short_training_run_lowers_the_loss_and_exports_graphs_that_load(clouds):
