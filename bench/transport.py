@@ -49,7 +49,7 @@ from evaluation.table import markdown_table
 from infra_node.producer import HybridProducer
 from protocol.codec import decode, encode
 from protocol.messages import CHANNEL_TYPES, HybridFrame, WireError
-from protocol.transport import INFRA, VEHICLE, add_zenoh_arguments, hybrid_key, open_session
+from protocol.transport import INFRA, VEHICLE, ZenohSettings, add_zenoh_arguments, hybrid_key, open_session
 from scenarios.dataset import INFRASTRUCTURE
 from vehicle_node.inbox import Inbox
 
@@ -77,11 +77,11 @@ def now_ns() -> int:
     return time.clock_gettime_ns(time.CLOCK_MONOTONIC)
 
 
-def session_args(role: str, flags: list[str]) -> argparse.Namespace:
+def session_args(role: str, flags: list[str]) -> ZenohSettings:
     """The zenoh flags as a node parses them, so that ``open_session`` builds the node's config."""
     parser = argparse.ArgumentParser()
-    add_zenoh_arguments(parser, role)
-    return parser.parse_args(flags)
+    add_zenoh_arguments(parser)
+    return ZenohSettings.of_args(parser.parse_args(flags), role)
 
 
 # --- the receiving process ------------------------------------------------------------------------

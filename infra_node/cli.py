@@ -14,7 +14,7 @@ from protocol.auth import Signer
 from protocol.budget import BURST_SLOTS
 from protocol.messages import MAX_FEATURE_CHANNELS
 from protocol.process import node_main
-from protocol.transport import INFRA, TransportError, add_zenoh_arguments
+from protocol.transport import INFRA, TransportError, ZenohSettings, add_zenoh_arguments, node_id
 from models.learned.weights import WeightsError
 from scenarios.errors import DatasetError
 from scenarios.resolve import SceneError
@@ -26,7 +26,7 @@ def parse(argv: list[str] | None = None) -> InfraConfig:
     parser = argparse.ArgumentParser(prog="infra-node", description=__doc__)
     parser.add_argument("--scene", required=True,
                         help="built-in scene NAME[:SEED] or data-set root PATH[:SEQUENCE]")
-    parser.add_argument("--rsu-id", default="rsu-0", help="this roadside unit's id (one key chunk)")
+    parser.add_argument("--rsu-id", type=node_id, default="rsu-0", help="this roadside unit's id (one key chunk)")
     parser.add_argument("--hz", type=float, default=2.0, help="publish rate (the paper's 2 Hz)")
     parser.add_argument("--rate", type=float, default=1.0, help="replay speed in realtime, x real time")
     parser.add_argument("--budget-bps", type=float, default=None,
@@ -50,7 +50,7 @@ def parse(argv: list[str] | None = None) -> InfraConfig:
     parser.add_argument("--key", type=Path, help="Ed25519 private key (python -m protocol keygen): sign every frame")
     parser.add_argument("--report", type=Path, help="write what was sent as JSON")
     parser.add_argument("--verbose", action="store_true", help="one line per published frame")
-    add_zenoh_arguments(parser, INFRA)
+    add_zenoh_arguments(parser)
     args = parser.parse_args(argv)
     if args.hz <= 0 or args.rate <= 0 or (args.budget_bps is not None and args.budget_bps < 0) or args.budget_burst < 1:
         parser.error("--hz and --rate must be > 0, --budget-bps >= 0 and --budget-burst >= 1")
@@ -58,15 +58,14 @@ def parse(argv: list[str] | None = None) -> InfraConfig:
         parser.error("--vehicles must be >= 1")
     if not USED_CHANNELS <= args.feature_channels <= MAX_FEATURE_CHANNELS:
         parser.error(f"--feature-channels must be in [{USED_CHANNELS}, {MAX_FEATURE_CHANNELS}]")
-    if not args.rsu_id or any(c in args.rsu_id for c in "/*$?#"):
-        parser.error("--rsu-id must be one key chunk (no / * $ ? #)")
     try:
         signer = Signer(args.key) if args.key else None
     except ValueError as e:
         parser.error(str(e))
     return InfraConfig(scene=args.scene, rsu_id=args.rsu_id, hz=args.hz, rate=args.rate, budget_bps=args.budget_bps,
                        clock=args.clock, seed=args.seed, fusion=args.fusion, feature_channels=args.feature_channels,
-                       signer=signer, vehicles=args.vehicles, report=args.report, verbose=args.verbose, zenoh=args,
+                       signer=signer, vehicles=args.vehicles, report=args.report, verbose=args.verbose,
+                       zenoh=ZenohSettings.of_args(args, INFRA),
                        budget_burst=args.budget_burst, perception=args.perception,
                        perception_cache=args.perception_cache)
 

@@ -11,11 +11,9 @@ import json
 import sys
 import threading
 import time
-from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import zenoh
 from tqdm import tqdm
 
 from models.learned.weights import use_node_threads
@@ -23,18 +21,17 @@ from models.perception import DEFAULT as DEFAULT_PERCEPTION
 from models.fusion_modes import DEFAULT as DEFAULT_FUSION
 from models.fusion_modes import mode
 from models.perception import PerceptionSource, build_perception, resolve_backend
-from protocol.budget import BURST_SLOTS, CUT, ByteBudget, LaneSchedule, select
-from protocol.codec import encode
-from protocol.messages import CHANNELS, Tick, WireError
+from protocol.budget import BURST_SLOTS, ByteBudget
 from protocol.auth import Signer
 from protocol.process import Timeline, write_atomically
-from protocol.spec import LOCKSTEP_LEAD_US, Preparing, ReplaySpec, answer_of
-from protocol.transport import (INFRA, VEHICLE, LivelinessWatch, alive_key, hybrid_key, node_of, open_session,
-                                progress_key, spec_key, tick_key, timeline_key)
+from protocol.spec import LOCKSTEP_LEAD_US, Preparing, ReplaySpec
+from protocol.transport import (INFRA, VEHICLE, LivelinessWatch, ZenohSettings, alive_key, node_of,
+                                open_session, progress_key, spec_answers, spec_key, timeline_key)
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE as VEHICLE_SIDE
 from scenarios.resolve import resolve_scene
 
 from . import CONSOLE
+from .publisher import Publisher
 from .report import InfraReport, build_report, summary_rows
 
 START_LEAD_S = 0.5     # between starting the clock and the first capture, for the vehicle to catch the spec
@@ -56,28 +53,10 @@ class InfraConfig:
     vehicles: int = 1              # how many vehicles to wait for before the replay starts
     report: Path | None = None
     verbose: bool = False
-    zenoh: object = None   # the argparse namespace of the zenoh flags
+    zenoh: ZenohSettings = field(default_factory=lambda: ZenohSettings.for_role(INFRA))
     budget_burst: float = BURST_SLOTS   # the budget's token bucket, in publish slots' worth of bytes
     perception: str = DEFAULT_PERCEPTION   # the backend, NAME[:ARG] (models.perception)
     perception_cache: bool = False         # through the perception cache (models.perception.cache)
-
-
-@dataclass
-class SentLedger:
-    messages: int = 0
-    ticks: int = 0
-    bytes_total: int = 0
-    bytes_by_channel: dict = field(default_factory=lambda: {c: 0 for c in (*CHANNELS, "header")})
-    captures: int = 0
-    budget_cut: Counter = field(default_factory=lambda: Counter(dict.fromkeys((*CUT, "frames"), 0)))
-    occupancy_precision: dict = field(default_factory=dict)
-    query_precision: dict = field(default_factory=dict)
-    lanes_refreshed: int = 0   # lanes re-sent that the vehicles held (LaneSchedule), with room to spare
-    sent: list = field(default_factory=list)   # (seq, t_i, bytes, wall µs as put) of every published frame
-    publish_ms: list = field(default_factory=list)    # a slot's puts: its frame (if any) and its tick, wall time
-    publish_cpu_ms: list = field(default_factory=list)  # the same, CPU time of the replay's thread
-    perceive_ms: list = field(default_factory=list)   # every capture's perception heads
-    frame_ms: list = field(default_factory=list)      # a published capture's: perception, building, budget, encode
 
 
 class VehicleProgress:
@@ -108,17 +87,27 @@ class VehicleProgress:
             self._cond.wait(timeout_s)
 
 
+class SpecAnswers:
+    """The unit's spec queryable: from the session's start, what the unit is doing while it gets
+    ready (``Preparing``: a vehicle then waits for it rather than driving alone), then its replay
+    spec (``answer``), with the timeline's epoch once the replay starts."""
+
+    def __init__(self, session, scene: str, rsu_id: str):
+        self.scene, self.rsu_id = scene, rsu_id
+        self.answer: ReplaySpec | Preparing = Preparing(scene, rsu_id, "starting")
+        self._queryable = session.declare_queryable(
+            spec_key(scene, rsu_id), lambda query: query.reply(query.key_expr, self.answer.to_json()))
+
+    def doing(self, what: str) -> None:
+        self.answer = Preparing(self.scene, self.rsu_id, what)
+        CONSOLE.say(what)
+
+
 def _running_timeline(session, config: InfraConfig) -> ReplaySpec | None:
     """The realtime timeline a vehicle is already replaying on, if one is, else the one another
     roadside unit of the scene has set: every unit and vehicle of a scene shares one."""
     for key, of_units in ((timeline_key(config.scene), False), (spec_key(config.scene), True)):
-        for reply in session.get(key, timeout=1.0):
-            if reply.ok is None:
-                continue
-            try:
-                spec = answer_of(reply.ok.payload.to_bytes())
-            except WireError:
-                continue
+        for spec in spec_answers(session, key):
             if isinstance(spec, ReplaySpec) and spec.epoch_wall_us is not None and spec.clock == "realtime" \
                     and not (of_units and spec.rsu_id == config.rsu_id):
                 return spec
@@ -133,23 +122,13 @@ def run(config: InfraConfig) -> InfraReport:
     with open_session(config.zenoh) as session:
         ready = threading.Event()   # set on any news of vehicles or subscribers, to look again
         vehicles = LivelinessWatch(session, alive_key(config.scene, VEHICLE), on_change=ready.set)
-        publish = dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.DATA)
-        hybrid_pub = session.declare_publisher(hybrid_key(config.scene, config.rsu_id), **publish)
-        tick_pub = session.declare_publisher(tick_key(config.scene, config.rsu_id), **publish)
-        matching = [pub.declare_matching_listener(lambda status: ready.set())  # noqa: F841 - kept while the session runs
-                    for pub in (hybrid_pub, tick_pub)]
+        budget = None if config.budget_bps is None else \
+            ByteBudget(int(config.budget_bps / config.hz), config.budget_burst)
+        publisher = Publisher(session, config.scene, config.rsu_id, config.signer, budget, fusion.channels,
+                              on_match=ready.set, verbose=config.verbose)
         progress = VehicleProgress(session, config.scene)
-        # until the replay spec is known, the queryable says what the unit is doing, so that a
-        # vehicle waits for a unit getting ready rather than driving alone
-        state: dict = {"answer": Preparing(config.scene, config.rsu_id, f"resolving scene {config.scene}")}
-        queryable = session.declare_queryable(  # noqa: F841 - kept alive while the session runs
-            spec_key(config.scene, config.rsu_id), lambda query: query.reply(query.key_expr, state["answer"].to_json()))
-
-        def doing(what: str) -> None:
-            state["answer"] = Preparing(config.scene, config.rsu_id, what)
-            CONSOLE.say(what)
-
-        doing(f"getting ready: resolving scene {config.scene} (a built-in one is generated if not cached)")
+        answers = SpecAnswers(session, config.scene, config.rsu_id)
+        answers.doing(f"getting ready: resolving scene {config.scene} (a built-in one is generated if not cached)")
         resolved = resolve_scene(config.scene)
         dataset = resolved.open()
         sequence = resolved.unit_sequence(config.rsu_id)   # this unit's infrastructure sequence
@@ -158,7 +137,7 @@ def run(config: InfraConfig) -> InfraReport:
             raise SystemExit(f"infra-node: sequence {sequence!r} has no infrastructure frames")
         backend = resolve_backend(config.perception, dataset, INFRASTRUCTURE, CONSOLE.say)
         fusion.require_backend(backend)
-        doing(f"getting ready: loading the perception weights for scene {config.scene}")
+        answers.doing(f"getting ready: loading the perception weights for scene {config.scene}")
         from .producer import HybridProducer  # the models: imported once the session is open, see above
 
         use_node_threads()
@@ -174,27 +153,16 @@ def run(config: InfraConfig) -> InfraReport:
         sides = [dataset.sequence_frames(INFRASTRUCTURE, u) for u in dataset.units(resolved.sequence)]
         sides += [frames, dataset.sequence_frames(VEHICLE_SIDE, resolved.sequence)]
         t0 = min(side[0].pointcloud_timestamp for side in sides if side)
-        budget = None if config.budget_bps is None else \
-            ByteBudget(int(config.budget_bps / config.hz), config.budget_burst)
         spec = ReplaySpec(config.scene, sequence, config.rsu_id, config.clock, config.rate, config.hz, t0,
                           None, dataset.calibration(frames[0]).T_sensor_world.tolist(),
                           producer.sender.query_modules.fingerprint if producer.sender.query_modules else None)
-        ledger = SentLedger()
-        lane_schedule = LaneSchedule()
-        signer = config.signer
-        if signer is None:
-            CONSOLE.say("WARNING: no --key: frames go out UNSIGNED and vehicles cannot tell them from forgeries")
-
-        def put(publisher, payload: bytes) -> None:
-            publisher.put(payload, attachment=signer.attachment(payload) if signer else None)
-
-        state["answer"] = spec
+        ledger = publisher.ledger
+        answers.answer = spec
         token = session.liveliness().declare_token(alive_key(config.scene, INFRA, config.rsu_id))  # noqa: F841
         waiting = "a vehicle" if config.vehicles == 1 else f"{config.vehicles} vehicles"
         CONSOLE.say(f"scene {config.scene} sequence {sequence}: {len(frames)} frames, "
                     f"publishing at {config.hz:g} Hz ({config.clock}); waiting for {waiting}")
-        while not (len(vehicles.ids()) >= config.vehicles and hybrid_pub.matching_status.matching
-                   and tick_pub.matching_status.matching):
+        while not (len(vehicles.ids()) >= config.vehicles and publisher.matching):
             ready.wait(1.0)  # the timeout only bounds a missed notification
             ready.clear()
         first_us = frames[0].pointcloud_timestamp  # slot 0 of the publish schedule, whatever part is replayed
@@ -207,7 +175,7 @@ def run(config: InfraConfig) -> InfraReport:
         else:
             timeline = Timeline(config.clock, t0, time.time_ns() // 1000 + int(START_LEAD_S * 1e6), config.rate)
             CONSOLE.say("vehicle present, replay starts")
-        state["answer"] = ReplaySpec(**{**spec.__dict__, "epoch_wall_us": timeline.epoch_wall_us})
+        answers.answer = ReplaySpec(**{**spec.__dict__, "epoch_wall_us": timeline.epoch_wall_us})
 
         period_us = 1e6 / config.hz
         last_slot = -1
@@ -231,42 +199,10 @@ def run(config: InfraConfig) -> InfraReport:
             if slot == last_slot:
                 continue
             last_slot = seq = slot
-            built, lanes_held = lane_schedule.arrange(producer.frame(seq, frame, capture))
-            selection = select(built, lanes_held=lanes_held, priority=fusion.channels,
-                               **(budget.at_slot(seq) if budget else {"budget_bytes": None}))
-            lane_schedule.sent(selection.frame)
-            ledger.frame_ms.append((time.perf_counter() - started) * 1e3)
-            published = selection.encoded is not None
-            putting, putting_cpu = time.perf_counter(), time.thread_time()
-            if published:
-                if budget:
-                    budget.spend(selection.encoded.total)
-                wall_us = time.time_ns() // 1000
-                put(hybrid_pub, selection.encoded.payload)
-                ledger.messages += 1
-                ledger.bytes_total += selection.encoded.total
-                for name, size in selection.encoded.channel_bytes.items():
-                    ledger.bytes_by_channel[name] += size
-                ledger.sent.append((seq, frame.pointcloud_timestamp, selection.encoded.total, wall_us))
-                for counts, precision in ((ledger.occupancy_precision, selection.occupancy_precision),
-                                          (ledger.query_precision, selection.query_precision)):
-                    counts[precision or "cut"] = counts.get(precision or "cut", 0) + 1
-            ledger.budget_cut.update({**selection.cut, "frames": int(not published)})
-            ledger.lanes_refreshed += selection.lanes_refreshed
-            put(tick_pub, encode(Tick(config.rsu_id, seq, frame.pointcloud_timestamp, published, False)).payload)
-            ledger.publish_ms.append((time.perf_counter() - putting) * 1e3)
-            ledger.publish_cpu_ms.append((time.thread_time() - putting_cpu) * 1e3)
-            ledger.ticks += 1
-            if config.verbose:
-                size = selection.encoded.total if published else 0
-                CONSOLE.say(f"seq {seq} t_i {frame.pointcloud_timestamp} sent {size} B "
-                            f"({config.fusion}: {', '.join(f'{k} {v}' for k, v in selection.sent.items())}, "
-                            f"queries {selection.query_precision or 'cut'}, "
-                            f"occupancy {selection.occupancy_precision or 'cut'})")
+            publisher.publish(seq, producer.frame(seq, frame, capture), started)
         if bar:
             bar.close()
-        put(tick_pub, encode(Tick(config.rsu_id, last_slot + 1, frames[-1].pointcloud_timestamp if frames else t0,
-                                  False, True)).payload)
+        publisher.finish(last_slot + 1, frames[-1].pointcloud_timestamp if frames else t0)
         deadline = time.monotonic() + LINGER_S
         while vehicles.any() and time.monotonic() < deadline:
             time.sleep(0.05)

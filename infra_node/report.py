@@ -8,7 +8,8 @@ from typing import TYPE_CHECKING
 from evaluation.reports import InfraCompute, InfraReport, Percentiles, SentFrame
 
 if TYPE_CHECKING:   # the node imports this module: the names are for the annotations alone
-    from .node import InfraConfig, SentLedger
+    from .node import InfraConfig
+    from .publisher import SentLedger
 
 
 def build_report(config: InfraConfig, sequence: str | None, ledger: SentLedger, frames,

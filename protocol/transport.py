@@ -21,8 +21,13 @@ import argparse
 import json
 import re
 import threading
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 
 import zenoh
+
+from .messages import WireError
+from .spec import Preparing, ReplaySpec, answer_of
 
 PREFIX = "v2x"
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -35,6 +40,13 @@ def scene_key(scene: str | None) -> str:
     if scene is None:
         return "*"
     return _KEY_UNSAFE.sub("_", scene).strip("_") or "_"
+
+
+def node_id(value: str) -> str:
+    """A node's id as one key chunk (an ``argparse`` type): an ``ArgumentTypeError`` otherwise."""
+    if not value or any(c in value for c in "/*$?#"):
+        raise argparse.ArgumentTypeError(f"{value!r} is not one key chunk (non-empty, no / * $ ? #)")
+    return value
 
 
 def hybrid_key(scene: str | None, rsu_id: str = "*") -> str:
@@ -74,7 +86,37 @@ def rsu_of(key: str) -> str:
     return node_of(key, INFRA)
 
 
-def add_zenoh_arguments(parser: argparse.ArgumentParser, role: str) -> None:
+@dataclass(frozen=True)
+class ZenohSettings:
+    """A node's session: peer or client, its endpoints, and whether it finds peers by multicast
+    or uses shared memory. ``for_role`` gives a node's defaults: the infra-node listens on
+    DEFAULT_ENDPOINT, the vehicle-node connects there."""
+
+    mode: str = "peer"
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    multicast_scouting: bool = False
+    shared_memory: bool = False
+
+    @classmethod
+    def for_role(cls, role: str, **given) -> "ZenohSettings":
+        """``role``'s settings: the endpoints given, or where none is, its default one."""
+        if not given.get("listen") and not given.get("connect"):
+            given = {**given, ("listen" if role == INFRA else "connect"): (DEFAULT_ENDPOINT,)}
+        return cls(**{name: tuple(value) if isinstance(value, list) else value for name, value in given.items()})
+
+    @classmethod
+    def of_args(cls, args: argparse.Namespace, role: str) -> "ZenohSettings":
+        """The settings of the ``add_zenoh_arguments`` flags."""
+        return cls.for_role(role, mode=args.mode, listen=args.listen or (), connect=args.connect or (),
+                            multicast_scouting=args.multicast_scouting, shared_memory=args.shared_memory)
+
+    def config(self) -> zenoh.Config:
+        return zenoh_config(self.mode, list(self.listen), list(self.connect), self.multicast_scouting,
+                            self.shared_memory)
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("zenoh")
     group.add_argument("--mode", choices=("peer", "client"), default="peer")
     group.add_argument("--listen", action="append", metavar="ENDPOINT",
@@ -85,15 +127,6 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, role: str) -> None:
                        help="find peers by multicast (off by default, so runs on one machine never meet)")
     group.add_argument("--shared-memory", action="store_true",
                        help="let zenoh use shared memory on one host (off: behave like a network)")
-    parser.set_defaults(zenoh_role=role)
-
-
-def session_config(args: argparse.Namespace) -> zenoh.Config:
-    """The session config from the ``add_zenoh_arguments`` flags and the node's role defaults."""
-    listen, connect = args.listen, args.connect
-    if listen is None and connect is None:
-        listen, connect = ([DEFAULT_ENDPOINT], []) if args.zenoh_role == INFRA else ([], [DEFAULT_ENDPOINT])
-    return zenoh_config(args.mode, listen or [], connect or [], args.multicast_scouting, args.shared_memory)
 
 
 def zenoh_config(mode: str, listen: list[str], connect: list[str], multicast_scouting: bool = False,
@@ -116,9 +149,9 @@ class TransportError(RuntimeError):
     """A session that could not be opened: a bad endpoint, or (a client) no router to reach."""
 
 
-def open_session(args: argparse.Namespace | zenoh.Config) -> zenoh.Session:
+def open_session(settings: ZenohSettings | zenoh.Config) -> zenoh.Session:
     zenoh.init_log_from_env_or("error")
-    config = args if isinstance(args, zenoh.Config) else session_config(args)
+    config = settings if isinstance(settings, zenoh.Config) else settings.config()
     try:
         return zenoh.open(config)
     except zenoh.ZError as e:
@@ -126,6 +159,20 @@ def open_session(args: argparse.Namespace | zenoh.Config) -> zenoh.Session:
         raise TransportError(f"cannot open a zenoh {config.get_json('mode')} session "
                              f"(listen {endpoints['listen']}, connect {endpoints['connect']}): "
                              f"{str(e).split(' at ')[0]}") from None
+
+
+def spec_answers(session: zenoh.Session, key: str, say: Callable[[str], None] | None = None,
+                 timeout_s: float = 1.0) -> Iterator[ReplaySpec | Preparing]:
+    """What the spec queryables under ``key`` answer, each checked (``answer_of``); one that does
+    not read is left out, and told to ``say`` if given."""
+    for reply in session.get(key, timeout=timeout_s):
+        if reply.ok is None:
+            continue
+        try:
+            yield answer_of(reply.ok.payload.to_bytes())
+        except WireError as e:
+            if say is not None:
+                say(f"ignoring a malformed spec: {e}")
 
 
 class LivelinessWatch:

@@ -11,7 +11,7 @@ from models.fusion_modes import MODES
 from models.perception import PerceptionError, add_perception_argument, add_perception_cache_argument
 from protocol.auth import Verifier
 from protocol.process import node_main
-from protocol.transport import VEHICLE, TransportError, add_zenoh_arguments
+from protocol.transport import VEHICLE, TransportError, ZenohSettings, add_zenoh_arguments, node_id
 from models.learned.weights import WeightsError, use_node_threads
 from scenarios.errors import DatasetError
 from scenarios.resolve import SceneError
@@ -56,7 +56,7 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
                              "RSU_ID= only on that unit's keys")
     parser.add_argument("--max-age-ms", type=float, default=1500.0, help="never use a frame older than this")
     parser.add_argument("--seed", type=int, default=0, help="seed of perception noise, link model and corruption")
-    parser.add_argument("--vehicle-id", default="ego",
+    parser.add_argument("--vehicle-id", type=node_id, default="ego",
                         help="this vehicle's id (one key chunk); veh-<k> replays the scene's k-th vehicle sequence")
     parser.add_argument("--units", type=int, metavar="N",
                         help="lockstep: how many roadside units to wait for in every frame (default: as many as "
@@ -67,7 +67,7 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
                         help="how long at most to wait for an infrastructure that says it is getting ready "
                              "(generating its scene, loading its weights; default: %(default)g)")
     parser.add_argument("--verbose", action="store_true", help="one line per frame")
-    add_zenoh_arguments(parser, VEHICLE)
+    add_zenoh_arguments(parser)
     args = parser.parse_args(argv)
     try:
         link = LinkModel(latency_ms=args.latency_ms, jitter_ms=args.jitter_ms, drop=args.drop, burst=args.burst,
@@ -79,8 +79,6 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
         parser.error(str(e))
     if args.units is not None and args.units < 0:
         parser.error("--units must be >= 0")
-    if not args.vehicle_id or any(c in args.vehicle_id for c in "/*$?#"):
-        parser.error("--vehicle-id must be one key chunk (no / * $ ? #)")
     if args.max_age_ms <= 0:
         parser.error("--max-age-ms must be > 0")
     if args.rate is not None and args.rate <= 0:
@@ -90,7 +88,8 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
                          replay=args.replay, verifier=verifier, max_age_ms=args.max_age_ms, clock=args.clock,
                          rate=args.rate, seed=args.seed, vehicle_id=args.vehicle_id,
                          units=args.units, wait_infra_s=args.wait_infra, wait_ready_s=args.wait_ready,
-                         verbose=args.verbose, zenoh=args, rotation_aware=not args.no_rotation_aware,
+                         verbose=args.verbose, zenoh=ZenohSettings.of_args(args, VEHICLE),
+                         rotation_aware=not args.no_rotation_aware,
                          perception=args.perception, perception_cache=args.perception_cache)
 
 

@@ -7,6 +7,7 @@ from pathlib import Path
 from models.fusion_modes import DEFAULT as DEFAULT_FUSION
 from models.perception import DEFAULT as DEFAULT_PERCEPTION
 from protocol.auth import Verifier
+from protocol.transport import VEHICLE, ZenohSettings
 
 from .link import Corruption, LinkModel
 
@@ -33,7 +34,7 @@ class VehicleConfig:
     wait_infra_s: float = 15.0
     wait_ready_s: float = 600.0        # a unit that says it is getting ready is waited for this long at most
     verbose: bool = False
-    zenoh: object = None
+    zenoh: ZenohSettings = field(default_factory=lambda: ZenohSettings.for_role(VEHICLE))
     rotation_aware: bool = True        # univ2x: the rotation-aware query transform (the ablation turns it off)
     perception: str = DEFAULT_PERCEPTION   # the backend, NAME[:ARG] (models.perception)
     perception_cache: bool = False         # its own perception through the cache (models.perception.cache)

@@ -11,21 +11,18 @@ from __future__ import annotations
 import json
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
-import numpy as np
 from tqdm import tqdm
 
-from evaluation.render import BevVideo, FrameView
 from evaluation.reports import VehicleReport
 from evaluation.run_metrics import RunMetrics
 from models.fusion_modes import mode
 from models.perception import PerceptionSource, SensorFrame, build_perception, resolve_backend
-from protocol.messages import WireError
 from protocol.process import Timeline, write_atomically
-from protocol.spec import Preparing, ReplaySpec, answer_of
+from protocol.spec import Preparing, ReplaySpec
 from protocol.transport import (INFRA, VEHICLE, LivelinessWatch, alive_key, hybrid_key, open_session, progress_key,
-                                spec_key, tick_key, timeline_key)
+                                spec_answers, spec_key, tick_key, timeline_key)
 from scenarios.calib import PoseChain
 from scenarios.dataset import VEHICLE as VEHICLE_SIDE
 from scenarios.ego import EgoTrack
@@ -35,6 +32,7 @@ from . import CONSOLE
 from .config import VehicleConfig
 from .inbox import Inbox
 from .intake import Intake
+from .observers import Dump, FrameDone, FrameObserver, Video
 from .pipeline import STAGES, UnitView, VehiclePipeline
 from .recording import Playback, Recorder
 from .report import RunTally, build_report, summary_rows
@@ -53,14 +51,7 @@ def _fetch_spec(session, scene: str | None, wait_s: float, ready_s: float,
     deadline = started + wait_s
     told: set[str] = set()
     while time.monotonic() < deadline:
-        for reply in session.get(spec_key(scene), timeout=1.0):
-            if reply.ok is None:
-                continue
-            try:
-                answer = answer_of(reply.ok.payload.to_bytes())
-            except WireError as e:
-                CONSOLE.say(f"ignoring a malformed spec: {e}")
-                continue
+        for answer in spec_answers(session, spec_key(scene), CONSOLE.say):
             if not need_epoch or (isinstance(answer, ReplaySpec) and answer.epoch_wall_us is not None):
                 return answer
             if isinstance(answer, Preparing) and answer.rsu_id not in told:
@@ -152,11 +143,10 @@ class VehicleNode:
                              f"({queries.path}): run both on one perception stack's weights "
                              "(--perception, $V2X_WEIGHTS)")
         intake = self.intake = Intake(config, timeline, self.inbox, self.recorder, fuser=pipeline.fuser)
+        observers = ([Dump(config.dump)] if config.dump else []) + ([Video(config.video)] if config.video else [])
         run = _Run(dataset=dataset, frames=frames, track=EgoTrack.of(dataset, resolved.sequence),
-                   pipeline=pipeline,
-                   metrics=RunMetrics(dataset, resolved.sequence), t0=timeline.t0_us,
-                   dump=open(config.dump, "w") if config.dump else None,
-                   video=BevVideo(config.video) if config.video else None)
+                   pipeline=pipeline, metrics=RunMetrics(dataset, resolved.sequence), t0=timeline.t0_us,
+                   observers=observers)
         bar = None if config.verbose else tqdm(total=len(frames), unit="frame", desc="vehicle", file=sys.stderr)
         try:
             for k, frame in enumerate(frames):
@@ -191,9 +181,8 @@ class VehicleNode:
         finally:
             if bar:
                 bar.close()
-            for sink in (run.dump, run.video):
-                if sink is not None:
-                    sink.close()
+            for observer in run.observers:
+                observer.close()
         # what came in after the last frame still counts on the wire
         last = frames[-1].pointcloud_timestamp if frames else timeline.t0_us
         if self.playback is not None:
@@ -229,7 +218,6 @@ class VehicleNode:
         run.fusion_ms.append(run.frame_ms[-1] - result.stage_ms["perception"])
         for stage in STAGES:
             run.stage_ms[stage].append(result.stage_ms.get(stage, 0.0))
-        latency = None if not held else (t_v - max(h.frame.t_i for h in held)) / 1e3   # the freshest unit's
         if held:
             run.with_infra += 1
         for unit in units:
@@ -239,18 +227,13 @@ class VehicleNode:
         run.processed += 1
         run.cells_seen_free += result.infra_cells_seen_free
         record = run.metrics.add(k, t_v, result)
-        if run.dump is not None and record is not None:
-            run.dump.write(json.dumps({**record, "scene_s": (t_v - run.t0) / 1e6,  # the clock of link.outages
-                                       "infra_seq": held[0].frame.seq if held else None,
-                                       "infra_seqs": {h.frame.sender: h.frame.seq for h in held}}) + "\n")
-        if run.video is not None:
-            truth = run.metrics.truth.at(k)
-            elapsed = (t_v - run.frames[0].pointcloud_timestamp) / 1e6
-            run.video.add(FrameView(t_v - run.frames[0].pointcloud_timestamp, config.fusion, result.own,
-                                    result.detections, result.from_infra,
-                                    truth.boxes if truth else np.zeros((0, 7)), result.occupancy, result.lanes,
-                                    result.plan, truth.expert if truth else None,
-                                    intake.wire.bytes_received / elapsed if elapsed > 0 else 0.0, latency))
+        if run.observers:
+            since_first = t_v - run.frames[0].pointcloud_timestamp
+            done = FrameDone(k, t_v, (t_v - run.t0) / 1e6, since_first, config.fusion, result, [h.frame for h in held],
+                             record, run.metrics.truth.at(k),
+                             intake.wire.bytes_received / (since_first / 1e6) if since_first > 0 else 0.0)
+            for observer in run.observers:
+                observer.frame_done(done)
         if config.verbose:
             used = "; ".join(f"seq {h.frame.seq}, {(t_v - h.frame.t_i) / 1e3:.0f} ms old from {h.frame.sender}"
                              for h in held)
@@ -281,5 +264,4 @@ class _Run(RunTally):
 
     track: EgoTrack
     pipeline: VehiclePipeline
-    dump: object = None
-    video: BevVideo | None = None
+    observers: list[FrameObserver] = field(default_factory=list)   # given every scored frame, closed at the end
