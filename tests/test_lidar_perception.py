@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
-import sys
 from dataclasses import replace
 
 import numpy as np
@@ -32,6 +30,8 @@ from training.detector import (FUSED, MERGED, BevCenterNet, car_heading_errors, 
                                SEEN_RETURNS, fused_features, held_out_ap, mirrored, scene_frames, seen, taught_cells,
                                targets, train, unit_theta)
 from training.samples import TraceSource
+from vehicle_node.cli import parse
+from vehicle_node.node import VehicleNode
 
 CLOUDS = "occluded-crossing@2s"   # generated with its point clouds: a few seconds
 VEH = RASTERS[VEHICLE]
@@ -290,23 +290,20 @@ def lidar_runs(clouds, lidar_out):
     return run_pairs(runs)
 
 
-def _replayed(recording, out, *args) -> VehicleReport:
-    """The vehicle's report of an offline replay of ``recording`` with ``args``."""
-    report = out / f"{recording.stem}{''.join(args)}.json"
-    done = subprocess.run([sys.executable, "-m", "vehicle_node.cli", "--replay", str(recording), "--clock", "lockstep",
-                           "--report", str(report), *args], capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
-    return VehicleReport.from_json(report.read_text())
+def _replayed(recording, *args) -> VehicleReport:
+    """The vehicle's report of an offline replay of ``recording`` with ``args``, as ``vehicle-node
+    --replay`` runs it (in this process: the wire's part of the run is in the recording)."""
+    return VehicleNode(parse(["--replay", str(recording), "--clock", "lockstep", "--perception", "lidar", *args])).run()
 
 
-def test_with_every_channel_dropped_every_mode_scores_as_no_fusion(lidar_runs, lidar_out, tmp_path):
+def test_with_every_channel_dropped_every_mode_scores_as_no_fusion(lidar_runs, lidar_out):
     """``--query-drop 1.0`` drops every row of a channel sent by rows and every channel sent whole
     (a cloud, a feature map): of a unit's frames nothing is left, and each mode's replay of what
     arrived scores exactly as the vehicle's own perception does (``--fusion none``)."""
     recording = {mode: lidar_out / f"{mode}.rec" for mode in lidar_runs}
-    alone = _replayed(recording["univ2x"], tmp_path, "--fusion", "none").metrics
+    alone = _replayed(recording["univ2x"], "--fusion", "none").metrics
     for mode, path in recording.items():
-        dropped = _replayed(path, tmp_path, "--fusion", mode, "--query-drop", "1.0")
+        dropped = _replayed(path, "--fusion", mode, "--query-drop", "1.0")
         assert dropped.frames.with_infra > 0, mode   # frames arrived, and none had anything left
         assert dropped.metrics == alone, mode
         assert lidar_runs[mode].vehicle.metrics != alone, mode   # what they sent did change the scene
