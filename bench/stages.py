@@ -21,7 +21,6 @@ unbudgeted. Prints markdown tables and writes the figures as JSON.
 from __future__ import annotations
 
 import argparse
-import time
 
 from common import (AGENT_COUNTS, BENCH_SCENE, BENCH_SEED, QUICK_SCENE, RSU_ID, BenchScene, add_output_arguments,
                     machine, machine_line, percentiles_with_count, write_results)
@@ -32,6 +31,7 @@ from models.learned.weights import use_node_threads
 from models.perception import SensorFrame
 from protocol.codec import decode, encode
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE
+from models.fusion_modes import Stopwatch
 from vehicle_node.pipeline import STAGES, UnitView, VehiclePipeline
 
 WARMUP_FRAMES = 5        # left out of the figures: tracks are being created and caches filled
@@ -43,19 +43,6 @@ TARGETS = (("vehicle fusion and planning at 100 + 100 agents", 100, "vehicle", "
            ("infra frame at 100 agents", 100, "infra", "whole_frame", 15.0),
            ("codec round trip, the scene's full hybrid frame", SCENE_POINT, "codec", "round_trip", 2.0),
            ("codec round trip at 100 agents", 100, "codec", "round_trip", 2.0))
-
-
-class _Laps:
-    """Milliseconds between successive marks, by name."""
-
-    def __init__(self):
-        self.ms: dict[str, float] = {}
-        self._last = time.perf_counter()
-
-    def mark(self, name: str) -> None:
-        now = time.perf_counter()
-        self.ms[name] = (now - self._last) * 1e3
-        self._last = now
 
 
 def time_pairs(scene: BenchScene, frames: int) -> dict:
@@ -71,17 +58,17 @@ def time_pairs(scene: BenchScene, frames: int) -> dict:
     for seq, pair in enumerate(scene.pairs[:WARMUP_FRAMES + frames]):
         sensor = SensorFrame.of(scene.dataset, pair.vehicle)
         command = scene.track.command(pair.vehicle_index)
-        laps = _Laps()
+        laps = Stopwatch()
         capture = producer.perceive(pair.infra)
-        laps.mark("perception")
+        laps.lap("perception")
         hybrid = producer.frame(seq, pair.infra, capture)
-        laps.mark("frame_building")
+        laps.lap("frame_building")
         encoded = encode(hybrid)
-        laps.mark("encode")
+        laps.lap("encode")
         received, _ = decode(encoded.payload)
-        laps.mark("decode")
+        laps.lap("decode")
         result = pipeline.step(sensor, command, [UnitView(received, pair.T_inf_veh)])
-        laps.mark("step")
+        laps.lap("step")
         if seq < WARMUP_FRAMES:
             continue
         vehicle = {"decode": laps.ms["decode"], **{s: result.stage_ms.get(s, 0.0) for s in STAGES},
