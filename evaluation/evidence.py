@@ -27,7 +27,8 @@ import platform
 import statistics
 from pathlib import Path
 
-from models.perception import add_perception_argument, backend_class
+from models.fusion_modes import MODES
+from models.perception import add_perception_argument
 from scenarios.resolve import resolve_scene
 from scenarios.synthetic.scenes import BUILTIN_SCENES, HIDDEN_PEDESTRIAN, VEHICLE_SENSOR
 from scenarios.synthetic.writer import track_id
@@ -259,9 +260,8 @@ def results_table(evidences: list[dict]) -> str:
     rows = []
     for evidence in evidences:
         perception, means = evidence["perception"], evidence["means"]
-        what = {"early": " (raw cloud)" if backend_class(perception).reads_points else " (rendered map)",
-                "feature": " (BEV features)"}
-        rows += [[f"{p.label}{what.get(p.label, '')}, {perception}",
+        sent = {name: f" ({what})" for name, mode in MODES.items() if (what := mode.sent_with(perception))}
+        rows += [[f"{p.label}{sent.get(p.label, '')}, {perception}",
                   *(_results_cell(means[p.label][f], spec) for f, spec in RESULTS_FIGURES.items())]
                  for p in fusion_points(perception) if p.label in means]
     rows += [[f"{method}, paper", *("" if f not in paper else _results_cell(paper[f], spec)

@@ -217,6 +217,10 @@ class FusionMode:
         other = [name for name in frame.channels() if name not in self.channels]
         return f"{', '.join(other)}: not a channel of a {self.name} frame" if other else None
 
+    def sent_with(self, perception: str) -> str | None:
+        """What the mode sends with the backend ``perception`` names, where tables should say it."""
+        return None
+
     @property
     def infra_args(self) -> tuple[str, ...]:
         """The infra-node's flags of the mode's point in the bench's fusion suite."""

@@ -14,7 +14,7 @@ import numpy as np
 from models import bev_features
 from models.detections import Detections
 from models.fusion import clear_ego_cells, in_ego_region, warp_to_vehicle
-from models.perception import Perception, SensorFrame
+from models.perception import Perception, SensorFrame, backend_class
 from protocol.messages import POINT_REACH_M, Channel, FeatureChannel, HybridFrame, PointChannel
 from scenarios.geometry import INFRA_GRID, VEHICLE_GRID, BevGrid, transform_points
 
@@ -120,6 +120,9 @@ class EarlyFusion(FusionMode):
 
     def union_perception(self, perception: Perception) -> bool:
         return perception.reads_points
+
+    def sent_with(self, perception: str) -> str:
+        return "raw cloud" if backend_class(perception).reads_points else "rendered map"
 
     def malformed(self, frame: HybridFrame) -> str | None:
         if frame.features is not None and frame.points is not None:

@@ -78,5 +78,8 @@ class FeatureFusion(FusionMode):
     def union_perception(self, perception: Perception) -> bool:
         return True
 
+    def sent_with(self, perception: str) -> str:
+        return "BEV features"
+
 
 MODE = FeatureFusion()
