@@ -3,19 +3,22 @@ with its unit's ``Sender`` and its vehicle's ``Fuser``) and one line here. Its n
 ``--fusion`` takes and what its frames say they are (``HybridFrame.fusion``)."""
 from __future__ import annotations
 
-from . import early, feature, late, none, univ2x
+import importlib
+
 from .base import (STAGES, Fused, Fuser, FusionMode, Refusal, Sender, Stopwatch, UnitSide, UnitView, VehicleSide,
                    occupancy_of)
 
-# in the order the bench's fusion suite and the evidence list them
-MODES: dict[str, FusionMode] = {mode.name: mode for mode in (
-    none.MODE,
-    late.MODE,
-    early.MODE,
-    feature.MODE,
-    univ2x.MODE,
-)}
-DEFAULT = univ2x.MODE.name
+# one line a mode, its module's name, in the order the bench's fusion suite and the evidence list them
+_MODULES = (
+    "none",
+    "late",
+    "early",
+    "feature",
+    "univ2x",
+)
+MODES: dict[str, FusionMode] = {mode.name: mode for mode in
+                                (importlib.import_module(f"{__name__}.{module}").MODE for module in _MODULES)}
+DEFAULT = "univ2x"
 SENDING = tuple(name for name, mode in MODES.items() if mode.sends)   # what a unit's --fusion takes
 
 
