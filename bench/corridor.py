@@ -27,8 +27,8 @@ FIGURES = ("car_ap", "car_recall", "occupancy_iou_far", "collision_rate", "kB_s"
 
 def figures(report: VehicleReport) -> dict[str, float | None]:
     m = report.metrics
-    return {"car_ap": m.detection["car_ap"], "car_recall": m.detection["car_recall"],
-            "occupancy_iou_far": m.occupancy["iou_far"], "collision_rate": m.planning["collision_rate"]["avg"],
+    return {"car_ap": m.detection.car_ap, "car_recall": m.detection.car_recall,
+            "occupancy_iou_far": m.occupancy.iou_far, "collision_rate": m.planning.collision_rate["avg"],
             "kB_s": report.wire.bps / 1e3}
 
 

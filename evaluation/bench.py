@@ -54,17 +54,17 @@ QUICK_SECONDS = 6.0   # of the scene, under --quick
 GAIN_FIGURES = {"car AP": 1.0, "occ IoU far": 1.0, "collision avg %": -1.0}
 # the figures a table shows: name -> its value in a vehicle report (None: not measured)
 FIGURES: dict[str, Callable[[VehicleReport], float | None]] = {
-    "car AP": lambda r: r.metrics.detection["car_ap"],
-    "car recall": lambda r: r.metrics.detection["car_recall"],
-    "infra heading err deg": lambda r: r.metrics.detection["infra_heading_error"]["mean_deg"],
-    "AMOTA": lambda r: r.metrics.tracking["amota"],
-    "IoU lane": lambda r: r.metrics.mapping["iou_lane"],
-    "IoU crosswalk": lambda r: r.metrics.mapping["iou_crosswalk"],
-    "occ IoU near": lambda r: r.metrics.occupancy["iou_near"],
-    "occ IoU far": lambda r: r.metrics.occupancy["iou_far"],
-    "L2 avg m": lambda r: r.metrics.planning["l2_m"]["avg"],
-    "collision avg %": lambda r: r.metrics.planning["collision_rate"]["avg"],
-    "off-road avg %": lambda r: r.metrics.planning["offroad_rate"]["avg"],
+    "car AP": lambda r: r.metrics.detection.car_ap,
+    "car recall": lambda r: r.metrics.detection.car_recall,
+    "infra heading err deg": lambda r: r.metrics.detection.infra_heading_error.mean_deg,
+    "AMOTA": lambda r: r.metrics.tracking.amota,
+    "IoU lane": lambda r: r.metrics.mapping.iou_lane,
+    "IoU crosswalk": lambda r: r.metrics.mapping.iou_crosswalk,
+    "occ IoU near": lambda r: r.metrics.occupancy.iou_near,
+    "occ IoU far": lambda r: r.metrics.occupancy.iou_far,
+    "L2 avg m": lambda r: r.metrics.planning.l2_m["avg"],
+    "collision avg %": lambda r: r.metrics.planning.collision_rate["avg"],
+    "off-road avg %": lambda r: r.metrics.planning.offroad_rate["avg"],
     "infra lanes": lambda r: r.infra_lanes.p50,   # map elements of the infrastructure's a frame used
     "BPS": lambda r: r.wire.bps,
     "latency p50 ms": lambda r: r.latency_ms.p50,

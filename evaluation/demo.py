@@ -45,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
                           "car recall", "vehicle frame p95 ms"],
                          [[fusion, budget, f"{bps:.2e}",
                            " / ".join(f"{by_channel[c]:.2e}" for c in ("agents", "lanes", "occupancy")),
-                           _fmt(latency, ".0f"), _fmt(det["car_ap"], ".3f"), _fmt(det["car_recall"], ".3f"),
+                           _fmt(latency, ".0f"), _fmt(det.car_ap, ".3f"), _fmt(det.car_recall, ".3f"),
                            _fmt(frame_ms, ".1f")]
                           for fusion, budget, bps, by_channel, latency, det, frame_ms, _ in rows]))
     print("\nreports:")

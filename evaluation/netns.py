@@ -108,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"evaluation.netns: {e}", file=sys.stderr)
         return 2
     for vehicle, report in run.vehicles.items():
-        print(f"{vehicle}: car AP {report.metrics.detection['car_ap']:.3f}, "
+        print(f"{vehicle}: car AP {report.metrics.detection.car_ap:.3f}, "
               f"{report.frames.with_infra} of {report.frames.vehicle} frames with a unit; "
               + ", ".join(f"{u} {s.messages_received} msgs {s.bps / 1e3:.0f} kB/s"
                           for u, s in report.wire.by_sender.items()))

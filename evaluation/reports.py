@@ -9,7 +9,7 @@ the sweeps, the evidence and the fleet runs that read them stand below the nodes
 layers (pyproject's ``[tool.importlinter]``), and the vehicle's holds the metrics this package scores.
 
     report = VehicleReport.from_json(Path("out/run.vehicle.json").read_text())
-    report.metrics.detection["car_ap"], report.wire.bps, report.latency_ms.p95
+    report.metrics.detection.car_ap, report.wire.bps, report.latency_ms.p95
 """
 from __future__ import annotations
 
@@ -81,7 +81,7 @@ def _encode(value):
 def _negative_counts(value) -> bool:
     if isinstance(value, dict):
         return any(_negative_counts(v) for v in value.values())
-    return value < 0
+    return value is not None and value < 0   # (None: a count there was nothing to count of)
 
 
 class _Record:
@@ -89,6 +89,7 @@ class _Record:
 
     COUNTS: ClassVar[tuple[str, ...]] = ()   # fields that count something (an int, or a dict of them): never < 0
     FLATTENED: ClassVar[str | None] = None   # a dict field whose entries sit beside the other fields' keys
+    OPTIONAL: ClassVar[tuple[str, ...]] = ()   # fields (None by default) that are written only when set
 
     def __post_init__(self) -> None:
         negative = [name for name in self.COUNTS if _negative_counts(getattr(self, name))]
@@ -99,6 +100,8 @@ class _Record:
         out = {}
         for f in fields(self):
             value = _encode(getattr(self, f.name))
+            if f.name in self.OPTIONAL and value is None:
+                continue
             if f.name == self.FLATTENED:
                 out.update(value)
             else:
@@ -110,7 +113,8 @@ class _Record:
         where = where or cls.__name__
         _expect(data, dict, where)
         kinds = _field_types(cls)
-        named = [f.name for f in fields(cls) if f.name != cls.FLATTENED]
+        named = [f.name for f in fields(cls) if f.name != cls.FLATTENED
+                 and not (f.name in cls.OPTIONAL and f.name not in data)]
         missing = [name for name in named if name not in data]
         if missing:
             raise ReportError(f"{where}: no {', '.join(missing)}")
@@ -311,15 +315,79 @@ class VehicleCompute(_Record):
 
 
 @dataclass(frozen=True)
-class Metrics(_Record):
-    """Each metric section as its module's ``summary()`` gives it (evaluation.run_metrics); docs/metrics.md
-    names their keys."""
+class HeadingErrors(_Record):
+    """Headings of the unit's agents the vehicle took, against their labels (docs/metrics.md)."""
 
-    detection: dict[str, Any]
-    tracking: dict[str, Any]
-    mapping: dict[str, Any]
-    occupancy: dict[str, Any]
-    planning: dict[str, Any]
+    matched: int
+    mean_deg: float | None
+    median_deg: float | None
+
+    COUNTS = ("matched",)
+
+
+@dataclass(frozen=True)
+class Detection(_Record):
+    car_ap: float | None
+    car_ap_3d: float | None
+    car_recall: float | None
+    car_gt: int
+    ap_by_class: dict[str, float | None]        # by class name (scenarios.classes)
+    car_ap_by_range: dict[str, float | None]    # by range bin, "0-30" m ... (evaluation.detection.CAR_RANGES_M)
+    infra_heading_error: HeadingErrors
+
+    COUNTS = ("car_gt",)
+
+
+@dataclass(frozen=True)
+class Tracking(_Record):
+    amota: float | None
+    amotp: float | None
+    mota: float | None
+    motp: float | None
+    ids: int | None
+    convention: str
+    unavailable: str | None = None   # why there are no figures (ground truth without track ids)
+
+    COUNTS = ("ids",)
+    OPTIONAL = ("unavailable",)
+
+
+@dataclass(frozen=True)
+class Mapping(_Record):
+    iou_lane: float | None
+    iou_crosswalk: float | None
+    unavailable: str | None = None   # why (a data set without a map)
+
+    OPTIONAL = ("unavailable",)
+
+
+@dataclass(frozen=True)
+class Occupancy(_Record):
+    iou_near: float | None
+    iou_far: float | None
+
+
+@dataclass(frozen=True)
+class Planning(_Record):
+    """Each figure by horizon ("2.5s", "3.5s", "4.5s") and their mean ("avg")."""
+
+    l2_m: dict[str, float | None]
+    collision_rate: dict[str, float | None]   # per cent
+    offroad_rate: dict[str, float | None]     # per cent
+    unavailable: str | None = None            # what is not scored, and why
+
+    OPTIONAL = ("unavailable",)
+
+
+@dataclass(frozen=True)
+class Metrics(_Record):
+    """The run's scores, as the metric modules give them (evaluation.run_metrics; docs/metrics.md)."""
+
+    detection: Detection
+    tracking: Tracking
+    mapping: Mapping
+    occupancy: Occupancy
+    planning: Planning
 
 
 @dataclass(frozen=True)

@@ -191,26 +191,27 @@ def test_both_nodes_replay_a_dair_v2x_c_root_in_lockstep(runs, roots):
 
 def test_on_a_dair_v2x_c_root_univ2x_is_above_none_on_car_ap_and_recall(runs):
     fused, alone = runs["univ2x"].vehicle.metrics.detection, runs[f"none-{DAIR_V2X_C}"].metrics.detection
-    assert fused["car_ap"] > alone["car_ap"] and fused["car_recall"] > alone["car_recall"]
+    assert fused.car_ap > alone.car_ap and fused.car_recall > alone.car_recall
 
 
 def test_without_track_ids_or_a_map_tracking_mapping_and_off_road_say_why_and_planning_is_scored(runs):
     for report in (runs["univ2x"].vehicle, runs[f"none-{DAIR_V2X_C}"]):
         tracking, planning, mapping = report.metrics.tracking, report.metrics.planning, report.metrics.mapping
-        assert tracking["unavailable"] == NO_TRACK_IDS
-        assert all(tracking[k] is None for k in ("amota", "amotp", "mota", "motp", "ids"))
-        assert mapping["unavailable"].startswith(NO_MAP) and mapping["iou_lane"] is mapping["iou_crosswalk"] is None
-        assert planning["unavailable"].startswith("offroad_rate: ")
-        assert set(planning["offroad_rate"].values()) == {None}
-        assert 0.0 < planning["l2_m"]["avg"] < 10.0 and planning["collision_rate"]["avg"] is not None
+        assert tracking.unavailable == NO_TRACK_IDS
+        assert all(getattr(tracking, k) is None for k in ("amota", "amotp", "mota", "motp", "ids"))
+        assert mapping.unavailable.startswith(NO_MAP) and mapping.iou_lane is mapping.iou_crosswalk is None
+        assert planning.unavailable.startswith("offroad_rate: ")
+        assert set(planning.offroad_rate.values()) == {None}
+        assert 0.0 < planning.l2_m["avg"] < 10.0 and planning.collision_rate["avg"] is not None
     spd = runs[f"none-{SPD}"].metrics  # the same scene with track ids and a map scores them all
-    assert "unavailable" not in spd.tracking and spd.tracking["amota"] > 0.5
-    assert "unavailable" not in spd.planning and spd.planning["offroad_rate"]["avg"] is not None
+    assert spd.tracking.unavailable is None and spd.tracking.amota > 0.5
+    assert spd.planning.unavailable is None and spd.planning.offroad_rate["avg"] is not None
+    assert "unavailable" not in spd.to_dict()["tracking"]   # (written only where there is a why)
 
 
 def test_with_fusion_none_both_layouts_give_the_same_car_ap(runs):
     """The pose chain, labels and (the tracker agreeing with the label ids) the noise are the same;
     only the layout differs."""
     spd, dair = (runs[f"none-{v}"].metrics.detection for v in (SPD, DAIR_V2X_C))
-    assert dair["car_gt"] == spd["car_gt"] > 250   # of the 120 frames
-    assert (dair["car_ap"], dair["car_recall"]) == (spd["car_ap"], spd["car_recall"])
+    assert dair.car_gt == spd.car_gt > 250   # of the 120 frames
+    assert (dair.car_ap, dair.car_recall) == (spd.car_ap, spd.car_recall)

@@ -26,14 +26,14 @@ def report(values: dict) -> VehicleReport:
         return values.get(figure, 0.0)
 
     document = copy.deepcopy(VEHICLE)
-    document["metrics"] = {
-        "detection": {"car_ap": value("car AP"), "car_recall": value("car recall"),
-                      "infra_heading_error": {"mean_deg": value("infra heading err deg")}},
-        "tracking": {"amota": value("AMOTA")},
-        "mapping": {"iou_lane": value("IoU lane"), "iou_crosswalk": value("IoU crosswalk")},
-        "occupancy": {"iou_near": value("occ IoU near"), "iou_far": value("occ IoU far")},
-        "planning": {"l2_m": {"avg": value("L2 avg m")}, "collision_rate": {"avg": value("collision avg %")},
-                     "offroad_rate": {"avg": value("off-road avg %")}}}
+    metrics = document["metrics"]
+    metrics["detection"].update(car_ap=value("car AP"), car_recall=value("car recall"))
+    metrics["detection"]["infra_heading_error"]["mean_deg"] = value("infra heading err deg")
+    metrics["tracking"]["amota"] = value("AMOTA")
+    metrics["mapping"] = {"iou_lane": value("IoU lane"), "iou_crosswalk": value("IoU crosswalk")}
+    metrics["occupancy"] = {"iou_near": value("occ IoU near"), "iou_far": value("occ IoU far")}
+    metrics["planning"] = {"l2_m": {"avg": value("L2 avg m")}, "collision_rate": {"avg": value("collision avg %")},
+                           "offroad_rate": {"avg": value("off-road avg %")}}
     document["infra_lanes"]["p50"] = value("infra lanes")
     document["wire"]["bps"] = value("BPS")
     document["wire"]["bps_by_channel"]["agents"] = value("agents BPS")

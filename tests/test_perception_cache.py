@@ -106,5 +106,5 @@ def test_a_warm_cache_gives_a_two_node_run_the_figures_of_a_cold_one(tmp_path):
         frames = getattr(cold, side).perception["frames"]
         assert getattr(cold, side).perception["cache"] == {"hits": 0, "misses": frames}
         assert getattr(warm, side).perception["cache"] == {"hits": frames, "misses": 0}
-    assert cold.vehicle.metrics.detection["car_gt"] > 0 and cold.vehicle.frames.with_infra > 0
+    assert cold.vehicle.metrics.detection.car_gt > 0 and cold.vehicle.frames.with_infra > 0
     assert _figures(warm) == _figures(cold)

@@ -48,5 +48,5 @@ def test_without_track_ids_the_tracker_gives_ids_and_its_tracking_is_scored(runs
     assert seen["ids_from_file"] == 0 and seen["ids_from_tracker"] == seen["detections"] > 0
     emulated = runs["emulated"].vehicle.metrics
     # the same boxes and scores (cars detected as well), the tracker's own ids and velocities
-    assert bare.metrics.detection["car_gt"] == emulated.detection["car_gt"]
-    assert bare.metrics.tracking["amota"] > 0.9 * emulated.tracking["amota"]
+    assert bare.metrics.detection.car_gt == emulated.detection.car_gt
+    assert bare.metrics.tracking.amota > 0.9 * emulated.tracking.amota

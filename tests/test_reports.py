@@ -24,7 +24,7 @@ def test_a_vehicle_report_reads_back_to_its_values_and_writes_back_to_the_same_j
     assert report.compute_ms.stages == {"perception": Percentiles(**P), "fuse": Percentiles(1.5, 2.0),
                                         "plan": Percentiles(None, None)}
     assert report.link.outages[1] == [8.0, None] and report.latency_ms.max == 150.0
-    assert report.metrics.detection["car_ap"] == 0.8
+    assert report.metrics.detection.car_ap == 0.8
     assert report.to_dict() == VEHICLE
     assert VehicleReport.from_json(report.to_json()) == report
     assert list(json.loads(report.to_json())) == list(VEHICLE)   # the keys in the order the nodes write them
@@ -73,6 +73,9 @@ def test_a_report_with_a_field_missing_is_refused_naming_it(path, said):
     (("frames", "without_infra"), 3, r"VehicleReport\.frames: Frames: 18 with and 3 without infrastructure"),
     (("clock",), "sundial", r"VehicleReport: VehicleReport: clock 'sundial' is not one of"),
     (("latency_ms", "p99"), 1.0, r"VehicleReport\.latency_ms: unknown p99"),
+    (("metrics", "detection", "car_ap"), "high", r"VehicleReport\.metrics\.detection\.car_ap is 'high', not int or float"),
+    (("metrics", "tracking", "ids"), -1, r"VehicleReport\.metrics\.tracking: Tracking: ids below 0"),
+    (("metrics", "mapping", "iou_road"), 0.5, r"VehicleReport\.metrics\.mapping: unknown iou_road"),
 ])
 def test_a_report_with_a_malformed_field_is_refused_naming_it(path, value, said):
     with pytest.raises(ReportError, match=said):

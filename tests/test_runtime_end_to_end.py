@@ -95,8 +95,8 @@ def test_bursts_and_duplicates_on_the_link_are_counted_and_never_used_twice(runs
 
 def test_fusion_sees_what_the_ego_cannot(runs):
     fused, alone = runs["univ2x"].vehicle.metrics.detection, runs["none"].vehicle.metrics.detection
-    assert fused["car_recall"] > alone["car_recall"]
-    assert fused["car_ap"] > alone["car_ap"]
+    assert fused.car_recall > alone.car_recall
+    assert fused.car_ap > alone.car_ap
 
 
 def test_lockstep_runs_are_identical_whatever_the_start_order(runs):
@@ -124,8 +124,8 @@ def test_both_nodes_end_with_a_summary_of_their_reports(runs):
                                  f"infrastructure, {frames.without_infra} without")
     assert vehicle["received"].startswith(f"{run.vehicle.wire.bps:.0f} B/s")
     assert vehicle["latency"] == f"p50 {latency.p50:.0f} ms, p95 {latency.p95:.0f} ms"
-    assert vehicle["car AP"] == f"{metrics.detection['car_ap']:.3f}"
-    assert vehicle["collision rate"].startswith(f"{metrics.planning['collision_rate']['avg']:.2f} %")
+    assert vehicle["car AP"] == f"{metrics.detection.car_ap:.3f}"
+    assert vehicle["collision rate"].startswith(f"{metrics.planning.collision_rate['avg']:.2f} %")
     assert vehicle["report"].endswith("univ2x.vehicle.json")
     infra = _summary(run.infra_log, "infra-node")
     assert infra["frames"] == f"{run.infra.captures} captured, {run.infra.messages_sent} sent"
@@ -261,7 +261,7 @@ def test_baselines_are_real_wire_modes(runs):
     assert bps["early"]["points"] == 0   # the emulated backend reads no points: the map, as it renders it
     # what crossed the wire, measured: dense features cost far more than boxes or queries
     assert early.vehicle.wire.bps > 20 * univ2x.infra.bps > 20 * late.vehicle.wire.bps
-    assert late.vehicle.metrics.detection["car_recall"] > runs["none"].vehicle.metrics.detection["car_recall"]
+    assert late.vehicle.metrics.detection.car_recall > runs["none"].vehicle.metrics.detection.car_recall
 
 
 def test_a_vehicle_fusing_otherwise_says_so_and_counts_it(runs):

@@ -95,7 +95,7 @@ def build_report(config: VehicleConfig, scene: str, sequence: str | None, run: R
         compute_ms=VehicleCompute(vehicle_frame=Percentiles.of(run.frame_ms),
                                   fusion_and_planning=Percentiles.of(run.fusion_ms),
                                   stages={s: Percentiles.of(v) for s, v in run.stage_ms.items()}),
-        metrics=Metrics(**run.metrics.summary()),
+        metrics=Metrics.from_dict(run.metrics.summary()),
         not_counted=NotCounted(frames_without_infra=run.processed - run.with_infra,
                                frames_not_processed=len(run.frames) - run.processed,
                                messages_rejected=sum(w.rejected.values()),
@@ -107,7 +107,7 @@ def build_report(config: VehicleConfig, scene: str, sequence: str | None, run: R
 def summary_rows(report: VehicleReport, path: Path | None) -> dict[str, str]:
     """The figures an operator looks for first, from the report."""
     frames, wire, latency = report.frames, report.wire, report.latency_ms
-    car_ap, collisions = report.metrics.detection["car_ap"], report.metrics.planning["collision_rate"]["avg"]
+    car_ap, collisions = report.metrics.detection.car_ap, report.metrics.planning.collision_rate["avg"]
     return {
         "frames": f"{frames.vehicle} of {frames.in_sequence}{' (interrupted)' if report.interrupted else ''}: "
                   f"{frames.with_infra} with infrastructure, {frames.without_infra} without",
