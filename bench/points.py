@@ -7,14 +7,17 @@ Each capture the infra-node would publish at ``--hz`` (the first of each publish
 picks them) is built as it builds a points frame (``HybridProducer``'s early frame from the
 capture's cloud: cropped to the unit's grid, 1 cm int16 planes and uint8 intensity, zstd) and
 encoded; the vehicle's side decodes it and turns it back into float32. Reported: points per
-capture (read, sent), bytes per frame and per second, and the milliseconds each side spends,
-medians over the captures.
+capture (read, sent), bytes per frame and per second, the milliseconds each side spends, and what
+the codec's zstd leaves of the int16 coordinates as they travel (three planes) and as rows of
+x y z would, medians over the captures.
 """
 from __future__ import annotations
 
 import argparse
 import statistics
 import time
+
+import zstandard
 
 from common import (BENCH_SCENE, BENCH_SEED, QUICK_SCENE, RSU_ID, BenchScene, add_output_arguments, machine,
                     machine_line, write_results)
@@ -23,7 +26,7 @@ from evaluation.table import markdown_table
 from infra_node.producer import Capture, HybridProducer
 from models.detections import Detections
 from models.perception import SensorFrame
-from protocol.codec import decode, encode
+from protocol.codec import ZSTD_LEVEL, decode, encode
 from scenarios.dataset import INFRASTRUCTURE
 
 DEFAULT_HZ = 2.0   # the infra-node's default publish rate
@@ -42,6 +45,7 @@ def measure(scene_name: str, hz: float, frames: int | None) -> dict:
         if slot != last_slot:
             published.append(frame)
             last_slot = slot
+    compressor = zstandard.ZstdCompressor(level=ZSTD_LEVEL)
     samples: dict[str, list[float]] = {}
     for seq, frame in enumerate(published[:frames]):
         sensor = SensorFrame.of(dataset, frame)
@@ -54,7 +58,9 @@ def measure(scene_name: str, hz: float, frames: int | None) -> dict:
         decoded_at = time.perf_counter()
         figures = {"points read": len(cloud), "points sent": built.points.count,
                    "points bytes": encoded.channel_bytes["points"], "frame bytes": encoded.total,
-                   "encode ms": (encoded_at - started) * 1e3, "decode ms": (decoded_at - encoded_at) * 1e3}
+                   "encode ms": (encoded_at - started) * 1e3, "decode ms": (decoded_at - encoded_at) * 1e3,
+                   **{f"xyz as {layout}, packed": len(compressor.compress(xyz.tobytes())) / xyz.nbytes
+                      for layout, xyz in (("planes", built.points.xyz), ("rows", built.points.xyz.T))}}
         for name, value in figures.items():
             samples.setdefault(name, []).append(value)
     medians = {name: float(statistics.median(values)) for name, values in samples.items()}
@@ -80,6 +86,8 @@ def main() -> None:
                          [[f"{m['points read']:.0f}", f"{m['points sent']:.0f}", f"{m['frame bytes'] / 1e3:.1f}",
                            f"{m['bytes per point']:.2f}", f"{m['bytes per second'] / 1e3:.0f}",
                            f"{m['encode ms']:.1f}", f"{m['decode ms']:.1f}"]]))
+    print(f"\nzstd level {ZSTD_LEVEL} packs the int16 coordinates as planes (all x, all y, all z) to "
+          f"{m['xyz as planes, packed']:.0%}, as rows of x y z to {m['xyz as rows, packed']:.0%}")
     write_results(args.json, {"bench": "points", "scene": scene, "hz": args.hz, "quick": args.quick,
                               "machine": description, **result})
 
