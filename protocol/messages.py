@@ -428,7 +428,7 @@ class PointChannel(Channel):
     int16 steps of ``POINT_STEP_M`` and its intensity (0-255) in a byte, 7 bytes a point before
     compression instead of the 16 of float32. :meth:`of_cloud` quantises, :meth:`cloud` is its
     inverse. The coordinates travel as three planes (all x, then all y, then all z), which zstd
-    packs to 61 % where rows of x y z pack to 78 % (a roadside scan of occluded-crossing)."""
+    packs to 61 % where rows of x y z pack to 78 % (``python bench/points.py``)."""
 
     NAME: ClassVar[str] = "points"
     ARRAYS: ClassVar[dict[str, ArraySpec]] = {
@@ -475,8 +475,8 @@ _FLOAT16_MAX = float(np.finfo(np.float16).max)
 class BevFeatureChannel(Channel):
     """Feature fusion (F-Cooper's, the paper's BEV feature baseline): the sender's detector
     backbone output of the frame, ``(C, rows, cols)`` over its side's output grid, as float16
-    (about 3e-4 of the peak off) in a zstd frame: after the backbone's last ReLU nearly half of
-    the values are exactly 0, and a roadside map of occluded-crossing packs to 42 %.
+    (half a float16 step off) in a zstd frame: after the backbone's last ReLU many of the values
+    are exactly 0, which zstd packs well.
     :meth:`of_features` casts, :meth:`values` is its inverse."""
 
     NAME: ClassVar[str] = "bev_features"

@@ -73,7 +73,8 @@ def test_a_report_with_a_field_missing_is_refused_naming_it(path, said):
     (("frames", "without_infra"), 3, r"VehicleReport\.frames: Frames: 18 with and 3 without infrastructure"),
     (("clock",), "sundial", r"VehicleReport: VehicleReport: clock 'sundial' is not one of"),
     (("latency_ms", "p99"), 1.0, r"VehicleReport\.latency_ms: unknown p99"),
-    (("metrics", "detection", "car_ap"), "high", r"VehicleReport\.metrics\.detection\.car_ap is 'high', not int or float"),
+    (("metrics", "detection", "car_ap"), "high",
+     r"VehicleReport\.metrics\.detection\.car_ap is 'high', not int or float"),
     (("metrics", "tracking", "ids"), -1, r"VehicleReport\.metrics\.tracking: Tracking: ids below 0"),
     (("metrics", "mapping", "iou_road"), 0.5, r"VehicleReport\.metrics\.mapping: unknown iou_road"),
 ])
