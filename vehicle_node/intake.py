@@ -11,7 +11,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 
 from protocol.auth import AuthError
-from models.fusion_modes import MODES, SENDING, Fuser, Refusal, mode
+from models.fusion_modes import MODES, Fuser, Refusal, mode
 from protocol.codec import Decoded, decode_channels
 from protocol.messages import CHANNELS, HybridFrame, Tick, WireError
 from protocol.process import Timeline
@@ -214,10 +214,12 @@ class Intake:
 
     def _of_a_mode(self, frame: HybridFrame, now_us: int) -> Refusal | None:
         """A frame of a mode that sends, carrying only that mode's channels."""
-        if frame.fusion not in SENDING:
+        sent_by = MODES.get(frame.fusion)
+        if sent_by is None or not sent_by.sends:
+            sending = ", ".join(name for name, m in MODES.items() if m.sends)
             return Refusal("fusion_kind", f"{frame.sender} sends frames of fusion {frame.fusion!r}, which is no "
-                                          f"mode that sends ({', '.join(SENDING)}): not using them")
-        why = MODES[frame.fusion].malformed(frame)
+                                          f"mode that sends ({sending}): not using them")
+        why = sent_by.malformed(frame)
         return Refusal("fusion_kind", f"{frame.sender}: {why}: not using such frames") if why else None
 
     def _of_this_mode(self, frame: HybridFrame, now_us: int) -> Refusal | None:
