@@ -6,24 +6,26 @@
     <root>/maps/<name>.json                                  (SPD only)
 
 Everything is read lazily per frame and cached (point clouds read per call); every malformed file or
-field ends as a ``DatasetError`` naming it.
+field ends as a ``DatasetError`` naming it, but for a malformed record of a ``data_info.json``, which
+is left out and listed in ``Dataset.skipped`` (``scenarios.skips``).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
 from pathlib import Path, PurePosixPath
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
 from .calib import DAIR_V2X_C, SPD, PoseChain, read_intrinsics, read_offset, read_transform
-from .errors import DatasetError
+from .errors import CalibrationError, DatasetError
 from .geometry import INFRA_GRID, VEHICLE_GRID, invert
 from .jsonfields import get, integer, load_json, timestamp_us
 from .labels import LabelSet, read_labels
 from .maps import HDMap, read_map
 from .pcd import read_pcd
+from .skips import COOPERATIVE, Skip, Skipped
 
 VEHICLE, INFRASTRUCTURE = "vehicle", "infrastructure"
 BEV_GRIDS = {VEHICLE: VEHICLE_GRID, INFRASTRUCTURE: INFRA_GRID}   # each side's BEV maps (occupancy) lie over
@@ -39,6 +41,8 @@ CALIB_KEYS = {
                      "camera_intrinsic": "calib_camera_intrinsic_path"},
 }
 LABEL_DIRS = {VEHICLE: "label/lidar", INFRASTRUCTURE: "label/virtuallidar"}
+# the links that stay the same over a sequence: the LiDAR's mounting on the vehicle, a roadside unit's pose
+STATIC_LINKS = {VEHICLE: ("lidar_to_novatel",), INFRASTRUCTURE: ("virtuallidar_to_world",)}
 
 
 def _stem(rel_path: str) -> str:
@@ -136,16 +140,38 @@ def _path_field(record: dict, keys: tuple[str, ...], path: Path, where: str) -> 
     raise DatasetError(path, f"{where}.{keys[0]}", "missing key")
 
 
+def _read_link(name: str, read: Callable[[Path], np.ndarray], path: Path) -> np.ndarray:
+    try:
+        return read(path)
+    except DatasetError as e:
+        raise CalibrationError(name, e) from None
+
+
 def _opt_str(value: Any) -> str | None:
     return None if value is None else str(value)
 
 
-def read_pairs(path: Path) -> tuple[str, list[CooperativePair]]:
-    """The cooperative ``data_info.json``: the variant it belongs to and its pairs."""
+def _parse_records(records: list, parse: Callable[[Any, int], Any], side: str, reason: Skip,
+                   skipped: list[Skipped] | None) -> list:
+    """Each record parsed; a malformed one raises, or where ``skipped`` is given is left out and listed there."""
+    parsed = []
+    for i, record in enumerate(records):
+        try:
+            parsed.append(parse(record, i))
+        except DatasetError as e:
+            if skipped is None:
+                raise
+            skipped.append(Skipped(side, reason, e))
+    return parsed
+
+
+def read_pairs(path: Path, skipped: list[Skipped] | None = None) -> tuple[str, list[CooperativePair]]:
+    """The cooperative ``data_info.json``: the variant it belongs to and its pairs (a malformed
+    pair: see ``_parse_records``)."""
     records = load_json(path)
     if not isinstance(records, list):
         raise DatasetError(path, None, f"expected a list of pairs, got {type(records).__name__}")
-    parsed = [_parse_pair(r, path, i) for i, r in enumerate(records)]
+    parsed = _parse_records(records, lambda r, i: _parse_pair(r, path, i), COOPERATIVE, Skip.PAIR, skipped)
     variants = {v for v, _ in parsed}
     if len(variants) > 1:
         raise DatasetError(path, None, "mixes V2X-Seq-SPD and DAIR-V2X-C records")
@@ -153,28 +179,57 @@ def read_pairs(path: Path) -> tuple[str, list[CooperativePair]]:
 
 
 class Dataset:
-    """A data-set root. Frames are ordered by point-cloud time."""
+    """A data-set root. Frames are ordered by point-cloud time. ``skipped`` lists the records left
+    out (malformed, or pairs naming a frame no side has) and the frames ``keep_posed_frames`` took out."""
 
     def __init__(self, root: str | Path):
         self.root = Path(root)
         if not self.root.is_dir():
             raise DatasetError(self.root, None, "data-set root is not a directory")
+        self.skipped: list[Skipped] = []
         self.frames: dict[str, dict[str, SideFrame]] = {}
         for side, dirname in SIDE_DIRS.items():
             path = self.root / dirname / "data_info.json"
             records = load_json(path)
             if not isinstance(records, list):
                 raise DatasetError(path, None, f"expected a list of frames, got {type(records).__name__}")
-            frames = sorted((_parse_side_frame(side, r, path, i) for i, r in enumerate(records)),
+            frames = sorted(_parse_records(records, lambda r, i: _parse_side_frame(side, r, path, i), side,
+                                           Skip.RECORD, self.skipped),
                             key=lambda f: f.pointcloud_timestamp)
             self.frames[side] = {f.frame_id: f for f in frames}
-        self.variant, self.pairs = read_pairs(self.root / "cooperative" / "data_info.json")
+        path = self.root / "cooperative" / "data_info.json"
+        self.variant, pairs = read_pairs(path, self.skipped)
+        self.pairs = [p for p in pairs if self._names_frames(p, path)]
         # a vehicle frame has one pairing record per roadside unit; the first one read is its pair
         # where a single one is asked for (a root with one unit has no other)
         self._pairs_by_vehicle: dict[str, list[CooperativePair]] = {}
         for p in self.pairs:
             self._pairs_by_vehicle.setdefault(p.vehicle_frame, []).append(p)
         self._pair_by_vehicle = {frame: pairs[0] for frame, pairs in self._pairs_by_vehicle.items()}
+
+    def _names_frames(self, pair: CooperativePair, path: Path) -> bool:
+        """Whether both of a pair's frames are in their sides' records; if not, it is listed as skipped."""
+        for side, frame_id in ((VEHICLE, pair.vehicle_frame), (INFRASTRUCTURE, pair.infrastructure_frame)):
+            if frame_id not in self.frames[side]:
+                self.skipped.append(Skipped(COOPERATIVE, Skip.PAIR, DatasetError(
+                    path, f"{side}_frame", f"names {side} frame {frame_id!r}, which "
+                                           f"{SIDE_DIRS[side]}/data_info.json does not hold")))
+                return False
+        return True
+
+    def keep_posed_frames(self, side: str, sequence: str | None) -> None:
+        """Leave out of the sequence's frames those whose calibration cannot be read (each listed
+        in ``skipped``), so that every later look at the sequence sees the same frames. The one
+        fatal case: its first frame's static links (``STATIC_LINKS``) unreadable, a
+        ``CalibrationError``."""
+        for k, frame in enumerate(self.sequence_frames(side, sequence)):
+            try:
+                self.calibration(frame)
+            except CalibrationError as e:
+                if k == 0 and e.link in STATIC_LINKS[side]:
+                    raise
+                self.skipped.append(Skipped(side, Skip.CALIBRATION, e))
+                del self.frames[side][frame.frame_id]
 
     # --- frames -----------------------------------------------------------------
     def frame(self, side: str, frame_id: str) -> SideFrame:
@@ -233,14 +288,15 @@ class Dataset:
     def _calibration(self, side: str, frame_id: str) -> Calibration:
         frame = self.frame(side, frame_id)
         paths = {name: self.side_path(frame, rel) for name, rel in frame.calib_paths.items()}
-        links = {name: read_transform(p) for name, p in paths.items() if name != "camera_intrinsic"}
+        links = {name: _read_link(name, read_transform, p) for name, p in paths.items() if name != "camera_intrinsic"}
         if side == VEHICLE:
             T_sensor_world = links["novatel_to_world"] @ links["lidar_to_novatel"]
             T_sensor_camera = links["lidar_to_camera"]
         else:
             T_sensor_world = links["virtuallidar_to_world"]
             T_sensor_camera = links["virtuallidar_to_camera"]
-        return Calibration(T_sensor_world, T_sensor_camera, read_intrinsics(paths["camera_intrinsic"]), links)
+        return Calibration(T_sensor_world, T_sensor_camera,
+                           _read_link("camera_intrinsic", read_intrinsics, paths["camera_intrinsic"]), links)
 
     def labels(self, frame: SideFrame) -> LabelSet:
         """That side's labels in its own sensor frame."""

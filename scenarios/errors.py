@@ -13,3 +13,11 @@ class DatasetError(ValueError):
         self.reason = reason
         where = f"{self.path}: {field}" if field else self.path
         super().__init__(f"{where}: {reason}")
+
+
+class CalibrationError(DatasetError):
+    """A frame's calibration file missing or malformed; ``link`` names which (``lidar_to_novatel``...)."""
+
+    def __init__(self, link: str, error: DatasetError):
+        super().__init__(error.path, error.field, error.reason)
+        self.link = link

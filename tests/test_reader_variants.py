@@ -284,8 +284,14 @@ def test_map_world_offset_shifts_the_map(make_root):
 
 
 # --- errors -----------------------------------------------------------------------
+def open_root(root):
+    """A malformed record is left out on opening and listed first in ``skipped`` (then the pair
+    naming a frame left out): its error, raised here (a whole file that cannot be read raises on opening)."""
+    raise root.dataset().skipped[0].error
+
+
 CALLS = {
-    "open": lambda root: root.dataset(),
+    "open": open_root,
     "vehicle calibration": lambda root: calibration(root, VEHICLE),
     "infrastructure calibration": lambda root: calibration(root, INFRASTRUCTURE),
     "vehicle labels": vehicle_labels,
