@@ -9,9 +9,12 @@ import numpy as np
 
 from models.mapping import MapPerception
 from scenarios.classes import CLASS_INDEX
-from scenarios.dataset import VEHICLE, Dataset
+from scenarios.dataset import VEHICLE, CooperativePair, Dataset
 from scenarios.ego import EgoTrack
+from scenarios.errors import DatasetError
 from scenarios.geometry import VEHICLE_GRID, invert, transform_boxes, transform_points
+from scenarios.labels import LabelSet
+from scenarios.skips import COOPERATIVE, Skip, SkipLedger
 
 from .mapping import rasterize_elements
 from .planning import NUM_WAYPOINTS
@@ -31,8 +34,11 @@ class FrameTruth:
 
 
 class SequenceTruth:
-    def __init__(self, dataset: Dataset, sequence: str | None):
-        self.dataset = dataset
+    """``skips``: where a frame whose cooperative labels cannot be read is counted, that frame then
+    having no truth (without one, such a frame raises its ``DatasetError``)."""
+
+    def __init__(self, dataset: Dataset, sequence: str | None, skips: SkipLedger | None = None):
+        self.dataset, self.skips = dataset, skips
         self.frames = dataset.sequence_frames(VEHICLE, sequence)
         self.track = EgoTrack.of(dataset, sequence)
         self.times_s = (self.track.timestamps_us - self.track.timestamps_us[0]) / 1e6 if self.frames else np.zeros(0)
@@ -45,14 +51,24 @@ class SequenceTruth:
     def _labels_in_own_frame(self, k: int) -> tuple | None:
         if k not in self._labels:
             pair = self.dataset.pair_or_none(self.frames[k].frame_id)
-            if pair is None:
+            labels = None if pair is None else self._read(pair)
+            if labels is None:
                 self._labels[k] = None
             else:
-                objects = [o for o in self.dataset.cooperative_labels(pair).objects if o.category is not None]
+                objects = [o for o in labels.objects if o.category is not None]
                 self._labels[k] = (np.array([o.box for o in objects]).reshape(-1, 7),
                                    np.array([CLASS_INDEX[o.category] for o in objects], np.int64),
                                    [o.track_id for o in objects])
         return self._labels[k]
+
+    def _read(self, pair: CooperativePair) -> LabelSet | None:
+        try:
+            return self.dataset.cooperative_labels(pair)
+        except DatasetError as e:
+            if self.skips is None:
+                raise
+            self.skips.skip(COOPERATIVE, Skip.LABELS, e)
+            return None
 
     def at(self, k: int) -> FrameTruth | None:
         if self._last is None or self._last[0] != k:

@@ -24,9 +24,11 @@ from typing import Any, ClassVar, Self
 from models.fusion_modes import MODES
 from protocol.process import percentiles
 from protocol.spec import CLOCKS
+from scenarios.skips import REASONS
 
 # 1: the first versioned reports; the keys of the unversioned ones, plus schema_version
-SCHEMA_VERSION = 1
+# 2: ``skipped`` in both: what of the data-set root the replay left out, by side and reason
+SCHEMA_VERSION = 2
 
 
 class ReportError(ValueError):
@@ -127,10 +129,16 @@ class _Record:
 
 
 class _Report(_Record):
-    """A whole report: its JSON carries the schema version it was written in."""
+    """A whole report: its JSON carries the schema version it was written in, and what of the
+    data-set root its node left out (``skipped``: side -> reason -> count, every reason of
+    ``scenarios.skips.REASONS``)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        reasons = {side: sorted(counts) for side, counts in self.skipped.items()}
+        if reasons != {side: sorted(r) for side, r in REASONS.items()}:
+            raise ReportError(f"{type(self).__name__}: skipped has {reasons}, not every reason of each side "
+                              f"(scenarios.skips.REASONS)")
         if self.clock not in CLOCKS:
             raise ReportError(f"{type(self).__name__}: clock {self.clock!r} is not one of {CLOCKS}")
         if self.fusion not in MODES:
@@ -352,6 +360,9 @@ class VehicleReport(_Report):
     compute_ms: VehicleCompute
     metrics: Metrics
     not_counted: NotCounted
+    skipped: dict[str, dict[str, int]]   # side -> reason (scenarios.skips.Skip) -> count
+
+    COUNTS = ("skipped",)
 
 
 # --- a roadside unit's --------------------------------------------------------------------------
@@ -397,6 +408,13 @@ class InfraReport(_Report):
     query_precision: dict[str, int]
     compute_ms: InfraCompute
     sent: list[SentFrame]
+    skipped: dict[str, dict[str, int]]   # side -> reason (scenarios.skips.Skip) -> count
 
     COUNTS = ("captures", "messages_sent", "ticks_sent", "bytes_sent", "bytes_by_channel", "budget_cut",
-              "lanes_refreshed", "occupancy_precision", "query_precision")
+              "lanes_refreshed", "occupancy_precision", "query_precision", "skipped")
+
+
+def skipped_row(skipped: dict[str, dict[str, int]]) -> str:
+    """A report's ``skipped`` as an operator's summary row: what was left out, else none."""
+    left_out = [f"{side} {reason} {n}" for side, counts in skipped.items() for reason, n in counts.items() if n]
+    return ", ".join(left_out) or "nothing"

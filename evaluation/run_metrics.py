@@ -13,6 +13,7 @@ from scenarios.classes import CLASS_INDEX
 from scenarios.classes import CLASSES
 from scenarios.dataset import Dataset
 from scenarios.geometry import VEHICLE_GRID
+from scenarios.skips import SkipLedger
 
 from .detection import DetectionSuite, HeadingErrorAccumulator
 from .ground_truth import SequenceTruth
@@ -43,8 +44,8 @@ def _objects(boxes, classes, ids, scores=None) -> list[dict]:
 
 
 class RunMetrics:
-    def __init__(self, dataset: Dataset, sequence: str | None):
-        self.truth = SequenceTruth(dataset, sequence)
+    def __init__(self, dataset: Dataset, sequence: str | None, skips: SkipLedger | None = None):
+        self.truth = SequenceTruth(dataset, sequence, skips)
         self.detection = DetectionSuite()
         self.infra_heading = HeadingErrorAccumulator()   # cars the vehicle has only from the infrastructure
         self.tracking = TrackingAccumulator()

@@ -29,6 +29,7 @@ from protocol.transport import (INFRA, VEHICLE, LivelinessWatch, ZenohSettings, 
                                 open_session, progress_key, spec_answers, spec_key, timeline_key)
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE as VEHICLE_SIDE
 from scenarios.resolve import resolve_scene
+from scenarios.skips import SkipLedger
 
 from . import CONSOLE
 from .publisher import Publisher
@@ -132,6 +133,9 @@ def run(config: InfraConfig) -> InfraReport:
         resolved = resolve_scene(config.scene)
         dataset = resolved.open()
         sequence = resolved.unit_sequence(config.rsu_id)   # this unit's infrastructure sequence
+        dataset.keep_posed_frames(INFRASTRUCTURE, sequence)
+        skips = SkipLedger(CONSOLE.say)
+        skips.took(dataset.skipped)
         frames = dataset.sequence_frames(INFRASTRUCTURE, sequence)
         if not frames:
             raise SystemExit(f"infra-node: sequence {sequence!r} has no infrastructure frames")
@@ -188,18 +192,22 @@ def run(config: InfraConfig) -> InfraReport:
                         progress.slowest(vehicles.ids()) < frame.pointcloud_timestamp - LOCKSTEP_LEAD_US:
                     progress.wait(0.05)
             started = time.perf_counter()
-            capture = producer.perceive(frame)
-            ledger.perceive_ms.append((time.perf_counter() - started) * 1e3)
+            capture = producer.perceive(frame, skips)
             if bar:
                 bar.update()
-            ledger.captures += 1
+            if capture is not None:
+                ledger.perceive_ms.append((time.perf_counter() - started) * 1e3)
+                ledger.captures += 1
             # a frame's sequence number is its publish slot on the scene's timeline, so a restarted
             # node never reuses one (the vehicle refuses used ones as replays)
             slot = int((frame.pointcloud_timestamp - first_us) // period_us)
             if slot == last_slot:
                 continue
             last_slot = seq = slot
-            publisher.publish(seq, producer.frame(seq, frame, capture), started)
+            if capture is None:
+                publisher.nothing(seq, frame.pointcloud_timestamp)
+            else:
+                publisher.publish(seq, producer.frame(seq, frame, capture), started)
         if bar:
             bar.close()
         publisher.finish(last_slot + 1, frames[-1].pointcloud_timestamp if frames else t0)
@@ -207,7 +215,7 @@ def run(config: InfraConfig) -> InfraReport:
         while vehicles.any() and time.monotonic() < deadline:
             time.sleep(0.05)
     report = build_report(config, sequence, ledger, dataset.sequence_frames(INFRASTRUCTURE, sequence),
-                          perception.summary())
+                          perception.summary(), skips)
     if config.report is not None:
         write_atomically(config.report, report.to_json())
     CONSOLE.summary(summary_rows(report, config.report))

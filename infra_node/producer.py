@@ -2,7 +2,7 @@
 mode's sender builds it (``models.fusion_modes``), in a hybrid frame."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -11,7 +11,9 @@ from models.detections import Detections
 from models.fusion_modes import DEFAULT, Sender, UnitSide, mode
 from models.perception import Perception, SensorFrame
 from protocol.messages import HybridFrame
-from scenarios.dataset import Dataset, SideFrame
+from scenarios.dataset import INFRASTRUCTURE, Dataset, SideFrame
+from scenarios.errors import DatasetError
+from scenarios.skips import Skip, SkipLedger
 
 from . import CONSOLE
 
@@ -47,10 +49,19 @@ class HybridProducer:
                                                 perception=self.perception, feature_channels=self.feature_channels,
                                                 compact_flow=self.compact_flow, say=CONSOLE.say))
 
-    def perceive(self, frame: SideFrame) -> Capture:
+    def perceive(self, frame: SideFrame, skips: SkipLedger | None = None) -> Capture | None:
+        """The frame perceived; where its cloud cannot be read, None, counted on ``skips`` (that frame
+        then has nothing of the unit's, and its tracks miss it as a detector's would), or without
+        ``skips`` the ``DatasetError`` naming the file."""
         sensor = SensorFrame.of(self.dataset, frame)
-        if self.sender.reads_cloud():  # read once, for the backend and for the wire
-            sensor = replace(sensor, points=sensor.cloud())
+        if self.sender.reads_cloud() or self.perception.reads_points:  # read once, for the backend and the wire
+            try:
+                sensor = sensor.with_cloud()
+            except DatasetError as e:
+                if skips is None:
+                    raise
+                skips.skip(INFRASTRUCTURE, Skip.SENSOR, e)
+                return None
         dets = self.perception.perceive(sensor)
         dets = dets.subset(np.argsort(-dets.scores, kind="stable"))
         return Capture(dets, sensor.T_sensor_world, self.sender.keep(sensor, dets))

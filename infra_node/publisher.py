@@ -98,16 +98,23 @@ class Publisher:
                 self.budget.spend(selection.encoded.total)
             self._put(self._hybrid, selection.encoded.payload)
         ledger.took(selection, seq, frame.t_i, wall_us)
-        self._put(self._tick, encode(Tick(self.rsu_id, seq, frame.t_i, published, False)).payload)
+        self._put_tick(seq, frame.t_i, published)
         ledger.publish_ms.append((time.perf_counter() - putting) * 1e3)
         ledger.publish_cpu_ms.append((time.thread_time() - putting_cpu) * 1e3)
-        ledger.ticks += 1
         if self.verbose:
             size = selection.encoded.total if published else 0
             CONSOLE.say(f"seq {seq} t_i {frame.t_i} sent {size} B "
                         f"({frame.fusion}: {', '.join(f'{k} {v}' for k, v in selection.sent.items())}, "
                         f"queries {selection.query_precision or 'cut'}, "
                         f"occupancy {selection.occupancy_precision or 'cut'})")
+
+    def nothing(self, seq: int, t_i: int) -> None:
+        """Slot ``seq``'s tick alone, its capture unreadable: the vehicles' lockstep clocks go on."""
+        self._put_tick(seq, t_i, False)
+
+    def _put_tick(self, seq: int, t_i: int, published: bool) -> None:
+        self._put(self._tick, encode(Tick(self.rsu_id, seq, t_i, published, False)).payload)
+        self.ledger.ticks += 1
 
     def finish(self, seq: int, t_i: int) -> None:
         """The final tick: the replay has ended."""

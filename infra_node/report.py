@@ -5,7 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from evaluation.reports import InfraCompute, InfraReport, Percentiles, SentFrame
+from evaluation.reports import InfraCompute, InfraReport, Percentiles, SentFrame, skipped_row
+from scenarios.skips import SkipLedger
 
 if TYPE_CHECKING:   # the node imports this module: the names are for the annotations alone
     from .node import InfraConfig
@@ -13,7 +14,7 @@ if TYPE_CHECKING:   # the node imports this module: the names are for the annota
 
 
 def build_report(config: InfraConfig, sequence: str | None, ledger: SentLedger, frames,
-                 perception: dict) -> InfraReport:
+                 perception: dict, skips: SkipLedger) -> InfraReport:
     seconds = (frames[-1].pointcloud_timestamp - frames[0].pointcloud_timestamp) / 1e6
     return InfraReport(
         scene=config.scene, sequence=sequence, rsu_id=config.rsu_id, clock=config.clock,
@@ -32,6 +33,7 @@ def build_report(config: InfraConfig, sequence: str | None, ledger: SentLedger, 
                                 publish=Percentiles.of(ledger.publish_ms),
                                 publish_cpu=Percentiles.of(ledger.publish_cpu_ms)),
         sent=[SentFrame(seq=s, t_i=t, bytes=b, wall_us=w) for s, t, b, w in ledger.sent],
+        skipped=skips.counts,
     )
 
 
@@ -42,5 +44,6 @@ def summary_rows(report: InfraReport, path: Path | None) -> dict[str, str]:
         "sent": f"{report.bps:.0f} B/s ({report.bytes_sent} B: "
                 f"{', '.join(f'{k} {v}' for k, v in report.bytes_by_channel.items())})",
         "budget cut": ", ".join(f"{k} {v}" for k, v in report.budget_cut.items()),
+        "skipped": skipped_row(report.skipped),
         "report": str(path) if path is not None else "not written (no --report)",
     }

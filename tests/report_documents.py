@@ -6,6 +6,10 @@ import copy
 
 from evaluation.reports import SCHEMA_VERSION
 
+NOTHING_SKIPPED = {"vehicle": {"sensor_unreadable": 0, "calibration_unreadable": 0, "record_malformed": 0},
+                   "infrastructure": {"sensor_unreadable": 0, "calibration_unreadable": 0, "record_malformed": 0},
+                   "cooperative": {"pair_malformed": 0, "labels_unreadable": 0}}
+
 P = {"p50": 10.0, "p95": 20.0}
 NONE = {"p50": None, "p95": None}
 
@@ -40,6 +44,9 @@ VEHICLE = {
                              "offroad_rate": {"avg": None}}},
     "not_counted": {"frames_without_infra": 2, "frames_not_processed": 0, "messages_rejected": 1,
                     "frames_without_ground_truth": 0},
+    "skipped": {**NOTHING_SKIPPED, "vehicle": {"sensor_unreadable": 1, "calibration_unreadable": 0,
+                                               "record_malformed": 0},
+                "cooperative": {"pair_malformed": 0, "labels_unreadable": 2}},
 }
 
 INFRA = {
@@ -52,6 +59,8 @@ INFRA = {
     "compute_ms": {"perceive": P, "infra_frame": P, "publish": {"p50": 0.2, "p95": 0.3}, "publish_cpu": NONE},
     "sent": [{"seq": 0, "t_i": 1000000, "bytes": 450, "wall_us": 17}, {"seq": 1, "t_i": 1500000, "bytes": 450,
                                                                      "wall_us": 500017}],
+    "skipped": {**NOTHING_SKIPPED, "infrastructure": {"sensor_unreadable": 1, "calibration_unreadable": 0,
+                                                      "record_malformed": 0}},
 }
 
 

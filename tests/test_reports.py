@@ -25,6 +25,8 @@ def test_a_vehicle_report_reads_back_to_its_values_and_writes_back_to_the_same_j
                                         "plan": Percentiles(None, None)}
     assert report.link.outages[1] == [8.0, None] and report.latency_ms.max == 150.0
     assert report.metrics.detection["car_ap"] == 0.8
+    assert report.skipped["vehicle"]["sensor_unreadable"] == 1
+    assert report.skipped["cooperative"]["labels_unreadable"] == 2
     assert report.to_dict() == VEHICLE
     assert VehicleReport.from_json(report.to_json()) == report
     assert list(json.loads(report.to_json())) == list(VEHICLE)   # the keys in the order the nodes write them
@@ -34,6 +36,8 @@ def test_a_unit_report_reads_back_to_its_values_and_writes_back_to_the_same_json
     report = InfraReport.from_json(json.dumps(INFRA))
     assert report.fusion == "late" and report.budget_bps is None and report.sent[1].wall_us == 500017
     assert report.compute_ms.publish == Percentiles(0.2, 0.3) and report.compute_ms.publish_cpu.p95 is None
+    assert report.skipped["infrastructure"] == {"sensor_unreadable": 1, "calibration_unreadable": 0,
+                                                "record_malformed": 0}
     assert report.to_dict() == INFRA and InfraReport.from_json(report.to_json()) == report
 
 
@@ -73,6 +77,10 @@ def test_a_report_with_a_field_missing_is_refused_naming_it(path, said):
     (("frames", "without_infra"), 3, r"VehicleReport\.frames: Frames: 18 with and 3 without infrastructure"),
     (("clock",), "sundial", r"VehicleReport: VehicleReport: clock 'sundial' is not one of"),
     (("latency_ms", "p99"), 1.0, r"VehicleReport\.latency_ms: unknown p99"),
+    (("skipped", "vehicle", "sensor_unreadable"), -1, r"VehicleReport: VehicleReport: skipped below 0"),
+    (("skipped", "cooperative", "sensor_unreadable"), 1, r"VehicleReport: VehicleReport: skipped has .*, not every "
+                                                         r"reason of each side"),
+    (("skipped", "vehicle"), None, r"VehicleReport\.skipped\.vehicle is None, not dict"),
 ])
 def test_a_report_with_a_malformed_field_is_refused_naming_it(path, value, said):
     with pytest.raises(ReportError, match=said):

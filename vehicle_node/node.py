@@ -27,6 +27,7 @@ from scenarios.calib import PoseChain
 from scenarios.dataset import VEHICLE as VEHICLE_SIDE
 from scenarios.ego import EgoTrack
 from scenarios.resolve import resolve_scene
+from scenarios.skips import SkipLedger
 
 from . import CONSOLE
 from .config import VehicleConfig
@@ -112,6 +113,9 @@ class VehicleNode:
         config = self.config
         resolved = resolve_scene(scene).for_vehicle(config.vehicle_id)
         dataset = resolved.open()
+        dataset.keep_posed_frames(VEHICLE_SIDE, resolved.sequence)   # the track and the truth read every pose
+        skips = SkipLedger(CONSOLE.say)
+        skips.took(dataset.skipped)
         units = dataset.units(resolved.sequence)
         if spec is not None and spec.sequence not in units:
             raise SystemExit(f"vehicle-node: the infrastructure replays sequence {spec.sequence}, which is not "
@@ -145,8 +149,8 @@ class VehicleNode:
         intake = self.intake = Intake(config, timeline, self.inbox, self.recorder, fuser=pipeline.fuser)
         observers = ([Dump(config.dump)] if config.dump else []) + ([Video(config.video)] if config.video else [])
         run = _Run(dataset=dataset, frames=frames, track=EgoTrack.of(dataset, resolved.sequence),
-                   pipeline=pipeline, metrics=RunMetrics(dataset, resolved.sequence), t0=timeline.t0_us,
-                   observers=observers)
+                   pipeline=pipeline, metrics=RunMetrics(dataset, resolved.sequence, skips), t0=timeline.t0_us,
+                   skips=skips, observers=observers)
         bar = None if config.verbose else tqdm(total=len(frames), unit="frame", desc="vehicle", file=sys.stderr)
         try:
             for k, frame in enumerate(frames):
@@ -212,7 +216,7 @@ class VehicleNode:
                           PoseChain(run.dataset.variant, links["lidar_to_novatel"], links["novatel_to_world"],
                                     h.frame.T_inf_world, pair.system_error_offset if pair else (0.0, 0.0)).T_inf_veh)
                  for h in held]
-        sensor = SensorFrame.of(run.dataset, frame)
+        sensor = run.pipeline.sensor(SensorFrame.of(run.dataset, frame), run.skips)
         result = run.pipeline.step(sensor, run.track.command(k), units)
         run.frame_ms.append((time.perf_counter() - started) * 1e3)
         run.fusion_ms.append(run.frame_ms[-1] - result.stage_ms["perception"])

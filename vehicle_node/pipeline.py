@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Sequence
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -21,8 +21,11 @@ from models.learned.weights import weights_dir
 from models.mapping import MAPPING_REACH_M, POLYLINE_POINTS, MapElements, MapPerception
 from models.perception import Perception, SensorFrame
 from models.planner import HISTORY_FRAMES
+from scenarios.dataset import VEHICLE
+from scenarios.errors import DatasetError
 from scenarios.geometry import VEHICLE_GRID
 from scenarios.maps import HDMap
+from scenarios.skips import Skip, SkipLedger
 
 __all__ = ["STAGES", "FrameResult", "FusedScene", "UnitView", "VehiclePipeline"]
 
@@ -74,6 +77,18 @@ class VehiclePipeline:
     def planner(self) -> LearnedPlanner:  # loaded when first planned with: training fuses without one
         return LearnedPlanner.load(self.hd_map, VEHICLE_GRID, self.weights)
 
+    def sensor(self, frame: SensorFrame, skips: SkipLedger) -> SensorFrame:
+        """The frame as the vehicle's detectors get it: its cloud read once where they read points;
+        one that cannot be read is counted on ``skips`` and given as a sensor that saw nothing (an
+        empty cloud: no detections of the vehicle's own that frame; what the units sent is fused)."""
+        if not self.perception.reads_points:
+            return frame
+        try:
+            return frame.with_cloud()
+        except DatasetError as e:
+            skips.skip(VEHICLE, Skip.SENSOR, e)
+            return frame.blind()
+
     def step(self, sensor: SensorFrame, command: str, units: Sequence[UnitView] = ()) -> FrameResult:
         clock = Stopwatch()
         scene = self.fuse(sensor, units, clock)
@@ -87,8 +102,8 @@ class VehiclePipeline:
         """Own perception, then the mode's fusion with every unit's frame, sequentially in the
         units' order (frames in time order: tracking and the id handover carry over)."""
         clock = clock or Stopwatch()
-        if self.union_perception is not None and sensor.points is None:  # read once, for both detectors
-            sensor = replace(sensor, points=sensor.cloud())
+        if self.union_perception is not None:  # read once, for both detectors
+            sensor = sensor.with_cloud()
         own = self.perception.perceive(sensor)
         lanes = self.mapper.perceive(sensor.T_sensor_world) if self.mapper else \
             MapElements(np.zeros((0, POLYLINE_POINTS, 2), np.float32), np.zeros(0, np.uint8))

@@ -6,10 +6,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from evaluation.reports import (Arrival, Frames, LaneCounts, Latency, Link, MessageBytes, Metrics, NotCounted,
-                                Percentiles, Plausibility, SenderWire, VehicleCompute, VehicleReport, Wire)
+                                Percentiles, Plausibility, SenderWire, VehicleCompute, VehicleReport, Wire,
+                                skipped_row)
 from evaluation.run_metrics import RunMetrics
 from protocol.messages import CHANNELS
 from scenarios.dataset import Dataset
+from scenarios.skips import SkipLedger
 
 from . import CONSOLE
 from .config import VehicleConfig
@@ -26,6 +28,7 @@ class RunTally:
     frames: list
     metrics: RunMetrics
     t0: int
+    skips: SkipLedger    # what of the root the replay left out
     processed: int = 0
     with_infra: int = 0
     interrupted: bool = False
@@ -101,6 +104,7 @@ def build_report(config: VehicleConfig, scene: str, sequence: str | None, run: R
                                messages_rejected=sum(w.rejected.values()),
                                frames_without_ground_truth=sum(run.dataset.pair_or_none(f.frame_id) is None
                                                                for f in done)),
+        skipped=run.skips.counts,
     )
 
 
@@ -115,6 +119,7 @@ def summary_rows(report: VehicleReport, path: Path | None) -> dict[str, str]:
         "latency": "no infrastructure frame used" if latency.p50 is None else
                    f"p50 {latency.p50:.0f} ms, p95 {latency.p95:.0f} ms",
         "car AP": "no ground truth" if car_ap is None else f"{car_ap:.3f}",
+        "skipped": skipped_row(report.skipped),
         "collision rate": "no ground truth" if collisions is None else
                           f"{collisions:.2f} % (mean over 2.5, 3.5 and 4.5 s)",
         "report": str(path) if path is not None else "not written (no --report)",

@@ -36,7 +36,7 @@ fusion runs apart: the backbone's features of a frame, and tracked detections of
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable, ClassVar, Protocol, runtime_checkable
 
@@ -73,6 +73,15 @@ class SensorFrame:
         if self.pointcloud_path is None:
             raise DatasetError(f"{self.side} frame {self.frame_id}", None, "no point cloud")
         return read_pcd(self.pointcloud_path)
+
+    def with_cloud(self) -> "SensorFrame":
+        """The frame with its cloud in memory, read once for every stage that reads it (a missing or
+        malformed file is a ``DatasetError`` naming it)."""
+        return self if self.points is not None else replace(self, points=self.cloud())
+
+    def blind(self) -> "SensorFrame":
+        """The frame as a sensor that gave nothing: an empty cloud (its file could not be read)."""
+        return replace(self, points=np.zeros((0, 4), np.float32))
 
     @classmethod
     def of(cls, dataset: Dataset, frame: SideFrame) -> "SensorFrame":
