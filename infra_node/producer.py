@@ -50,18 +50,17 @@ class HybridProducer:
                                                 compact_flow=self.compact_flow, say=CONSOLE.say))
 
     def perceive(self, frame: SideFrame, skips: SkipLedger | None = None) -> Capture | None:
-        """The frame perceived; where its cloud cannot be read, None, counted on ``skips`` (that frame
-        then has nothing of the unit's, and its tracks miss it as a detector's would), or without
-        ``skips`` the ``DatasetError`` naming the file."""
-        sensor = SensorFrame.of(self.dataset, frame)
-        if self.sender.reads_cloud() or self.perception.reads_points:  # read once, for the backend and the wire
-            try:
-                sensor = sensor.with_cloud()
-            except DatasetError as e:
-                if skips is None:
-                    raise
-                skips.skip(INFRASTRUCTURE, Skip.SENSOR, e)
-                return None
+        """The frame perceived; where what its backend perceives it from (its cloud, its labels)
+        cannot be read, None, counted on ``skips`` (that frame then has nothing of the unit's, and
+        its tracks miss it as a detector's would), or without ``skips`` the ``DatasetError`` naming
+        the file."""
+        try:   # read once, for the backend and for the wire
+            sensor = self.perception.read(SensorFrame.of(self.dataset, frame))
+        except DatasetError as e:
+            if skips is None:
+                raise
+            skips.skip(INFRASTRUCTURE, Skip.SENSOR, e)
+            return None
         dets = self.perception.perceive(sensor)
         dets = dets.subset(np.argsort(-dets.scores, kind="stable"))
         return Capture(dets, sensor.T_sensor_world, self.sender.keep(sensor, dets))

@@ -19,12 +19,20 @@ import pytest
 
 from evaluation.ground_truth import SequenceTruth
 from evaluation.pair import run_pair
-from models.perception import SensorFrame
+from models.perception import PerceptionSource, SensorFrame, build_perception
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE, Dataset
 from scenarios.errors import CalibrationError, DatasetError
 from scenarios.resolve import resolve_scene
 from scenarios.skips import COOPERATIVE, REASONS, Skip, SkipLedger
 from vehicle_node.pipeline import VehiclePipeline
+
+# the two ways a node reads its sensor (VehiclePipeline.sensor takes the pipeline: these stand for one):
+# the lidar backend's cloud, the emulated backend's own labels
+LIDAR = SimpleNamespace(perception=SimpleNamespace(read=SensorFrame.with_cloud))
+
+
+def emulated(dataset: Dataset, side: str) -> SimpleNamespace:
+    return SimpleNamespace(perception=build_perception("emulated", PerceptionSource(dataset, side, 0, "bad-files")))
 
 SCENE = "occluded-crossing@3s"
 
@@ -155,13 +163,22 @@ def test_an_unreadable_cloud_is_a_sensor_that_saw_nothing(root, breaking):
     with pytest.raises(DatasetError, match=str(pcd)):
         sensor.cloud()
     ledger = said([])
-    lidar = SimpleNamespace(perception=SimpleNamespace(reads_points=True))
-    seen = VehiclePipeline.sensor(lidar, sensor, ledger)
-    assert seen.points.shape == (0, 4) and ledger.counts[VEHICLE]["sensor_unreadable"] == 1
-    fine = VehiclePipeline.sensor(lidar, SensorFrame.of(ds, ds.frame(VEHICLE, "000006")), ledger)
+    seen = VehiclePipeline.sensor(LIDAR, sensor, ledger)
+    assert seen.points.shape == (0, 4) and seen.blind and ledger.counts[VEHICLE]["sensor_unreadable"] == 1
+    fine = VehiclePipeline.sensor(LIDAR, SensorFrame.of(ds, ds.frame(VEHICLE, "000006")), ledger)
     assert len(fine.points) > 1000 and ledger.counts[VEHICLE]["sensor_unreadable"] == 1
-    labels_only = SimpleNamespace(perception=SimpleNamespace(reads_points=False))
-    assert VehiclePipeline.sensor(labels_only, sensor, ledger) is sensor   # nothing read: nothing to skip
+    assert VehiclePipeline.sensor(emulated(ds, VEHICLE), sensor, ledger) is sensor   # it reads no cloud
+
+
+def test_unreadable_side_labels_are_the_emulated_backend_s_sensor_that_saw_nothing(root):
+    (root / "vehicle-side" / "label" / "lidar" / "000005.json").write_text('[{"type": "Car"')
+    ds = Dataset(root)
+    ledger, backend = said([]), emulated(ds, VEHICLE)
+    seen = VehiclePipeline.sensor(backend, SensorFrame.of(ds, ds.frame(VEHICLE, "000005")), ledger)
+    assert seen.blind and ledger.counts[VEHICLE]["sensor_unreadable"] == 1
+    assert len(backend.perception.perceive(seen)) == 0 and len(backend.perception.obstacles(seen)) == 0
+    fine = VehiclePipeline.sensor(backend, SensorFrame.of(ds, ds.frame(VEHICLE, "000006")), ledger)
+    assert len(backend.perception.perceive(fine)) > 0 and ledger.counts[VEHICLE]["sensor_unreadable"] == 1
 
 
 # --- both nodes, every kind of bad file at once -----------------------------------------------------
@@ -244,11 +261,12 @@ def replay_in_process(root: Path) -> SkipLedger:
     ds.keep_posed_frames(VEHICLE, sequence)
     ds.keep_posed_frames(INFRASTRUCTURE, ds.units(sequence)[0])
     ledger.took(ds.skipped)
-    lidar = SimpleNamespace(perception=SimpleNamespace(reads_points=True))
     for side in (VEHICLE, INFRASTRUCTURE):
+        labels = emulated(ds, side)
         for frame in ds.sequence_frames(side, sequence if side == VEHICLE else ds.units(sequence)[0]):
-            sensor = VehiclePipeline.sensor(lidar, SensorFrame.of(ds, frame), ledger)
+            sensor = VehiclePipeline.sensor(LIDAR, SensorFrame.of(ds, frame), ledger)
             assert sensor.points.ndim == 2 and sensor.points.shape[1] == 4
+            labels.perception.perceive(VehiclePipeline.sensor(labels, SensorFrame.of(ds, frame), ledger))
     truth = SequenceTruth(ds, sequence, ledger)
     for k in range(len(truth.frames)):
         truth.at(k)

@@ -40,6 +40,9 @@ class CloudReader:
     found: Detections = field(default_factory=Detections.empty)
     clouds: list = field(default_factory=list)
 
+    def read(self, frame: SensorFrame) -> SensorFrame:
+        return frame.with_cloud()
+
     def perceive(self, frame: SensorFrame) -> Detections:
         self.clouds.append(frame.cloud())
         return self.found

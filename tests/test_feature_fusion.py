@@ -192,6 +192,9 @@ class StagedBackend:
     own: np.ndarray = field(default_factory=lambda: relu_features(1))
     seen: list = field(default_factory=list)
 
+    def read(self, frame: SensorFrame) -> SensorFrame:
+        return frame
+
     def perceive(self, frame: SensorFrame) -> Detections:
         return self.detect(frame, self.features(frame))
 

@@ -211,6 +211,9 @@ class Blind:
     reads_points: ClassVar[bool] = False
     weights_stack: ClassVar[str] = "emulated"
 
+    def read(self, frame: SensorFrame) -> SensorFrame:
+        return frame
+
     def perceive(self, frame: SensorFrame) -> Detections:
         return Detections.empty()
 

@@ -78,16 +78,14 @@ class VehiclePipeline:
         return LearnedPlanner.load(self.hd_map, VEHICLE_GRID, self.weights)
 
     def sensor(self, frame: SensorFrame, skips: SkipLedger) -> SensorFrame:
-        """The frame as the vehicle's detectors get it: its cloud read once where they read points;
-        one that cannot be read is counted on ``skips`` and given as a sensor that saw nothing (an
-        empty cloud: no detections of the vehicle's own that frame; what the units sent is fused)."""
-        if not self.perception.reads_points:
-            return frame
+        """The frame as the vehicle's detectors get it, what its backend perceives it from read once;
+        one that cannot be read is counted on ``skips`` and given as a sensor that saw nothing (no
+        detections of the vehicle's own that frame; what the units sent is fused)."""
         try:
-            return frame.with_cloud()
+            return self.perception.read(frame)
         except DatasetError as e:
             skips.skip(VEHICLE, Skip.SENSOR, e)
-            return frame.blind()
+            return frame.seeing_nothing()
 
     def step(self, sensor: SensorFrame, command: str, units: Sequence[UnitView] = ()) -> FrameResult:
         clock = Stopwatch()

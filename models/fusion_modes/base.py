@@ -92,10 +92,6 @@ class Sender:
     def __init__(self, side: UnitSide):
         self.side = side
 
-    def reads_cloud(self) -> bool:
-        """Whether ``keep`` needs the capture's point cloud read (once, for the backend and the wire)."""
-        return False
-
     def keep(self, sensor: SensorFrame, detections: Detections) -> object:
         return None
 

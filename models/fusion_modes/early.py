@@ -49,9 +49,6 @@ def merge_clouds(own: np.ndarray, units: Sequence[tuple[np.ndarray, np.ndarray]]
 
 
 class CloudSender(Sender):
-    def reads_cloud(self) -> bool:
-        return self.side.perception.reads_points
-
     def keep(self, sensor: SensorFrame, detections: Detections) -> np.ndarray | None:
         return sensor.points
 

@@ -64,6 +64,7 @@ class SensorFrame:
     pointcloud_path: Path | None = None
     image_path: Path | None = None
     points: np.ndarray | None = None   # (N, 4) x y z intensity in the sensor frame, instead of the file
+    blind: bool = False                # what its backend perceives it from could not be read: it saw nothing
 
     def cloud(self) -> np.ndarray:
         """The frame's points, ``(N, 4)`` float32 ``x y z intensity`` (0-255) in the sensor frame: the
@@ -79,9 +80,9 @@ class SensorFrame:
         malformed file is a ``DatasetError`` naming it)."""
         return self if self.points is not None else replace(self, points=self.cloud())
 
-    def blind(self) -> "SensorFrame":
-        """The frame as a sensor that gave nothing: an empty cloud (its file could not be read)."""
-        return replace(self, points=np.zeros((0, 4), np.float32))
+    def seeing_nothing(self) -> "SensorFrame":
+        """The frame as a sensor that gave nothing (its file could not be read): ``blind``, an empty cloud."""
+        return replace(self, points=np.zeros((0, 4), np.float32), blind=True)
 
     @classmethod
     def of(cls, dataset: Dataset, frame: SideFrame) -> "SensorFrame":
@@ -94,6 +95,12 @@ class SensorFrame:
 class Perception(Protocol):
     reads_points: ClassVar[bool]
     weights_stack: ClassVar[str]
+
+    def read(self, frame: SensorFrame) -> SensorFrame:
+        """The frame with what the backend perceives it from in memory (its cloud, its labels), read
+        once for every stage; a missing or unreadable file is a ``DatasetError`` naming it, and a
+        node then perceives ``frame.seeing_nothing()`` instead."""
+        ...
 
     def perceive(self, frame: SensorFrame) -> Detections: ...
 

@@ -178,6 +178,9 @@ class CachedPerception:
     def _path(self, key: str) -> Path:
         return self.root / key[:2] / key
 
+    def read(self, frame: SensorFrame) -> SensorFrame:
+        return self.backend.read(frame)
+
     def perceive(self, frame: SensorFrame) -> Detections:
         self._key = frame_key(self._key, frame)
         entry = _read(self._path(self._key))

@@ -77,16 +77,23 @@ class EmulatedPerception:
         self._last: tuple[str, LabelSet] | None = None
 
     def labels(self, frame: SensorFrame) -> LabelSet:
-        """A frame's labels, read once for its detections and its obstacles."""
+        """A frame's labels, read once for its detections and its obstacles (none where they could not be read)."""
         if self._last is None or self._last[0] != frame.frame_id:
-            self._last = (frame.frame_id, self.read_labels(frame))
+            self._last = (frame.frame_id, LabelSet(f"{frame.side} frame {frame.frame_id}", ()) if frame.blind
+                          else self.read_labels(frame))
         return self._last[1]
+
+    def read(self, frame: SensorFrame) -> SensorFrame:
+        self.labels(frame)   # its sensor is the side's label file
+        return frame
 
     def _new_id(self) -> int:
         self.next_id += 1
         return self.next_id - 1
 
     def perceive(self, frame: SensorFrame) -> Detections:
+        if frame.blind:   # a sensor that gave nothing detects nothing, not even a false positive
+            return Detections.empty()
         rng, noise = self.rng, self.noise
         objects = [o for o in self.labels(frame).objects if o.category is not None]
         boxes = np.array([o.box for o in objects]).reshape(-1, 7)

@@ -58,6 +58,9 @@ class LidarPerception:
         self._last: _Seen | None = None
         self.stage_ms: dict[str, float] = {}   # the last frame's, by STAGES (bench/detector.py reads them)
 
+    def read(self, frame: SensorFrame) -> SensorFrame:
+        return frame.with_cloud()
+
     def perceive(self, frame: SensorFrame) -> Detections:
         return self.detect(frame, self.features(frame))
 

@@ -117,6 +117,9 @@ class ResultsPerception:
         self._ids = FileIds()
         self._last: tuple[str, np.ndarray] | None = None   # the last frame's detection boxes
 
+    def read(self, frame: SensorFrame) -> SensorFrame:
+        return frame   # a missing or malformed detections file is a frame without detections, counted
+
     def perceive(self, frame: SensorFrame) -> Detections:
         self.counts["frames"] += 1
         parsed = self._read(self.directory / f"{frame.frame_id}.json", frame)
