@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from models.fusion_modes import MODES
 from protocol.codec import decode, decode_channels, encode
-from protocol.spec import ReplaySpec
+from protocol.spec import Preparing, ReplaySpec, answer_of
 from protocol.messages import (
     CHANNELS,
     MAX_PAYLOAD_BYTES,
@@ -652,3 +652,17 @@ def test_the_replay_spec_round_trips_and_names_what_is_wrong():
         with pytest.raises(WireError) as refused:
             ReplaySpec.from_json(json.dumps(bad).encode())
         assert refused.value.reason == reason
+
+
+def test_a_spec_answer_is_a_unit_getting_ready_or_its_spec_and_names_what_is_wrong():
+    spec = ReplaySpec("s", None, "rsu-0", "lockstep", 1.0, 10.0, 5, None, np.eye(4).tolist())
+    preparing = Preparing("s", "rsu-0", "getting ready: loading the perception weights")
+    assert answer_of(spec.to_json()) == spec and answer_of(preparing.to_json()) == preparing
+    for bad, reason in ((b"[]", Reason.MALFORMED), (b'{"preparing": "soon"}', Reason.FIELD_TYPE),
+                        (b'{"preparing": {"scene": "s", "rsu_id": "rsu-0"}}', Reason.FIELD_TYPE),
+                        (b'{"preparing": {"scene": "s", "rsu_id": "rsu-0", "doing": ""}}', Reason.FIELD_TYPE),
+                        (json.dumps({"preparing": {"scene": "s", "rsu_id": "r", "doing": "x" * 201}}).encode(),
+                         Reason.FIELD_TYPE)):
+        with pytest.raises(WireError) as refused:
+            answer_of(bad)
+        assert refused.value.reason == reason, bad
