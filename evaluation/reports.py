@@ -188,7 +188,6 @@ class _Summary(_Record):
         return cls(**percentiles(values, *(int(name[1:]) for name in names if name not in EXTREMES)), **extremes)
 
 
-
 # --- the parts both reports have ---------------------------------------------------------------
 @dataclass(frozen=True)
 class Percentiles(_Summary):

@@ -32,6 +32,7 @@ from scenarios.resolve import resolve_scene
 from scenarios.skips import SkipLedger
 
 from . import CONSOLE
+from .producer import HybridProducer
 from .publisher import Publisher
 from .report import InfraReport, build_report, summary_rows
 
@@ -142,8 +143,6 @@ def run(config: InfraConfig) -> InfraReport:
         backend = resolve_backend(config.perception, dataset, INFRASTRUCTURE, CONSOLE.say)
         fusion.require_backend(backend)
         answers.doing(f"getting ready: loading the perception weights for scene {config.scene}")
-        from .producer import HybridProducer  # the models: imported once the session is open, see above
-
         use_node_threads()
         perception = build_perception(backend,
                                       PerceptionSource(dataset, INFRASTRUCTURE, config.seed, config.scene,

@@ -9,11 +9,10 @@ import numpy as np
 from models import bev_features
 from models.detections import Detections
 from models.fusion_modes import DEFAULT, Sender, UnitSide, mode
-from models.perception import Perception, SensorFrame
+from models.perception import Perception, SensorFrame, read_sensor
 from protocol.messages import HybridFrame
-from scenarios.dataset import INFRASTRUCTURE, Dataset, SideFrame
-from scenarios.errors import DatasetError
-from scenarios.skips import Skip, SkipLedger
+from scenarios.dataset import Dataset, SideFrame
+from scenarios.skips import SkipLedger
 
 from . import CONSOLE
 
@@ -54,12 +53,8 @@ class HybridProducer:
         cannot be read, None, counted on ``skips`` (that frame then has nothing of the unit's, and
         its tracks miss it as a detector's would), or without ``skips`` the ``DatasetError`` naming
         the file."""
-        try:   # read once, for the backend and for the wire
-            sensor = self.perception.read(SensorFrame.of(self.dataset, frame))
-        except DatasetError as e:
-            if skips is None:
-                raise
-            skips.skip(INFRASTRUCTURE, Skip.SENSOR, e)
+        sensor = read_sensor(self.perception, SensorFrame.of(self.dataset, frame), skips)   # once, for the wire too
+        if sensor.blind:
             return None
         dets = self.perception.perceive(sensor)
         dets = dets.subset(np.argsort(-dets.scores, kind="stable"))

@@ -18,7 +18,7 @@ COOPERATIVE = "cooperative"   # the pairing records and the cooperative labels, 
 
 
 class Skip(StrEnum):
-    SENSOR = "sensor_unreadable"             # a frame's point cloud missing or unreadable
+    SENSOR = "sensor_unreadable"             # what a frame is perceived from (its cloud, its labels) unreadable
     CALIBRATION = "calibration_unreadable"   # a frame's calibration missing or unreadable
     RECORD = "record_malformed"              # a side's data_info.json record with a malformed field
     PAIR = "pair_malformed"                  # a pairing record malformed, or naming a frame no side has

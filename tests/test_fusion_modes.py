@@ -62,9 +62,6 @@ class UnitBoxesOnly(Fuser):
         boxes = [spatial_sync(late.unit_boxes(u.frame, np.eye(4)), u.T_inf_veh) for u in units]
         return replace(alone, detections=Detections.concatenate(boxes)) if boxes else alone
 
-    def refusal(self, frame: HybridFrame):
-        return None
-
 
 class NearFusion(FusionMode):
     name = "near"

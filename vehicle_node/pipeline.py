@@ -19,13 +19,11 @@ from models.learned.occupancy import LearnedOccupancy
 from models.learned.planner import LearnedPlanner
 from models.learned.weights import weights_dir
 from models.mapping import MAPPING_REACH_M, POLYLINE_POINTS, MapElements, MapPerception
-from models.perception import Perception, SensorFrame
+from models.perception import Perception, SensorFrame, read_sensor
 from models.planner import HISTORY_FRAMES
-from scenarios.dataset import VEHICLE
-from scenarios.errors import DatasetError
 from scenarios.geometry import VEHICLE_GRID
 from scenarios.maps import HDMap
-from scenarios.skips import Skip, SkipLedger
+from scenarios.skips import SkipLedger
 
 __all__ = ["STAGES", "FrameResult", "FusedScene", "UnitView", "VehiclePipeline"]
 
@@ -79,13 +77,9 @@ class VehiclePipeline:
 
     def sensor(self, frame: SensorFrame, skips: SkipLedger) -> SensorFrame:
         """The frame as the vehicle's detectors get it, what its backend perceives it from read once;
-        one that cannot be read is counted on ``skips`` and given as a sensor that saw nothing (no
-        detections of the vehicle's own that frame; what the units sent is fused)."""
-        try:
-            return self.perception.read(frame)
-        except DatasetError as e:
-            skips.skip(VEHICLE, Skip.SENSOR, e)
-            return frame.seeing_nothing()
+        one that cannot be read is a sensor that saw nothing (``read_sensor``: no detections of the
+        vehicle's own that frame; what the units sent is fused)."""
+        return read_sensor(self.perception, frame, skips)
 
     def step(self, sensor: SensorFrame, command: str, units: Sequence[UnitView] = ()) -> FrameResult:
         clock = Stopwatch()

@@ -47,6 +47,7 @@ from scenarios.dataset import Dataset, SideFrame
 from scenarios.errors import DatasetError
 from scenarios.geometry import BevGrid
 from scenarios.pcd import read_pcd
+from scenarios.skips import Skip, SkipLedger
 
 from ..detections import Detections
 
@@ -107,6 +108,18 @@ class Perception(Protocol):
     def obstacles(self, frame: SensorFrame) -> np.ndarray: ...
 
     def summary(self) -> dict: ...
+
+
+def read_sensor(perception: Perception, frame: SensorFrame, skips: SkipLedger | None) -> SensorFrame:
+    """``perception.read(frame)``; where its file cannot be read, the frame as a sensor that saw
+    nothing, counted on ``skips`` under its side (without ``skips``, the ``DatasetError``)."""
+    try:
+        return perception.read(frame)
+    except DatasetError as e:
+        if skips is None:
+            raise
+        skips.skip(frame.side, Skip.SENSOR, e)
+        return frame.seeing_nothing()
 
 
 @dataclass(frozen=True)
