@@ -14,15 +14,18 @@ import signal
 import sys
 import time
 
+import cv2
 import pytest
 
 from evaluation.pair import NodeProcess, free_port, run_pairs
+from infra_node.cli import parse as parse_infra
 from evaluation.reports import SCHEMA_VERSION, VehicleReport
 from models.learned.queries import MODULES
 from models.learned.weights import read as read_weights
 from models.learned.weights import save as save_weights
 from models.learned.weights import weights_dir
 from scenarios.resolve import resolve_scene
+from vehicle_node.cli import parse as parse_vehicle
 
 SCENE = "occluded-crossing@6s"   # the scene's first seconds: what these runs check needs no more
 WHOLE_SCENE = "occluded-crossing"   # a restart needs room in the scene for the new node to start
@@ -142,7 +145,9 @@ def test_a_recorded_run_replays_offline_with_identical_results(runs, tmp_path):
     replayed, broken = tmp_path / "replayed.json", tmp_path / "broken.rec"
     broken.write_bytes(b"not a recording")
     vehicle = [sys.executable, "-m", "vehicle_node.cli", "--replay"]
-    replay = NodeProcess([*vehicle, str(runs["recording"]), "--clock", "lockstep", "--report", str(replayed), *LINK])
+    dump, video = tmp_path / "frames.jsonl", tmp_path / "bev.avi"
+    replay = NodeProcess([*vehicle, str(runs["recording"]), "--clock", "lockstep", "--report", str(replayed), *LINK,
+                          "--dump", str(dump), "--video", str(video)])
     refused = NodeProcess([*vehicle, str(broken)])  # beside it: both only read
     try:
         assert replay.wait(120) == 0, replay.output[-2000:]
@@ -153,6 +158,16 @@ def test_a_recorded_run_replays_offline_with_identical_results(runs, tmp_path):
     again, recorded = VehicleReport.from_json(replayed.read_text()), runs["univ2x"].vehicle
     for part in ("frames", "metrics", "latency_ms", "link", "wire"):
         assert getattr(again, part) == getattr(recorded, part), part
+    # the replay's observers: a line per scored frame, and a video frame per frame
+    records = [json.loads(line) for line in dump.read_text().splitlines()]
+    assert len(records) == again.frames.vehicle - again.not_counted.frames_without_ground_truth
+    assert sum(r["infra_seq"] is not None for r in records) > 0
+    written = next(tmp_path.glob("bev.*"))   # (mp4 where this OpenCV writes it, else avi)
+    capture = cv2.VideoCapture(str(written))
+    try:
+        assert int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) == again.frames.vehicle
+    finally:
+        capture.release()
 
 
 @contextlib.contextmanager
@@ -290,3 +305,13 @@ def test_a_vehicle_refuses_queries_made_with_other_query_modules(tmp_path):
         for node in (infra, vehicle):
             node.stop()
 
+
+
+@pytest.mark.parametrize("node, flag", [("infra", "--rsu-id"), ("vehicle", "--vehicle-id")])
+@pytest.mark.parametrize("value", ["", "a/b", "rsu*", "x?", "#1", "$"])
+def test_a_node_id_that_is_not_one_key_chunk_is_refused_naming_it(node, flag, value, capsys):
+    parse = {"infra": parse_infra, "vehicle": parse_vehicle}[node]
+    with pytest.raises(SystemExit) as refused:
+        parse(["--scene", SCENE, flag, value])
+    assert refused.value.code == 2 and f"{flag}: {value!r} is not one key chunk" in capsys.readouterr().err
+    assert parse(["--scene", SCENE, flag, "rsu-7"]) is not None
