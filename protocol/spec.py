@@ -62,7 +62,7 @@ class ReplaySpec:
             raise WireError(Reason.FIELD_TYPE, f"spec: {e}") from None
 
 
-MAX_DOING_LEN = 200
+MAX_PREPARING_CHARS = 200
 
 
 @dataclass(frozen=True)
@@ -75,8 +75,8 @@ class Preparing:
 
     def __post_init__(self):
         for name in ("scene", "rsu_id", "doing"):
-            if not isinstance(getattr(self, name), str) or not 0 < len(getattr(self, name)) <= MAX_DOING_LEN:
-                raise WireError(Reason.FIELD_TYPE, f"preparing.{name}: expected a string of 1 to {MAX_DOING_LEN} "
+            if not isinstance(getattr(self, name), str) or not 0 < len(getattr(self, name)) <= MAX_PREPARING_CHARS:
+                raise WireError(Reason.FIELD_TYPE, f"preparing.{name}: expected a string of 1 to {MAX_PREPARING_CHARS} "
                                                    "characters")
 
     def to_json(self) -> bytes:

@@ -103,12 +103,12 @@ class ZenohSettings:
         """``role``'s settings: the endpoints given, or where none is, its default one."""
         if not given.get("listen") and not given.get("connect"):
             given = {**given, ("listen" if role == INFRA else "connect"): (DEFAULT_ENDPOINT,)}
-        return cls(**{name: tuple(value) if isinstance(value, list) else value for name, value in given.items()})
+        return cls(**given)
 
     @classmethod
     def of_args(cls, args: argparse.Namespace, role: str) -> "ZenohSettings":
         """The settings of the ``add_zenoh_arguments`` flags."""
-        return cls.for_role(role, mode=args.mode, listen=args.listen or (), connect=args.connect or (),
+        return cls.for_role(role, mode=args.mode, listen=tuple(args.listen or ()), connect=tuple(args.connect or ()),
                             multicast_scouting=args.multicast_scouting, shared_memory=args.shared_memory)
 
     def config(self) -> zenoh.Config:
