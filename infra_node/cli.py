@@ -8,7 +8,7 @@ from typing import NoReturn
 
 from models.bev_features import USED_CHANNELS
 from models.fusion_modes import DEFAULT as DEFAULT_FUSION
-from models.fusion_modes import MODES, SENDING
+from models.fusion_modes import CELL_THRESHOLD, MODES, SENDING
 from models.perception import PerceptionError, add_perception_argument, add_perception_cache_argument
 from protocol.auth import Signer
 from protocol.budget import BURST_SLOTS
@@ -42,6 +42,9 @@ def parse(argv: list[str] | None = None) -> InfraConfig:
                              + " (default: %(default)s)")
     parser.add_argument("--feature-channels", type=int, default=64, metavar="C",
                         help=f"channels of the early-fusion map ({USED_CHANNELS} to {MAX_FEATURE_CHANNELS})")
+    parser.add_argument("--cell-threshold", type=float, default=CELL_THRESHOLD, metavar="T",
+                        help="where2comm: the confidence (0 to 1) a cell of the unit's BEV map needs to be sent "
+                             "(default: %(default)g)")
     add_perception_argument(parser)
     add_perception_cache_argument(parser)
     parser.add_argument("--vehicles", type=int, default=1, metavar="N",
@@ -56,6 +59,8 @@ def parse(argv: list[str] | None = None) -> InfraConfig:
         parser.error("--hz and --rate must be > 0, --budget-bps >= 0 and --budget-burst >= 1")
     if args.vehicles < 1:
         parser.error("--vehicles must be >= 1")
+    if not 0.0 <= args.cell_threshold <= 1.0:
+        parser.error("--cell-threshold must be in [0, 1]")
     if not USED_CHANNELS <= args.feature_channels <= MAX_FEATURE_CHANNELS:
         parser.error(f"--feature-channels must be in [{USED_CHANNELS}, {MAX_FEATURE_CHANNELS}]")
     try:
@@ -64,7 +69,8 @@ def parse(argv: list[str] | None = None) -> InfraConfig:
         parser.error(str(e))
     return InfraConfig(scene=args.scene, rsu_id=args.rsu_id, hz=args.hz, rate=args.rate, budget_bps=args.budget_bps,
                        clock=args.clock, seed=args.seed, fusion=args.fusion, feature_channels=args.feature_channels,
-                       signer=signer, vehicles=args.vehicles, report=args.report, verbose=args.verbose,
+                       cell_threshold=args.cell_threshold, signer=signer, vehicles=args.vehicles, report=args.report,
+                       verbose=args.verbose,
                        zenoh=ZenohSettings.of_args(args, INFRA),
                        budget_burst=args.budget_burst, perception=args.perception,
                        perception_cache=args.perception_cache)

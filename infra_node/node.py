@@ -19,7 +19,7 @@ from tqdm import tqdm
 from models.learned.weights import use_node_threads
 from models.perception import DEFAULT as DEFAULT_PERCEPTION
 from models.fusion_modes import DEFAULT as DEFAULT_FUSION
-from models.fusion_modes import mode
+from models.fusion_modes import CELL_THRESHOLD, mode
 from models.perception import PerceptionSource, build_perception, resolve_backend
 from protocol.budget import BURST_SLOTS, ByteBudget
 from protocol.auth import Signer
@@ -51,6 +51,7 @@ class InfraConfig:
     seed: int = 0
     fusion: str = DEFAULT_FUSION   # what it sends: the fusion mode (models.fusion_modes) whose sender builds its frames
     feature_channels: int = 64
+    cell_threshold: float = CELL_THRESHOLD   # where2comm's: the confidence a BEV cell needs to be sent
     signer: Signer | None = None   # signs every frame and tick
     vehicles: int = 1              # how many vehicles to wait for before the replay starts
     report: Path | None = None
@@ -151,7 +152,7 @@ def run(config: InfraConfig) -> InfraReport:
         # under a budget the query flow travels in the shipped basis: 32 coefficients, not 256 numbers
         producer = HybridProducer(dataset, resolved.sequence, config.rsu_id, config.seed, perception,
                                   fusion=config.fusion, feature_channels=config.feature_channels,
-                                  compact_flow=config.budget_bps is not None)
+                                  cell_threshold=config.cell_threshold, compact_flow=config.budget_bps is not None)
         # scene time zero, the same for every unit of the scene: the first capture of any of them or the vehicle
         sides = [dataset.sequence_frames(INFRASTRUCTURE, u) for u in dataset.units(resolved.sequence)]
         sides += [frames, dataset.sequence_frames(VEHICLE_SIDE, resolved.sequence)]

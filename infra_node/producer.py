@@ -8,7 +8,7 @@ import numpy as np
 
 from models import bev_features
 from models.detections import Detections
-from models.fusion_modes import DEFAULT, Sender, UnitSide, mode
+from models.fusion_modes import CELL_THRESHOLD, DEFAULT, Sender, UnitSide, mode
 from models.perception import Perception, SensorFrame, read_sensor
 from protocol.messages import HybridFrame
 from scenarios.dataset import Dataset, SideFrame
@@ -40,13 +40,15 @@ class HybridProducer:
     fusion: str = DEFAULT
     feature_channels: int = bev_features.DEFAULT_CHANNELS
     compact_flow: bool = False   # the query flow as its coefficients in the flow basis (an eighth of the bytes)
+    cell_threshold: float = CELL_THRESHOLD   # where2comm's: the confidence a BEV cell needs to be sent
     sender: Sender = field(init=False)
 
     def __post_init__(self):
         self.mode = mode(self.fusion)
         self.sender = self.mode.sender(UnitSide(dataset=self.dataset, sequence=self.sequence, seed=self.seed,
                                                 perception=self.perception, feature_channels=self.feature_channels,
-                                                compact_flow=self.compact_flow, say=CONSOLE.say))
+                                                compact_flow=self.compact_flow, cell_threshold=self.cell_threshold,
+                                                say=CONSOLE.say))
 
     def perceive(self, frame: SideFrame, skips: SkipLedger | None = None) -> Capture | None:
         """The frame perceived; where what its backend perceives it from (its cloud, its labels)

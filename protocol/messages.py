@@ -16,8 +16,8 @@ import numpy as np
 
 from scenarios.classes import CLASSES
 
-SCHEMA_VERSION = 5  # 2: lanes carry element ids; 3: dense maps travel as zstd frames; 4: the raw point cloud;
-# 5: the detector backbone's BEV features
+SCHEMA_VERSION = 6  # 2: lanes carry element ids; 3: dense maps travel as zstd frames; 4: the raw point cloud;
+# 5: the detector backbone's BEV features; 6: boxes carry their velocities, and where2comm's sparse BEV cells
 PRECISIONS = ("float32", "float16", "uint8")  # occupancy precisions, highest first; each is p0's dtype name
 QUERY_PRECISIONS = ("float32", "float16", "int8")  # query precisions, highest first; int8 with a scale per row
 
@@ -385,15 +385,18 @@ class OccupancyChannel(Channel):
 
 @dataclass(frozen=True, eq=False)
 class BoxChannel(RowChannel):
-    """Late fusion: the infrastructure's decoded boxes, one row per object, in its frame."""
+    """Late fusion: the infrastructure's decoded boxes, one row per object, in its frame, with
+    their tracked velocities (what the receiver moves them by to its own time)."""
 
     NAME: ClassVar[str] = "boxes"
     ARRAYS: ClassVar[dict[str, ArraySpec]] = {
         "boxes": ArraySpec(("<f4",), (_AGENTS, 7)),  # (x, y, z, l, w, h, yaw), metres and radians
+        "velocities": ArraySpec(("<f4",), (_AGENTS, 2)),  # (vx, vy), metres per second
         **_SCORED_OBJECTS,
     }
 
     boxes: np.ndarray
+    velocities: np.ndarray
     track_ids: np.ndarray
     scores: np.ndarray
     classes: np.ndarray
@@ -500,6 +503,45 @@ class BevFeatureChannel(Channel):
         return cls(np.clip(features, -_FLOAT16_MAX, _FLOAT16_MAX).astype(np.float16))
 
 
+_CELLS = Dim("cells", 0, MAX_BEV_CELLS * MAX_BEV_CELLS)
+
+
+@dataclass(frozen=True, eq=False)
+class BevCellChannel(RowChannel):
+    """Where2comm: the cells of the sender's detector backbone BEV map where its own detection
+    confidence reached its threshold, one row per cell: the cell's flat index ``row * cols +
+    col`` over its side's output grid, that confidence (a budget keeps the most confident
+    cells), and its ``C`` features as float16 (:meth:`of_cells` casts, ``values`` is its inverse)."""
+
+    NAME: ClassVar[str] = "bev_cells"
+    ARRAYS: ClassVar[dict[str, ArraySpec]] = {
+        "cells": ArraySpec(("<i4",), (_CELLS,)),
+        "scores": ArraySpec(("<f4",), (_CELLS,)),
+        "features": ArraySpec(("<f2",), (_CELLS, Dim("feature channels", 1, MAX_FEATURE_CHANNELS))),
+    }
+
+    cells: np.ndarray
+    scores: np.ndarray
+    features: np.ndarray
+
+    def __post_init__(self) -> None:
+        self._check_arrays()
+        _check_range("bev_cells.cells", self.cells, 0, MAX_BEV_CELLS * MAX_BEV_CELLS - 1, Reason.LIMIT)
+        _check_range("bev_cells.scores", self.scores, 0.0, 1.0, Reason.PROBABILITY)
+        if len(np.unique(self.cells)) != len(self.cells):
+            raise WireError(Reason.LIMIT, "bev_cells.cells: a cell appears twice")
+
+    @classmethod
+    def of_cells(cls, cells: np.ndarray, scores: np.ndarray, features: np.ndarray) -> BevCellChannel:
+        """Cells ``(N,)``, their confidences ``(N,)`` and ``(N, C)`` float features at float16,
+        clipped to its range; features that are not finite are refused."""
+        check_type("bev_cells.features", features, np.ndarray)
+        if not np.isfinite(features).all():
+            raise WireError(Reason.NON_FINITE, "bev_cells.features: holds NaN or infinity")
+        return cls(np.asarray(cells, np.int32), np.asarray(scores, np.float32),
+                   np.clip(features, -_FLOAT16_MAX, _FLOAT16_MAX).astype(np.float16))
+
+
 # The channels, one line each: a hybrid frame has a field for each, and the codec, the budget and
 # the link corruption take each one as its class says. A frame carries those of its fusion mode only.
 CHANNEL_TYPES: dict[str, type[Channel]] = {cls.NAME: cls for cls in (
@@ -510,6 +552,7 @@ CHANNEL_TYPES: dict[str, type[Channel]] = {cls.NAME: cls for cls in (
     FeatureChannel,
     PointChannel,
     BevFeatureChannel,
+    BevCellChannel,
 )}
 CHANNELS = tuple(CHANNEL_TYPES)
 

@@ -135,3 +135,34 @@ def _cell_centres(grid: BevGrid) -> np.ndarray:
 
 VEHICLE_GRID = BevGrid(-50.0, 50.0, -50.0, 50.0)
 INFRA_GRID = BevGrid(0.0, 100.0, -50.0, 50.0)
+
+
+class PoseHistory:
+    """A sensor's recent poses in the world by time (microseconds), frames in time order, the
+    last ``keep_us`` of them: where the sensor was when another's data was captured."""
+
+    def __init__(self, keep_us: int):
+        self.keep_us = keep_us
+        self.times: list[int] = []
+        self.poses: list[np.ndarray] = []
+
+    def add(self, t_us: int, T_world: np.ndarray) -> None:
+        self.times.append(int(t_us))
+        self.poses.append(np.asarray(T_world, np.float64))
+        while self.times[-1] - self.times[0] > self.keep_us:
+            del self.times[0], self.poses[0]
+
+    def at(self, t_us: int) -> np.ndarray | None:
+        """The pose at ``t_us``: its translation interpolated between the two frames around it, its
+        rotation the nearer one's (10 Hz frames turn a car by at most a degree or two); the
+        oldest or newest held outside them; None with none held."""
+        if not self.times:
+            return None
+        k = int(np.searchsorted(self.times, t_us))
+        if k == 0 or k == len(self.times):
+            return self.poses[min(k, len(self.times) - 1)].copy()
+        (t0, t1), (T0, T1) = self.times[k - 1:k + 1], self.poses[k - 1:k + 1]
+        w = (t_us - t0) / (t1 - t0)
+        out = (T0 if w < 0.5 else T1).copy()
+        out[:3, 3] = (1 - w) * T0[:3, 3] + w * T1[:3, 3]
+        return out

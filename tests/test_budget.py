@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from infra_node.cli import parse
-from protocol.budget import BURST_SLOTS, PRECISION_LADDER, ByteBudget, LaneSchedule, select
+from protocol.budget import BURST_SLOTS, PRECISION_LADDER, ROWS_SENT, ByteBudget, LaneSchedule, select
 from protocol.codec import decode, encode
 from protocol.messages import PRECISIONS, QUERY_PRECISIONS, AgentChannel, HybridFrame, OccupancyChannel
 from test_codec import assert_same, make_frame
@@ -63,7 +63,8 @@ def assert_consistent(selection, budget: int) -> None:
 def test_no_budget_sends_everything_as_is():
     selection = select(FRAME, None)
     assert selection.frame is FRAME and selection.encoded.payload == encode(FRAME).payload
-    assert selection.sent == {"agents": 100, "lanes": 50, "boxes": 0} and not any(selection.cut.values())
+    assert selection.sent == {**dict.fromkeys(ROWS_SENT, 0), "agents": 100, "lanes": 50}
+    assert not any(selection.cut.values())
     assert selection.occupancy_precision == "float32" and not selection.cut["occupancy"]
 
 

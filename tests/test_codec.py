@@ -63,6 +63,7 @@ def make_frame(agents: int = 100, lanes: int = 50, query_dim: int = 256,
             rng.uniform(-1, 1, OCCUPANCY_SHAPE).astype(np.float32), occupancy),
         "boxes": lambda: BoxChannel(
             rng.uniform(-50, 50, (agents, 7)).astype(np.float32),
+            rng.uniform(-15, 15, (agents, 2)).astype(np.float32),
             rng.permutation(agents).astype(np.int32),
             rng.uniform(0, 1, agents).astype(np.float32),
             rng.integers(0, 4, agents).astype(np.uint8)),

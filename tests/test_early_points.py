@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from infra_node.producer import HybridProducer
-from models.fusion_modes.early import crop_to_grid, merge_clouds
+from models.fusion_modes.early import compensated, crop_to_grid, merge_clouds, unit_cloud
 from models.detections import Detections
 from models.perception import SensorFrame
 from protocol.codec import encode
@@ -63,9 +63,31 @@ UNIT_CLOUD = np.array([[2.0, 3.0, 0.5, 40.0],     # -> (10 - 3, -5 + 2, 2.0) = (
 
 
 def test_a_units_cloud_merges_through_its_pose_chain_without_its_returns_off_the_ego():
-    merged = merge_clouds(OWN_CLOUD, [(UNIT_CLOUD, T_INF_VEH)])
+    merged = merge_clouds(OWN_CLOUD, [unit_cloud(UNIT_CLOUD, T_INF_VEH)])
     assert merged.dtype == np.float32
     np.testing.assert_allclose(merged, [[1.0, 1.0, 1.0, 9.0], [7.0, -3.0, 2.0, 40.0]], atol=1e-5)
+
+
+def test_the_returns_of_a_moving_track_move_along_its_velocity_over_the_age_and_nothing_else_does():
+    cloud = np.array([[10.0, 0.0, -0.9, 1.0],    # inside the moving car
+                      [12.4, 0.5, -0.5, 2.0],    # inside its box grown by the margin
+                      [13.0, 0.0, -0.9, 3.0],    # beyond it
+                      [30.0, 5.0, -0.9, 4.0]], np.float32)   # inside the parked car
+    tracked = Detections(np.array([[10.0, 0.0, -0.9, 4.5, 1.8, 1.6, 0.0], [30.0, 5.0, -0.9, 4.5, 1.8, 1.6, 0.0]]),
+                         np.array([[8.0, -2.0], [0.1, 0.0]]), np.array([0.9, 0.9]), np.array([0, 0]),
+                         np.array([1, 2]))
+    moved = compensated(cloud, tracked, 0.25)
+    np.testing.assert_allclose(moved, [[12.0, -0.5, -0.9, 1.0], [14.4, 0.0, -0.5, 2.0], [13.0, 0.0, -0.9, 3.0],
+                                       [30.0, 5.0, -0.9, 4.0]], atol=1e-6)
+    np.testing.assert_array_equal(compensated(cloud, tracked, 0.0), cloud)   # no age, or compensation off
+
+
+def test_the_units_returns_off_where_the_ego_was_at_its_capture_are_left_out():
+    # the ego was 6 m behind where it is now when the unit captured its cloud (identity chain)
+    then = yaw_transform(-6.0, 0.0, 0.0, 0.0)
+    cloud = np.array([[-6.5, 0.3, 0.0, 1.0], [-12.0, 0.0, 0.0, 2.0], [0.4, 0.2, 0.0, 3.0]], np.float32)
+    np.testing.assert_array_equal(unit_cloud(cloud, np.eye(4), T_ego_then=then)[:, 3], [2.0])
+    np.testing.assert_array_equal(unit_cloud(cloud, np.eye(4))[:, 3], [1.0, 2.0])   # without the ego's history
 
 
 def test_the_vehicle_runs_its_second_backend_on_the_merged_cloud_and_keeps_its_own_ids():
@@ -78,10 +100,11 @@ def test_the_vehicle_runs_its_second_backend_on_the_merged_cloud_and_keeps_its_o
                                 fusion="early"), T_INF_VEH)
     scene = pipeline.fuse(sensor, [unit])
     assert len(own.clouds) == 1 and own.clouds[0] is OWN_CLOUD   # the vehicle's own backend: its own cloud
-    expected = merge_clouds(OWN_CLOUD, [(unit.frame.points.cloud(), T_INF_VEH)])
+    expected = merge_clouds(OWN_CLOUD, [unit_cloud(unit.frame.points.cloud(), T_INF_VEH)])
     assert len(union.clouds) == 1
     np.testing.assert_array_equal(union.clouds[0], expected)
-    assert scene.detections.track_ids.tolist() == [7, 2_000_000]   # what it tracks keeps its id
+    # what it tracks keeps its id; what only the union saw shows the union's track, apart from the vehicle's
+    assert scene.detections.track_ids.tolist() == [7, 1_000_056]
     assert scene.from_infra.tolist() == [False, True]
     pipeline.fuse(sensor, [])   # a frame with no unit's cloud never reaches the second backend
     assert len(own.clouds) == 2 and len(union.clouds) == 1

@@ -213,6 +213,9 @@ class StagedBackend:
     def feature_grid(self, side: str) -> BevGrid:
         return {INFRASTRUCTURE: UNIT_GRID, VEHICLE: OWN_GRID}[side]
 
+    def confidence(self, features: BevFeatures) -> np.ndarray:
+        return np.zeros(features.features.shape[1:], np.float32)
+
     def occupancy(self, features: BevFeatures, grid: BevGrid) -> np.ndarray:
         return np.zeros(grid.shape, np.float32)   # its stack's occupancy heads make P0 themselves
 
@@ -242,8 +245,9 @@ def test_the_vehicle_decodes_the_max_of_its_features_and_the_units_warped():
     np.testing.assert_array_equal(union.seen[0].features, expected)
     assert union.seen[0].ground_z == -1.9            # the vehicle's ground
     assert (expected >= own.own).all() and (expected > own.own).any()
-    # a fused object the vehicle does not track gets an id of its own; the features at its peak stay
-    assert scene.detections.track_ids.tolist() == [2_000_000] and scene.from_infra.tolist() == [True]
+    # a fused object the vehicle does not track shows the union's track, apart from the vehicle's; the features
+    # at its peak stay
+    assert scene.detections.track_ids.tolist() == [1_000_007] and scene.from_infra.tolist() == [True]
     np.testing.assert_array_equal(scene.detections.features, expected[:, 32, 32][None])
 
 

@@ -47,7 +47,7 @@ class NearBoxes(Sender):
 
     def channels(self, detections: Detections, kept: object, T_inf_world: np.ndarray) -> dict[str, Channel]:
         near = detections.subset(np.hypot(*detections.boxes[:, :2].T) <= 20.0)
-        return late.BoxSender.channels(self, near, kept, T_inf_world)
+        return late.box_channel(near)
 
 
 class UnitBoxesOnly(Fuser):
@@ -59,7 +59,7 @@ class UnitBoxesOnly(Fuser):
 
     def fuse(self, sensor: SensorFrame, alone: Fused, units: Sequence[UnitView], clock: Stopwatch) -> Fused:
         self.seen.extend(unit.frame for unit in units)
-        boxes = [spatial_sync(late.unit_boxes(u.frame, np.eye(4)), u.T_inf_veh) for u in units]
+        boxes = [spatial_sync(late.sent_boxes(u.frame), u.T_inf_veh) for u in units]
         return replace(alone, detections=Detections.concatenate(boxes)) if boxes else alone
 
 

@@ -317,7 +317,7 @@ def test_both_nodes_run_the_lidar_backend_across_the_wire(lidar_runs):
         assert frames.vehicle == frames.in_sequence and frames.with_infra > 0
         assert run.vehicle.metrics.detection.car_gt > 0
     early = lidar_runs["early"].vehicle.wire
-    assert {c for c, b in early.bytes_by_channel.items() if b} == {"points", "header"}
+    assert {c for c, b in early.bytes_by_channel.items() if b} == {"points", "boxes", "header"}
     assert not early.messages_rejected
 
 

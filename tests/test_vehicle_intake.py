@@ -121,7 +121,8 @@ def intake(payloads: list[bytes], now_us: int) -> Intake:
 def test_a_frame_of_no_mode_or_with_another_mode_s_channel_is_refused_and_said_once(real_frames, capsys):
     sent = real_frames[1]
     frames = [replace(sent, fusion="mid"), replace(sent, seq=sent.seq + 1, boxes=BoxChannel(
-        np.zeros((1, 7), np.float32), np.zeros(1, np.int32), np.ones(1, np.float32), np.zeros(1, np.uint8)))]
+        np.zeros((1, 7), np.float32), np.zeros((1, 2), np.float32), np.zeros(1, np.int32), np.ones(1, np.float32),
+        np.zeros(1, np.uint8)))]
     node = intake([encode(frame).payload for frame in frames], sent.t_i)
     assert not node.held and node.wire.rejected == {"fusion_kind": 2} and node.wire.received == 0
     said = capsys.readouterr().err

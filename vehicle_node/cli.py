@@ -40,7 +40,7 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
                         help="probability that the link delivers a frame twice (the copy is refused)")
     parser.add_argument("--clock", choices=("realtime", "lockstep"), help="default: the infrastructure's")
     parser.add_argument("--rate", type=float, help="replay speed in realtime (default: the infrastructure's)")
-    parser.add_argument("--no-flow", action="store_true", help="univ2x without latency compensation (the ablation)")
+    parser.add_argument("--no-flow", action="store_true", help="no latency compensation, in any mode (the ablation)")
     parser.add_argument("--no-rotation-aware", action="store_true",
                         help="univ2x without the rotation-aware query transform (the ablation)")
     parser.add_argument("--query-drop", type=float, default=0.0, metavar="P",

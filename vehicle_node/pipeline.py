@@ -21,9 +21,11 @@ from models.learned.weights import weights_dir
 from models.mapping import MAPPING_REACH_M, POLYLINE_POINTS, MapElements, MapPerception
 from models.perception import Perception, SensorFrame, read_sensor
 from models.planner import HISTORY_FRAMES
-from scenarios.geometry import VEHICLE_GRID
+from scenarios.geometry import VEHICLE_GRID, PoseHistory
 from scenarios.maps import HDMap
 from scenarios.skips import SkipLedger
+
+POSE_HISTORY_US = 3_000_000   # the ego's poses kept: a unit's frame older than this is fused at its oldest
 
 __all__ = ["STAGES", "FrameResult", "FusedScene", "UnitView", "VehiclePipeline"]
 
@@ -56,10 +58,10 @@ class VehiclePipeline:
     perception: Perception           # the vehicle's own, in its LiDAR frame
     # the mode's second instance of the vehicle's backend, run on the fused input (FusionMode.union_perception)
     union_perception: Perception | None = None
-    flow: bool = True                # univ2x latency compensation (off: --no-flow)
+    flow: bool = True                # latency compensation, every mode's (off: --no-flow)
     rotation_aware: bool = True      # univ2x rotation-aware query transform (off: --no-rotation-aware)
     perception_name: str = ""        # its --perception value, for what the console says
-    history: list = field(default_factory=list)   # (t_us, T_veh_world) of past frames
+    poses: PoseHistory = field(default_factory=lambda: PoseHistory(POSE_HISTORY_US))   # the ego's, by time
 
     def __post_init__(self):
         self.mapper = (MapPerception(self.hd_map, VEHICLE_GRID, self.seed + 1, reach_m=MAPPING_REACH_M)
@@ -84,16 +86,18 @@ class VehiclePipeline:
     def step(self, sensor: SensorFrame, command: str, units: Sequence[UnitView] = ()) -> FrameResult:
         clock = Stopwatch()
         scene = self.fuse(sensor, units, clock)
-        self.history = (self.history + [(sensor.t_us, sensor.T_sensor_world)])[-HISTORY_FRAMES:]
-        plan = self.planner.plan(np.stack([T for _, T in self.history]), np.array([t for t, _ in self.history]),
+        past = slice(-HISTORY_FRAMES, None)
+        plan = self.planner.plan(np.stack(self.poses.poses[past]), np.array(self.poses.times[past]),
                                  command, scene.occupancy, scene.detections, scene.lanes)
         clock.lap("plan")
         return FrameResult(**{f.name: getattr(scene, f.name) for f in fields(scene)}, plan=plan, stage_ms=clock.ms)
 
     def fuse(self, sensor: SensorFrame, units: Sequence[UnitView] = (), clock: Stopwatch | None = None) -> FusedScene:
         """Own perception, then the mode's fusion with every unit's frame, sequentially in the
-        units' order (frames in time order: tracking and the id handover carry over)."""
+        units' order (frames in time order: tracking, the id handover and the ego's pose history
+        carry over)."""
         clock = clock or Stopwatch()
+        self.poses.add(sensor.t_us, sensor.T_sensor_world)
         if self.union_perception is not None:  # read once, for both detectors
             sensor = sensor.with_cloud()
         own = self.perception.perceive(sensor)
@@ -101,7 +105,8 @@ class VehiclePipeline:
             MapElements(np.zeros((0, POLYLINE_POINTS, 2), np.float32), np.zeros(0, np.uint8))
         occupancy = occupancy_of(self.occupancy, own, self.perception, sensor)
         clock.lap("perception")
-        units = sorted((unit for unit in units if unit.frame.channels()), key=lambda unit: unit.sender)
+        units = sorted((unit.with_ego_at_capture(self.poses, sensor.T_sensor_world) for unit in units
+                        if unit.frame.channels()), key=lambda unit: unit.sender)
         fused = self.fuser.fuse(sensor, Fused(own, None, lanes, occupancy), units, clock)
         detections, from_infra = fused.detections, fused.from_infra
         if from_infra is None:  # a mode that keeps the vehicle's ids for what it saw itself

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import importlib
 
-from .base import (STAGES, Fused, Fuser, FusionMode, Refusal, Sender, Stopwatch, UnitSide, UnitView, VehicleSide,
-                   occupancy_of)
+from .base import (CELL_THRESHOLD, STAGES, Fused, Fuser, FusionMode, Refusal, Sender, Stopwatch, UnitSide, UnitView,
+                   VehicleSide, occupancy_of)
 
 # one line a mode, its module's name, in the order the bench's fusion suite and the evidence list them
 _MODULES = (
@@ -15,6 +15,7 @@ _MODULES = (
     "early",
     "feature",
     "univ2x",
+    "where2comm",
 )
 MODES: dict[str, FusionMode] = {mode.name: mode for mode in
                                 (importlib.import_module(f"{__name__}.{module}").MODE for module in _MODULES)}
@@ -29,5 +30,5 @@ def mode(name: str) -> FusionMode:
     return MODES[name]
 
 
-__all__ = ["DEFAULT", "MODES", "SENDING", "STAGES", "Fused", "Fuser", "FusionMode", "Refusal", "Sender", "Stopwatch",
-           "UnitSide", "UnitView", "VehicleSide", "mode", "occupancy_of"]
+__all__ = ["CELL_THRESHOLD", "DEFAULT", "MODES", "SENDING", "STAGES", "Fused", "Fuser", "FusionMode", "Refusal",
+           "Sender", "Stopwatch", "UnitSide", "UnitView", "VehicleSide", "mode", "occupancy_of"]

@@ -13,13 +13,13 @@ from typing import ClassVar
 import numpy as np
 
 from models.detections import Detections
-from models.fusion import match
+from models.fusion import TrackHandover, match
 from models.learned.occupancy import LearnedOccupancy
 from models.mapping import MapElements
 from models.perception import BevFeatures, Perception, SensorFrame, has_bev_features, require_bev_features
 from protocol.messages import Channel, HybridFrame
 from scenarios.dataset import Dataset
-from scenarios.geometry import VEHICLE_GRID
+from scenarios.geometry import VEHICLE_GRID, PoseHistory, invert
 
 
 class Stopwatch:
@@ -35,6 +35,7 @@ class Stopwatch:
         self._last = now
 
 
+CELL_THRESHOLD = 0.1   # the heads' own: a peak below models.lidar.heads.MIN_SCORE is no object
 STAGES = ("perception", "sync", "match", "fuse", "occupancy", "plan")  # match: univ2x's, the others' is in fuse
 
 
@@ -45,10 +46,17 @@ class UnitView:
 
     frame: HybridFrame
     T_inf_veh: np.ndarray
+    # the ego's pose at the frame's capture time in the vehicle frame at t_v (from the vehicle's
+    # own pose history): where the unit saw the ego; None where the vehicle holds no history
+    T_ego_then: np.ndarray | None = None
 
     @property
     def sender(self) -> str:
         return self.frame.sender
+
+    def with_ego_at_capture(self, poses: PoseHistory, T_veh_world: np.ndarray) -> UnitView:
+        then = poses.at(self.frame.t_i)
+        return self if then is None else replace(self, T_ego_then=invert(T_veh_world) @ then)
 
 
 @dataclass(frozen=True)
@@ -80,6 +88,7 @@ class UnitSide:
     perception: Perception           # the unit's own, in its virtual LiDAR frame
     feature_channels: int            # early fusion's rendered map (a backend without points)
     compact_flow: bool = False       # the query flow as its coefficients in the flow basis (under a budget)
+    cell_threshold: float = CELL_THRESHOLD   # the confidence a BEV cell needs to be sent (where2comm)
     say: Callable[[str], None] = print
 
 
@@ -108,7 +117,7 @@ class VehicleSide:
     weights: Path                    # the perception stack's weights folder
     # the second instance of the vehicle's backend a mode runs on the fused input (``FusionMode.union_perception``)
     union_perception: Perception | None = None
-    flow: bool = True                # univ2x latency compensation (off: --no-flow)
+    flow: bool = True                # latency compensation, every mode's (off: --no-flow)
     rotation_aware: bool = True      # univ2x rotation-aware query transform (off: --no-rotation-aware)
     perception_name: str = ""        # the backend's --perception value, for what the console says
 
@@ -136,29 +145,41 @@ class Fuser:
     def fuse(self, sensor: SensorFrame, alone: Fused, units: Sequence[UnitView], clock: Stopwatch) -> Fused:
         return alone
 
+    def dt_s(self, sensor: SensorFrame, unit: UnitView) -> float:
+        """How far a unit's frame is synchronised forward: its age at ``t_v`` (0 with the latency
+        compensation off: every mode's, so that ``--no-flow`` compares them all without it)."""
+        return (sensor.t_us - unit.frame.t_i) / 1e6 if self.side.flow else 0.0
+
     def refusal(self, frame: HybridFrame) -> Refusal | None:
         """Why this vehicle cannot use ``frame``, a frame of its mode, if it cannot."""
         return None
 
 
-class OwnIds:
-    """Ids for the detections a mode's own decoder makes of fused input: the vehicle's track id
-    where an object is one it tracks itself (matched to its own detections), else ids of their
-    own from ``FIRST``."""
+class FusedIds:
+    """Ids kept through fusion for the detections a mode's own decoder makes of fused input (its
+    second backend's, which tracks them): a handover (``TrackHandover``) of the vehicle's own
+    track, where a detection matches one of the vehicle's own, and of the union's track, so an
+    object keeps its id when one side's track of it takes over from the other's, and through
+    frames with no unit's data."""
 
-    FIRST = 2_000_000
+    UNION = "union"   # the union tracker's ids, as the handover holds them
 
     def __init__(self):
-        self.next_id = self.FIRST
+        self.handover = TrackHandover()
 
-    def assign(self, detected: Detections, own: Detections) -> Detections:
-        ids = np.full(len(detected), -1, np.int64)
+    def assign(self, detected: Detections, own: Detections) -> tuple[Detections, np.ndarray]:
+        """``detected`` with the ids it is shown under, and which of them the vehicle had no match for."""
+        vehicle = np.full(len(detected), -1, np.int64)
         for d, o in match(detected, own):
-            ids[d] = own.track_ids[o]
-        fresh = ids < 0
-        ids[fresh] = np.arange(self.next_id, self.next_id + fresh.sum())
-        self.next_id += int(fresh.sum())
-        return replace(detected, track_ids=ids)
+            vehicle[d] = own.track_ids[o]
+        ids = self.handover.ids(vehicle, {self.UNION: detected.track_ids.astype(np.int64)})
+        return replace(detected, track_ids=ids), vehicle < 0
+
+    def alone(self, alone: Fused) -> Fused:
+        """A frame fused of nothing: the vehicle's own detections under the ids shown for them."""
+        own = alone.detections
+        ids = self.handover.ids(own.track_ids.astype(np.int64), np.full(len(own), -1, np.int64))
+        return replace(alone, detections=replace(own, track_ids=ids), from_infra=np.zeros(len(own), bool))
 
 
 class FusionMode:

@@ -1,8 +1,9 @@
-"""Early fusion: the unit sends its raw point cloud (cropped to its BEV grid) where its backend
-reads points, else a dense map rendered from its detections (a backend that reads labels or
-files has no cloud to send). The vehicle moves a unit's cloud through ``T_inf_veh`` into its
-frame, merges it with its own and runs its detector (a second instance of its backend) on the
-union; a unit's map it warps into the vehicle grid, fuses cell by cell with the map of what it
+"""Early fusion: the unit sends its raw point cloud (cropped to its BEV grid) with its tracked
+boxes where its backend reads points, else a dense map rendered from its detections (a backend
+that reads labels or files has no cloud to send). The vehicle moves the returns of the unit's
+moving tracks along their velocities to ``t_v`` (points-level TCLF), the cloud through
+``T_inf_veh`` into its frame, merges it with its own and runs its detector (a second instance
+of its backend) on the union; a unit's map it warps into the vehicle grid, fuses cell by cell with the map of what it
 detected itself, and decodes into detections."""
 from __future__ import annotations
 
@@ -13,12 +14,14 @@ import numpy as np
 
 from models import bev_features
 from models.detections import Detections
+from models.tracker import MultiObjectTracker
 from models.fusion import clear_ego_cells, in_ego_region, warp_to_vehicle
 from models.perception import Perception, SensorFrame, backend_class
 from protocol.messages import POINT_REACH_M, Channel, FeatureChannel, HybridFrame, PointChannel
-from scenarios.geometry import INFRA_GRID, VEHICLE_GRID, BevGrid, transform_points
+from scenarios.geometry import INFRA_GRID, VEHICLE_GRID, BevGrid, inside_box, invert, transform_points
 
-from .base import Fused, Fuser, FusionMode, OwnIds, Refusal, Sender, Stopwatch, UnitView, occupancy_of
+from .base import Fused, FusedIds, Fuser, FusionMode, Refusal, Sender, Stopwatch, UnitView, occupancy_of
+from .late import box_channel, sent_boxes
 
 
 def crop_to_grid(points: np.ndarray, grid: BevGrid) -> np.ndarray:
@@ -35,17 +38,45 @@ def crop_to_grid(points: np.ndarray, grid: BevGrid) -> np.ndarray:
     return points[inside]
 
 
-def merge_clouds(own: np.ndarray, units: Sequence[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
-    """The vehicle's ``(N, 4)`` cloud and each unit's ``(cloud, T_inf_veh)``, moved into the
-    vehicle frame, as one float32 cloud ``x y z intensity``. A unit's cloud goes as it was
-    captured (a point has no flow to move it by), and without its returns off the ego itself,
-    as late fusion leaves out the unit's box of the ego."""
-    parts = [np.asarray(own, np.float32)]
-    for cloud, T_inf_veh in units:
-        moved = np.array(cloud, np.float32)
-        moved[:, :3] = transform_points(T_inf_veh, cloud[:, :3])
-        parts.append(moved[~in_ego_region(moved[:, :2])])
-    return np.concatenate(parts)
+MOVING_MPS = 0.5      # a track slower than this stays where it was seen (a new track's velocity is 0)
+BOX_MARGIN_M = 0.3    # around a tracked box: the returns of its object a tight box leaves out
+
+
+def compensated(cloud: np.ndarray, tracked: Detections, dt_s: float) -> np.ndarray:
+    """Points-level TCLF: ``cloud`` with the returns of each moving tracked object (inside its
+    box, grown by a margin) moved along its velocity over ``dt_s``; the rest stay as captured.
+    ``cloud`` and ``tracked`` in one frame; a return inside two boxes moves with the first."""
+    moving = np.hypot(*tracked.velocities.T) >= MOVING_MPS if len(tracked) else np.zeros(0, bool)
+    out = np.array(cloud, np.float32)
+    if not dt_s or not moving.any():
+        return out
+    free = np.ones(len(cloud), bool)
+    grow = np.array([0.0, 0.0, 0.0, 2 * BOX_MARGIN_M, 2 * BOX_MARGIN_M, 2 * BOX_MARGIN_M, 0.0])
+    for box, velocity in zip(tracked.boxes[moving], tracked.velocities[moving]):
+        inside = free & inside_box(box + grow, cloud)
+        out[inside, :2] += (velocity * dt_s).astype(np.float32)
+        free &= ~inside
+    return out
+
+
+def unit_cloud(cloud: np.ndarray, T_inf_veh: np.ndarray, tracked: Detections | None = None, dt_s: float = 0.0,
+               T_ego_then: np.ndarray | None = None) -> np.ndarray:
+    """A unit's ``(N, 4)`` cloud in the vehicle frame at ``t_v``, float32 ``x y z intensity``:
+    its moving tracked objects' returns moved to ``t_v`` (``compensated``: ``tracked`` its boxes,
+    ``dt_s`` the frame's age), the rest as captured; without its returns off the ego, where the
+    ego was when the unit captured it (``T_ego_then``, in the vehicle frame at ``t_v``) and
+    where it is now, as late fusion leaves out the unit's box of the ego."""
+    ego_then = np.zeros(len(cloud), bool)
+    if T_ego_then is not None:
+        ego_then = in_ego_region(transform_points(invert(T_ego_then) @ T_inf_veh, cloud[:, :3])[:, :2])
+    moved = compensated(cloud, tracked if tracked is not None else Detections.empty(), dt_s)
+    moved[:, :3] = transform_points(T_inf_veh, moved[:, :3])
+    return moved[~ego_then & ~in_ego_region(moved[:, :2])]
+
+
+def merge_clouds(own: np.ndarray, units: Sequence[np.ndarray]) -> np.ndarray:
+    """The vehicle's ``(N, 4)`` cloud and each unit's in the vehicle frame (``unit_cloud``) as one float32 cloud."""
+    return np.concatenate([np.asarray(own, np.float32), *units])
 
 
 class CloudSender(Sender):
@@ -53,8 +84,8 @@ class CloudSender(Sender):
         return sensor.points
 
     def channels(self, detections: Detections, kept: np.ndarray | None, T_inf_world: np.ndarray) -> dict[str, Channel]:
-        if kept is not None:
-            return {"points": PointChannel.of_cloud(crop_to_grid(kept, INFRA_GRID))}
+        if kept is not None:   # with its tracked boxes, whose returns the vehicle moves to its own time
+            return {"points": PointChannel.of_cloud(crop_to_grid(kept, INFRA_GRID)), **box_channel(detections)}
         return {"features": FeatureChannel(bev_features.render(detections, INFRA_GRID, self.side.feature_channels))}
 
 
@@ -76,29 +107,34 @@ def fuse_maps(detected: Detections, units: Sequence[UnitView], clock: Stopwatch)
 class CloudFuser(Fuser):
     def __init__(self, side):
         super().__init__(side)
-        self.ids = OwnIds()
+        self.ids = FusedIds()
+        self.map_tracker = MultiObjectTracker()   # a decoded map's detections have no track of their own
 
     def fuse(self, sensor: SensorFrame, alone: Fused, units: Sequence[UnitView], clock: Stopwatch) -> Fused:
-        clouds = [(unit.frame.points.cloud(), unit.T_inf_veh) for unit in units if unit.frame.points is not None]
+        clouds = [unit for unit in units if unit.frame.points is not None]
         maps = [unit for unit in units if unit.frame.features is not None]
         if not clouds and not maps:
-            return alone
+            return self.ids.alone(alone)
         own = detected = alone.detections
         perceived = (self.side.perception, sensor)   # what the occupancy's P0 is read from
         if clouds:
             union = self.side.union_perception
-            merged = merge_clouds(sensor.cloud(), clouds)
+            merged = merge_clouds(sensor.cloud(), [
+                unit_cloud(unit.frame.points.cloud(), unit.T_inf_veh, sent_boxes(unit.frame), self.dt_s(sensor, unit),
+                           unit.T_ego_then) for unit in clouds])
             clock.lap("sync")
             perceived = (union, replace(sensor, points=merged))
             detected = union.perceive(perceived[1])
             clock.lap("perception")
         if maps:
             detected = fuse_maps(detected, maps, clock)
-        detections = self.ids.assign(detected, own)
+            world_xy = transform_points(sensor.T_sensor_world, detected.boxes[:, :3])[:, :2]
+            detected = replace(detected, track_ids=self.map_tracker.update(sensor.t_us, world_xy, detected.classes)[0])
+        detections, from_infra = self.ids.assign(detected, own)
         clock.lap("fuse")
         occupancy = occupancy_of(self.side.occupancy, detections, *perceived)
         clock.lap("occupancy")
-        return replace(alone, detections=detections, occupancy=occupancy)
+        return replace(alone, detections=detections, from_infra=from_infra, occupancy=occupancy)
 
     def refusal(self, frame: HybridFrame) -> Refusal | None:
         # a cloud the vehicle's backend cannot read is never fused as if it held nothing (--fusion none uses none)
@@ -110,8 +146,9 @@ class CloudFuser(Fuser):
 
 class EarlyFusion(FusionMode):
     name = "early"
-    summary = "the unit's raw point cloud, or a dense map rendered from its detections (a backend without points)"
-    channels = ("points", "features")
+    summary = ("the unit's raw point cloud with its tracked boxes, or a dense map rendered from its detections (a "
+               "backend without points)")
+    channels = ("points", "boxes", "features")
     SENDER = CloudSender
     FUSER = CloudFuser
 

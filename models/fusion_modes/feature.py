@@ -17,7 +17,7 @@ from models.perception import Perception, SensorFrame
 from protocol.messages import BevFeatureChannel, Channel, HybridFrame
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE
 
-from .base import Fused, Fuser, FusionMode, OwnIds, Refusal, Sender, Stopwatch, UnitView, occupancy_of
+from .base import Fused, FusedIds, Fuser, FusionMode, Refusal, Sender, Stopwatch, UnitView, occupancy_of
 
 
 class BackboneSender(Sender):
@@ -31,30 +31,34 @@ class BackboneSender(Sender):
 class BackboneFuser(Fuser):
     def __init__(self, side):
         super().__init__(side)
-        self.ids = OwnIds()
+        self.ids = FusedIds()
         perception = side.perception
         # the unit's map as this vehicle's detector reads it: its channels over the unit's output grid
         self.unit_shape = (perception.feature_channels, *perception.feature_grid(INFRASTRUCTURE).shape)
 
+    def unit_map(self, frame: HybridFrame) -> np.ndarray | None:
+        """The ``(C, rows, cols)`` map a unit's frame carries over its output grid, None if none."""
+        return None if frame.bev_features is None else frame.bev_features.values("features")
+
     def fuse(self, sensor: SensorFrame, alone: Fused, units: Sequence[UnitView], clock: Stopwatch) -> Fused:
-        sent = [unit for unit in units if unit.frame.bev_features is not None]
+        sent = [(unit, self.unit_map(unit.frame)) for unit in units]
+        sent = [(unit, unit_map) for unit, unit_map in sent if unit_map is not None]
         if not sent:
-            return alone
+            return self.ids.alone(alone)
         perception, union = self.side.perception, self.side.union_perception
         own = perception.features(sensor)   # already run, for the vehicle's own detections
         unit_grid, own_grid = (perception.feature_grid(side) for side in (INFRASTRUCTURE, VEHICLE))
-        warped = [warp_features_to_vehicle(unit.frame.bev_features.values("features"), unit.T_inf_veh, unit_grid,
-                                           own_grid) for unit in sent]
+        warped = [warp_features_to_vehicle(unit_map, unit.T_inf_veh, unit_grid, own_grid) for unit, unit_map in sent]
         clock.lap("sync")
         fused = replace(own, features=functools.reduce(fuse_features, warped, own.features))
         clock.lap("fuse")
         detected = union.detect(sensor, fused)
         clock.lap("perception")
-        detections = self.ids.assign(detected, alone.detections)
+        detections, from_infra = self.ids.assign(detected, alone.detections)
         clock.lap("fuse")
         occupancy = occupancy_of(self.side.occupancy, detections, union, sensor, fused)
         clock.lap("occupancy")
-        return replace(alone, detections=detections, occupancy=occupancy)
+        return replace(alone, detections=detections, from_infra=from_infra, occupancy=occupancy)
 
     def refusal(self, frame: HybridFrame) -> Refusal | None:
         # a map of other channels or cells than the detector's heads read would be fused as if it were one

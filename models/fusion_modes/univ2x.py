@@ -124,17 +124,13 @@ class HybridFuser(Fuser):
         obstacles = self.side.perception.obstacles(sensor)
         for unit in units:
             if unit.frame.occupancy is not None:
-                warped = warp_to_vehicle(unit.frame.occupancy.at(self._dt_s(sensor, unit)), unit.T_inf_veh,
+                warped = warp_to_vehicle(unit.frame.occupancy.at(self.dt_s(sensor, unit)), unit.T_inf_veh,
                                          INFRA_GRID, VEHICLE_GRID)
                 warped, seen_free = down_weight_seen_free(clear_ego_cells(warped, VEHICLE_GRID), obstacles,
                                                           VEHICLE_GRID)
                 occupancy, seen_free_cells = fuse_occupancy(occupancy, warped), seen_free_cells + seen_free
         clock.lap("occupancy")
         return Fused(detections, from_infra, lanes, occupancy, seen_free_cells)
-
-    def _dt_s(self, sensor: SensorFrame, unit: UnitView) -> float:
-        """How far a unit's frame is synchronised forward: its own latency (0 without the flow)."""
-        return (sensor.t_us - unit.frame.t_i) / 1e6 if self.side.flow else 0.0
 
     def _agents(self, sensor: SensorFrame, own: Detections, units: Sequence[UnitView],
                 clock: Stopwatch) -> tuple[Detections, np.ndarray]:
@@ -157,7 +153,7 @@ class HybridFuser(Fuser):
         agents, modules = unit.frame.agents, self.query_modules
         if agents is None or agents.rows == 0:
             return replace(current, tracks={**current.tracks, unit.sender: np.full(len(current.queries), -1, np.int64)})
-        dt_s = self._dt_s(sensor, unit)
+        dt_s = self.dt_s(sensor, unit)
         q, ref = agents.values("queries"), agents.ref_points
         flow = agents.values("flow")
         if agents.flow_coefficients is not None:

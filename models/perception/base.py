@@ -152,6 +152,11 @@ class BevStages(Perception, Protocol):
         """The grid the features of a frame of ``side`` lie over (each cell's value at its centre)."""
         ...
 
+    def confidence(self, features: BevFeatures) -> np.ndarray:
+        """``(rows, cols)``: how sure the heads are, per cell of ``features``, that an object's
+        centre is there (the largest class heat, in [0, 1]): Where2comm's confidence map."""
+        ...
+
     def occupancy(self, features: BevFeatures, grid: BevGrid) -> np.ndarray:
         """P0, the occupancy probability now, of ``features`` (this backend's side's grid) over
         ``grid`` (the side's occupancy grid, same frame)."""

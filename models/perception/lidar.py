@@ -23,7 +23,7 @@ from scenarios.geometry import BevGrid, transform_points, wrap_angle
 
 from ..detections import Detections
 from ..lidar.detector import FEATURES, STACK, BevDetector
-from ..lidar.heads import decode
+from ..lidar.heads import NUM_CLASSES, decode, sigmoid
 from ..lidar.occupancy import p0_map
 from ..lidar.raster import RASTERS, RasterGrid, ground_height, obstacles, rasterize
 from ..tracker import MultiObjectTracker
@@ -94,6 +94,9 @@ class LidarPerception:
         self.counts["headings_flipped"] += flipped
         at_peaks = np.ascontiguousarray(features.features[:, peaks.cells[:, 0], peaks.cells[:, 1]].T, np.float32)
         return Detections(boxes, velocities, peaks.scores, peaks.classes, ids, at_peaks)
+
+    def confidence(self, features: BevFeatures) -> np.ndarray:
+        return sigmoid(self.detector.heads(features.features)[:NUM_CLASSES].max(axis=0).astype(np.float32))
 
     def occupancy(self, features: BevFeatures, grid: BevGrid) -> np.ndarray:
         """P0 of ``features`` (the frame's own, or a fused map over the same grid) over ``grid``, the

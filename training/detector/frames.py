@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from models.fusion_modes.early import crop_to_grid, merge_clouds
+from models.fusion_modes.early import crop_to_grid, merge_clouds, unit_cloud
 from models.lidar.raster import RASTERS, ground_height, rasterize
 from models.perception import SensorFrame
 from scenarios.classes import CLASS_INDEX
@@ -92,7 +92,7 @@ def cooperative_frames(dataset: Dataset, sequence: str | None, kind: str, stride
         ours = dataset.frame(VEHICLE, pair.vehicle_frame)
         points = dataset.points(ours)
         if kind == MERGED:
-            points = merge_clouds(points, [(crop_to_grid(theirs, INFRA_GRID), T_inf_veh)])
+            points = merge_clouds(points, [unit_cloud(crop_to_grid(theirs, INFRA_GRID), T_inf_veh)])
         out.add(points, dataset.cooperative_labels(pair), SensorFrame.of(dataset, ours))
         if kind == FUSED:
             out.add_unit(theirs, T_inf_veh, points)
