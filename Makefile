@@ -12,10 +12,13 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -qq -e '.[test]'
 	touch $(STAMP)
 
-# one pytest worker per core, each test file on one worker (its module fixtures run once)
+# one pytest worker per core and one more (a part of the suite waits on nodes that replay in
+# realtime, whose cores another worker then uses), each test file on one worker (its module
+# fixtures run once)
+WORKERS := $(shell echo $$(( $$(nproc) + 1 )))
 test: $(STAMP)
 	$(PY) -m ruff check .
-	$(PY) -m pytest -q -n auto --dist loadfile
+	$(PY) -m pytest -q -n $(WORKERS) --dist loadfile
 
 demo: $(STAMP)
 	$(PY) -m evaluation.demo

@@ -213,16 +213,17 @@ def test_flow_compensation_beats_no_compensation(qm, evaluation_trace):
 
 
 def test_fusion_is_confident_in_pairs_of_an_object_and_not_in_pairs_of_none():
-    """The matched pairs of the first 10 s of an evaluation scene, by what they see
+    """The matched pairs of the first 7 s of an evaluation scene, by what they see
     (``pair_label``), with the lidar stack. Measured with the shipped weights: fused score 0.5 or
-    more for 0.88 of the 1087 pairs of one object (most of the rest a cyclist both sides score
-    low) and 0.17 of the 555 pairs of two detections of no labelled object (median 0.25; the
-    vehicle's own score is the floor). The fusion trained on pairs of one object alone scored 0.5
-    or more for all of both over the whole scene, about 1."""
+    more for 0.96 of the 476 pairs of one object and 0.08 of the 165 pairs of two detections of no
+    labelled object (median 0.21; the vehicle's own score is the floor); over the first 10 s 0.88
+    of 1087 and 0.17 of 555. The fusion trained on pairs of one object alone scored 0.5 or more
+    for all of both over the whole scene, about 1. No other test runs these 7 s: with their clouds
+    in the run's scene cache, ``auto`` resolves to lidar for any run of the same seconds."""
     qm = QueryModules.load(weights_dir("lidar"))
-    trace = scene_trace(TraceSource.builtin(*EVALUATION_SCENE, first_s=10.0), "lidar")
+    trace = scene_trace(TraceSource.builtin(*EVALUATION_SCENE, first_s=7.0), "lidar")
     pairs = evaluate_fusion(qm, [trace], [track_labels(trace)])["matched_pairs"]
-    assert pairs["same_object"]["pairs"] > 500 and pairs["neither"]["pairs"] > 250
+    assert pairs["same_object"]["pairs"] > 400 and pairs["neither"]["pairs"] > 120
     assert pairs["same_object"]["confident"] > 0.7
     assert pairs["neither"]["confident"] < 0.4
 

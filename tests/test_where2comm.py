@@ -38,8 +38,9 @@ class ConfidentBackend(StagedBackend):
 
 def cell_frame(features: np.ndarray, confidence: np.ndarray, threshold: float, seq: int = 0) -> HybridFrame:
     """What a unit with ``features`` and ``confidence`` sends at ``threshold``."""
-    side = UnitSide(dataset=None, sequence=None, seed=0, perception=ConfidentBackend(own=features, confident=confidence),
-                    feature_channels=0, cell_threshold=threshold)
+    perception = ConfidentBackend(own=features, confident=confidence)
+    side = UnitSide(dataset=None, sequence=None, seed=0, perception=perception, feature_channels=0,
+                    cell_threshold=threshold)
     sender = CellSender(side)
     kept = sender.keep(_sensor(), None)
     return HybridFrame("rsu-0", seq, 1_000_000, np.eye(4), **sender.channels(None, kept, np.eye(4)),
