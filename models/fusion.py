@@ -24,7 +24,7 @@ MATCH_GATE_M = 2.0
 MIN_FUSED_SCORE = 0.1
 LATE_SCORE_FACTOR = 0.8          # DAIR-V2X late fusion lowers the score of infra-only boxes
 INFRA_TRACK_OFFSET = 1_000_000   # infra track ids kept apart from the vehicle's own
-HANDOVER_TRACK_BASE = 3_000_000  # and ids made up when a handover would repeat one (early fusion's: 2_000_000)
+HANDOVER_TRACK_BASE = 3_000_000  # and ids made up when a handover would repeat one
 
 
 def temporal_sync(agents: Detections, dt_s: float) -> Detections:
