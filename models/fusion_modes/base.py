@@ -15,6 +15,7 @@ import numpy as np
 from models.detections import Detections
 from models.fusion import TrackHandover, match
 from models.learned.occupancy import LearnedOccupancy
+from models.lidar.heads import MIN_SCORE
 from models.mapping import MapElements
 from models.perception import BevFeatures, Perception, SensorFrame, has_bev_features, require_bev_features
 from protocol.messages import Channel, HybridFrame
@@ -35,7 +36,7 @@ class Stopwatch:
         self._last = now
 
 
-CELL_THRESHOLD = 0.1   # the heads' own: a peak below models.lidar.heads.MIN_SCORE is no object
+CELL_THRESHOLD = MIN_SCORE   # where2comm's default: the heads' own threshold of an object
 STAGES = ("perception", "sync", "match", "fuse", "occupancy", "plan")  # match: univ2x's, the others' is in fuse
 
 

@@ -52,10 +52,14 @@ def compensated(cloud: np.ndarray, tracked: Detections, dt_s: float) -> np.ndarr
         return out
     free = np.ones(len(cloud), bool)
     grow = np.array([0.0, 0.0, 0.0, 2 * BOX_MARGIN_M, 2 * BOX_MARGIN_M, 2 * BOX_MARGIN_M, 0.0])
-    for box, velocity in zip(tracked.boxes[moving], tracked.velocities[moving]):
-        inside = free & inside_box(box + grow, cloud)
+    x, y = cloud[:, 0], cloud[:, 1]
+    for box, velocity in zip(tracked.boxes[moving] + grow, tracked.velocities[moving]):
+        # the returns within the box's circumscribed square first: a box holds a few hundred of 60 k
+        reach = np.hypot(box[3], box[4]) / 2
+        near = np.flatnonzero(free & (np.abs(x - box[0]) <= reach) & (np.abs(y - box[1]) <= reach))
+        inside = near[inside_box(box, cloud[near])]
         out[inside, :2] += (velocity * dt_s).astype(np.float32)
-        free &= ~inside
+        free[inside] = False
     return out
 
 
@@ -63,14 +67,15 @@ def unit_cloud(cloud: np.ndarray, T_inf_veh: np.ndarray, tracked: Detections | N
                T_ego_then: np.ndarray | None = None) -> np.ndarray:
     """A unit's ``(N, 4)`` cloud in the vehicle frame at ``t_v``, float32 ``x y z intensity``:
     its moving tracked objects' returns moved to ``t_v`` (``compensated``: ``tracked`` its boxes,
-    ``dt_s`` the frame's age), the rest as captured; without its returns off the ego, where the
-    ego was when the unit captured it (``T_ego_then``, in the vehicle frame at ``t_v``) and
-    where it is now, as late fusion leaves out the unit's box of the ego."""
-    ego_then = np.zeros(len(cloud), bool)
-    if T_ego_then is not None:
-        ego_then = in_ego_region(transform_points(invert(T_ego_then) @ T_inf_veh, cloud[:, :3])[:, :2])
-    moved = compensated(cloud, tracked if tracked is not None else Detections.empty(), dt_s)
-    moved[:, :3] = transform_points(T_inf_veh, moved[:, :3])
+    in its frame, ``dt_s`` the frame's age), the rest as captured; without its returns off the
+    ego, where the ego was when the unit captured it (``T_ego_then``, in the vehicle frame at
+    ``t_v``) and where it is now, as late fusion leaves out the unit's box of the ego."""
+    at_capture = np.array(cloud, np.float32)
+    at_capture[:, :3] = transform_points(T_inf_veh, cloud[:, :3])
+    ego_then = np.zeros(len(cloud), bool) if T_ego_then is None else \
+        in_ego_region(transform_points(invert(T_ego_then), at_capture[:, :2]))
+    tracked = Detections.empty() if tracked is None else tracked.transformed(T_inf_veh)
+    moved = compensated(at_capture, tracked, dt_s)
     return moved[~ego_then & ~in_ego_region(moved[:, :2])]
 
 

@@ -11,20 +11,18 @@ from __future__ import annotations
 import numpy as np
 
 from models.detections import Detections
-from models.perception import SensorFrame
+from models.perception import BevFeatures, SensorFrame
 from protocol.messages import BevCellChannel, Channel, HybridFrame
 
 from .base import Refusal, Sender
 from .feature import BackboneFuser, FeatureFusion
 
 class CellSender(Sender):
-    def keep(self, sensor: SensorFrame, detections: Detections) -> tuple[np.ndarray, np.ndarray]:
-        features = self.side.perception.features(sensor)   # the backbone ran once, for the detections
-        return features.features, self.side.perception.confidence(features)
+    def keep(self, sensor: SensorFrame, detections: Detections) -> BevFeatures:
+        return self.side.perception.features(sensor)   # the backbone ran once, for the detections
 
-    def channels(self, detections: Detections, kept: tuple[np.ndarray, np.ndarray],
-                 T_inf_world: np.ndarray) -> dict[str, Channel]:
-        features, confidence = kept
+    def channels(self, detections: Detections, kept: BevFeatures, T_inf_world: np.ndarray) -> dict[str, Channel]:
+        features, confidence = kept.features, self.side.perception.confidence(kept)   # of published frames only
         cells = np.flatnonzero(confidence.ravel() >= self.side.cell_threshold)
         if not len(cells):
             return {}

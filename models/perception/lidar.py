@@ -56,6 +56,7 @@ class LidarPerception:
 
     def __post_init__(self):
         self._last: _Seen | None = None
+        self._last_heads: tuple[np.ndarray, np.ndarray] | None = None   # (features, their heads)
         self.stage_ms: dict[str, float] = {}   # the last frame's, by STAGES (bench/detector.py reads them)
 
     def read(self, frame: SensorFrame) -> SensorFrame:
@@ -80,7 +81,7 @@ class LidarPerception:
         grid), their peaks as boxes on ``features.ground_z``, tracked; each detection with the
         feature at its peak."""
         laps = [time.perf_counter()]
-        heads = self.detector.heads(features.features)
+        heads = self._heads(features)
         laps.append(time.perf_counter())
         peaks = decode(heads, self.raster, features.ground_z)
         laps.append(time.perf_counter())
@@ -96,7 +97,14 @@ class LidarPerception:
         return Detections(boxes, velocities, peaks.scores, peaks.classes, ids, at_peaks)
 
     def confidence(self, features: BevFeatures) -> np.ndarray:
-        return sigmoid(self.detector.heads(features.features)[:NUM_CLASSES].max(axis=0).astype(np.float32))
+        return sigmoid(self._heads(features)[:NUM_CLASSES].max(axis=0).astype(np.float32))
+
+    def _heads(self, features: BevFeatures) -> np.ndarray:
+        """The heads' maps of ``features``, run once for the last map they were run on (the
+        detections and where2comm's confidence of one frame share them)."""
+        if self._last_heads is None or self._last_heads[0] is not features.features:
+            self._last_heads = (features.features, self.detector.heads(features.features))
+        return self._last_heads[1]
 
     def occupancy(self, features: BevFeatures, grid: BevGrid) -> np.ndarray:
         """P0 of ``features`` (the frame's own, or a fused map over the same grid) over ``grid``, the
