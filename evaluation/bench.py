@@ -6,14 +6,16 @@ Zenoh on loopback (lockstep), over scenes and seeds; writes results.json, result
 
 Suites:
     fusion      none / late / early / univ2x, and feature where the backend has a BEV detector
-    bandwidth   none, univ2x at budgets of 2e4, 5e4 and 1e5 B/s, and unbudgeted; with the share
-                of unbudgeted univ2x's cooperative gain over none each budget keeps (GAIN_FIGURES)
+    bandwidth   none, and every mode that sends at budgets of 2e4, 5e4 and 1e5 B/s and unbudgeted,
+                where2comm also at cell thresholds of 0.05, 0.2 and 0.4; with the share of each
+                mode's unbudgeted cooperative gain over none each budget keeps (GAIN_FIGURES);
+                its car AP plot against the measured BPS on a log axis
     latency     univ2x at 0, 100, 200, 300, 500 ms, with and without flow compensation
     corruption  univ2x with 0, 10, 30, 50, 70, 100 % of the infrastructure's queries dropped, and none
     pose-noise  univ2x with Gaussian error of 0, 0.2, 0.4, 0.6 m and degrees on the infrastructure pose
     rotation    univ2x with and without the rotation-aware query transform
 ``--quick`` runs one scene and one seed, its first QUICK_SECONDS only, and of a sweep along an
-axis its ends only (QUICK_AXIS; the bandwidth suite at 2e4 and 1e5 B/s). A scene
+axis its ends only (QUICK_AXIS; the bandwidth suite at 2e4 and 1e5 B/s, of univ2x alone). A scene
 seed also seeds both nodes' noise. Several suites at once write to OUT/<suite> each, and a run
 two of them share (the same point, scene and seed: plain univ2x, or none) is run once. Both
 nodes of every run take their perception through the perception cache where the backend can be
@@ -49,13 +51,16 @@ from .table import markdown_table  # noqa: E402
 BANDWIDTH_BUDGETS = (20_000, 50_000, 100_000)   # B/s; 2e4 is an ETSI CPM stream of about 50 objects at 10 Hz
 QUICK_AXIS = {"latency": (0, 500), "corruption": (0.0, 100.0), "pose-noise": (0.0, 0.6),
               "bandwidth": (20_000, 100_000)}   # the points --quick keeps (x, or the budget): an axis' ends
+QUICK_SERIES = {"bandwidth": ("none", "univ2x")}   # the series --quick keeps of a suite
 QUICK_SECONDS = 6.0   # of the scene, under --quick
+CELL_THRESHOLDS = (0.05, 0.2, 0.4)   # where2comm's, in the bandwidth suite beside its default
 # the figures whose cooperative gain a budget should keep, and which way is better
 GAIN_FIGURES = {"car AP": 1.0, "occ IoU far": 1.0, "collision avg %": -1.0}
 # the figures a table shows: name -> its value in a vehicle report (None: not measured)
 FIGURES: dict[str, Callable[[VehicleReport], float | None]] = {
     "car AP": lambda r: r.metrics.detection.car_ap,
     "car recall": lambda r: r.metrics.detection.car_recall,
+    "car AP own labels": lambda r: r.metrics.detection.car_ap_own_labels,
     "infra heading err deg": lambda r: r.metrics.detection.infra_heading_error.mean_deg,
     "AMOTA": lambda r: r.metrics.tracking.amota,
     "IoU lane": lambda r: r.metrics.mapping.iou_lane,
@@ -114,9 +119,7 @@ def _suite(name: str, perception: str) -> tuple[str, list[Point]]:
     if name == "fusion":
         return "fusion", fusion_points(perception)
     if name == "bandwidth":
-        return "BPS", [_NONE,
-                       *(Point(f"{bps} B/s", bps, "univ2x", ("--budget-bps", str(bps))) for bps in BANDWIDTH_BUDGETS),
-                       Point("unbudgeted", None, "univ2x")]
+        return "BPS", _bandwidth_points(perception)
     if name == "latency":
         return "latency ms", [Point(f"{ms} ms{'' if flow else ' no flow'}", ms, "flow" if flow else "no flow", (),
                                     (*_nonzero("--latency-ms", ms), *(() if flow else ("--no-flow",))))
@@ -133,6 +136,22 @@ def _suite(name: str, perception: str) -> tuple[str, list[Point]]:
                                                 (*_nonzero("--pose-noise-m", s), *_nonzero("--pose-noise-deg", s)))
                                           for s in (0.0, 0.2, 0.4, 0.6)]
     raise ValueError(f"unknown suite {name!r}")
+
+
+def _bandwidth_points(perception: str) -> list[Point]:
+    """none, each fusion suite's mode that sends at every budget and unbudgeted (a series each),
+    and where2comm at its other cell thresholds (a series of its own)."""
+    out = [_NONE]
+    for p in fusion_points(perception):
+        if p.label == _NONE.label:
+            continue
+        out += [Point(f"{p.label} {bps} B/s", bps, p.label, (*p.infra_args, "--budget-bps", str(bps)), p.vehicle_args)
+                for bps in BANDWIDTH_BUDGETS]
+        out.append(Point(f"{p.label} unbudgeted", None, p.label, p.infra_args, p.vehicle_args))
+        if p.label == "where2comm":
+            out += [Point(f"where2comm threshold {t:g}", t, "where2comm thresholds",
+                          (*p.infra_args, "--cell-threshold", f"{t:g}"), p.vehicle_args) for t in CELL_THRESHOLDS]
+    return out
 
 
 SUITES = ("fusion", "bandwidth", "latency", "corruption", "pose-noise", "rotation")
@@ -179,8 +198,10 @@ def run_points(points: list[Point], scenes: list[str], seeds: list[int], desc: s
 
 
 def _quick(name: str, points: list[Point]) -> list[Point]:
-    """The points --quick keeps: those off the axis, and of those on it the ones QUICK_AXIS names."""
-    return [p for p in points if name not in QUICK_AXIS or p.x is None or p.x in QUICK_AXIS[name]]
+    """The points --quick keeps: of the series QUICK_SERIES keeps, those off the axis, and of those
+    on it the ones QUICK_AXIS names."""
+    return [p for p in points if (name not in QUICK_AXIS or p.x is None or p.x in QUICK_AXIS[name])
+            and p.series in QUICK_SERIES.get(name, (p.series,))]
 
 
 def run_suite(name: str, scenes: list[str], seeds: list[int], out: Path, quick: bool = False,
@@ -220,13 +241,18 @@ def gain_kept(value: float, none: float, full: float, better: float) -> float | 
 
 
 def gains_kept(rows: list[dict]) -> dict[str, dict[str, float | None]]:
-    """Per budgeted point of the bandwidth suite, ``gain_kept`` of each of GAIN_FIGURES, on the
-    means over every scene and seed (a ratio of per-run gains would blow up where one is tiny)."""
+    """Per budgeted point of the bandwidth suite, ``gain_kept`` of each of GAIN_FIGURES against its
+    mode's unbudgeted point, on the means over every scene and seed (a ratio of per-run gains
+    would blow up where one is tiny)."""
     by_label = {r["label"]: r["mean"] for r in rows}
-    none, full = by_label["none"], by_label["unbudgeted"]
-    return {r["label"]: {f: None if None in (r["mean"][f], none[f], full[f]) else
-                         gain_kept(r["mean"][f], none[f], full[f], better) for f, better in GAIN_FIGURES.items()}
-            for r in rows if r["label"] not in ("none", "unbudgeted")}
+    none = by_label["none"]
+    out = {}
+    for r in rows:
+        if r["label"].endswith(" B/s"):
+            full = by_label[f"{r['series']} unbudgeted"]
+            out[r["label"]] = {f: None if None in (r["mean"][f], none[f], full[f]) else
+                               gain_kept(r["mean"][f], none[f], full[f], better) for f, better in GAIN_FIGURES.items()}
+    return out
 
 
 def _cell(mean, spread) -> str:
@@ -244,7 +270,7 @@ def _markdown(results: dict) -> str:
                                                                         for f in FIGURES)]
                                                        for row in results["points"]]) + "\n"
     if "gain_kept" in results:
-        table += ("\nCooperative gain of unbudgeted univ2x over none kept (means over the runs)\n\n"
+        table += ("\nCooperative gain over none of each mode unbudgeted kept (means over the runs)\n\n"
                   + markdown_table(["budget", *GAIN_FIGURES],
                                    [[label, *("n/a" if v is None else f"{v:.0%}" for v in shares.values())]
                                     for label, shares in results["gain_kept"].items()]) + "\n")
@@ -262,20 +288,33 @@ def _plot(results: dict, out: Path) -> None:
             if figure == "BPS":
                 ax.set_yscale("log")
         else:
-            for series in dict.fromkeys(r["series"] for r in results["points"]):
-                rows = [r for r in results["points"] if r["series"] == series and r["mean"][figure] is not None]
-                x_key = "BPS" if results["suite"] == "bandwidth" else None
-                xs = [r["mean"][x_key] if x_key else r["x"] for r in rows]
-                ax.errorbar(xs, [r["mean"][figure] for r in rows], yerr=[r["spread"][figure] or 0.0 for r in rows],
-                            marker="o", capsize=3, label=series)
-            ax.set_xlabel("BPS (measured)" if results["suite"] == "bandwidth" else results["axis"])
-            ax.legend()
+            _lines(ax, results, figure)
         ax.set_ylabel(figure)
         ax.set_title(f"{results['suite']}: {figure}")
         ax.grid(alpha=0.3)
         fig.tight_layout()
         fig.savefig(out / f"{figure.replace(' ', '_').replace('%', 'pct')}.png")
         plt.close(fig)
+
+
+def _lines(ax, results: dict, figure: str) -> None:
+    """One line per series against the suite's axis; the bandwidth suite's against the measured
+    BPS on a log axis, as the field draws it, none (sending nothing) as a level."""
+    bandwidth = results["suite"] == "bandwidth"
+    for series in dict.fromkeys(r["series"] for r in results["points"]):
+        rows = [r for r in results["points"] if r["series"] == series and r["mean"][figure] is not None]
+        if bandwidth:
+            rows = sorted(rows, key=lambda r: r["mean"]["BPS"] or 0.0)
+            if series == _NONE.series and rows:
+                ax.axhline(rows[0]["mean"][figure], color="grey", linestyle="--", label=series)
+                continue
+        xs = [r["mean"]["BPS"] if bandwidth else r["x"] for r in rows]
+        ax.errorbar(xs, [r["mean"][figure] for r in rows], yerr=[r["spread"][figure] or 0.0 for r in rows],
+                    marker="o", capsize=3, label=series)
+    if bandwidth:
+        ax.set_xscale("log")
+    ax.set_xlabel("BPS (measured)" if bandwidth else results["axis"])
+    ax.legend(fontsize="small")
 
 
 def parse(argv: list[str] | None = None) -> argparse.Namespace:

@@ -5,9 +5,12 @@ checked on them.
     python -m evaluation.evidence [--seeds 100 101 102] [--scenes ...] [--points LABEL ...] [--jobs N]
                                   [--perception NAME] [--out DIR] [--readme docs/results.md]
 
-Points: the fusion suite's (``none``, ``late``, ``early``, ``feature`` where the backend has a BEV
-detector, ``univ2x``: ``v2x-bench --suite fusion``), ``univ2x --no-rotation-aware``, and ``univ2x``
-at 500 ms latency with and without ``--no-flow``; ``--points`` runs some of them only (a check
+Points: the fusion suite's (``none``, ``late``, ``early``, ``feature`` and ``where2comm`` where the
+backend has a BEV detector, ``univ2x``: ``v2x-bench --suite fusion``), each mode that sends with
+the unit publishing at the vehicle's 10 Hz (``<mode>, 10 Hz``: frames at most a frame old, the
+control of what staleness costs each mode), ``univ2x --no-rotation-aware``, ``univ2x
+--no-fusion-mlp`` (the control of what its learned re-scoring adds), and ``univ2x`` at 500 ms
+latency with and without ``--no-flow``; ``--points`` runs some of them only (a check
 whose points were not run says n/a). On ``occluded-crossing`` the vehicle's per-frame records of
 ``none`` and ``univ2x`` are kept for the per-object check of the hidden pedestrian
 (``evaluation.hidden``). Writes ``DIR/evidence.json`` and ``DIR/evidence.md`` and, with
@@ -41,6 +44,7 @@ TEST_SEEDS = (100, 101, 102)
 START, END = "<!-- evidence:start -->", "<!-- evidence:end -->"
 LATENCY_MS = 500
 ABLATIONS = [Point("univ2x, no rotation-aware", None, "", (), ("--no-rotation-aware",)),
+             Point("univ2x, no fusion MLP", None, "", (), ("--no-fusion-mlp",)),
              Point(f"univ2x, {LATENCY_MS} ms", None, "", (), ("--latency-ms", str(LATENCY_MS))),
              Point(f"univ2x, {LATENCY_MS} ms, no flow", None, "", (), ("--latency-ms", str(LATENCY_MS), "--no-flow"))]
 # figures beside FIGURES: the agent queries' bytes alone (the paper's 6.96e4 BPS is of them)
@@ -48,7 +52,8 @@ EXTRA_FIGURES = {"agents BPS": lambda r: r.wire.bps_by_channel["agents"]}
 # the paper's direction for univ2x against none: +1 higher is better, -1 lower is better
 DIRECTIONS = {"car AP": 1, "AMOTA": 1, "occ IoU near": 1, "occ IoU far": 1, "IoU lane": 1,
               "collision avg %": -1, "L2 avg m": -1}
-# univ2x against feature fusion (issue 15): within this much of its car AP, at no more than this share of its bytes
+# univ2x against the best of early and feature fusion: within this much of its car AP; against
+# feature fusion: at no more than this share of its bytes
 FEATURE_AP_MARGIN = 0.03
 FEATURE_BPS_SHARE = 1 / 50
 # the hidden pedestrian of occluded-crossing: the scene the check runs on, and what it asks. With
@@ -67,8 +72,7 @@ FRAMES_OF = ("none", "univ2x")   # the points whose per-frame records the per-ob
 # its planning table's, "agents BPS" its agent queries' alone. Its "Early Fusion" fuses the unit's
 # BEV feature, our ``feature``; its planning table has no early fusion row but a BEV Feature Fusion
 # (0.83 %) and a Vanilla one (2.12 %), both at 8.19e7 BPS. Our ``early`` sends the raw cloud (the
-# map rendered from detections where the backend reads no points): the upper bound, with no row of
-# the paper's.
+# map rendered from detections where the backend reads no points), with no row of the paper's.
 PAPER = {"none": ("No Fusion", {"BPS": 0.0, "car AP": 0.165, "AMOTA": 0.163, "IoU lane": 0.064,
                                 "occ IoU near": 0.163, "occ IoU far": 0.131, "collision avg %": 0.89}),
          "late": ("Late Fusion", {"BPS": 6.60e2, "car AP": 0.196, "AMOTA": 0.263}),
@@ -84,9 +88,15 @@ RESULTS_FIGURES = {"car AP": ".3f", "AMOTA": ".3f", "IoU lane": ".3f", "occ IoU 
                    "L2 avg m": ".2f", "collision avg %": ".2f", "BPS": "e", "agents BPS": "e"}
 
 
+FRESH_HZ = 10   # the unit publishing at the vehicle's rate: every mode's data at most a frame old
+
+
 def points(perception: str) -> list[Point]:
     """Every point of the evidence, with a backend perceiving as ``perception`` (not ``auto``)."""
-    return [*fusion_points(perception), *ABLATIONS]
+    modes = fusion_points(perception)
+    fresh = [Point(f"{p.label}, {FRESH_HZ} Hz", None, "", (*p.infra_args, "--hz", str(FRESH_HZ)), p.vehicle_args)
+             for p in modes if p.label != "none"]
+    return [*modes, *fresh, *ABLATIONS]
 
 
 def _mean(values) -> float | None:
@@ -98,10 +108,12 @@ def _at_least(a, b) -> bool | None:
     return None if a is None or b is None else a >= b
 
 
-def summarise(runs: dict, hidden: dict | None = None) -> dict:
+def summarise(runs: dict, hidden: dict | None = None, scenes: list[str] | None = None) -> dict:
     """Mean figures per point (over scenes and seeds), compute percentiles, and the checks; a
     check whose points were not run (or figures not measured) holds None. ``hidden`` is
-    ``hidden_pedestrian``'s count, None where its scene was not run."""
+    ``hidden_pedestrian``'s count, None where its scene was not run. With ``scenes`` (the
+    runs of each point in their order, each scene's seeds together, as ``run_points`` gives
+    them), the latency check holds on each scene too."""
     figures = {**FIGURES, **EXTRA_FIGURES}
     means = {label: {f: _mean(figure(r.vehicle) for r in point_runs) for f, figure in figures.items()}
              for label, point_runs in runs.items()}
@@ -111,12 +123,19 @@ def summarise(runs: dict, hidden: dict | None = None) -> dict:
                "univ2x": univ2x[figure],
                "holds": None if none[figure] is None or univ2x[figure] is None
                else (univ2x[figure] - none[figure]) * sign > 0} for figure, sign in DIRECTIONS.items()]
-    checks += [{"claim": "univ2x car AP >= late's", "univ2x": univ2x["car AP"], "late": late["car AP"],
+    early = means.get("early", nothing)
+    cooperative = {label: figures["car AP"] for label, figures in means.items() if label in MODES and label != "none"}
+    dense = [ap for ap in (early["car AP"], feature["car AP"]) if ap is not None]
+    checks += [{"claim": "every cooperative mode's car AP above none's", "none": none["car AP"], **cooperative,
+                "holds": None if none["car AP"] is None or not cooperative or None in cooperative.values()
+                else all(ap > none["car AP"] for ap in cooperative.values())},
+               {"claim": "early car AP >= late's", "early": early["car AP"], "late": late["car AP"],
+                "holds": _at_least(early["car AP"], late["car AP"])},
+               {"claim": "univ2x car AP >= late's", "univ2x": univ2x["car AP"], "late": late["car AP"],
                 "holds": _at_least(univ2x["car AP"], late["car AP"])},
-               {"claim": f"univ2x car AP >= feature's - {FEATURE_AP_MARGIN:g}", "univ2x": univ2x["car AP"],
-                "feature": feature["car AP"],
-                "holds": _at_least(univ2x["car AP"], None if feature["car AP"] is None
-                                   else feature["car AP"] - FEATURE_AP_MARGIN)},
+               {"claim": f"univ2x car AP >= the best of early's and feature's - {FEATURE_AP_MARGIN:g}",
+                "univ2x": univ2x["car AP"], "early": early["car AP"], "feature": feature["car AP"],
+                "holds": _at_least(univ2x["car AP"], max(dense) - FEATURE_AP_MARGIN if dense else None)},
                {"claim": f"univ2x BPS <= feature BPS / {1 / FEATURE_BPS_SHARE:g}", "univ2x": univ2x["BPS"],
                 "feature": feature["BPS"],
                 "holds": _at_least(None if feature["BPS"] is None else feature["BPS"] * FEATURE_BPS_SHARE,
@@ -136,12 +155,31 @@ def summarise(runs: dict, hidden: dict | None = None) -> dict:
     checks.append({"claim": f"{LATENCY_MS} ms: car AP drops with flow by at most a third of its drop without",
                    "drop_with_flow": drop_flow, "drop_without_flow": drop_plain,
                    "holds": None if None in (drop_flow, drop_plain) else drop_flow <= drop_plain / 3})
+    if scenes:
+        checks.append(latency_by_scene(runs, scenes))
     checks.append(hidden_check(hidden))
     compute = {"vehicle_frame_p95_ms": _mean(r.vehicle.compute_ms.vehicle_frame.p95 for r in runs.get("univ2x", ())),
                "fusion_and_planning_p95_ms": _mean(r.vehicle.compute_ms.fusion_and_planning.p95
                                                    for r in runs.get("univ2x", ())),
                "infra_frame_p95_ms": _mean(r.infra.compute_ms.infra_frame.p95 for r in runs.get("univ2x", ()))}
     return {"means": means, "checks": checks, "compute": compute, "hidden_pedestrian": hidden}
+
+
+def latency_by_scene(runs: dict, scenes: list[str]) -> dict:
+    """The latency check on each scene's mean car AP: the drop with flow at most a third of the
+    drop without on every scene."""
+    labels = ("univ2x", f"univ2x, {LATENCY_MS} ms", f"univ2x, {LATENCY_MS} ms, no flow")
+    claim = f"{LATENCY_MS} ms: on every scene, car AP drops with flow by at most a third of its drop without"
+    if any(len(runs.get(label, ())) == 0 or len(runs[label]) % len(scenes) for label in labels):
+        return {"claim": claim, "holds": None}
+    drops = {}
+    for k, scene in enumerate(scenes):
+        aps = [_mean(FIGURES["car AP"](r.vehicle) for r in chunk)
+               for chunk in (runs[label][k * len(runs[label]) // len(scenes):(k + 1) * len(runs[label]) // len(scenes)]
+                             for label in labels)]
+        drops[scene] = None if None in aps else [aps[0] - aps[1], aps[0] - aps[2]]
+    return {"claim": claim, **{f"{scene} drops": d for scene, d in drops.items()},
+            "holds": None if None in drops.values() else all(w <= wo / 3 for w, wo in drops.values())}
 
 
 def hidden_pedestrian(runs: dict, seeds: list[int]) -> dict | None:
@@ -193,7 +231,7 @@ def _holds(value: bool | None) -> str:
 
 
 def markdown(summary: dict, scenes: list[str], seeds: list[int], perception: str) -> str:
-    shown = ["car AP", "AMOTA", "infra heading err deg", "occ IoU near", "occ IoU far", "IoU lane",
+    shown = ["car AP", "car AP own labels", "AMOTA", "infra heading err deg", "occ IoU near", "occ IoU far", "IoU lane",
              "L2 avg m", "collision avg %", "BPS", "agents BPS"]
     means = summary["means"]
     lines = [f"Generated by `python -m evaluation.evidence` on {platform.machine()}, {platform.system()}: "
@@ -203,10 +241,11 @@ def markdown(summary: dict, scenes: list[str], seeds: list[int], perception: str
              markdown_table(["point", *shown],
                             [[label, *(_number(figures[f]) for f in shown)] for label, figures in means.items()])]
     none, univ2x, feature = (means.get(label, {}) for label in ("none", "univ2x", "feature"))
-    lines += ["", f"Ego-only (`none`) car AP: {_number(none.get('car AP'))} (no floor is asked of it). "
+    lines += ["", f"Ego-only (`none`) car AP: {_number(none.get('car AP'))} against the cooperative labels every "
+              f"mode is scored against, {_number(none.get('car AP own labels'))} against its own (what its sensor "
+              "has returns on; no floor is asked of it). "
               f"Feature fusion's BPS over univ2x's: {_number(_ratio(feature.get('BPS'), univ2x.get('BPS')))}; "
-              f"univ2x's agents channel alone: {_number(univ2x.get('agents BPS'))} BPS. Early fusion sends the raw "
-              "cloud: the upper bound, beside the others."]
+              f"univ2x's agents channel alone: {_number(univ2x.get('agents BPS'))} BPS."]
     claims = []
     for check in summary["checks"]:
         figures = ", ".join(f"{k} {_number(v) if not isinstance(v, list) else ' / '.join(map(_number, v))}"
@@ -225,7 +264,7 @@ def markdown(summary: dict, scenes: list[str], seeds: list[int], perception: str
     beside, paper_rows = ("BPS", "car AP", "AMOTA", "collision avg %"), []
     for label, figures in means.items():
         if label in PAPER or label == "early":
-            method, paper = PAPER.get(label, ("(none: the upper bound)", {}))
+            method, paper = PAPER.get(label, ("(none: the paper has no raw-cloud row)", {}))
             paper_rows.append([label, *(_number(figures[f]) for f in beside), method,
                                *(_number(paper.get(f)) for f in beside)])
     lines += ["", "Beside the paper's (its Tables 1 and 2: DAIR-V2X, camera-only models, mAP over four classes; "
@@ -314,7 +353,7 @@ def main(argv: list[str] | None = None) -> int:
     frames_of = frozenset((label, HIDDEN_SCENE) for label in FRAMES_OF) if HIDDEN_SCENE in args.scenes else frozenset()
     runs = run_points(chosen, args.scenes, args.seeds, "evidence", jobs=args.jobs, perception=perception,
                       frames_of=frames_of)
-    summary = summarise(runs, hidden_pedestrian(runs, args.seeds))
+    summary = summarise(runs, hidden_pedestrian(runs, args.seeds), args.scenes)
     text = markdown(summary, args.scenes, args.seeds, perception)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "evidence.json").write_text(json.dumps({"scenes": args.scenes, "seeds": args.seeds,

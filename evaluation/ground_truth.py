@@ -1,6 +1,7 @@
 """What a vehicle frame is scored against, read from the data set only for scoring: the
-cooperative labels at ``t_v``, the expert's (recorded) future trajectory and the future
-ground-truth boxes in the frame at ``t_v``, and the map's drivable area, lanes and crosswalks."""
+cooperative labels at ``t_v`` and the vehicle's own (what its sensor has returns on), the
+expert's (recorded) future trajectory and the future ground-truth boxes in the frame at ``t_v``,
+and the map's drivable area, lanes and crosswalks."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -27,6 +28,8 @@ class FrameTruth:
     boxes: np.ndarray               # (M, 7) cooperative labels, vehicle frame at t_v
     classes: np.ndarray             # (M,) indices into CLASSES
     track_ids: list
+    own_boxes: np.ndarray | None    # (M', 7) the vehicle's own labels, vehicle frame at t_v; None: unreadable
+    own_classes: np.ndarray | None
     expert: np.ndarray | None       # (10, 2) the recorded future, None where the sequence ends first
     future_boxes: list | None       # 10 x (M_k, 7) in the frame at t_v
     drivable: np.ndarray | None     # vehicle grid
@@ -93,6 +96,7 @@ class SequenceTruth:
                 later = self._labels_in_own_frame(j)
                 boxes = later[0] if later is not None else np.zeros((0, 7))
                 future.append(transform_boxes(to_now @ self.track.T_veh_world[j], boxes))
+        own_boxes, own_classes = self._own_labels(k)
         drivable = masks = None
         if self.hd_map is not None:
             layers = self.hd_map.rasterize(to_now, VEHICLE_GRID)
@@ -100,4 +104,15 @@ class SequenceTruth:
             # lanes drawn as the predictions are; crosswalks straight from the map's polygons
             masks = {"lane": rasterize_elements(self.map_truth.perceive(T_now), VEHICLE_GRID)["lane"],
                      "crosswalk": layers["crosswalk"]}
-        return FrameTruth(*labels, expert, future, drivable, masks)
+        return FrameTruth(*labels, own_boxes, own_classes, expert, future, drivable, masks)
+
+    def _own_labels(self, k: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """Frame ``k``'s own labels, None where they cannot be read: only a control figure is
+        scored against them, on the frames that have them."""
+        try:
+            labels = self.dataset.labels(self.frames[k])
+        except DatasetError:
+            return None, None
+        objects = [o for o in labels.objects if o.category is not None]
+        return (np.array([o.box for o in objects]).reshape(-1, 7),
+                np.array([CLASS_INDEX[o.category] for o in objects], np.int64))

@@ -28,7 +28,8 @@ from scenarios.skips import REASONS
 
 # 1: the first versioned reports; the keys of the unversioned ones, plus schema_version
 # 2: ``skipped`` in both: what of the data-set root the replay left out, by side and reason
-SCHEMA_VERSION = 2
+# 3: ``metrics.detection.car_ap_own_labels``: the vehicle's output against its own labels; ``fusion_mlp``
+SCHEMA_VERSION = 3
 
 
 class ReportError(ValueError):
@@ -340,6 +341,7 @@ class Detection(_Record):
     car_gt: int
     ap_by_class: dict[str, float | None]        # by class name (scenarios.classes)
     car_ap_by_range: dict[str, float | None]    # by range bin, "0-30" m ... (evaluation.detection.CAR_RANGES_M)
+    car_ap_own_labels: float | None             # against the vehicle's own labels, not the cooperative ones
     infra_heading_error: HeadingErrors
 
     COUNTS = ("car_gt",)
@@ -415,6 +417,7 @@ class VehicleReport(_Report):
     clock: str
     flow: bool
     rotation_aware: bool
+    fusion_mlp: bool
     perception: dict[str, Any]   # the backend's own summary (models.perception)
     interrupted: bool
     frames: Frames

@@ -47,6 +47,7 @@ class RunMetrics:
     def __init__(self, dataset: Dataset, sequence: str | None, skips: SkipLedger | None = None):
         self.truth = SequenceTruth(dataset, sequence, skips)
         self.detection = DetectionSuite()
+        self.own_labels = DetectionSuite()   # a control: against what the vehicle's own sensor has returns on
         self.infra_heading = HeadingErrorAccumulator()   # cars the vehicle has only from the infrastructure
         self.tracking = TrackingAccumulator()
         self.mapping = MappingAccumulator()
@@ -63,6 +64,10 @@ class RunMetrics:
         keep, gt_keep = _in_grid(det.boxes), _in_grid(truth.boxes)
         self.detection.add_frame(det.boxes[keep], det.scores[keep], det.classes[keep],
                                  truth.boxes[gt_keep], truth.classes[gt_keep])
+        if truth.own_boxes is not None:
+            own_keep = _in_grid(truth.own_boxes)
+            self.own_labels.add_frame(det.boxes[keep], det.scores[keep], det.classes[keep],
+                                      truth.own_boxes[own_keep], truth.own_classes[own_keep])
         cars, gt_cars = keep & (det.classes == CAR), gt_keep & (truth.classes == CAR)
         self.infra_heading.add_frame(det.boxes[cars & result.from_infra], truth.boxes[gt_cars])
         gt_ids = [truth.track_ids[i] for i in np.flatnonzero(gt_cars)]
@@ -90,5 +95,6 @@ class RunMetrics:
         if self.truth.hd_map is None:
             mapping["unavailable"] = f"{NO_MAP}: no lanes or crosswalks, neither perceived nor to score"
             planning["unavailable"] = f"offroad_rate: {NO_MAP}, so no drivable area"
-        return {"detection": {**self.detection.summary(), "infra_heading_error": self.infra_heading.summary()},
+        return {"detection": {**self.detection.summary(), "car_ap_own_labels": self.own_labels.summary()["car_ap"],
+                              "infra_heading_error": self.infra_heading.summary()},
                 "tracking": tracking, "mapping": mapping, "occupancy": self.occupancy.summary(), "planning": planning}

@@ -213,9 +213,8 @@ def warp_features_to_vehicle(features: np.ndarray, T_inf_veh: np.ndarray, inf_gr
     return np.ascontiguousarray(np.moveaxis(clear_ego_cells(warped, veh_grid), -1, 0))
 
 
-def fuse_features(own: np.ndarray, theirs: np.ndarray) -> np.ndarray:
-    """F-Cooper's maxout: per cell and channel the stronger of two BEV feature maps. The features
-    follow a ReLU, so 0 (what the warp puts where the unit saw nothing) leaves the vehicle's own,
-    and an object seen by both keeps its strongest response rather than an average of a view
-    that saw it and one that did not; the same detector's heads read the result."""
-    return np.maximum(own, theirs)
+def coverage_in_vehicle(sent: np.ndarray, T_inf_veh: np.ndarray, inf_grid: BevGrid, veh_grid: BevGrid) -> np.ndarray:
+    """Where a unit's warped map carries cells it sent (``sent``: 1 on them over its grid), in
+    the vehicle's grid, in [0, 1] (the bilinear warp blends it at the edges): 0 outside the
+    unit's grid and on the ego's cells, as ``warp_features_to_vehicle`` leaves its features."""
+    return clear_ego_cells(warp_to_vehicle(sent, T_inf_veh, inf_grid, veh_grid), veh_grid)

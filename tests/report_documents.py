@@ -16,7 +16,8 @@ NONE = {"p50": None, "p95": None}
 VEHICLE = {
     "schema_version": SCHEMA_VERSION,
     "scene": "occluded-crossing:100", "sequence": "0001", "fusion": "univ2x", "clock": "lockstep", "flow": True,
-    "rotation_aware": True, "perception": {"backend": "emulated", "ids_from_labels": 40, "ids_from_tracker": 0},
+    "rotation_aware": True, "fusion_mlp": True,
+    "perception": {"backend": "emulated", "ids_from_labels": 40, "ids_from_tracker": 0},
     "interrupted": False,
     "frames": {"vehicle": 20, "in_sequence": 20, "with_infra": 18, "without_infra": 2},
     "wire": {"messages_arrived": 11, "messages_received": 10, "messages_lost": 1,
@@ -40,6 +41,7 @@ VEHICLE = {
     "metrics": {"detection": {"car_ap": 0.8, "car_ap_3d": 0.7, "car_recall": 0.9, "car_gt": 42,
                               "ap_by_class": {"car": 0.8, "pedestrian": None},
                               "car_ap_by_range": {"0-30": 1.0, "30-50": 0.75, "50-100": None},
+                              "car_ap_own_labels": 0.85,
                               "infra_heading_error": {"matched": 3, "mean_deg": 2.0, "median_deg": 1.5}},
                 "tracking": {"amota": 0.7, "amotp": 0.3, "mota": 0.8, "motp": 0.2, "ids": 1, "convention": "nuScenes"},
                 "mapping": {"iou_lane": 0.5, "iou_crosswalk": 0.4},

@@ -15,11 +15,13 @@ import time
 from pathlib import Path
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 
 from evaluation.ground_truth import SequenceTruth
 from evaluation.pair import run_pair
 from models.perception import PerceptionSource, SensorFrame, build_perception
+from scenarios.classes import CLASS_INDEX
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE, Dataset
 from scenarios.errors import CalibrationError, DatasetError
 from scenarios.resolve import resolve_scene
@@ -217,8 +219,20 @@ def test_a_root_with_every_kind_of_bad_file_replays_to_the_end_through_both_node
     assert broken.vehicle.frames.in_sequence == 29 and broken.vehicle.frames.vehicle == 29
     assert not broken.vehicle.interrupted
     assert broken.infra.captures == clean.infra.captures - 3   # one unreadable, one unposed, one record
-    car_ap, clean_ap = broken.vehicle.metrics.detection.car_ap, clean.vehicle.metrics.detection.car_ap
-    assert abs(car_ap - clean_ap) <= 0.05, (car_ap, clean_ap)
+    # what the broken run misses beside the clean one is at most the cars of the two frames its
+    # sensor could not read (the unit's queries find some of them); a missed car costs the 11-point
+    # AP up to a tenth where the clean run finds every car, so recall is what is bounded
+    broken_cars, clean_cars = broken.vehicle.metrics.detection, clean.vehicle.metrics.detection
+    missed = round((1 - broken_cars.car_recall) * broken_cars.car_gt) - \
+        round((1 - clean_cars.car_recall) * clean_cars.car_gt)
+    ds = Dataset(scene_root)
+    truth = SequenceTruth(ds, ds.sequences[0])
+    blind = [i for i, f in enumerate(truth.frames) if f.frame_id in {side_frames(scene_root, VEHICLE)[k]["frame_id"]
+                                                                     for k in (5, 20)}]
+    blind_cars = sum(int(((t.classes == CLASS_INDEX["car"]) & (np.abs(t.boxes[:, :2]) <= 50).all(axis=1)).sum())
+                     for t in (truth.at(k) for k in blind))
+    assert len(blind) == 2 and 0 <= missed <= blind_cars, (missed, blind_cars)
+    assert broken_cars.car_ap >= clean_cars.car_ap - 0.2   # here two cars missed of 52 cost it 0.105
     # the first of each is said, naming the file, and never a traceback
     assert "vehicle sensor unreadable" in broken.vehicle_log and "velodyne/000005.pcd" in broken.vehicle_log
     assert broken.vehicle_log.count("vehicle sensor unreadable") == 1

@@ -54,11 +54,11 @@ def test_dense_early_fusion_costs_far_more_than_the_hybrid(suites):
 def test_the_vehicle_never_receives_more_than_the_budget_and_holds_every_map_element(suites):
     _, results = suites["bandwidth"]
     budgeted = [p for p in results["points"] if p["label"].endswith(" B/s")]
-    assert [int(p["label"].split()[0]) for p in budgeted] == list(QUICK_AXIS["bandwidth"])
+    assert [p["label"] for p in budgeted] == [f"univ2x {bps} B/s" for bps in QUICK_AXIS["bandwidth"]]
     assert set(QUICK_AXIS["bandwidth"]) <= set(BANDWIDTH_BUDGETS)
-    full = _point(results, "unbudgeted")["mean"]
+    full = _point(results, "univ2x unbudgeted")["mean"]
     for point in budgeted:
-        assert point["mean"]["BPS"] <= int(point["label"].split()[0]) * 1.01  # within the rounding of B / hz
+        assert point["mean"]["BPS"] <= point["x"] * 1.01  # within the rounding of B / hz
         # the lanes go again only now and then under a budget: the vehicle still uses all of them
         assert point["mean"]["infra lanes"] == full["infra lanes"] > 0
     assert _point(results, "none")["mean"]["BPS"] == 0.0

@@ -309,3 +309,29 @@ def test_heading_error_counts_the_full_circle_over_matched_pairs_only():
     assert summary["matched"] == 2
     assert summary["mean_deg"] == pytest.approx((180.0 + np.degrees(2 * np.pi - 6.0)) / 2)
     assert HeadingErrorAccumulator().summary() == {"matched": 0, "mean_deg": None, "median_deg": None}
+
+
+def test_a_run_s_output_equal_to_the_vehicle_s_own_labels_scores_1_against_them_and_less_against_the_cooperative():
+    """The own-labels control (``car_ap_own_labels``): the vehicle's own labels as its output are
+    all of its own view, and miss the cars only the unit's sensor has returns on."""
+    from types import SimpleNamespace
+
+    from evaluation.run_metrics import RunMetrics
+    from models.detections import Detections
+    from models.mapping import MapElements
+    from scenarios.geometry import VEHICLE_GRID
+    from scenarios.resolve import resolve_scene
+
+    resolved = resolve_scene("right-turn@6s", pointclouds=False)   # in its grid, 4-5 of the 5-6 cars the vehicle sees
+    metrics = RunMetrics(resolved.open(), resolved.sequence)
+    for k in range(0, 48, 3):
+        truth = metrics.truth.at(k)
+        n = len(truth.own_boxes)
+        own = Detections(truth.own_boxes, np.zeros((n, 2)), np.ones(n), truth.own_classes, np.arange(n))
+        metrics.add(k, 0, SimpleNamespace(detections=own, from_infra=np.zeros(n, bool),
+                                          occupancy=np.zeros(VEHICLE_GRID.shape, np.float32),
+                                          lanes=MapElements(np.zeros((0, 20, 2), np.float32), np.zeros(0, np.uint8)),
+                                          plan=np.zeros((10, 2))))
+    detection = metrics.summary()["detection"]
+    assert detection["car_ap_own_labels"] == pytest.approx(1.0)
+    assert detection["car_ap"] < 0.95

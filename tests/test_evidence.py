@@ -27,7 +27,8 @@ def report(values: dict) -> VehicleReport:
 
     document = copy.deepcopy(VEHICLE)
     metrics = document["metrics"]
-    metrics["detection"].update(car_ap=value("car AP"), car_recall=value("car recall"))
+    metrics["detection"].update(car_ap=value("car AP"), car_recall=value("car recall"),
+                                car_ap_own_labels=value("car AP own labels"))
     metrics["detection"]["infra_heading_error"]["mean_deg"] = value("infra heading err deg")
     metrics["tracking"]["amota"] = value("AMOTA")
     metrics["mapping"] = {"iou_lane": value("IoU lane"), "iou_crosswalk": value("IoU crosswalk")}
@@ -78,21 +79,52 @@ def test_the_checks_hold_only_where_the_figures_say_so():
     assert "| univ2x |" in markdown(summary, ["straight"], [100], "emulated")
 
 
-@pytest.mark.parametrize("late_ap, feature_ap, univ2x_bps, feature_bps, expected", [
-    (0.75, 0.82, 1e5, 5e6, (True, True, True)),     # within the margin, at exactly a fiftieth of the bytes
-    (0.81, 0.80, 1e5, 6e6, (False, True, True)),   # below late's
-    (0.70, 0.84, 1e5, 4e6, (True, False, False)),  # 0.04 below feature's, at a fortieth of its bytes
+BEST_DENSE = f"univ2x car AP >= the best of early's and feature's - {FEATURE_AP_MARGIN:g}"
+
+
+@pytest.mark.parametrize("late_ap, early_ap, feature_ap, univ2x_bps, feature_bps, expected", [
+    (0.75, 0.78, 0.82, 1e5, 5e6, (True, True, True, True)),    # within the margin, at exactly a fiftieth of the bytes
+    (0.81, 0.80, 0.80, 1e5, 6e6, (False, True, False, True)),  # below late's, and early below late
+    (0.70, 0.71, 0.84, 1e5, 4e6, (True, False, True, False)),  # 0.04 below feature's, at a fortieth of its bytes
+    (0.70, 0.84, 0.60, 1e5, 5e6, (True, False, True, True)),   # 0.04 below early's
 ])
-def test_univ2x_against_late_and_feature_fusion(late_ap, feature_ap, univ2x_bps, feature_bps, expected):
+def test_univ2x_against_late_early_and_feature_fusion(late_ap, early_ap, feature_ap, univ2x_bps, feature_bps,
+                                                      expected):
     summary = summarise(runs(**{"univ2x": {"car AP": 0.8, "BPS": univ2x_bps, "agents BPS": 4e4},
-                                "late": {"car AP": late_ap}, "feature": {"car AP": feature_ap, "BPS": feature_bps}}))
+                                "late": {"car AP": late_ap}, "early": {"car AP": early_ap},
+                                "feature": {"car AP": feature_ap, "BPS": feature_bps}}))
     checks = holds(summary)
-    assert (checks["univ2x car AP >= late's"], checks[f"univ2x car AP >= feature's - {FEATURE_AP_MARGIN:g}"],
+    assert (checks["univ2x car AP >= late's"], checks[BEST_DENSE], checks["early car AP >= late's"],
             checks["univ2x BPS <= feature BPS / 50"]) == expected
     text = markdown(summary, ["straight"], [100], "lidar")
     assert "univ2x's agents channel alone: 4.00e+04 BPS" in text
     assert f"over univ2x's: {feature_bps / univ2x_bps:.3g}" in text
     assert "| feature | " in text and "Early Fusion (BEV feature)" in text
+
+
+def test_the_latency_check_holds_on_each_scene():
+    def two_scenes(second_flow_ap: float) -> dict:
+        out = runs()
+        for label, aps in (("univ2x", (0.8, 0.8)), ("univ2x, 500 ms", (0.78, second_flow_ap)),
+                           ("univ2x, 500 ms, no flow", (0.7, 0.7))):
+            out[label] = [PairRun(out[label][0].infra, report({"car AP": ap}), "", "") for ap in aps]
+        return out
+    claim = "500 ms: on every scene, car AP drops with flow by at most a third of its drop without"
+    assert holds(summarise(two_scenes(0.79), scenes=["a", "b"]))[claim] is True
+    # the mean drop (0.03 against 0.1) holds, the second scene's (0.04) does not
+    held = holds(summarise(two_scenes(0.76), scenes=["a", "b"]))
+    assert held[claim] is False and held["500 ms: car AP drops with flow by at most a third of its drop without"]
+    assert claim not in holds(summarise(two_scenes(0.79)))   # without the scenes: the mean's alone
+
+
+def test_every_cooperative_mode_must_be_above_none():
+    above = {"none": {"car AP": 0.7}, **{mode: {"car AP": 0.71 + k / 100} for k, mode in
+                                         enumerate(("late", "early", "feature", "where2comm", "univ2x"))}}
+    claim = "every cooperative mode's car AP above none's"
+    assert holds(summarise(runs(**above)))[claim] is True
+    assert holds(summarise(runs(**{**above, "feature": {"car AP": 0.7}})))[claim] is False   # equal is not above
+    # the 10 Hz controls are not modes of their own
+    assert holds(summarise(runs(**{**above, "feature, 10 Hz": {"car AP": 0.1}})))[claim] is True
 
 
 def test_checks_of_points_not_run_say_n_a():

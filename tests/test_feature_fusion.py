@@ -1,6 +1,7 @@
 """Feature fusion: the backbone's BEV features on the wire (round trip, refusals, the budget), the
-warp of a unit's map into the vehicle's grid as a known answer, the max-fusion the same heads
-read, and both nodes refusing the mode without a BEV detector (at once where the backend is
+warp of a unit's map into the vehicle's grid and where it has cells as known answers, the fused
+map (of the backend's fusion, told where the unit's map has cells and how old it is) the same
+heads read, and both nodes refusing the mode without a BEV detector (at once where the backend is
 named, once the data set is open where auto resolves to one without). Both nodes on the lidar backend
 over Zenoh are in test_lidar_perception.py (they share its scene with clouds)."""
 from __future__ import annotations
@@ -8,7 +9,7 @@ from __future__ import annotations
 import shutil
 import subprocess
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import ClassVar
 
 import msgpack
@@ -19,7 +20,7 @@ import zstandard
 from evaluation.pair import free_port
 from infra_node.node import InfraConfig, run
 from models.detections import Detections
-from models.fusion import fuse_features, warp_features_to_vehicle
+from models.fusion import coverage_in_vehicle, warp_features_to_vehicle
 from models.perception import BevFeatures, BevStages, PerceptionError, SensorFrame, has_bev_features
 from protocol.budget import select
 from protocol.codec import decode, decode_channels, encode
@@ -182,15 +183,28 @@ def test_the_units_cells_on_the_ego_and_outside_its_grid_are_zero():
     np.testing.assert_allclose(warped[:, :, 32:], 1.0, atol=1e-5)
 
 
+def test_a_units_coverage_is_its_sent_cells_warped_off_the_ego():
+    sent = np.zeros(SHAPE[1:], np.float32)
+    sent[40, 5] = 1.0   # x 8.8, y 13.6 m in the unit's frame: vehicle cell (row 17, col 13) as above
+    T_inf_veh = yaw_transform(-16.0, -32.0, 1.5, np.pi / 2)
+    coverage = coverage_in_vehicle(sent, T_inf_veh, UNIT_GRID, OWN_GRID)
+    assert coverage[17, 13] == pytest.approx(1.0) and coverage.sum() == pytest.approx(1.0, abs=1e-4)
+    whole = coverage_in_vehicle(np.ones_like(sent), yaw_transform(0.0, 0.0, 0.0, 0.0), UNIT_GRID, OWN_GRID)
+    assert (whole[:, :32] == 0).all() and (whole[31:33, 32:34] == 0).all()   # behind the pole; the ego
+    assert whole[:, 32:].sum() == pytest.approx(64 * 32 - 4, abs=1e-3)
+
+
 @dataclass
 class StagedBackend:
-    """A backend with BEV stages: features of its own, and one car wherever its heat is."""
+    """A backend with BEV stages: features of its own, one car wherever its heat is, and a fusion
+    that keeps what it was given (``fused``) and takes the larger of the two maps."""
 
     reads_points: ClassVar[bool] = True
     weights_stack: ClassVar[str] = "emulated"
     feature_channels: ClassVar[int] = SHAPE[0]
     own: np.ndarray = field(default_factory=lambda: relu_features(1))
     seen: list = field(default_factory=list)
+    fused: list = field(default_factory=list)   # (warped, coverage, T_inf_veh, age_s) per fuse_features
 
     def read(self, frame: SensorFrame) -> SensorFrame:
         return frame
@@ -213,6 +227,11 @@ class StagedBackend:
     def feature_grid(self, side: str) -> BevGrid:
         return {INFRASTRUCTURE: UNIT_GRID, VEHICLE: OWN_GRID}[side]
 
+    def fuse_features(self, own: BevFeatures, warped: np.ndarray, coverage: np.ndarray, T_inf_veh: np.ndarray,
+                      age_s: float) -> BevFeatures:
+        self.fused.append((warped, coverage, T_inf_veh, age_s))
+        return BevFeatures(np.maximum(own.features, warped), own.ground_z)
+
     def confidence(self, features: BevFeatures) -> np.ndarray:
         return np.zeros(features.features.shape[1:], np.float32)
 
@@ -230,18 +249,25 @@ def _sensor() -> SensorFrame:
     return SensorFrame(VEHICLE, "000001", np.eye(4), 1_000_000, points=np.zeros((0, 4), np.float32))
 
 
-def test_the_vehicle_decodes_the_max_of_its_features_and_the_units_warped():
+def test_the_vehicle_decodes_its_features_fused_with_each_units_warped_map():
     own, union = StagedBackend(), StagedBackend()
     assert isinstance(own, BevStages)
     T_inf_veh = yaw_transform(-16.0, -32.0, 1.5, np.pi / 2)
-    frames = [feature_frame(relu_features(seed), seq) for seq, seed in enumerate((2, 3))]
+    frames = [replace(feature_frame(relu_features(seed), seq), t_i=t_i)
+              for seq, (seed, t_i) in enumerate(((2, 800_000), (3, 700_000)))]
     pipeline = VehiclePipeline("feature", None, 0, own, union_perception=union)
     scene = pipeline.fuse(_sensor(), [UnitView(frame, T_inf_veh) for frame in frames])
     assert len(own.seen) == 1 and len(union.seen) == 1   # the own detector once, the second on the fused map
     expected = own.own
-    for frame in frames:
-        expected = fuse_features(expected, warp_features_to_vehicle(frame.bev_features.values("features"), T_inf_veh,
-                                                                    UNIT_GRID, OWN_GRID))
+    whole = coverage_in_vehicle(np.ones(UNIT_GRID.shape, np.float32), T_inf_veh, UNIT_GRID, OWN_GRID)
+    # the perception's fusion, once per unit, told the unit's whole grid as its cells and each map's age
+    assert [age for *_, age in own.fused] == pytest.approx([0.2, 0.3]) and not union.fused
+    for frame, (warped, coverage, T, _) in zip(frames, own.fused):
+        np.testing.assert_array_equal(warped, warp_features_to_vehicle(frame.bev_features.values("features"),
+                                                                       T_inf_veh, UNIT_GRID, OWN_GRID))
+        np.testing.assert_array_equal(coverage, whole)
+        np.testing.assert_array_equal(T, T_inf_veh)
+        expected = np.maximum(expected, warped)
     np.testing.assert_array_equal(union.seen[0].features, expected)
     assert union.seen[0].ground_z == -1.9            # the vehicle's ground
     assert (expected >= own.own).all() and (expected > own.own).any()

@@ -111,6 +111,21 @@ def test_fusion_contract(qm, n_vehicle, n_infra):
         assert out.from_infra.all()
 
 
+def test_without_the_fusion_mlp_a_matched_pair_keeps_the_vehicle_s_query_and_the_larger_score(qm):
+    vehicle, infra = detections(5, seed=1), detections(5, seed=1)
+    qv, rv = qm.encode_agents(vehicle)
+    qi, ri = qm.encode_agents(infra)
+    learned = qm.fuse_agent_queries(qv, rv, vehicle.track_ids, qi, ri, infra.track_ids + 100)
+    plain = qm.fuse_agent_queries(qv, rv, vehicle.track_ids, qi, ri, infra.track_ids + 100, learned=False)
+    kept = np.searchsorted(vehicle.track_ids, plain.track_ids)   # every row a matched one, as above
+    assert not plain.from_infra.any() and len(plain.queries) > 0
+    np.testing.assert_array_equal(plain.queries, qv[kept])
+    best = np.maximum(qm.decode_agents(qv, rv, vehicle.track_ids).scores,
+                      qm.decode_agents(qi, ri, infra.track_ids).scores)
+    np.testing.assert_allclose(plain.detections.scores, best[kept], atol=1e-6)
+    assert not np.allclose(learned.queries, qv[np.searchsorted(vehicle.track_ids, learned.track_ids)])
+
+
 @pytest.mark.parametrize("m", [0, 1, 6])
 def test_lane_api_shapes_and_types(qm, m):
     points, classes = polylines(m)

@@ -13,7 +13,7 @@ import torch
 from evaluation.pair import run_pairs
 from evaluation.reports import VehicleReport
 from models.fusion_modes import SENDING
-from models.lidar.detector import FEATURES, BevDetector
+from models.lidar.detector import FEATURES, BevDetector, fusion_context
 from models.lidar.heads import (AXIS, DIRECTION, DIRECTION_CENTRE, HEADS, LOG_SIZE, NUM_CLASSES, OFFSET, Z, decode,
                                 decode_heading, encode_heading)
 from models.lidar.raster import (CHANNELS, DENSITY_FULL, MAX_HEIGHT_M, RASTERS, ground_height, obstacles,
@@ -22,13 +22,13 @@ from models.perception import BevStages, PerceptionSource, SensorFrame, build_pe
 from models.perception.lidar import heading_along_motion
 from scenarios.classes import CLASS_INDEX
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE, Dataset
-from scenarios.geometry import wrap_angle
+from scenarios.geometry import wrap_angle, yaw_transform
 from scenarios.resolve import resolve_scene
 from models.fusion import clear_ego_cells, warp_features_to_vehicle
 from models.lidar.occupancy import OCCUPANCY_LOGITS
-from training.detector import (FUSED, MERGED, BevCenterNet, car_heading_errors, graph_outputs, graphs, heading_shares,
-                               SEEN_RETURNS, fused_features, held_out_ap, mirrored, scene_frames, seen, taught_cells,
-                               targets, train, unit_theta)
+from training.detector import (FUSED, MERGED, SEEN_RETURNS, BevCenterNet, aged_unit, car_heading_errors,
+                               fused_features, graph_outputs, graphs, heading_shares, held_out_ap, mirrored,
+                               scene_frames, seen, taught_cells, targets, train, unit_theta)
 from training.samples import TraceSource
 from vehicle_node.cli import parse
 from vehicle_node.node import VehicleNode
@@ -206,14 +206,27 @@ def test_the_exported_graph_computes_what_the_trained_network_does():
     with torch.no_grad():  # batch statistics of their own, so that folding them is tested
         for _ in range(3):
             net(torch.rand(2, len(CHANNELS), 256, 256))
+            net.fusion(torch.rand(2, FEATURES, 64, 64), torch.rand(2, FEATURES, 64, 64), torch.ones(2, 1, 64, 64),
+                       torch.rand(2, 6))
     net.eval()
     raster_map = torch.rand(1, len(CHANNELS), 256, 256)
     with torch.no_grad():
         heads, occupancy = (out[0].numpy() for out in net(raster_map))
+        torch.nn.init.normal_(net.fusion.body[-1].weight, std=0.1)   # trained, the correction is not 0
+        coverage = (torch.rand(1, 1, 64, 64) > 0.3).float()
+        unit = torch.rand(1, FEATURES, 64, 64) * coverage   # as warped: 0 where the unit's map has no cells
+        context = torch.from_numpy(fusion_context(yaw_transform(3.0, -2.0, 0.0, 0.7), 0.3)[None])
     detector = BevDetector.from_graphs(graphs(net), VEH)
     features = detector.features(raster_map[0].numpy())
     np.testing.assert_allclose(detector.heads(features), heads, atol=2e-4)
     np.testing.assert_allclose(detector.occupancy(features), occupancy, atol=2e-4)
+    with torch.no_grad():
+        fused = net.fusion(torch.from_numpy(features[None]), unit, coverage, context)[0].numpy()
+    got = detector.fuse(features, unit[0].numpy(), coverage[0, 0].numpy(), context[0].numpy())
+    np.testing.assert_allclose(got, fused, atol=2e-4)
+    # where the unit's map has no cells, the vehicle's features stay its own
+    np.testing.assert_array_equal(got[:, coverage[0, 0].numpy() == 0], features[:, coverage[0, 0].numpy() == 0])
+    assert np.abs(got - np.maximum(features, unit[0].numpy())).max() > 0.01   # and elsewhere more than the maxout
 
 
 # --- the backend on a scene's clouds ---------------------------------------------------------
@@ -347,8 +360,12 @@ def test_a_short_training_run_lowers_the_loss_and_exports_graphs_that_load(cloud
     assert len(fused.unit_rasters) == len(fused.T_inf_veh) == len(fused.seen_by) == len(fused) > 0
     seen_by = np.concatenate(fused.seen_by)
     assert [len(s) for s in fused.seen_by] == [len(b) for b in fused.boxes]
-    # the cooperative labels hold what either cloud has returns on: the unit sees most of the scene
-    assert seen_by.any(axis=1).mean() > 0.95 and seen_by[:, 1].mean() > seen_by[:, 0].mean()
+    # the cooperative labels hold what either whole cloud has returns on; the unit's, as it sends it (cropped to its
+    # grid), still sees most of the scene
+    assert seen_by.any(axis=1).mean() > 0.8 and seen_by[:, 1].mean() > seen_by[:, 0].mean()
+    # the unit's frames as old as the run's: the pair's, then up to five frames older, in turn
+    ages = np.array(fused.ages_s)
+    assert ages.max() - ages.min() > 0.45 and np.all(np.diff(ages[:6]) > 0.05)
     arrays, record = train([frames], budget_s=float("inf"), seed=0, max_steps=50, batch=2)
     assert record["steps"] == 50 and record["held_out"] is None  # one scene: nothing to hold out
     assert record["loss"][-1] < record["loss"][0] and record["direction_loss_last"] > 0
@@ -358,7 +375,8 @@ def test_a_short_training_run_lowers_the_loss_and_exports_graphs_that_load(cloud
     assert detector.heads(features).shape == (HEADS, 64, 64)
     assert detector.occupancy(features).shape == (OCCUPANCY_LOGITS, 64, 64)
     # the held-out evaluation of the exported graphs, as the nodes run them, on the first frames of each kind
-    lists = ("rasters", "grounds", "boxes", "classes", "poses", "t_us", "unit_rasters", "T_inf_veh", "seen_by")
+    lists = ("rasters", "grounds", "boxes", "classes", "poses", "t_us", "ages_s", "unit_rasters", "T_inf_veh",
+             "seen_by")
     short = [replace(side, **{name: getattr(side, name)[:4] for name in lists}) for side in frames.sides]
     scores = held_out_ap(graph_outputs(detector), short)
     assert set(scores) == {VEHICLE, INFRASTRUCTURE, MERGED, FUSED}
@@ -367,6 +385,29 @@ def test_a_short_training_run_lowers_the_loss_and_exports_graphs_that_load(cloud
         assert set(kind["occupancy_p0"]) == {"iou_near", "iou_far"}
         for shares in kind["car_heading"].values():
             assert shares["cars"] == 0 or sum(v for k, v in shares.items() if k != "cars") == pytest.approx(1, abs=2e-3)
+
+
+def test_a_cooperative_training_frame_s_unit_is_as_old_as_asked_and_its_tracks_move_to_the_vehicle_s_time():
+    """``aged_unit``: the unit frame ``lag`` frames before the pair's, its labelled objects as
+    tracks whose velocities (from the frame before) carry each moving one over the age to where
+    the same label track is at the vehicle's time (the paired unit frame, within a capture's
+    50 ms and the labels' own jitter)."""
+    resolved = resolve_scene("occluded-crossing@4s", pointclouds=False)
+    dataset, pairs = resolved.open(), resolved.open().sequence_pairs(resolved.sequence)
+    pair = pairs[30]
+    paired = dataset.frame(INFRASTRUCTURE, pair.infrastructure_frame)
+    aged, unit, tracked = aged_unit(dataset, pair, 3)
+    assert aged.infrastructure_frame == unit.frame_id != paired.frame_id
+    age_s = (paired.pointcloud_timestamp - unit.pointcloud_timestamp) / 1e6
+    assert age_s == pytest.approx(0.3, abs=0.02)
+    now = {o.track_id: np.array(o.box[:2]) for o in dataset.labels(paired).objects}
+    ids = [o.track_id for o in dataset.labels(unit).objects if o.category in CLASS_INDEX]
+    moving = np.hypot(*tracked.velocities.T) > 3.0
+    assert moving.sum() >= 2
+    for k in np.flatnonzero(moving):
+        moved = tracked.boxes[k, :2] + tracked.velocities[k] * age_s
+        assert np.hypot(*(moved - now[ids[k]])) < 0.5 < np.hypot(*(tracked.boxes[k, :2] - now[ids[k]]))
+    assert aged_unit(dataset, pairs[0], 5)[2].velocities.max() == 0   # the first frame
 
 
 def test_training_warps_a_unit_s_features_as_the_vehicle_does():
@@ -413,6 +454,7 @@ def test_fused_training_teaches_a_side_s_features_nothing_of_objects_its_sensor_
 
     class Identity:
         backbone = staticmethod(lambda x: x)
+        fusion = staticmethod(lambda own, warped, coverage, context: torch.maximum(own, warped))
 
     own = torch.ones(1, 2, *grid.shape, requires_grad=True)
     unit = torch.ones(1, 2, *RASTERS[INFRASTRUCTURE].output.shape, requires_grad=True)
@@ -420,7 +462,9 @@ def test_fused_training_teaches_a_side_s_features_nothing_of_objects_its_sensor_
     keep = torch.from_numpy(np.stack([taught, np.ones_like(taught)])[None])
     # the unit's features the larger, then the vehicle's: the maximum passes the gradient to each in turn
     net = Identity()
-    both = fused_features(net, own, unit * 2, theta, keep) + fused_features(net, own * 2, unit, theta, keep)
+    context = torch.from_numpy(fusion_context(np.eye(4), 0.0)[None])
+    both = fused_features(net, own, unit * 2, theta, context, taught=keep) + \
+        fused_features(net, own * 2, unit, theta, context, taught=keep)
     both.sum().backward()
     assert own.grad[0, :, row, col].abs().max() == 0 and own.grad[0, :, row, col + 4].abs().min() > 0
     assert unit.grad.abs().sum() > 0

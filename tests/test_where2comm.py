@@ -1,6 +1,7 @@
 """Where2comm: the unit's confident BEV cells on the wire (round trip, what is refused, the
 budget keeping the most confident), what its sender picks as a known answer, and the vehicle
-fusing them as feature fusion fuses the whole map: exactly so at threshold 0. Both nodes on the
+fusing them as feature fusion fuses the whole map, its fusion told which cells were sent: exactly
+feature fusion at threshold 0. Both nodes on the
 lidar backend over Zenoh are in test_lidar_perception.py, with every mode that sends."""
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
+from models.fusion import coverage_in_vehicle
 from models.fusion_modes import UnitSide
 from models.fusion_modes.where2comm import CellSender
 from protocol.budget import select
@@ -17,7 +19,7 @@ from protocol.messages import BevCellChannel, HybridFrame, Reason, WireError
 from protocol.process import Timeline
 from protocol.transport import hybrid_key
 from scenarios.geometry import yaw_transform
-from test_feature_fusion import SHAPE, StagedBackend, _sensor, feature_frame, relu_features
+from test_feature_fusion import OWN_GRID, SHAPE, UNIT_GRID, StagedBackend, _sensor, feature_frame, relu_features
 from vehicle_node.config import VehicleConfig
 from vehicle_node.inbox import Arrival
 from vehicle_node.intake import Intake
@@ -95,18 +97,25 @@ def test_at_threshold_zero_the_vehicle_fuses_exactly_what_feature_fusion_fuses()
     np.testing.assert_array_equal(fused["where2comm"][1].boxes, fused["feature"][1].boxes)
 
 
-def test_over_a_threshold_the_unsent_cells_are_as_if_the_unit_saw_nothing_there():
+def test_over_a_threshold_the_fusion_is_told_only_the_sent_cells_hold_the_units_map():
+    """The unsent cells are 0 in the warped map, as a feature map masked to the sent cells; the
+    fusion's coverage is the sent cells' (feature fusion's the unit's whole grid)."""
     features = relu_features(2)
     confidence = np.zeros(SHAPE[1:], np.float32)
     confidence[40:44, 5:9] = 0.7
     masked = np.where(confidence >= 0.5, features, 0.0).astype(np.float32)
-    seen = {}
+    fused = {}
     for mode, frame in (("feature", feature_frame(masked)), ("where2comm", cell_frame(features, confidence, 0.5))):
-        union = StagedBackend()
-        VehiclePipeline(mode, None, 0, StagedBackend(), union_perception=union).fuse(_sensor(),
-                                                                                    [UnitView(frame, T_INF_VEH)])
-        seen[mode] = union.seen[0].features
-    np.testing.assert_array_equal(seen["where2comm"], seen["feature"])
+        own = StagedBackend()
+        VehiclePipeline(mode, None, 0, own, union_perception=StagedBackend()).fuse(_sensor(),
+                                                                                  [UnitView(frame, T_INF_VEH)])
+        [fused[mode]] = own.fused
+    np.testing.assert_array_equal(fused["where2comm"][0], fused["feature"][0])
+    sent = (confidence >= 0.5).astype(np.float32)
+    np.testing.assert_array_equal(fused["where2comm"][1], coverage_in_vehicle(sent, T_INF_VEH, UNIT_GRID, OWN_GRID))
+    np.testing.assert_array_equal(fused["feature"][1], coverage_in_vehicle(np.ones_like(sent), T_INF_VEH, UNIT_GRID,
+                                                                           OWN_GRID))
+    assert 0 < fused["where2comm"][1].sum() < 0.01 * fused["feature"][1].sum()
 
 
 def test_cells_of_another_grid_or_channels_are_refused_counted(capsys):

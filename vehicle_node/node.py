@@ -139,7 +139,8 @@ class VehicleNode:
         # features): an instance of its own, whose tracker sees each fused frame once
         union = build_perception(backend, source) if self.mode.union_perception(perception) else None
         pipeline = VehiclePipeline(config.fusion, hd_map, config.seed, perception, union_perception=union,
-                                   flow=config.flow, rotation_aware=config.rotation_aware, perception_name=backend)
+                                   flow=config.flow, rotation_aware=config.rotation_aware,
+                                   fusion_mlp=config.fusion_mlp, perception_name=backend)
         queries = pipeline.fuser.query_modules
         if spec is not None and spec.query_modules and queries and spec.query_modules != queries.fingerprint:
             raise SystemExit(f"vehicle-node: the infrastructure encodes its queries with the modules "

@@ -60,6 +60,7 @@ class VehiclePipeline:
     union_perception: Perception | None = None
     flow: bool = True                # latency compensation, every mode's (off: --no-flow)
     rotation_aware: bool = True      # univ2x rotation-aware query transform (off: --no-rotation-aware)
+    fusion_mlp: bool = True          # univ2x learned agent fusion of matched pairs (off: --no-fusion-mlp)
     perception_name: str = ""        # its --perception value, for what the console says
     poses: PoseHistory = field(default_factory=lambda: PoseHistory(POSE_HISTORY_US))   # the ego's, by time
 
@@ -71,7 +72,7 @@ class VehiclePipeline:
         self.fuser = mode(self.fusion).fuser(VehicleSide(
             perception=self.perception, occupancy=self.occupancy, weights=self.weights,
             union_perception=self.union_perception, flow=self.flow, rotation_aware=self.rotation_aware,
-            perception_name=self.perception_name))
+            fusion_mlp=self.fusion_mlp, perception_name=self.perception_name))
 
     @functools.cached_property
     def planner(self) -> LearnedPlanner:  # loaded when first planned with: training fuses without one

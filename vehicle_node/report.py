@@ -59,7 +59,8 @@ def build_report(config: VehicleConfig, scene: str, sequence: str | None, run: R
     seconds = (done[-1].pointcloud_timestamp - done[0].pointcloud_timestamp) / 1e6 if len(done) > 1 else 0.0
     return VehicleReport(
         scene=scene, sequence=sequence, fusion=config.fusion, clock=intake.timeline.clock,
-        flow=config.flow, rotation_aware=config.rotation_aware, perception=run.pipeline.perception.summary(),
+        flow=config.flow, rotation_aware=config.rotation_aware, fusion_mlp=config.fusion_mlp,
+        perception=run.pipeline.perception.summary(),
         interrupted=run.interrupted,
         frames=Frames(vehicle=run.processed, in_sequence=len(run.frames), with_infra=run.with_infra,
                       without_infra=run.processed - run.with_infra),

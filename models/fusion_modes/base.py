@@ -120,6 +120,7 @@ class VehicleSide:
     union_perception: Perception | None = None
     flow: bool = True                # latency compensation, every mode's (off: --no-flow)
     rotation_aware: bool = True      # univ2x rotation-aware query transform (off: --no-rotation-aware)
+    fusion_mlp: bool = True          # univ2x learned agent fusion of matched pairs (off: --no-fusion-mlp)
     perception_name: str = ""        # the backend's --perception value, for what the console says
 
 

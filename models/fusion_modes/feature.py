@@ -1,18 +1,19 @@
-"""Feature fusion (F-Cooper's, the paper's BEV feature baseline): the unit sends its detector
-backbone's BEV features of the frame; the vehicle warps them into its grid through ``T_inf_veh``
-as captured (no latency compensation), max-fuses them with its own backbone features and decodes
-them with the same heads on the vehicle's ground (a second instance of its backend, for its
-tracker)."""
+"""Feature fusion (the paper's BEV feature baseline): the unit sends its detector backbone's BEV
+features of the frame; the vehicle warps them into its grid through ``T_inf_veh`` and fuses them
+with its own backbone features by its backend's learned fusion (``BevStages.fuse_features``: for
+the lidar backend F-Cooper's maxout plus a learned correction that is told the unit's yaw, the
+map's age and where the map has cells, trained end to end with the detector on fused maps at the
+run's ages), then decodes them with the same heads on the vehicle's ground (a second instance
+of its backend, for its tracker)."""
 from __future__ import annotations
 
-import functools
 from collections.abc import Sequence
 from dataclasses import replace
 
 import numpy as np
 
 from models.detections import Detections
-from models.fusion import fuse_features, warp_features_to_vehicle
+from models.fusion import coverage_in_vehicle, warp_features_to_vehicle
 from models.perception import Perception, SensorFrame
 from protocol.messages import BevFeatureChannel, Channel, HybridFrame
 from scenarios.dataset import INFRASTRUCTURE, VEHICLE
@@ -36,9 +37,12 @@ class BackboneFuser(Fuser):
         # the unit's map as this vehicle's detector reads it: its channels over the unit's output grid
         self.unit_shape = (perception.feature_channels, *perception.feature_grid(INFRASTRUCTURE).shape)
 
-    def unit_map(self, frame: HybridFrame) -> np.ndarray | None:
-        """The ``(C, rows, cols)`` map a unit's frame carries over its output grid, None if none."""
-        return None if frame.bev_features is None else frame.bev_features.values("features")
+    def unit_map(self, frame: HybridFrame) -> tuple[np.ndarray, np.ndarray] | None:
+        """The ``(C, rows, cols)`` map a unit's frame carries over its output grid and where it has
+        the unit's cells (1, else 0), None if none."""
+        if frame.bev_features is None:
+            return None
+        return frame.bev_features.values("features"), np.ones(self.unit_shape[1:], np.float32)
 
     def fuse(self, sensor: SensorFrame, alone: Fused, units: Sequence[UnitView], clock: Stopwatch) -> Fused:
         sent = [(unit, self.unit_map(unit.frame)) for unit in units]
@@ -48,10 +52,13 @@ class BackboneFuser(Fuser):
         perception, union = self.side.perception, self.side.union_perception
         own = perception.features(sensor)   # already run, for the vehicle's own detections
         unit_grid, own_grid = (perception.feature_grid(side) for side in (INFRASTRUCTURE, VEHICLE))
-        warped = [warp_features_to_vehicle(unit_map, unit.T_inf_veh, unit_grid, own_grid) for unit, unit_map in sent]
-        clock.lap("sync")
-        fused = replace(own, features=functools.reduce(fuse_features, warped, own.features))
-        clock.lap("fuse")
+        fused = own
+        for unit, (unit_map, cells) in sent:
+            warped = warp_features_to_vehicle(unit_map, unit.T_inf_veh, unit_grid, own_grid)
+            coverage = coverage_in_vehicle(cells, unit.T_inf_veh, unit_grid, own_grid)
+            clock.lap("sync")
+            fused = perception.fuse_features(fused, warped, coverage, unit.T_inf_veh, self.dt_s(sensor, unit))
+            clock.lap("fuse")
         detected = union.detect(sensor, fused)
         clock.lap("perception")
         detections, from_infra = self.ids.assign(detected, alone.detections)

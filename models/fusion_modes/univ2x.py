@@ -169,7 +169,8 @@ class HybridFuser(Fuser):
         clock.lap("sync")
         # the rows of ``current`` go in under their row numbers, so that each fused row says which it was
         out = modules.fuse_agent_queries(current.queries, current.refs, np.arange(len(current.queries)), q[away],
-                                         ref[away], agents.track_ids[away], matched=lambda: clock.lap("match"))
+                                         ref[away], agents.track_ids[away], matched=lambda: clock.lap("match"),
+                                         learned=self.side.fusion_mlp)
         row = np.where(out.from_infra, -1, out.track_ids)
         # what this unit did not see stays as it was, not as its query decodes
         alone = (out.infra_ids < 0) & ~out.from_infra

@@ -3,8 +3,9 @@ cells of its detector backbone's BEV map where its own heads are confident an ob
 lies (the largest class heat at least ``UnitSide.cell_threshold``, by default the heads' own
 threshold of an object), as sparse cells with their
 indices, most confident first (a byte budget keeps the most confident); the vehicle puts them
-back on the unit's grid, zero elsewhere (as feature fusion's warp leaves where the unit saw
-nothing), and fuses them as feature fusion does. Its bytes fall with the threshold; at 0 it
+back on the unit's grid, zero elsewhere, and fuses them as feature fusion does, its learned
+fusion told where the map has the unit's cells (those sent). The detector's fused training maps
+are sent this way half the time. Its bytes fall with the threshold; at 0 it
 sends every cell, as feature fusion does."""
 from __future__ import annotations
 
@@ -32,13 +33,15 @@ class CellSender(Sender):
 
 
 class CellFuser(BackboneFuser):
-    def unit_map(self, frame: HybridFrame) -> np.ndarray | None:
+    def unit_map(self, frame: HybridFrame) -> tuple[np.ndarray, np.ndarray] | None:
         sent = frame.bev_cells
         if sent is None:
             return None
-        dense = np.zeros((self.unit_shape[0], self.unit_shape[1] * self.unit_shape[2]), np.float32)
+        channels, rows, cols = self.unit_shape
+        dense, cells = np.zeros((channels, rows * cols), np.float32), np.zeros(rows * cols, np.float32)
         dense[:, sent.cells] = sent.values("features").T
-        return dense.reshape(self.unit_shape)
+        cells[sent.cells] = 1.0
+        return dense.reshape(self.unit_shape), cells.reshape(rows, cols)
 
     def refusal(self, frame: HybridFrame) -> Refusal | None:
         # cells of another grid or other channels than the detector's heads read would be fused as if they were

@@ -325,7 +325,7 @@ class QueryModules:
 
     def fuse_agent_queries(self, vehicle_q: np.ndarray, vehicle_ref: np.ndarray, vehicle_ids: np.ndarray,
                            infra_q: np.ndarray, infra_ref: np.ndarray, infra_ids: np.ndarray,
-                           matched: Callable[[], None] | None = None) -> FusedQueries:
+                           matched: Callable[[], None] | None = None, learned: bool = True) -> FusedQueries:
         """Infrastructure queries already synchronised into the vehicle frame at ``t_v`` (flow,
         rotation, reference points through ``T_inf_veh``, ego removed) fused with the vehicle's.
 
@@ -334,7 +334,10 @@ class QueryModules:
         score; unmatched
         infrastructure queries are appended with ``INFRA_TRACK_OFFSET`` added to their ids; then
         every row whose decoded score is below ``MIN_FUSED_SCORE`` is dropped. ``matched`` is
-        called once the pairs are known (the pipeline times matching and fusion apart by it)."""
+        called once the pairs are known (the pipeline times matching and fusion apart by it).
+        Not ``learned`` (the control of what the fusion MLP adds), a matched pair keeps the
+        vehicle's query, decoded at the fused reference point, and the larger of the two scores,
+        as late fusion fuses a pair."""
         vehicle_q, infra_q = _queries(vehicle_q), _queries(infra_q)
         vehicle_ref = np.asarray(vehicle_ref, np.float32).reshape(-1, 3)
         infra_ref = np.asarray(infra_ref, np.float32).reshape(-1, 3)
@@ -344,13 +347,16 @@ class QueryModules:
             matched()
         queries, refs, decoded = vehicle_q.copy(), vehicle_ref.copy(), dv
         if len(rows):
-            queries[rows] = self.fuse_pairs(vehicle_q[rows], infra_q[cols], di.boxes[cols, :3] - dv.boxes[rows, :3])
+            if learned:
+                queries[rows] = self.fuse_pairs(vehicle_q[rows], infra_q[cols],
+                                                di.boxes[cols, :3] - dv.boxes[rows, :3])
             refs[rows] = fused_ref_points(dv.boxes[rows, :3], dv.scores[rows], di.boxes[cols, :3], di.scores[cols])
             fused = self._decoded(queries[rows], refs[rows])
             # a match never makes the vehicle less sure of what it saw itself: the MLP learnt its
             # scores from the training's pairs, and a class they hold no true pair of (the unit's
             # labels have no traffic cones) it would drop, having seen only that class's false ones
-            decoded = dv.with_rows(rows, replace(fused, scores=np.maximum(fused.scores, dv.scores[rows])))
+            scores = np.maximum(fused.scores if learned else di.scores[cols], dv.scores[rows])
+            decoded = dv.with_rows(rows, replace(fused, scores=scores))
         extra = np.setdiff1d(np.arange(len(infra_q)), cols)
         queries = np.concatenate([queries, infra_q[extra]])
         refs = np.concatenate([refs, infra_ref[extra]])

@@ -4,9 +4,11 @@ Training (``training.detector``) defines the network in torch, folds each batch 
 convolution and exports it as three ONNX graphs into the weights file ``detector.npz`` of the
 ``lidar`` stack (the bytes under ``detector/<graph>``, read without pickles like every weights
 file): the backbone, from the raster to the BEV features (``FEATURES`` channels at the output
-grid), the heads, from the features to the output maps (``models.lidar.heads``), and the
-occupancy head, from the features to P0's logits (``models.lidar.occupancy``). Apart, because
-the features are what feature fusion sends and what the agent queries are read from.
+grid), the heads, from the features to the output maps (``models.lidar.heads``), the
+occupancy head, from the features to P0's logits (``models.lidar.occupancy``), and feature
+fusion's learned fusion, from the vehicle's features and a unit's warped into its grid to the
+fused ones (``fusion_context``: what it is told of the unit's map). Apart, because the features
+are what feature fusion sends and what the agent queries are read from.
 The nodes run the graphs with OpenCV, on one thread, and never import torch: the network exists
 once, as trained.
 """
@@ -26,7 +28,18 @@ from .raster import CHANNELS, STRIDE, RasterGrid
 GROUP = "detector"
 STACK = "lidar"   # the weights folder it is shipped in
 FEATURES = 32
-GRAPHS = ("backbone", "heads", "occupancy")
+GRAPHS = ("backbone", "heads", "occupancy", "fusion")
+FUSION_INPUTS = ("own", "warped", "coverage", "context")
+CONTEXT = 6   # fusion_context's values
+
+
+def fusion_context(T_inf_veh: np.ndarray, age_s: float) -> np.ndarray:
+    """What the learned fusion is told of a unit's warped map besides its cells: the unit's yaw in
+    the vehicle's frame (the warp moves its cells but not what its channels encode in its axes: a
+    heading as sin and cos of twice it, a direction), as sin and cos of it and of twice it, the
+    map's age in seconds (its moving objects are that far behind), and 1."""
+    yaw = float(np.arctan2(T_inf_veh[1, 0], T_inf_veh[0, 0]))
+    return np.array([np.cos(yaw), np.sin(yaw), np.cos(2 * yaw), np.sin(2 * yaw), age_s, 1.0], np.float32)
 
 
 def _net(graph: np.ndarray, name: str) -> cv2.dnn.Net:
@@ -36,8 +49,9 @@ def _net(graph: np.ndarray, name: str) -> cv2.dnn.Net:
         raise ValueError(f"no readable {name} graph: {str(e).strip()[:200]}") from None
 
 
-def _run(net: cv2.dnn.Net, x: np.ndarray) -> np.ndarray:
-    net.setInput(np.ascontiguousarray(x[None], np.float32))
+def _run(net: cv2.dnn.Net, *inputs: np.ndarray, names: tuple[str, ...] = ("",)) -> np.ndarray:
+    for name, x in zip(names, inputs):
+        net.setInput(np.ascontiguousarray(x[None], np.float32), name)
     return net.forward()[0]
 
 
@@ -46,6 +60,7 @@ class BevDetector:
     backbone: cv2.dnn.Net
     head: cv2.dnn.Net
     occupancy_head: cv2.dnn.Net
+    fusion_net: cv2.dnn.Net
     fingerprint: str = ""   # of its graphs' bytes: which network it is (the perception cache's key)
 
     @classmethod
@@ -72,11 +87,12 @@ class BevDetector:
         rows, cols = raster.grid.shape
         out_rows, out_cols = rows // STRIDE, cols // STRIDE
         expected = {"features": (FEATURES, out_rows, out_cols), "heads": (HEADS, out_rows, out_cols),
-                    "occupancy": (OCCUPANCY_LOGITS, out_rows, out_cols)}
+                    "occupancy": (OCCUPANCY_LOGITS, out_rows, out_cols), "fusion": (FEATURES, out_rows, out_cols)}
         try:
             features = detector.features(np.zeros((len(CHANNELS), rows, cols), np.float32))
             shapes = {"features": features.shape, "heads": detector.heads(features).shape,
-                      "occupancy": detector.occupancy(features).shape}
+                      "occupancy": detector.occupancy(features).shape,
+                      "fusion": detector.fuse(features, features, features[0], fusion_context(np.eye(4), 0.0)).shape}
         except cv2.error as e:
             raise ValueError(f"the detector graphs do not run on a {rows} x {cols} raster: "
                              f"{str(e).strip()[:200]}") from None
@@ -95,3 +111,9 @@ class BevDetector:
     def occupancy(self, features: np.ndarray) -> np.ndarray:
         """``(OCCUPANCY_LOGITS, R, C)`` occupancy logits of the features (``models.lidar.occupancy``)."""
         return _run(self.occupancy_head, features)
+
+    def fuse(self, own: np.ndarray, warped: np.ndarray, coverage: np.ndarray, context: np.ndarray) -> np.ndarray:
+        """The ``(FEATURES, R, C)`` fused features of the vehicle's ``own`` and a unit's ``warped``
+        into its grid, ``coverage`` ``(R, C)`` where the unit's map has cells (in [0, 1]: the
+        warp blends them at its edges) and its ``fusion_context``."""
+        return _run(self.fusion_net, own, warped, coverage[None], context, names=FUSION_INPUTS)

@@ -152,6 +152,13 @@ class BevStages(Perception, Protocol):
         """The grid the features of a frame of ``side`` lie over (each cell's value at its centre)."""
         ...
 
+    def fuse_features(self, own: BevFeatures, warped: np.ndarray, coverage: np.ndarray, T_inf_veh: np.ndarray,
+                      age_s: float) -> BevFeatures:
+        """Feature fusion's fused map: the vehicle's ``own`` features and a unit's map ``warped``
+        into its grid (``models.fusion.warp_features_to_vehicle``), ``coverage`` ``(rows, cols)``
+        where that map has the unit's cells, ``T_inf_veh`` its pose chain and ``age_s`` its age."""
+        ...
+
     def confidence(self, features: BevFeatures) -> np.ndarray:
         """``(rows, cols)``: how sure the heads are, per cell of ``features``, that an object's
         centre is there (the largest class heat, in [0, 1]): Where2comm's confidence map."""

@@ -7,8 +7,8 @@ tracker (``models.tracker``) for ids and velocities. Each detection carries the 
 its peak (``Detections.features``), which its agent query is made of. ``obstacles`` are the
 groups of returns above the ground in the same raster, detected or not. The stages apart
 (``BevStages``): ``features`` (read, raster, backbone) and ``detect`` (heads, decode, tracker),
-which feature fusion runs on the fused map; ``occupancy`` is P0 of the features, from the
-detector's occupancy head. Nothing here reads a label.
+which feature fusion runs on the map ``fuse_features`` made (the detector's learned fusion);
+``occupancy`` is P0 of the features, from the detector's occupancy head. Nothing here reads a label.
 """
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ from scenarios.dataset import BEV_GRIDS
 from scenarios.geometry import BevGrid, transform_points, wrap_angle
 
 from ..detections import Detections
-from ..lidar.detector import FEATURES, STACK, BevDetector
+from ..lidar.detector import FEATURES, STACK, BevDetector, fusion_context
 from ..lidar.heads import NUM_CLASSES, decode, sigmoid
 from ..lidar.occupancy import p0_map
 from ..lidar.raster import RASTERS, RasterGrid, ground_height, obstacles, rasterize
@@ -95,6 +95,12 @@ class LidarPerception:
         self.counts["headings_flipped"] += flipped
         at_peaks = np.ascontiguousarray(features.features[:, peaks.cells[:, 0], peaks.cells[:, 1]].T, np.float32)
         return Detections(boxes, velocities, peaks.scores, peaks.classes, ids, at_peaks)
+
+    def fuse_features(self, own: BevFeatures, warped: np.ndarray, coverage: np.ndarray, T_inf_veh: np.ndarray,
+                      age_s: float) -> BevFeatures:
+        """The detector's learned fusion (``BevDetector.fuse``), on the vehicle's ground."""
+        context = fusion_context(T_inf_veh, age_s)
+        return replace(own, features=self.detector.fuse(own.features, warped, coverage, context))
 
     def confidence(self, features: BevFeatures) -> np.ndarray:
         return sigmoid(self._heads(features)[:NUM_CLASSES].max(axis=0).astype(np.float32))

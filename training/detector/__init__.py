@@ -23,24 +23,29 @@ the targets are made of the mirrored boxes), half the time.
 One network serves both sides and both fusions that run it on what two sensors saw: the raster's
 heights are above each frame's ground, so a roof and a pole LiDAR look alike but for their
 viewpoint, and it trains on four kinds of frames, each side's own (its own labels), and the
-vehicle's frames with their paired unit's, against the cooperative labels (what either sensor
-has returns on): ``merged``, the clouds merged as early fusion merges them, and ``fused``,
-feature fusion's map, the unit's backbone features warped into the vehicle's grid
+vehicle's frames with a unit frame as old as the run's (the pair's, or up to five frames older,
+in turn: ``frames.LATENCY_FRAMES``), against the cooperative labels (what either sensor has
+returns on): ``merged``, the clouds merged as early fusion merges them (the unit's moving
+labelled objects' returns moved to the vehicle's time, as the vehicle moves its tracks'), and
+``fused``, feature fusion's map: the unit's backbone features warped into the vehicle's grid
 (``grid_sample`` through the pair's pose chain, as ``models.fusion.warp_features_to_vehicle``
-does) and max-fused with the vehicle's (``FUSED_SHARE`` of the steps, a half batch each, both
-backbones trained through the warp, each side's features only on the objects its own cloud has
-returns on: ``seen``, ``taught_cells``). Evaluation, of the exported graphs as the nodes run them:
-car AP (BEV IoU 0.5), headings and P0's occupancy IoU per kind of frame on the held-out sources
-(``training.samples.held_out_split``'s policy).
+does), half the time only the cells where2comm sends, fused with the vehicle's by the learned
+fusion (``network.FeatureFusionNet``: the maxout plus a correction told the unit's yaw, the
+map's age and where it has cells), ``FUSED_SHARE`` of the steps, a half batch each, the
+backbones and the fusion trained through the warp, each side's features only on the objects its
+own cloud has returns on: ``seen``, ``taught_cells``). Evaluation, of the exported graphs as
+the nodes run them: car AP (BEV IoU 0.5), headings and P0's occupancy IoU per kind of frame on
+the held-out sources (``training.samples.held_out_split``'s policy), fused frames with the
+unit's whole map.
 
-The weights file holds the network as three ONNX graphs, the backbone (raster to features), the
-heads (features to the maps) and the occupancy head (features to its logits), batch norm folded
-into the convolutions, which the nodes run with OpenCV (``models.lidar.detector``).
+The weights file holds the network as four ONNX graphs, the backbone (raster to features), the
+heads (features to the maps), the occupancy head (features to its logits) and the fusion, batch
+norm folded into the convolutions, which the nodes run with OpenCV (``models.lidar.detector``).
 
-    network          the backbone, the heads and the occupancy head
+    network          the backbone, the heads, the occupancy head and the fusion
     frames           the sample frames of each kind, per training source
     gradient_mask    which objects each side's sensor saw, and the cells its features learn from
-    feature_fusion   the fused frames' warp and max-fusion in torch
+    feature_fusion   the fused frames' warp and fusion in torch
     batches          the targets, the mirror and the batches of inputs and targets
     losses           the loss of a batch and its parts
     evaluation       the held-out figures
@@ -63,19 +68,19 @@ from .batches import batch_of, mirrored, targets
 from .evaluation import car_heading_errors, graph_outputs, heading_shares, held_out_ap
 from .export import graphs
 from .feature_fusion import fused_features, unit_theta
-from .frames import FUSED, MERGED, SceneFrames, scene_frames
+from .frames import FUSED, MERGED, SceneFrames, aged_unit, scene_frames
 from .gradient_mask import SEEN_RETURNS, seen, taught_cells
 from .losses import LOSSES, loss_of
 from .network import BevCenterNet
 
-__all__ = ["FUSED", "GROUP", "MERGED", "SEEN_RETURNS", "BevCenterNet", "car_heading_errors", "fused_features",
-           "graph_outputs", "graphs", "heading_shares", "held_out_ap", "mirrored", "scene_frames", "seen", "targets",
-           "taught_cells", "train", "unit_theta"]
+__all__ = ["FUSED", "GROUP", "MERGED", "SEEN_RETURNS", "BevCenterNet", "aged_unit", "car_heading_errors",
+           "fused_features", "graph_outputs", "graphs", "heading_shares", "held_out_ap", "mirrored", "scene_frames",
+           "seen", "targets", "taught_cells", "train", "unit_theta"]
 
 BATCH = 8
 LEARNING_RATE = 2e-3
 MAX_STEPS = 3000           # about 13 minutes here; the time budget is a safety stop
-FUSED_SHARE = 0.25         # of the training steps, those on feature fusion's fused maps
+FUSED_SHARE = 0.3          # of the training steps, those on feature fusion's fused maps
 CURVE_EVERY = 25
 
 

@@ -1,6 +1,7 @@
 """What the network learns towards: each frame's targets on the output grid (heat maps, the other
 heads' regressions and the objects' cells), the mirror augmentation, and the batches of inputs and
-targets (for ``FUSED`` frames also the units' rasters, their warps and the gradient mask)."""
+targets (for ``FUSED`` frames also the units' rasters, their warps, what the fusion is told of
+them, which are sent as where2comm sends them, and the gradient mask)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -9,6 +10,7 @@ import numpy as np
 import torch
 
 from evaluation.occupancy import occupancy_of_boxes
+from models.lidar.detector import fusion_context
 from models.lidar.heads import HEADS, NUM_CLASSES, encode_heading
 from models.lidar.raster import RASTERS, RasterGrid
 
@@ -17,6 +19,7 @@ from .frames import FUSED, Frames
 from .gradient_mask import taught_cells
 
 MIN_OVERLAP = 0.1
+SPARSE_SHARE = 0.5   # of the fused samples, those whose unit sends as where2comm does
 
 
 def gaussian_radius(length: np.ndarray, width: np.ndarray, min_overlap: float = MIN_OVERLAP) -> np.ndarray:
@@ -73,9 +76,10 @@ def mirrored(raster_map: np.ndarray, boxes: np.ndarray, raster: RasterGrid) -> t
 @dataclass
 class Batch:
     """Network inputs and targets of a batch: rasters, and for ``FUSED`` frames the units' rasters,
-    the affine maps that warp their features into the vehicle's (``unit_theta``) and where each
-    side's features may learn from the fused map's loss (``taught_cells``); the heads' targets
-    (``targets``) and the occupied cells of the raster grid."""
+    the affine maps that warp their features into the vehicle's (``unit_theta``), the fusion's
+    context (``fusion_context``), whether the unit sends only its confident cells (1) or all,
+    and where each side's features may learn from the fused map's loss (``taught_cells``); the
+    heads' targets (``targets``) and the occupied cells of the raster grid."""
 
     inputs: torch.Tensor
     heat: torch.Tensor
@@ -84,6 +88,8 @@ class Batch:
     occupied: torch.Tensor
     unit_inputs: torch.Tensor | None = None
     unit_theta: torch.Tensor | None = None
+    context: torch.Tensor | None = None
+    sparse: torch.Tensor | None = None
     taught: torch.Tensor | None = None     # (B, 2, R, C): the vehicle's features, the unit's
 
 
@@ -92,9 +98,11 @@ MIRROR = np.diag([1.0, -1.0, 1.0, 1.0])   # across a sensor's x axis
 
 def batch_of(frames: list[Frames], picks: list[tuple[int, int]], rng: np.random.Generator | None) -> Batch:
     """The batch of frames ``picks`` (index into ``frames``, frame), each mirrored half the time
-    by ``rng`` (never without one)."""
+    by ``rng`` and a fused one's unit sending sparse cells ``SPARSE_SHARE`` of the time (never
+    without one)."""
     columns: dict[str, list[np.ndarray]] = {name: [] for name in ("inputs", "heat", "wanted", "mask", "occupied",
-                                                                  "unit_inputs", "unit_theta", "taught")}
+                                                                  "unit_inputs", "unit_theta", "context", "sparse",
+                                                                  "taught")}
     for f, k in picks:
         side = frames[f]
         raster = RASTERS[side.side]
@@ -115,6 +123,8 @@ def batch_of(frames: list[Frames], picks: list[tuple[int, int]], rng: np.random.
                 unit_map, T_inf_veh = unit_map[:, ::-1].copy(), MIRROR @ T_inf_veh @ MIRROR
             columns["unit_inputs"].append(unit_map)
             columns["unit_theta"].append(unit_theta(T_inf_veh))
+            columns["context"].append(fusion_context(T_inf_veh, side.ages_s[k]))
+            columns["sparse"].append(np.float32(rng is not None and rng.random() < SPARSE_SHARE))
             columns["taught"].append(np.stack([taught_cells(boxes[~seen_by], raster)
                                                for seen_by in side.seen_by[k].T]))
     return Batch(**{name: torch.from_numpy(np.stack(values).astype(np.float32)) if values else None

@@ -8,8 +8,8 @@ import numpy as np
 
 from evaluation.detection import DetectionSuite
 from evaluation.occupancy import OccupancyAccumulator
-from models.fusion import fuse_features, warp_features_to_vehicle
-from models.lidar.detector import BevDetector
+from models.fusion import coverage_in_vehicle, warp_features_to_vehicle
+from models.lidar.detector import BevDetector, fusion_context
 from models.lidar.heads import decode
 from models.lidar.occupancy import p0_map
 from models.lidar.raster import RASTERS
@@ -54,14 +54,18 @@ OutputsFn = Callable[[Frames, int], tuple[np.ndarray, np.ndarray]]
 def graph_outputs(detector: BevDetector) -> OutputsFn:
     """The exported graphs as the nodes run them, as a function of a frame (``Frames`` and its index)
     to its ``(HEADS, R, C)`` maps and ``(OCCUPANCY_LOGITS, R, C)`` occupancy logits; a ``FUSED``
-    frame's with its unit's features warped and fused in by ``models.fusion``, as the vehicle does."""
+    frame's with its unit's whole map warped in by ``models.fusion`` and fused by the fusion graph,
+    as the vehicle's feature fusion does."""
 
     def of(part: Frames, k: int) -> tuple[np.ndarray, np.ndarray]:
         features = detector.features(part.rasters[k].astype(np.float32) / 255.0)
         if part.kind == FUSED:
             theirs = detector.features(part.unit_rasters[k].astype(np.float32) / 255.0)
-            features = fuse_features(features, warp_features_to_vehicle(
-                theirs, part.T_inf_veh[k], RASTERS[INFRASTRUCTURE].output, RASTERS[VEHICLE].output))
+            T_inf_veh, unit_grid, own_grid = part.T_inf_veh[k], RASTERS[INFRASTRUCTURE].output, RASTERS[VEHICLE].output
+            features = detector.fuse(features, warp_features_to_vehicle(theirs, T_inf_veh, unit_grid, own_grid),
+                                     coverage_in_vehicle(np.ones(unit_grid.shape, np.float32), T_inf_veh, unit_grid,
+                                                         own_grid),
+                                     fusion_context(T_inf_veh, part.ages_s[k]))
         return detector.heads(features), detector.occupancy(features)
     return of
 

@@ -17,7 +17,8 @@ def outputs(net: BevCenterNet, batch: Batch) -> tuple[torch.Tensor, torch.Tensor
     """The heads' maps and the occupancy logits of a batch (all of one kind: fused or not)."""
     if batch.unit_inputs is None:
         return net(batch.inputs)
-    return net.decode(fused_features(net, batch.inputs, batch.unit_inputs, batch.unit_theta, batch.taught))
+    return net.decode(fused_features(net, batch.inputs, batch.unit_inputs, batch.unit_theta, batch.context,
+                                     batch.sparse, batch.taught))
 
 
 def focal_loss(logits: torch.Tensor, heat: torch.Tensor) -> torch.Tensor:

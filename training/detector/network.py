@@ -1,12 +1,13 @@
 """The detector's network in torch: the backbone (the raster to the BEV features), the heads'
-1 x 1 convolution and the occupancy head, their biases at the priors CenterNet starts from."""
+1 x 1 convolution and the occupancy head, their biases at the priors CenterNet starts from, and
+feature fusion's learned fusion."""
 from __future__ import annotations
 
 import numpy as np
 import torch
 from torch import nn
 
-from models.lidar.detector import FEATURES
+from models.lidar.detector import CONTEXT, FEATURES
 from models.lidar.heads import HEADS, NUM_CLASSES
 from models.lidar.occupancy import OCCUPANCY_LOGITS
 from models.lidar.raster import CHANNELS
@@ -37,10 +38,38 @@ class BevBackbone(nn.Module):
         return self.join(torch.cat([x2, self.up(self.stage3(x2))], 1))
 
 
+FUSION_WIDTH = 32
+
+
+class FeatureFusionNet(nn.Module):
+    """A unit's features warped into the vehicle's grid fused with the vehicle's own: F-Cooper's
+    maxout plus a correction learned from both maps, where the unit's has cells, and what
+    ``models.lidar.detector.fusion_context`` says of it (its yaw in the vehicle's frame, whose axes
+    its channels encode directions in, and its age), two 3 x 3 convolutions and a 1 x 1 one. The
+    correction is 0 where the unit's map has no cells, so there the vehicle's features stay its
+    own, and it starts at 0 everywhere: training begins at the maxout."""
+
+    def __init__(self):
+        super().__init__()
+        self.body = nn.Sequential(_conv(2 * FEATURES + 1 + CONTEXT, FUSION_WIDTH, 1),
+                                  _conv(FUSION_WIDTH, FUSION_WIDTH, 1), nn.Conv2d(FUSION_WIDTH, FEATURES, 1))
+        with torch.no_grad():
+            self.body[-1].weight.zero_()
+            self.body[-1].bias.zero_()
+
+    def forward(self, own: torch.Tensor, warped: torch.Tensor, coverage: torch.Tensor,
+                context: torch.Tensor) -> torch.Tensor:
+        """``own``, ``warped`` ``(B, FEATURES, R, C)``, ``coverage`` ``(B, 1, R, C)``, ``context`` ``(B, CONTEXT)``."""
+        told = context[:, :, None, None] * coverage
+        correction = self.body(torch.cat([own, warped, coverage, told], 1)) * coverage
+        return torch.relu(torch.maximum(own, warped) + correction)
+
+
 class BevCenterNet(nn.Module):
     def __init__(self):
         super().__init__()
         self.backbone = BevBackbone()
+        self.fusion = FeatureFusionNet()
         self.heads = nn.Conv2d(FEATURES, HEADS, 1)
         # P0 at the raster's 0.4 m: a logit per sub-cell of each output cell (``OCCUPANCY_LOGITS``)
         self.occupancy = nn.Sequential(_conv(FEATURES, FEATURES, 1), nn.Conv2d(FEATURES, OCCUPANCY_LOGITS, 1))
