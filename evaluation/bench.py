@@ -311,10 +311,13 @@ def _lines(ax, results: dict, figure: str) -> None:
         xs = [r["mean"]["BPS"] if bandwidth else r["x"] for r in rows]
         ax.errorbar(xs, [r["mean"][figure] for r in rows], yerr=[r["spread"][figure] or 0.0 for r in rows],
                     marker="o", capsize=3, label=series)
-    if bandwidth:
-        ax.set_xscale("log")
     ax.set_xlabel("BPS (measured)" if bandwidth else results["axis"])
-    ax.legend(fontsize="small")
+    if bandwidth:   # a series per mode: the legend beside the axes, off the points
+        ax.set_xscale("log")
+        ax.figure.set_size_inches(7.5, 3.5)
+        ax.legend(fontsize="small", loc="center left", bbox_to_anchor=(1.02, 0.5))
+    else:
+        ax.legend(fontsize="small")
 
 
 def parse(argv: list[str] | None = None) -> argparse.Namespace:

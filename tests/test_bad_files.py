@@ -241,8 +241,8 @@ def test_a_root_with_every_kind_of_bad_file_replays_to_the_end_through_both_node
 
 
 # --- fuzz --------------------------------------------------------------------------------------------
-FUZZ_CASES = 12
-FUZZ_SECONDS = 6.0
+FUZZ_CASES = 12      # what bounds the fuzz: about 6 s here
+FUZZ_SECONDS = 60.0  # a safety stop only: on a busy machine a case takes twice as long or more
 
 
 def corrupt(path: Path, rng: random.Random) -> str:
