@@ -58,10 +58,7 @@ class SequenceTruth:
             if labels is None:
                 self._labels[k] = None
             else:
-                objects = [o for o in labels.objects if o.category is not None]
-                self._labels[k] = (np.array([o.box for o in objects]).reshape(-1, 7),
-                                   np.array([CLASS_INDEX[o.category] for o in objects], np.int64),
-                                   [o.track_id for o in objects])
+                self._labels[k] = _arrays(labels)
         return self._labels[k]
 
     def _read(self, pair: CooperativePair) -> LabelSet | None:
@@ -113,6 +110,11 @@ class SequenceTruth:
             labels = self.dataset.labels(self.frames[k])
         except DatasetError:
             return None, None
-        objects = [o for o in labels.objects if o.category is not None]
-        return (np.array([o.box for o in objects]).reshape(-1, 7),
-                np.array([CLASS_INDEX[o.category] for o in objects], np.int64))
+        return _arrays(labels)[:2]
+
+
+def _arrays(labels: LabelSet) -> tuple[np.ndarray, np.ndarray, list]:
+    """The boxes, class indices and track ids of the objects of the project's classes."""
+    objects = [o for o in labels.objects if o.category is not None]
+    return (np.array([o.box for o in objects]).reshape(-1, 7),
+            np.array([CLASS_INDEX[o.category] for o in objects], np.int64), [o.track_id for o in objects])

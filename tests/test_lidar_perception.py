@@ -431,6 +431,24 @@ def test_training_warps_a_unit_s_features_as_the_vehicle_does():
     np.testing.assert_allclose(np.moveaxis(got, -1, 0), expected, atol=0.04)
 
 
+def test_a_sparse_fused_sample_sends_only_the_cells_the_unit_s_heads_are_confident_in():
+    """``fused_features`` with ``sparse``: a unit whose heads are sure of nothing sends no cell, so
+    the fused map is the vehicle's own (the fusion's correction is 0 where no cell is, its maxout
+    the own features); sent whole, the same unit's features change it."""
+    torch.manual_seed(0)
+    net = BevCenterNet().eval()
+    with torch.no_grad():
+        net.heads.bias[:NUM_CLASSES] = -50.0   # every class heat about 0: below the heads' threshold
+        own_inputs, unit_inputs = torch.rand(1, len(CHANNELS), 256, 256), torch.rand(1, len(CHANNELS), 256, 256)
+        theta = torch.from_numpy(unit_theta(np.eye(4))[None].astype(np.float32))
+        context = torch.from_numpy(fusion_context(np.eye(4), 0.2)[None])
+        own = torch.relu(net.backbone(own_inputs))
+        sparse = fused_features(net, own_inputs, unit_inputs, theta, context, sparse=torch.ones(1))
+        whole = fused_features(net, own_inputs, unit_inputs, theta, context, sparse=torch.zeros(1))
+    np.testing.assert_allclose(sparse.numpy(), own.numpy(), atol=1e-6)
+    assert (whole - own).abs().max() > 0.01
+
+
 def test_a_sensor_saw_an_object_with_enough_returns_in_its_box():
     box = np.array([[10.0, 0.0, 1.0, 4.0, 2.0, 1.5, 0.0]])
     inside = np.array([[10.0 + 0.3 * k, 0.2, 1.0] for k in range(SEEN_RETURNS)])
