@@ -9,8 +9,9 @@ An emulated encoder renders a side's detections into a CenterPoint-like map over
     15-    zero: the room a learned encoder would fill (``channels``, 64 by default)
 
 Each cell holds the attributes of the object whose heat is highest there. The map crosses the
-wire as it is; the vehicle warps it into its own grid, keeps per cell the side with the higher
-heat, and decodes peaks back into detections.
+wire as it is; the vehicle moves each cell along the velocity it holds to its own time
+(``moved``), warps the map into its own grid, keeps per cell the side with the higher heat, and
+decodes peaks back into detections.
 """
 from __future__ import annotations
 
@@ -72,6 +73,35 @@ def to_frame(features: np.ndarray, T: np.ndarray) -> np.ndarray:
     centre = features[..., CENTRE:CENTRE + 2].reshape(-1, 2).astype(np.float64)
     out[..., CENTRE:CENTRE + 2] = transform_points(T, centre).reshape(features.shape[:2] + (2,))
     out[..., Z] = features[..., Z] + T[2, 3]
+    return out
+
+
+def moved(features: np.ndarray, grid: BevGrid, dt_s: float) -> np.ndarray:
+    """The map's TCLF: each cell that holds an object moved along that object's velocity over
+    ``dt_s``, its centre with it, and where two cells land on one the higher heat kept.
+
+    Every cell of one object holds that object's velocity, and cell centres sit at half
+    pixels, so its cells all move by one whole number of cells: the object moves whole, its
+    decoded centre exactly by ``velocity * dt_s``. A cell moved off the grid is lost."""
+    heat, velocity = features[..., HEAT], features[..., VELOCITY:VELOCITY + 2]
+    moving = (heat > 0) & np.any(velocity != 0, axis=-1)
+    if not dt_s or not moving.any():
+        return features
+    rows, cols = np.nonzero(moving)
+    cells = features[rows, cols]
+    step = dt_s * cells[:, VELOCITY:VELOCITY + 2]
+    cells[:, CENTRE:CENTRE + 2] += step
+    to_col, to_row = np.floor(grid.to_pixels(grid.cell_centres()[rows, cols] + step)).astype(int).T
+    out = features.copy()
+    out[rows, cols] = 0.0
+    height, width = heat.shape
+    on_grid = (to_row >= 0) & (to_row < height) & (to_col >= 0) & (to_col < width)
+    cells, to_row, to_col = cells[on_grid], to_row[on_grid], to_col[on_grid]
+    # lowest heat first, so that of the cells landing on one the hottest is written last and stays
+    order = np.argsort(cells[:, HEAT], kind="stable")
+    cells, to_row, to_col = cells[order], to_row[order], to_col[order]
+    wins = cells[:, HEAT] > out[to_row, to_col, HEAT]
+    out[to_row[wins], to_col[wins]] = cells[wins]
     return out
 
 

@@ -3,13 +3,14 @@ vehicle merges it through the pose chain and runs its second backend instance on
 a vehicle whose backend reads no points refuses such frames, counted."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import ClassVar
 
 import numpy as np
 import pytest
 
 from infra_node.producer import HybridProducer
+from models import bev_features
 from models.fusion_modes.early import compensated, crop_to_grid, merge_clouds, unit_cloud
 from models.detections import Detections
 from models.perception import SensorFrame
@@ -154,3 +155,35 @@ def test_a_cloud_on_a_frame_that_may_not_carry_it_is_refused_as_no_frame_of_its_
     intake = Intake(VehicleConfig(scene="s", fusion=fusion), Timeline("lockstep", t0_us=0, epoch_wall_us=0))
     intake.take_in(Arrival(hybrid_key("s", "rsu-0"), encode(frame).payload, None, 0), 1_000_000)
     assert not intake.held and intake.wire.rejected == {"fusion_kind": 1}
+
+
+def test_a_rendered_maps_cells_move_along_the_velocity_they_hold_and_static_ones_stay():
+    moving, parked = car(20.0, 0.0, 1), car(40.0, 10.0, 2)
+    moving = replace(moving, velocities=np.array([[6.0, -2.0]]))
+    rendered = bev_features.render(Detections.concatenate([moving, parked]), INFRA_GRID)
+    decoded = bev_features.decode(bev_features.moved(rendered, INFRA_GRID, 0.5), INFRA_GRID)
+    order = np.argsort(decoded.boxes[:, 0])
+    np.testing.assert_allclose(decoded.boxes[order, :2], [[23.0, -1.0], [40.0, 10.0]], atol=1e-5)
+    before = bev_features.decode(rendered, INFRA_GRID)   # the object moved whole: its peak with it
+    np.testing.assert_allclose(decoded.scores[order], before.scores[np.argsort(before.boxes[:, 0])], atol=1e-6)
+    assert bev_features.moved(rendered, INFRA_GRID, 0.0) is rendered    # no age, or compensation off
+    # a car driving onto the parked one's cells: the hotter keeps them
+    onto = replace(car(37.0, 10.0, 3), velocities=np.array([[6.0, 0.0]]), scores=np.array([0.5]))
+    both = bev_features.render(Detections.concatenate([onto, parked]), INFRA_GRID)
+    landed = bev_features.moved(both, INFRA_GRID, 0.5)
+    cell = tuple(np.floor(INFRA_GRID.to_pixels([40.0, 10.0])).astype(int)[::-1])
+    assert landed[cell][bev_features.HEAT] == both[cell][bev_features.HEAT] > 0.5
+    off = replace(car(99.0, 0.0, 4), velocities=np.array([[20.0, 0.0]]))   # past the grid's far edge
+    assert not bev_features.moved(bev_features.render(off, INFRA_GRID), INFRA_GRID, 0.5)[..., 0].any()
+
+
+@pytest.mark.parametrize("flow", [True, False])
+def test_a_units_rendered_map_is_fused_at_the_vehicles_time(flow):
+    pipeline = VehiclePipeline("early", None, 0, CloudReader(), flow=flow)
+    unit_car = replace(car(30.0, 0.0, 5), velocities=np.array([[8.0, 0.0]]))
+    frame = HybridFrame("rsu-0", 3, 500_000, np.eye(4), fusion="early",
+                        features=FeatureChannel(bev_features.render(unit_car, INFRA_GRID)))
+    scene = pipeline.fuse(SensorFrame("vehicle", "000001", np.eye(4), 1_000_000, points=OWN_CLOUD),
+                          [UnitView(frame, np.eye(4))])
+    # half a second old: 4 m further along, or where it was captured with the compensation off
+    np.testing.assert_allclose(scene.detections.boxes[:, :2], [[34.0 if flow else 30.0, 0.0]], atol=1e-5)

@@ -27,8 +27,8 @@ from scenarios.resolve import resolve_scene
 from models.fusion import clear_ego_cells, warp_features_to_vehicle
 from models.lidar.occupancy import OCCUPANCY_LOGITS
 from training.detector import (FUSED, MERGED, SEEN_RETURNS, BevCenterNet, aged_unit, car_heading_errors,
-                               fused_features, graph_outputs, graphs, heading_shares, held_out_ap, mirrored,
-                               scene_frames, seen, taught_cells, targets, train, unit_theta)
+                               fused_features, graph_outputs, graphs, heading_shares, held_out_ap, held_out_figures,
+                               mirrored, scene_frames, seen, taught_cells, targets, train, unit_theta)
 from training.samples import TraceSource
 from vehicle_node.cli import parse
 from vehicle_node.node import VehicleNode
@@ -378,8 +378,9 @@ def test_a_short_training_run_lowers_the_loss_and_exports_graphs_that_load(cloud
     lists = ("rasters", "grounds", "boxes", "classes", "poses", "t_us", "ages_s", "unit_rasters", "T_inf_veh",
              "seen_by")
     short = [replace(side, **{name: getattr(side, name)[:4] for name in lists}) for side in frames.sides]
-    scores = held_out_ap(graph_outputs(detector), short)
-    assert set(scores) == {VEHICLE, INFRASTRUCTURE, MERGED, FUSED}
+    scores = held_out_figures(detector, short)   # the fused frames again as where2comm sends them
+    assert set(scores) == {VEHICLE, INFRASTRUCTURE, MERGED, FUSED, "fused_sparse"}
+    assert scores[FUSED] == held_out_ap(graph_outputs(detector), [s for s in short if s.kind == FUSED])[FUSED]
     for kind in scores.values():
         assert kind["frames"] == 4 and set(kind["car_heading"]) == {"raw", "along_motion"}
         assert set(kind["occupancy_p0"]) == {"iou_near", "iou_far"}

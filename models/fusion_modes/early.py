@@ -3,8 +3,9 @@ boxes where its backend reads points, else a dense map rendered from its detecti
 that reads labels or files has no cloud to send). The vehicle moves the returns of the unit's
 moving tracks along their velocities to ``t_v`` (points-level TCLF), the cloud through
 ``T_inf_veh`` into its frame, merges it with its own and runs its detector (a second instance
-of its backend) on the union; a unit's map it warps into the vehicle grid, fuses cell by cell with the map of what it
-detected itself, and decodes into detections."""
+of its backend) on the union; a unit's map it moves to ``t_v`` cell by cell along the velocities the cells hold
+(``bev_features.moved``), warps into the vehicle grid, fuses cell by cell with the map of what
+it detected itself, and decodes into detections."""
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -94,14 +95,15 @@ class CloudSender(Sender):
         return {"features": FeatureChannel(bev_features.render(detections, INFRA_GRID, self.side.feature_channels))}
 
 
-def fuse_maps(detected: Detections, units: Sequence[UnitView], clock: Stopwatch) -> Detections:
+def fuse_maps(detected: Detections, units: Sequence[tuple[UnitView, float]], clock: Stopwatch) -> Detections:
     """Early fusion of feature maps: the map rendered from what the vehicle detected, each
-    unit's warped into the vehicle grid and fused cell by cell into it, decoded."""
+    unit's (with the seconds it is moved forward) moved to ``t_v``, warped into the vehicle grid
+    and fused cell by cell into it, decoded."""
     fused_map = bev_features.render(detected, VEHICLE_GRID)
     clock.lap("perception")
-    for unit in units:
-        warped = warp_to_vehicle(unit.frame.features.features, unit.T_inf_veh, INFRA_GRID, VEHICLE_GRID,
-                                 nearest=True)
+    for unit, dt_s in units:
+        at_t_v = bev_features.moved(unit.frame.features.features, INFRA_GRID, dt_s)
+        warped = warp_to_vehicle(at_t_v, unit.T_inf_veh, INFRA_GRID, VEHICLE_GRID, nearest=True)
         theirs = bev_features.to_frame(warped, unit.T_inf_veh)
         theirs[..., bev_features.HEAT] = clear_ego_cells(theirs[..., bev_features.HEAT], VEHICLE_GRID)
         fused_map = bev_features.fuse(fused_map, theirs)
@@ -132,7 +134,7 @@ class CloudFuser(Fuser):
             detected = union.perceive(perceived[1])
             clock.lap("perception")
         if maps:
-            detected = fuse_maps(detected, maps, clock)
+            detected = fuse_maps(detected, [(unit, self.dt_s(sensor, unit)) for unit in maps], clock)
             world_xy = transform_points(sensor.T_sensor_world, detected.boxes[:, :3])[:, :2]
             detected = replace(detected, track_ids=self.map_tracker.update(sensor.t_us, world_xy, detected.classes)[0])
         detections, from_infra = self.ids.assign(detected, own)

@@ -51,6 +51,12 @@ def sigmoid(x: np.ndarray) -> np.ndarray:
     return 1.0 / (1.0 + np.exp(-x))
 
 
+def centre_confidence(heads: np.ndarray) -> np.ndarray:
+    """``(R, C)``: how sure ``heads`` are, per cell, that an object's centre is there (the
+    largest class heat, in [0, 1]): Where2comm's confidence map."""
+    return sigmoid(heads[:NUM_CLASSES].max(axis=0).astype(np.float32))
+
+
 def heading_axis(sin_2yaw: np.ndarray, cos_2yaw: np.ndarray) -> np.ndarray:
     """The heading along the axis of angle ``atan2(sin_2yaw, cos_2yaw) / 2``: of its two ways, the one
     within a quarter turn of ``DIRECTION_CENTRE`` (``[centre - pi/2, centre + pi/2)``)."""

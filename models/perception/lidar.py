@@ -23,7 +23,7 @@ from scenarios.geometry import BevGrid, transform_points, wrap_angle
 
 from ..detections import Detections
 from ..lidar.detector import FEATURES, STACK, BevDetector, fusion_context
-from ..lidar.heads import NUM_CLASSES, decode, sigmoid
+from ..lidar.heads import centre_confidence, decode
 from ..lidar.occupancy import p0_map
 from ..lidar.raster import RASTERS, RasterGrid, ground_height, obstacles, rasterize
 from ..tracker import MultiObjectTracker
@@ -103,7 +103,7 @@ class LidarPerception:
         return replace(own, features=self.detector.fuse(own.features, warped, coverage, context))
 
     def confidence(self, features: BevFeatures) -> np.ndarray:
-        return sigmoid(self._heads(features)[:NUM_CLASSES].max(axis=0).astype(np.float32))
+        return centre_confidence(self._heads(features))
 
     def _heads(self, features: BevFeatures) -> np.ndarray:
         """The heads' maps of ``features``, run once for the last map they were run on (the

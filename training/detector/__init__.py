@@ -36,7 +36,8 @@ backbones and the fusion trained through the warp, each side's features only on 
 own cloud has returns on: ``seen``, ``taught_cells``). Evaluation, of the exported graphs as
 the nodes run them: car AP (BEV IoU 0.5), headings and P0's occupancy IoU per kind of frame on
 the held-out sources (``training.samples.held_out_split``'s policy), fused frames with the
-unit's whole map.
+unit's whole map (feature fusion's) and with its confident cells only (where2comm's,
+``fused_sparse``).
 
 The weights file holds the network as four ONNX graphs, the backbone (raster to features), the
 heads (features to the maps), the occupancy head (features to its logits) and the fusion, batch
@@ -65,7 +66,7 @@ from training.loop import descend
 from training.samples import held_out_split
 
 from .batches import batch_of, mirrored, targets
-from .evaluation import car_heading_errors, graph_outputs, heading_shares, held_out_ap
+from .evaluation import car_heading_errors, graph_outputs, heading_shares, held_out_ap, held_out_figures
 from .export import graphs
 from .feature_fusion import fused_features, unit_theta
 from .frames import FUSED, MERGED, SceneFrames, aged_unit, scene_frames
@@ -74,8 +75,8 @@ from .losses import LOSSES, loss_of
 from .network import BevCenterNet
 
 __all__ = ["FUSED", "GROUP", "MERGED", "SEEN_RETURNS", "BevCenterNet", "aged_unit", "car_heading_errors",
-           "fused_features", "graph_outputs", "graphs", "heading_shares", "held_out_ap", "mirrored", "scene_frames",
-           "seen", "targets", "taught_cells", "train", "unit_theta"]
+           "fused_features", "graph_outputs", "graphs", "heading_shares", "held_out_ap",
+           "held_out_figures", "mirrored", "scene_frames", "seen", "targets", "taught_cells", "train", "unit_theta"]
 
 BATCH = 8
 LEARNING_RATE = 2e-3
@@ -116,8 +117,8 @@ def train(scenes: list[SceneFrames], budget_s: float, seed: int, max_steps: int 
               **{f"{name}_loss_last": float(np.mean(values[-CURVE_EVERY:])) for name, values in parts.items()},
               "train_s": round(trained_s, 1)}
     exported = graphs(net)
-    record["held_out"] = held_out_ap(graph_outputs(BevDetector.from_graphs(exported, RASTERS[VEHICLE])),
-                                     held_out) if held_out else None
+    record["held_out"] = held_out_figures(BevDetector.from_graphs(exported, RASTERS[VEHICLE]), held_out) \
+        if held_out else None
     record["traces"] = {"trained": [scene.source.record() for scene in fitting],
                         "held_out": [scene.source.record() for scene in held]}
     return {GROUP: exported}, record

@@ -10,7 +10,7 @@ from evaluation.detection import DetectionSuite
 from evaluation.occupancy import OccupancyAccumulator
 from models.fusion import coverage_in_vehicle, warp_features_to_vehicle
 from models.lidar.detector import BevDetector, fusion_context
-from models.lidar.heads import decode
+from models.lidar.heads import MIN_SCORE, centre_confidence, decode
 from models.lidar.occupancy import p0_map
 from models.lidar.raster import RASTERS
 from models.perception.lidar import track_along_motion
@@ -51,20 +51,22 @@ def heading_shares(errors_deg: np.ndarray) -> dict:
 OutputsFn = Callable[[Frames, int], tuple[np.ndarray, np.ndarray]]
 
 
-def graph_outputs(detector: BevDetector) -> OutputsFn:
+def graph_outputs(detector: BevDetector, sparse: bool = False) -> OutputsFn:
     """The exported graphs as the nodes run them, as a function of a frame (``Frames`` and its index)
     to its ``(HEADS, R, C)`` maps and ``(OCCUPANCY_LOGITS, R, C)`` occupancy logits; a ``FUSED``
-    frame's with its unit's whole map warped in by ``models.fusion`` and fused by the fusion graph,
-    as the vehicle's feature fusion does."""
+    frame's with its unit's map warped in by ``models.fusion`` and fused by the fusion graph, as
+    the vehicle's feature fusion does: the whole map, or with ``sparse`` only the cells where2comm
+    sends at its default threshold (its heads' confidence at least their own of an object)."""
 
     def of(part: Frames, k: int) -> tuple[np.ndarray, np.ndarray]:
         features = detector.features(part.rasters[k].astype(np.float32) / 255.0)
         if part.kind == FUSED:
             theirs = detector.features(part.unit_rasters[k].astype(np.float32) / 255.0)
+            sent = (centre_confidence(detector.heads(theirs)) >= MIN_SCORE).astype(np.float32) if sparse \
+                else np.ones(theirs.shape[1:], np.float32)
             T_inf_veh, unit_grid, own_grid = part.T_inf_veh[k], RASTERS[INFRASTRUCTURE].output, RASTERS[VEHICLE].output
-            features = detector.fuse(features, warp_features_to_vehicle(theirs, T_inf_veh, unit_grid, own_grid),
-                                     coverage_in_vehicle(np.ones(unit_grid.shape, np.float32), T_inf_veh, unit_grid,
-                                                         own_grid),
+            features = detector.fuse(features, warp_features_to_vehicle(theirs * sent, T_inf_veh, unit_grid, own_grid),
+                                     coverage_in_vehicle(sent, T_inf_veh, unit_grid, own_grid),
                                      fusion_context(T_inf_veh, part.ages_s[k]))
         return detector.heads(features), detector.occupancy(features)
     return of
@@ -99,3 +101,13 @@ def held_out_ap(outputs_of: OutputsFn, frames: list[Frames]) -> dict:
                    "car_heading": {name: heading_shares(np.concatenate(e)) for name, e in errors[kind].items()},
                    "occupancy_p0": {key: occupancy[kind].summary()[key] for key in ("iou_near", "iou_far")}}
             for kind, summary in ((kind, suite.summary()) for kind, suite in suites.items())}
+
+
+def held_out_figures(detector: BevDetector, frames: list[Frames]) -> dict:
+    """``held_out_ap`` of every kind of frame as the nodes run them, and of the fused frames again
+    with their unit sending as where2comm does (``fused_sparse``)."""
+    figures = held_out_ap(graph_outputs(detector), frames)
+    fused = [part for part in frames if part.kind == FUSED]
+    if fused:
+        figures["fused_sparse"] = held_out_ap(graph_outputs(detector, sparse=True), fused)[FUSED]
+    return figures
