@@ -166,3 +166,9 @@ class PoseHistory:
         out = (T0 if w < 0.5 else T1).copy()
         out[:3, 3] = (1 - w) * T0[:3, 3] + w * T1[:3, 3]
         return out
+
+    def seen_from(self, t_us: int, T_world_now: np.ndarray) -> np.ndarray | None:
+        """The pose at ``t_us`` (``at``) in the frame whose world pose is ``T_world_now``: where
+        the sensor was then, seen from where it is now; None with none held."""
+        then = self.at(t_us)
+        return None if then is None else invert(T_world_now) @ then

@@ -77,6 +77,11 @@ def test_the_pose_history_interpolates_the_position_and_keeps_what_it_is_asked_t
     np.testing.assert_allclose(poses.at(900_000)[:3, 3], [9.0, 2.0, 0.0])
     np.testing.assert_allclose(poses.at(0), poses.poses[0])          # before the oldest: the oldest
     np.testing.assert_allclose(poses.at(2_000_000), poses.poses[-1])
+    # where it was at 0.6 s (x 6 m, the newer frame's turn) seen from where it is at 1.1 s: 5 m back
+    # along the world's x, in the axes of its 0.2 rad turn
+    np.testing.assert_allclose(poses.seen_from(600_000, poses.poses[-1]),
+                               yaw_transform(-5.0 * np.cos(0.2), 5.0 * np.sin(0.2), 0.0, 0.0), atol=1e-9)
+    assert PoseHistory(keep_us=1).seen_from(0, np.eye(4)) is None
 
 
 def test_an_object_keeps_its_id_when_the_vehicles_track_of_it_takes_over_and_with_no_unit_data():

@@ -20,7 +20,7 @@ from models.mapping import MapElements
 from models.perception import BevFeatures, Perception, SensorFrame, has_bev_features, require_bev_features
 from protocol.messages import Channel, HybridFrame
 from scenarios.dataset import Dataset
-from scenarios.geometry import VEHICLE_GRID, PoseHistory, invert
+from scenarios.geometry import VEHICLE_GRID, PoseHistory
 
 
 class Stopwatch:
@@ -56,8 +56,8 @@ class UnitView:
         return self.frame.sender
 
     def with_ego_at_capture(self, poses: PoseHistory, T_veh_world: np.ndarray) -> UnitView:
-        then = poses.at(self.frame.t_i)
-        return self if then is None else replace(self, T_ego_then=invert(T_veh_world) @ then)
+        then = poses.seen_from(self.frame.t_i, T_veh_world)
+        return self if then is None else replace(self, T_ego_then=then)
 
 
 @dataclass(frozen=True)

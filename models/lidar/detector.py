@@ -1,7 +1,7 @@
 """The BEV detector network at inference: the trained graphs, run by OpenCV's DNN module.
 
 Training (``training.detector``) defines the network in torch, folds each batch norm into its
-convolution and exports it as three ONNX graphs into the weights file ``detector.npz`` of the
+convolution and exports it as four ONNX graphs into the weights file ``detector.npz`` of the
 ``lidar`` stack (the bytes under ``detector/<graph>``, read without pickles like every weights
 file): the backbone, from the raster to the BEV features (``FEATURES`` channels at the output
 grid), the heads, from the features to the output maps (``models.lidar.heads``), the

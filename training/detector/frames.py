@@ -104,11 +104,12 @@ def cooperative_frames(dataset: Dataset, sequence: str | None, kind: str, stride
         aged, unit, tracked = aged_unit(dataset, pair, LATENCY_FRAMES[i % len(LATENCY_FRAMES)])
         theirs = dataset.points(unit)
         T_inf_veh = dataset.pose_chain(aged).T_inf_veh
-        ours = SensorFrame.of(dataset, dataset.frame(VEHICLE, pair.vehicle_frame))
+        own = dataset.frame(VEHICLE, pair.vehicle_frame)
+        ours = SensorFrame.of(dataset, own)
         age_s = (ours.t_us - unit.pointcloud_timestamp) / 1e6
         at_t_v = unit_cloud(crop_to_grid(theirs, INFRA_GRID), T_inf_veh, tracked, age_s,
-                            invert(ours.T_sensor_world) @ poses.at(unit.pointcloud_timestamp))
-        points = dataset.points(dataset.frame(VEHICLE, pair.vehicle_frame))
+                            poses.seen_from(unit.pointcloud_timestamp, ours.T_sensor_world))
+        points = dataset.points(own)
         if kind == MERGED:
             points = merge_clouds(points, [at_t_v])
         out.add(points, dataset.cooperative_labels(pair), ours, age_s)
