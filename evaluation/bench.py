@@ -10,12 +10,15 @@ Suites:
                 where2comm also at cell thresholds of 0.05, 0.2 and 0.4; with the share of each
                 mode's unbudgeted cooperative gain over none each budget keeps (GAIN_FIGURES);
                 its car AP plot against the measured BPS on a log axis
-    latency     univ2x at 0, 100, 200, 300, 500 ms, with and without flow compensation
+    latency     univ2x at 0, 100, 200, 300, 500, 800, 1200, 2000 ms, with and without flow
+                compensation, each with and without the trust by age (--no-age-trust), and none
     corruption  univ2x with 0, 10, 30, 50, 70, 100 % of the infrastructure's queries dropped, and none
-    pose-noise  univ2x with Gaussian error of 0, 0.2, 0.4, 0.6 m and degrees on the infrastructure pose
+    pose-noise  univ2x with Gaussian error of 0, 0.2, ..., 1.0 m and degrees on the infrastructure pose,
+                and none
     rotation    univ2x with and without the rotation-aware query transform
 ``--quick`` runs one scene and one seed, its first QUICK_SECONDS only, and of a sweep along an
-axis its ends only (QUICK_AXIS; the bandwidth suite at 2e4 and 1e5 B/s, of univ2x alone). A scene
+axis its ends only (QUICK_AXIS; the bandwidth suite at 2e4 and 1e5 B/s, of univ2x alone; the
+latency suite's series without the trust by age, which measure the flow compensation alone). A scene
 seed also seeds both nodes' noise. Several suites at once write to OUT/<suite> each, and a run
 two of them share (the same point, scene and seed: plain univ2x, or none) is run once. Both
 nodes of every run take their perception through the perception cache where the backend can be
@@ -51,7 +54,16 @@ from .table import markdown_table  # noqa: E402
 BANDWIDTH_BUDGETS = (20_000, 50_000, 100_000)   # B/s; 2e4 is an ETSI CPM stream of about 50 objects at 10 Hz
 QUICK_AXIS = {"latency": (0, 500), "corruption": (0.0, 100.0), "pose-noise": (0.0, 0.6),
               "bandwidth": (20_000, 100_000)}   # the points --quick keeps (x, or the budget): an axis' ends
-QUICK_SERIES = {"bandwidth": ("none", "univ2x")}   # the series --quick keeps of a suite
+LATENCIES_MS = (0, 100, 200, 300, 500, 800, 1200, 2000)
+# the latency suite's series: univ2x with and without its flow compensation, each with and without
+# the trust by age (--no-age-trust: every frame fused whole however old); the last two measure the
+# compensation alone
+LATENCY_SERIES = (("flow", "", ()), ("no flow", " no flow", ("--no-flow",)),
+                  ("no age trust", " no age trust", ("--no-age-trust",)),
+                  ("no flow, no age trust", " no flow no age trust", ("--no-flow", "--no-age-trust")))
+# the series --quick keeps of a suite
+QUICK_SERIES = {"bandwidth": ("none", "univ2x"), "latency": ("none", "no age trust", "no flow, no age trust")}
+POSE_NOISES = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)   # m and degrees
 QUICK_SECONDS = 6.0   # of the scene, under --quick
 CELL_THRESHOLDS = (0.05, 0.2, 0.4)   # where2comm's, in the bandwidth suite beside its default
 # the figures whose cooperative gain a budget should keep, and which way is better
@@ -121,9 +133,8 @@ def _suite(name: str, perception: str) -> tuple[str, list[Point]]:
     if name == "bandwidth":
         return "BPS", _bandwidth_points(perception)
     if name == "latency":
-        return "latency ms", [Point(f"{ms} ms{'' if flow else ' no flow'}", ms, "flow" if flow else "no flow", (),
-                                    (*_nonzero("--latency-ms", ms), *(() if flow else ("--no-flow",))))
-                              for flow in (True, False) for ms in (0, 100, 200, 300, 500)]
+        return "latency ms", [*(Point(f"{ms} ms{suffix}", ms, series, (), (*_nonzero("--latency-ms", ms), *flags))
+                                for series, suffix, flags in LATENCY_SERIES for ms in LATENCIES_MS), _NONE]
     if name == "corruption":
         return "queries dropped %", [*(Point(f"{p:.0%} dropped", 100 * p, "univ2x", (), _nonzero("--query-drop", p))
                                        for p in (0.0, 0.1, 0.3, 0.5, 0.7, 1.0)),
@@ -132,9 +143,9 @@ def _suite(name: str, perception: str) -> tuple[str, list[Point]]:
         return "rotation-aware", [Point("rotation-aware", None, "univ2x"),
                                   Point("no rotation-aware", None, "univ2x", (), ("--no-rotation-aware",))]
     if name == "pose-noise":
-        return "pose noise (m and deg)", [Point(f"{s:g} m / {s:g} deg", s, "univ2x", (),
-                                                (*_nonzero("--pose-noise-m", s), *_nonzero("--pose-noise-deg", s)))
-                                          for s in (0.0, 0.2, 0.4, 0.6)]
+        return "pose noise (m and deg)", [*(Point(f"{s:g} m / {s:g} deg", s, "univ2x", (),
+                                                  (*_nonzero("--pose-noise-m", s), *_nonzero("--pose-noise-deg", s)))
+                                            for s in POSE_NOISES), _NONE]
     raise ValueError(f"unknown suite {name!r}")
 
 
@@ -303,11 +314,11 @@ def _lines(ax, results: dict, figure: str) -> None:
     bandwidth = results["suite"] == "bandwidth"
     for series in dict.fromkeys(r["series"] for r in results["points"]):
         rows = [r for r in results["points"] if r["series"] == series and r["mean"][figure] is not None]
+        if series == _NONE.series and rows:   # no cooperation: what every point is measured against
+            ax.axhline(rows[0]["mean"][figure], color="grey", linestyle="--", label=series)
+            continue
         if bandwidth:
             rows = sorted(rows, key=lambda r: r["mean"]["BPS"] or 0.0)
-            if series == _NONE.series and rows:
-                ax.axhline(rows[0]["mean"][figure], color="grey", linestyle="--", label=series)
-                continue
         xs = [r["mean"]["BPS"] if bandwidth else r["x"] for r in rows]
         ax.errorbar(xs, [r["mean"][figure] for r in rows], yerr=[r["spread"][figure] or 0.0 for r in rows],
                     marker="o", capsize=3, label=series)

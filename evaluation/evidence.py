@@ -9,8 +9,9 @@ Points: the fusion suite's (``none``, ``late``, ``early``, ``feature`` and ``whe
 backend has a BEV detector, ``univ2x``: ``v2x-bench --suite fusion``), each mode that sends with
 the unit publishing at the vehicle's 10 Hz (``<mode>, 10 Hz``: frames at most a frame old, the
 control of what staleness costs each mode), ``univ2x --no-rotation-aware``, ``univ2x
---no-fusion-mlp`` (the control of what its learned re-scoring adds), and ``univ2x`` at 500 ms
-latency with and without ``--no-flow``; ``--points`` runs some of them only (a check
+--no-fusion-mlp`` (the control of what its learned re-scoring adds), ``univ2x`` at 500 ms
+latency with and without ``--no-flow``, each with and without ``--no-age-trust``, and at 1200 ms
+with and without ``--no-age-trust`` (the guard a slow link needs); ``--points`` runs some of them only (a check
 whose points were not run says n/a). On ``occluded-crossing`` the vehicle's per-frame records of
 ``none`` and ``univ2x`` are kept for the per-object check of the hidden pedestrian
 (``evaluation.hidden``). Writes ``DIR/evidence.json`` and ``DIR/evidence.md`` and, with
@@ -43,10 +44,19 @@ from .table import markdown_table
 TEST_SEEDS = (100, 101, 102)
 START, END = "<!-- evidence:start -->", "<!-- evidence:end -->"
 LATENCY_MS = 500
+STALE_MS = 1200   # a link slower than every mode's trained ages: the unit's frames 1.2 to 1.8 s old
+NO_AGE_TRUST = ", no age trust"   # the label of a point fused whole however old (--no-age-trust)
 ABLATIONS = [Point("univ2x, no rotation-aware", None, "", (), ("--no-rotation-aware",)),
              Point("univ2x, no fusion MLP", None, "", (), ("--no-fusion-mlp",)),
-             Point(f"univ2x, {LATENCY_MS} ms", None, "", (), ("--latency-ms", str(LATENCY_MS))),
-             Point(f"univ2x, {LATENCY_MS} ms, no flow", None, "", (), ("--latency-ms", str(LATENCY_MS), "--no-flow"))]
+             *(Point(f"univ2x, {LATENCY_MS} ms{flow}{trust}", None, "", (),
+                     ("--latency-ms", str(LATENCY_MS), *flow_flags, *trust_flags))
+               for trust, trust_flags in (("", ()), (NO_AGE_TRUST, ("--no-age-trust",)))
+               for flow, flow_flags in (("", ()), (", no flow", ("--no-flow",)))),
+             *(Point(f"univ2x, {STALE_MS} ms{trust}", None, "", (), ("--latency-ms", str(STALE_MS), *flags))
+               for trust, flags in (("", ()), (NO_AGE_TRUST, ("--no-age-trust",))))]
+# with a link that slow, what the trust by age must keep: car AP at least none's less this, and a
+# collision rate at most none's
+STALE_AP_MARGIN = 0.01
 # figures beside FIGURES: the agent queries' bytes alone (the paper's 6.96e4 BPS is of them)
 EXTRA_FIGURES = {"agents BPS": lambda r: r.wire.bps_by_channel["agents"]}
 # the paper's direction for univ2x against none: +1 higher is better, -1 lower is better
@@ -148,15 +158,26 @@ def summarise(runs: dict, hidden: dict | None = None, scenes: list[str] | None =
                                              univ2x["car AP"], plain["car AP"])
                    else univ2x["infra heading err deg"] < plain["infra heading err deg"]
                    and univ2x["car AP"] > plain["car AP"]})
-    late_flow = means.get(f"univ2x, {LATENCY_MS} ms", nothing)["car AP"]
-    late_plain = means.get(f"univ2x, {LATENCY_MS} ms, no flow", nothing)["car AP"]
-    drop_flow = None if None in (univ2x["car AP"], late_flow) else univ2x["car AP"] - late_flow
-    drop_plain = None if None in (univ2x["car AP"], late_plain) else univ2x["car AP"] - late_plain
-    checks.append({"claim": f"{LATENCY_MS} ms: car AP drops with flow by at most a third of its drop without",
-                   "drop_with_flow": drop_flow, "drop_without_flow": drop_plain,
-                   "holds": None if None in (drop_flow, drop_plain) else drop_flow <= drop_plain / 3})
-    if scenes:
-        checks.append(latency_by_scene(runs, scenes))
+    for trust, what in (("", ""), (NO_AGE_TRUST, " (both without the trust by age: the flow alone)")):
+        late_flow = means.get(f"univ2x, {LATENCY_MS} ms{trust}", nothing)["car AP"]
+        late_plain = means.get(f"univ2x, {LATENCY_MS} ms, no flow{trust}", nothing)["car AP"]
+        drop_flow = None if None in (univ2x["car AP"], late_flow) else univ2x["car AP"] - late_flow
+        drop_plain = None if None in (univ2x["car AP"], late_plain) else univ2x["car AP"] - late_plain
+        checks.append({"claim": f"{LATENCY_MS} ms: car AP drops with flow by at most a third of its drop without{what}",
+                       "drop_with_flow": drop_flow, "drop_without_flow": drop_plain,
+                       "holds": None if None in (drop_flow, drop_plain) else drop_flow <= drop_plain / 3})
+        if scenes:
+            checks.append(latency_by_scene(runs, scenes, trust, what))
+    stale, whole = (means.get(f"univ2x, {STALE_MS} ms{trust}", nothing) for trust in ("", NO_AGE_TRUST))
+    checks.append({"claim": f"{STALE_MS} ms: car AP at least none's - {STALE_AP_MARGIN:g} and a collision rate at most "
+                            "none's (the trust by age)",
+                   "none": [none["car AP"], none["collision avg %"]],
+                   "univ2x": [stale["car AP"], stale["collision avg %"]],
+                   "univ2x, no age trust": [whole["car AP"], whole["collision avg %"]],
+                   "holds": None if None in (none["car AP"], none["collision avg %"], stale["car AP"],
+                                             stale["collision avg %"])
+                   else stale["car AP"] >= none["car AP"] - STALE_AP_MARGIN
+                   and stale["collision avg %"] <= none["collision avg %"]})
     checks.append(hidden_check(hidden))
     compute = {"vehicle_frame_p95_ms": _mean(r.vehicle.compute_ms.vehicle_frame.p95 for r in runs.get("univ2x", ())),
                "fusion_and_planning_p95_ms": _mean(r.vehicle.compute_ms.fusion_and_planning.p95
@@ -165,11 +186,12 @@ def summarise(runs: dict, hidden: dict | None = None, scenes: list[str] | None =
     return {"means": means, "checks": checks, "compute": compute, "hidden_pedestrian": hidden}
 
 
-def latency_by_scene(runs: dict, scenes: list[str]) -> dict:
+def latency_by_scene(runs: dict, scenes: list[str], trust: str = "", what: str = "") -> dict:
     """The latency check on each scene's mean car AP: the drop with flow at most a third of the
-    drop without on every scene."""
-    labels = ("univ2x", f"univ2x, {LATENCY_MS} ms", f"univ2x, {LATENCY_MS} ms, no flow")
-    claim = f"{LATENCY_MS} ms: on every scene, car AP drops with flow by at most a third of its drop without"
+    drop without on every scene; of the points labelled with ``trust`` (``NO_AGE_TRUST``: both
+    without the trust by age)."""
+    labels = ("univ2x", f"univ2x, {LATENCY_MS} ms{trust}", f"univ2x, {LATENCY_MS} ms, no flow{trust}")
+    claim = f"{LATENCY_MS} ms: on every scene, car AP drops with flow by at most a third of its drop without{what}"
     if any(len(runs.get(label, ())) == 0 or len(runs[label]) % len(scenes) for label in labels):
         return {"claim": claim, "holds": None}
     drops = {}

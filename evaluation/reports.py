@@ -29,7 +29,8 @@ from scenarios.skips import REASONS
 # 1: the first versioned reports; the keys of the unversioned ones, plus schema_version
 # 2: ``skipped`` in both: what of the data-set root the replay left out, by side and reason
 # 3: ``metrics.detection.car_ap_own_labels``: the vehicle's output against its own labels; ``fusion_mlp``
-SCHEMA_VERSION = 3
+# 4: ``age_trust`` and ``trust_by_unit``: how far the vehicle trusted each unit's frames for their age
+SCHEMA_VERSION = 4
 
 
 class ReportError(ValueError):
@@ -314,6 +315,30 @@ class Latency(_Summary):
 
 
 @dataclass(frozen=True)
+class UnitTrust(_Record):
+    """How far the vehicle trusted one unit's fused frames for their age (``models.fusion_modes.
+    trust``), each in [0, 1] and 1 up to the ages its fusion learned: ``rows`` what only the
+    unit saw, ``pairs`` the rows both saw."""
+
+    rows_p50: float | None
+    rows_min: float | None
+    pairs_p50: float | None
+    pairs_min: float | None
+    frames: int          # fused
+    trusted_less: int    # of them, not trusted whole
+
+    COUNTS = ("frames", "trusted_less")
+
+    @classmethod
+    def of(cls, trusts: Sequence) -> Self:
+        """Of a unit's frames' ``Trust``s."""
+        rows, pairs = [t.rows for t in trusts], [t.pairs for t in trusts]
+        return cls(rows_p50=percentiles(rows, 50)["p50"], rows_min=min(rows, default=None),
+                   pairs_p50=percentiles(pairs, 50)["p50"], pairs_min=min(pairs, default=None),
+                   frames=len(trusts), trusted_less=sum(not t.whole for t in trusts))
+
+
+@dataclass(frozen=True)
 class VehicleCompute(_Record):
     vehicle_frame: Percentiles
     fusion_and_planning: Percentiles   # the frame less the vehicle's own perception
@@ -418,6 +443,7 @@ class VehicleReport(_Report):
     flow: bool
     rotation_aware: bool
     fusion_mlp: bool
+    age_trust: bool   # units' frames trusted by their age (--no-age-trust: not)
     perception: dict[str, Any]   # the backend's own summary (models.perception)
     interrupted: bool
     frames: Frames
@@ -426,6 +452,7 @@ class VehicleReport(_Report):
     plausibility: Plausibility
     link: Link
     infra_lanes: LaneCounts
+    trust_by_unit: dict[str, UnitTrust]   # by rsu id
     latency_ms: Latency
     compute_ms: VehicleCompute
     metrics: Metrics

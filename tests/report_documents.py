@@ -16,7 +16,7 @@ NONE = {"p50": None, "p95": None}
 VEHICLE = {
     "schema_version": SCHEMA_VERSION,
     "scene": "occluded-crossing:100", "sequence": "0001", "fusion": "univ2x", "clock": "lockstep", "flow": True,
-    "rotation_aware": True, "fusion_mlp": True,
+    "rotation_aware": True, "fusion_mlp": True, "age_trust": True,
     "perception": {"backend": "emulated", "ids_from_labels": 40, "ids_from_tracker": 0},
     "interrupted": False,
     "frames": {"vehicle": 20, "in_sequence": 20, "with_infra": 18, "without_infra": 2},
@@ -35,6 +35,8 @@ VEHICLE = {
     "link": {"authenticated": False, "latency_ms": 0.0, "jitter_ms": 0.0, "drop": 0.0, "burst": 1, "duplicate": 0.0,
              "seed": 0, "messages_dropped": 0, "bytes_dropped": 0, "outages": [[2.5, 3.0], [8.0, None]]},
     "infra_lanes": {"p50": 4.0, "min": 0, "max": 6},
+    "trust_by_unit": {"rsu-0": {"rows_p50": 1.0, "rows_min": 0.62, "pairs_p50": 1.0, "pairs_min": 0.21, "frames": 18,
+                                "trusted_less": 3}},
     "latency_ms": {"p50": 100.0, "p95": 140.0, "max": 150.0},
     "compute_ms": {"vehicle_frame": P, "fusion_and_planning": {"p50": 4.0, "p95": 6.0}, "perception": P,
                    "fuse": {"p50": 1.5, "p95": 2.0}, "plan": NONE},

@@ -84,7 +84,8 @@ def test_without_the_rotation_aware_transform_infrastructure_headings_are_wrong(
 
 def test_at_500_ms_flow_compensation_keeps_more_of_the_car_ap(suites):
     _, results = suites["latency"]
-    assert _point(results, "500 ms")["mean"]["car AP"] > _point(results, "500 ms no flow")["mean"]["car AP"]
+    assert _point(results, "500 ms no age trust")["mean"]["car AP"] > \
+        _point(results, "500 ms no flow no age trust")["mean"]["car AP"]
 
 
 def test_suites_named_in_one_flag_or_in_several_all_run_once_each():

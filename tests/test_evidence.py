@@ -64,7 +64,9 @@ def test_the_checks_hold_only_where_the_figures_say_so():
                    "univ2x": {"car AP": 0.8, "AMOTA": 0.75, "collision avg %": 1.0, "infra heading err deg": 2.0},
                    "univ2x, no rotation-aware": {"car AP": 0.3, "infra heading err deg": 120.0},
                    "univ2x, 500 ms": {"car AP": 0.78},
-                   "univ2x, 500 ms, no flow": {"car AP": 0.70}})
+                   "univ2x, 500 ms, no flow": {"car AP": 0.70},
+                   "univ2x, 500 ms, no age trust": {"car AP": 0.77},
+                   "univ2x, 500 ms, no flow, no age trust": {"car AP": 0.65}})
     checks = holds(summarise(good))
     assert checks["car AP: univ2x above none"] and checks["collision avg %: univ2x below none"]
     assert not checks["occ IoU far: univ2x above none"]  # equal is not higher
@@ -115,6 +117,24 @@ def test_the_latency_check_holds_on_each_scene():
     held = holds(summarise(two_scenes(0.76), scenes=["a", "b"]))
     assert held[claim] is False and held["500 ms: car AP drops with flow by at most a third of its drop without"]
     assert claim not in holds(summarise(two_scenes(0.79)))   # without the scenes: the mean's alone
+
+
+STALE = "1200 ms: car AP at least none's - 0.01 and a collision rate at most none's (the trust by age)"
+
+
+@pytest.mark.parametrize("car_ap, collisions, expected", [
+    (0.695, 2.0, True),     # 0.005 below none's car AP, the same collision rate
+    (0.685, 1.5, False),    # 0.015 below
+    (0.75, 2.1, False),     # more collisions than none
+])
+def test_a_link_slower_than_the_trained_ages_must_not_make_the_car_perceive_or_drive_worse(car_ap, collisions,
+                                                                                          expected):
+    summary = summarise(runs(**{"none": {"car AP": 0.7, "collision avg %": 2.0},
+                                "univ2x, 1200 ms": {"car AP": car_ap, "collision avg %": collisions},
+                                "univ2x, 1200 ms, no age trust": {"car AP": 0.5, "collision avg %": 3.0}}))
+    assert holds(summary)[STALE] is expected
+    check = next(c for c in summary["checks"] if c["claim"] == STALE)
+    assert check["univ2x, no age trust"] == [0.5, 3.0]
 
 
 def test_every_cooperative_mode_must_be_above_none():

@@ -15,6 +15,7 @@ import numpy as np
 from models.detections import Detections
 from models.fusion import MIN_FUSED_SCORE
 from models.fusion_modes import STAGES, Fused, Stopwatch, UnitView, VehicleSide, mode, occupancy_of
+from models.fusion_modes.trust import Trust, guarded, most
 from models.learned.occupancy import LearnedOccupancy
 from models.learned.planner import LearnedPlanner
 from models.learned.weights import weights_dir
@@ -40,6 +41,7 @@ class FusedScene:
     lanes: MapElements
     occupancy: np.ndarray            # fused P(t_v), vehicle grid
     infra_cells_seen_free: int = 0   # infrastructure-occupied cells the ego's own sensor sees empty
+    unit_trust: dict[str, Trust] = field(default_factory=dict)   # by unit, for its frame's age
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -61,6 +63,7 @@ class VehiclePipeline:
     flow: bool = True                # latency compensation, every mode's (off: --no-flow)
     rotation_aware: bool = True      # univ2x rotation-aware query transform (off: --no-rotation-aware)
     fusion_mlp: bool = True          # univ2x learned agent fusion of matched pairs (off: --no-fusion-mlp)
+    age_trust: bool = True           # units' frames trusted by their age (off: --no-age-trust)
     perception_name: str = ""        # its --perception value, for what the console says
     poses: PoseHistory = field(default_factory=lambda: PoseHistory(POSE_HISTORY_US))   # the ego's, by time
 
@@ -72,7 +75,7 @@ class VehiclePipeline:
         self.fuser = mode(self.fusion).fuser(VehicleSide(
             perception=self.perception, occupancy=self.occupancy, weights=self.weights,
             union_perception=self.union_perception, flow=self.flow, rotation_aware=self.rotation_aware,
-            fusion_mlp=self.fusion_mlp, perception_name=self.perception_name))
+            fusion_mlp=self.fusion_mlp, age_trust=self.age_trust, perception_name=self.perception_name))
 
     @functools.cached_property
     def planner(self) -> LearnedPlanner:  # loaded when first planned with: training fuses without one
@@ -113,6 +116,10 @@ class VehiclePipeline:
         if from_infra is None:  # a mode that keeps the vehicle's ids for what it saw itself
             own_ids = set(own.track_ids.tolist())
             from_infra = np.array([t not in own_ids for t in detections.track_ids.tolist()], bool).reshape(-1)
+        # the freshest unit's trust bounds the scene's: the fused rows do not say which unit each came from
+        unit_trust = {unit.sender: self.fuser.trust(sensor, unit) for unit in units}
+        detections, fused_occupancy = guarded(detections, from_infra, fused.occupancy, own, occupancy,
+                                              most(unit_trust.values()))
         keep = detections.scores >= MIN_FUSED_SCORE  # the filter every mode ends with (models.fusion.confident)
-        return FusedScene(own, detections.subset(keep), from_infra[keep], fused.lanes, fused.occupancy,
-                          fused.seen_free_cells)
+        return FusedScene(own, detections.subset(keep), from_infra[keep], fused.lanes, fused_occupancy,
+                          fused.seen_free_cells, unit_trust)

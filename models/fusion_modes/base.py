@@ -22,6 +22,8 @@ from protocol.messages import Channel, HybridFrame
 from scenarios.dataset import Dataset
 from scenarios.geometry import VEHICLE_GRID, PoseHistory
 
+from .trust import WHOLE, AgeTrust, Trust
+
 
 class Stopwatch:
     """Laps of a vehicle frame's stages (``STAGES``), each the time since the last lap, summed by stage."""
@@ -121,6 +123,7 @@ class VehicleSide:
     flow: bool = True                # latency compensation, every mode's (off: --no-flow)
     rotation_aware: bool = True      # univ2x rotation-aware query transform (off: --no-rotation-aware)
     fusion_mlp: bool = True          # univ2x learned agent fusion of matched pairs (off: --no-fusion-mlp)
+    age_trust: bool = True           # a unit's frame trusted by its age (trust.AgeTrust; off: --no-age-trust)
     perception_name: str = ""        # the backend's --perception value, for what the console says
 
 
@@ -140,9 +143,12 @@ class Fuser:
     units' frames, sequentially in the units' order; with none, ``alone`` as it is."""
 
     query_modules = None   # the learned query codecs it decodes with, if any
+    # how it moves a unit's frame to t_v, which decides how long the frame is trusted (trust.MEASURED_AS)
+    synchronised_by: ClassVar[str | None] = "velocity"
 
     def __init__(self, side: VehicleSide):
         self.side = side
+        self.age_trust = AgeTrust.measured(side.weights, self.synchronised_by, side.flow) if side.age_trust else None
 
     def fuse(self, sensor: SensorFrame, alone: Fused, units: Sequence[UnitView], clock: Stopwatch) -> Fused:
         return alone
@@ -151,6 +157,10 @@ class Fuser:
         """How far a unit's frame is synchronised forward: its age at ``t_v`` (0 with the latency
         compensation off: every mode's, so that ``--no-flow`` compares them all without it)."""
         return (sensor.t_us - unit.frame.t_i) / 1e6 if self.side.flow else 0.0
+
+    def trust(self, sensor: SensorFrame, unit: UnitView) -> Trust:
+        """How far a unit's frame is trusted at ``t_v`` for its age (whole under --no-age-trust)."""
+        return WHOLE if self.age_trust is None else self.age_trust((sensor.t_us - unit.frame.t_i) / 1e6)
 
     def refusal(self, frame: HybridFrame) -> Refusal | None:
         """Why this vehicle cannot use ``frame``, a frame of its mode, if it cannot."""

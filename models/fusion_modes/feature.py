@@ -30,6 +30,8 @@ class BackboneSender(Sender):
 
 
 class BackboneFuser(Fuser):
+    synchronised_by = None   # its map is not moved: the learned fusion is told its age
+
     def __init__(self, side):
         super().__init__(side)
         self.ids = FusedIds()

@@ -103,6 +103,8 @@ class _AgentsSoFar:
 
 
 class HybridFuser(Fuser):
+    synchronised_by = "query flow"
+
     def __init__(self, side: VehicleSide):
         super().__init__(side)
         self.query_modules = QueryModules.load(side.weights)

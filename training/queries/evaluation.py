@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from evaluation.detection import bev_iou
 from models.detections import Detections
 from models.fusion import fuse_agents
 from models.learned.queries import LANE_CLASS, LANE_POINTS, LANE_SCALE, QueryModules, match_gated
@@ -16,6 +17,11 @@ from .labels import TrackLabels, infra_label_velocity, same_object
 from .samples import PAIR_KINDS, infra_queries, pair_label, synced_frames, truth_velocity
 
 EVAL_FLOW_FRAMES = 5              # 0.5 s
+# the ages (infrastructure frames, 0.1 s each) the flow's errors are measured at: beyond the 0.5 s
+# the fusion trains on, to the 3 s a unit's frame reaches at 2 s of link latency and more
+AGE_FRAMES = (1, 2, 3, 5, 7, 10, 15, 20, 25, 30)
+DETECTED_IOU = 0.5                # BEV IoU: what the car AP counts a detection at (evaluation.detection)
+FLOW_WAYS = ("no_sync", "interim_velocity", "learned_flow", "learned_flow_midpoint_velocity")
 CONFIDENT_SCORE = 0.5
 
 
@@ -77,14 +83,39 @@ def evaluate_agent_codec(qm: QueryModules, traces: list[SceneTrace], seed: int) 
 
 
 def evaluate_flow(qm: QueryModules, traces: list[SceneTrace], labels: list[TrackLabels]) -> dict:
-    """Infrastructure agents at t_i moved to t_i + ~0.5 s, against the labels of that later frame."""
-    ways = ("no_sync", "interim_velocity", "learned_flow", "learned_flow_midpoint_velocity")
-    err = {w: {"centre_m": [], "heading_deg": [], "velocity_mps": []} for w in ways}
+    """Infrastructure agents at t_i moved to t_i + ~0.5 s, against the labels of that later frame;
+    and ``by_age``: for each way of moving them, over ages of ``AGE_FRAMES`` frames, the share of
+    rows that still count as a detection of their object (``detected``: BEV IoU at least the car
+    AP's ``DETECTED_IOU`` with its label) and the centre error's p95. The vehicle's trust in a
+    unit's frame of an age is computed from ``detected`` (``models.fusion_modes.trust``)."""
     latent = {"uncompensated": [], "compensated": []}
-    for trace, lab in zip(traces, labels):
-        queries, refs, previous = infra_queries(qm, trace)
-        for j in range(len(queries) - EVAL_FLOW_FRAMES):
-            later = j + EVAL_FLOW_FRAMES
+    prepared = [(trace, lab, *infra_queries(qm, trace)) for trace, lab in zip(traces, labels)]
+    err = _flow_errors(qm, prepared, EVAL_FLOW_FRAMES, latent)
+    by_age = {"age_s": [], "detected": {w: [] for w in FLOW_WAYS}, "centre_p95_m": {w: [] for w in FLOW_WAYS}}
+    for frames in AGE_FRAMES:
+        ages: list[float] = []
+        errors = _flow_errors(qm, prepared, frames, ages=ages)
+        if not ages:
+            break
+        by_age["age_s"].append(round(float(np.mean(ages)), 3))
+        for w, e in errors.items():
+            by_age["detected"][w].append(round(float(np.mean(np.asarray(e["bev_iou"]) >= DETECTED_IOU)), 4))
+            by_age["centre_p95_m"][w].append(round(float(np.percentile(e["centre_m"], 95)), 3))
+    return {"horizon_frames": EVAL_FLOW_FRAMES,
+            **{w: {k: _stats(v) for k, v in e.items() if k != "bev_iou"} for w, e in err.items()},
+            "query_distance_to_later": {k: _stats(v) for k, v in latent.items()},
+            "by_age": by_age}
+
+
+def _flow_errors(qm: QueryModules, prepared: list, frames: int, latent: dict | None = None,
+                 ages: list | None = None) -> dict:
+    """Per way of moving them (``FLOW_WAYS``), the errors of the infrastructure's agents moved
+    ``frames`` frames ahead against that frame's labels; the distances of their queries to the
+    later ones into ``latent``, and the ages moved over into ``ages``, where given."""
+    err = {w: {"centre_m": [], "heading_deg": [], "velocity_mps": [], "bev_iou": []} for w in FLOW_WAYS}
+    for trace, lab, queries, refs, previous in prepared:
+        for j in range(len(queries) - frames):
+            later = j + frames
             dets = trace.infra.detections[j]
             dt = (trace.infra.t_us[later] - trace.infra.t_us[j]) / 1e6
             flow = qm.agent_flow(queries[j], previous[j])
@@ -98,24 +129,29 @@ def evaluate_flow(qm: QueryModules, traces: list[SceneTrace], labels: list[Track
             velocity = {"no_sync": now.velocities, "interim_velocity": now.velocities,
                         "learned_flow": ahead.velocities, "learned_flow_midpoint_velocity": ahead.velocities}
             later_rows = {int(t): r for r, t in enumerate(trace.infra.detections[later].track_ids)}
+            rows, targets = [], []   # of this frame, for the IoUs at once
             for r, truth in enumerate(trace.infra.truth_of[j]):
                 if truth < 0 or lab.infra[j][truth] not in lab.infra[later]:
                     continue
                 track = lab.infra[j][truth]
                 target = trace.infra.truth_boxes[later][lab.infra[later].index(track)]
                 v_true = infra_label_velocity(trace, lab, later, track)
-                for w in ways:
+                rows.append(r)
+                targets.append(target)
+                for w in FLOW_WAYS:
                     err[w]["centre_m"].append(float(np.linalg.norm(boxes[w][r, :2] - target[:2])))
                     err[w]["heading_deg"].append(float(heading_error_deg(boxes[w][r, 6], target[6])))
                     if v_true is not None:
                         err[w]["velocity_mps"].append(float(np.linalg.norm(velocity[w][r] - v_true)))
-                if int(dets.track_ids[r]) in later_rows:
+                if latent is not None and int(dets.track_ids[r]) in later_rows:
                     q_later = queries[later][later_rows[int(dets.track_ids[r])]]
                     latent["uncompensated"].append(float(np.linalg.norm(queries[j][r] - q_later)))
                     latent["compensated"].append(float(np.linalg.norm(compensated[r] - q_later)))
-    return {"horizon_frames": EVAL_FLOW_FRAMES,
-            **{w: {k: _stats(v) for k, v in e.items()} for w, e in err.items()},
-            "query_distance_to_later": {k: _stats(v) for k, v in latent.items()}}
+            if ages is not None and rows:
+                ages.extend([dt] * len(rows))
+                for w in FLOW_WAYS:
+                    err[w]["bev_iou"].extend(np.diag(bev_iou(boxes[w][rows], np.array(targets))).tolist())
+    return err
 
 
 def evaluate_fusion(qm: QueryModules, traces: list[SceneTrace], labels: list[TrackLabels]) -> dict:
