@@ -14,7 +14,7 @@ Suites:
                 compensation, each with and without the trust by age (--no-age-trust), and none
     corruption  univ2x with 0, 10, 30, 50, 70, 100 % of the infrastructure's queries dropped, and none
     pose-noise  univ2x with Gaussian error of 0, 0.2, ..., 1.0 m and degrees on the infrastructure pose,
-                and none
+                with and without the vehicle's correction of it (--no-pose-correction), and none
     rotation    univ2x with and without the rotation-aware query transform
 ``--quick`` runs one scene and one seed, its first QUICK_SECONDS only, and of a sweep along an
 axis its ends only (QUICK_AXIS; the bandwidth suite at 2e4 and 1e5 B/s, of univ2x alone; the
@@ -62,8 +62,11 @@ LATENCY_SERIES = (("flow", "", ()), ("no flow", " no flow", ("--no-flow",)),
                   ("no age trust", " no age trust", ("--no-age-trust",)),
                   ("no flow, no age trust", " no flow no age trust", ("--no-flow", "--no-age-trust")))
 # the series --quick keeps of a suite
-QUICK_SERIES = {"bandwidth": ("none", "univ2x"), "latency": ("none", "no age trust", "no flow, no age trust")}
+QUICK_SERIES = {"bandwidth": ("none", "univ2x"), "latency": ("none", "no age trust", "no flow, no age trust"),
+                "pose-noise": ("none", "univ2x")}
 POSE_NOISES = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)   # m and degrees
+# the pose-noise suite's series: univ2x, and without the vehicle's correction of the unit's pose
+POSE_SERIES = (("univ2x", "", ()), ("no pose correction", " no pose correction", ("--no-pose-correction",)))
 QUICK_SECONDS = 6.0   # of the scene, under --quick
 CELL_THRESHOLDS = (0.05, 0.2, 0.4)   # where2comm's, in the bandwidth suite beside its default
 # the figures whose cooperative gain a budget should keep, and which way is better
@@ -143,9 +146,10 @@ def _suite(name: str, perception: str) -> tuple[str, list[Point]]:
         return "rotation-aware", [Point("rotation-aware", None, "univ2x"),
                                   Point("no rotation-aware", None, "univ2x", (), ("--no-rotation-aware",))]
     if name == "pose-noise":
-        return "pose noise (m and deg)", [*(Point(f"{s:g} m / {s:g} deg", s, "univ2x", (),
-                                                  (*_nonzero("--pose-noise-m", s), *_nonzero("--pose-noise-deg", s)))
-                                            for s in POSE_NOISES), _NONE]
+        return "pose noise (m and deg)", [*(Point(f"{s:g} m / {s:g} deg{suffix}", s, series, (),
+                                                  (*_nonzero("--pose-noise-m", s), *_nonzero("--pose-noise-deg", s),
+                                                   *flags))
+                                            for series, suffix, flags in POSE_SERIES for s in POSE_NOISES), _NONE]
     raise ValueError(f"unknown suite {name!r}")
 
 

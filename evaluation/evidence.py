@@ -11,7 +11,9 @@ the unit publishing at the vehicle's 10 Hz (``<mode>, 10 Hz``: frames at most a 
 control of what staleness costs each mode), ``univ2x --no-rotation-aware``, ``univ2x
 --no-fusion-mlp`` (the control of what its learned re-scoring adds), ``univ2x`` at 500 ms
 latency with and without ``--no-flow``, each with and without ``--no-age-trust``, and at 1200 ms
-with and without ``--no-age-trust`` (the guard a slow link needs); ``--points`` runs some of them only (a check
+with and without ``--no-age-trust`` (the guard a slow link needs), and with pose noise of 0.4
+m and degrees with and without ``--no-pose-correction`` and of 1.0 with it; ``--points`` runs
+some of them only (a check
 whose points were not run says n/a). On ``occluded-crossing`` the vehicle's per-frame records of
 ``none`` and ``univ2x`` are kept for the per-object check of the hidden pedestrian
 (``evaluation.hidden``). Writes ``DIR/evidence.json`` and ``DIR/evidence.md`` and, with
@@ -43,9 +45,16 @@ from .table import markdown_table
 
 TEST_SEEDS = (100, 101, 102)
 START, END = "<!-- evidence:start -->", "<!-- evidence:end -->"
+def pose_label(noise: float, correct: bool = True) -> str:
+    return f"univ2x, pose noise {noise:g} m and deg{'' if correct else ', no pose correction'}"
+
+
 LATENCY_MS = 500
+POSE_KEPT_AT, POSE_KEPT_SHARE = 0.4, 0.8   # pose noise at which the correction keeps this share of the gain
+POSE_WORST = 1.0                           # and at which univ2x still stands at none's car AP less STALE_AP_MARGIN
 STALE_MS = 1200   # a link slower than every mode's trained ages: the unit's frames 1.2 to 1.8 s old
 NO_AGE_TRUST = ", no age trust"   # the label of a point fused whole however old (--no-age-trust)
+FLOW_ALONE = " (both without the trust by age: the flow alone)"
 ABLATIONS = [Point("univ2x, no rotation-aware", None, "", (), ("--no-rotation-aware",)),
              Point("univ2x, no fusion MLP", None, "", (), ("--no-fusion-mlp",)),
              *(Point(f"univ2x, {LATENCY_MS} ms{flow}{trust}", None, "", (),
@@ -53,7 +62,11 @@ ABLATIONS = [Point("univ2x, no rotation-aware", None, "", (), ("--no-rotation-aw
                for trust, trust_flags in (("", ()), (NO_AGE_TRUST, ("--no-age-trust",)))
                for flow, flow_flags in (("", ()), (", no flow", ("--no-flow",)))),
              *(Point(f"univ2x, {STALE_MS} ms{trust}", None, "", (), ("--latency-ms", str(STALE_MS), *flags))
-               for trust, flags in (("", ()), (NO_AGE_TRUST, ("--no-age-trust",))))]
+               for trust, flags in (("", ()), (NO_AGE_TRUST, ("--no-age-trust",)))),
+             *(Point(pose_label(noise, correct), None, "", (),
+                     ("--pose-noise-m", f"{noise:g}", "--pose-noise-deg", f"{noise:g}",
+                      *(() if correct else ("--no-pose-correction",))))
+               for noise, correct in ((POSE_KEPT_AT, True), (POSE_KEPT_AT, False), (POSE_WORST, True)))]
 # with a link that slow, what the trust by age must keep: car AP at least none's less this, and a
 # collision rate at most none's
 STALE_AP_MARGIN = 0.01
@@ -158,16 +171,18 @@ def summarise(runs: dict, hidden: dict | None = None, scenes: list[str] | None =
                                              univ2x["car AP"], plain["car AP"])
                    else univ2x["infra heading err deg"] < plain["infra heading err deg"]
                    and univ2x["car AP"] > plain["car AP"]})
-    for trust, what in (("", ""), (NO_AGE_TRUST, " (both without the trust by age: the flow alone)")):
-        late_flow = means.get(f"univ2x, {LATENCY_MS} ms{trust}", nothing)["car AP"]
-        late_plain = means.get(f"univ2x, {LATENCY_MS} ms, no flow{trust}", nothing)["car AP"]
-        drop_flow = None if None in (univ2x["car AP"], late_flow) else univ2x["car AP"] - late_flow
-        drop_plain = None if None in (univ2x["car AP"], late_plain) else univ2x["car AP"] - late_plain
-        checks.append({"claim": f"{LATENCY_MS} ms: car AP drops with flow by at most a third of its drop without{what}",
-                       "drop_with_flow": drop_flow, "drop_without_flow": drop_plain,
-                       "holds": None if None in (drop_flow, drop_plain) else drop_flow <= drop_plain / 3})
-        if scenes:
-            checks.append(latency_by_scene(runs, scenes, trust, what))
+    # the flow compensation's own worth: both points fused whole however old, since the trust by
+    # age recovers much of what a frame left as captured loses (the guarded points are in the table)
+    late_flow = means.get(f"univ2x, {LATENCY_MS} ms{NO_AGE_TRUST}", nothing)["car AP"]
+    late_plain = means.get(f"univ2x, {LATENCY_MS} ms, no flow{NO_AGE_TRUST}", nothing)["car AP"]
+    drop_flow = None if None in (univ2x["car AP"], late_flow) else univ2x["car AP"] - late_flow
+    drop_plain = None if None in (univ2x["car AP"], late_plain) else univ2x["car AP"] - late_plain
+    checks.append({"claim": f"{LATENCY_MS} ms: car AP drops with flow by at most a third of its drop without"
+                            f"{FLOW_ALONE}",
+                   "drop_with_flow": drop_flow, "drop_without_flow": drop_plain,
+                   "holds": None if None in (drop_flow, drop_plain) else drop_flow <= drop_plain / 3})
+    if scenes:
+        checks.append(latency_by_scene(runs, scenes))
     stale, whole = (means.get(f"univ2x, {STALE_MS} ms{trust}", nothing) for trust in ("", NO_AGE_TRUST))
     checks.append({"claim": f"{STALE_MS} ms: car AP at least none's - {STALE_AP_MARGIN:g} and a collision rate at most "
                             "none's (the trust by age)",
@@ -178,6 +193,19 @@ def summarise(runs: dict, hidden: dict | None = None, scenes: list[str] | None =
                                              stale["collision avg %"])
                    else stale["car AP"] >= none["car AP"] - STALE_AP_MARGIN
                    and stale["collision avg %"] <= none["collision avg %"]})
+    kept, uncorrected, worst = (means.get(label, nothing)["car AP"] for label in
+                                (pose_label(POSE_KEPT_AT), pose_label(POSE_KEPT_AT, False), pose_label(POSE_WORST)))
+    gain = None if None in (univ2x["car AP"], none["car AP"]) else univ2x["car AP"] - none["car AP"]
+    checks.append({"claim": f"pose noise {POSE_KEPT_AT:g} m and deg: at least {POSE_KEPT_SHARE:.0%} of univ2x's car AP "
+                            "gain over none kept (the pose correction)",
+                   "kept": None if gain is None or kept is None or gain <= 0 else (kept - none["car AP"]) / gain,
+                   "kept without the correction": None if gain is None or uncorrected is None or gain <= 0
+                   else (uncorrected - none["car AP"]) / gain,
+                   "holds": None if gain is None or kept is None or gain <= 0
+                   else kept - none["car AP"] >= POSE_KEPT_SHARE * gain})
+    checks.append({"claim": f"pose noise {POSE_WORST:g} m and deg: car AP at least none's - {STALE_AP_MARGIN:g}",
+                   "none": none["car AP"], "univ2x": worst,
+                   "holds": None if None in (none["car AP"], worst) else worst >= none["car AP"] - STALE_AP_MARGIN})
     checks.append(hidden_check(hidden))
     compute = {"vehicle_frame_p95_ms": _mean(r.vehicle.compute_ms.vehicle_frame.p95 for r in runs.get("univ2x", ())),
                "fusion_and_planning_p95_ms": _mean(r.vehicle.compute_ms.fusion_and_planning.p95
@@ -186,12 +214,12 @@ def summarise(runs: dict, hidden: dict | None = None, scenes: list[str] | None =
     return {"means": means, "checks": checks, "compute": compute, "hidden_pedestrian": hidden}
 
 
-def latency_by_scene(runs: dict, scenes: list[str], trust: str = "", what: str = "") -> dict:
+def latency_by_scene(runs: dict, scenes: list[str]) -> dict:
     """The latency check on each scene's mean car AP: the drop with flow at most a third of the
-    drop without on every scene; of the points labelled with ``trust`` (``NO_AGE_TRUST``: both
-    without the trust by age)."""
-    labels = ("univ2x", f"univ2x, {LATENCY_MS} ms{trust}", f"univ2x, {LATENCY_MS} ms, no flow{trust}")
-    claim = f"{LATENCY_MS} ms: on every scene, car AP drops with flow by at most a third of its drop without{what}"
+    drop without on every scene (the flow alone, as the mean's check)."""
+    labels = ("univ2x", f"univ2x, {LATENCY_MS} ms{NO_AGE_TRUST}", f"univ2x, {LATENCY_MS} ms, no flow{NO_AGE_TRUST}")
+    claim = (f"{LATENCY_MS} ms: on every scene, car AP drops with flow by at most a third of its drop without"
+             f"{FLOW_ALONE}")
     if any(len(runs.get(label, ())) == 0 or len(runs[label]) % len(scenes) for label in labels):
         return {"claim": claim, "holds": None}
     drops = {}

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 import types
 import typing
 from collections.abc import Sequence
@@ -29,7 +30,8 @@ from scenarios.skips import REASONS
 # 1: the first versioned reports; the keys of the unversioned ones, plus schema_version
 # 2: ``skipped`` in both: what of the data-set root the replay left out, by side and reason
 # 3: ``metrics.detection.car_ap_own_labels``: the vehicle's output against its own labels; ``fusion_mlp``
-# 4: ``age_trust`` and ``trust_by_unit``: how far the vehicle trusted each unit's frames for their age
+# 4: ``age_trust`` and ``trust_by_unit``: how far the vehicle trusted each unit's frames for their age;
+#    ``pose_correction`` and ``placement_by_unit``: where it estimated each unit's pose to be
 SCHEMA_VERSION = 4
 
 
@@ -339,6 +341,32 @@ class UnitTrust(_Record):
 
 
 @dataclass(frozen=True)
+class UnitPlacement(_Record):
+    """The vehicle's estimates of one unit's pose (``models.fusion_modes.placement``): the
+    medians of the shift (m, the vehicle's frame) and of the turn's size (degrees) over the
+    frames it corrected, and of the pairs a confirmed frame's fit rested on."""
+
+    shift_m_p50: float | None
+    turn_deg_p50: float | None
+    pairs_p50: float | None
+    frames: int                  # fused
+    confirmed: int               # of them, placed by the objects both saw
+    corrected: int               # of those, moved off where the chain put it
+
+    COUNTS = ("frames", "confirmed", "corrected")
+
+    @classmethod
+    def of(cls, placements: Sequence) -> Self:
+        """Of a unit's frames' ``Placement``s."""
+        confirmed = [p for p in placements if p.confirmed]
+        corrected = [p for p in confirmed if p.corrected]
+        return cls(shift_m_p50=percentiles([float(math.hypot(*p.shift_m)) for p in corrected], 50)["p50"],
+                   turn_deg_p50=percentiles([abs(p.turn_deg) for p in corrected], 50)["p50"],
+                   pairs_p50=percentiles([p.pairs for p in confirmed], 50)["p50"],
+                   frames=len(placements), confirmed=len(confirmed), corrected=len(corrected))
+
+
+@dataclass(frozen=True)
 class VehicleCompute(_Record):
     vehicle_frame: Percentiles
     fusion_and_planning: Percentiles   # the frame less the vehicle's own perception
@@ -444,6 +472,7 @@ class VehicleReport(_Report):
     rotation_aware: bool
     fusion_mlp: bool
     age_trust: bool   # units' frames trusted by their age (--no-age-trust: not)
+    pose_correction: bool   # units' pose errors corrected (--no-pose-correction: not)
     perception: dict[str, Any]   # the backend's own summary (models.perception)
     interrupted: bool
     frames: Frames
@@ -453,6 +482,7 @@ class VehicleReport(_Report):
     link: Link
     infra_lanes: LaneCounts
     trust_by_unit: dict[str, UnitTrust]   # by rsu id
+    placement_by_unit: dict[str, UnitPlacement]   # by rsu id
     latency_ms: Latency
     compute_ms: VehicleCompute
     metrics: Metrics

@@ -16,7 +16,7 @@ NONE = {"p50": None, "p95": None}
 VEHICLE = {
     "schema_version": SCHEMA_VERSION,
     "scene": "occluded-crossing:100", "sequence": "0001", "fusion": "univ2x", "clock": "lockstep", "flow": True,
-    "rotation_aware": True, "fusion_mlp": True, "age_trust": True,
+    "rotation_aware": True, "fusion_mlp": True, "age_trust": True, "pose_correction": True,
     "perception": {"backend": "emulated", "ids_from_labels": 40, "ids_from_tracker": 0},
     "interrupted": False,
     "frames": {"vehicle": 20, "in_sequence": 20, "with_infra": 18, "without_infra": 2},
@@ -37,6 +37,8 @@ VEHICLE = {
     "infra_lanes": {"p50": 4.0, "min": 0, "max": 6},
     "trust_by_unit": {"rsu-0": {"rows_p50": 1.0, "rows_min": 0.62, "pairs_p50": 1.0, "pairs_min": 0.21, "frames": 18,
                                 "trusted_less": 3}},
+    "placement_by_unit": {"rsu-0": {"shift_m_p50": 0.31, "turn_deg_p50": -0.2, "pairs_p50": 5.0, "frames": 18,
+                                    "confirmed": 15, "corrected": 6}},
     "latency_ms": {"p50": 100.0, "p95": 140.0, "max": 150.0},
     "compute_ms": {"vehicle_frame": P, "fusion_and_planning": {"p50": 4.0, "p95": 6.0}, "perception": P,
                    "fuse": {"p50": 1.5, "p95": 2.0}, "plan": NONE},

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from evaluation.bench import FIGURES
-from evaluation.evidence import (END, EXTRA_FIGURES, FEATURE_AP_MARGIN, RESULTS_END, RESULTS_START, START,
+from evaluation.evidence import (END, EXTRA_FIGURES, FEATURE_AP_MARGIN, FLOW_ALONE, RESULTS_END, RESULTS_START, START,
                                  hidden_check, main, markdown, points, replace_section, results_table, summarise)
 from evaluation.hidden import GATE_M, HiddenFrame, detected, hidden_frames
 from evaluation.pair import PairRun
@@ -63,10 +63,8 @@ def test_the_checks_hold_only_where_the_figures_say_so():
     good = runs(**{"none": {"car AP": 0.7, "AMOTA": 0.7, "collision avg %": 2.0},
                    "univ2x": {"car AP": 0.8, "AMOTA": 0.75, "collision avg %": 1.0, "infra heading err deg": 2.0},
                    "univ2x, no rotation-aware": {"car AP": 0.3, "infra heading err deg": 120.0},
-                   "univ2x, 500 ms": {"car AP": 0.78},
-                   "univ2x, 500 ms, no flow": {"car AP": 0.70},
-                   "univ2x, 500 ms, no age trust": {"car AP": 0.77},
-                   "univ2x, 500 ms, no flow, no age trust": {"car AP": 0.65}})
+                   "univ2x, 500 ms, no age trust": {"car AP": 0.78},
+                   "univ2x, 500 ms, no flow, no age trust": {"car AP": 0.70}})
     checks = holds(summarise(good))
     assert checks["car AP: univ2x above none"] and checks["collision avg %: univ2x below none"]
     assert not checks["occ IoU far: univ2x above none"]  # equal is not higher
@@ -75,8 +73,8 @@ def test_the_checks_hold_only_where_the_figures_say_so():
     assert summary["compute"] == {"vehicle_frame_p95_ms": 12.0, "fusion_and_planning_p95_ms": 7.0,
                                   "infra_frame_p95_ms": 3.0}
     # flow costs 0.02 of AP, no flow 0.1: within a third; at 0.04 it is not
-    worse = runs(**{"univ2x": {"car AP": 0.8}, "univ2x, 500 ms": {"car AP": 0.76},
-                    "univ2x, 500 ms, no flow": {"car AP": 0.7}})
+    worse = runs(**{"univ2x": {"car AP": 0.8}, "univ2x, 500 ms, no age trust": {"car AP": 0.76},
+                    "univ2x, 500 ms, no flow, no age trust": {"car AP": 0.7}})
     assert not next(c for c in summarise(worse)["checks"] if c["claim"].startswith("500 ms"))["holds"]
     assert "| univ2x |" in markdown(summary, ["straight"], [100], "emulated")
 
@@ -107,15 +105,16 @@ def test_univ2x_against_late_early_and_feature_fusion(late_ap, early_ap, feature
 def test_the_latency_check_holds_on_each_scene():
     def two_scenes(second_flow_ap: float) -> dict:
         out = runs()
-        for label, aps in (("univ2x", (0.8, 0.8)), ("univ2x, 500 ms", (0.78, second_flow_ap)),
-                           ("univ2x, 500 ms, no flow", (0.7, 0.7))):
+        for label, aps in (("univ2x", (0.8, 0.8)), ("univ2x, 500 ms, no age trust", (0.78, second_flow_ap)),
+                           ("univ2x, 500 ms, no flow, no age trust", (0.7, 0.7))):
             out[label] = [PairRun(out[label][0].infra, report({"car AP": ap}), "", "") for ap in aps]
         return out
-    claim = "500 ms: on every scene, car AP drops with flow by at most a third of its drop without"
+    claim = f"500 ms: on every scene, car AP drops with flow by at most a third of its drop without{FLOW_ALONE}"
     assert holds(summarise(two_scenes(0.79), scenes=["a", "b"]))[claim] is True
     # the mean drop (0.03 against 0.1) holds, the second scene's (0.04) does not
     held = holds(summarise(two_scenes(0.76), scenes=["a", "b"]))
-    assert held[claim] is False and held["500 ms: car AP drops with flow by at most a third of its drop without"]
+    assert held[claim] is False and held[f"500 ms: car AP drops with flow by at most a third of its drop without"
+                                         f"{FLOW_ALONE}"]
     assert claim not in holds(summarise(two_scenes(0.79)))   # without the scenes: the mean's alone
 
 
@@ -135,6 +134,22 @@ def test_a_link_slower_than_the_trained_ages_must_not_make_the_car_perceive_or_d
     assert holds(summary)[STALE] is expected
     check = next(c for c in summary["checks"] if c["claim"] == STALE)
     assert check["univ2x, no age trust"] == [0.5, 3.0]
+
+
+@pytest.mark.parametrize("at_04, at_10, expected", [
+    (0.78, 0.695, (True, True)),    # 0.08 of the 0.1 gain kept; 0.005 below none's
+    (0.77, 0.68, (False, False)),   # 0.07 of it; 0.02 below
+])
+def test_under_pose_noise_the_correction_keeps_the_gain_and_never_falls_below_none(at_04, at_10, expected):
+    summary = summarise(runs(**{"none": {"car AP": 0.7}, "univ2x": {"car AP": 0.8},
+                                "univ2x, pose noise 0.4 m and deg": {"car AP": at_04},
+                                "univ2x, pose noise 0.4 m and deg, no pose correction": {"car AP": 0.72},
+                                "univ2x, pose noise 1 m and deg": {"car AP": at_10}}))
+    checks = holds(summary)
+    assert (checks["pose noise 0.4 m and deg: at least 80% of univ2x's car AP gain over none kept (the pose "
+                   "correction)"], checks["pose noise 1 m and deg: car AP at least none's - 0.01"]) == expected
+    kept = next(c for c in summary["checks"] if c["claim"].startswith("pose noise 0.4"))
+    assert kept["kept without the correction"] == pytest.approx(0.2)
 
 
 def test_every_cooperative_mode_must_be_above_none():

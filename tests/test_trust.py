@@ -88,7 +88,7 @@ def test_guarding_moves_the_fused_scene_towards_the_vehicle_s_own_by_the_trust()
     np.testing.assert_allclose(half_map, 0.4)
     quarter, quarter_map = guarded(fused, from_infra, fused_map, own, own_map, Trust(0.5, 0.25))
     assert quarter.boxes[0, 0] == pytest.approx(10.25)                  # the pair by trust.pairs
-    np.testing.assert_allclose(quarter.scores, [0.65, 0.25])            # the unit's row by trust.rows
+    np.testing.assert_allclose(quarter.scores, [0.7, 0.25])             # the scores by trust.rows
     np.testing.assert_allclose(quarter_map, 0.4)
     alone, alone_map = guarded(fused, from_infra, fused_map, own, own_map, Trust(0.0, 0.0))
     np.testing.assert_allclose(alone.boxes[0], own.boxes[0])

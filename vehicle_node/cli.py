@@ -49,6 +49,9 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
     parser.add_argument("--no-age-trust", action="store_true",
                         help="fuse a unit's frame whole however old it is, instead of trusting it less past the ages "
                              "its fusion learned (the control)")
+    parser.add_argument("--no-pose-correction", action="store_true",
+                        help="fuse a unit's frame where its pose chain puts it, instead of correcting its pose "
+                             "from the objects both see (the control)")
     parser.add_argument("--query-drop", type=float, default=0.0, metavar="P",
                         help="drop each infrastructure query, box and dense map with probability P (corruption sweep)")
     parser.add_argument("--pose-noise-m", type=float, default=0.0, help="Gaussian error on the infrastructure's x, y")
@@ -96,7 +99,7 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
                          units=args.units, wait_infra_s=args.wait_infra, wait_ready_s=args.wait_ready,
                          verbose=args.verbose, zenoh=ZenohSettings.of_args(args, VEHICLE),
                          rotation_aware=not args.no_rotation_aware, fusion_mlp=not args.no_fusion_mlp,
-                         age_trust=not args.no_age_trust,
+                         age_trust=not args.no_age_trust, pose_correction=not args.no_pose_correction,
                          perception=args.perception, perception_cache=args.perception_cache)
 
 

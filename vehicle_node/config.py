@@ -38,5 +38,6 @@ class VehicleConfig:
     rotation_aware: bool = True        # univ2x: the rotation-aware query transform (the ablation turns it off)
     fusion_mlp: bool = True            # univ2x: the learned agent fusion of matched pairs (the control turns it off)
     age_trust: bool = True             # every mode: a unit's frame trusted by its age (the control turns it off)
+    pose_correction: bool = True       # every mode: a unit's pose error corrected (the control turns it off)
     perception: str = DEFAULT_PERCEPTION   # the backend, NAME[:ARG] (models.perception)
     perception_cache: bool = False         # its own perception through the cache (models.perception.cache)

@@ -140,7 +140,8 @@ class VehicleNode:
         union = build_perception(backend, source) if self.mode.union_perception(perception) else None
         pipeline = VehiclePipeline(config.fusion, hd_map, config.seed, perception, union_perception=union,
                                    flow=config.flow, rotation_aware=config.rotation_aware,
-                                   fusion_mlp=config.fusion_mlp, age_trust=config.age_trust, perception_name=backend)
+                                   fusion_mlp=config.fusion_mlp, age_trust=config.age_trust,
+                                   pose_correction=config.pose_correction, perception_name=backend)
         queries = pipeline.fuser.query_modules
         if spec is not None and spec.query_modules and queries and spec.query_modules != queries.fingerprint:
             raise SystemExit(f"vehicle-node: the infrastructure encodes its queries with the modules "
@@ -231,6 +232,7 @@ class VehicleNode:
             run.infra_lanes.append(0 if unit.frame.lanes is None else unit.frame.lanes.rows)
             if unit.sender in result.unit_trust:   # a frame the budget or the link left no channel is not fused
                 run.trust_by_sender.setdefault(unit.sender, []).append(result.unit_trust[unit.sender])
+                run.placement_by_sender.setdefault(unit.sender, []).append(result.unit_placement[unit.sender])
         run.processed += 1
         run.cells_seen_free += result.infra_cells_seen_free
         record = run.metrics.add(k, t_v, result)

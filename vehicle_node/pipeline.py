@@ -15,6 +15,7 @@ import numpy as np
 from models.detections import Detections
 from models.fusion import MIN_FUSED_SCORE
 from models.fusion_modes import STAGES, Fused, Stopwatch, UnitView, VehicleSide, mode, occupancy_of
+from models.fusion_modes.placement import Placement
 from models.fusion_modes.trust import Trust, guarded, most
 from models.learned.occupancy import LearnedOccupancy
 from models.learned.planner import LearnedPlanner
@@ -42,6 +43,7 @@ class FusedScene:
     occupancy: np.ndarray            # fused P(t_v), vehicle grid
     infra_cells_seen_free: int = 0   # infrastructure-occupied cells the ego's own sensor sees empty
     unit_trust: dict[str, Trust] = field(default_factory=dict)   # by unit, for its frame's age
+    unit_placement: dict[str, Placement] = field(default_factory=dict)   # by unit, its pose's correction
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -64,6 +66,7 @@ class VehiclePipeline:
     rotation_aware: bool = True      # univ2x rotation-aware query transform (off: --no-rotation-aware)
     fusion_mlp: bool = True          # univ2x learned agent fusion of matched pairs (off: --no-fusion-mlp)
     age_trust: bool = True           # units' frames trusted by their age (off: --no-age-trust)
+    pose_correction: bool = True     # units' pose errors estimated and corrected (off: --no-pose-correction)
     perception_name: str = ""        # its --perception value, for what the console says
     poses: PoseHistory = field(default_factory=lambda: PoseHistory(POSE_HISTORY_US))   # the ego's, by time
 
@@ -75,7 +78,8 @@ class VehiclePipeline:
         self.fuser = mode(self.fusion).fuser(VehicleSide(
             perception=self.perception, occupancy=self.occupancy, weights=self.weights,
             union_perception=self.union_perception, flow=self.flow, rotation_aware=self.rotation_aware,
-            fusion_mlp=self.fusion_mlp, age_trust=self.age_trust, perception_name=self.perception_name))
+            fusion_mlp=self.fusion_mlp, age_trust=self.age_trust, pose_correction=self.pose_correction,
+            perception_name=self.perception_name))
 
     @functools.cached_property
     def planner(self) -> LearnedPlanner:  # loaded when first planned with: training fuses without one
@@ -111,6 +115,8 @@ class VehiclePipeline:
         clock.lap("perception")
         units = sorted((unit.with_ego_at_capture(self.poses, sensor.T_sensor_world) for unit in units
                         if unit.frame.channels()), key=lambda unit: unit.sender)
+        placed = {unit.sender: self.fuser.placement(sensor, own, unit) for unit in units}
+        units = [unit.placed(placed[unit.sender]) for unit in units]
         fused = self.fuser.fuse(sensor, Fused(own, None, lanes, occupancy), units, clock)
         detections, from_infra = fused.detections, fused.from_infra
         if from_infra is None:  # a mode that keeps the vehicle's ids for what it saw itself
@@ -122,4 +128,4 @@ class VehiclePipeline:
                                               most(unit_trust.values()))
         keep = detections.scores >= MIN_FUSED_SCORE  # the filter every mode ends with (models.fusion.confident)
         return FusedScene(own, detections.subset(keep), from_infra[keep], fused.lanes, fused_occupancy,
-                          fused.seen_free_cells, unit_trust)
+                          fused.seen_free_cells, unit_trust, placed)

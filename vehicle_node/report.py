@@ -6,8 +6,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from evaluation.reports import (Arrival, Frames, LaneCounts, Latency, Link, MessageBytes, Metrics, NotCounted,
-                                Percentiles, Plausibility, SenderWire, UnitTrust, VehicleCompute, VehicleReport, Wire,
-                                skipped_row)
+                                Percentiles, Plausibility, SenderWire, UnitPlacement, UnitTrust, VehicleCompute,
+                                VehicleReport, Wire, skipped_row)
 from evaluation.run_metrics import RunMetrics
 from protocol.messages import CHANNELS
 from scenarios.dataset import Dataset
@@ -41,6 +41,7 @@ class RunTally:
     cells_seen_free: int = 0                       # infrastructure occupancy the ego saw empty
     infra_lanes: list = field(default_factory=list)  # map elements of the infrastructure's a frame used
     trust_by_sender: dict = field(default_factory=dict)   # how far each fused frame of a unit was trusted
+    placement_by_sender: dict = field(default_factory=dict)   # and where its pose was corrected to
 
     def watch_link(self, t_v: int, gone: bool) -> None:
         """Open an outage when the infrastructure's liveliness goes, close it when it is back."""
@@ -61,7 +62,7 @@ def build_report(config: VehicleConfig, scene: str, sequence: str | None, run: R
     return VehicleReport(
         scene=scene, sequence=sequence, fusion=config.fusion, clock=intake.timeline.clock,
         flow=config.flow, rotation_aware=config.rotation_aware, fusion_mlp=config.fusion_mlp,
-        age_trust=config.age_trust,
+        age_trust=config.age_trust, pose_correction=config.pose_correction,
         perception=run.pipeline.perception.summary(),
         interrupted=run.interrupted,
         frames=Frames(vehicle=run.processed, in_sequence=len(run.frames), with_infra=run.with_infra,
@@ -98,6 +99,8 @@ def build_report(config: VehicleConfig, scene: str, sequence: str | None, run: R
                   outages=run.outages),
         infra_lanes=LaneCounts.of(run.infra_lanes),
         trust_by_unit={sender: UnitTrust.of(values) for sender, values in sorted(run.trust_by_sender.items())},
+        placement_by_unit={sender: UnitPlacement.of(values)
+                           for sender, values in sorted(run.placement_by_sender.items())},
         latency_ms=Latency.of(run.latencies),
         compute_ms=VehicleCompute(vehicle_frame=Percentiles.of(run.frame_ms),
                                   fusion_and_planning=Percentiles.of(run.fusion_ms),

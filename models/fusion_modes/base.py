@@ -13,7 +13,7 @@ from typing import ClassVar
 import numpy as np
 
 from models.detections import Detections
-from models.fusion import TrackHandover, match
+from models.fusion import TrackHandover, match, remove_ego
 from models.learned.occupancy import LearnedOccupancy
 from models.lidar.heads import MIN_SCORE
 from models.mapping import MapElements
@@ -22,6 +22,7 @@ from protocol.messages import Channel, HybridFrame
 from scenarios.dataset import Dataset
 from scenarios.geometry import VEHICLE_GRID, PoseHistory
 
+from .placement import UNCONFIRMED, Placement, placement
 from .trust import WHOLE, AgeTrust, Trust
 
 
@@ -60,6 +61,10 @@ class UnitView:
     def with_ego_at_capture(self, poses: PoseHistory, T_veh_world: np.ndarray) -> UnitView:
         then = poses.seen_from(self.frame.t_i, T_veh_world)
         return self if then is None else replace(self, T_ego_then=then)
+
+    def placed(self, where: Placement) -> UnitView:
+        """The unit's frame where the vehicle's estimate of its pose error puts it."""
+        return replace(self, T_inf_veh=where.correction @ self.T_inf_veh) if where.confirmed else self
 
 
 @dataclass(frozen=True)
@@ -124,6 +129,7 @@ class VehicleSide:
     rotation_aware: bool = True      # univ2x rotation-aware query transform (off: --no-rotation-aware)
     fusion_mlp: bool = True          # univ2x learned agent fusion of matched pairs (off: --no-fusion-mlp)
     age_trust: bool = True           # a unit's frame trusted by its age (trust.AgeTrust; off: --no-age-trust)
+    pose_correction: bool = True     # a unit's pose error corrected (placement; off: --no-pose-correction)
     perception_name: str = ""        # the backend's --perception value, for what the console says
 
 
@@ -161,6 +167,19 @@ class Fuser:
     def trust(self, sensor: SensorFrame, unit: UnitView) -> Trust:
         """How far a unit's frame is trusted at ``t_v`` for its age (whole under --no-age-trust)."""
         return WHOLE if self.age_trust is None else self.age_trust((sensor.t_us - unit.frame.t_i) / 1e6)
+
+    def unit_rows(self, sensor: SensorFrame, unit: UnitView) -> Detections | None:
+        """The unit's objects as its frame gives them, synchronised to ``t_v``, in its own frame:
+        what its placement is estimated from (None: its frame holds no rows)."""
+        return None
+
+    def placement(self, sensor: SensorFrame, own: Detections, unit: UnitView) -> Placement:
+        """Where the unit's frame is, from its rows and the vehicle's ``own`` detections of the same
+        objects (``placement.placement``; unconfirmed without rows or under --no-pose-correction)."""
+        rows = self.unit_rows(sensor, unit) if self.side.pose_correction else None
+        if rows is None or not len(rows):
+            return UNCONFIRMED
+        return placement(own, remove_ego(rows.transformed(unit.T_inf_veh)))
 
     def refusal(self, frame: HybridFrame) -> Refusal | None:
         """Why this vehicle cannot use ``frame``, a frame of its mode, if it cannot."""

@@ -22,7 +22,7 @@ from protocol.messages import POINT_REACH_M, Channel, FeatureChannel, HybridFram
 from scenarios.geometry import INFRA_GRID, VEHICLE_GRID, BevGrid, inside_box, invert, transform_points
 
 from .base import Fused, FusedIds, Fuser, FusionMode, Refusal, Sender, Stopwatch, UnitView, occupancy_of
-from .late import box_channel, sent_boxes
+from .late import box_channel, sent_boxes, synced_boxes
 
 
 def crop_to_grid(points: np.ndarray, grid: BevGrid) -> np.ndarray:
@@ -112,6 +112,8 @@ def fuse_maps(detected: Detections, units: Sequence[tuple[UnitView, float]], clo
 
 
 class CloudFuser(Fuser):
+    unit_rows = synced_boxes
+
     def __init__(self, side):
         super().__init__(side)
         self.ids = FusedIds()

@@ -42,7 +42,14 @@ def sent_boxes(frame: HybridFrame) -> Detections:
                       b.classes.astype(np.int64), b.track_ids.astype(np.int64))
 
 
+def synced_boxes(fuser: Fuser, sensor: SensorFrame, unit: UnitView) -> Detections | None:
+    """A unit's sent boxes moved along their velocities to ``t_v``, in its frame (None: it sent none)."""
+    return None if unit.frame.boxes is None else temporal_sync(sent_boxes(unit.frame), fuser.dt_s(sensor, unit))
+
+
 class BoxFuser(Fuser):
+    unit_rows = synced_boxes
+
     def fuse(self, sensor: SensorFrame, alone: Fused, units: Sequence[UnitView], clock: Stopwatch) -> Fused:
         if not units:
             return alone

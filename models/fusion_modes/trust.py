@@ -14,12 +14,13 @@ with its label, the car AP's criterion), and the p95 of their centre error. Two 
 - ``rows``, of what only the units saw (their rows' scores, their occupancy): the share at the
   frame's age over the share at ``TRAINED_AGE_S``, the odds that a row of that age is right
   against one of the ages the fusion learned to score;
-- ``pairs``, of a row both saw: how far it is moved from the vehicle's fresh detection towards
-  the fused one. The weight an inverse-variance mean gives the unit's row, relative to its
-  weight at ``TRAINED_AGE_S``: ``(s0^2 + sT^2) / (s0^2 + s^2)``, ``s0`` a fresh detection's
-  centre error (the youngest age measured), ``sT`` the unit's at ``TRAINED_AGE_S``, ``s`` at
-  the frame's age. A stale row pulls a fresh one off its object long before it stops being
-  worth adding on its own, so this one falls faster.
+- ``pairs``, of a row both saw: how far its box is moved from the vehicle's fresh detection
+  towards the fused one (its score goes by ``rows``). It is the weight an inverse-variance
+  mean gives the unit's row, relative to its weight at ``TRAINED_AGE_S``:
+  ``(s0^2 + sT^2) / (s0^2 + s^2)``, with ``s0`` a fresh detection's centre error (the youngest
+  age measured), ``sT`` the unit's at ``TRAINED_AGE_S`` and ``s`` at the frame's age. A stale
+  row pulls a fresh one off its object long before it stops being worth adding on its own, so
+  this one falls faster.
 
 A frame left as captured (``--no-flow``) is measured as captured, against the same
 references. Neither trust rises with age, and both fall to 0 over ``FADE_S`` past the oldest
@@ -127,10 +128,11 @@ class AgeTrust:
 def guarded(detections: Detections, from_infra: np.ndarray, occupancy: np.ndarray, own: Detections,
             own_occupancy: np.ndarray, trust: Trust) -> tuple[Detections, np.ndarray]:
     """The fused ``detections`` and ``occupancy`` moved towards the vehicle's ``own`` by ``trust``:
-    the units' rows (``from_infra``) scored ``trust.rows`` times as high, each other row matched
+    the units' rows (``from_infra``) scored ``trust.rows`` times as high; each other row matched
     to the vehicle's own detection of it moved from that towards itself by ``trust.pairs``
-    (centre, size, heading, velocity and score), the occupancy from the vehicle's own towards
-    the fused by ``trust.rows``."""
+    (centre, size, heading, velocity), its score by ``trust.rows`` (that a unit's row still lies
+    within the gate of the vehicle's is evidence of the object, however far it pulls the box);
+    the occupancy from the vehicle's own towards the fused by ``trust.rows``."""
     if trust.whole:
         return detections, occupancy
     boxes, velocities, scores = detections.boxes.copy(), detections.velocities.copy(), detections.scores.copy()
@@ -141,6 +143,6 @@ def guarded(detections: Detections, from_infra: np.ndarray, occupancy: np.ndarra
         boxes[row, :6] = own.boxes[o, :6] + t * (boxes[row, :6] - own.boxes[o, :6])
         boxes[row, 6] = wrap_angle(own.boxes[o, 6] + t * wrap_angle(boxes[row, 6] - own.boxes[o, 6]))
         velocities[row] = own.velocities[o] + t * (velocities[row] - own.velocities[o])
-        scores[row] = own.scores[o] + t * (scores[row] - own.scores[o])
+        scores[row] = own.scores[o] + trust.rows * (scores[row] - own.scores[o])
     moved = Detections(boxes, velocities, scores, detections.classes, detections.track_ids, detections.features)
     return moved, own_occupancy + np.float32(trust.rows) * (occupancy - own_occupancy)

@@ -155,15 +155,7 @@ class HybridFuser(Fuser):
         agents, modules = unit.frame.agents, self.query_modules
         if agents is None or agents.rows == 0:
             return replace(current, tracks={**current.tracks, unit.sender: np.full(len(current.queries), -1, np.int64)})
-        dt_s = self.dt_s(sensor, unit)
-        q, ref = agents.values("queries"), agents.ref_points
-        flow = agents.values("flow")
-        if agents.flow_coefficients is not None:
-            flow = modules.flow_basis.flow(agents.values("flow_coefficients"))
-        if dt_s:  # a frame sent without its flow (a tight budget) still has its reference points moved
-            if flow is not None:
-                q = q + np.float32(dt_s) * flow
-            ref = modules.moved_ref_points(ref, q, dt_s)
+        q, ref = self._synced_agents(sensor, unit)
         if self.side.rotation_aware:
             q = modules.rotate_agents(q, unit.T_inf_veh[:3, :3])
         ref = transform_points(unit.T_inf_veh, ref.astype(np.float64)).astype(np.float32)
@@ -184,6 +176,24 @@ class HybridFuser(Fuser):
         tracks = {source: of_row(ids, -1) for source, ids in current.tracks.items()}
         tracks[unit.sender] = out.infra_ids.astype(np.int64)
         return _AgentsSoFar(detections, out.queries, out.ref_points, of_row(current.from_infra, True), tracks)
+
+    def _synced_agents(self, sensor: SensorFrame, unit: UnitView) -> tuple[np.ndarray, np.ndarray]:
+        """A unit's agent queries and reference points moved along their flow to ``t_v``, in its frame."""
+        agents, modules, dt_s = unit.frame.agents, self.query_modules, self.dt_s(sensor, unit)
+        q, ref = agents.values("queries"), agents.ref_points
+        flow = agents.values("flow")
+        if agents.flow_coefficients is not None:
+            flow = modules.flow_basis.flow(agents.values("flow_coefficients"))
+        if dt_s:  # a frame sent without its flow (a tight budget) still has its reference points moved
+            if flow is not None:
+                q = q + np.float32(dt_s) * flow
+            ref = modules.moved_ref_points(ref, q, dt_s)
+        return q, ref
+
+    def unit_rows(self, sensor: SensorFrame, unit: UnitView) -> Detections | None:
+        if unit.frame.agents is None or unit.frame.agents.rows == 0:
+            return None
+        return self.query_modules.decode_agents(*self._synced_agents(sensor, unit), unit.frame.agents.track_ids)
 
     def _unit_lanes(self, frame: HybridFrame, T_inf_veh: np.ndarray) -> MapElements:
         """A unit's lane queries decoded in the vehicle frame."""
