@@ -68,6 +68,16 @@ def test_every_vehicle_frame_is_accounted_for(runs):
     assert frames.with_infra > n // 2 and runs["none"].vehicle.frames.with_infra == 0
 
 
+def test_the_vehicle_says_how_far_it_trusted_and_where_it_placed_every_unit_frame_it_fused(runs):
+    vehicle = runs["univ2x"].vehicle
+    trust, placed = vehicle.trust_by_unit["rsu-0"], vehicle.placement_by_unit["rsu-0"]
+    assert trust.frames == placed.frames == vehicle.wire.by_sender["rsu-0"].frames_used > 0
+    assert 0.0 <= trust.rows_min <= trust.rows_p50 <= 1.0 and 0.0 <= trust.pairs_min <= trust.pairs_p50 <= 1.0
+    assert 0 < placed.confirmed <= placed.frames and placed.corrected <= placed.confirmed
+    assert vehicle.age_trust and vehicle.pose_correction
+    assert runs["none"].vehicle.trust_by_unit == runs["none"].vehicle.placement_by_unit == {}
+
+
 def test_bytes_received_are_what_was_sent_minus_what_the_link_dropped(runs):
     infra, vehicle = runs["univ2x"].infra, runs["univ2x"].vehicle
     wire, link = vehicle.wire, vehicle.link

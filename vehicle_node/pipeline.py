@@ -117,6 +117,7 @@ class VehiclePipeline:
                         if unit.frame.channels()), key=lambda unit: unit.sender)
         placed = {unit.sender: self.fuser.placement(sensor, own, unit) for unit in units}
         units = [unit.placed(placed[unit.sender]) for unit in units]
+        clock.lap("sync")   # the units' placement: where each frame is, before any mode synchronises it
         fused = self.fuser.fuse(sensor, Fused(own, None, lanes, occupancy), units, clock)
         detections, from_infra = fused.detections, fused.from_infra
         if from_infra is None:  # a mode that keeps the vehicle's ids for what it saw itself
