@@ -9,7 +9,7 @@ Points: the fusion suite's (``none``, ``late``, ``early``, ``feature`` and ``whe
 backend has a BEV detector, ``univ2x``: ``v2x-bench --suite fusion``), each mode that sends with
 the unit publishing at the vehicle's 10 Hz (``<mode>, 10 Hz``: frames at most a frame old, the
 control of what staleness costs each mode), ``univ2x --no-rotation-aware``, ``univ2x
---no-fusion-mlp`` (the control of what its learned re-scoring adds), ``univ2x`` at 500 ms
+--fusion-mlp`` (the paper's learned fusion of matched pairs, off by default), ``univ2x`` at 500 ms
 latency with and without ``--no-flow``, each with and without ``--no-age-trust``, and at 1200 ms
 with and without ``--no-age-trust`` (the guard a slow link needs), and with pose noise of 0.4
 m and degrees with and without ``--no-pose-correction`` and of 1.0 with it; ``--points`` runs
@@ -56,7 +56,7 @@ STALE_MS = 1200   # a link slower than every mode's trained ages: the unit's fra
 NO_AGE_TRUST = ", no age trust"   # the label of a point fused whole however old (--no-age-trust)
 FLOW_ALONE = " (both without the trust by age: the flow alone)"
 ABLATIONS = [Point("univ2x, no rotation-aware", None, "", (), ("--no-rotation-aware",)),
-             Point("univ2x, no fusion MLP", None, "", (), ("--no-fusion-mlp",)),
+             Point("univ2x, fusion MLP", None, "", (), ("--fusion-mlp",)),
              *(Point(f"univ2x, {LATENCY_MS} ms{flow}{trust}", None, "", (),
                      ("--latency-ms", str(LATENCY_MS), *flow_flags, *trust_flags))
                for trust, trust_flags in (("", ()), (NO_AGE_TRUST, ("--no-age-trust",)))

@@ -74,8 +74,9 @@ def match(vehicle: Detections, infra: Detections, gate_m: float = MATCH_GATE_M) 
 
 
 def fuse_agents(vehicle: Detections, infra: Detections, merge_matched: bool,
-                unmatched_score: float = 1.0) -> Detections:
-    """Matched pairs fused, unmatched infrastructure agents appended with their scores times ``unmatched_score``.
+                unmatched_score: float = 1.0) -> tuple[Detections, np.ndarray]:
+    """Matched pairs fused, unmatched infrastructure agents appended with their scores times
+    ``unmatched_score``; with the infrastructure row each fused row holds (-1: none).
 
     ``merge_matched`` (the interim rule of univ2x's agent fusion): a matched pair becomes the
     score-weighted mean of the two (heading from the more confident one); else (late fusion) it
@@ -98,7 +99,11 @@ def fuse_agents(vehicle: Detections, infra: Detections, merge_matched: bool,
     extra = Detections(extra.boxes, extra.velocities,
                        extra.scores * unmatched_score, extra.classes,
                        extra.track_ids + INFRA_TRACK_OFFSET)
-    return Detections.concatenate([fused, extra])
+    infra_rows = np.full(len(vehicle) + len(unmatched), -1, np.int64)
+    for v, i in pairs:
+        infra_rows[v] = i
+    infra_rows[len(vehicle):] = unmatched
+    return Detections.concatenate([fused, extra]), infra_rows
 
 
 @dataclass

@@ -48,6 +48,30 @@ def test_late_fusion_moves_the_units_boxes_along_their_velocity_over_the_frames_
     np.testing.assert_allclose(fused[False].boxes[:, 0], [24.0, 20.0])   # as captured: 30 - 10
 
 
+def parked_cars(*cars: tuple[float, float, int]) -> Detections:
+    return Detections.concatenate([moving_car(x, y, 0.0, track) for x, y, track in cars])
+
+
+def test_late_fusion_of_two_units_shows_each_object_once_under_an_id_of_its_own():
+    """Both units number their tracks from the same start: rsu-0's track 3 and rsu-1's track 4
+    are one parked car (world x 50), rsu-1's track 3 another (x 60). Fused with the vehicle's own
+    car, three objects under three ids, the same ids a frame later."""
+    frames = {"rsu-0": parked_cars((50.0, 5.0, 3)), "rsu-1": parked_cars((60.0, -8.0, 3), (50.2, 5.1, 4))}
+    pipeline = VehiclePipeline("late", None, 0, CloudReader(found=car(24.0, 5.0, 7)))
+    shown = []
+    for t_us in (1_000_000, 1_100_000):
+        sensor = sensor_at(t_us, 10.0)
+        units = [unit_view(HybridFrame(unit, 0, t_us, T_INF_WORLD, **box_channel(cars), fusion="late"), sensor)
+                 for unit, cars in frames.items()]
+        scene = pipeline.fuse(sensor, units)
+        order = np.argsort(scene.detections.boxes[:, 0])
+        np.testing.assert_allclose(scene.detections.boxes[order, 0], [24.0, 40.0, 50.0], atol=0.2)
+        assert scene.from_infra[order].tolist() == [False, True, True]
+        shown.append(scene.detections.track_ids[order].tolist())
+    assert len(set(shown[0])) == 3 and shown[0][0] == 7
+    assert shown[1] == shown[0]
+
+
 def test_early_fusion_moves_a_moving_tracks_returns_and_leaves_out_the_ego_where_it_was_at_capture():
     """The ego drove from world x 0 (t 0.5 s, when the unit captured) to x 8 (t 1 s). Of the
     unit's returns: one on the ego where it was (left out), one on the road behind it (kept as

@@ -43,9 +43,10 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
     parser.add_argument("--no-flow", action="store_true", help="no latency compensation, in any mode (the ablation)")
     parser.add_argument("--no-rotation-aware", action="store_true",
                         help="univ2x without the rotation-aware query transform (the ablation)")
-    parser.add_argument("--no-fusion-mlp", action="store_true",
-                        help="univ2x without its learned agent fusion: a matched pair keeps the vehicle's query and "
-                             "the larger score, as late fusion's (the control)")
+    parser.add_argument("--fusion-mlp", action="store_true",
+                        help="univ2x with its learned agent fusion of matched pairs (the paper's): by default a "
+                             "matched pair keeps the vehicle's query at the pair's score-weighted centre and the "
+                             "larger score; the learned one hurts at units' poses it was not trained at")
     parser.add_argument("--no-age-trust", action="store_true",
                         help="fuse a unit's frame whole however old it is, instead of trusting it less past the ages "
                              "its fusion learned (the control)")
@@ -98,7 +99,7 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
                          rate=args.rate, seed=args.seed, vehicle_id=args.vehicle_id,
                          units=args.units, wait_infra_s=args.wait_infra, wait_ready_s=args.wait_ready,
                          verbose=args.verbose, zenoh=ZenohSettings.of_args(args, VEHICLE),
-                         rotation_aware=not args.no_rotation_aware, fusion_mlp=not args.no_fusion_mlp,
+                         rotation_aware=not args.no_rotation_aware, fusion_mlp=args.fusion_mlp,
                          age_trust=not args.no_age_trust, pose_correction=not args.no_pose_correction,
                          perception=args.perception, perception_cache=args.perception_cache)
 

@@ -36,7 +36,7 @@ class VehicleConfig:
     verbose: bool = False
     zenoh: ZenohSettings = field(default_factory=lambda: ZenohSettings.for_role(VEHICLE))
     rotation_aware: bool = True        # univ2x: the rotation-aware query transform (the ablation turns it off)
-    fusion_mlp: bool = True            # univ2x: the learned agent fusion of matched pairs (the control turns it off)
+    fusion_mlp: bool = False           # univ2x: the learned agent fusion of matched pairs (--fusion-mlp)
     age_trust: bool = True             # every mode: a unit's frame trusted by its age (the control turns it off)
     pose_correction: bool = True       # every mode: a unit's pose error corrected (the control turns it off)
     perception: str = DEFAULT_PERCEPTION   # the backend, NAME[:ARG] (models.perception)

@@ -64,7 +64,7 @@ class VehiclePipeline:
     union_perception: Perception | None = None
     flow: bool = True                # latency compensation, every mode's (off: --no-flow)
     rotation_aware: bool = True      # univ2x rotation-aware query transform (off: --no-rotation-aware)
-    fusion_mlp: bool = True          # univ2x learned agent fusion of matched pairs (off: --no-fusion-mlp)
+    fusion_mlp: bool = False         # univ2x learned agent fusion of matched pairs (on: --fusion-mlp)
     age_trust: bool = True           # units' frames trusted by their age (off: --no-age-trust)
     pose_correction: bool = True     # units' pose errors estimated and corrected (off: --no-pose-correction)
     perception_name: str = ""        # its --perception value, for what the console says

@@ -127,7 +127,7 @@ class VehicleSide:
     union_perception: Perception | None = None
     flow: bool = True                # latency compensation, every mode's (off: --no-flow)
     rotation_aware: bool = True      # univ2x rotation-aware query transform (off: --no-rotation-aware)
-    fusion_mlp: bool = True          # univ2x learned agent fusion of matched pairs (off: --no-fusion-mlp)
+    fusion_mlp: bool = False         # univ2x learned agent fusion of matched pairs (on: --fusion-mlp)
     age_trust: bool = True           # a unit's frame trusted by its age (trust.AgeTrust; off: --no-age-trust)
     pose_correction: bool = True     # a unit's pose error corrected (placement; off: --no-pose-correction)
     perception_name: str = ""        # the backend's --perception value, for what the console says

@@ -12,11 +12,11 @@ from dataclasses import replace
 import numpy as np
 
 from models.detections import Detections
-from models.fusion import LATE_SCORE_FACTOR, fuse_agents, remove_ego, spatial_sync, temporal_sync
+from models.fusion import LATE_SCORE_FACTOR, TrackHandover, fuse_agents, remove_ego, spatial_sync, temporal_sync
 from models.perception import SensorFrame
 from protocol.messages import BoxChannel, Channel, HybridFrame
 
-from .base import Fused, Fuser, FusionMode, Sender, Stopwatch, UnitView, occupancy_of
+from .base import Fused, Fuser, FusionMode, Sender, Stopwatch, UnitView, VehicleSide, occupancy_of
 
 
 def box_channel(detections: Detections) -> dict[str, Channel]:
@@ -50,18 +50,28 @@ def synced_boxes(fuser: Fuser, sensor: SensorFrame, unit: UnitView) -> Detection
 class BoxFuser(Fuser):
     unit_rows = synced_boxes
 
+    def __init__(self, side: VehicleSide):
+        super().__init__(side)
+        self.handover = TrackHandover()
+
     def fuse(self, sensor: SensorFrame, alone: Fused, units: Sequence[UnitView], clock: Stopwatch) -> Fused:
-        if not units:
-            return alone
+        """Each unit's boxes fused into what the units before it left; every row keeps the track it
+        holds of each source (-1: none), from which the handover gives it its id, so that two
+        units' tracks never show under one id."""
         detections = alone.detections
+        tracks: dict = {None: detections.track_ids.astype(np.int64)}   # None: the vehicle's
         for unit in units:
             theirs = remove_ego(spatial_sync(temporal_sync(sent_boxes(unit.frame), self.dt_s(sensor, unit)),
                                              unit.T_inf_veh))
-            detections = fuse_agents(detections, theirs, merge_matched=False, unmatched_score=LATE_SCORE_FACTOR)
+            detections, rows = fuse_agents(detections, theirs, merge_matched=False, unmatched_score=LATE_SCORE_FACTOR)
+            tracks = {source: np.append(ids, np.full(len(detections) - len(ids), -1)) for source, ids in tracks.items()}
+            tracks[unit.sender] = np.append(theirs.track_ids.astype(np.int64), -1)[rows]   # row -1: none
         clock.lap("fuse")
         occupancy = occupancy_of(self.side.occupancy, detections, self.side.perception, sensor)
         clock.lap("occupancy")
-        return replace(alone, detections=detections, occupancy=occupancy)
+        vehicle = tracks.pop(None)
+        return replace(alone, detections=replace(detections, track_ids=self.handover.ids(vehicle, tracks)),
+                       from_infra=vehicle < 0, occupancy=occupancy)
 
 
 class LateFusion(FusionMode):

@@ -175,7 +175,7 @@ def evaluate_fusion(qm: QueryModules, traces: list[SceneTrace], labels: list[Tra
             out = qm.fuse_agent_queries(qv, rv, own.track_ids, frame.queries, frame.ref_points, infra.track_ids)
             learned = out.detections
             row_of = {int(t): r for r, t in enumerate(learned.track_ids)}
-            interim = fuse_agents(own, frame.interim, merge_matched=True)
+            interim, _ = fuse_agents(own, frame.interim, merge_matched=True)
             infra_learned = qm.decode_agents(frame.queries, frame.ref_points, infra.track_ids)
             matches = set(zip(*(r.tolist() for r in match_gated(qm.decode_agents(qv, rv, own.track_ids),
                                                                  infra_learned))))
