@@ -22,6 +22,9 @@ EGO_FOOTPRINT = (4.084, 1.85)
 EGO_MARGIN_M = 1.0
 MATCH_GATE_M = 2.0
 MIN_FUSED_SCORE = 0.1
+# what two detections of one object may lie apart once the unit is placed: a pair further apart
+# is more likely a misplaced or stale row than the detections' own noise
+SAME_OBJECT_M = 1.0
 LATE_SCORE_FACTOR = 0.8          # DAIR-V2X late fusion lowers the score of infra-only boxes
 INFRA_TRACK_OFFSET = 1_000_000   # infra track ids kept apart from the vehicle's own
 HANDOVER_TRACK_BASE = 3_000_000  # and ids made up when a handover would repeat one

@@ -12,7 +12,8 @@ import torch
 from models.detections import Detections
 from models.fusion import INFRA_TRACK_OFFSET, MIN_FUSED_SCORE
 from models.lidar.detector import FEATURES
-from models.learned.queries import AGENT_IN, FLOW_BASIS_DIM, QUERY_DIM, SCORE, QueryModules, previous_by_track
+from models.learned.queries import (AGENT_IN, FLOW_BASIS_DIM, QUERY_DIM, SCORE, QueryModules, fused_ref_points,
+                                    previous_by_track)
 from models.learned.trainable import query_modules
 from models.learned.weights import WeightsError, weights_dir
 from models.mapping import POLYLINE_POINTS, MapElements
@@ -124,6 +125,16 @@ def test_without_the_fusion_mlp_a_matched_pair_keeps_the_vehicle_s_query_and_the
                       qm.decode_agents(qi, ri, infra.track_ids).scores)
     np.testing.assert_allclose(plain.detections.scores, best[kept], atol=1e-6)
     assert not np.allclose(learned.queries, qv[np.searchsorted(vehicle.track_ids, learned.track_ids)])
+
+
+def test_a_pair_s_unit_row_pulls_the_vehicle_s_detection_less_the_further_off_it_lies():
+    """Equal scores: the plain mean halfway; with a 1 m spread, a row 1 m off pulls a quarter of
+    the way (0.5 x 1 / (1 + 1)), one 3 m off a twentieth (0.5 x 1 / (1 + 9))."""
+    vehicle, infra = np.zeros((2, 3)), np.array([[1.0, 0.0, 0.0], [0.0, 3.0, 0.0]])
+    scores = np.array([0.5, 0.5])
+    np.testing.assert_allclose(fused_ref_points(vehicle, scores, infra, scores), infra / 2, atol=1e-6)
+    np.testing.assert_allclose(fused_ref_points(vehicle, scores, infra, scores, spread_m=1.0),
+                               [[0.25, 0.0, 0.0], [0.0, 0.15, 0.0]], atol=1e-6)
 
 
 @pytest.mark.parametrize("m", [0, 1, 6])

@@ -28,11 +28,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from models.detections import Detections
-from models.fusion import match
+from models.fusion import SAME_OBJECT_M, match
 from scenarios.geometry import yaw_transform
 
 PAIR_GATE_M = 3.0      # a pose error of 1 m and 1 degree, 60 m out, moves a row 2 m; the rest is detection noise
-INLIER_M = 1.0         # what a pair may be off by after the fit and still be one object
+INLIER_M = SAME_OBJECT_M   # what a pair may be off by after the fit and still be one object
 MIN_PAIRS = 3          # fewer cannot tell a turn from a shift against the detections' own noise
 MAX_SHIFT_M = 2.5      # a correction beyond these is a wrong match, not a pose error
 MAX_TURN_DEG = 3.0

@@ -31,7 +31,7 @@ from typing import NamedTuple
 import numpy as np
 
 from models.detections import Detections
-from models.fusion import INFRA_TRACK_OFFSET, MIN_FUSED_SCORE
+from models.fusion import INFRA_TRACK_OFFSET, MIN_FUSED_SCORE, SAME_OBJECT_M
 from models.mapping import POLYLINE_POINTS, MapElements
 from scenarios.classes import CLASSES
 
@@ -206,9 +206,17 @@ def match_gated(vehicle: Detections, infra: Detections) -> tuple[np.ndarray, np.
 
 
 def fused_ref_points(vehicle_ref: np.ndarray, vehicle_score: np.ndarray, infra_ref: np.ndarray,
-                     infra_score: np.ndarray) -> np.ndarray:
-    """Score-weighted mean of a pair's reference points; the fused query's offset corrects it."""
-    w = (infra_score / np.maximum(vehicle_score + infra_score, 1e-6))[:, None]
+                     infra_score: np.ndarray, spread_m: float | None = None) -> np.ndarray:
+    """Score-weighted mean of a pair's reference points; the fused query's offset corrects it.
+    With ``spread_m``, the infrastructure's weight also falls with how far apart the two lie on
+    the ground, ``d``, by ``spread_m^2 / (spread_m^2 + d^2)`` (a Cauchy weight, robust fusion's
+    usual one): a row of the unit's that a pose error or its age moved off its object pulls the
+    vehicle's fresh detection less, the further off it is."""
+    w = infra_score / np.maximum(vehicle_score + infra_score, 1e-6)
+    if spread_m is not None:
+        d2 = np.sum((np.asarray(infra_ref)[:, :2] - np.asarray(vehicle_ref)[:, :2]) ** 2, axis=1)
+        w = w * spread_m ** 2 / (spread_m ** 2 + d2)
+    w = np.asarray(w)[:, None]
     return ((1.0 - w) * vehicle_ref + w * infra_ref).astype(np.float32)
 
 
@@ -335,9 +343,10 @@ class QueryModules:
         infrastructure queries are appended with ``INFRA_TRACK_OFFSET`` added to their ids; then
         every row whose decoded score is below ``MIN_FUSED_SCORE`` is dropped. ``matched`` is
         called once the pairs are known (the pipeline times matching and fusion apart by it).
-        Not ``learned`` (the control of what the fusion MLP adds), a matched pair keeps the
-        vehicle's query, decoded at the fused reference point, and the larger of the two scores,
-        as late fusion fuses a pair."""
+        ``learned``, the fusion MLP fuses each pair's queries and scores it. Not (the nodes'
+        default), a matched pair keeps the vehicle's query, decoded at the mean reference point
+        with the infrastructure's weight falling with the pair's distance (``fused_ref_points``'
+        ``spread_m``, ``SAME_OBJECT_M``), and the larger of the two scores."""
         vehicle_q, infra_q = _queries(vehicle_q), _queries(infra_q)
         vehicle_ref = np.asarray(vehicle_ref, np.float32).reshape(-1, 3)
         infra_ref = np.asarray(infra_ref, np.float32).reshape(-1, 3)
@@ -350,7 +359,9 @@ class QueryModules:
             if learned:
                 queries[rows] = self.fuse_pairs(vehicle_q[rows], infra_q[cols],
                                                 di.boxes[cols, :3] - dv.boxes[rows, :3])
-            refs[rows] = fused_ref_points(dv.boxes[rows, :3], dv.scores[rows], di.boxes[cols, :3], di.scores[cols])
+            # the fusion MLP learnt its offsets from the plain score-weighted mean
+            refs[rows] = fused_ref_points(dv.boxes[rows, :3], dv.scores[rows], di.boxes[cols, :3], di.scores[cols],
+                                          None if learned else SAME_OBJECT_M)
             fused = self._decoded(queries[rows], refs[rows])
             # a match never makes the vehicle less sure of what it saw itself: the MLP learnt its
             # scores from the training's pairs, and a class they hold no true pair of (the unit's
