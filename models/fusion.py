@@ -25,7 +25,9 @@ MIN_FUSED_SCORE = 0.1
 # what two detections of one object may lie apart once the unit is placed: a pair further apart
 # is more likely a misplaced or stale row than the detections' own noise
 SAME_OBJECT_M = 1.0
-LATE_SCORE_FACTOR = 0.8          # DAIR-V2X late fusion lowers the score of infra-only boxes
+# a row only the units saw ranks below the vehicle's own of the same score: it crossed a pose chain
+# and a link, the vehicle's own did neither (DAIR-V2X's late fusion lowers infra-only boxes so)
+INFRA_ONLY_SCORE_FACTOR = 0.8
 INFRA_TRACK_OFFSET = 1_000_000   # infra track ids kept apart from the vehicle's own
 HANDOVER_TRACK_BASE = 3_000_000  # and ids made up when a handover would repeat one
 

@@ -12,7 +12,7 @@ from dataclasses import replace
 import numpy as np
 
 from models.detections import Detections
-from models.fusion import LATE_SCORE_FACTOR, TrackHandover, fuse_agents, remove_ego, spatial_sync, temporal_sync
+from models.fusion import INFRA_ONLY_SCORE_FACTOR, TrackHandover, fuse_agents, remove_ego, spatial_sync, temporal_sync
 from models.perception import SensorFrame
 from protocol.messages import BoxChannel, Channel, HybridFrame
 
@@ -63,7 +63,8 @@ class BoxFuser(Fuser):
         for unit in units:
             theirs = remove_ego(spatial_sync(temporal_sync(sent_boxes(unit.frame), self.dt_s(sensor, unit)),
                                              unit.T_inf_veh))
-            detections, rows = fuse_agents(detections, theirs, merge_matched=False, unmatched_score=LATE_SCORE_FACTOR)
+            detections, rows = fuse_agents(detections, theirs, merge_matched=False,
+                                           unmatched_score=INFRA_ONLY_SCORE_FACTOR)
             tracks = {source: np.append(ids, np.full(len(detections) - len(ids), -1)) for source, ids in tracks.items()}
             tracks[unit.sender] = np.append(theirs.track_ids.astype(np.int64), -1)[rows]   # row -1: none
         clock.lap("fuse")

@@ -3,8 +3,9 @@ their query flow), the lane queries of the map elements it sees, and its occupan
 flow. The vehicle synchronises each unit's frame to ``t_v`` on its own (queries along their
 flow, reference points along the velocity they then decode to; P0 + dt P1), moves it through
 the rotation-aware query transform and ``T_inf_veh``, removes the ego, and fuses: agents by
-Hungarian matching and the fusion MLP, lanes decoded in its frame, occupancy by max-fusion with
-the cells its own sensor sees free down-weighted.
+Hungarian matching, a matched pair at its robust mean (or by the fusion MLP, ``--fusion-mlp``),
+the rows only the units saw at ``INFRA_ONLY_SCORE_FACTOR`` of their scores; lanes decoded in its
+frame; occupancy by max-fusion with the cells its own sensor sees free down-weighted.
 
 Several units are fused sequentially, in the order of their ids: each unit's frame is fused into
 the scene the units before it left, as if that scene were the vehicle's own perception.
@@ -22,7 +23,8 @@ import numpy as np
 
 from models.detections import Detections
 from models.free_space import down_weight_seen_free
-from models.fusion import TrackHandover, clear_ego_cells, fuse_lanes, fuse_occupancy, in_ego_region, warp_to_vehicle
+from models.fusion import (INFRA_ONLY_SCORE_FACTOR, TrackHandover, clear_ego_cells, fuse_lanes, fuse_occupancy,
+                           in_ego_region, warp_to_vehicle)
 from models.learned.occupancy import LearnedOccupancy
 from models.learned.queries import QUERY_DIM, QueryModules, previous_by_track
 from models.learned.weights import weights_dir
@@ -146,7 +148,8 @@ class HybridFuser(Fuser):
         for unit in units:
             fused = self._unit_agents(sensor, fused, unit, clock)
         vehicle_ids, current = fused.tracks.pop(None), fused.detections
-        return Detections(current.boxes, current.velocities, current.scores, current.classes,
+        scores = np.where(fused.from_infra, INFRA_ONLY_SCORE_FACTOR * current.scores, current.scores)
+        return Detections(current.boxes, current.velocities, scores, current.classes,
                           self.handover.ids(vehicle_ids, fused.tracks)), fused.from_infra
 
     def _unit_agents(self, sensor: SensorFrame, current: _AgentsSoFar, unit: UnitView,
