@@ -1,7 +1,7 @@
 """``v2x-bench``: the robustness and baseline sweeps, each point both nodes as OS processes over
 Zenoh on loopback (lockstep), over scenes and seeds; writes results.json, results.md and PNG plots.
 
-    v2x-bench --suite fusion|bandwidth|latency|corruption|pose-noise|rotation [...] [--quick]
+    v2x-bench --suite fusion|bandwidth|latency|corruption|pose-noise|rotation|robustness [...] [--quick]
               [--scenes NAME ...] [--seeds N ...] [--jobs N] --out DIR
 
 Suites:
@@ -16,6 +16,9 @@ Suites:
     pose-noise  univ2x with Gaussian error of 0, 0.2, ..., 1.0 m and degrees on the infrastructure pose,
                 with and without the vehicle's correction of it (--no-pose-correction), and none
     rotation    univ2x with and without the rotation-aware query transform
+    robustness  every mode that sends under each of STRESSES (a slow link, a misplaced unit, half
+                the messages lost), and none; each point checked against none's car AP less
+                NEVER_BELOW_MARGIN and its collision rate (cooperation that never hurts)
 ``--quick`` runs one scene and one seed, its first QUICK_SECONDS only, and of a sweep along an
 axis its ends only (QUICK_AXIS; the bandwidth suite at 2e4 and 1e5 B/s, of univ2x alone; the
 latency suite's series without the trust by age, which measure the flow compensation alone). A scene
@@ -63,11 +66,18 @@ LATENCY_SERIES = (("flow", "", ()), ("no flow", " no flow", ("--no-flow",)),
                   ("no flow, no age trust", " no flow no age trust", ("--no-flow", "--no-age-trust")))
 # the series --quick keeps of a suite
 QUICK_SERIES = {"bandwidth": ("none", "univ2x"), "latency": ("none", "no age trust", "no flow, no age trust"),
-                "pose-noise": ("none", "univ2x")}
+                "pose-noise": ("none", "univ2x"), "robustness": ("none", "univ2x")}
 POSE_NOISES = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)   # m and degrees
 # the pose-noise suite's series: univ2x, and without the vehicle's correction of the unit's pose
 POSE_SERIES = (("univ2x", "", ()), ("no pose correction", " no pose correction", ("--no-pose-correction",)))
 QUICK_SECONDS = 6.0   # of the scene, under --quick
+# the robustness suite's stresses: a link slower than every mode's trained ages, one slower than the
+# frames' maximum age, pose error on the unit, and half of its messages lost on the link
+STRESSES = (("1200 ms", ("--latency-ms", "1200")), ("2000 ms", ("--latency-ms", "2000")),
+            ("pose noise 1 m and deg", ("--pose-noise-m", "1", "--pose-noise-deg", "1")),
+            ("50 % lost", ("--drop", "0.5")))
+# under each, a mode's car AP at least none's less this, and its collision rate at most none's
+NEVER_BELOW_MARGIN = 0.01
 CELL_THRESHOLDS = (0.05, 0.2, 0.4)   # where2comm's, in the bandwidth suite beside its default
 # the figures whose cooperative gain a budget should keep, and which way is better
 GAIN_FIGURES = {"car AP": 1.0, "occ IoU far": 1.0, "collision avg %": -1.0}
@@ -150,7 +160,24 @@ def _suite(name: str, perception: str) -> tuple[str, list[Point]]:
                                                   (*_nonzero("--pose-noise-m", s), *_nonzero("--pose-noise-deg", s),
                                                    *flags))
                                             for series, suffix, flags in POSE_SERIES for s in POSE_NOISES), _NONE]
+    if name == "robustness":
+        return "stress", [_NONE, *(Point(f"{p.label}, {stress}", None, p.label, p.infra_args, (*p.vehicle_args, *flags))
+                                   for p in fusion_points(perception) if p.label != _NONE.label
+                                   for stress, flags in STRESSES)]
     raise ValueError(f"unknown suite {name!r}")
+
+
+def never_below_none(rows: list[dict]) -> dict[str, dict[str, bool | None]]:
+    """Per point but none's, whether its car AP is at least none's less NEVER_BELOW_MARGIN and its
+    collision rate at most none's, on the means over the runs (None: not measured)."""
+    none = next(r["mean"] for r in rows if r["label"] == _NONE.label)
+
+    def holds(value, bound, at_least: bool) -> bool | None:
+        return None if value is None or bound is None else (value >= bound if at_least else value <= bound)
+    ap_floor = None if none["car AP"] is None else none["car AP"] - NEVER_BELOW_MARGIN
+    return {r["label"]: {"car AP": holds(r["mean"]["car AP"], ap_floor, True),
+                         "collision": holds(r["mean"]["collision avg %"], none["collision avg %"], False)}
+            for r in rows if r["label"] != _NONE.label}
 
 
 def _bandwidth_points(perception: str) -> list[Point]:
@@ -169,7 +196,7 @@ def _bandwidth_points(perception: str) -> list[Point]:
     return out
 
 
-SUITES = ("fusion", "bandwidth", "latency", "corruption", "pose-noise", "rotation")
+SUITES = ("fusion", "bandwidth", "latency", "corruption", "pose-noise", "rotation", "robustness")
 
 
 def _mean_spread(values: list) -> tuple[float | None, float | None]:
@@ -241,6 +268,8 @@ def run_suite(name: str, scenes: list[str], seeds: list[int], out: Path, quick: 
                "seconds": seconds, "points": rows}
     if name == "bandwidth":
         results["gain_kept"] = gains_kept(rows)
+    if name == "robustness":
+        results["never_below_none"] = never_below_none(rows)
     (out / "results.json").write_text(json.dumps(results, indent=2))
     (out / "results.md").write_text(_markdown(results))
     _plot(results, out)
@@ -289,6 +318,13 @@ def _markdown(results: dict) -> str:
                   + markdown_table(["budget", *GAIN_FIGURES],
                                    [[label, *("n/a" if v is None else f"{v:.0%}" for v in shares.values())]
                                     for label, shares in results["gain_kept"].items()]) + "\n")
+    if "never_below_none" in results:
+        def verdict(ok: bool | None) -> str:
+            return "n/a" if ok is None else ("holds" if ok else "below none")
+        table += (f"\nAgainst none: car AP at least its less {NEVER_BELOW_MARGIN:g}, collision rate at most its\n\n"
+                  + markdown_table(["point", "car AP", "collision"],
+                                   [[label, verdict(v["car AP"]), verdict(v["collision"])]
+                                    for label, v in results["never_below_none"].items()]) + "\n")
     return table
 
 

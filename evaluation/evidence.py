@@ -39,7 +39,7 @@ from scenarios.resolve import resolve_scene
 from scenarios.synthetic.scenes import BUILTIN_SCENES, HIDDEN_PEDESTRIAN, VEHICLE_SENSOR
 from scenarios.synthetic.writer import track_id
 
-from .bench import FIGURES, Point, fusion_points, run_points, scene_value, suite_backend
+from .bench import FIGURES, NEVER_BELOW_MARGIN, Point, fusion_points, run_points, scene_value, suite_backend
 from .hidden import GATE_M, detected, hidden_frames
 from .table import markdown_table
 
@@ -69,7 +69,7 @@ ABLATIONS = [Point("univ2x, no rotation-aware", None, "", (), ("--no-rotation-aw
                for noise, correct in ((POSE_KEPT_AT, True), (POSE_KEPT_AT, False), (POSE_WORST, True)))]
 # with a link that slow, what the trust by age must keep: car AP at least none's less this, and a
 # collision rate at most none's
-STALE_AP_MARGIN = 0.01
+STALE_AP_MARGIN = NEVER_BELOW_MARGIN
 # figures beside FIGURES: the agent queries' bytes alone (the paper's 6.96e4 BPS is of them)
 EXTRA_FIGURES = {"agents BPS": lambda r: r.wire.bps_by_channel["agents"]}
 # the paper's direction for univ2x against none: +1 higher is better, -1 lower is better

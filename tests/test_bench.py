@@ -7,8 +7,8 @@ import sys
 
 import pytest
 
-from evaluation.bench import (BANDWIDTH_BUDGETS, FIGURES, GAIN_FIGURES, QUICK_AXIS, QUICK_SECONDS, SUITES, gain_kept,
-                              parse)
+from evaluation.bench import (BANDWIDTH_BUDGETS, FIGURES, GAIN_FIGURES, QUICK_AXIS, QUICK_SECONDS, STRESSES, SUITES,
+                              gain_kept, never_below_none, parse)
 
 
 @pytest.fixture(scope="module")
@@ -28,10 +28,28 @@ def test_each_suite_writes_its_table_and_plots(suites, suite):
     table = (folder / "results.md").read_text()
     assert all(figure in table for figure in FIGURES)
     figures, _, gains = table.partition("\n\nCooperative gain")
+    figures, _, verdicts = figures.partition("\n\nAgainst none")
     assert len(figures.strip().splitlines()) == 2 + 2 + len(results["points"])  # title, blank, head, rule, rows
-    assert bool(gains) == (suite == "bandwidth")
+    assert bool(gains) == (suite == "bandwidth") and bool(verdicts) == (suite == "robustness")
     plots = sorted(p.name for p in folder.glob("*.png"))
     assert len(plots) == 4 and all((folder / p).stat().st_size > 5000 for p in plots)
+
+
+def test_the_robustness_suite_puts_univ2x_under_every_stress_against_none(suites):
+    _, results = suites["robustness"]
+    assert [p["label"] for p in results["points"]] == ["none", *(f"univ2x, {stress}" for stress, _ in STRESSES)]
+    assert set(results["never_below_none"]) == {f"univ2x, {stress}" for stress, _ in STRESSES}
+    # a link slower than every frame's maximum age leaves the vehicle its own perception
+    assert _point(results, "univ2x, 2000 ms")["mean"]["car AP"] == _point(results, "none")["mean"]["car AP"]
+
+
+def test_never_below_none_allows_the_margin_in_car_ap_and_none_in_collisions():
+    def row(label, ap, collision):
+        return {"label": label, "mean": {"car AP": ap, "collision avg %": collision}}
+    rows = [row("none", 0.70, 1.0), row("a", 0.695, 1.0), row("b", 0.685, 1.01), row("c", None, 0.5)]
+    assert never_below_none(rows) == {"a": {"car AP": True, "collision": True},
+                                      "b": {"car AP": False, "collision": False},
+                                      "c": {"car AP": None, "collision": True}}
 
 
 def _point(results, label):
