@@ -45,8 +45,8 @@ def parse(argv: list[str] | None = None) -> VehicleConfig:
                         help="univ2x without the rotation-aware query transform (the ablation)")
     parser.add_argument("--fusion-mlp", action="store_true",
                         help="univ2x with its learned agent fusion of matched pairs (the paper's): by default a "
-                             "matched pair keeps the vehicle's query at the pair's score-weighted centre and the "
-                             "larger score; the learned one hurts at units' poses it was not trained at")
+                             "matched pair keeps the vehicle's query at the pair's robust mean centre and the larger "
+                             "score; the learned one hurts at units' poses it was not trained at")
     parser.add_argument("--no-age-trust", action="store_true",
                         help="fuse a unit's frame whole however old it is, instead of trusting it less past the ages "
                              "its fusion learned (the control)")

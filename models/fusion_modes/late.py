@@ -61,8 +61,7 @@ class BoxFuser(Fuser):
         detections = alone.detections
         tracks: dict = {None: detections.track_ids.astype(np.int64)}   # None: the vehicle's
         for unit in units:
-            theirs = remove_ego(spatial_sync(temporal_sync(sent_boxes(unit.frame), self.dt_s(sensor, unit)),
-                                             unit.T_inf_veh))
+            theirs = remove_ego(spatial_sync(self.unit_rows(sensor, unit) or Detections.empty(), unit.T_inf_veh))
             detections, rows = fuse_agents(detections, theirs, merge_matched=False,
                                            unmatched_score=INFRA_ONLY_SCORE_FACTOR)
             tracks = {source: np.append(ids, np.full(len(detections) - len(ids), -1)) for source, ids in tracks.items()}
